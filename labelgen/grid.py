@@ -1,0 +1,79 @@
+"""Grid geometry and label codes: the one place where cells and metres meet.
+
+The grid lies in the target radar's sensor frame (nuScenes: x forward, y left, metres).
+Row i covers x in [x_min + i*res, x_min + (i+1)*res); column j covers y in
+[y_min + j*res, y_min + (j+1)*res). Arrays are indexed (row, col) = (x, y).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+FREE, OCCUPIED, UNOBSERVED, IGNORE = 0, 1, 2, 255
+LABEL_CODES = {"free": FREE, "occupied": OCCUPIED, "unobserved": UNOBSERVED, "ignore": IGNORE}
+CLASS_NAMES = ("free", "occupied", "unobserved")  # index == label code for the 3 classes
+
+RADAR_CHANNELS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """Metric extent (metres, sensor frame) and cell size of the occupancy grid."""
+
+    x_min: float = 0.0
+    x_max: float = 86.0
+    y_min: float = -10.0
+    y_max: float = 10.0
+    res: float = 0.4
+
+    def __post_init__(self):
+        if self.res <= 0 or self.x_max <= self.x_min or self.y_max <= self.y_min:
+            raise ValueError(f"invalid grid: {self}")
+        for lo, hi in ((self.x_min, self.x_max), (self.y_min, self.y_max)):
+            n = (hi - lo) / self.res
+            if abs(n - round(n)) > 1e-6:
+                raise ValueError(f"grid extent {hi - lo} m is not a whole number of {self.res} m cells")
+
+    @property
+    def rows(self) -> int:
+        return int(round((self.x_max - self.x_min) / self.res))
+
+    @property
+    def cols(self) -> int:
+        return int(round((self.y_max - self.y_min) / self.res))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.rows, self.cols)
+
+    def origin_cell(self) -> tuple[float, float]:
+        """Sensor origin (x=0, y=0) in continuous cell coordinates (row, col)."""
+        return ((0.0 - self.x_min) / self.res, (0.0 - self.y_min) / self.res)
+
+    def to_cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Metres (N, 2) in the sensor frame -> integer (row, col) and an in-grid mask."""
+        r = np.floor((xy[:, 0] - self.x_min) / self.res).astype(np.int64)
+        c = np.floor((xy[:, 1] - self.y_min) / self.res).astype(np.int64)
+        inside = (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
+        return r, c, inside
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cell-centre coordinates in metres, each (rows, cols): x and y."""
+        x = self.x_min + (np.arange(self.rows) + 0.5) * self.res
+        y = self.y_min + (np.arange(self.cols) + 0.5) * self.res
+        return np.meshgrid(x, y, indexing="ij")
+
+    def params(self) -> tuple[float, float, float, int, int]:
+        """Plain tuple for numba kernels: (x_min, y_min, res, rows, cols)."""
+        return (float(self.x_min), float(self.y_min), float(self.res), self.rows, self.cols)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "GridSpec":
+        return cls(**{k: float(d[k]) for k in ("x_min", "x_max", "y_min", "y_max", "res")})
+
+
+DEFAULT_GRID = GridSpec()
