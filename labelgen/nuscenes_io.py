@@ -79,14 +79,16 @@ def read_lidar(path) -> np.ndarray:
     """LIDAR_TOP `.pcd.bin` -> (N, 5) float32: x, y, z (sensor frame, m), intensity, ring."""
     path = os.fspath(path)
     try:
+        size = os.path.getsize(path)
         raw = np.fromfile(path, dtype=np.float32)
     except FileNotFoundError:
         raise DataError(f"{path}: lidar file does not exist") from None
     except OSError as e:
         raise DataError(f"{path}: cannot read lidar file ({e.strerror})") from None
-    if raw.size % 5:
-        raise DataError(f"{path}: lidar file holds {raw.size} float32 values, expected a multiple of 5 "
-                        "(x y z intensity ring); truncated?")
+    # Check the byte size, not raw.size: np.fromfile silently drops a trailing partial float32.
+    if size % 20:
+        raise DataError(f"{path}: lidar file is {size} bytes, expected a multiple of 20 "
+                        "(5 float32: x y z intensity ring); truncated?")
     return raw.reshape(-1, 5)
 
 
@@ -221,6 +223,8 @@ class NuScenesIndex:
                     self.tables[name] = json.load(f)
             except json.JSONDecodeError as e:
                 raise DataError(f"{p}: not valid JSON ({e.msg} at line {e.lineno})") from None
+            except UnicodeDecodeError as e:
+                raise DataError(f"{p}: not valid JSON (not UTF-8 text: {e.reason} at byte {e.start})") from None
         t = self.tables
         self.by_token = {name: {r["token"]: r for r in t[name]} for name in TABLES if name != "map"}
         self._sensor_channel = {c["token"]: self.by_token["sensor"][c["sensor_token"]]["channel"]

@@ -1,0 +1,350 @@
+"""Lidar ground truth in radar target frames (Sless et al. 2019, "Labeling procedure").
+
+Per scene, once: every lidar sweep is brought into its ego frame, the ground and the ego's own
+body are removed by a height band and a box, points inside moving-object boxes are dropped,
+and the rest is binned into a fine global raster that counts, per 0.1 m cell, how many
+*distinct sweeps* hit it. All returns (ground included) also feed a concave hull of lidar
+coverage. Per target frame: the raster is sampled into the radar grid, thresholded, cleaned by
+dilation / hole filling / erosion, ray traced from the radar, and masked by the radar's field
+of view and the hull. Points never leave numba kernels one frame at a time, so the cost per
+target frame is independent of how many lidar points the scene has.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import cv2
+import numba as nb
+import numpy as np
+import shapely
+
+from .grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
+from .nuscenes_io import DataError, Scene, invert_transform, quat_to_rot, read_lidar
+from .raytrace import raytrace
+
+
+@dataclass(frozen=True)
+class LabelParams:
+    """Parameters of the labelling procedure. Heights in the ego frame (m, z=0 is the ground)."""
+
+    # 0.3 m clears road-surface returns and lidar range noise on a flat road; 2.5 m keeps
+    # everything a radar at ~0.5 m height can hit (cars, walls) but drops overhanging foliage/signs.
+    z_min: float = 0.3
+    z_max: float = 2.5
+    # The ego's own body (ego frame, nuScenes origin = rear axle): returns off it are not the world.
+    ego_box: tuple = (-1.5, 4.2, -1.1, 1.1)
+    remove_moving: bool = True      # drop points inside boxes of moving annotated objects
+    moving_margin: float = 0.3      # m added to each side of a moving box
+    moving_min_displacement: float = 1.0  # m between first and last keyframe => moving
+    fine_res: float = 0.1           # m, global hit raster
+    samples_per_cell: int = 4       # per axis: the raster is sampled 4x4 times per grid cell
+    # A cell is an obstacle if distinct-sweep hits >= max(min_hits, rel_hits * sweeps in range):
+    # a static obstacle is hit by a share of every sweep that sees it, a passing car by a few.
+    min_hits: int = 6
+    rel_hits: float = 0.3
+    seen_range: float = 60.0        # m, a sweep "sees" a cell within this distance of its sensor
+    # Nothing static can sit within this distance (m) of a radar on a driving car; a noise hit there
+    # would otherwise block every ray of the frame.
+    radar_clearance: float = 1.0
+    dilate: int = 3                 # kernel sizes in cells (odd)
+    erode: int = 3
+    fov_near_deg: float = 60.0      # ARS408: near scan +-60 deg up to 70 m, far scan +-9 deg to 250 m
+    fov_near_range: float = 70.0
+    fov_far_deg: float = 9.0
+    fov_far_range: float = 250.0
+    hull_voxel: float = 1.0         # m, decimation of lidar returns for the hull
+    hull_ratio: float = 0.02        # shapely concave_hull ratio (0 = tightest)
+    hull_max_points: int = 40000
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["ego_box"] = list(self.ego_box)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "LabelParams":
+        d = dict(d)
+        if "ego_box" in d:
+            d["ego_box"] = tuple(d["ego_box"])
+        return cls(**d)
+
+
+# ---------------------------------------------------------------- per-scene aggregation
+
+@nb.njit(cache=True)
+def _bin_sweep(pts, sensor_to_ego, ego_to_global, z_min, z_max, ego_box, boxes,
+               x0, y0, fres, hits, last, sweep_id, cover_x, cover_y, cover_n, hull_voxel, cover_seen, cx0, cy0, cw, ch):
+    """Bin one lidar sweep (sensor frame, (N, >=3)) into the global distinct-sweep hit raster.
+
+    boxes: (B, 5) moving boxes in global xy: cx, cy, cos(yaw), sin(yaw), half-length, half-width
+    packed as (cx, cy, c, s, hl, hw). Also appends decimated (all returns) coverage voxels.
+    """
+    H, W = hits.shape
+    for n in range(pts.shape[0]):
+        px, py, pz = pts[n, 0], pts[n, 1], pts[n, 2]
+        ex = sensor_to_ego[0, 0] * px + sensor_to_ego[0, 1] * py + sensor_to_ego[0, 2] * pz + sensor_to_ego[0, 3]
+        ey = sensor_to_ego[1, 0] * px + sensor_to_ego[1, 1] * py + sensor_to_ego[1, 2] * pz + sensor_to_ego[1, 3]
+        ez = sensor_to_ego[2, 0] * px + sensor_to_ego[2, 1] * py + sensor_to_ego[2, 2] * pz + sensor_to_ego[2, 3]
+        if ego_box[0] <= ex <= ego_box[1] and ego_box[2] <= ey <= ego_box[3]:
+            continue
+        gx = ego_to_global[0, 0] * ex + ego_to_global[0, 1] * ey + ego_to_global[0, 2] * ez + ego_to_global[0, 3]
+        gy = ego_to_global[1, 0] * ex + ego_to_global[1, 1] * ey + ego_to_global[1, 2] * ez + ego_to_global[1, 3]
+        # coverage: every return, ground included, on a coarse voxel raster
+        vi = int(math.floor((gx - cx0) / hull_voxel))
+        vj = int(math.floor((gy - cy0) / hull_voxel))
+        if 0 <= vi < cw and 0 <= vj < ch and cover_seen[vi, vj] == 0:
+            cover_seen[vi, vj] = 1
+            k = cover_n[0]
+            if k < cover_x.shape[0]:
+                cover_x[k] = cx0 + (vi + 0.5) * hull_voxel
+                cover_y[k] = cy0 + (vj + 0.5) * hull_voxel
+                cover_n[0] = k + 1
+        if ez < z_min or ez > z_max:
+            continue
+        inside = False
+        for b in range(boxes.shape[0]):
+            dx, dy = gx - boxes[b, 0], gy - boxes[b, 1]
+            u = boxes[b, 2] * dx + boxes[b, 3] * dy
+            v = -boxes[b, 3] * dx + boxes[b, 2] * dy
+            if abs(u) <= boxes[b, 4] and abs(v) <= boxes[b, 5]:
+                inside = True
+                break
+        if inside:
+            continue
+        i = int(math.floor((gx - x0) / fres))
+        j = int(math.floor((gy - y0) / fres))
+        if 0 <= i < H and 0 <= j < W and last[i, j] != sweep_id:
+            last[i, j] = sweep_id
+            hits[i, j] += 1
+
+
+def _interp_yaw(q0, q1, a):
+    y0 = math.atan2(quat_to_rot(q0)[1, 0], quat_to_rot(q0)[0, 0])
+    y1 = math.atan2(quat_to_rot(q1)[1, 0], quat_to_rot(q1)[0, 0])
+    d = (y1 - y0 + math.pi) % (2 * math.pi) - math.pi
+    return y0 + a * d
+
+
+def moving_instances(scene: Scene, min_displacement: float) -> set:
+    """Instances that carry a `*.moving` attribute or whose box moves between keyframes (m)."""
+    first, last, moving = {}, {}, set()
+    for b in scene.boxes:
+        if any(a.endswith(".moving") for a in b.attributes):
+            moving.add(b.instance)
+        first.setdefault(b.instance, b.center)
+        last[b.instance] = b.center
+    for inst, c0 in first.items():
+        if np.linalg.norm(last[inst][:2] - c0[:2]) >= min_displacement:
+            moving.add(inst)
+    return moving
+
+
+def moving_boxes_at(scene: Scene, moving: set, t: int, margin: float) -> np.ndarray:
+    """(B, 6) global boxes of moving instances interpolated to time t (µs): cx, cy, cos, sin, hl, hw.
+
+    Between two keyframes the box is interpolated linearly; within half a keyframe interval
+    (0.25 s) outside an instance's track the nearest box is used, since nuScenes keyframes bound it.
+    """
+    tracks: dict = {}
+    for b in scene.boxes:
+        if b.instance in moving:
+            tracks.setdefault(b.instance, []).append(b)
+    out = []
+    for seq in tracks.values():
+        ts = [b.timestamp for b in seq]
+        if t < ts[0] - 250_000 or t > ts[-1] + 250_000:
+            continue
+        k = int(np.searchsorted(ts, t))
+        if k == 0 or k == len(seq):
+            b = seq[0] if k == 0 else seq[-1]
+            c, yaw, size = b.center, _interp_yaw(b.rotation, b.rotation, 0.0), b.size
+        else:
+            b0, b1 = seq[k - 1], seq[k]
+            a = (t - b0.timestamp) / max(1, b1.timestamp - b0.timestamp)
+            c = (1 - a) * b0.center + a * b1.center
+            yaw = _interp_yaw(b0.rotation, b1.rotation, a)
+            size = (1 - a) * b0.size + a * b1.size
+        # nuScenes size is (width, length, height)
+        out.append((c[0], c[1], math.cos(yaw), math.sin(yaw), size[1] / 2 + margin, size[0] / 2 + margin))
+    return np.array(out, dtype=np.float64).reshape(-1, 6)
+
+
+@dataclass
+class SceneLidar:
+    """A scene's aggregated static lidar, global frame: distinct-sweep hit raster + coverage hull."""
+
+    hits: np.ndarray          # (H, W) uint16, fine raster over the scene
+    x0: float                 # global x, y of the raster corner (m)
+    y0: float
+    fine_res: float
+    sensor_xy: np.ndarray     # (S, 2) global xy of the lidar at each sweep
+    hull: object              # shapely Polygon (global frame) or None when coverage is empty
+    n_sweeps: int
+    n_points: int
+
+
+def aggregate_scene(scene: Scene, params: LabelParams = LabelParams(), lidar_channel: str = "LIDAR_TOP",
+                    max_range: float = 120.0) -> SceneLidar:
+    """Read every lidar sweep of the scene once and build the static hit raster and coverage hull."""
+    sweeps = scene.sweeps.get(lidar_channel, [])
+    if not sweeps:
+        raise DataError(f"scene {scene.name}: no {lidar_channel} sweeps")
+    ego_xy = np.array([s.ego_to_global[:2, 3] for s in sweeps])
+    pad = max_range + 5.0
+    x0, y0 = ego_xy[:, 0].min() - pad, ego_xy[:, 1].min() - pad
+    fres = params.fine_res
+    H = int(math.ceil((ego_xy[:, 0].max() + pad - x0) / fres))
+    W = int(math.ceil((ego_xy[:, 1].max() + pad - y0) / fres))
+    hits = np.zeros((H, W), np.uint16)
+    last = np.full((H, W), -1, np.int32)
+    cw = int(math.ceil(H * fres / params.hull_voxel)) + 1
+    ch = int(math.ceil(W * fres / params.hull_voxel)) + 1
+    cover_seen = np.zeros((cw, ch), np.uint8)
+    cap = cw * ch
+    cover_x = np.empty(cap, np.float64)
+    cover_y = np.empty(cap, np.float64)
+    cover_n = np.zeros(1, np.int64)
+    moving = moving_instances(scene, params.moving_min_displacement) if params.remove_moving else set()
+    ego_box = np.array(params.ego_box, np.float64)
+    n_points = 0
+    sensor_xy = np.empty((len(sweeps), 2))
+    for k, sw in enumerate(sweeps):
+        try:
+            pts = read_lidar(sw.path)
+        except DataError as e:
+            raise DataError(f"scene {scene.name}: {e}") from None
+        n_points += pts.shape[0]
+        boxes = moving_boxes_at(scene, moving, sw.timestamp, params.moving_margin) if moving else np.zeros((0, 6))
+        _bin_sweep(pts, sw.sensor_to_ego, sw.ego_to_global, params.z_min, params.z_max, ego_box, boxes,
+                   x0, y0, fres, hits, last, k, cover_x, cover_y, cover_n, params.hull_voxel, cover_seen,
+                   x0, y0, cw, ch)
+        sensor_xy[k] = sw.sensor_to_global[:2, 3]
+    hull = coverage_hull(np.stack([cover_x[:cover_n[0]], cover_y[:cover_n[0]]], 1), params)
+    return SceneLidar(hits, x0, y0, fres, sensor_xy, hull, len(sweeps), n_points)
+
+
+def coverage_hull(xy: np.ndarray, params: LabelParams):
+    """Concave hull (global frame) of decimated lidar returns; None if there are too few."""
+    if xy.shape[0] < 4:
+        return None
+    if xy.shape[0] > params.hull_max_points:
+        # deterministic thinning keeps the hull cost bounded on long scenes
+        xy = xy[:: int(math.ceil(xy.shape[0] / params.hull_max_points))]
+    hull = shapely.concave_hull(shapely.MultiPoint(xy), ratio=params.hull_ratio)
+    if hull.geom_type != "Polygon":
+        hull = hull.convex_hull if hull.geom_type != "Polygon" else hull
+    return hull if hull.geom_type == "Polygon" and hull.area > 0 else None
+
+
+# ---------------------------------------------------------------- per target frame
+
+@nb.njit(cache=True)
+def _sample_counts(hits, x0, y0, fres, sensor_to_global, gx_min, gy_min, res, rows, cols, s,
+                   sensor_xy, seen_range):
+    """Sum of fine-raster hits at s x s sample points per grid cell, and sweeps in range per cell."""
+    H, W = hits.shape
+    counts = np.zeros((rows, cols), np.int32)
+    seen = np.zeros((rows, cols), np.int32)
+    r2 = seen_range * seen_range
+    for i in range(rows):
+        for j in range(cols):
+            acc = 0
+            for a in range(s):
+                x = gx_min + (i + (a + 0.5) / s) * res
+                for b in range(s):
+                    y = gy_min + (j + (b + 0.5) / s) * res
+                    gx = sensor_to_global[0, 0] * x + sensor_to_global[0, 1] * y + sensor_to_global[0, 3]
+                    gy = sensor_to_global[1, 0] * x + sensor_to_global[1, 1] * y + sensor_to_global[1, 3]
+                    fi = int(math.floor((gx - x0) / fres))
+                    fj = int(math.floor((gy - y0) / fres))
+                    if 0 <= fi < H and 0 <= fj < W:
+                        acc += hits[fi, fj]
+            counts[i, j] = acc
+            cx = gx_min + (i + 0.5) * res
+            cy = gy_min + (j + 0.5) * res
+            gx = sensor_to_global[0, 0] * cx + sensor_to_global[0, 1] * cy + sensor_to_global[0, 3]
+            gy = sensor_to_global[1, 0] * cx + sensor_to_global[1, 1] * cy + sensor_to_global[1, 3]
+            n = 0
+            for k in range(sensor_xy.shape[0]):
+                dx, dy = gx - sensor_xy[k, 0], gy - sensor_xy[k, 1]
+                if dx * dx + dy * dy <= r2:
+                    n += 1
+            seen[i, j] = n
+    return counts, seen
+
+
+def fill_holes(mask: np.ndarray) -> np.ndarray:
+    """Binary (uint8 0/1) mask with background regions not connected to the border filled."""
+    h, w = mask.shape
+    padded = np.zeros((h + 2, w + 2), np.uint8)
+    padded[1:-1, 1:-1] = mask
+    flood = padded.copy()
+    ff_mask = np.zeros((h + 4, w + 4), np.uint8)
+    cv2.floodFill(flood, ff_mask, (0, 0), 1)
+    holes = flood[1:-1, 1:-1] == 0
+    return (mask.astype(bool) | holes).astype(np.uint8)
+
+
+def clean_obstacles(obstacles: np.ndarray, params: LabelParams) -> np.ndarray:
+    """Dilation, hole filling, erosion (paper order) of a binary obstacle grid."""
+    out = obstacles.astype(np.uint8)
+    if params.dilate > 1:
+        out = cv2.dilate(out, np.ones((params.dilate, params.dilate), np.uint8))
+    out = fill_holes(out)
+    if params.erode > 1:
+        # border value 0 would erode obstacles touching the grid edge; replicate keeps them
+        out = cv2.erode(out, np.ones((params.erode, params.erode), np.uint8), borderType=cv2.BORDER_REPLICATE)
+    return out
+
+
+def fov_mask(grid: GridSpec, params: LabelParams) -> np.ndarray:
+    """True where the radar sees a cell centre: near sector or far sector (sensor frame)."""
+    x, y = grid.cell_centers()
+    rng = np.hypot(x, y)
+    az = np.degrees(np.abs(np.arctan2(y, x)))
+    near = (az <= params.fov_near_deg) & (rng <= params.fov_near_range)
+    far = (az <= params.fov_far_deg) & (rng <= params.fov_far_range)
+    return near | far
+
+
+def rasterize_polygon(poly, global_to_sensor: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """Cells (bool) whose centre lies inside a global-frame polygon, seen in a sensor frame."""
+    out = np.zeros(grid.shape, np.uint8)
+    if poly is None:
+        return out.astype(bool)
+    rings = [np.asarray(poly.exterior.coords)] + [np.asarray(r.coords) for r in poly.interiors]
+    shift = 4
+    pts_list = []
+    for ring in rings:
+        xy = ring[:, :2] @ global_to_sensor[:2, :2].T + global_to_sensor[:2, 3]
+        r = (xy[:, 0] - grid.x_min) / grid.res - 0.5  # cv2 pixel centres are integer coordinates
+        c = (xy[:, 1] - grid.y_min) / grid.res - 0.5
+        pts_list.append(np.round(np.stack([c, r], 1) * (1 << shift)).astype(np.int32))
+    # even-odd fill of exterior + holes; clip far-away coordinates so int32 fixed point cannot overflow
+    pts_list = [np.clip(p, -(1 << 26), 1 << 26) for p in pts_list]
+    cv2.fillPoly(out, pts_list, 1, lineType=cv2.LINE_8, shift=shift)
+    return out.astype(bool)
+
+
+def label_frame(agg: SceneLidar, sensor_to_global: np.ndarray, params: LabelParams = LabelParams(),
+                grid: GridSpec = DEFAULT_GRID, fov: np.ndarray | None = None) -> np.ndarray:
+    """Ground-truth grid (rows, cols) uint8 in the target radar frame (sensor_to_global, 4x4)."""
+    counts, seen = _sample_counts(agg.hits, agg.x0, agg.y0, agg.fine_res, sensor_to_global,
+                                  grid.x_min, grid.y_min, grid.res, grid.rows, grid.cols,
+                                  params.samples_per_cell, agg.sensor_xy, params.seen_range)
+    thresh = np.maximum(params.min_hits, params.rel_hits * seen)
+    obstacles = clean_obstacles(counts >= thresh, params)
+    x, y = grid.cell_centers()
+    obstacles[np.hypot(x, y) < params.radar_clearance] = 0
+    labels = raytrace(obstacles, grid.origin_cell())
+    if fov is None:
+        fov = fov_mask(grid, params)
+    hull = rasterize_polygon(agg.hull, invert_transform(sensor_to_global), grid)
+    labels[~fov | ~hull] = IGNORE
+    return labels
+
+
+__all__ = ["LabelParams", "SceneLidar", "aggregate_scene", "label_frame", "clean_obstacles", "fill_holes",
+           "fov_mask", "rasterize_polygon", "moving_instances", "moving_boxes_at", "coverage_hull",
+           "FREE", "OCCUPIED", "UNOBSERVED", "IGNORE"]

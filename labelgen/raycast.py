@@ -1,0 +1,194 @@
+"""Numba ray casting against oriented boxes and the ground plane, for the synthetic sensors.
+
+Geometry lives in the global frame (metres). A box is one row of a float64 (N, 8) array:
+    cx, cy, z0, z1, hl, hw, cos(yaw), sin(yaw)
+centre (cx, cy), vertical extent z0..z1, half-length hl along the heading, half-width hw across
+it. The ground is the plane z = 0. Rays start at one origin and have unit directions.
+
+`cast_rays` bins the boxes by the azimuth interval they cover as seen from the origin, so each
+ray tests only the few boxes of its azimuth bin: occlusion is exact, cost is near-linear.
+"""
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+BOX_COLS = 8
+MISS = -2     # hit code: the ray reached its maximum range
+GROUND = -1   # hit code: the ray hit the plane z = 0
+FACE_X, FACE_Y, FACE_Z, FACE_GROUND = 0, 1, 2, 3  # which surface was hit (box-local axis)
+
+_INF = 1e30
+
+
+@nb.njit(cache=True, inline="always")
+def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
+    """Entry distance of a ray into one box and the slab (0 x, 1 y, 2 z) it entered through.
+
+    Returns (inf, -1) on a miss or when the origin is inside the box (a sensor never is).
+    """
+    rx, ry = ox - cx, oy - cy
+    lx = c * rx + s * ry
+    ly = -s * rx + c * ry
+    ldx = c * dx + s * dy
+    ldy = -s * dx + c * dy
+    tmin, tmax, face = -_INF, _INF, -1
+    # slab along the box heading
+    if abs(ldx) < 1e-12:
+        if abs(lx) > hl:
+            return _INF, -1
+    else:
+        t1 = (-hl - lx) / ldx
+        t2 = (hl - lx) / ldx
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > tmin:
+            tmin, face = t1, 0
+        if t2 < tmax:
+            tmax = t2
+    # slab across the heading
+    if abs(ldy) < 1e-12:
+        if abs(ly) > hw:
+            return _INF, -1
+    else:
+        t1 = (-hw - ly) / ldy
+        t2 = (hw - ly) / ldy
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > tmin:
+            tmin, face = t1, 1
+        if t2 < tmax:
+            tmax = t2
+    # vertical slab
+    if abs(dz) < 1e-12:
+        if oz < z0 or oz > z1:
+            return _INF, -1
+    else:
+        t1 = (z0 - oz) / dz
+        t2 = (z1 - oz) / dz
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > tmin:
+            tmin, face = t1, 2
+        if t2 < tmax:
+            tmax = t2
+    if tmax < tmin or tmin <= 0.0:
+        return _INF, -1
+    return tmin, face
+
+
+@nb.njit(cache=True)
+def _bin_boxes(ox, oy, boxes, rmax, nbins):
+    """CSR lists of box indices per azimuth bin (bin width 2*pi/nbins, global azimuth from origin).
+
+    Boxes farther than rmax are culled; a box whose bounding circle holds the origin goes to every bin.
+    """
+    n = boxes.shape[0]
+    bw = 2.0 * math.pi / nbins
+    lo = np.empty(n, np.int64)
+    hi = np.empty(n, np.int64)
+    for i in range(n):
+        cx, cy, hl, hw, c, s = boxes[i, 0], boxes[i, 1], boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7]
+        rad = math.sqrt(hl * hl + hw * hw)
+        d = math.hypot(cx - ox, cy - oy)
+        if d - rad > rmax:
+            lo[i], hi[i] = 0, -1
+            continue
+        if d <= rad * 1.01:
+            lo[i], hi[i] = 0, nbins - 1
+            continue
+        a0 = math.atan2(cy - oy, cx - ox)
+        dmin, dmax = _INF, -_INF
+        for sx in (-1.0, 1.0):
+            for sy in (-1.0, 1.0):
+                px = cx + sx * hl * c - sy * hw * s
+                py = cy + sx * hl * s + sy * hw * c
+                da = math.atan2(py - oy, px - ox) - a0
+                if da > math.pi:
+                    da -= 2.0 * math.pi
+                elif da < -math.pi:
+                    da += 2.0 * math.pi
+                dmin = min(dmin, da)
+                dmax = max(dmax, da)
+        # one bin of margin either side absorbs rounding at bin edges
+        lo[i] = int(math.floor((a0 + dmin) / bw)) - 1
+        hi[i] = int(math.floor((a0 + dmax) / bw)) + 1
+        if hi[i] - lo[i] >= nbins:
+            lo[i], hi[i] = 0, nbins - 1
+    count = np.zeros(nbins + 1, np.int64)
+    for i in range(n):
+        for k in range(lo[i], hi[i] + 1):
+            count[(k % nbins) + 1] += 1
+    start = np.cumsum(count)
+    fill = start[:-1].copy()
+    idx = np.empty(start[-1], np.int64)
+    for i in range(n):
+        for k in range(lo[i], hi[i] + 1):
+            b = k % nbins
+            idx[fill[b]] = i
+            fill[b] += 1
+    return start, idx
+
+
+@nb.njit(cache=True)
+def cast_rays(origin, dirs, max_range, boxes, ground, nbins):
+    """First hit of each ray from one origin (global frame, metres).
+
+    origin (3,), dirs (M, 3) unit vectors, max_range (M,) metres, boxes (N, 8), ground: test z = 0.
+    Returns t (M,) float64 distance (max_range where missed), hit (M,) int64 box index or
+    GROUND / MISS, face (M,) int64 FACE_* of the hit surface.
+    """
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    m = dirs.shape[0]
+    rmax = 0.0
+    for j in range(m):
+        rmax = max(rmax, max_range[j])
+    start, idx = _bin_boxes(ox, oy, boxes, rmax, nbins)
+    bw = 2.0 * math.pi / nbins
+    t_out = np.empty(m, np.float64)
+    hit = np.empty(m, np.int64)
+    face = np.empty(m, np.int64)
+    for j in range(m):
+        dx, dy, dz = dirs[j, 0], dirs[j, 1], dirs[j, 2]
+        best, bi, bf = max_range[j], MISS, -1
+        if ground and dz < -1e-9:
+            tg = -oz / dz
+            if tg < best:
+                best, bi, bf = tg, GROUND, FACE_GROUND
+        a = math.atan2(dy, dx)
+        b = int(math.floor(a / bw)) % nbins
+        for q in range(start[b], start[b + 1]):
+            i = idx[q]
+            t, f = _ray_box(ox, oy, oz, dx, dy, dz, boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3],
+                            boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7])
+            if t < best:
+                best, bi, bf = t, i, f
+        t_out[j], hit[j], face[j] = best, bi, bf
+    return t_out, hit, face
+
+
+@nb.njit(cache=True)
+def surface_normals(dirs, hit, face, boxes):
+    """Unit normal (global frame) of the hit surface, facing the ray; zeros for misses. (M, 3)."""
+    m = dirs.shape[0]
+    out = np.zeros((m, 3), np.float64)
+    for j in range(m):
+        i, f = hit[j], face[j]
+        if i == GROUND:
+            out[j, 2] = 1.0
+            continue
+        if i < 0:
+            continue
+        c, s = boxes[i, 6], boxes[i, 7]
+        if f == 0:
+            nx, ny, nz = c, s, 0.0
+        elif f == 1:
+            nx, ny, nz = -s, c, 0.0
+        else:
+            nx, ny, nz = 0.0, 0.0, 1.0
+        if nx * dirs[j, 0] + ny * dirs[j, 1] + nz * dirs[j, 2] > 0.0:
+            nx, ny, nz = -nx, -ny, -nz
+        out[j, 0], out[j, 1], out[j, 2] = nx, ny, nz
+    return out

@@ -1,0 +1,149 @@
+"""Reading the store for training: open/validate it, and a chunk-aware shuffled frame stream.
+
+Frames are read a whole zarr chunk (along the frame axis) at a time: an epoch visits the
+chunks holding frames of the split in a seeded random order, `buffer_chunks` chunks are pooled
+and their frames shuffled, then yielded. DataLoader workers take disjoint chunks
+(chunk i -> worker i % n_workers). Order and flips depend only on (seed, epoch, worker), so a
+run is reproducible and a resumed run sees the same stream as an uninterrupted one.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import zarr
+from torch.utils.data import IterableDataset, get_worker_info
+
+from labelgen.grid import CLASS_NAMES, IGNORE, GridSpec
+from labelgen.nuscenes_io import DataError
+
+SPLITS = {"train": 0, "val": 1, "test": 2}
+
+
+def open_store(store, frames: int):
+    """Open and validate a store for K = frames -> (zarr group, attrs dict, GridSpec).
+
+    Raises DataError (one line naming the store) when it is missing, incomplete or lacks inputs/k{K}.
+    """
+    store = Path(store)
+    if not store.exists():
+        raise DataError(f"{store}: store not found (build it with `occ build-dataset`)")
+    try:
+        g = zarr.open_group(str(store), mode="r")
+    except Exception as e:  # a folder that is not a zarr group
+        raise DataError(f"{store}: not a zarr store ({type(e).__name__}: {e})") from None
+    attrs = g.attrs.asdict()
+    if attrs.get("complete") is not True:
+        raise DataError(f"{store}: store is incomplete (attr complete={attrs.get('complete')!r}, expected true); rebuild it")
+    have = sorted(int(k[1:]) for k in g["inputs"].keys()) if "inputs" in g else []
+    if frames not in have:
+        raise DataError(f"{store}: no inputs/k{frames} for --frames {frames}; the store has k in {have}")
+    grid = GridSpec.from_dict(attrs["grid"])
+    if tuple(g["labels"].shape[1:]) != grid.shape:
+        raise DataError(f"{store}: labels are {tuple(g['labels'].shape[1:])} per frame, grid says {grid.shape}")
+    return g, attrs, grid
+
+
+def split_indices(g, split: str) -> np.ndarray:
+    """Sorted frame indices (int64) of a split name ('train', 'val', 'test')."""
+    return np.flatnonzero(g["frames/split"][:] == SPLITS[split])
+
+
+def class_counts(g, idx: np.ndarray) -> np.ndarray:
+    """(3,) int64 label counts of classes free, occupied, unobserved over frames idx (ignore excluded).
+
+    Reads the labels chunk by chunk, so memory stays at one chunk.
+    """
+    lab = g["labels"]
+    counts = np.zeros(256, np.int64)
+    for c, rows in _chunk_groups(idx, lab.chunks[0]):
+        counts += np.bincount(lab[c * lab.chunks[0]:(c + 1) * lab.chunks[0]][rows].ravel(), minlength=256)
+    counts[IGNORE] = 0
+    return counts[:len(CLASS_NAMES)]
+
+
+def _chunk_groups(idx: np.ndarray, chunk: int):
+    """Split sorted frame indices into (chunk number, rows within the chunk) pairs."""
+    ch = idx // chunk
+    for c in np.unique(ch):
+        yield int(c), idx[ch == c] - c * chunk
+
+
+class FrameStream(IterableDataset):
+    """Yields (input uint8 (H, W), label uint8 (H, W)) tensors of one split of the store.
+
+    train=True: chunks in seeded random order, frames shuffled within a pool of `buffer_chunks`
+    chunks, horizontal flip (columns, y -> -y) with p=0.5. train=False: store order, no flip.
+    cache=True reads the split into memory once, up front, instead of chunk by chunk per epoch.
+    Call set_epoch(e) before iterating an epoch.
+    """
+
+    def __init__(self, store, frames: int, split: str, train: bool, seed: int = 0,
+                 buffer_chunks: int = 4, cache: bool = False):
+        g, _, _ = open_store(store, frames)
+        self.store, self.key = str(store), f"inputs/k{frames}"
+        self.idx = split_indices(g, split)
+        self.chunk = g[self.key].chunks[0]
+        if g["labels"].chunks[0] != self.chunk:
+            raise DataError(f"{store}: labels and {self.key} are chunked differently along frames")
+        self.groups = list(_chunk_groups(self.idx, self.chunk))
+        self.train, self.seed, self.buffer_chunks, self.cache = train, seed, buffer_chunks, cache
+        self.epoch = 0
+        self._mem, self._g = None, None
+        if cache:  # before any worker forks, so workers share the pages
+            self._fill_cache()
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def set_epoch(self, epoch: int):
+        self.epoch = epoch
+
+    def _read(self, gi: int):
+        """(inputs, labels) uint8 (n, H, W) of chunk group gi, from memory or one chunk read each."""
+        c, rows = self.groups[gi]
+        if self._mem is not None:
+            s = self._mem_off[gi]
+            return self._mem[0][s:s + len(rows)], self._mem[1][s:s + len(rows)]
+        if self._g is None:
+            self._g = zarr.open_group(self.store, mode="r")
+        sl = slice(c * self.chunk, (c + 1) * self.chunk)
+        return self._g[self.key][sl][rows], self._g["labels"][sl][rows]
+
+    def _fill_cache(self):
+        parts = [self._read(i) for i in range(len(self.groups))]
+        self._mem_off = np.cumsum([0] + [len(r) for _, r in self.groups])
+        self._mem = (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]))
+        self._g = None
+
+    def __iter__(self):
+        self._g = None  # a fresh handle per process (workers get a pickled copy)
+        info = get_worker_info()
+        wid, nw = (info.id, info.num_workers) if info else (0, 1)
+        rng = np.random.default_rng([self.seed, self.epoch, wid])
+        order = rng.permutation(len(self.groups)) if self.train else np.arange(len(self.groups))
+        mine = order[order % nw == wid] if nw > 1 else order  # a fixed chunk -> worker map
+        step = self.buffer_chunks if self.train else 1
+        for s in range(0, len(mine), step):
+            parts = [self._read(int(i)) for i in mine[s:s + step]]
+            x = np.concatenate([p[0] for p in parts])
+            y = np.concatenate([p[1] for p in parts])
+            if self.train:
+                perm = rng.permutation(len(x))
+                x, y = x[perm], y[perm]
+                flip = rng.random(len(x)) < 0.5
+                x[flip], y[flip] = x[flip, :, ::-1], y[flip, :, ::-1]  # columns = y; mirror y -> -y
+            for i in range(len(x)):
+                yield torch.from_numpy(np.ascontiguousarray(x[i])), torch.from_numpy(np.ascontiguousarray(y[i]))
+
+
+def worker_init(_):
+    """DataLoader workers decode chunks; one torch thread each so they do not fight the model."""
+    torch.set_num_threads(1)
+
+
+def make_loader(ds: FrameStream, batch_size: int, workers: int = 0, pin: bool = False):
+    return torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=workers, pin_memory=pin,
+                                       worker_init_fn=worker_init if workers else None,
+                                       persistent_workers=False)

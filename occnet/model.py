@@ -1,0 +1,89 @@
+"""The occupancy net: a U-Net over the (215, 50) BEV radar grid, plus load_model / predict.
+
+Every convolution is 3x3 (paper, Fig. 2 caption), each followed by BatchNorm and ReLU, two per
+level as in Ronneberger et al. 2015. Down: 2x2 max-pool; up: nearest-neighbour upsampling x2
+then the level's two 3x3 convs on [upsampled, skip] (a 3x3 conv rather than U-Net's 2x2
+up-conv, to keep "all convolutions are 3x3"); the head is a 3x3 conv to 3 logits (free,
+occupied, unobserved). The input is zero-padded (bottom/right) to a multiple of 2**depth, which
+matches "no radar return there", and the output cropped back, so (B, in_ch, H, W) ->
+(B, 3, H, W) for any H, W.
+
+Presets. 'small' (default): width 16, depth 3 (16-32-64-128 channels), ~0.47 M parameters, so
+a few CPU minutes train several epochs on a few thousand frames. 'paper': the paper's Fig. 2
+numbers are not in the source we have, so we take the original U-Net: 4 poolings, 64 base
+channels (64-128-256-512-1024), ~31 M parameters.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+PRESETS = {"small": {"width": 16, "depth": 3}, "paper": {"width": 64, "depth": 4}}
+N_CLASSES = 3
+
+
+def block(cin: int, cout: int) -> nn.Sequential:
+    """Two (3x3 conv, BatchNorm, ReLU); bias off since BatchNorm has one."""
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True),
+        nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
+
+
+class UNet(nn.Module):
+    """(B, in_channels, H, W) float -> (B, n_classes, H, W) logits."""
+
+    def __init__(self, in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, depth: int = 3):
+        super().__init__()
+        if depth < 1 or width < 1:
+            raise ValueError(f"UNet needs depth >= 1 and width >= 1, got depth={depth} width={width}")
+        self.in_channels, self.n_classes, self.width, self.depth = in_channels, n_classes, width, depth
+        ch = [width * 2 ** i for i in range(depth + 1)]
+        self.down = nn.ModuleList([block(in_channels, ch[0])] + [block(ch[i - 1], ch[i]) for i in range(1, depth + 1)])
+        self.up = nn.ModuleList([block(ch[i + 1] + ch[i], ch[i]) for i in reversed(range(depth))])
+        self.head = nn.Conv2d(ch[0], n_classes, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        H, W = x.shape[-2:]
+        m = 2 ** self.depth
+        x = F.pad(x, (0, -W % m, 0, -H % m))  # zero = no radar return
+        skips = []
+        for i, blk in enumerate(self.down):
+            x = blk(x if i == 0 else F.max_pool2d(x, 2))
+            skips.append(x)
+        skips.pop()
+        for blk in self.up:
+            x = blk(torch.cat([F.interpolate(x, scale_factor=2, mode="nearest"), skips.pop()], 1))
+        return self.head(x)[..., :H, :W]
+
+    def hparams(self) -> dict:
+        return {"in_channels": self.in_channels, "n_classes": self.n_classes, "width": self.width, "depth": self.depth}
+
+
+def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
+    """A checkpoint written by occnet.train (best.pt or last.pt) -> (model in eval mode on device, config).
+
+    config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels' and
+    the rest of the training configuration.
+    """
+    ck = torch.load(Path(checkpoint_path), map_location="cpu", weights_only=False)
+    cfg = ck["config"]
+    model = UNet(**cfg["model"])
+    model.load_state_dict(ck["model"])
+    return model.to(device).eval(), cfg
+
+
+@torch.no_grad()
+def predict(model: nn.Module, inputs: np.ndarray, batch_size: int = 64) -> np.ndarray:
+    """(B, H, W) uint8 binary radar grids -> (B, H, W) uint8 class codes (0 free, 1 occupied, 2 unobserved)."""
+    model.eval()
+    device = next(model.parameters()).device
+    inputs = np.asarray(inputs)
+    out = np.empty(inputs.shape, np.uint8)
+    for s in range(0, len(inputs), batch_size):
+        x = torch.from_numpy(np.ascontiguousarray(inputs[s:s + batch_size])).to(device).float().unsqueeze(1)
+        out[s:s + batch_size] = model(x).argmax(1).to(torch.uint8).cpu().numpy()
+    return out
