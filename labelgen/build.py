@@ -1,0 +1,360 @@
+"""`occ build-dataset`: per-scene pure function + the driver (staging, resume, workers, split).
+
+Each scene's frames are computed by `process_scene` (a pure function of the scene and the
+config, so any engine can run it) and staged atomically as `<out>.partial/scenes/NNNNN.npz`.
+When every scene is staged, one writer assembles the Zarr store in scene order and moves it
+into place. A killed build keeps its staged scenes; rerunning the same command finishes the
+rest, and the result equals an uninterrupted build whatever the number of workers.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from . import __version__
+from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
+from .lidar_gt import LabelParams, aggregate_scene, fov_mask, label_frame
+from .nuscenes_io import DataError, NuScenesIndex, Scene, read_radar
+from .radar_input import RadarParams, input_grids, target_indices, window_points
+from .store import POINT_FIELDS, SPLITS, atomic_replace_dir, token_bytes, write_store
+
+SPLIT_MODES = ("random", "official", "test")
+INPUT_RADARS = ("self", "all")
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything that determines the store's content (saved in its attributes)."""
+
+    frames: tuple = (20,)
+    stride: int = 0                  # 0 means the largest K: non-overlapping windows, as the paper
+    input_radars: str = "self"
+    split: str = "random"
+    val_fraction: float = 0.05       # paper: 80 / 5 / 15 by scene
+    test_fraction: float = 0.15
+    seed: int = 0
+    min_ego_travel: float = 5.0      # m over the scene; below it the ego "stands still" (paper drops those)
+    labels: LabelParams = field(default_factory=LabelParams)
+    radar: RadarParams = field(default_factory=RadarParams)
+    grid: GridSpec = DEFAULT_GRID
+
+    @property
+    def k_max(self) -> int:
+        return max(self.frames)
+
+    @property
+    def window_stride(self) -> int:
+        return self.stride or self.k_max
+
+    def to_dict(self) -> dict:
+        return {"frames": list(self.frames), "stride": self.window_stride, "input_radars": self.input_radars,
+                "split": self.split, "val_fraction": self.val_fraction, "test_fraction": self.test_fraction,
+                "seed": self.seed, "min_ego_travel": self.min_ego_travel, "labels": self.labels.to_dict(),
+                "radar": self.radar.to_dict(), "grid": self.grid.to_dict()}
+
+
+def validate_config(cfg: BuildConfig) -> None:
+    if not cfg.frames or any(int(k) < 1 for k in cfg.frames):
+        raise DataError(f"--frames {','.join(map(str, cfg.frames))}: expected positive integers, e.g. 1,5,10,20")
+    if cfg.k_max > 255:
+        raise DataError(f"--frames {cfg.k_max}: at most 255 sweeps per window")
+    if cfg.stride < 0:
+        raise DataError(f"--stride {cfg.stride}: expected a positive number of sweeps")
+    if cfg.input_radars not in INPUT_RADARS:
+        raise DataError(f"--input-radars {cfg.input_radars!r}: expected self or all")
+    if cfg.split not in SPLIT_MODES:
+        raise DataError(f"--split {cfg.split!r}: expected one of {', '.join(SPLIT_MODES)}")
+
+
+def ego_travel(scene: Scene) -> float:
+    """Path length (m) of the ego over the scene, from the densest channel's ego poses."""
+    best = max(scene.sweeps.values(), key=len) if scene.sweeps else []
+    xy = np.array([s.ego_to_global[:2, 3] for s in best]).reshape(-1, 2)
+    return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
+
+
+def exclusion_reason(scene: Scene, cfg: BuildConfig) -> str | None:
+    if not scene.sweeps.get("LIDAR_TOP"):
+        return "no LIDAR_TOP sweeps"
+    if not any(scene.sweeps.get(ch) for ch in RADAR_CHANNELS):
+        return "no radar sweeps"
+    travel = ego_travel(scene)
+    if travel < cfg.min_ego_travel:
+        return f"ego travels {travel:.1f} m < min_ego_travel {cfg.min_ego_travel} m (standing still)"
+    return None
+
+
+def _read_radar_scene(scene: Scene) -> dict:
+    raw = {}
+    for ch in RADAR_CHANNELS:
+        for sw in scene.sweeps.get(ch, []):
+            try:
+                raw[sw.token] = read_radar(sw.path)
+            except DataError as e:
+                raise DataError(f"scene {scene.name}: {e}") from None
+    return raw
+
+
+def _window(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
+    """(age, channel, sweep, points) of target sweep t's window, oldest first."""
+    own = scene.sweeps[RADAR_CHANNELS[ch_idx]]
+    lo = max(0, t - cfg.k_max + 1)
+    items = [(t - s, ch_idx, own[s], raw[own[s].token]) for s in range(lo, t + 1)]
+    if cfg.input_radars == "all":
+        stamps = np.array([own[s].timestamp for s in range(lo, t + 1)])
+        # slot a covers (ts[t-a-1], ts[t-a]]; the earliest slot starts one own period earlier
+        start = own[lo - 1].timestamp if lo > 0 else stamps[0] - (np.diff(stamps).mean() if len(stamps) > 1 else 75_000)
+        for other, name in enumerate(RADAR_CHANNELS):
+            if other == ch_idx:
+                continue
+            for sw in scene.sweeps.get(name, []):
+                if start < sw.timestamp <= stamps[-1]:
+                    age = int((stamps >= sw.timestamp).sum()) - 1
+                    items.append((age, other, sw, raw[sw.token]))
+        items.sort(key=lambda it: (-it[0], it[2].timestamp, it[1]))
+    return items
+
+
+def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
+    """All target frames of one scene -> arrays (see labelgen/SCHEMA.md), or {'excluded': reason}."""
+    reason = exclusion_reason(scene, cfg)
+    if reason:
+        return {"excluded": reason}
+    agg = aggregate_scene(scene, cfg.labels)
+    if agg.n_points == 0 or agg.hull is None:
+        return {"excluded": "no usable lidar returns"}
+    raw = _read_radar_scene(scene)
+    fov = fov_mask(cfg.grid, cfg.labels)
+    labels, inputs, channel, tokens, stamps, poses, offsets = [], {k: [] for k in cfg.frames}, [], [], [], [], [0]
+    pts = {f: [] for f in POINT_FIELDS}
+    for ch_idx, name in enumerate(RADAR_CHANNELS):
+        own = scene.sweeps.get(name, [])
+        for t in target_indices(len(own), cfg.k_max, cfg.window_stride):
+            target = own[t]
+            wp = window_points(_window(scene, ch_idx, t, cfg, raw), target, cfg.radar)
+            labels.append(label_frame(agg, target.sensor_to_global, cfg.labels, cfg.grid, fov))
+            for k, g in input_grids(wp, list(cfg.frames), cfg.grid).items():
+                inputs[k].append(g)
+            channel.append(ch_idx)
+            tokens.append(target.token)
+            stamps.append(target.timestamp)
+            poses.append(target.sensor_to_global)
+            for f in POINT_FIELDS:
+                pts[f].append(getattr(wp, f))
+            offsets.append(offsets[-1] + wp.xy.shape[0])
+    n = len(labels)
+    H, W = cfg.grid.shape
+    out = {"labels": np.array(labels, np.uint8).reshape(n, H, W),
+           "channel": np.array(channel, np.uint8), "token": token_bytes(tokens),
+           "timestamp": np.array(stamps, np.int64), "pose": np.array(poses, np.float64).reshape(n, 4, 4),
+           "offsets": np.array(offsets, np.int64), "n_lidar_sweeps": agg.n_sweeps, "n_lidar_points": agg.n_points}
+    for k in cfg.frames:
+        out[f"input_k{k}"] = np.array(inputs[k], np.uint8).reshape(n, H, W)
+    for f, (dt, width) in POINT_FIELDS.items():
+        shape = (0,) if width is None else (0, width)
+        out[f"pt_{f}"] = np.concatenate(pts[f]).astype(dt) if pts[f] else np.zeros(shape, dt)
+    return out
+
+
+# ---------------------------------------------------------------- split
+
+def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = None) -> dict[str, list[str]]:
+    """Scene names -> {train, val, test}: seeded 80/5/15 by scene, nuScenes official, or all test."""
+    if cfg.split == "test":
+        return {"train": [], "val": [], "test": list(names)}
+    rng = np.random.default_rng(cfg.seed)
+    if cfg.split == "official":
+        if official is None:
+            raise DataError("--split official: the devkit's official split lists are not available")
+        train_pool = [n for n in names if n in official["train"]]
+        test = [n for n in names if n in official["val"]]
+        if not train_pool or not test:
+            raise DataError("--split official: none of the dataroot's scenes are in the official "
+                            "train and val lists; use --split random")
+        perm = list(rng.permutation(len(train_pool)))
+        n_val = max(1, int(round(cfg.val_fraction * len(train_pool))))
+        val = sorted(train_pool[i] for i in perm[:n_val])
+        train = [n for n in train_pool if n not in set(val)]
+        return {"train": train, "val": [n for n in names if n in set(val)], "test": test}
+    n = len(names)
+    perm = rng.permutation(n)
+    n_test = int(round(cfg.test_fraction * n))
+    n_val = int(round(cfg.val_fraction * n))
+    if n >= 3:
+        n_test, n_val = max(1, n_test), max(1, n_val)
+    test_i, val_i = set(perm[:n_test].tolist()), set(perm[n_test:n_test + n_val].tolist())
+    return {"train": [x for i, x in enumerate(names) if i not in test_i | val_i],
+            "val": [x for i, x in enumerate(names) if i in val_i],
+            "test": [x for i, x in enumerate(names) if i in test_i]}
+
+
+def official_splits() -> dict:
+    from nuscenes.utils.splits import create_splits_scenes
+    s = create_splits_scenes()
+    return {"train": set(s["train"]), "val": set(s["val"])}
+
+
+# ---------------------------------------------------------------- driver
+
+def _atomic_savez(path: Path, arrays: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def _atomic_json(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
+    os.replace(tmp, path)
+
+
+def _stage_scene(args):
+    """Worker: process one scene and stage it; returns (index, n_frames or reason)."""
+    i, scene, cfg, staging = args
+    res = process_scene(scene, cfg)
+    if "excluded" in res:
+        _atomic_json(staging / f"{i:05d}.excluded.json", {"scene": scene.name, "reason": res["excluded"]})
+        return i, res["excluded"]
+    _atomic_savez(staging / f"{i:05d}.npz", res)
+    return i, int(res["labels"].shape[0])
+
+
+def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
+    """--scenes: None (all), an int N (the first N), or a list of names."""
+    names = index.scene_names
+    if scenes is None:
+        return names
+    if isinstance(scenes, int):
+        if scenes < 1:
+            raise DataError(f"--scenes {scenes}: expected a positive count or scene names")
+        return names[:scenes]
+    unknown = [s for s in scenes if s not in index.scene_by_name]
+    if unknown:
+        raise DataError(f"--scenes: unknown scene {unknown[0]!r} in {index.dataroot / index.version} "
+                        f"(it has {len(names)} scenes, e.g. {', '.join(names[:3])})")
+    return list(dict.fromkeys(scenes))
+
+
+def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, scenes=None, workers: int = 1,
+                  overwrite: bool = False, on_scene: Callable | None = None, on_start: Callable | None = None) -> dict:
+    """Build (or resume) the store at `out`. Returns the summary dict (see `summarize`)."""
+    validate_config(cfg)
+    out = Path(out)
+    if out.exists() and not overwrite:
+        raise DataError(f"{out}: store already exists; pass --overwrite to rebuild it")
+    index = NuScenesIndex(dataroot, version)
+    names = resolve_scenes(index, scenes)
+    partial = out.with_name(out.name + ".partial")
+    staging = partial / "scenes"
+    manifest = {"config": cfg.to_dict(), "scenes": names, "dataroot": str(Path(dataroot).resolve()),
+                "version": version, "package_version": __version__}
+    mpath = partial / "build.json"
+    if mpath.exists():
+        old = json.loads(mpath.read_text())
+        if old != manifest:
+            if not overwrite:
+                raise DataError(f"{partial}: an unfinished build with other parameters is here; "
+                                "rerun it with the same flags, or pass --overwrite to start over")
+            shutil.rmtree(partial)
+    staging.mkdir(parents=True, exist_ok=True)
+    if not mpath.exists():
+        _atomic_json(mpath, manifest)
+    done = {}
+    for i in range(len(names)):
+        if (staging / f"{i:05d}.npz").exists() or (staging / f"{i:05d}.excluded.json").exists():
+            done[i] = True
+    todo = [i for i in range(len(names)) if i not in done]
+    if on_start:
+        on_start(len(names), len(done))
+    t0 = time.time()
+    jobs = ((i, index.scene(names[i]), cfg, staging) for i in todo)
+    if workers > 1 and len(todo) > 1:
+        with ProcessPoolExecutor(max_workers=workers) as pool:
+            for i, res in pool.map(_stage_scene, jobs):
+                if on_scene:
+                    on_scene(names[i], res)
+    else:
+        for job in jobs:
+            i, res = _stage_scene(job)
+            if on_scene:
+                on_scene(names[i], res)
+    excluded, included = {}, []
+    for i, name in enumerate(names):
+        ex = staging / f"{i:05d}.excluded.json"
+        if ex.exists():
+            excluded[name] = json.loads(ex.read_text())["reason"]
+        else:
+            included.append((i, name))
+    if not included:
+        raise DataError(f"{dataroot}: every selected scene was excluded: {excluded}")
+    split = assign_split([n for _, n in included], cfg, official_splits() if cfg.split == "official" else None)
+    split_of = {n: s for s, ns in split.items() for n in ns}
+    results = []
+    for si, (i, name) in enumerate(included):
+        npz = staging / f"{i:05d}.npz"
+        with np.load(npz) as z:
+            nf, npt = int(z["labels"].shape[0]), int(z["offsets"][-1])
+        results.append({"n_frames": nf, "n_points": npt,
+                        "load": (lambda npz=npz, si=si, name=name: _load_staged(npz, si, SPLITS.index(split_of[name]), cfg))})
+    attrs = {"stride": cfg.window_stride, "channels": list(RADAR_CHANNELS), "scenes": [n for _, n in included],
+             "split": split, "split_mode": cfg.split, "seed": cfg.seed, "excluded": excluded,
+             "labelgen": cfg.labels.to_dict(), "radar_input": {**cfg.radar.to_dict(), "input_radars": cfg.input_radars},
+             "build": cfg.to_dict(), "dataroot": manifest["dataroot"], "version": version,
+             "package_version": __version__}
+    tmp_store = partial / "store.zarr"
+    if tmp_store.exists():
+        shutil.rmtree(tmp_store)
+    write_store(tmp_store, results, attrs, list(cfg.frames), cfg.grid)
+    atomic_replace_dir(tmp_store, out)
+    shutil.rmtree(partial, ignore_errors=True)
+    summary = summarize(out)
+    summary["seconds"] = time.time() - t0
+    return summary
+
+
+def _load_staged(npz: Path, scene_idx: int, split_code: int, cfg: BuildConfig) -> dict:
+    with np.load(npz) as z:
+        n = z["labels"].shape[0]
+        r = {"labels": z["labels"], "inputs": {k: z[f"input_k{k}"] for k in cfg.frames},
+             "scene": np.full(n, scene_idx, np.int32), "channel": z["channel"], "token": z["token"],
+             "timestamp": z["timestamp"], "split": np.full(n, split_code, np.uint8), "pose": z["pose"],
+             "offsets": z["offsets"]}
+        for f in POINT_FIELDS:
+            r[f] = z[f"pt_{f}"]
+    return r
+
+
+def summarize(path: Path) -> dict:
+    """Frames per split and channel, class fractions, input density, size on disk."""
+    from .store import open_store
+    g = open_store(path)
+    a = g.attrs.asdict()
+    split = g["frames/split"][:]
+    chan = g["frames/channel"][:]
+    n = len(split)
+    per_split = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
+    per_channel = {c: int((chan == i).sum()) for i, c in enumerate(a["channels"])}
+    counts = np.zeros(256, np.int64)
+    dens = {k: 0 for k in a["frames"]}
+    step = g["labels"].chunks[0]
+    for s in range(0, n, step):
+        counts += np.bincount(g["labels"][s:s + step].ravel(), minlength=256)
+        for k in a["frames"]:
+            dens[k] += int(g[f"inputs/k{k}"][s:s + step].sum())
+    cells = max(1, counts.sum())
+    size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
+    return {"path": str(path), "frames": n, "per_split": per_split, "per_channel": per_channel,
+            "class_fraction": {"free": counts[0] / cells, "occupied": counts[1] / cells,
+                               "unobserved": counts[2] / cells, "ignore": counts[255] / cells},
+            "input_density": {k: dens[k] / max(1, g["labels"].size) for k in a["frames"]},
+            "scenes": len(a["scenes"]), "excluded": a.get("excluded", {}), "size_bytes": size,
+            "k": a["frames"], "split_scenes": {s: len(v) for s, v in a["split"].items()}}

@@ -1,0 +1,122 @@
+"""Radar network input: filter the clusters of a window of sweeps, warp them into the target
+frame by ego motion, and rasterise them to binary grids.
+
+Warp of a point seen by sweep s into target sweep t (all 4x4, metres):
+sensor_s -> ego_s -> global -> ego_t -> sensor_t, i.e. inv(sensor_to_global_t) @ sensor_to_global_s.
+Velocities are rotated by the rotation part only (the devkit's multisweep helper does not).
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from .grid import DEFAULT_GRID, GridSpec
+from .nuscenes_io import RADAR_COL, Sweep, invert_transform
+
+DYNAMIC_FILTERS = ("velocity", "dynprop", "both", "none")
+# ARS408 dyn_prop codes that describe a stationary target: 1 stationary, 3 stationary candidate,
+# 5 crossing stationary, 7 stopped.
+STATIC_DYNPROP = (1, 3, 5, 7)
+
+
+@dataclass(frozen=True)
+class RadarParams:
+    """Cluster filters. Speeds in m/s (ego-motion compensated, sensor frame)."""
+
+    dynamic_filter: str = "velocity"
+    # ARS408 velocity accuracy is ~0.1 m/s, so 1 m/s keeps the clutter of static objects
+    # (compensation errors at yaw are a few tenths of m/s) while dropping walking pedestrians (~1.4 m/s).
+    max_speed: float = 1.0
+    invalid_states: tuple = (0,)   # devkit default: only valid clusters
+    ambig_states: tuple = (3,)     # devkit default: unambiguous clusters
+
+    def __post_init__(self):
+        if self.dynamic_filter not in DYNAMIC_FILTERS:
+            raise ValueError(f"--dynamic-filter {self.dynamic_filter!r}: expected one of {', '.join(DYNAMIC_FILTERS)}")
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["invalid_states"] = list(self.invalid_states)
+        d["ambig_states"] = list(self.ambig_states)
+        return d
+
+
+def keep_mask(points: np.ndarray, params: RadarParams) -> np.ndarray:
+    """(N, 18) radar clusters -> True where a cluster passes quality and dynamic filters."""
+    c = RADAR_COL
+    keep = np.isin(points[:, c["invalid_state"]], params.invalid_states)
+    keep &= np.isin(points[:, c["ambig_state"]], params.ambig_states)
+    speed = np.hypot(points[:, c["vx_comp"]], points[:, c["vy_comp"]])
+    static_v = speed <= params.max_speed
+    static_d = np.isin(points[:, c["dyn_prop"]], STATIC_DYNPROP)
+    f = params.dynamic_filter
+    if f == "velocity":
+        keep &= static_v
+    elif f == "dynprop":
+        keep &= static_d
+    elif f == "both":
+        keep &= static_v & static_d
+    return keep
+
+
+@dataclass
+class WindowPoints:
+    """Filtered clusters of one target frame's window, in the target sensor frame."""
+
+    xy: np.ndarray         # (M, 2) float32, m
+    sensor_xy: np.ndarray  # (M, 2) float32, m: the radar that saw each point
+    rcs: np.ndarray        # (M,) float32, dBsm
+    v: np.ndarray          # (M, 2) float32, m/s, compensated, rotated into the target frame
+    age: np.ndarray        # (M,) uint8 window slot, 0 = target sweep
+    radar: np.ndarray      # (M,) uint8 channel index
+
+
+def warp_sweep(points: np.ndarray, source: Sweep, target_global_to_sensor: np.ndarray):
+    """Clusters (N, 18) in source sensor frame -> (xy, v, sensor_xy) in the target sensor frame."""
+    m = target_global_to_sensor @ source.sensor_to_global
+    xyz = points[:, :3].astype(np.float64)
+    xy = (xyz @ m[:3, :3].T + m[:3, 3])[:, :2]
+    vel = np.zeros((points.shape[0], 3))
+    vel[:, 0] = points[:, RADAR_COL["vx_comp"]]
+    vel[:, 1] = points[:, RADAR_COL["vy_comp"]]
+    v = (vel @ m[:3, :3].T)[:, :2]
+    return xy, v, m[:2, 3]
+
+
+def window_points(window: list[tuple[int, int, Sweep, np.ndarray]], target: Sweep, params: RadarParams) -> WindowPoints:
+    """window: (age, channel index, sweep, raw (N, 18) points) oldest first -> WindowPoints."""
+    g2s = invert_transform(target.sensor_to_global)
+    parts = []
+    for age, ch, sw, pts in window:
+        keep = keep_mask(pts, params)
+        p = pts[keep]
+        xy, v, sensor = warp_sweep(p, sw, g2s)
+        n = p.shape[0]
+        parts.append((xy, np.broadcast_to(sensor, (n, 2)), p[:, RADAR_COL["rcs"]], v,
+                      np.full(n, age, np.uint8), np.full(n, ch, np.uint8)))
+    if not parts:
+        z2 = np.zeros((0, 2), np.float32)
+        return WindowPoints(z2, z2, np.zeros(0, np.float32), z2, np.zeros(0, np.uint8), np.zeros(0, np.uint8))
+    cat = [np.concatenate(c) for c in zip(*parts)]
+    return WindowPoints(cat[0].astype(np.float32), cat[1].astype(np.float32), cat[2].astype(np.float32),
+                        cat[3].astype(np.float32), cat[4], cat[5])
+
+
+def rasterize(xy: np.ndarray, grid: GridSpec = DEFAULT_GRID) -> np.ndarray:
+    """Points (M, 2) in the target sensor frame (m) -> binary grid (rows, cols) uint8."""
+    out = np.zeros(grid.shape, np.uint8)
+    if xy.shape[0]:
+        r, c, inside = grid.to_cells(xy)
+        out[r[inside], c[inside]] = 1
+    return out
+
+
+def input_grids(wp: WindowPoints, ks: list[int], grid: GridSpec = DEFAULT_GRID) -> dict[int, np.ndarray]:
+    """Binary input grid for each K from the points of age < K."""
+    return {k: rasterize(wp.xy[wp.age < k], grid) for k in ks}
+
+
+def target_indices(n_sweeps: int, k_max: int, stride: int) -> list[int]:
+    """Indices of target sweeps: the last sweep of each window of k_max, windows every `stride`."""
+    return list(range(k_max - 1, n_sweeps, stride))

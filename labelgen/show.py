@@ -1,0 +1,98 @@
+"""Pictures of grids for people: paper colours, x (forward) up, y (left) to the left.
+
+Colours as the paper: white occupied, black free, light gray unobserved, dark gray ignore.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
+
+PAPER_GRAY = np.zeros(256, np.uint8)
+PAPER_GRAY[0], PAPER_GRAY[1], PAPER_GRAY[2], PAPER_GRAY[255] = 0, 255, 170, 80
+
+
+def label_image(labels: np.ndarray, scale: int = 3) -> np.ndarray:
+    """(rows, cols) label codes -> BGR image, forward up, left on the left."""
+    g = PAPER_GRAY[labels][::-1, ::-1]
+    img = cv2.cvtColor(g, cv2.COLOR_GRAY2BGR)
+    return cv2.resize(img, (img.shape[1] * scale, img.shape[0] * scale), interpolation=cv2.INTER_NEAREST)
+
+
+def overlay_points(img: np.ndarray, xy: np.ndarray, grid: GridSpec, scale: int = 3, color=(40, 40, 255)) -> np.ndarray:
+    """Draw points (M, 2), sensor frame metres, onto a label_image of the same grid."""
+    out = img.copy()
+    for x, y in xy:
+        r = (x - grid.x_min) / grid.res
+        c = (y - grid.y_min) / grid.res
+        if 0 <= r < grid.rows and 0 <= c < grid.cols:
+            px = int((grid.cols - c) * scale)
+            py = int((grid.rows - r) * scale)
+            cv2.circle(out, (px, py), max(1, scale // 2), color, -1)
+    return out
+
+
+def caption(img: np.ndarray, text: str) -> np.ndarray:
+    bar = np.full((18, img.shape[1], 3), 255, np.uint8)
+    cv2.putText(bar, text, (2, 13), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    return np.vstack([bar, img])
+
+
+def hstack_panels(panels: list[np.ndarray], gap: int = 6) -> np.ndarray:
+    h = max(p.shape[0] for p in panels)
+    cols = []
+    for p in panels:
+        if p.shape[0] < h:
+            p = np.vstack([p, np.full((h - p.shape[0], p.shape[1], 3), 255, np.uint8)])
+        cols += [p, np.full((h, gap, 3), 255, np.uint8)]
+    return np.hstack(cols[:-1])
+
+
+def write_png(path: Path, img: np.ndarray) -> Path:
+    """Atomic PNG write."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    if not cv2.imwrite(str(tmp), img):
+        raise OSError(f"{path}: could not write PNG")
+    os.replace(tmp, path)
+    return path
+
+
+def render_scene_labels(dataroot, version, scene_name, out, n_frames: int = 4, k: int = 20,
+                        grid: GridSpec = DEFAULT_GRID) -> Path:
+    """Ground truth of a few target frames per radar of one scene, radar points of the last k sweeps in red."""
+    from .build import BuildConfig, _read_radar_scene, _window
+    from .lidar_gt import LabelParams, aggregate_scene, label_frame
+    from .nuscenes_io import DataError, NuScenesIndex
+    from .radar_input import window_points
+
+    index = NuScenesIndex(dataroot, version)
+    name = scene_name or index.scene_names[0]
+    scene = index.scene(name)
+    agg = aggregate_scene(scene, LabelParams())
+    raw = _read_radar_scene(scene)
+    cfg = BuildConfig(frames=(k,))
+    rows = []
+    for ch_idx, ch in enumerate(RADAR_CHANNELS):
+        own = scene.sweeps.get(ch, [])
+        if not own:
+            continue
+        picks = np.linspace(min(k - 1, len(own) - 1), len(own) - 1, n_frames).astype(int)
+        panels = []
+        for t in picks:
+            lab = label_frame(agg, own[t].sensor_to_global, cfg.labels, grid)
+            wp = window_points(_window(scene, ch_idx, int(t), cfg, raw), own[t], cfg.radar)
+            panels.append(caption(overlay_points(label_image(lab), wp.xy, grid), f"{ch} #{t}"))
+        rows.append(hstack_panels(panels))
+    if not rows:
+        raise DataError(f"scene {name}: no radar sweeps to show")
+    width = max(r.shape[1] for r in rows)
+    rows = [np.hstack([r, np.full((r.shape[0], width - r.shape[1], 3), 255, np.uint8)]) for r in rows]
+    sep = np.full((8, width, 3), 255, np.uint8)
+    img = np.vstack([x for r in rows for x in (r, sep)][:-1])
+    return write_png(Path(out), img)

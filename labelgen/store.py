@@ -1,0 +1,151 @@
+"""The Zarr 3 store: create it from staged per-scene results, open and validate it.
+
+Schema: labelgen/SCHEMA.md. The store is written once, by a single writer, from per-scene
+results staged as .npz files; `complete` is set last, so a reader never sees a half-built store.
+"""
+from __future__ import annotations
+
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from .grid import CLASS_NAMES, LABEL_CODES, GridSpec
+from .nuscenes_io import DataError
+
+SCHEMA_VERSION = 1
+CHUNK_FRAMES = 64
+SPLITS = ("train", "val", "test")
+_COMPRESSOR = BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
+POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "rcs": (np.float32, None),
+                "v": (np.float32, 2), "age": (np.uint8, None), "radar": (np.uint8, None)}
+
+
+def token_bytes(tokens: list[str]) -> np.ndarray:
+    """Tokens (32 hex chars) -> (N, 32) uint8."""
+    out = np.zeros((len(tokens), 32), np.uint8)
+    for i, t in enumerate(tokens):
+        b = t.encode("ascii")[:32]
+        out[i, :len(b)] = np.frombuffer(b, np.uint8)
+    return out
+
+
+def token_str(row: np.ndarray) -> str:
+    return bytes(np.asarray(row, np.uint8)).rstrip(b"\0").decode("ascii")
+
+
+def _create(g, name, shape, dtype, chunk0):
+    chunks = (chunk0,) + tuple(shape[1:])
+    return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=_COMPRESSOR,
+                          fill_value=0)
+
+
+def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int], grid: GridSpec) -> None:
+    """Write the store at `path` (must not exist) from per-scene results, in the given order.
+
+    scene_results: iterable of callables or dicts; each dict has labels (n,H,W), inputs {k: (n,H,W)},
+    channel, token (n,32), timestamp, pose (n,4,4), split (n,), scene (n,), offsets (n+1,) local,
+    and the point fields of POINT_FIELDS. Loaded one at a time, so memory stays one scene.
+    """
+    counts = [r["n_frames"] for r in scene_results]
+    npts = [r["n_points"] for r in scene_results]
+    n, m = int(sum(counts)), int(sum(npts))
+    H, W = grid.shape
+    g = zarr.open_group(str(path), mode="w-", zarr_format=3)
+    arrs = {"labels": _create(g, "labels", (n, H, W), "uint8", CHUNK_FRAMES)}
+    for k in frames:
+        arrs[f"inputs/k{k}"] = _create(g, f"inputs/k{k}", (n, H, W), "uint8", CHUNK_FRAMES)
+    arrs["frames/scene"] = _create(g, "frames/scene", (n,), "int32", 4096)
+    arrs["frames/channel"] = _create(g, "frames/channel", (n,), "uint8", 4096)
+    arrs["frames/token"] = _create(g, "frames/token", (n, 32), "uint8", 4096)
+    arrs["frames/timestamp"] = _create(g, "frames/timestamp", (n,), "int64", 4096)
+    arrs["frames/split"] = _create(g, "frames/split", (n,), "uint8", 4096)
+    arrs["frames/pose"] = _create(g, "frames/pose", (n, 4, 4), "float64", 4096)
+    arrs["points/offsets"] = _create(g, "points/offsets", (n + 1,), "int64", 4096)
+    pchunk = 1 << 18
+    for f, (dt, width) in POINT_FIELDS.items():
+        arrs[f"points/{f}"] = _create(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, pchunk)
+    # Buffer writes so every chunk is written once, whole: no read-modify-write across scenes.
+    buffers: dict[str, list] = {k: [] for k in arrs}
+    written = {k: 0 for k in arrs}
+
+    def flush(key, final=False):
+        a = arrs[key]
+        if not buffers[key]:
+            return
+        data = np.concatenate(buffers[key])
+        c = a.chunks[0]
+        take = len(data) if final else (len(data) // c) * c
+        if take:
+            a[written[key]:written[key] + take] = data[:take]
+            written[key] += take
+        buffers[key] = [data[take:]] if take < len(data) else []
+
+    frame_base, point_base = 0, 0
+    offsets_head = [np.zeros(1, np.int64)]
+    buffers["points/offsets"] = offsets_head
+    for i, r in enumerate(scene_results):
+        r = r["load"]() if "load" in r else r
+        nf = r["labels"].shape[0]
+        buffers["labels"].append(r["labels"])
+        for k in frames:
+            buffers[f"inputs/k{k}"].append(r["inputs"][k])
+        for f in ("scene", "channel", "token", "timestamp", "split", "pose"):
+            buffers[f"frames/{f}"].append(r[f])
+        buffers["points/offsets"].append(r["offsets"][1:].astype(np.int64) + point_base)
+        for f in POINT_FIELDS:
+            buffers[f"points/{f}"].append(r[f])
+        frame_base += nf
+        point_base += int(r["offsets"][-1])
+        for key in arrs:
+            flush(key)
+    for key in arrs:
+        flush(key, final=True)
+    attrs = dict(attrs)
+    attrs.update(schema_version=SCHEMA_VERSION, grid=grid.to_dict(), label_codes=LABEL_CODES,
+                 class_names=list(CLASS_NAMES), frames=list(frames), n_frames=n, n_points=m)
+    attrs["complete"] = False
+    g.attrs.update(attrs)
+    g.attrs["complete"] = True  # last: a store without it is unfinished
+
+
+def open_store(path, need_complete: bool = True):
+    """Open a store read-only; DataError if it is missing, not a store, or unfinished."""
+    p = Path(path)
+    if not p.exists():
+        raise DataError(f"{p}: store does not exist; build it with `occ build-dataset --out {p}`")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            g = zarr.open_group(str(p), mode="r")
+    except Exception as e:  # zarr raises several types for a folder that is not a group
+        raise DataError(f"{p}: not a Zarr store ({type(e).__name__})") from None
+    a = g.attrs.asdict()
+    if a.get("schema_version") != SCHEMA_VERSION:
+        raise DataError(f"{p}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
+    if need_complete and not a.get("complete"):
+        raise DataError(f"{p}: store is unfinished (an interrupted build); rerun `occ build-dataset` to finish it")
+    return g
+
+
+def store_identity(g, path) -> dict:
+    """What identifies a store for results: path, schema, frames, grid, scenes, split."""
+    a = g.attrs.asdict()
+    return {"path": str(path), "schema_version": a.get("schema_version"), "frames": a.get("frames"),
+            "grid": a.get("grid"), "scenes": a.get("scenes"), "split": a.get("split"),
+            "n_frames": a.get("n_frames"), "dataroot": a.get("dataroot"), "version": a.get("version")}
+
+
+def atomic_replace_dir(tmp: Path, dest: Path) -> None:
+    """Move a finished folder into place; an old `dest` is removed only after the move."""
+    import shutil
+    old = None
+    if dest.exists():
+        old = dest.with_name(dest.name + f".old-{os.getpid()}")
+        os.replace(dest, old)
+    os.replace(tmp, dest)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
