@@ -1,10 +1,22 @@
 # occ — radar occupancy grids learned from lidar.  `make all` then `make test`.
+comma   := ,
 PY      := .venv/bin/python
 OCC     := .venv/bin/occ
 STAMP   := .venv/.installed
+TIMED   := $(PY) scripts/timed.py
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 
-.PHONY: setup test all bench clean real
+# The synthetic study `make all` runs (sized to finish in ~20 min on 2 CPU cores).
+SCENES  ?= 24
+KS      ?= 1,5,10,20
+EPOCHS  ?= 12
+SYNTH   := data/synth
+STORE   := data/store.zarr
+RESULTS := results
+TIMES   := $(RESULTS)/timings.jsonl
+REAL    := ../shared/nuscenes-real
+
+.PHONY: setup test all bench clean real train eval report
 
 setup: $(STAMP)
 
@@ -19,11 +31,38 @@ $(STAMP): pyproject.toml
 test: setup
 	$(PY) -m pytest tests
 
-all: setup
-	$(OCC) synth --out data/synth --scenes 24 --seed 0 --skip-existing
+$(SYNTH)/v1.0-synth/scene.json: | $(STAMP)
+	@rm -f $(TIMES)
+	$(TIMED) synth $(TIMES) -- $(OCC) synth --out $(SYNTH) --scenes $(SCENES) --seed 0
+
+$(STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
+	$(TIMED) build-dataset $(TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(STORE) --frames $(KS) --workers 2 --overwrite
+
+runs/k%/best.pt: $(STORE)/zarr.json
+	$(TIMED) train-k$* $(TIMES) -- $(OCC) train --store $(STORE) --frames $* --out runs/k$* --epochs $(EPOCHS) --overwrite
+
+train: $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
+
+eval: train
+	$(TIMED) eval-baselines $(TIMES) -- $(OCC) eval --store $(STORE) --baseline all --frames 20 --overwrite
+	$(TIMED) eval-net $(TIMES) -- $(OCC) eval --store $(STORE) --checkpoint runs/k20/best.pt --overwrite
+	$(TIMED) eval-frames-sweep $(TIMES) -- $(OCC) eval --store $(STORE) --frames-sweep $(KS) --overwrite
+
+report: eval
+	$(OCC) report --results $(RESULTS) --store $(STORE) --runs runs
+
+all: setup report
+	@echo "report: $(RESULTS)/REPORT.md"
+
+# The same pipeline on the one real nuScenes scene (keyframes only): every frame is a test frame.
+real: setup
+	$(OCC) build-dataset --dataroot $(REAL) --version v1.0-mini --out data/real.zarr --frames 1,5,10,20 --split test --overwrite
+	$(OCC) eval --store data/real.zarr --baseline raytrace --frames 20 --results results-real --overwrite
+	$(OCC) show-labels --dataroot $(REAL) --version v1.0-mini --out results-real/labels.png
 
 bench: setup
 	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf data/synth data/*.zarr runs results .numba_cache .pytest_cache
+	rm -rf data/synth data/*.zarr data/*.partial runs results results-real .numba_cache .pytest_cache
+

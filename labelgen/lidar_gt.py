@@ -54,7 +54,7 @@ class LabelParams:
     fov_far_deg: float = 9.0
     fov_far_range: float = 250.0
     hull_voxel: float = 1.0         # m, decimation of lidar returns for the hull
-    hull_ratio: float = 0.02        # shapely concave_hull ratio (0 = tightest)
+    hull_ratio: float = 0.1         # shapely concave_hull ratio: 0.02 cuts holes into covered road, 0.1 follows the coverage edge
     hull_max_points: int = 40000
 
     def to_dict(self) -> dict:

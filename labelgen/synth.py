@@ -87,10 +87,10 @@ LIDAR_MAX_RANGE = 70.0
 RADAR_MAX_POINTS = 125
 RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surfaces, sensor frame
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
-R_REF = 70.0                 # range (m) at which a 0 dBsm target has detection probability 1/2
-CLUSTER_SPACING = (1.0, 2.5)  # metres of visible surface per cluster of an extended target
+R_REF = 85.0                 # range (m) at which a 0 dBsm target has detection probability 1/2
+CLUSTER_SPACING = (0.8, 2.0)  # metres of visible surface per cluster of an extended target
 CLUTTER_PER_SWEEP = 6.0       # mean false alarms per radar sweep
-RADAR_GAIN_DB = {"RADAR_FRONT": 0.0, "RADAR_FRONT_LEFT": -5.0, "RADAR_FRONT_RIGHT": -4.0,
+RADAR_GAIN_DB = {"RADAR_FRONT": 2.0, "RADAR_FRONT_LEFT": -3.0, "RADAR_FRONT_RIGHT": 3.0,
                  "RADAR_BACK_LEFT": 0.0, "RADAR_BACK_RIGHT": 0.0}
 
 # Box kinds: world object classes. Columns of _KIND_TABLE: lidar reflectivity (0-255),
@@ -107,8 +107,8 @@ _KIND_TABLE = np.array([
     [80.0, 3.0, 3.0, 0.0, 1.0],    # pole
     [25.0, 1.0, 3.0, 0.0, 1.0],    # tree trunk
     [15.0, -10.0, 3.0, 0.0, 0.0],  # tree canopy (above the radar beam)
-    [70.0, 10.0, 4.0, 0.0, 2.5],   # car
-    [70.0, 16.0, 4.0, 0.0, 4.0],   # truck / bus
+    [70.0, 10.0, 4.0, 0.0, 4.0],   # car
+    [70.0, 16.0, 4.0, 0.0, 6.0],   # truck / bus
     [40.0, -6.0, 3.0, 0.0, 1.0],   # pedestrian
     [60.0, 4.0, 3.0, 0.0, 1.0],    # barrier
 ])
@@ -358,7 +358,7 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
     movers = []
     lanes = [(-(i + 0.5) * lw, 1.0) for i in range(nf)] + [((i + 0.5) * lw, -1.0) for i in range(no)]
     s_end = float(ego_s[-1])
-    n_veh = int(rng.integers(3, 9))
+    n_veh = int(rng.integers(5, 12))
     stopped_lane = -1
     if rng.random() < 0.3:
         # a queue standing at a light in one oncoming lane (vehicle.stopped)
@@ -396,7 +396,7 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
         else:
             dims, kind, cat = (rng.uniform(10.5, 12.0), rng.uniform(2.5, 2.6), rng.uniform(3.0, 3.4)), K_TRUCK, "vehicle.bus.rigid"
         movers.append(Mover(s0, v, d, *dims, kind, cat, "vehicle.moving", sgn < 0))
-    for _ in range(int(rng.integers(2, 7))):
+    for _ in range(int(rng.integers(3, 10))):
         side = 1.0 if rng.random() < 0.5 else -1.0
         edge = edge_l if side > 0 else edge_r
         standing = rng.random() < 0.3
@@ -482,7 +482,7 @@ _FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
 # ARS408 coverage: near scan +-45 deg to 70 m narrowing to 40 m at +-60 deg; far scan +-9 deg to 250 m.
 _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
                       np.where(np.abs(RADAR_FAN_DEG) <= 45.0, 70.0, 70.0 - 2.0 * (np.abs(RADAR_FAN_DEG) - 45.0)))
-_DYN_STATIC = (np.array([1, 3, 4, 5]), np.array([0.60, 0.27, 0.10, 0.03]))
+_DYN_STATIC = (np.array([1, 3, 4, 5]), np.array([0.61, 0.28, 0.10, 0.01]))
 _DYN_CLUTTER = (np.array([3, 4, 1, 0]), np.array([0.40, 0.30, 0.20, 0.10]))
 
 

@@ -1,0 +1,88 @@
+"""CPU training throughput of the default occupancy net vs the data loader alone, on one store.
+
+    python bench/train.py [--store data/store.zarr] [--frames 20] [--batch-size 16] [--steps 20]
+
+Without --store a fake store (tests/fake_store.py, 640 frames in 64-frame chunks) is written to
+a temporary folder. The loader must outrun training by >= 5x so it never bounds an epoch; the
+last line printed is `loader samples/s / train samples/s: X.XX`.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+
+from occnet.data import FrameStream, make_loader  # noqa: E402
+from occnet.model import PRESETS, UNet  # noqa: E402
+from occnet.train import make_loss  # noqa: E402
+
+
+def loader_rate(store, frames, batch_size, workers, min_seconds=2.0) -> float:
+    """Samples/s of full shuffled, flipped train epochs (uint8 batches as training receives them)."""
+    ds = FrameStream(store, frames, "train", train=True, seed=0)
+    n, t0, epoch = 0, time.perf_counter(), 0
+    while time.perf_counter() - t0 < min_seconds:
+        ds.set_epoch(epoch)
+        for x, _ in make_loader(ds, batch_size, workers):
+            n += len(x)
+        epoch += 1
+    return n / (time.perf_counter() - t0)
+
+
+def train_rate(store, frames, batch_size, steps, width, depth, workers) -> float:
+    """Samples/s of SGD steps (forward, Lovász loss, backward, step) fed by the same loader."""
+    torch.manual_seed(0)
+    model = UNet(width=width, depth=depth).train()
+    opt = torch.optim.SGD(model.parameters(), lr=0.05, momentum=0.9)
+    loss_fn = make_loss("lovasz", None, "cpu")
+    ds = FrameStream(store, frames, "train", train=True, seed=0)
+    done, n, t0, epoch, warm = 0, 0, None, 0, 2
+    while done < steps + warm:
+        ds.set_epoch(epoch)
+        for x, y in make_loader(ds, batch_size, workers):
+            if done == warm:
+                t0, n = time.perf_counter(), 0
+            loss = loss_fn(model(x.float().unsqueeze(1)), y.long())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            done, n = done + 1, n + len(x)
+            if done == steps + warm:
+                break
+        epoch += 1
+    return n / (time.perf_counter() - t0)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--store", type=Path)
+    ap.add_argument("--frames", type=int, default=20)
+    ap.add_argument("--batch-size", type=int, default=16)
+    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--width", type=int, default=PRESETS["small"]["width"])
+    ap.add_argument("--depth", type=int, default=PRESETS["small"]["depth"])
+    ap.add_argument("--workers", type=int, default=0)
+    a = ap.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        store = a.store
+        if store is None:
+            from fake_store import make_fake_store
+            store = make_fake_store(Path(tmp) / "store.zarr", n_frames=640, frames=(1, a.frames))
+        print(f"store {store}  K={a.frames}  batch {a.batch_size}  model width {a.width} depth {a.depth}  "
+              f"torch threads {torch.get_num_threads()}  workers {a.workers}")
+        tr = train_rate(store, a.frames, a.batch_size, a.steps, a.width, a.depth, a.workers)
+        print(f"train samples/s: {tr:.1f}")
+        ld = loader_rate(store, a.frames, a.batch_size, a.workers)
+        print(f"loader samples/s: {ld:.1f}")
+        print(f"loader samples/s / train samples/s: {ld / tr:.2f}")
+
+
+if __name__ == "__main__":
+    main()

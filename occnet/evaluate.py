@@ -1,0 +1,393 @@
+"""Evaluation on the store's test split: the classical baselines and a trained occupancy net,
+scored with occnet.metrics (whole-split confusion matrix, per radar channel, per range band),
+written as results/{name}_k{K}.json (atomically) with everything needed to recompute them.
+
+Reads only the store (labelgen/SCHEMA.md) and, for the net, a checkpoint of occnet.train.
+Range bands use the cell-centre x (metres, sensor frame) of each grid row.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
+from labelgen.nuscenes_io import DataError
+from occnet import baselines as B
+from occnet import metrics
+from occnet.data import open_store, split_indices
+
+BASELINES = ("delta", "gaussian", "raytrace")
+ISMS = ("delta", "gaussian")
+SCHEMA_VERSION = 1
+RANGE_EDGES = (0.0, 30.0, 60.0)  # band starts, metres; the last band ends at the grid's x_max
+# Gaussian ISM sigmas searched (sigma_r m, sigma_theta deg); the first is the default, see REPORT notes:
+# ARS408 accuracy is ~0.1-0.4 m in range and ~0.1-1 deg in azimuth per cluster, but the K-sweep
+# window adds ego-motion/pose error and clusters are extended, so 0.5 m (1.25 cells of 0.4 m) and
+# 1.5 deg spread a return over a few cells; half and double bracket it.
+SIGMA_GRID = ((0.5, 1.5), (0.25, 0.75), (1.0, 3.0))
+CHUNK = 512  # frames per evidence chunk (bounds memory at ~30 MB per chunk)
+
+
+# ----------------------------------------------------------------------------- store access
+def open_eval_store(store, k: int):
+    """occnet.data.open_store plus the schema-version check -> (group, attrs, grid)."""
+    g, attrs, grid = open_store(Path(store), int(k))
+    if attrs.get("schema_version") != SCHEMA_VERSION:
+        raise DataError(f"{store}: schema_version {attrs.get('schema_version')!r}, this evaluator reads {SCHEMA_VERSION}")
+    return g, attrs, grid
+
+
+def store_identity(store, g, attrs) -> dict:
+    """What a result depends on in the store: path, schema, scenes, K list, grid, frame counts."""
+    split = g["frames/split"][:]
+    return {"path": str(Path(store).resolve()), "schema_version": attrs.get("schema_version"),
+            "scenes": attrs.get("scenes"), "frames": attrs.get("frames"), "grid": attrs.get("grid"),
+            "n_frames": int(g["labels"].shape[0]), "version": attrs.get("version"),
+            "split_mode": attrs.get("split_mode"), "seed": attrs.get("seed"),
+            "split_frames": {s: int((split == i).sum()) for i, s in enumerate(("train", "val", "test"))}}
+
+
+def _runs(idx: np.ndarray):
+    """Sorted frame indices -> (start, stop) runs of consecutive frames."""
+    if idx.size == 0:
+        return []
+    br = np.flatnonzero(np.diff(idx) != 1) + 1
+    starts = np.concatenate([[0], br])
+    stops = np.concatenate([br, [idx.size]])
+    return [(int(idx[a]), int(idx[b - 1]) + 1) for a, b in zip(starts, stops)]
+
+
+def read_frames(arr, idx: np.ndarray) -> np.ndarray:
+    """Rows idx (sorted) of a per-frame zarr array, read as slices of consecutive frames."""
+    parts = [arr[a:b] for a, b in _runs(idx)]
+    return np.concatenate(parts) if parts else np.empty((0,) + tuple(arr.shape[1:]), arr.dtype)
+
+
+def read_points(g, idx: np.ndarray, offsets: np.ndarray | None = None):
+    """Points of frames idx -> (offsets (n+1,), xy (M, 2), sensor_xy (M, 2), age (M,)), metres, target frame."""
+    off = g["points/offsets"][:] if offsets is None else offsets
+    xy, sxy, age, counts = [], [], [], []
+    for a, b in _runs(idx):
+        lo, hi = int(off[a]), int(off[b])
+        xy.append(g["points/xy"][lo:hi])
+        sxy.append(g["points/sensor_xy"][lo:hi])
+        age.append(g["points/age"][lo:hi])
+        counts.append(np.diff(off[a:b + 1]))
+    cat = (lambda p, shape, dt: np.concatenate(p) if p else np.empty(shape, dt))
+    new_off = np.concatenate([[0], np.cumsum(cat(counts, (0,), np.int64))]).astype(np.int64)
+    return (new_off, cat(xy, (0, 2), np.float32), cat(sxy, (0, 2), np.float32), cat(age, (0,), np.uint8))
+
+
+# ----------------------------------------------------------------------------- scoring
+def range_bands(grid: GridSpec) -> list[tuple[str, int, int]]:
+    """(name, row_start, row_stop) per range band, rows chosen by cell-centre x (m)."""
+    x = grid.x_min + (np.arange(grid.rows) + 0.5) * grid.res
+    edges = [e for e in RANGE_EDGES if e < grid.x_max] + [grid.x_max]
+    out = []
+    for lo, hi in zip(edges[:-1], edges[1:]):
+        rows = np.flatnonzero((x >= lo) & ((x < hi) | (hi == grid.x_max)))
+        if rows.size:
+            out.append((f"{lo:g}-{hi:g}", int(rows[0]), int(rows[-1]) + 1))
+    return out
+
+
+def _clean(o):
+    """JSON-safe: NaN/inf -> None, numpy -> python."""
+    if isinstance(o, dict):
+        return {str(k): _clean(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_clean(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return _clean(o.tolist())
+    if isinstance(o, (np.floating, float)):
+        return None if not math.isfinite(float(o)) else float(o)
+    if isinstance(o, np.integer):
+        return int(o)
+    return o
+
+
+def score(pred: np.ndarray, labels: np.ndarray, channel: np.ndarray, channel_names, grid: GridSpec) -> dict:
+    """Whole-split metrics, per radar channel and per range band (occnet.metrics; IGNORE never counted).
+
+    pred, labels: (n, rows, cols) uint8; channel (n,) index into channel_names. Each (channel, band)
+    block is one metrics.confusion call; totals are sums of blocks (they partition the cells).
+    """
+    bands = range_bands(grid)
+    chans = np.unique(channel)
+    cms = np.zeros((len(chans), len(bands), 3, 3), np.int64)
+    for a, c in enumerate(chans):
+        sel = channel == c
+        p, l = pred[sel], labels[sel]
+        for b, (_, r0, r1) in enumerate(bands):
+            cms[a, b] = metrics.confusion(p[:, r0:r1], l[:, r0:r1])
+    name = (lambda c: channel_names[c] if c < len(channel_names) else f"channel{c}")
+    return {"metrics": metrics.summary(cms.sum((0, 1))),
+            "per_channel": {name(int(c)): {**metrics.summary(cms[a].sum(0)), "frames": int((channel == c).sum())}
+                            for a, c in enumerate(chans)},
+            "per_range": {bn: {**metrics.summary(cms[:, b].sum(0)), "rows": [r0, r1]}
+                          for b, (bn, r0, r1) in enumerate(bands)}}
+
+
+# ----------------------------------------------------------------------------- result files
+def result_path(results_dir, name: str, k: int) -> Path:
+    return Path(results_dir) / f"{name}_k{int(k)}.json"
+
+
+def _check_free(path: Path, overwrite: bool):
+    if path.exists() and not overwrite:
+        raise DataError(f"{path}: result exists; pass overwrite=True (--overwrite) to replace it")
+
+
+def write_json_atomic(path: Path, obj: dict) -> Path:
+    """Write JSON to path via a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
+    tmp.write_text(json.dumps(_clean(obj), indent=1) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _package_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("occ")
+    except Exception:
+        return "unknown"
+
+
+def _header(kind: str, name: str, k: int, ident: dict, n_test: int) -> dict:
+    return {"name": f"{name}_k{k}", "kind": kind, "method": name, "K": int(k), "split": "test",
+            "n_frames": int(n_test), "store": ident, "class_names": list(CLASS_NAMES),
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "package_version": _package_version()}
+
+
+# ----------------------------------------------------------------------------- classic ISM
+def ism_predict(g, idx: np.ndarray, grid: GridSpec, k: int, p: B.ISMParams, chunk: int = CHUNK) -> np.ndarray:
+    """Class codes (n, rows, cols) uint8 of frames idx under the classic ISM with parameters p."""
+    out = np.empty((len(idx),) + grid.shape, np.uint8)
+    off = g["points/offsets"][:]
+    for s in range(0, len(idx), chunk):
+        part = idx[s:s + chunk]
+        o, xy, sxy, age = read_points(g, part, off)
+        occ, free = B.ism_evidence(o, xy, sxy, age, k, grid, p.ism, p.sigma_r or 0.5, p.sigma_theta_deg or 1.5)
+        out[s:s + len(part)] = B.classify(B.logodds(occ, free, p.l_occ, p.l_free), p.tau_occ, p.tau_free)
+    return out
+
+
+def fit_ism(g, val_idx: np.ndarray, grid: GridSpec, k: int, ism: str, sigma_grid=SIGMA_GRID,
+            p_occ_grid=B.P_OCC_GRID, p_free_grid=B.P_FREE_GRID) -> tuple[B.ISMParams, dict]:
+    """Grid search on the val frames maximising val mIoU -> (chosen ISMParams, search record).
+
+    Evidence grids are computed once per sigma setting; every (l_occ, l_free) is a linear
+    combination of them and every threshold pair an O(1) look-up (occnet.baselines).
+    """
+    labels = read_frames(g["labels"], val_idx)
+    o, xy, sxy, age = read_points(g, val_idx)
+    sigmas = [(None, None)] if ism == "delta" else [tuple(map(float, s)) for s in sigma_grid]
+    table, best, best_ev = [], None, None
+    for sr, st in sigmas:
+        occ, free = B.ism_evidence(o, xy, sxy, age, k, grid, ism, sr or 0.5, st or 1.5)
+        for row in B.grid_search_l(occ, free, labels, p_occ_grid, p_free_grid):
+            row = {"sigma_r": sr, "sigma_theta_deg": st, **{k_: v for k_, v in row.items() if k_ != "confusion"}}
+            table.append(row)
+            if best is None or row["miou"] > best["miou"]:
+                best, best_ev = row, (occ, free)
+    p = B.ISMParams(ism=ism, l_occ=best["l_occ"], l_free=best["l_free"], tau_occ=best["tau_occ"],
+                    tau_free=best["tau_free"], sigma_r=best["sigma_r"], sigma_theta_deg=best["sigma_theta_deg"])
+    # exact val score of the chosen setting (the search grouped Gaussian OCC to 1/256)
+    cm = metrics.confusion(B.classify(B.logodds(*best_ev, p.l_occ, p.l_free), p.tau_occ, p.tau_free), labels)
+    record = {"val_frames": int(len(val_idx)), "val": metrics.summary(cm), "objective": "val mIoU",
+              "grid": {"p_occ": list(p_occ_grid), "p_free": list(p_free_grid),
+                       "sigmas": [list(s) for s in sigmas] if ism == "gaussian" else None,
+                       "thresholds": "0 (p=0.5), midpoints between distinct val log-odds (<=256 per side), beyond the extremes"},
+                       "table": table}
+    return p, record
+
+
+# ----------------------------------------------------------------------------- entry points
+def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("results"), overwrite: bool = False,
+                      *, sigma_grid=SIGMA_GRID) -> dict:
+    """Evaluate baseline `name` ('delta', 'gaussian', 'raytrace') with K = frames on the test split.
+
+    ISMs: parameters and thresholds by grid search on the val split, then the test split is
+    scored. Writes results_dir/{name}_k{K}.json and returns its content.
+    """
+    if name not in BASELINES:
+        raise DataError(f"baseline {name!r}: unknown; expected one of {', '.join(BASELINES)}")
+    path = result_path(results_dir, name, frames)
+    _check_free(path, overwrite)
+    g, attrs, grid = open_eval_store(store, frames)
+    test_idx = split_indices(g, "test")
+    if test_idx.size == 0:
+        raise DataError(f"{store}: no test frames in frames/split")
+    t0 = time.perf_counter()
+    res = _header("baseline", name, frames, store_identity(store, g, attrs), len(test_idx))
+    timing = {}
+    if name == "raytrace":
+        inputs = read_frames(g[f"inputs/k{frames}"], test_idx)
+        t = time.perf_counter()
+        pred = B.raytrace_baseline(inputs, grid)
+        timing["predict_s"] = time.perf_counter() - t
+        res["params"] = {"origin_cell": list(grid.origin_cell()), "input": f"inputs/k{frames}",
+                         "rule": "labelgen.raytrace: free before the first occupied input cell, that run occupied, unobserved after"}
+    else:
+        val_idx = split_indices(g, "val")
+        if val_idx.size == 0:
+            raise DataError(f"{store}: no val frames in frames/split; the {name} ISM grid search needs the val split")
+        t = time.perf_counter()
+        p, record = fit_ism(g, val_idx, grid, frames, name, sigma_grid)
+        timing["search_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        pred = ism_predict(g, test_idx, grid, frames, p)
+        timing["predict_s"] = time.perf_counter() - t
+        res["params"] = {**p.to_dict(), "prior_p": 0.5, "points": f"age < {frames}, sweep by sweep, oldest first",
+                         "rule": B.__doc__.split("Bayesian filtering:")[1].split("Posterior to class:")[0].strip()}
+        res["search"] = record
+    labels = read_frames(g["labels"], test_idx)
+    channel = read_frames(g["frames/channel"], test_idx)
+    res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
+    timing["total_s"] = time.perf_counter() - t0
+    timing["fps"] = len(test_idx) / max(timing["predict_s"], 1e-9)
+    res["timing"] = timing
+    write_json_atomic(path, res)
+    return _clean(res)
+
+
+def _load_net(checkpoint, device: str):
+    """(model, config, torch device) of an occnet.train checkpoint; DataError when missing or unreadable."""
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise DataError(f"{checkpoint}: checkpoint not found (train one with `occ train`)")
+    from occnet.model import load_model
+    from occnet.train import resolve_device
+    dev = resolve_device(device)
+    try:
+        model, cfg = load_model(checkpoint, dev)
+    except Exception as e:
+        raise DataError(f"{checkpoint}: cannot load checkpoint ({type(e).__name__}: {e})") from None
+    if "frames" not in cfg or "grid" not in cfg:
+        raise DataError(f"{checkpoint}: checkpoint config lacks 'frames' or 'grid'; not an occnet.train checkpoint")
+    return model, cfg, dev
+
+
+def evaluate_checkpoint(store, checkpoint, results_dir=Path("results"), device: str = "auto",
+                        overwrite: bool = False, batch_size: int = 64) -> dict:
+    """Evaluate an occnet.train checkpoint on the test split of inputs/k{K} (K from its config).
+
+    Writes results_dir/net_k{K}.json (with the checkpoint path and sha256) and returns its content.
+    """
+    from occnet.model import predict
+    model, cfg, dev = _load_net(checkpoint, device)
+    k = int(cfg["frames"])
+    path = result_path(results_dir, "net", k)
+    _check_free(path, overwrite)
+    g, attrs, grid = open_eval_store(store, k)
+    if GridSpec.from_dict(cfg["grid"]) != grid:
+        raise DataError(f"{checkpoint}: trained on grid {cfg['grid']}, but {store} has grid {attrs['grid']}")
+    test_idx = split_indices(g, "test")
+    if test_idx.size == 0:
+        raise DataError(f"{store}: no test frames in frames/split")
+    t0 = time.perf_counter()
+    res = _header("net", "net", k, store_identity(store, g, attrs), len(test_idx))
+    inputs = read_frames(g[f"inputs/k{k}"], test_idx)
+    t = time.perf_counter()
+    pred = predict(model, inputs, batch_size)
+    predict_s = time.perf_counter() - t
+    if pred.shape != inputs.shape:
+        raise DataError(f"{checkpoint}: predicts {pred.shape[1:]} grids, store {store} has {inputs.shape[1:]}")
+    labels = read_frames(g["labels"], test_idx)
+    channel = read_frames(g["frames/channel"], test_idx)
+    res["checkpoint"] = {"path": str(Path(checkpoint).resolve()), "sha256": sha256_file(checkpoint),
+                         "device": str(dev), "config": {k_: cfg.get(k_) for k_ in
+                                                        ("frames", "model", "loss", "epochs", "lr", "seed", "grid", "store")}}
+    res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
+    res["timing"] = {"predict_s": predict_s, "total_s": time.perf_counter() - t0,
+                     "fps": len(test_idx) / max(predict_s, 1e-9)}
+    write_json_atomic(path, res)
+    return _clean(res)
+
+
+def _same_store(a: dict, b: dict) -> bool:
+    keys = ("path", "schema_version", "scenes", "frames", "grid", "n_frames")
+    return all(a.get(k) == b.get(k) for k in keys)
+
+
+def _reuse_or_run(path: Path, ident: dict, run, overwrite: bool, sha: str | None = None) -> dict:
+    """An existing result for the same store (and checkpoint) is reused; else run() computes it."""
+    if path.exists() and not overwrite:
+        old = json.loads(path.read_text())
+        if not _same_store(old.get("store", {}), ident):
+            raise DataError(f"{path}: result is from another store ({old.get('store', {}).get('path')}); pass overwrite=True")
+        if sha is not None and old.get("checkpoint", {}).get("sha256") != sha:
+            raise DataError(f"{path}: result is from another checkpoint; pass overwrite=True")
+        return old
+    return run()
+
+
+def frames_sweep(store, ks: list[int], checkpoints: dict[int, Path] | None = None, results_dir=Path("results"),
+                 overwrite: bool = False, ism_k: int | None = None) -> dict:
+    """mIoU vs the number of aggregated sweeps K, as the paper's frames figure.
+
+    For each k: ray trace (results/raytrace_k{k}.json) and the net where checkpoints has k
+    (results/net_k{k}.json); existing result files of the same store (and checkpoint sha256)
+    are reused, missing ones computed. The best classic ISM (max of Delta and Gaussian at
+    ism_k, default 20 if the store has it, else its largest K) is a flat line. Writes
+    results/frames_sweep.json and results/frames_curve.png (both regenerated every call).
+    """
+    results_dir = Path(results_dir)
+    checkpoints = {int(k): Path(v) for k, v in (checkpoints or {}).items()}
+    ks = sorted({int(k) for k in ks})
+    if not ks:
+        raise DataError("frames sweep: no K given")
+    g, attrs, _ = open_eval_store(store, ks[0])
+    have = sorted(int(k) for k in attrs.get("frames", []))
+    missing = [k for k in ks if k not in have]
+    if missing:
+        raise DataError(f"{store}: no inputs/k for K {missing}; the store has k in {have}")
+    for k, c in checkpoints.items():
+        if not c.is_file():
+            raise DataError(f"{c}: checkpoint for k={k} not found")
+    ident = store_identity(store, g, attrs)
+    ism_k = int(ism_k) if ism_k is not None else (20 if 20 in have else have[-1])
+    out = {"store": ident, "ks": ks, "raytrace": {}, "net": {}, "ism": None}
+    for k in ks:
+        r = _reuse_or_run(result_path(results_dir, "raytrace", k), ident,
+                          lambda: evaluate_baseline(store, "raytrace", k, results_dir, overwrite=True), overwrite)
+        out["raytrace"][k] = r["metrics"]["miou"]
+        if k in checkpoints:
+            sha = sha256_file(checkpoints[k])
+            r = _reuse_or_run(result_path(results_dir, "net", k), ident,
+                              lambda: evaluate_checkpoint(store, checkpoints[k], results_dir, overwrite=True), overwrite, sha)
+            if int(r["K"]) != k:
+                raise DataError(f"{checkpoints[k]}: trained with K={r['K']}, given for k={k}")
+            out["net"][k] = r["metrics"]["miou"]
+    isms = {}
+    for name in ISMS:
+        r = _reuse_or_run(result_path(results_dir, name, ism_k), ident,
+                          lambda: evaluate_baseline(store, name, ism_k, results_dir, overwrite=True), overwrite)
+        isms[name] = r["metrics"]["miou"]
+    best = max(isms, key=lambda n: isms[n] if isms[n] is not None else -1)
+    out["ism"] = {"method": best, "K": ism_k, "miou": isms[best], "all": isms}
+    ref_name = "net" if out["net"] and min(out["net"]) == ks[0] else "raytrace"
+    out["reference"] = {"method": ref_name, "k": ks[0], "miou": out[ref_name][ks[0]]}
+    from occnet.report import plot_frames_curve
+    out["figure"] = str(plot_frames_curve(out, results_dir / "frames_curve.png"))
+    write_json_atomic(results_dir / "frames_sweep.json", out)
+    return _clean(out)

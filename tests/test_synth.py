@@ -1,0 +1,165 @@
+"""Synthetic nuScenes dataroot: devkit compatibility, rates, determinism, errors, atomicity, realism."""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from labelgen.grid import RADAR_CHANNELS
+from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_radar
+from labelgen.synth import (RADAR_MAX_POINTS, build_world, compare_stats, is_stationary_scene, synth_stats,
+                            write_synth)
+
+REAL = Path("/work/shared/nuscenes-real")
+VERSION = "v1.0-synth"
+
+
+def _tree_hash(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file():
+            h.update(str(p.relative_to(root)).encode())
+            h.update(p.read_bytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory) -> Path:
+    return write_synth(tmp_path_factory.mktemp("s") / "synth", scenes=2, seed=0, duration=3.0)
+
+
+def test_devkit_and_index_agree(synth):
+    from nuscenes.nuscenes import NuScenes
+    nusc = NuScenes(version=VERSION, dataroot=str(synth), verbose=False)
+    idx = NuScenesIndex(synth, VERSION)
+    assert len(nusc.scene) == 2 and idx.scene_names == [s["name"] for s in nusc.scene]
+    for rec in nusc.scene:
+        sc = idx.scene(rec["name"])
+        sample = nusc.get("sample", rec["first_sample_token"])
+        n = 1
+        while sample["next"]:
+            sample = nusc.get("sample", sample["next"])
+            n += 1
+        assert n == rec["nbr_samples"] == 7                      # 3 s at 2 Hz, both ends included
+        for ch in ("LIDAR_TOP",) + RADAR_CHANNELS:
+            sd = nusc.get("sample_data", nusc.get("sample", rec["first_sample_token"])["data"][ch])
+            while sd["prev"]:
+                sd = nusc.get("sample_data", sd["prev"])
+            chain = [sd]
+            while sd["next"]:
+                sd = nusc.get("sample_data", sd["next"])
+                chain.append(sd)
+            sweeps = sc.sweeps[ch]
+            assert len(chain) == len(sweeps)
+            assert sum(s.is_key_frame for s in sweeps) == 7
+            for sd, sw in zip(chain, sweeps):
+                assert sd["token"] == sw.token and sd["timestamp"] == sw.timestamp
+                pose = nusc.get("ego_pose", sd["ego_pose_token"])
+                np.testing.assert_allclose(sw.ego_to_global[:3, 3], pose["translation"])
+                assert pose["timestamp"] == sd["timestamp"]
+                folder = "samples" if sd["is_key_frame"] else "sweeps"
+                assert sd["filename"].startswith(f"{folder}/{ch}/") and (synth / sd["filename"]).is_file()
+        for tok in nusc.get("sample", rec["first_sample_token"])["anns"]:
+            ann = nusc.get("sample_annotation", tok)
+            assert ann["category_name"].split(".")[0] in ("vehicle", "human", "movable_object")
+        assert nusc.get("sample", rec["first_sample_token"])["anns"], "keyframes carry annotations"
+    for inst in nusc.instance:
+        chain, tok = [], inst["first_annotation_token"]
+        while tok:
+            chain.append(tok)
+            tok = nusc.get("sample_annotation", tok)["next"]
+        assert len(chain) == inst["nbr_annotations"] and chain[-1] == inst["last_annotation_token"]
+
+
+def test_rates_and_files(synth):
+    idx = NuScenesIndex(synth, VERSION)
+    sc = idx.scene(idx.scene_names[0])
+    t = lambda ch: np.array([s.timestamp for s in sc.sweeps[ch]]) * 1e-6  # noqa: E731
+    assert 1 / np.median(np.diff(t("LIDAR_TOP"))) == pytest.approx(20.0, rel=0.02)
+    keys = np.array([s.timestamp for s in sc.sweeps["LIDAR_TOP"] if s.is_key_frame]) * 1e-6
+    assert 1 / np.median(np.diff(keys)) == pytest.approx(2.0, rel=0.02)
+    phases = []
+    for ch in RADAR_CHANNELS:
+        assert 1 / np.median(np.diff(t(ch))) == pytest.approx(13.0, rel=0.03)
+        kt = np.array([s.timestamp for s in sc.sweeps[ch] if s.is_key_frame]) * 1e-6
+        assert np.all(np.abs(kt - keys) <= 0.5 / 13.0 + 2e-3)   # the nearest sweep is the keyframe
+        phases.append(t(ch)[0])
+        pts = read_radar(sc.sweeps[ch][3].path)
+        assert 0 < len(pts) <= RADAR_MAX_POINTS and np.all(pts[:, 2] == 0)
+    assert len(set(np.round(phases, 3))) == len(RADAR_CHANNELS)   # own phase per radar
+    lid = read_lidar(sc.sweeps["LIDAR_TOP"][0].path)
+    assert 25_000 < len(lid) < 35_000 and set(np.unique(lid[:, 4])) <= set(range(32))
+    assert np.hypot(lid[:, 0], lid[:, 1]).max() <= 71.0
+
+
+def test_same_seed_same_bytes(synth, tmp_path):
+    again = write_synth(tmp_path / "again", scenes=2, seed=0, duration=3.0)
+    other = write_synth(tmp_path / "other", scenes=2, seed=1, duration=3.0)
+    assert _tree_hash(again) == _tree_hash(synth)
+    assert _tree_hash(other) != _tree_hash(synth)
+
+
+@pytest.mark.parametrize("kwargs, flag", [({"scenes": 0}, "--scenes"), ({"seed": -1}, "--seed"),
+                                          ({"duration": 0.0}, "--duration"), ({"duration": -2.0}, "--duration")])
+def test_bad_arguments(tmp_path, kwargs, flag):
+    with pytest.raises(DataError, match=flag):
+        write_synth(tmp_path / "x", **kwargs)
+    assert not (tmp_path / "x").exists()
+
+
+def test_existing_out_and_overwrite(tmp_path):
+    out = tmp_path / "d"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    with pytest.raises(DataError, match="already exists"):
+        write_synth(out, scenes=1, duration=0.5)
+    assert (out / "old.txt").read_text() == "old"
+    write_synth(out, scenes=1, duration=0.5, overwrite=True)
+    assert not (out / "old.txt").exists() and (out / VERSION / "scene.json").is_file()
+    assert [p.name for p in tmp_path.iterdir()] == ["d"]          # no temp folders left behind
+
+
+def test_failure_leaves_old_intact(tmp_path):
+    out = tmp_path / "d"
+    write_synth(out, scenes=1, duration=0.5)
+    before = _tree_hash(out)
+
+    def boom(done, total):
+        raise RuntimeError("interrupted")
+    with pytest.raises(RuntimeError):
+        write_synth(out, scenes=2, duration=0.5, overwrite=True, progress=boom)
+    assert _tree_hash(out) == before and [p.name for p in tmp_path.iterdir()] == ["d"]
+
+
+def test_stationary_scenes():
+    flags = [is_stationary_scene(0, i) for i in range(24)]
+    assert 2 <= sum(flags) <= 3
+    i = flags.index(True)
+    world = build_world(np.random.default_rng(np.random.SeedSequence([0, i])), True, 3.0)
+    assert np.all(world.ego_v == 0) and "stationary" in world.description
+
+
+def test_tables_field_names(synth):
+    real = {"sample_data": ["calibrated_sensor_token", "ego_pose_token", "fileformat", "filename", "height",
+                            "is_key_frame", "next", "prev", "sample_token", "timestamp", "token", "width"],
+            "sample_annotation": ["attribute_tokens", "instance_token", "next", "num_lidar_pts", "num_radar_pts",
+                                  "prev", "rotation", "sample_token", "size", "token", "translation",
+                                  "visibility_token"]}
+    for table, fields in real.items():
+        recs = json.loads((synth / VERSION / f"{table}.json").read_text())
+        assert sorted(recs[0]) == fields
+    anns = json.loads((synth / VERSION / "sample_annotation.json").read_text())
+    assert any(a["num_lidar_pts"] > 20 for a in anns) and any(a["num_radar_pts"] > 0 for a in anns)
+
+
+@pytest.mark.skipif(not (REAL / "v1.0-mini").is_dir(), reason="reference scene not present")
+def test_stats_within_factor_two_of_real(synth):
+    real = synth_stats(REAL, "v1.0-mini")
+    ours = synth_stats(synth, VERSION, keyframes_only=False)
+    for name, s, r, ratio in compare_stats(ours, real):
+        if "fraction" in name and r < 0.05:
+            continue          # bins without meaningful mass in the reference
+        assert 0.5 <= ratio <= 2.0, f"{name}: synth {s:.3f} real {r:.3f}"

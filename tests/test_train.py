@@ -1,0 +1,212 @@
+import io
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import zarr
+from rich.console import Console
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fake_store import make_fake_store  # noqa: E402
+
+from labelgen.nuscenes_io import DataError  # noqa: E402
+from occnet import train as train_mod  # noqa: E402
+from occnet.data import FrameStream, class_counts, make_loader, split_indices  # noqa: E402
+from occnet.model import PRESETS, UNet, load_model, predict  # noqa: E402
+from occnet.train import class_weights, train  # noqa: E402
+
+TINY = dict(width=4, depth=2, batch_size=8)
+
+
+def quiet():
+    return Console(file=io.StringIO(), width=120)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    # 4 chunks of 16 frames, scenes of 8: train/val/test all present
+    return make_fake_store(tmp_path_factory.mktemp("s") / "store.zarr", n_frames=64, chunk=16)
+
+
+@pytest.fixture(scope="module")
+def repeat_store(tmp_path_factory):
+    # 3 worlds repeated: val frames are copies of train frames
+    return make_fake_store(tmp_path_factory.mktemp("r") / "store.zarr", n_frames=40, chunk=16, n_worlds=3)
+
+
+def test_fake_store_follows_schema(store):
+    g = zarr.open_group(str(store), mode="r")
+    a = g.attrs.asdict()
+    assert a["complete"] is True and a["frames"] == [1, 20] and a["schema_version"] == 1
+    assert g["labels"].shape == (64, 215, 50) and g["inputs/k20"].dtype == np.uint8
+    lab = g["labels"][:]
+    assert set(np.unique(lab)) == {0, 1, 2, 255}
+    off, age, xy = g["points/offsets"][:], g["points/age"][:], g["points/xy"][:]
+    f = 5  # inputs/k{K} == rasterised points of age < K
+    for k in (1, 20):
+        raster = np.zeros((215, 50), np.uint8)
+        s = slice(off[f], off[f + 1])
+        r = np.floor(xy[s, 0] / 0.4).astype(int)
+        c = np.floor((xy[s, 1] + 10) / 0.4).astype(int)
+        m = age[s] < k
+        raster[r[m], c[m]] = 1
+        assert np.array_equal(raster, g[f"inputs/k{k}"][f])
+
+
+def test_model_shapes_and_presets():
+    for d in (1, 2, 3):
+        assert UNet(width=4, depth=d)(torch.zeros(2, 1, 215, 50)).shape == (2, 3, 215, 50)
+    assert UNet(in_channels=2, width=4, depth=2)(torch.zeros(1, 2, 37, 11)).shape == (1, 3, 37, 11)
+    with torch.no_grad():
+        assert UNet(**PRESETS["paper"]).eval()(torch.zeros(1, 1, 215, 50)).shape == (1, 3, 215, 50)
+
+
+def _stream(store, **kw):
+    ds = FrameStream(store, 20, "train", train=True, seed=3, **kw)
+    ds.set_epoch(1)
+    return [(x.numpy(), y.numpy()) for x, y in ds]
+
+
+def test_stream_deterministic_shuffled_flipped_and_complete(store):
+    a, b = _stream(store), _stream(store)
+    assert all(np.array_equal(x1, x2) and np.array_equal(y1, y2) for (x1, y1), (x2, y2) in zip(a, b))
+    g = zarr.open_group(str(store), mode="r")
+    idx = split_indices(g, "train")
+    lab, inp = g["labels"][:][idx], g["inputs/k20"][:][idx]
+    # every train frame exactly once, each either as stored or mirrored (columns reversed)
+    seen, flips = [], 0
+    for x, y in a:
+        hit = [i for i in range(len(idx)) if np.array_equal(inp[i], x) and np.array_equal(lab[i], y)]
+        hit_f = [i for i in range(len(idx)) if np.array_equal(inp[i][:, ::-1], x) and np.array_equal(lab[i][:, ::-1], y)]
+        assert len(hit + hit_f) >= 1
+        seen.append((hit + hit_f)[0])
+        flips += bool(hit_f) and not hit
+    assert sorted(seen) == list(range(len(idx)))
+    assert 0 < flips < len(idx)
+    assert seen != sorted(seen)  # shuffled
+    ds = FrameStream(store, 20, "train", train=True, seed=3)
+    ds.set_epoch(2)
+    assert any(not np.array_equal(x1, x2) for (x1, _), (x2, _) in zip(a, ds))  # other epoch, other order
+    cached = _stream(store, cache=True)
+    assert all(np.array_equal(x1, x2) and np.array_equal(y1, y2) for (x1, y1), (x2, y2) in zip(a, cached))
+
+
+def test_val_stream_in_order_and_workers_cover_split(store):
+    g = zarr.open_group(str(store), mode="r")
+    idx = split_indices(g, "val")
+    ds = FrameStream(store, 20, "val", train=False)
+    ys = np.stack([y.numpy() for _, y in ds])
+    assert np.array_equal(ys, g["labels"][:][idx])
+    tr = FrameStream(store, 20, "train", train=True)
+    n = sum(len(x) for x, _ in make_loader(tr, batch_size=4, workers=2))
+    assert n == len(tr) == len(split_indices(g, "train"))
+
+
+def test_class_weights_inverse_frequency(store):
+    g = zarr.open_group(str(store), mode="r")
+    idx = split_indices(g, "train")
+    counts = class_counts(g, idx)
+    lab = g["labels"][:][idx]
+    assert counts.tolist() == [int((lab == c).sum()) for c in range(3)]
+    w = class_weights(counts)
+    assert np.allclose(np.array(w) * counts, counts.sum() / 3)
+    assert class_weights([10, 0, 30])[1] == 0.0
+
+
+def test_a_few_steps_lower_the_loss(store):
+    torch.manual_seed(0)
+    model = UNet(width=4, depth=2)
+    opt = torch.optim.SGD(model.parameters(), lr=0.05, momentum=0.9)
+    x, y = next(iter(make_loader(FrameStream(store, 20, "train", train=True), batch_size=8)))
+    x, y = x.float().unsqueeze(1), y.long()
+    fn = train_mod.make_loss("lovasz", None, "cpu")
+    losses = []
+    for _ in range(15):
+        loss = fn(model(x), y)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.8 * losses[0]
+
+
+def test_overfits_repeated_frames(repeat_store, tmp_path):
+    r = train(repeat_store, 20, tmp_path / "run", epochs=8, width=8, depth=3, batch_size=4, console=quiet())
+    assert r["best_val_miou"] > 0.8, r
+    lines = [json.loads(l) for l in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
+    assert [l["epoch"] for l in lines] == list(range(1, 9))
+    assert set(lines[0]) >= {"epoch", "train_loss", "val_iou", "val_miou", "lr", "samples_per_s", "seconds"}
+    assert set(lines[0]["val_iou"]) == {"free", "occupied", "unobserved"}
+    cfg = json.loads((tmp_path / "run/config.json").read_text())
+    assert cfg["store_identity"]["scenes"] and cfg["grid"]["res"] == 0.4 and cfg["frames"] == 20
+    model, mcfg = load_model(tmp_path / "run/best.pt", "cpu")
+    g = zarr.open_group(str(repeat_store), mode="r")
+    pred = predict(model, g["inputs/k20"][:5])
+    assert pred.dtype == np.uint8 and pred.shape == (5, 215, 50) and set(np.unique(pred)) <= {0, 1, 2}
+    assert mcfg["model"] == {"in_channels": 1, "n_classes": 3, "width": 8, "depth": 3}
+
+
+@pytest.mark.parametrize("loss", ["lovasz", "wce"])
+def test_resume_equals_uninterrupted(store, tmp_path, loss):
+    kw = dict(loss=loss, console=quiet(), **TINY)
+    train(store, 20, tmp_path / "a", epochs=2, **kw)
+    train(store, 20, tmp_path / "b", epochs=1, **kw)
+    r = train(store, 20, tmp_path / "b", epochs=2, resume=True, **kw)
+    assert r["epochs_done"] == 2
+    a = torch.load(tmp_path / "a/last.pt", weights_only=False)
+    b = torch.load(tmp_path / "b/last.pt", weights_only=False)
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert a["scheduler"] == b["scheduler"]
+
+    def strip(p):
+        return [{k: v for k, v in json.loads(l).items() if k not in ("samples_per_s", "seconds")}
+                for l in p.read_text().splitlines()]
+    assert strip(tmp_path / "a/metrics.jsonl") == strip(tmp_path / "b/metrics.jsonl")
+
+
+def test_ctrl_c_keeps_last_completed_epoch(store, tmp_path, monkeypatch):
+    real = train_mod.evaluate
+    calls = []
+
+    def eval_then_interrupt(*a, **k):
+        calls.append(1)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(*a, **k)
+    monkeypatch.setattr(train_mod, "evaluate", eval_then_interrupt)
+    con = quiet()
+    r = train(store, 20, tmp_path / "run", epochs=3, console=con, **TINY)
+    assert r["interrupted"] and r["epochs_done"] == 1
+    assert torch.load(tmp_path / "run/last.pt", weights_only=False)["epoch"] == 1
+    assert "--resume" in con.file.getvalue()
+    monkeypatch.setattr(train_mod, "evaluate", real)
+    assert train(store, 20, tmp_path / "run", epochs=2, resume=True, console=quiet(), **TINY)["epochs_done"] == 2
+
+
+def test_bad_inputs(store, tmp_path):
+    q = dict(console=quiet(), **TINY)
+    with pytest.raises(DataError, match="not found"):
+        train(tmp_path / "nope.zarr", 20, tmp_path / "o", **q)
+    inc = make_fake_store(tmp_path / "inc.zarr", n_frames=40, frames=(20,), complete=False)
+    with pytest.raises(DataError, match="incomplete"):
+        train(inc, 20, tmp_path / "o", **q)
+    with pytest.raises(DataError, match=r"no inputs/k5.*\[1, 20\]"):
+        train(store, 5, tmp_path / "o", **q)
+    only_train = make_fake_store(tmp_path / "tr.zarr", n_frames=16, frames=(20,))
+    with pytest.raises(DataError, match="no val frames"):
+        train(only_train, 20, tmp_path / "o", **q)
+    with pytest.raises(DataError, match="nothing to resume"):
+        train(store, 20, tmp_path / "o", resume=True, **q)
+    with pytest.raises(DataError, match="--loss"):
+        train(store, 20, tmp_path / "o", loss="dice", **q)
+    train(store, 20, tmp_path / "o", epochs=1, **q)
+    with pytest.raises(DataError, match="already holds a run"):
+        train(store, 20, tmp_path / "o", epochs=1, **q)
+    with pytest.raises(DataError, match="model"):
+        train(store, 20, tmp_path / "o", epochs=2, resume=True, console=quiet(), width=8, depth=2)
+    with pytest.raises(DataError, match="frames"):
+        train(store, 1, tmp_path / "o", epochs=2, resume=True, **q)
+    assert train(store, 20, tmp_path / "o", epochs=1, overwrite=True, **q)["epochs_done"] == 1
