@@ -128,6 +128,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   seed: int = typer.Option(0, help="Split seed."),
                   min_ego_travel: float = typer.Option(5.0, help="m; scenes where the ego travels less are excluded."),
                   workers: int = typer.Option(1, help="Scenes processed in parallel processes."),
+                  scheduler: Optional[str] = typer.Option(None, help="dask (a LocalCluster of --workers) or tcp://host:8786 (an existing dask cluster)."),
                   overwrite: bool = typer.Option(False, help="Replace an existing store / unfinished build.")):
     """Build the chunked Zarr store: lidar ground truth + radar inputs for every target radar sweep."""
     from labelgen.build import BuildConfig, build_dataset as run
@@ -161,7 +162,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                                           f"{state['frames']} frames")
     try:
         s = run(dataroot, version, out, cfg, scenes=sel, workers=workers, overwrite=overwrite,
-                on_scene=scene_done, on_start=start)
+                on_scene=scene_done, on_start=start, scheduler=scheduler)
     finally:
         prog.stop()
     _print_summary(s)

@@ -245,8 +245,14 @@ def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
 
 
 def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, scenes=None, workers: int = 1,
-                  overwrite: bool = False, on_scene: Callable | None = None, on_start: Callable | None = None) -> dict:
-    """Build (or resume) the store at `out`. Returns the summary dict (see `summarize`)."""
+                  overwrite: bool = False, on_scene: Callable | None = None, on_start: Callable | None = None,
+                  scheduler: str | None = None) -> dict:
+    """Build (or resume) the store at `out`. Returns the summary dict (see `summarize`).
+
+    scheduler: None runs scenes in a local process pool of `workers`; "dask" starts a dask
+    LocalCluster of `workers` processes; "tcp://host:port" joins an existing dask scheduler
+    (its workers must see the dataroot and `out` on a shared filesystem).
+    """
     validate_config(cfg)
     out = Path(out)
     if out.exists() and not overwrite:
@@ -277,7 +283,9 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
         on_start(len(names), len(done))
     t0 = time.time()
     jobs = ((i, index.scene(names[i]), cfg, staging) for i in todo)
-    if workers > 1 and len(todo) > 1:
+    if scheduler:
+        run_on_dask(scheduler, list(jobs), workers, lambda i, res: on_scene and on_scene(names[i], res))
+    elif workers > 1 and len(todo) > 1:
         with ProcessPoolExecutor(max_workers=workers) as pool:
             for i, res in pool.map(_stage_scene, jobs):
                 if on_scene:
@@ -319,6 +327,37 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
     summary = summarize(out)
     summary["seconds"] = time.time() - t0
     return summary
+
+
+def run_on_dask(scheduler: str, jobs: list, workers: int, on_done: Callable) -> None:
+    """Stage scenes on a dask.distributed cluster. Each task writes its own staged file
+    atomically, so a task retried after a worker died simply writes it again."""
+    try:
+        from dask.distributed import Client, LocalCluster, as_completed
+    except ImportError:
+        raise DataError("--scheduler: dask is not installed; pip install -e '.[dask]'") from None
+    cluster = None
+    if scheduler == "dask":
+        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
+                               dashboard_address=None, silence_logs=40)
+        client = Client(cluster)
+    elif scheduler.startswith("tcp://"):
+        try:
+            client = Client(scheduler, timeout=20)
+        except OSError as e:
+            raise DataError(f"--scheduler {scheduler}: cannot reach the dask scheduler ({e})") from None
+    else:
+        raise DataError(f"--scheduler {scheduler!r}: expected 'dask' or tcp://host:port")
+    try:
+        futures = [client.submit(_stage_scene, job, key=f"occ-stage-{job[0]:05d}-{job[1].token}", retries=3, pure=False)
+                   for job in jobs]
+        for fut in as_completed(futures):
+            i, res = fut.result()
+            on_done(i, res)
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
 
 
 def _load_staged(npz: Path, scene_idx: int, split_code: int, cfg: BuildConfig) -> dict:

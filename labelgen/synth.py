@@ -88,27 +88,28 @@ RADAR_MAX_POINTS = 125
 RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surfaces, sensor frame
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
 R_REF = 85.0                 # range (m) at which a 0 dBsm target has detection probability 1/2
-CLUSTER_SPACING = (0.8, 2.0)  # metres of visible surface per cluster of an extended target
+CLUSTER_SPACING = (0.7, 1.4)  # per-sweep factor on the kinds' cluster spacing
+AZ_RESOLUTION_DEG = 1.0      # clusters closer in azimuth than this merge
 CLUTTER_PER_SWEEP = 6.0       # mean false alarms per radar sweep
 RADAR_GAIN_DB = {"RADAR_FRONT": 2.0, "RADAR_FRONT_LEFT": -3.0, "RADAR_FRONT_RIGHT": 3.0,
                  "RADAR_BACK_LEFT": 0.0, "RADAR_BACK_RIGHT": 0.0}
 
 # Box kinds: world object classes. Columns of _KIND_TABLE: lidar reflectivity (0-255),
-# radar RCS mean and sd (dBsm), extended target (many clusters along the surface) or not,
-# expected clusters for a compact target.
+# radar RCS mean and sd (dBsm), cluster spacing along the visible surface (m; 0 = compact
+# target) and expected clusters of a compact target.
 K_BUILDING, K_WALL, K_FENCE, K_RAIL, K_KERB, K_POLE, K_TRUNK, K_CANOPY, K_CAR, K_TRUCK, K_PED, K_BARRIER = range(12)
 _KIND_TABLE = np.array([
-    # refl, rcs_mu, rcs_sd, extended, clusters
-    [60.0, 12.0, 5.0, 1.0, 0.0],   # building façade
-    [50.0, 9.0, 5.0, 1.0, 0.0],    # wall
-    [35.0, 4.0, 5.0, 1.0, 0.0],    # fence
-    [90.0, 11.0, 4.0, 1.0, 0.0],   # guard rail
+    # refl, rcs_mu, rcs_sd, spacing, clusters
+    [60.0, 12.0, 5.0, 1.5, 0.0],   # building façade
+    [50.0, 9.0, 5.0, 1.5, 0.0],    # wall
+    [35.0, 4.0, 5.0, 2.0, 0.0],    # fence
+    [90.0, 11.0, 4.0, 2.5, 0.0],   # guard rail
     [30.0, -20.0, 1.0, 0.0, 0.0],  # kerb (below the radar beam anyway)
     [80.0, 3.0, 3.0, 0.0, 1.0],    # pole
     [25.0, 1.0, 3.0, 0.0, 1.0],    # tree trunk
     [15.0, -10.0, 3.0, 0.0, 0.0],  # tree canopy (above the radar beam)
-    [70.0, 10.0, 4.0, 0.0, 4.0],   # car
-    [70.0, 16.0, 4.0, 0.0, 6.0],   # truck / bus
+    [70.0, 10.0, 4.0, 1.2, 0.0],   # car
+    [70.0, 16.0, 4.0, 1.5, 0.0],   # truck / bus
     [40.0, -6.0, 3.0, 0.0, 1.0],   # pedestrian
     [60.0, 4.0, 3.0, 0.0, 1.0],    # barrier
 ])
@@ -513,9 +514,11 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_g[ray])), 0.0, 1.0)
     step = np.radians(RADAR_FAN_DEG[1] - RADAR_FAN_DEG[0])
     ext = kt[:, 3] > 0
-    # extended targets: one cluster per ~2.5 m of visible surface (length along the surface)
-    spacing = rng.uniform(*CLUSTER_SPACING)
-    k = np.maximum(1, np.round(spacing * np.maximum(cos_inc, 0.15) / (r * step))).astype(np.int64)
+    # surfaces: one cluster per `spacing` m of visible surface, but no finer than the
+    # azimuth resolution allows (clusters merge far away)
+    along = np.maximum(kt[:, 3] * rng.uniform(*CLUSTER_SPACING) * np.maximum(cos_inc, 0.15),
+                       r * np.radians(AZ_RESOLUTION_DEG))
+    k = np.maximum(1, np.round(along / (r * step))).astype(np.int64)
     phase = (b * 7919) % 13
     sel_ext = ext & (((ray + phase) % k) == 0)
     # compact targets: `clusters` detections expected from all rays that hit the object
@@ -524,7 +527,7 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     sel = sel_ext | sel_pt
     ray, b, r, kt, cos_inc = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel]
     rcs = kt[:, 1] + kt[:, 2] * rng.standard_normal(len(b))
-    rcs = np.where(kt[:, 3] > 0, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)
+    rcs = np.where(kt[:, 3] > 1.4, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
     az = _FAN[ray]
     far = (np.abs(az) <= np.radians(9.0)) & (r > 60.0)
     # radar equation: SNR falls 40 dB per decade of range; far scan has higher antenna gain
@@ -532,7 +535,7 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / 2.0))
     det = rng.random(len(b)) < pd
     ray, b, r, rcs, snr, az = ray[det], b[det], r[det], rcs[det], snr[det], az[det]
-    ext_det = _KIND_TABLE[kinds[b], 3] > 0
+    ext_det = _KIND_TABLE[kinds[b], 3] > 1.4   # walls and façades make ghosts
 
     # multipath ghosts behind extended reflectors, weaker, same bearing
     ng = min(int(rng.poisson(0.8)), int(ext_det.sum()))

@@ -1,0 +1,385 @@
+"""results/REPORT.md from the result files (results/*.json), the store and the training runs:
+Table 1 beside the paper's published numbers, per-channel and per-range tables, the frames
+curve, qualitative panels, training curves, the dataset and stage times. A missing piece is
+stated as missing; nothing is filled in.
+
+Grid images are drawn with x (range, forward) up and y (left) to the left, as seen from above.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from labelgen.grid import CLASS_NAMES, FREE, IGNORE, OCCUPIED, UNOBSERVED  # noqa: E402
+
+# Sless et al. 2019, Table 1: test-set IoU on real nuScenes (100 scenes), ray trace and net with 20 frames.
+PAPER_TABLE1 = {
+    "delta": {"occupied": 0.029, "free": 0.391, "unobserved": 0.311, "miou": 0.244},
+    "gaussian": {"occupied": 0.012, "free": 0.444, "unobserved": 0.213, "miou": 0.223},
+    "raytrace": {"occupied": 0.066, "free": 0.576, "unobserved": 0.405, "miou": 0.349},
+    "net": {"occupied": 0.108, "free": 0.614, "unobserved": 0.593, "miou": 0.439},
+}
+ROWS = (("delta", "Delta ISM"), ("gaussian", "Gaussian ISM"), ("raytrace", "Ray trace"), ("net", "Occupancy net"))
+COLS = ("occupied", "free", "unobserved")
+# The paper's colours: white occupied, black free, light gray unobserved, dark gray ignore.
+GRAY = {OCCUPIED: 1.0, FREE: 0.0, UNOBSERVED: 0.75, IGNORE: 0.35}
+PANEL_CHANNELS = ("RADAR_FRONT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")  # the paper's 3 radar positions
+
+
+# ----------------------------------------------------------------------------- images
+def label_image(codes: np.ndarray) -> np.ndarray:
+    """Class codes (rows, cols) -> gray image in the paper's colours, x up, y left."""
+    img = np.full(codes.shape, np.nan)
+    for c, v in GRAY.items():
+        img[codes == c] = v
+    return img[::-1, ::-1]
+
+
+def input_image(inp: np.ndarray) -> np.ndarray:
+    """Binary radar grid -> white returns on black, x up, y left."""
+    return (inp > 0).astype(float)[::-1, ::-1]
+
+
+def plot_frames_curve(sweep: dict, path: Path) -> Path:
+    """Frames figure: mIoU vs K (net blue, ray trace red, best classic ISM green line), absolute and
+    relative to the reference method at the smallest K (the net if it has that K, else ray trace)."""
+    ks = sweep["ks"]
+    ref = sweep["reference"]["miou"]
+    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
+    for ax, rel in zip(axes, (False, True)):
+        f = (lambda v: 100.0 * (v / ref - 1.0)) if rel else (lambda v: v)
+        for key, colour, lab in (("net", "tab:blue", "Occupancy net"), ("raytrace", "tab:red", "Ray trace")):
+            pts = sorted((int(k), v) for k, v in sweep[key].items() if v is not None)
+            if pts:
+                ax.plot([k for k, _ in pts], [f(v) for _, v in pts], "o-", color=colour, label=lab)
+        ism = sweep.get("ism")
+        if ism and ism.get("miou") is not None:
+            ax.axhline(f(ism["miou"]), color="tab:green", label=f"best classic ISM ({ism['method']}, K={ism['K']})")
+        ax.set_xscale("log")
+        ax.set_xticks(ks)
+        ax.set_xticklabels([str(k) for k in ks])
+        ax.set_xlabel("aggregated radar sweeps K")
+        ax.set_ylabel(f"mIoU change vs {sweep['reference']['method']} at K={sweep['reference']['k']} (%)" if rel
+                      else "test mIoU")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _panel_frames(g, test_idx: np.ndarray, channels: list[str], per_channel: int = 2) -> list[tuple[int, str]]:
+    """Test frames shown: for each of front / back-left / back-right present in the test split, the
+    frames at 1/3 and 2/3 of that channel's test frames (store order): spread out, not hand-picked."""
+    ch = g["frames/channel"][:][test_idx]
+    want = [c for c in PANEL_CHANNELS if c in channels] or list(channels)
+    out = []
+    for name in want:
+        sel = test_idx[ch == channels.index(name)]
+        for q in range(1, per_channel + 1):
+            if sel.size:
+                out.append((int(sel[min(sel.size - 1, sel.size * q // (per_channel + 1))]), name))
+    return sorted(set(out), key=out.index)[:6]
+
+
+def plot_panels(store, results: dict, path: Path) -> tuple[Path | None, str]:
+    """Qualitative figure: rows ground truth | radar input | classic ISM | occupancy net (masked
+    with the ground truth's ignore), columns chosen test frames. Returns (path or None, note)."""
+    from occnet.evaluate import ism_predict, open_eval_store, read_frames
+    from occnet.baselines import ISMParams
+    from occnet.data import split_indices
+    isms = [results[n] for n in ("delta", "gaussian") if n in results]
+    if not isms:
+        return None, "no classic ISM result, so no qualitative panels"
+    ism = max(isms, key=lambda r: r["search"]["val"]["miou"] or -1)  # chosen on val, not test
+    k = int(ism["K"])
+    g, attrs, grid = open_eval_store(store, k)
+    test_idx = split_indices(g, "test")
+    chosen = _panel_frames(g, test_idx, list(attrs.get("channels", [])))
+    if not chosen:
+        return None, "no test frames for panels"
+    idx = np.array([f for f, _ in chosen])
+    order = np.argsort(idx)
+    idx_sorted = idx[order]
+    lab = read_frames(g["labels"], idx_sorted)
+    inp = read_frames(g[f"inputs/k{k}"], idx_sorted)
+    p = ism["params"]
+    pr = ISMParams(ism=p["ism"], l_occ=p["l_occ"], l_free=p["l_free"], tau_occ=p["tau_occ"], tau_free=p["tau_free"],
+                   sigma_r=p.get("sigma_r"), sigma_theta_deg=p.get("sigma_theta_deg"))
+    ism_pred = ism_predict(g, idx_sorted, grid, k, pr)
+    net_pred, net_note = None, "no net result with this K"
+    net = results.get("net")
+    if net is not None and int(net["K"]) == k:
+        ck = Path(net["checkpoint"]["path"])
+        if ck.is_file():
+            from occnet.model import load_model, predict
+            model, _ = load_model(ck, "cpu")
+            net_pred = predict(model, inp)
+            net_note = f"net {ck}"
+        else:
+            net_note = f"checkpoint {ck} is gone"
+    inv = np.argsort(order)  # back to the chosen (channel) order
+    lab, inp, ism_pred = lab[inv], inp[inv], ism_pred[inv]
+    net_pred = net_pred[inv] if net_pred is not None else None
+    rows = [("ground truth", [label_image(x) for x in lab]), (f"radar input K={k}", [input_image(x) for x in inp]),
+            (f"classic ISM ({ism['method']})", [label_image(np.where(l == IGNORE, IGNORE, x)) for x, l in zip(ism_pred, lab)]),
+            ("occupancy net", [label_image(np.where(l == IGNORE, IGNORE, x)) for x, l in zip(net_pred, lab)]
+             if net_pred is not None else None)]
+    n = len(chosen)
+    fig, axes = plt.subplots(4, n, figsize=(1.5 * n + 0.8, 4 * 3.2), squeeze=False)
+    for r, (title, imgs) in enumerate(rows):
+        for c in range(n):
+            ax = axes[r, c]
+            ax.set_xticks([])
+            ax.set_yticks([])
+            if imgs is None:
+                ax.set_facecolor("white")
+                ax.text(0.5, 0.5, "no net\nresult", ha="center", va="center", transform=ax.transAxes, fontsize=8)
+            else:
+                ax.imshow(imgs[c], cmap="gray", vmin=0, vmax=1, interpolation="nearest", aspect="auto")
+            if c == 0:
+                ax.set_ylabel(title, fontsize=8)
+            if r == 0:
+                ax.set_title(f"{chosen[c][1].replace('RADAR_', '')}\nframe {chosen[c][0]}", fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path, f"frames {[f for f, _ in chosen]} (K={k}); ISM: {ism['method']} (best val mIoU); {net_note}"
+
+
+def plot_training(runs_dir: Path, path: Path) -> tuple[Path | None, list[str]]:
+    """Val mIoU and train loss per epoch of every metrics.jsonl under runs_dir (one line per run)."""
+    files = sorted(Path(runs_dir).rglob("metrics.jsonl"))
+    runs = []
+    for f in files:
+        lines = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
+        if lines:
+            runs.append((str(f.parent.relative_to(runs_dir)) if f.parent != Path(runs_dir) else f.parent.name, lines))
+    if not runs:
+        return None, []
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    for name, lines in runs:
+        ep = [m["epoch"] for m in lines]
+        a1.plot(ep, [m.get("val_miou") for m in lines], "o-", ms=3, label=name)
+        a2.plot(ep, [m.get("train_loss") for m in lines], "o-", ms=3, label=name)
+    a1.set(xlabel="epoch", ylabel="val mIoU")
+    a2.set(xlabel="epoch", ylabel="train loss")
+    for a in (a1, a2):
+        a.grid(alpha=0.3)
+    a1.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path, [f"{n}: {len(l)} epochs, best val mIoU {max((m.get('val_miou') or 0) for m in l):.4f}" for n, l in runs]
+
+
+# ----------------------------------------------------------------------------- tables
+def _f(v, nd=3) -> str:
+    return "—" if v is None else f"{v:.{nd}f}"
+
+
+def _cell(s: dict) -> str:
+    """'mIoU (occupied / free / unobserved)' of a metrics summary."""
+    return f"{_f(s['miou'])} ({' / '.join(_f(s['iou'][c]) for c in COLS)})"
+
+
+def load_results(results_dir: Path) -> dict[str, dict[int, dict]]:
+    """{method: {K: result}} of every results/{method}_k{K}.json."""
+    out: dict[str, dict[int, dict]] = {}
+    for f in sorted(Path(results_dir).glob("*_k*.json")):
+        try:
+            r = json.loads(f.read_text())
+        except json.JSONDecodeError:
+            continue
+        if isinstance(r, dict) and "method" in r and "K" in r and "metrics" in r:
+            out.setdefault(r["method"], {})[int(r["K"])] = r
+    return out
+
+
+def _pick(by_k: dict[int, dict]) -> dict:
+    """The result with K=20 (the paper's Table 1 setting), else the largest K."""
+    return by_k[20] if 20 in by_k else by_k[max(by_k)]
+
+
+def _dataset_section(store) -> list[str]:
+    from occnet.data import class_counts, split_indices
+    from occnet.evaluate import open_eval_store
+    import zarr
+    attrs = zarr.open_group(str(store), mode="r").attrs.asdict()
+    g, attrs, grid = open_eval_store(store, int(attrs["frames"][0]))
+    L = [f"Store `{Path(store).resolve()}` (schema_version {attrs.get('schema_version')}, "
+         f"version `{attrs.get('version')}`, dataroot `{attrs.get('dataroot')}`).", "",
+         f"- grid: {attrs.get('grid')} -> {grid.rows} x {grid.cols} cells",
+         f"- K (aggregated sweeps) available: {attrs.get('frames')}; stride {attrs.get('stride')}",
+         f"- scenes: {len(attrs.get('scenes', []))}; split mode `{attrs.get('split_mode')}`, seed {attrs.get('seed')}; "
+         f"excluded: {attrs.get('excluded') or 'none'}",
+         f"- label parameters: `{json.dumps(attrs.get('labelgen'))}`",
+         f"- radar input parameters: `{json.dumps(attrs.get('radar_input'))}`", "",
+         "| split | scenes | frames | free | occupied | unobserved | ignore |", "|---|---|---|---|---|---|---|"]
+    for s in ("train", "val", "test"):
+        idx = split_indices(g, s)
+        c = class_counts(g, idx) if idx.size else np.zeros(3, np.int64)
+        total_cells = idx.size * grid.rows * grid.cols
+        frac = c / max(total_cells, 1)
+        L.append(f"| {s} | {len(attrs.get('split', {}).get(s, []))} | {idx.size} | " +
+                 " | ".join(f"{x:.3f}" for x in frac) + f" | {1 - frac.sum():.3f} |" if total_cells else
+                 f"| {s} | {len(attrs.get('split', {}).get(s, []))} | 0 | — | — | — | — |")
+    L.append("")
+    L.append("Class fractions are of all cells of the split's frames (ignore included in the denominator).")
+    return L
+
+
+def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path:
+    """Write results_dir/REPORT.md (and its PNGs) from what exists; returns the report path."""
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    allres = load_results(results_dir)
+    table = {m: _pick(by_k) for m, by_k in allres.items() if m in PAPER_TABLE1}
+    if store is None:  # the store the results were computed on, if it is still there
+        paths = {r["store"]["path"] for r in table.values() if r.get("store", {}).get("path")}
+        store = next((p for p in sorted(paths) if Path(p).exists()), None)
+    L = ["# occ — results", "",
+         "Reproduction of Sless et al. 2019 (ICCV-W), \"Road Scene Understanding by Occupancy Grid Learning "
+         "from Sparse Radar Clusters using Semantic Segmentation\". All numbers labelled *ours* are computed "
+         "by `occnet.evaluate` on the test split of the store below; the *paper* columns are the published "
+         "Table 1, measured on real nuScenes, copied for reference.", ""]
+    stores = {r["store"]["path"] for r in table.values()}
+    if len(stores) > 1:
+        L += [f"**Warning:** the results come from different stores: {sorted(stores)}.", ""]
+
+    # Table 1
+    L += ["## Table 1: test-set IoU", "",
+          "| Method | K | ours occupied | ours free | ours unobs. | ours mIoU | paper occupied | paper free | paper unobs. | paper mIoU |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+    missing = []
+    for key, label in ROWS:
+        pp = PAPER_TABLE1[key]
+        paper = " | ".join(_f(pp[c]) for c in (*COLS, "miou"))
+        if key in table:
+            r = table[key]
+            ours = " | ".join(_f(r["metrics"]["iou"][c]) for c in COLS) + f" | **{_f(r['metrics']['miou'])}**"
+            L.append(f"| {label} | {r['K']} | {ours} | {paper} |")
+        else:
+            L.append(f"| {label} | — | not evaluated | — | — | — | {paper} |")
+            missing.append(label)
+    L += ["", "Paper columns: real nuScenes, 100 scenes, 20 aggregated frames for ray trace and net. "
+          "Ours: the store described under *Dataset*; K as listed (20 where the store has it)."]
+    if missing:
+        L += ["", f"Missing: {', '.join(missing)} — no result file in `{results_dir}` "
+              f"(run the evaluation; nothing is shown in its place)."]
+    L.append("")
+
+    # chosen classic parameters
+    if any(m in table for m in ("delta", "gaussian")):
+        L += ["## Classic ISM: parameters chosen on the val split", "",
+              "Bayesian log-odds filtering sweep by sweep (prior p = 0.5), see `occnet/baselines.py`; "
+              "ISM log-odds and the two posterior thresholds by grid search maximising val mIoU.", "",
+              "| ISM | K | p_occ (l_occ) | p_free (l_free) | sigma_r m | sigma_theta deg | t_occ (log-odds) | t_free (log-odds) "
+              "| val frames | val mIoU | settings x threshold pairs |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for m in ("delta", "gaussian"):
+            if m not in table:
+                continue
+            r, p, s = table[m], table[m]["params"], table[m]["search"]
+            n_pairs = sum(row["n_pairs"] for row in s["table"])
+            L.append(f"| {m} | {r['K']} | {p['p_occ']:.3f} ({p['l_occ']:.3f}) | {p['p_free']:.3f} ({p['l_free']:.3f}) | "
+                     f"{_f(p.get('sigma_r'), 2)} | {_f(p.get('sigma_theta_deg'), 2)} | {p['t_occ']:.6g} ({p['tau_occ']:.3f}) | "
+                     f"{p['t_free']:.6g} ({p['tau_free']:.3f}) | {s['val_frames']} | {_f(s['val']['miou'])} | "
+                     f"{len(s['table'])} x {n_pairs // max(len(s['table']), 1)} |")
+        L.append("")
+
+    # breakdowns
+    if table:
+        meths = [(k, lab) for k, lab in ROWS if k in table]
+        for key, title in (("per_channel", "Per radar channel"), ("per_range", "Per range band (cell-centre x, m)")):
+            groups = []
+            for k, _ in meths:
+                groups += [g for g in table[k][key] if g not in groups]
+            L += [f"## {title}: mIoU (occupied / free / unobserved)", "",
+                  "| " + ("channel" if key == "per_channel" else "range m") + " | " +
+                  " | ".join(f"{lab} (K={table[k]['K']})" for k, lab in meths) + " |",
+                  "|---" * (len(meths) + 1) + "|"]
+            for grp in groups:
+                L.append(f"| {grp} | " + " | ".join(_cell(table[k][key][grp]) if grp in table[k][key] else "—"
+                                                    for k, _ in meths) + " |")
+            L.append("")
+
+    # frames curve
+    L += ["## mIoU vs aggregated sweeps K", ""]
+    fs = results_dir / "frames_sweep.json"
+    if fs.exists():
+        sw = json.loads(fs.read_text())
+        L += ["![frames curve](frames_curve.png)", "",
+              "| K | " + " | ".join(str(k) for k in sw["ks"]) + " |", "|---" * (len(sw["ks"]) + 1) + "|",
+              "| ray trace | " + " | ".join(_f(sw["raytrace"].get(str(k))) for k in sw["ks"]) + " |",
+              "| occupancy net | " + " | ".join(_f(sw["net"].get(str(k))) for k in sw["ks"]) + " |", "",
+              f"Flat line: best classic ISM, {sw['ism']['method']} at K={sw['ism']['K']}, mIoU {_f(sw['ism']['miou'])}. "
+              f"Right panel: change relative to {sw['reference']['method']} at K={sw['reference']['k']}."
+              + ("" if sw["net"] else " No net checkpoints were given, so the net curve is absent."), ""]
+    else:
+        L += ["Not run (no `frames_sweep.json`; run the frames sweep).", ""]
+
+    # qualitative panels
+    L += ["## Qualitative results", ""]
+    if store is None:
+        L += ["No store available, so no panels.", ""]
+    else:
+        try:
+            pth, note = plot_panels(store, table, results_dir / "panels.png")
+        except Exception as e:  # the report must still render; say why the figure is missing
+            pth, note = None, f"panels failed: {type(e).__name__}: {e}"
+        if pth:
+            L += ["![panels](panels.png)", "",
+                  f"Rows: ground truth, radar input (white returns on black), classic ISM, occupancy net; "
+                  f"columns: test frames of the front and back radars. White occupied, black free, light gray "
+                  f"unobserved, dark gray ignore (predictions are shown with the ground truth's ignore mask). {note}.", ""]
+        else:
+            L += [f"No panels: {note}.", ""]
+
+    # training
+    L += ["## Training", ""]
+    if runs_dir is not None and Path(runs_dir).exists():
+        pth, lines = plot_training(Path(runs_dir), results_dir / "training.png")
+        L += (["![training curves](training.png)", ""] + [f"- {x}" for x in lines] + [""]) if pth else \
+            [f"No metrics.jsonl under `{runs_dir}`.", ""]
+    else:
+        L += ["No runs directory given or found; no training curves.", ""]
+
+    # dataset
+    L += ["## Dataset", ""]
+    if store is not None:
+        try:
+            L += _dataset_section(store) + [""]
+        except Exception as e:
+            L += [f"Cannot describe the store: {type(e).__name__}: {e}", ""]
+    else:
+        L += ["No store available.", ""]
+
+    # timings
+    L += ["## Times", ""]
+    tj = results_dir / "timings.json"
+    if tj.exists():
+        t = json.loads(tj.read_text())
+        L += ["| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.1f} |" if isinstance(v, (int, float)) else f"| {k} | {v} |"
+                                                     for k, v in t.items()] + [""]
+    else:
+        L += ["No `timings.json`.", ""]
+    if table:
+        L += ["Evaluation speed on the test split (frames per second, prediction only):", "",
+              "| method | K | frames | fps |", "|---|---|---|---|"]
+        L += [f"| {lab} | {table[k]['K']} | {table[k]['n_frames']} | {table[k]['timing']['fps']:.0f} |"
+              for k, lab in ROWS if k in table] + [""]
+    out = results_dir / "REPORT.md"
+    tmp = out.with_name("REPORT.md.tmp")
+    tmp.write_text("\n".join(L) + "\n")
+    tmp.replace(out)
+    return out
