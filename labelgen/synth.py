@@ -87,11 +87,11 @@ LIDAR_MAX_RANGE = 70.0
 RADAR_MAX_POINTS = 125
 RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surfaces, sensor frame
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
-R_REF = 85.0                 # range (m) at which a 0 dBsm target has detection probability 1/2
-CLUSTER_SPACING = (0.7, 1.4)  # per-sweep factor on the kinds' cluster spacing
-AZ_RESOLUTION_DEG = 1.0      # clusters closer in azimuth than this merge
-CLUTTER_PER_SWEEP = 6.0       # mean false alarms per radar sweep
-RADAR_GAIN_DB = {"RADAR_FRONT": 2.0, "RADAR_FRONT_LEFT": -3.0, "RADAR_FRONT_RIGHT": 3.0,
+R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
+CLUSTER_SPACING = (0.5, 1.0)  # per-sweep factor on the kinds' cluster spacing
+AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
+CLUTTER_PER_SWEEP = 9.0       # mean false alarms per radar sweep
+RADAR_GAIN_DB = {"RADAR_FRONT": 2.0, "RADAR_FRONT_LEFT": -5.0, "RADAR_FRONT_RIGHT": 4.0,
                  "RADAR_BACK_LEFT": 0.0, "RADAR_BACK_RIGHT": 0.0}
 
 # Box kinds: world object classes. Columns of _KIND_TABLE: lidar reflectivity (0-255),
@@ -108,7 +108,7 @@ _KIND_TABLE = np.array([
     [80.0, 3.0, 3.0, 0.0, 1.0],    # pole
     [25.0, 1.0, 3.0, 0.0, 1.0],    # tree trunk
     [15.0, -10.0, 3.0, 0.0, 0.0],  # tree canopy (above the radar beam)
-    [70.0, 10.0, 4.0, 1.2, 0.0],   # car
+    [70.0, 10.0, 4.0, 3.2, 0.0],   # car
     [70.0, 16.0, 4.0, 1.5, 0.0],   # truck / bus
     [40.0, -6.0, 3.0, 0.0, 1.0],   # pedestrian
     [60.0, 4.0, 3.0, 0.0, 1.0],    # barrier
@@ -225,6 +225,7 @@ class World:
     ego_v: np.ndarray           # speed (m/s)
     ego_d: float                # ego lane offset (m)
     description: str
+    mover_arrays: dict | None = None   # movers as arrays, built on first use
 
 
 def _box_row(x, y, z0, z1, length, width, yaw) -> list[float]:
@@ -325,7 +326,7 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
         s = s_lo
         while s < s_hi:
             length = rng.uniform(10.0, 45.0)
-            setback = walk + rng.uniform(2.0, 13.0)            # 4-17 m from the road edge
+            setback = walk + rng.uniform(3.0, 14.0)            # 5-18 m from the road edge
             if in_gap(s + length / 2.0, length / 2.0):
                 s += length + rng.uniform(0.0, 3.0)
                 continue
@@ -359,11 +360,13 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
     movers = []
     lanes = [(-(i + 0.5) * lw, 1.0) for i in range(nf)] + [((i + 0.5) * lw, -1.0) for i in range(no)]
     s_end = float(ego_s[-1])
-    n_veh = int(rng.integers(5, 12))
+    # oncoming traffic scales with scene length, so long scenes keep meeting vehicles
+    n_on = int(rng.integers(3, 8) * max(1.0, duration / 5.0))
+    n_veh = n_on + int(rng.integers(1, 4))
     stopped_lane = -1
-    if rng.random() < 0.3:
-        # a queue standing at a light in one oncoming lane (vehicle.stopped)
-        stopped_lane = nf + int(rng.integers(no))
+    if no == 2 and rng.random() < 0.4:
+        # a queue standing at a light in the outer oncoming lane (vehicle.stopped)
+        stopped_lane = nf + 1
         a = rng.uniform(10.0, s_end + 60.0)
         for j in range(int(rng.integers(1, 3))):
             movers.append(Mover(a + j * 7.0, 0.0, lanes[stopped_lane][0], rng.uniform(4.0, 4.9),
@@ -374,8 +377,12 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
         fast = li == ego_lane      # the ego lane's traffic pulls away ahead, so it never hits the ego
         lane_speed[li] = rng.uniform(15.5, 18.0) if fast else rng.uniform(5.0, 15.0)
     used: dict[int, list] = {}
-    for _ in range(n_veh):
-        li = int(rng.integers(len(lanes)))
+    placed = 0
+    for _ in range(6 * n_veh):
+        if placed == n_veh:
+            break
+        # oncoming vehicles first (what the front radars see approaching), then same-direction ones
+        li = nf + int(rng.integers(no)) if placed < n_on else int(rng.integers(nf))
         if li == stopped_lane:
             continue
         d, sgn = lanes[li]
@@ -385,10 +392,13 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
         elif sgn > 0:
             s0 = rng.uniform(-60.0, 120.0)
         else:
-            s0 = rng.uniform(0.0, s_end + abs(v) * duration + 40.0)
+            # meet the ego at some time of the scene, 0-100 m ahead of it then
+            tc = rng.uniform(0.0, duration)
+            s0 = float(np.interp(tc, ego_t, ego_s)) + abs(v) * tc + rng.uniform(-10.0, 100.0)
         if any(abs(s0 - o) < 14.0 for o in used.get(li, [])):
             continue
         used.setdefault(li, []).append(s0)
+        placed += 1
         r = rng.random()
         if r < 0.8:
             dims, kind, cat = (rng.uniform(4.0, 5.0), rng.uniform(1.8, 2.0), rng.uniform(1.4, 1.8)), K_CAR, "vehicle.car"
@@ -415,17 +425,19 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
 
 def dynamic_state(world: World, t: float):
     """Boxes (D, 8), kinds (D,) and global velocities (D, 2) m/s of the movers at time t (s)."""
-    n = len(world.movers)
-    boxes = np.empty((n, 8))
-    vel = np.zeros((n, 2))
-    kinds = np.empty(n, np.int64)
-    for j, m in enumerate(world.movers):
-        x, y, h = world.road.at(m.s0 + m.v * t, m.d)
-        yaw = float(h) + (math.pi if m.flip else 0.0)
-        boxes[j] = _box_row(float(x), float(y), 0.0, m.height, m.length, m.width, yaw)
-        vel[j] = m.v * math.cos(float(h)), m.v * math.sin(float(h))
-        kinds[j] = m.kind
-    return boxes, kinds, vel
+    a = world.mover_arrays
+    if a is None:
+        ms = world.movers
+        a = world.mover_arrays = {
+            "s0": np.array([m.s0 for m in ms]), "v": np.array([m.v for m in ms]), "d": np.array([m.d for m in ms]),
+            "l": np.array([m.length for m in ms]), "w": np.array([m.width for m in ms]),
+            "h": np.array([m.height for m in ms]), "flip": np.array([m.flip for m in ms], bool),
+            "kind": np.array([m.kind for m in ms], np.int64)}
+    x, y, h = world.road.at(a["s0"] + a["v"] * t, a["d"])
+    yaw = h + np.where(a["flip"], np.pi, 0.0)
+    boxes = np.stack([x, y, np.zeros_like(x), a["h"], a["l"] / 2, a["w"] / 2, np.cos(yaw), np.sin(yaw)], -1)
+    vel = np.stack([a["v"] * np.cos(h), a["v"] * np.sin(h)], -1)
+    return boxes.reshape(-1, 8), a["kind"], vel.reshape(-1, 2)
 
 
 def ego_state(world: World, t: float):
@@ -480,9 +492,10 @@ def simulate_lidar(boxes, kinds, sensor_to_global, rng):
 
 _FAN = np.radians(RADAR_FAN_DEG)
 _FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
-# ARS408 coverage: near scan +-45 deg to 70 m narrowing to 40 m at +-60 deg; far scan +-9 deg to 250 m.
+# ARS408 coverage: far scan +-9 deg to 250 m; near scan +-40 deg to 100 m (nuScenes radars
+# report near-scan clusters that far) narrowing to 50 m at +-60 deg.
 _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
-                      np.where(np.abs(RADAR_FAN_DEG) <= 45.0, 70.0, 70.0 - 2.0 * (np.abs(RADAR_FAN_DEG) - 45.0)))
+                      np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
 _DYN_STATIC = (np.array([1, 3, 4, 5]), np.array([0.61, 0.28, 0.10, 0.01]))
 _DYN_CLUTTER = (np.array([3, 4, 1, 0]), np.array([0.40, 0.30, 0.20, 0.10]))
 
@@ -518,6 +531,8 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     # azimuth resolution allows (clusters merge far away)
     along = np.maximum(kt[:, 3] * rng.uniform(*CLUSTER_SPACING) * np.maximum(cos_inc, 0.15),
                        r * np.radians(AZ_RESOLUTION_DEG))
+    # moving vehicles split into more clusters: wheels and body separate in Doppler
+    along = along * np.where(np.hypot(vel[b, 0], vel[b, 1]) > 0.4, 0.45, 1.0)
     k = np.maximum(1, np.round(along / (r * step))).astype(np.int64)
     phase = (b * 7919) % 13
     sel_ext = ext & (((ray + phase) % k) == 0)
@@ -529,23 +544,23 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     rcs = kt[:, 1] + kt[:, 2] * rng.standard_normal(len(b))
     rcs = np.where(kt[:, 3] > 1.4, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
     az = _FAN[ray]
-    far = (np.abs(az) <= np.radians(9.0)) & (r > 60.0)
+    far = (np.abs(az) <= np.radians(9.0)) & (r > 80.0)
     # radar equation: SNR falls 40 dB per decade of range; far scan has higher antenna gain
-    snr = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 12.0, 0.0) + gain_db
+    snr = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
     pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / 2.0))
     det = rng.random(len(b)) < pd
     ray, b, r, rcs, snr, az = ray[det], b[det], r[det], rcs[det], snr[det], az[det]
     ext_det = _KIND_TABLE[kinds[b], 3] > 1.4   # walls and façades make ghosts
 
     # multipath ghosts behind extended reflectors, weaker, same bearing
-    ng = min(int(rng.poisson(0.8)), int(ext_det.sum()))
+    ng = min(int(rng.poisson(1.5)), int(ext_det.sum()))
     gi = rng.choice(np.nonzero(ext_det)[0], size=ng, replace=False) if ng else np.zeros(0, np.int64)
     g_r = r[gi] + rng.uniform(2.0, 15.0, ng)
     g_rcs = rcs[gi] - rng.uniform(4.0, 12.0, ng)
     # clutter in free space in front of the first surface (road surface, rain, side lobes)
     nc = int(rng.poisson(CLUTTER_PER_SWEEP))
     ci = rng.integers(0, nray, nc)
-    c_r = np.minimum(t[ci], 60.0) * rng.uniform(0.1, 0.95, nc)
+    c_r = np.minimum(t[ci], 100.0) * rng.uniform(0.1, 0.95, nc)
     c_rcs = rng.uniform(-12.0, 1.0, nc)
 
     all_r = np.concatenate([r, g_r, c_r])
@@ -574,7 +589,7 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     dyn = _pick(rng, _DYN_STATIC, n)
     moving = speed > 0.4
     cosang = np.where(moving, vr_comp / np.maximum(speed, 1e-6), 0.0)
-    dyn = np.where(moving, np.where(cosang < -0.5, 2, np.where(cosang > 0.5, 0, 6)), dyn)
+    dyn = np.where(moving, np.where(cosang < -0.7, 2, np.where(cosang > 0.7, 0, 6)), dyn)
     stopped = (all_b >= 0) & (kinds[np.maximum(all_b, 0)] == K_CAR) & (speed <= 0.4) & (all_b >= first_dynamic)
     dyn = np.where(stopped, 7, dyn)
     dyn = np.where(kind_of == 3, _pick(rng, _DYN_CLUTTER, n), dyn)

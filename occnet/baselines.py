@@ -92,29 +92,50 @@ def _frame_evidence(pr, pc, sr, sc, age, k, gaussian, sig_r, sig_t, occ, free):
                     nt += 1
             if not gaussian or rng < 1e-9:
                 continue
-            # Gaussian spread: bounding box of the truncated range x azimuth sector, by sampling its arcs
+            # Gaussian spread over the truncated range x azimuth sector: rows from its bounding box
+            # (sampled on its arcs), columns per row from the wedge's half-planes and the outer circle
             th = math.atan2(dc, dr)
             r_lo = max(rng - _TRUNC * sig_r, 0.0)
             r_hi = rng + _TRUNC * sig_r
             half = _TRUNC * sig_t
-            i0, i1, j0, j1 = 1e30, -1e30, 1e30, -1e30
+            x0, x1 = 1e30, -1e30
             for s in range(-4, 5):
-                ang = th + half * s / 4.0
-                ca, sa = math.cos(ang), math.sin(ang)
+                ca = math.cos(th + half * s / 4.0)
                 for rr in (r_lo, r_hi):
-                    x, y = sr[m] + rr * ca, sc[m] + rr * sa
-                    i0, i1, j0, j1 = min(i0, x), max(i1, x), min(j0, y), max(j1, y)
+                    x0, x1 = min(x0, sr[m] + rr * ca), max(x1, sr[m] + rr * ca)
             pad = 1.0 + r_hi * (1.0 - math.cos(half / 8.0))  # arc bulge between samples
-            a0 = max(int(math.floor(i0 - pad)), 0)
-            a1 = min(int(math.floor(i1 + pad)), rows - 1)
-            b0 = max(int(math.floor(j0 - pad)), 0)
-            b1 = min(int(math.floor(j1 + pad)), cols - 1)
+            a0 = max(int(math.floor(x0 - pad)), 0)
+            a1 = min(int(math.floor(x1 + pad)), rows - 1)
+            wedge = half < 0.5 * math.pi  # a wedge narrower than 180 deg is the intersection of two half-planes
+            u1r, u1c = math.cos(th - half), math.sin(th - half)
+            u2r, u2c = math.cos(th + half), math.sin(th + half)
+            lo2, hi2 = r_lo * r_lo, r_hi * r_hi
             for i in range(a0, a1 + 1):
                 qr = i + 0.5 - sr[m]
+                disk = hi2 - qr * qr
+                if disk < 0.0:
+                    continue
+                c_lo, c_hi = -math.sqrt(disk), math.sqrt(disk)
+                if wedge:
+                    # cross(u1, q) >= 0 and cross(q, u2) >= 0, each linear in qc: a * qc >= b
+                    for aa, bb in ((u1r, u1c * qr), (-u2r, -u2c * qr)):
+                        if aa > 1e-12:
+                            c_lo = max(c_lo, bb / aa)
+                        elif aa < -1e-12:
+                            c_hi = min(c_hi, bb / aa)
+                        elif bb > 1e-9:
+                            c_hi = -1e30
+                if c_hi < c_lo:
+                    continue
+                # cell centres qc = j + 0.5 - sc inside [c_lo, c_hi], with slack; exact tests follow
+                b0 = max(int(math.ceil(c_lo + sc[m] - 0.5 - 1e-6)), 0)
+                b1 = min(int(math.floor(c_hi + sc[m] - 0.5 + 1e-6)), cols - 1)
                 for j in range(b0, b1 + 1):
                     qc = j + 0.5 - sc[m]
-                    rho = math.hypot(qr, qc)
-                    d_r = rho - rng
+                    rho2 = qr * qr + qc * qc
+                    if rho2 < lo2 or rho2 > hi2:
+                        continue
+                    d_r = math.sqrt(rho2) - rng
                     if abs(d_r) > _TRUNC * sig_r:
                         continue
                     dphi = math.atan2(dr * qc - dc * qr, dr * qr + dc * qc)

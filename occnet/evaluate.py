@@ -242,6 +242,7 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
     timing = {}
     if name == "raytrace":
         inputs = read_frames(g[f"inputs/k{frames}"], test_idx)
+        B.raytrace_baseline(inputs[:1], grid)  # compile / load the numba cache outside the timing
         t = time.perf_counter()
         pred = B.raytrace_baseline(inputs, grid)
         timing["predict_s"] = time.perf_counter() - t

@@ -8,10 +8,12 @@ occupied, unobserved). The input is zero-padded (bottom/right) to a multiple of 
 matches "no radar return there", and the output cropped back, so (B, in_ch, H, W) ->
 (B, 3, H, W) for any H, W.
 
-Presets. 'small' (default): width 16, depth 3 (16-32-64-128 channels), ~0.47 M parameters, so
-a few CPU minutes train several epochs on a few thousand frames. 'paper': the paper's Fig. 2
-numbers are not in the source we have, so we take the original U-Net: 4 poolings, 64 base
-channels (64-128-256-512-1024), ~31 M parameters.
+Presets. 'small' (default): width 8, depth 4 (8-16-32-64-128 channels), 0.49 M parameters;
+as many parameters as width 16 / depth 3 but ~1.8x faster on CPU and a receptive field twice as
+tall (the free/unobserved call needs context along range); ~50-60 train samples/s on 2 CPU
+cores, so an epoch of 2.5k frames is under a minute. 'paper': the paper's Fig. 2 filter counts
+are not in the source we have, so we take the original U-Net: 4 poolings, 64 base channels
+(64-128-256-512-1024), 31.4 M parameters.
 """
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-PRESETS = {"small": {"width": 16, "depth": 3}, "paper": {"width": 64, "depth": 4}}
+PRESETS = {"small": {"width": 8, "depth": 4}, "paper": {"width": 64, "depth": 4}}
 N_CLASSES = 3
 
 

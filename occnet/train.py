@@ -115,7 +115,7 @@ def _summary_line(m: dict, epochs: int, best: bool) -> str:
             f"lr {m['lr']:.4g}  {m['samples_per_s']:.0f} samples/s  {m['seconds']:.1f} s" + ("  [best]" if best else ""))
 
 
-def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: int = 30, batch_size: int = 16,
+def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: int = 12, batch_size: int = 16,
           lr: float = 0.05, loss: str = "lovasz", width: int | None = None, depth: int | None = None,
           preset: str | None = None, device: str = "auto", seed: int = 0, workers: int = 0, resume: bool = False,
           cache: bool = False, overwrite: bool = False, console: Console | None = None) -> dict:

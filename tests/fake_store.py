@@ -4,8 +4,7 @@ World of one frame: a wall (2 rows thick, all columns) at a random range row; ce
 are free, the wall occupied, cells behind it unobserved, cells outside a +-50 deg FoV wedge
 around the sensor (row 0, middle column) ignore. Radar: each sweep (age slot) hits every wall
 cell with probability `p_hit` plus a little clutter; `inputs/k{K}` rasterises the points with
-age < K, exactly as the schema says. `frames/token` is written as uint8 (N, 32) rather than
-S32, because zarr 3 has no stable spec for fixed-length bytes (it warns).
+age < K, exactly as the schema says; `frames/token` is uint8 (N, 32) ASCII as SCHEMA.md has it.
 """
 from __future__ import annotations
 
@@ -91,8 +90,10 @@ def make_fake_store(path, n_frames: int = 96, frames=(1, 20), seed: int = 0, *, 
     scene_names = [f"scene-{i:04d}" for i in range(n_scenes)]
     g = zarr.open_group(str(path), mode="w")
 
+    blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=3)
+
     def put(name, data, chunks):
-        a = g.create_array(name, shape=data.shape, chunks=chunks, dtype=data.dtype)
+        a = g.create_array(name, shape=data.shape, chunks=chunks, dtype=data.dtype, compressors=blosc, fill_value=0)
         a[:] = data
 
     put("labels", labels, (chunk, H, W))

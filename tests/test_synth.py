@@ -156,9 +156,11 @@ def test_tables_field_names(synth):
 
 
 @pytest.mark.skipif(not (REAL / "v1.0-mini").is_dir(), reason="reference scene not present")
-def test_stats_within_factor_two_of_real(synth):
+def test_stats_within_factor_two_of_real(tmp_path):
+    # 3 scenes x 4 s, all sweeps: enough points that one street layout does not decide the result
+    root = write_synth(tmp_path / "stats", scenes=3, seed=0, duration=4.0)
     real = synth_stats(REAL, "v1.0-mini")
-    ours = synth_stats(synth, VERSION, keyframes_only=False)
+    ours = synth_stats(root, VERSION, keyframes_only=False)
     for name, s, r, ratio in compare_stats(ours, real):
         if "fraction" in name and r < 0.05:
             continue          # bins without meaningful mass in the reference

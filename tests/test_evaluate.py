@@ -1,0 +1,170 @@
+"""Scoring against a hand-computed confusion matrix, result files, error messages, the frames sweep
+and the report, end to end on tiny fake stores."""
+import io
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+from rich.console import Console
+
+sys.path.insert(0, str(Path(__file__).parent))
+from fake_store import make_fake_store  # noqa: E402
+
+from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec  # noqa: E402
+from labelgen.nuscenes_io import DataError  # noqa: E402
+from occnet import evaluate as E  # noqa: E402
+from occnet import metrics  # noqa: E402
+from occnet.report import write_report  # noqa: E402
+
+F, O, U, X = FREE, OCCUPIED, UNOBSERVED, IGNORE
+# 4 rows of 21.5 m (cell centres x = 10.75, 32.25, 53.75, 75.25 m) x 2 columns
+G4 = GridSpec(x_min=0.0, x_max=86.0, y_min=-21.5, y_max=21.5, res=21.5)
+
+
+@pytest.fixture(scope="module")
+def store(tmp_path_factory):
+    # 40 frames, scenes of 8: 3 train, 1 val, 1 test scene
+    return make_fake_store(tmp_path_factory.mktemp("s") / "store.zarr", n_frames=40, chunk=16, seed=1)
+
+
+def test_score_matches_hand_computed_confusion():
+    labels = np.array([[[F, F], [O, U], [U, X], [F, O]],
+                       [[O, X], [F, F], [U, U], [X, X]]], np.uint8)
+    pred = np.array([[[F, O], [O, U], [F, O], [U, O]],
+                     [[U, F], [F, O], [U, F], [O, O]]], np.uint8)
+    s = E.score(pred, labels, np.array([0, 3], np.uint8), ["A", "B", "C", "D"], G4)
+    # rows true (free, occupied, unobserved), columns predicted; the 5 ignore cells are not counted
+    want = np.array([[2, 2, 1],
+                     [0, 2, 1],
+                     [2, 0, 2]])
+    np.testing.assert_array_equal(s["metrics"]["confusion"], want)
+    # IoU = TP / (row + column - TP): free 2/(5+4-2), occupied 2/(3+4-2), unobserved 2/(4+4-2)
+    assert s["metrics"]["iou"] == pytest.approx({"free": 2 / 7, "occupied": 2 / 5, "unobserved": 2 / 6})
+    assert s["metrics"]["miou"] == pytest.approx((2 / 7 + 2 / 5 + 2 / 6) / 3)
+    # frame 0 is channel A, frame 1 channel D
+    np.testing.assert_array_equal(s["per_channel"]["A"]["confusion"], [[1, 1, 1], [0, 2, 0], [1, 0, 1]])
+    np.testing.assert_array_equal(s["per_channel"]["D"]["confusion"], [[1, 1, 0], [0, 0, 1], [1, 0, 1]])
+    assert s["per_channel"]["A"]["frames"] == 1 and set(s["per_channel"]) == {"A", "D"}
+    # bands by cell-centre x: row 0 | rows 1, 2 | row 3
+    assert list(s["per_range"]) == ["0-30", "30-60", "60-86"]
+    np.testing.assert_array_equal(s["per_range"]["0-30"]["confusion"], [[1, 1, 0], [0, 0, 1], [0, 0, 0]])
+    np.testing.assert_array_equal(s["per_range"]["60-86"]["confusion"], [[0, 0, 1], [0, 1, 0], [0, 0, 0]])
+    total = sum(np.array(v["confusion"]) for v in s["per_range"].values())
+    np.testing.assert_array_equal(total, want)
+
+
+def test_ignore_cells_never_counted():
+    labels = np.full((3,) + G4.shape, X, np.uint8)
+    labels[0, 0, 0] = O
+    for pred_value in (F, O, U):
+        s = E.score(np.full(labels.shape, pred_value, np.uint8), labels, np.zeros(3, np.uint8), ["A"], G4)
+        assert np.array(s["metrics"]["confusion"]).sum() == 1
+
+
+def test_evaluate_baselines_end_to_end(store, tmp_path):
+    res_dir = tmp_path / "results"
+    for name in E.BASELINES:
+        r = E.evaluate_baseline(store, name, 20, res_dir, sigma_grid=((0.5, 1.5),))
+        path = res_dir / f"{name}_k20.json"
+        on_disk = json.loads(path.read_text())
+        assert on_disk == r
+        for key in ("name", "method", "K", "split", "n_frames", "store", "params", "metrics", "per_channel",
+                    "per_range", "timing", "created"):
+            assert key in on_disk, key
+        assert on_disk["K"] == 20 and on_disk["n_frames"] == 8 and on_disk["store"]["schema_version"] == 1
+        assert on_disk["store"]["grid"] == zarr.open_group(str(store), mode="r").attrs["grid"]
+        cm = np.array(on_disk["metrics"]["confusion"])
+        assert on_disk["metrics"]["miou"] == pytest.approx(metrics.miou(cm))  # recomputable from the file
+        assert cm.sum() == sum(np.array(v["confusion"]).sum() for v in on_disk["per_range"].values())
+        assert set(on_disk["per_range"]) == {"0-30", "30-60", "60-86"}
+        assert not list(res_dir.glob("*.tmp*"))
+    d = json.loads((res_dir / "delta_k20.json").read_text())
+    p = d["params"]
+    assert p["l_occ"] > 0 > p["l_free"] and p["tau_free"] <= 0 <= p["tau_occ"]
+    assert p["t_free"] <= 0.5 <= p["t_occ"] and d["search"]["val_frames"] == 8 and d["search"]["table"]
+    g = json.loads((res_dir / "gaussian_k20.json").read_text())
+    assert g["params"]["sigma_r"] == 0.5 and g["params"]["sigma_theta_deg"] == 1.5
+    # the ISMs must beat trivially predicting one class on this easy store
+    assert d["metrics"]["miou"] > 0.4 and g["metrics"]["miou"] > 0.4
+    # overwrite guard, then overwrite
+    with pytest.raises(DataError, match="delta_k20.json.*overwrite"):
+        E.evaluate_baseline(store, "delta", 20, res_dir)
+    E.evaluate_baseline(store, "raytrace", 20, res_dir, overwrite=True)
+
+
+def test_baseline_is_deterministic(store, tmp_path):
+    a = E.evaluate_baseline(store, "delta", 1, tmp_path / "a")
+    b = E.evaluate_baseline(store, "delta", 1, tmp_path / "b")
+    assert a["metrics"] == b["metrics"] and a["params"] == b["params"]
+
+
+def test_data_errors(store, tmp_path):
+    with pytest.raises(DataError, match=r"no inputs/k5 .*\[1, 20\]"):
+        E.evaluate_baseline(store, "raytrace", 5, tmp_path)
+    with pytest.raises(DataError, match="not found"):
+        E.evaluate_baseline(tmp_path / "nope.zarr", "raytrace", 20, tmp_path)
+    with pytest.raises(DataError, match="unknown"):
+        E.evaluate_baseline(store, "beam", 20, tmp_path)
+    inc = make_fake_store(tmp_path / "inc.zarr", n_frames=16, complete=False)
+    with pytest.raises(DataError, match="incomplete"):
+        E.evaluate_baseline(inc, "raytrace", 20, tmp_path)
+    with pytest.raises(DataError, match="checkpoint not found"):
+        E.evaluate_checkpoint(store, tmp_path / "missing.pt", tmp_path)
+    with pytest.raises(DataError, match="frames sweep: no K"):
+        E.frames_sweep(store, [], None, tmp_path)
+    with pytest.raises(DataError, match=r"K \[7\]"):
+        E.frames_sweep(store, [1, 7], None, tmp_path)
+
+
+def test_report_with_baselines_only(store, tmp_path):
+    res_dir = tmp_path / "results"
+    sw = E.frames_sweep(store, [1, 20], None, res_dir)
+    assert set(sw["raytrace"]) == {"1", "20"} and sw["net"] == {} and sw["ism"]["K"] == 20
+    assert (res_dir / "frames_curve.png").stat().st_size > 0 and (res_dir / "frames_sweep.json").exists()
+    assert {p.name for p in res_dir.glob("*_k*.json")} == {"raytrace_k1.json", "raytrace_k20.json",
+                                                           "delta_k20.json", "gaussian_k20.json"}
+    E.frames_sweep(store, [1, 20], None, res_dir)  # the second call reuses the result files
+    (res_dir / "timings.json").write_text(json.dumps({"build-dataset": 12.5}))
+    out = write_report(res_dir, store=store)
+    text = out.read_text()
+    assert out == res_dir / "REPORT.md"
+    for s in ("| Delta ISM | 20 |", "| Gaussian ISM | 20 |", "| Ray trace | 20 |", "0.439", "0.349",
+              "| Occupancy net | — | not evaluated", "Missing: Occupancy net", "frames_curve.png", "panels.png",
+              "Per radar channel", "Per range band", "| test |", "build-dataset", "real nuScenes"):
+        assert s in text, s
+    assert (res_dir / "panels.png").stat().st_size > 0
+    # the report finds the store from the result files, and renders without one too
+    assert "panels.png" in write_report(res_dir).read_text()
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "delta_k20.json").write_text((res_dir / "delta_k20.json").read_text().replace(str(Path(store).resolve()), "/gone"))
+    text = write_report(bare).read_text()
+    assert "No store available" in text and "| Ray trace | — | not evaluated" in text
+
+
+def test_checkpoint_evaluation_and_report(store, tmp_path):
+    from occnet.train import train
+    run = tmp_path / "runs" / "k20"
+    train(store, frames=20, out=run, epochs=1, batch_size=8, width=4, depth=2, device="cpu",
+          console=Console(file=io.StringIO()))
+    res_dir = tmp_path / "results"
+    r = E.evaluate_checkpoint(store, run / "best.pt", res_dir, device="cpu")
+    on_disk = json.loads((res_dir / "net_k20.json").read_text())
+    assert on_disk == r and r["K"] == 20 and len(r["checkpoint"]["sha256"]) == 64
+    assert r["checkpoint"]["sha256"] == E.sha256_file(run / "best.pt")
+    with pytest.raises(DataError, match="net_k20.json.*overwrite"):
+        E.evaluate_checkpoint(store, run / "best.pt", res_dir, device="cpu")
+    # a store with another grid is refused
+    other = make_fake_store(tmp_path / "other.zarr", n_frames=16,
+                            grid=GridSpec(x_min=0.0, x_max=43.2, y_min=-10.0, y_max=10.0, res=0.4))
+    with pytest.raises(DataError, match="grid"):
+        E.evaluate_checkpoint(other, run / "best.pt", tmp_path / "o", device="cpu")
+    E.evaluate_baseline(store, "delta", 20, res_dir)
+    sw = E.frames_sweep(store, [20], {20: run / "best.pt"}, res_dir)
+    assert sw["net"] and sw["reference"]["method"] == "net"
+    text = write_report(res_dir, store=store, runs_dir=tmp_path / "runs").read_text()
+    assert "| Occupancy net | 20 |" in text and "training.png" in text and "Missing:" not in text
+    assert (res_dir / "training.png").exists()
