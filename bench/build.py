@@ -147,7 +147,7 @@ def main(argv=None):
     ap.add_argument("--scenes", type=int, default=4)
     ap.add_argument("--duration", type=float, default=20.0, help="synthetic scene length, s")
     ap.add_argument("--read-seconds", type=float, default=2.0, help="time per read pattern")
-    ap.add_argument("--train-steps", type=int, default=8)
+    ap.add_argument("--train-steps", type=int, default=5)
     ap.add_argument("--train-rate", type=float, help="assume this training rate (samples/s) instead of measuring")
     args = ap.parse_args(argv)
 
@@ -187,7 +187,8 @@ def run(args, work):
         rates[workers] = s["frames"] / el
         print(f"build workers={workers}: {s['frames']} target frames from {s['scenes']} scenes "
               f"({len(s['excluded'])} excluded) in {el:.2f} s wall, {cpu:.2f} s CPU -> {rates[workers]:.1f} frames/s "
-              f"({el / max(1, s['scenes']):.2f} s/scene; store {s['size_bytes'] / 2 ** 20:.1f} MiB)")
+              f"({s['frames'] / cpu:.1f} frames per CPU-second; {el / max(1, s['scenes']):.2f} s/scene wall; "
+              f"store {s['size_bytes'] / 2 ** 20:.1f} MiB)")
     print(f"workers=2 speed-up over workers=1: {rates[2] / rates[1]:.2f}x")
 
     store = work / "store_w1.zarr"

@@ -44,6 +44,10 @@ from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fo
                                moving_boxes_at, moving_instances)
 from labelgen.nuscenes_io import NuScenesIndex, invert_transform  # noqa: E402
 from labelgen.radar_input import target_indices  # noqa: E402
+
+import cv2  # noqa: E402
+
+cv2.setNumThreads(1)
 from labelgen.raytrace import raytrace  # noqa: E402
 
 K, STRIDE = 20, 20  # the builder's defaults: frames 20, stride = largest K
@@ -62,21 +66,21 @@ def targets(scene):
 
 def label_scene(scene, params, grid, sweeps):
     """The timed unit: aggregate once, label the given target sweeps. Returns (agg_s, frames_s, labels)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     agg = aggregate_scene(scene, params)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     fov = fov_mask(grid, params)
     labels = [label_frame(agg, sw.sensor_to_global, params, grid, fov) for sw in sweeps]
-    t2 = time.perf_counter()
-    return t1 - t0, t2 - t1, labels
+    t2, c2 = time.perf_counter(), time.process_time()
+    return t1 - t0, t2 - t1, labels, c1 - c0, c2 - c1
 
 
 def io_floor(paths):
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     for p in paths:
         n += np.fromfile(p, dtype=np.float32).size
-    return time.perf_counter() - t0, n // 5
+    return time.perf_counter() - t0, n // 5, time.process_time() - c0
 
 
 # ---------------------------------------------------------------- naive reference
@@ -272,21 +276,20 @@ def run(args):
     paths = [str(s.path) for s in lidar]
     io_floor(paths)
     runs = [io_floor(paths) for _ in range(args.repeat)]
-    t_io, n_pts = min(r[0] for r in runs), runs[0][1]
+    t_io, n_pts, c_io = min(r[0] for r in runs), runs[0][1], min(r[2] for r in runs)
     size_mb = sum(os.path.getsize(p) for p in paths) / 2 ** 20
     print(f"\nI/O floor (np.fromfile of {len(paths)} LIDAR_TOP files, {n_pts / len(paths):.0f} points/sweep avg, "
-          f"{size_mb:.0f} MiB, warm page cache, best of {args.repeat}): {fmt_ms(t_io)}")
+          f"{size_mb:.0f} MiB, warm page cache, best of {args.repeat}): {fmt_ms(t_io)} wall, {c_io * 1e3:.1f} ms CPU")
 
     # ours, builder's targets
     sweeps = [sw for _, _, sw in tg]
-    cpu0 = time.process_time()
-    runs = [label_scene(scene, params, grid, sweeps)[:2] for _ in range(args.repeat)]
-    cpu = (time.process_time() - cpu0) / args.repeat
-    best = min(runs, key=lambda r: r[0] + r[1])
-    t_agg, t_frames = best
+    runs = [label_scene(scene, params, grid, sweeps) for _ in range(args.repeat)]
+    t_agg, t_frames, _, c_agg, c_frames = min(runs, key=lambda r: r[0] + r[1])
+    c_ours = min(r[3] + r[4] for r in runs)
     t_ours = t_agg + t_frames
     per_frame = t_frames / len(sweeps)
-    print(f"\nours (best of {args.repeat}; CPU time per run {cpu * 1e3:.1f} ms):")
+    print(f"\nours (best of {args.repeat}, wall; CPU time of that run: aggregate {c_agg * 1e3:.1f} ms, "
+          f"frames {c_frames * 1e3:.1f} ms):")
     print(f"  aggregate_scene (read + bin {len(lidar)} sweeps, hull) {fmt_ms(t_agg)}")
     print(f"  label_frame x {len(sweeps)} builder targets          {fmt_ms(t_frames)}  ({per_frame * 1e3:.2f} ms/frame)")
     print(f"  per scene                                    {fmt_ms(t_ours)}  "
@@ -352,6 +355,8 @@ def run(args):
 
     print(f"\nper-frame cost: {per_frame * 1e3:.2f} ms label_frame, {t_ours / len(sweeps) * 1e3:.2f} ms amortised "
           f"with aggregation; naive {t_naive * 1e3:.0f} ms; speed-up {t_naive / (t_ours / len(sweeps)):.0f}x")
+    print(f"CPU-time ratio (best of {args.repeat} each, robust to other load on the machine): "
+          f"ours {c_ours * 1e3:.1f} ms / io floor {c_io * 1e3:.1f} ms = {c_ours / c_io:.2f}")
     print(f"labelgen per-scene time / io-floor time: {t_ours / t_io:.2f}")
 
 

@@ -42,6 +42,10 @@ from labelgen.grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
 from labelgen.raytrace import _raytrace, raytrace, segment_cells
 
 N_CLASSES = 3
+ISM_RULE = ("per sweep (oldest first) a cell gets l_occ * G if G > 0, else l_free if a line of sight of the "
+            "sweep crosses it, else 0; G = max over the sweep's returns of the occupied weight (Delta: 1 in the "
+            "return's cell; Gaussian: exp(-dr^2/2sr^2 - dphi^2/2st^2) truncated at 3 sigma, 1 in the return's "
+            "cell); line of sight: sensor -> return (Delta), sensor -> range R - 2 sigma_r (Gaussian); prior l0 = 0")
 _TRUNC = 3.0  # Gaussian truncation in sigmas (weights below exp(-4.5) ~ 1% are dropped)
 
 
@@ -175,6 +179,8 @@ def ism_evidence(offsets: np.ndarray, xy: np.ndarray, sensor_xy: np.ndarray, age
     metres, target sensor frame) and age (M,) (sweep slot, 0 = target). Only points with
     age < k are used, sweep by sweep, oldest first. ism: 'delta' or 'gaussian' (sigma_r metres,
     sigma_theta degrees; Gaussian only). log-odds = l_occ * OCC + l_free * FREE (module doc).
+    A return outside the grid still frees the in-grid part of its line of sight (and its Gaussian
+    may reach into the grid); a sensor outside the grid (older sweeps, ego motion) is fine.
     """
     if ism not in ("delta", "gaussian"):
         raise ValueError(f"unknown ISM {ism!r}; expected 'delta' or 'gaussian'")
@@ -208,6 +214,27 @@ def classify(lo: np.ndarray, tau_occ: float, tau_free: float) -> np.ndarray:
     out = np.full(lo.shape, UNOBSERVED, np.uint8)
     out[lo > tau_occ] = OCCUPIED
     out[lo < tau_free] = FREE
+    return out
+
+
+@nb.njit(cache=True, parallel=True)
+def _classify_evidence(occ, free, l_occ, l_free, tau_occ, tau_free, out):
+    n, rows, cols = occ.shape
+    for f in nb.prange(n):
+        for i in range(rows):
+            for j in range(cols):
+                lo = l_occ * np.float64(occ[f, i, j]) + l_free * np.float64(free[f, i, j])
+                out[f, i, j] = OCCUPIED if lo > tau_occ else (FREE if lo < tau_free else UNOBSERVED)
+
+
+def classify_evidence(occ: np.ndarray, free: np.ndarray, l_occ: float, l_free: float,
+                      tau_occ: float, tau_free: float) -> np.ndarray:
+    """classify(logodds(occ, free, l_occ, l_free), tau_occ, tau_free) fused, without float64 temporaries."""
+    if tau_free > tau_occ:
+        raise ValueError(f"tau_free {tau_free} > tau_occ {tau_occ}: the two classes would overlap")
+    out = np.empty(occ.shape, np.uint8)
+    _classify_evidence(np.ascontiguousarray(occ, np.float32), np.ascontiguousarray(free, np.uint8),
+                       float(l_occ), float(l_free), float(tau_occ), float(tau_free), out)
     return out
 
 

@@ -187,7 +187,7 @@ def ism_predict(g, idx: np.ndarray, grid: GridSpec, k: int, p: B.ISMParams, chun
         part = idx[s:s + chunk]
         o, xy, sxy, age = read_points(g, part, off)
         occ, free = B.ism_evidence(o, xy, sxy, age, k, grid, p.ism, p.sigma_r or 0.5, p.sigma_theta_deg or 1.5)
-        out[s:s + len(part)] = B.classify(B.logodds(occ, free, p.l_occ, p.l_free), p.tau_occ, p.tau_free)
+        out[s:s + len(part)] = B.classify_evidence(occ, free, p.l_occ, p.l_free, p.tau_occ, p.tau_free)
     return out
 
 
@@ -212,7 +212,7 @@ def fit_ism(g, val_idx: np.ndarray, grid: GridSpec, k: int, ism: str, sigma_grid
     p = B.ISMParams(ism=ism, l_occ=best["l_occ"], l_free=best["l_free"], tau_occ=best["tau_occ"],
                     tau_free=best["tau_free"], sigma_r=best["sigma_r"], sigma_theta_deg=best["sigma_theta_deg"])
     # exact val score of the chosen setting (the search grouped Gaussian OCC to 1/256)
-    cm = metrics.confusion(B.classify(B.logodds(*best_ev, p.l_occ, p.l_free), p.tau_occ, p.tau_free), labels)
+    cm = metrics.confusion(B.classify_evidence(*best_ev, p.l_occ, p.l_free, p.tau_occ, p.tau_free), labels)
     record = {"val_frames": int(len(val_idx)), "val": metrics.summary(cm), "objective": "val mIoU",
               "grid": {"p_occ": list(p_occ_grid), "p_free": list(p_free_grid),
                        "sigmas": [list(s) for s in sigmas] if ism == "gaussian" else None,
@@ -259,11 +259,12 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
         pred = ism_predict(g, test_idx, grid, frames, p)
         timing["predict_s"] = time.perf_counter() - t
         res["params"] = {**p.to_dict(), "prior_p": 0.5, "points": f"age < {frames}, sweep by sweep, oldest first",
-                         "rule": B.__doc__.split("Bayesian filtering:")[1].split("Posterior to class:")[0].strip()}
+                         "rule": B.ISM_RULE}
         res["search"] = record
     labels = read_frames(g["labels"], test_idx)
     channel = read_frames(g["frames/channel"], test_idx)
     res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
+    res.update(iou=res["metrics"]["iou"], miou=res["metrics"]["miou"])  # top-level copies for quick reading
     timing["total_s"] = time.perf_counter() - t0
     timing["fps"] = len(test_idx) / max(timing["predict_s"], 1e-9)
     res["timing"] = timing
@@ -319,6 +320,7 @@ def evaluate_checkpoint(store, checkpoint, results_dir=Path("results"), device: 
                          "device": str(dev), "config": {k_: cfg.get(k_) for k_ in
                                                         ("frames", "model", "loss", "epochs", "lr", "seed", "grid", "store")}}
     res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
+    res.update(iou=res["metrics"]["iou"], miou=res["metrics"]["miou"])  # top-level copies for quick reading
     res["timing"] = {"predict_s": predict_s, "total_s": time.perf_counter() - t0,
                      "fps": len(test_idx) / max(predict_s, 1e-9)}
     write_json_atomic(path, res)

@@ -181,3 +181,12 @@ def test_evidence_rejects_bad_arguments():
         B.ism_evidence(*one_frame([[1, 0]], [0, 0]), 0, SMALL, "delta")
     with pytest.raises(ValueError):
         B.ism_evidence(*one_frame([[1, 0]], [0, 0]), 1, SMALL, "gaussian", 0.0, 1.0)
+
+
+def test_fused_classify_equals_logodds_then_classify():
+    rng = np.random.default_rng(1)
+    occ = (rng.integers(0, 4, (3, 7, 5)) * rng.random((3, 7, 5))).astype(np.float32)
+    free = rng.integers(0, 6, (3, 7, 5)).astype(np.uint8)
+    for l_occ, l_free, to, tf in ((0.85, -0.4, 0.5, -0.8), (2.2, -0.2, 0.0, 0.0), (1.0, -1.0, 1.7, -2.3)):
+        np.testing.assert_array_equal(B.classify_evidence(occ, free, l_occ, l_free, to, tf),
+                                      B.classify(B.logodds(occ, free, l_occ, l_free), to, tf))

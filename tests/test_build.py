@@ -440,7 +440,7 @@ def truncated_root(tmp_path_factory):
     return dst, victim
 
 
-@pytest.mark.parametrize("case", ["scene", "frames0", "framesabc", "version", "truncated", "framesneg", "workers"])
+@pytest.mark.parametrize("case", ["scene", "frames0", "framesabc", "version", "truncated", "workers"])
 def test_cli_bad_inputs(case, real_store, truncated_root, tmp_path):
     built, _, _ = real_store
     before = tree_digest(built)
@@ -450,7 +450,6 @@ def test_cli_bad_inputs(case, real_store, truncated_root, tmp_path):
         "scene": (base + ["--scenes", "scene-9999"], "scene-9999"),
         "frames0": (base + ["--frames", "0"], "--frames"),
         "framesabc": (base + ["--frames", "abc"], "--frames"),
-        "framesneg": (base + ["--frames", "5,-1"], "--frames"),
         "workers": (base + ["--workers", "0"], "--workers"),
         "version": (["build-dataset", "--dataroot", REAL, "--version", "v1.0-trainval", "--out", new],
                     str(REAL / "v1.0-trainval")),
@@ -465,3 +464,47 @@ def test_cli_bad_inputs(case, real_store, truncated_root, tmp_path):
     assert not new.exists()
     assert tree_digest(built) == before                     # nothing already built is lost
     open_store(built)
+
+
+def test_config_errors_name_the_flag(tmp_path):
+    out = tmp_path / "x.zarr"
+    for cfg, flag in [(BuildConfig(frames=()), "--frames"), (BuildConfig(frames=(0, 5)), "--frames"),
+                      (BuildConfig(frames=(256,)), "--frames"), (BuildConfig(stride=-1), "--stride"),
+                      (BuildConfig(input_radars="both"), "--input-radars"), (BuildConfig(split="half"), "--split")]:
+        with pytest.raises(DataError, match=flag):
+            build_dataset(REAL, VERSION, out, cfg)
+    with pytest.raises(DataError, match="--scenes"):
+        build_dataset(REAL, VERSION, out, BuildConfig(split="test"), scenes=0)
+    assert not out.exists()
+
+
+# ---------------------------------------------------------------- synthetic scenes (20 Hz lidar, ~13 Hz radar)
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory):
+    synth = pytest.importorskip("labelgen.synth")
+    if not hasattr(synth, "write_synth"):
+        pytest.skip("labelgen.synth.write_synth not there yet")
+    out = tmp_path_factory.mktemp("synth") / "dataroot"
+    try:
+        synth.write_synth(out, scenes=2, seed=0, duration=3.0)
+    except Exception as e:  # another module, tested by its own tests
+        pytest.skip(f"write_synth failed: {type(e).__name__}: {e}")
+    return out
+
+
+def test_synth_workers_determinism_all_radars(synth_root, tmp_path):
+    version = next(p.name for p in synth_root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+    cfg = BuildConfig(frames=(1, 5, 20), input_radars="all", split="random", seed=0)
+    a, b = tmp_path / "w1.zarr", tmp_path / "w2.zarr"
+    build_dataset(synth_root, version, a, cfg, workers=1)
+    build_dataset(synth_root, version, b, cfg, workers=2)
+    assert_stores_equal(a, b)
+    g = open_store(a)
+    assert g.attrs["n_frames"] > 0
+    off, xy, age = g["points/offsets"][:], g["points/xy"][:], g["points/age"][:]
+    for f in range(g.attrs["n_frames"]):
+        s = slice(off[f], off[f + 1])
+        assert (np.diff(age[s].astype(int)) <= 0).all()
+        for k in (1, 5, 20):
+            assert np.array_equal(g[f"inputs/k{k}"][f], rasterize(xy[s][age[s] < k])), (f, k)

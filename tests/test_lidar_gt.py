@@ -464,3 +464,10 @@ def test_real_occupied_cells_line_up_with_parked_cars(real):
     # measured on scene-0916: 0.93 of 460 parked-car centres vs 0.39 of random observed cells
     assert hit_car >= 0.8, hit_car
     assert hit_car >= hit_rand + 0.3, (hit_car, hit_rand)
+
+
+def test_label_params_round_trip():
+    p = LabelParams(remove_moving=False, ego_box=(-1.0, 4.0, -1.0, 1.0))
+    d = p.to_dict()
+    assert d["ego_box"] == [-1.0, 4.0, -1.0, 1.0]
+    assert LabelParams.from_dict(d) == p and LabelParams.from_dict(LabelParams().to_dict()) == LabelParams()

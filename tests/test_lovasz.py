@@ -4,6 +4,8 @@ import numpy as np
 import pytest
 import torch
 
+torch.set_num_threads(1)  # small tensors; keeps the timing test stable on a busy machine
+
 from occnet import metrics
 from occnet.lovasz import lovasz_softmax
 
@@ -89,7 +91,7 @@ def test_single_valid_pixel():
     probs = logits.softmax(1)
     loss = lovasz_softmax(probs, labels)
     # one pixel of class 1: the loss is its error 1 - p(1)
-    assert loss.item() == pytest.approx(1.0 - float(probs[0, 1, 2, 3]), abs=1e-6)
+    assert loss.item() == pytest.approx(1.0 - probs[0, 1, 2, 3].item(), abs=1e-6)
     loss.backward()
     assert torch.isfinite(logits.grad).all()
 

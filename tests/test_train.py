@@ -19,6 +19,7 @@ from occnet.model import PRESETS, UNet, load_model, predict  # noqa: E402
 from occnet.train import class_weights, train  # noqa: E402
 
 TINY = dict(width=4, depth=2, batch_size=8)
+torch.set_num_threads(1)  # tiny models gain nothing from threads, and spinning threads suffer on a busy machine
 
 
 def quiet():
@@ -34,7 +35,7 @@ def store(tmp_path_factory):
 @pytest.fixture(scope="module")
 def repeat_store(tmp_path_factory):
     # 3 worlds repeated: val frames are copies of train frames
-    return make_fake_store(tmp_path_factory.mktemp("r") / "store.zarr", n_frames=40, chunk=16, n_worlds=3)
+    return make_fake_store(tmp_path_factory.mktemp("r") / "store.zarr", n_frames=80, chunk=16, n_worlds=3)
 
 
 def test_fake_store_follows_schema(store):
@@ -134,10 +135,11 @@ def test_a_few_steps_lower_the_loss(store):
 
 
 def test_overfits_repeated_frames(repeat_store, tmp_path):
-    r = train(repeat_store, 20, tmp_path / "run", epochs=8, width=8, depth=3, batch_size=4, console=quiet())
+    # depth 4: the free/unobserved call needs context far along range (depth 3 learns it slowly)
+    r = train(repeat_store, 20, tmp_path / "run", epochs=6, width=4, depth=4, batch_size=4, console=quiet())
     assert r["best_val_miou"] > 0.8, r
     lines = [json.loads(l) for l in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
-    assert [l["epoch"] for l in lines] == list(range(1, 9))
+    assert [l["epoch"] for l in lines] == list(range(1, 7))
     assert set(lines[0]) >= {"epoch", "train_loss", "val_iou", "val_miou", "lr", "samples_per_s", "seconds"}
     assert set(lines[0]["val_iou"]) == {"free", "occupied", "unobserved"}
     cfg = json.loads((tmp_path / "run/config.json").read_text())
@@ -146,7 +148,7 @@ def test_overfits_repeated_frames(repeat_store, tmp_path):
     g = zarr.open_group(str(repeat_store), mode="r")
     pred = predict(model, g["inputs/k20"][:5])
     assert pred.dtype == np.uint8 and pred.shape == (5, 215, 50) and set(np.unique(pred)) <= {0, 1, 2}
-    assert mcfg["model"] == {"in_channels": 1, "n_classes": 3, "width": 8, "depth": 3}
+    assert mcfg["model"] == {"in_channels": 1, "n_classes": 3, "width": 4, "depth": 4}
 
 
 @pytest.mark.parametrize("loss", ["lovasz", "wce"])
