@@ -164,7 +164,8 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
         s = run(dataroot, version, out, cfg, scenes=sel, workers=workers, overwrite=overwrite,
                 on_scene=scene_done, on_start=start, scheduler=scheduler)
     finally:
-        prog.stop()
+        if prog.live.is_started:
+            prog.stop()
     _print_summary(s)
     console.print(f"built {out} in {s['seconds']:.1f} s")
 

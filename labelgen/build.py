@@ -151,6 +151,8 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
                 pts[f].append(getattr(wp, f))
             offsets.append(offsets[-1] + wp.xy.shape[0])
     n = len(labels)
+    if n == 0:
+        return {"excluded": f"no radar channel has {cfg.k_max} sweeps (the largest K)"}
     H, W = cfg.grid.shape
     out = {"labels": np.array(labels, np.uint8).reshape(n, H, W),
            "channel": np.array(channel, np.uint8), "token": token_bytes(tokens),
@@ -254,6 +256,8 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
     (its workers must see the dataroot and `out` on a shared filesystem).
     """
     validate_config(cfg)
+    if scheduler and scheduler != "dask" and not scheduler.startswith("tcp://"):
+        raise DataError(f"--scheduler {scheduler!r}: expected 'dask' or tcp://host:port")
     out = Path(out)
     if out.exists() and not overwrite:
         raise DataError(f"{out}: store already exists; pass --overwrite to rebuild it")

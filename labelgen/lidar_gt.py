@@ -44,6 +44,7 @@ class LabelParams:
     min_hits: int = 6
     rel_hits: float = 0.3
     seen_range: float = 60.0        # m, a sweep "sees" a cell within this distance of its sensor
+    seen_block: int = 4             # cells; sweeps-in-range evaluated per 1.6 m block
     # Nothing static can sit within this distance (m) of a radar on a driving car; a noise hit there
     # would otherwise block every ray of the frame.
     radar_clearance: float = 1.0
@@ -54,6 +55,9 @@ class LabelParams:
     fov_far_deg: float = 9.0
     fov_far_range: float = 250.0
     hull_voxel: float = 1.0         # m, decimation of lidar returns for the hull
+    # Coverage for the hull from every 4th return (rotating with the sweep): hundreds of
+    # overlapping sweeps fill the same 1 m voxels, so this loses almost nothing and saves time.
+    cover_stride: int = 4
     hull_ratio: float = 0.1         # shapely concave_hull ratio: 0.02 cuts holes into covered road, 0.1 follows the coverage edge
     hull_max_points: int = 40000
 
@@ -73,34 +77,42 @@ class LabelParams:
 # ---------------------------------------------------------------- per-scene aggregation
 
 @nb.njit(cache=True)
-def _bin_sweep(pts, sensor_to_ego, ego_to_global, z_min, z_max, ego_box, boxes,
-               x0, y0, fres, hits, last, sweep_id, cover_x, cover_y, cover_n, hull_voxel, cover_seen, cx0, cy0, cw, ch):
+def _bin_sweep(pts, sensor_to_ego, ego_to_global, z_min, z_max, ego_box, boxes, x0, y0, fres, hits, last,
+               sweep_id, cover_stride, cover_x, cover_y, cover_n, hull_voxel, cover_seen):
     """Bin one lidar sweep (sensor frame, (N, >=3)) into the global distinct-sweep hit raster.
 
-    boxes: (B, 5) moving boxes in global xy: cx, cy, cos(yaw), sin(yaw), half-length, half-width
-    packed as (cx, cy, c, s, hl, hw). Also appends decimated (all returns) coverage voxels.
+    boxes: (B, 6) moving boxes, global: cx, cy, cos(yaw), sin(yaw), half-length, half-width (m).
+    Coverage (all returns, ground included) is taken from every cover_stride-th point, the
+    subset rotating with the sweep, and appended as unique hull_voxel cells (global centres).
     """
     H, W = hits.shape
+    cw, ch = cover_seen.shape
+    inv_f, inv_v = 1.0 / fres, 1.0 / hull_voxel
+    m = ego_to_global @ sensor_to_ego  # sensor -> global in one step
+    phase = sweep_id % cover_stride
     for n in range(pts.shape[0]):
         px, py, pz = pts[n, 0], pts[n, 1], pts[n, 2]
+        ez = sensor_to_ego[2, 0] * px + sensor_to_ego[2, 1] * py + sensor_to_ego[2, 2] * pz + sensor_to_ego[2, 3]
+        in_band = z_min <= ez <= z_max
+        cover = (n % cover_stride) == phase
+        if not (in_band or cover):
+            continue
         ex = sensor_to_ego[0, 0] * px + sensor_to_ego[0, 1] * py + sensor_to_ego[0, 2] * pz + sensor_to_ego[0, 3]
         ey = sensor_to_ego[1, 0] * px + sensor_to_ego[1, 1] * py + sensor_to_ego[1, 2] * pz + sensor_to_ego[1, 3]
-        ez = sensor_to_ego[2, 0] * px + sensor_to_ego[2, 1] * py + sensor_to_ego[2, 2] * pz + sensor_to_ego[2, 3]
         if ego_box[0] <= ex <= ego_box[1] and ego_box[2] <= ey <= ego_box[3]:
             continue
-        gx = ego_to_global[0, 0] * ex + ego_to_global[0, 1] * ey + ego_to_global[0, 2] * ez + ego_to_global[0, 3]
-        gy = ego_to_global[1, 0] * ex + ego_to_global[1, 1] * ey + ego_to_global[1, 2] * ez + ego_to_global[1, 3]
-        # coverage: every return, ground included, on a coarse voxel raster
-        vi = int(math.floor((gx - cx0) / hull_voxel))
-        vj = int(math.floor((gy - cy0) / hull_voxel))
-        if 0 <= vi < cw and 0 <= vj < ch and cover_seen[vi, vj] == 0:
-            cover_seen[vi, vj] = 1
-            k = cover_n[0]
-            if k < cover_x.shape[0]:
-                cover_x[k] = cx0 + (vi + 0.5) * hull_voxel
-                cover_y[k] = cy0 + (vj + 0.5) * hull_voxel
+        gx = m[0, 0] * px + m[0, 1] * py + m[0, 2] * pz + m[0, 3]
+        gy = m[1, 0] * px + m[1, 1] * py + m[1, 2] * pz + m[1, 3]
+        if cover:
+            vi = int(math.floor((gx - x0) * inv_v))
+            vj = int(math.floor((gy - y0) * inv_v))
+            if 0 <= vi < cw and 0 <= vj < ch and cover_seen[vi, vj] == 0:
+                cover_seen[vi, vj] = 1
+                k = cover_n[0]
+                cover_x[k] = x0 + (vi + 0.5) * hull_voxel
+                cover_y[k] = y0 + (vj + 0.5) * hull_voxel
                 cover_n[0] = k + 1
-        if ez < z_min or ez > z_max:
+        if not in_band:
             continue
         inside = False
         for b in range(boxes.shape[0]):
@@ -112,62 +124,85 @@ def _bin_sweep(pts, sensor_to_ego, ego_to_global, z_min, z_max, ego_box, boxes,
                 break
         if inside:
             continue
-        i = int(math.floor((gx - x0) / fres))
-        j = int(math.floor((gy - y0) / fres))
+        i = int(math.floor((gx - x0) * inv_f))
+        j = int(math.floor((gy - y0) * inv_f))
         if 0 <= i < H and 0 <= j < W and last[i, j] != sweep_id:
             last[i, j] = sweep_id
             hits[i, j] += 1
 
 
-def _interp_yaw(q0, q1, a):
-    y0 = math.atan2(quat_to_rot(q0)[1, 0], quat_to_rot(q0)[0, 0])
-    y1 = math.atan2(quat_to_rot(q1)[1, 0], quat_to_rot(q1)[0, 0])
-    d = (y1 - y0 + math.pi) % (2 * math.pi) - math.pi
-    return y0 + a * d
+STATIC_ATTRIBUTES = ("parked", "stopped", "standing", "sitting_lying_down", "without_rider")
 
 
 def moving_instances(scene: Scene, min_displacement: float) -> set:
-    """Instances that carry a `*.moving` attribute or whose box moves between keyframes (m)."""
-    first, last, moving = {}, {}, set()
+    """Instances with a `*.moving` attribute, or unattributed ones whose box moves >= min_displacement m.
+
+    Annotated-static instances (parked, stopped, ...) are kept even if their boxes drift: real
+    annotations of parked cars wander by up to ~1 m between keyframes.
+    """
+    first, last, moving, static = {}, {}, set(), set()
     for b in scene.boxes:
         if any(a.endswith(".moving") for a in b.attributes):
             moving.add(b.instance)
+        if any(a.split(".")[-1] in STATIC_ATTRIBUTES for a in b.attributes):
+            static.add(b.instance)
         first.setdefault(b.instance, b.center)
         last[b.instance] = b.center
     for inst, c0 in first.items():
-        if np.linalg.norm(last[inst][:2] - c0[:2]) >= min_displacement:
+        if inst not in static and np.linalg.norm(last[inst][:2] - c0[:2]) >= min_displacement:
             moving.add(inst)
     return moving
 
 
-def moving_boxes_at(scene: Scene, moving: set, t: int, margin: float) -> np.ndarray:
-    """(B, 6) global boxes of moving instances interpolated to time t (µs): cx, cy, cos, sin, hl, hw.
+def _yaw(q) -> float:
+    r = quat_to_rot(q)
+    return math.atan2(r[1, 0], r[0, 0])
 
-    Between two keyframes the box is interpolated linearly; within half a keyframe interval
-    (0.25 s) outside an instance's track the nearest box is used, since nuScenes keyframes bound it.
-    """
-    tracks: dict = {}
-    for b in scene.boxes:
-        if b.instance in moving:
-            tracks.setdefault(b.instance, []).append(b)
-    out = []
-    for seq in tracks.values():
-        ts = [b.timestamp for b in seq]
-        if t < ts[0] - 250_000 or t > ts[-1] + 250_000:
-            continue
-        k = int(np.searchsorted(ts, t))
-        if k == 0 or k == len(seq):
-            b = seq[0] if k == 0 else seq[-1]
-            c, yaw, size = b.center, _interp_yaw(b.rotation, b.rotation, 0.0), b.size
-        else:
-            b0, b1 = seq[k - 1], seq[k]
-            a = (t - b0.timestamp) / max(1, b1.timestamp - b0.timestamp)
-            c = (1 - a) * b0.center + a * b1.center
-            yaw = _interp_yaw(b0.rotation, b1.rotation, a)
-            size = (1 - a) * b0.size + a * b1.size
-        # nuScenes size is (width, length, height)
-        out.append((c[0], c[1], math.cos(yaw), math.sin(yaw), size[1] / 2 + margin, size[0] / 2 + margin))
-    return np.array(out, dtype=np.float64).reshape(-1, 6)
+
+class MovingTracks:
+    """Keyframe boxes of moving instances, arranged once per scene for interpolation at any time."""
+
+    def __init__(self, scene: Scene, moving: set, margin: float):
+        self.margin = margin
+        seqs: dict = {}
+        for b in scene.boxes:
+            if b.instance in moving:
+                seqs.setdefault(b.instance, []).append(b)
+        self.tracks = []
+        for seq in seqs.values():
+            ts = np.array([b.timestamp for b in seq], np.int64)
+            c = np.array([b.center[:2] for b in seq])
+            yaw = np.unwrap(np.array([_yaw(b.rotation) for b in seq]))  # no jump across +-pi
+            size = np.array([b.size[:2] for b in seq])
+            self.tracks.append((ts, c, yaw, size))
+
+    def at(self, t: int) -> np.ndarray:
+        """(B, 6) global boxes at time t (µs): cx, cy, cos, sin, half-length, half-width (m).
+
+        Linear between keyframes; within half a keyframe interval (0.25 s) outside an instance's
+        track the nearest box is used, since nuScenes keyframes bound it.
+        """
+        out = []
+        for ts, c, yaw, size in self.tracks:
+            if t < ts[0] - 250_000 or t > ts[-1] + 250_000:
+                continue
+            k = int(np.searchsorted(ts, t))
+            if k == 0 or k == len(ts):
+                j = 0 if k == 0 else len(ts) - 1
+                cc, yy, ss = c[j], yaw[j], size[j]
+            else:
+                a = (t - ts[k - 1]) / max(1, ts[k] - ts[k - 1])
+                cc = (1 - a) * c[k - 1] + a * c[k]
+                yy = (1 - a) * yaw[k - 1] + a * yaw[k]
+                ss = (1 - a) * size[k - 1] + a * size[k]
+            # nuScenes size is (width, length, height)
+            out.append((cc[0], cc[1], math.cos(yy), math.sin(yy), ss[1] / 2 + self.margin, ss[0] / 2 + self.margin))
+        return np.array(out, dtype=np.float64).reshape(-1, 6)
+
+
+def moving_boxes_at(scene: Scene, moving: set, t: int, margin: float) -> np.ndarray:
+    """(B, 6) boxes of moving instances at time t (µs); see MovingTracks.at."""
+    return MovingTracks(scene, moving, margin).at(t)
 
 
 @dataclass
@@ -201,11 +236,11 @@ def aggregate_scene(scene: Scene, params: LabelParams = LabelParams(), lidar_cha
     cw = int(math.ceil(H * fres / params.hull_voxel)) + 1
     ch = int(math.ceil(W * fres / params.hull_voxel)) + 1
     cover_seen = np.zeros((cw, ch), np.uint8)
-    cap = cw * ch
-    cover_x = np.empty(cap, np.float64)
-    cover_y = np.empty(cap, np.float64)
+    cover_x = np.empty(cw * ch, np.float64)
+    cover_y = np.empty(cw * ch, np.float64)
     cover_n = np.zeros(1, np.int64)
     moving = moving_instances(scene, params.moving_min_displacement) if params.remove_moving else set()
+    tracks = MovingTracks(scene, moving, params.moving_margin) if moving else None
     ego_box = np.array(params.ego_box, np.float64)
     n_points = 0
     sensor_xy = np.empty((len(sweeps), 2))
@@ -215,10 +250,10 @@ def aggregate_scene(scene: Scene, params: LabelParams = LabelParams(), lidar_cha
         except DataError as e:
             raise DataError(f"scene {scene.name}: {e}") from None
         n_points += pts.shape[0]
-        boxes = moving_boxes_at(scene, moving, sw.timestamp, params.moving_margin) if moving else np.zeros((0, 6))
+        boxes = tracks.at(sw.timestamp) if tracks else np.zeros((0, 6))
         _bin_sweep(pts, sw.sensor_to_ego, sw.ego_to_global, params.z_min, params.z_max, ego_box, boxes,
-                   x0, y0, fres, hits, last, k, cover_x, cover_y, cover_n, params.hull_voxel, cover_seen,
-                   x0, y0, cw, ch)
+                   x0, y0, fres, hits, last, k, params.cover_stride, cover_x, cover_y, cover_n,
+                   params.hull_voxel, cover_seen)
         sensor_xy[k] = sw.sensor_to_global[:2, 3]
     hull = coverage_hull(np.stack([cover_x[:cover_n[0]], cover_y[:cover_n[0]]], 1), params)
     return SceneLidar(hits, x0, y0, fres, sensor_xy, hull, len(sweeps), n_points)
@@ -231,7 +266,7 @@ def coverage_hull(xy: np.ndarray, params: LabelParams):
     if xy.shape[0] > params.hull_max_points:
         # deterministic thinning keeps the hull cost bounded on long scenes
         xy = xy[:: int(math.ceil(xy.shape[0] / params.hull_max_points))]
-    hull = shapely.concave_hull(shapely.MultiPoint(xy), ratio=params.hull_ratio)
+    hull = shapely.concave_hull(shapely.multipoints(xy), ratio=params.hull_ratio)
     if hull.geom_type != "Polygon":
         hull = hull.convex_hull if hull.geom_type != "Polygon" else hull
     return hull if hull.geom_type == "Polygon" and hull.area > 0 else None
@@ -241,36 +276,44 @@ def coverage_hull(xy: np.ndarray, params: LabelParams):
 
 @nb.njit(cache=True)
 def _sample_counts(hits, x0, y0, fres, sensor_to_global, gx_min, gy_min, res, rows, cols, s,
-                   sensor_xy, seen_range):
-    """Sum of fine-raster hits at s x s sample points per grid cell, and sweeps in range per cell."""
+                   sensor_xy, seen_range, block):
+    """Per grid cell: sum of fine-raster hits at s x s sample points, and the number of lidar
+    sweeps whose sensor was within seen_range (m) of it, evaluated once per block x block cells
+    (the count changes on the scale of metres, not cells)."""
     H, W = hits.shape
     counts = np.zeros((rows, cols), np.int32)
     seen = np.zeros((rows, cols), np.int32)
+    inv_f = 1.0 / fres
     r2 = seen_range * seen_range
+    m00, m01, m03 = sensor_to_global[0, 0], sensor_to_global[0, 1], sensor_to_global[0, 3]
+    m10, m11, m13 = sensor_to_global[1, 0], sensor_to_global[1, 1], sensor_to_global[1, 3]
     for i in range(rows):
-        for j in range(cols):
-            acc = 0
-            for a in range(s):
-                x = gx_min + (i + (a + 0.5) / s) * res
+        for a in range(s):
+            x = gx_min + (i + (a + 0.5) / s) * res
+            bx, by = m00 * x + m03, m10 * x + m13
+            for j in range(cols):
+                acc = 0
                 for b in range(s):
                     y = gy_min + (j + (b + 0.5) / s) * res
-                    gx = sensor_to_global[0, 0] * x + sensor_to_global[0, 1] * y + sensor_to_global[0, 3]
-                    gy = sensor_to_global[1, 0] * x + sensor_to_global[1, 1] * y + sensor_to_global[1, 3]
-                    fi = int(math.floor((gx - x0) / fres))
-                    fj = int(math.floor((gy - y0) / fres))
+                    fi = int(math.floor((bx + m01 * y - x0) * inv_f))
+                    fj = int(math.floor((by + m11 * y - y0) * inv_f))
                     if 0 <= fi < H and 0 <= fj < W:
                         acc += hits[fi, fj]
-            counts[i, j] = acc
-            cx = gx_min + (i + 0.5) * res
-            cy = gy_min + (j + 0.5) * res
-            gx = sensor_to_global[0, 0] * cx + sensor_to_global[0, 1] * cy + sensor_to_global[0, 3]
-            gy = sensor_to_global[1, 0] * cx + sensor_to_global[1, 1] * cy + sensor_to_global[1, 3]
+                counts[i, j] += acc
+    for bi in range(0, rows, block):
+        for bj in range(0, cols, block):
+            cx = gx_min + (min(bi + block, rows) + bi) * 0.5 * res
+            cy = gy_min + (min(bj + block, cols) + bj) * 0.5 * res
+            gx = m00 * cx + m01 * cy + m03
+            gy = m10 * cx + m11 * cy + m13
             n = 0
             for k in range(sensor_xy.shape[0]):
                 dx, dy = gx - sensor_xy[k, 0], gy - sensor_xy[k, 1]
                 if dx * dx + dy * dy <= r2:
                     n += 1
-            seen[i, j] = n
+            for i in range(bi, min(bi + block, rows)):
+                for j in range(bj, min(bj + block, cols)):
+                    seen[i, j] = n
     return counts, seen
 
 
@@ -332,7 +375,7 @@ def label_frame(agg: SceneLidar, sensor_to_global: np.ndarray, params: LabelPara
     """Ground-truth grid (rows, cols) uint8 in the target radar frame (sensor_to_global, 4x4)."""
     counts, seen = _sample_counts(agg.hits, agg.x0, agg.y0, agg.fine_res, sensor_to_global,
                                   grid.x_min, grid.y_min, grid.res, grid.rows, grid.cols,
-                                  params.samples_per_cell, agg.sensor_xy, params.seen_range)
+                                  params.samples_per_cell, agg.sensor_xy, params.seen_range, params.seen_block)
     thresh = np.maximum(params.min_hits, params.rel_hits * seen)
     obstacles = clean_obstacles(counts >= thresh, params)
     x, y = grid.cell_centers()
@@ -346,5 +389,5 @@ def label_frame(agg: SceneLidar, sensor_to_global: np.ndarray, params: LabelPara
 
 
 __all__ = ["LabelParams", "SceneLidar", "aggregate_scene", "label_frame", "clean_obstacles", "fill_holes",
-           "fov_mask", "rasterize_polygon", "moving_instances", "moving_boxes_at", "coverage_hull",
+           "fov_mask", "rasterize_polygon", "moving_instances", "moving_boxes_at", "MovingTracks", "coverage_hull",
            "FREE", "OCCUPIED", "UNOBSERVED", "IGNORE"]

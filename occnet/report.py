@@ -16,7 +16,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from labelgen.grid import CLASS_NAMES, FREE, IGNORE, OCCUPIED, UNOBSERVED  # noqa: E402
+from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED  # noqa: E402
 
 # Sless et al. 2019, Table 1: test-set IoU on real nuScenes (100 scenes), ray trace and net with 20 frames.
 PAPER_TABLE1 = {
