@@ -90,7 +90,12 @@ RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surf
 R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
 CLUSTER_SPACING = (0.5, 1.0)  # per-sweep factor on the kinds' cluster spacing
 AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
-CLUTTER_PER_SWEEP = 9.0       # mean false alarms per radar sweep
+CLUTTER_PER_SWEEP = 3.0       # mean random false alarms per radar sweep (rain, side lobes)
+# Most radar "clutter" over a road is not random: manholes, drains, joints and cat's eyes sit
+# below the lidar height band (so the labels call them free) and return again sweep after sweep.
+SCATTER_SPACING = 6.0         # m of road per road-surface scatterer (mean)
+SCATTER_PD = 0.25             # detection probability per sweep of a visible scatterer in range
+SCATTER_RANGE = 60.0          # m
 RADAR_GAIN_DB = {"RADAR_FRONT": 2.0, "RADAR_FRONT_LEFT": -5.0, "RADAR_FRONT_RIGHT": 4.0,
                  "RADAR_BACK_LEFT": 0.0, "RADAR_BACK_RIGHT": 0.0}
 
@@ -225,6 +230,7 @@ class World:
     ego_v: np.ndarray           # speed (m/s)
     ego_d: float                # ego lane offset (m)
     description: str
+    scatter: np.ndarray | None = None  # (M, 3) road-surface scatterers: global x, y (m), rcs (dBsm)
     mover_arrays: dict | None = None   # movers as arrays, built on first use
 
 
@@ -416,11 +422,15 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
                             rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.7), rng.uniform(1.5, 1.9), K_PED,
                             "human.pedestrian.adult", "pedestrian.standing" if standing else "pedestrian.moving",
                             v < 0))
+    n_sc = int(rng.poisson((s_hi - s_lo) / SCATTER_SPACING))
+    sx, sy, _ = road.at(rng.uniform(s_lo, s_hi, n_sc), rng.uniform(edge_r, edge_l, n_sc))
+    scatter = np.stack([sx, sy, rng.uniform(-8.0, 2.0, n_sc)], 1)
     desc = (f"synthetic street, {nf}+{no} lanes, parking {'R' if park_r else ''}{'L' if park_l else ''}"
             f"{'-' if not (park_r or park_l) else ''}, {n_int} intersections, "
             f"{len(movers)} dynamic objects, " + ("ego stationary" if stationary else f"ego mean {ego_v.mean():.1f} m/s"))
     return World(road=road, static=np.asarray(boxes, np.float64).reshape(-1, 8), static_kind=np.asarray(kinds, np.int64),
-                 static_ann=ann, movers=movers, ego_t=ego_t, ego_s=ego_s, ego_v=ego_v, ego_d=ego_d, description=desc)
+                 static_ann=ann, movers=movers, ego_t=ego_t, ego_s=ego_s, ego_v=ego_v, ego_d=ego_d, description=desc,
+                 scatter=scatter)
 
 
 def dynamic_state(world: World, t: float):
@@ -505,14 +515,14 @@ def _pick(rng, values_probs, n):
     return v[rng.choice(len(v), size=n, p=p)]
 
 
-def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng):
+def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng, scatter=None):
     """One radar sweep (ARS408-like cluster list).
 
     boxes (N, 8) / kinds (N,) / vel (N, 2) global m/s; sensor_to_global 4x4; sensor_vel (2,)
     global m/s of the sensor; boxes from index first_dynamic on are movers (a still one is
     'stopped', dyn_prop 7). Returns the PCD record array (sensor frame: x forward, y left, m;
     velocities m/s in the sensor frame; z = 0) sorted by range, and the box id of each point
-    (-1 for clutter and ghosts).
+    (-1 for clutter and ghosts). scatter: (M, 3) road-surface scatterers, global x, y, rcs.
     """
     R2 = sensor_to_global[:2, :2]
     origin = sensor_to_global[:3, 3].copy()
@@ -563,8 +573,26 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     c_r = np.minimum(t[ci], 100.0) * rng.uniform(0.1, 0.95, nc)
     c_rcs = rng.uniform(-12.0, 1.0, nc)
 
+    # persistent road-surface scatterers: visible (nearer than the first surface on their
+    # bearing), in range and in the near field of view, each detected with SCATTER_PD
+    if scatter is not None and len(scatter):
+        loc = (scatter[:, :2] - origin[:2]) @ R2
+        s_r = np.hypot(loc[:, 0], loc[:, 1])
+        s_az = np.arctan2(loc[:, 1], loc[:, 0])
+        fan_i = np.clip(np.round((np.degrees(s_az) - RADAR_FAN_DEG[0]) / (RADAR_FAN_DEG[1] - RADAR_FAN_DEG[0])),
+                        0, nray - 1).astype(np.int64)
+        vis = (np.abs(np.degrees(s_az)) <= RADAR_FAN_DEG[-1]) & (s_r < SCATTER_RANGE) & (s_r > 1.0) & (s_r < t[fan_i])
+        vis &= rng.random(len(scatter)) < SCATTER_PD
+        c_r = np.concatenate([c_r, s_r[vis]])
+        c_rcs = np.concatenate([c_rcs, scatter[vis, 2]])
+        ci = np.concatenate([ci, fan_i[vis]])
+        c_az = np.concatenate([_FAN[ci[:nc]], s_az[vis]])
+        nc = len(c_r)
+    else:
+        c_az = _FAN[ci]
+
     all_r = np.concatenate([r, g_r, c_r])
-    all_az = np.concatenate([az, az[gi], _FAN[ci]])
+    all_az = np.concatenate([az, az[gi], c_az])
     all_rcs = np.concatenate([rcs, g_rcs, c_rcs])
     all_snr = np.concatenate([snr, g_rcs - 40.0 * np.log10(np.maximum(g_r, 1.0) / R_REF) + gain_db,
                               c_rcs - 40.0 * np.log10(np.maximum(c_r, 1.0) / R_REF)])
@@ -590,6 +618,8 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     moving = speed > 0.4
     cosang = np.where(moving, vr_comp / np.maximum(speed, 1e-6), 0.0)
     dyn = np.where(moving, np.where(cosang < -0.7, 2, np.where(cosang > 0.7, 0, 6)), dyn)
+    # the ARS408 often calls a mover "crossing" when its clusters' Doppler is split (wheels, body)
+    dyn = np.where(moving & (dyn == 0) & (rng.random(n) < 0.4), 6, dyn)
     stopped = (all_b >= 0) & (kinds[np.maximum(all_b, 0)] == K_CAR) & (speed <= 0.4) & (all_b >= first_dynamic)
     dyn = np.where(stopped, 7, dyn)
     dyn = np.where(kind_of == 3, _pick(rng, _DYN_CLUTTER, n), dyn)
@@ -723,7 +753,8 @@ def _scene(out: Path, seed: int, index: int, duration: float, calib_tokens: dict
                 vel = np.concatenate([np.zeros((n_static, 2)), dyn_vel])
                 lever = s2g[:2, 3] - ego_T[:2, 3]
                 sensor_vel = ego_v + yaw_rate * np.array([-lever[1], lever[0]])
-                rec, pb = simulate_radar(boxes, kinds, vel, s2g, sensor_vel, RADAR_GAIN_DB[ch], n_static, rng)
+                rec, pb = simulate_radar(boxes, kinds, vel, s2g, sensor_vel, RADAR_GAIN_DB[ch], n_static, rng,
+                                         world.scatter)
                 write_pcd(out / rel, rec)
                 if is_key:
                     radar_counts[key_of[i]] += np.bincount(pb[pb >= 0], minlength=len(boxes))

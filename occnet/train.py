@@ -3,7 +3,8 @@ lr x0.9 when val mIoU plateaus, horizontal-flip augmentation, val mIoU every epo
 
 out/ holds config.json, metrics.jsonl (one JSON line per epoch), last.pt (every epoch) and
 best.pt (best val mIoU), all written atomically. `resume=True` continues from last.pt and ends
-where an uninterrupted run would (same weights and metrics on CPU).
+where an uninterrupted run would (same weights and metrics on CPU). On CPU a run is
+deterministic for a (seed, workers) pair; another worker count batches frames differently.
 """
 from __future__ import annotations
 
