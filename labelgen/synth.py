@@ -90,14 +90,14 @@ RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surf
 R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
 CLUSTER_SPACING = (0.5, 1.0)  # per-sweep factor on the kinds' cluster spacing
 AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
-CLUTTER_PER_SWEEP = 3.0       # mean random false alarms per radar sweep (rain, side lobes)
+CLUTTER_PER_SWEEP = 4.0       # mean random false alarms per radar sweep (rain, side lobes)
 # Most radar "clutter" over a road is not random: manholes, drains, joints and cat's eyes sit
 # below the lidar height band (so the labels call them free) and return again sweep after sweep.
-SCATTER_SPACING = 6.0         # m of road per road-surface scatterer (mean)
-SCATTER_PD = 0.25             # detection probability per sweep of a visible scatterer in range
+SCATTER_SPACING = 1.5         # m of road per road-surface scatterer (mean)
+SCATTER_PD = 0.35             # detection probability per sweep of a visible scatterer in range
 SCATTER_RANGE = 60.0          # m
-RADAR_GAIN_DB = {"RADAR_FRONT": 2.0, "RADAR_FRONT_LEFT": -5.0, "RADAR_FRONT_RIGHT": 4.0,
-                 "RADAR_BACK_LEFT": 0.0, "RADAR_BACK_RIGHT": 0.0}
+RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
+                 "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
 
 # Box kinds: world object classes. Columns of _KIND_TABLE: lidar reflectivity (0-255),
 # radar RCS mean and sd (dBsm), cluster spacing along the visible surface (m; 0 = compact
@@ -423,7 +423,8 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
                             "human.pedestrian.adult", "pedestrian.standing" if standing else "pedestrian.moving",
                             v < 0))
     n_sc = int(rng.poisson((s_hi - s_lo) / SCATTER_SPACING))
-    sx, sy, _ = road.at(rng.uniform(s_lo, s_hi, n_sc), rng.uniform(edge_r, edge_l, n_sc))
+    # road and pavement (kerb line to ~6 m beyond it)
+    sx, sy, _ = road.at(rng.uniform(s_lo, s_hi, n_sc), rng.uniform(edge_r - 6.0, edge_l + 6.0, n_sc))
     scatter = np.stack([sx, sy, rng.uniform(-8.0, 2.0, n_sc)], 1)
     desc = (f"synthetic street, {nf}+{no} lanes, parking {'R' if park_r else ''}{'L' if park_l else ''}"
             f"{'-' if not (park_r or park_l) else ''}, {n_int} intersections, "
@@ -568,7 +569,8 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     g_r = r[gi] + rng.uniform(2.0, 15.0, ng)
     g_rcs = rcs[gi] - rng.uniform(4.0, 12.0, ng)
     # clutter in free space in front of the first surface (road surface, rain, side lobes)
-    nc = int(rng.poisson(CLUTTER_PER_SWEEP))
+    # more sensitive channels also raise more false alarms (about x2 per +6 dB)
+    nc = int(rng.poisson(CLUTTER_PER_SWEEP * 2.0 ** (gain_db / 6.0)))
     ci = rng.integers(0, nray, nc)
     c_r = np.minimum(t[ci], 100.0) * rng.uniform(0.1, 0.95, nc)
     c_rcs = rng.uniform(-12.0, 1.0, nc)
