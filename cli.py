@@ -1,8 +1,12 @@
 """`occ`: the command line. Parses flags, calls into labelgen / occnet, reports. Nothing else."""
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
+import inspect as pyinspect  # `inspect` is the name of a command below
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -10,6 +14,7 @@ from typing import List, Optional
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
@@ -25,20 +30,99 @@ DEFAULT_STORE = Path("data/store.zarr")
 SYNTH_VERSION = "v1.0-synth"
 
 
-def user_errors(fn):
-    """Turn a user's mistake (DataError, bad value) into one line on stderr and exit code 2."""
+# errno values that mean "this path cannot be written/read as asked": a user's path problem, not a bug
+_PATH_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EISDIR, errno.EEXIST,
+                errno.ENOSPC, errno.EDQUOT, errno.ENAMETOOLONG}
+_INTERRUPTED = "interrupted; finished work is kept, rerun the same command to resume"
+
+
+def _path_error(e: OSError, fn, kw: dict) -> str | None:
+    """One line for an OSError about a path the user gave (or a default one); None if it is not one."""
+    if e.errno not in _PATH_ERRNOS or not e.filename:
+        return None
+    f = Path(os.fsdecode(e.filename))
+    blocker = next((p for p in (f, *f.parents) if p.exists() and not p.is_dir()), None)
+    if e.errno in (errno.ENOTDIR, errno.EEXIST) and blocker is not None:
+        why = f"{blocker} is a file, not a folder"
+    elif e.errno == errno.EEXIST:
+        return None  # mkdir of an existing folder: a bug, not the user's path
+    else:
+        why = (e.strerror or type(e).__name__).lower()
+    if f != blocker:
+        why = f"cannot write {f}: {why}"
+    fa = f.absolute()
+    for name, par in pyinspect.signature(fn).parameters.items():  # the flag whose path it is, if any
+        v = kw.get(name)
+        if isinstance(v, Path):
+            va = v.absolute()
+            if fa == va or va in fa.parents or fa in va.parents or fa.parent == va.parent:
+                d = par.default
+                if isinstance(d, typer.models.OptionInfo):
+                    return f"{(d.param_decls or ('--' + name.replace('_', '-'),))[0]} {v}: {why}"
+                return f"{v}: {why}"
+    return why if f != blocker else f"{f}: {why}"
+
+
+def _corrupt_chunk(e: BaseException) -> bool:
+    """The exception was raised while a Zarr codec decoded stored bytes: a damaged store."""
+    tb = e.__traceback__
+    while tb is not None:
+        mod = tb.tb_frame.f_globals.get("__name__", "")
+        if mod.startswith(("numcodecs", "zarr.codecs")):
+            return True
+        tb = tb.tb_next
+    return False
+
+
+def user_errors(fn=None, *, interrupted: str = _INTERRUPTED):
+    """Turn a user's mistake (DataError, bad value, an unusable path, a damaged store) into one line
+    on stderr and exit code 2; an interrupt into one line and exit code 130."""
+    if fn is None:
+        return functools.partial(user_errors, interrupted=interrupted)
+
     @functools.wraps(fn)
     def wrapper(*a, **kw):
         from labelgen.nuscenes_io import DataError
         try:
             return fn(*a, **kw)
         except DataError as e:
-            console.print(f"[red]error:[/red] {e}", highlight=False, soft_wrap=True)
+            console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False, soft_wrap=True)
+            raise typer.Exit(2)
+        except OSError as e:
+            line = _path_error(e, fn, kw)
+            if line is None:
+                raise
+            console.print(f"[red]error:[/red] {escape(line)}", highlight=False, soft_wrap=True)
             raise typer.Exit(2)
         except KeyboardInterrupt:
-            console.print("[yellow]interrupted[/yellow]; finished work is kept, rerun the same command to resume")
+            console.print(f"[yellow]{escape(interrupted)}[/yellow]", highlight=False, soft_wrap=True)
             raise typer.Exit(130)
+        except Exception as e:
+            if not _corrupt_chunk(e):
+                raise
+            where = kw.get("store") or "the store"
+            console.print(f"[red]error:[/red] {escape(str(where))}: a chunk cannot be decoded "
+                          f"({type(e).__name__}: {escape(str(e))}); "
+                          f"the store is damaged, rebuild it with `occ build-dataset --overwrite`",
+                          highlight=False, soft_wrap=True)
+            raise typer.Exit(2)
     return wrapper
+
+
+@contextlib.contextmanager
+def _bar(prog):
+    """Stop a progress bar at the end; after an error or interrupt it leaves nothing behind
+    (on a file or pipe nothing was drawn), so the message is the one line that is left."""
+    try:
+        yield prog
+    except BaseException:
+        if prog.live.is_started:
+            prog.live.transient = True
+            prog.live.stop()  # not prog.stop(): on a pipe that adds an empty line
+        raise
+    else:
+        if prog.live.is_started:
+            prog.stop()
 
 
 def _progress():
@@ -67,7 +151,7 @@ def _missing_dataroot(dataroot: Path, version: str):
 # ---------------------------------------------------------------- synth
 
 @app.command()
-@user_errors
+@user_errors(interrupted="interrupted; --out was not written (only a temporary folder beside it), rerun the command")
 def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic dataroot."),
           scenes: int = typer.Option(24, help="Number of 20 s scenes."),
           seed: int = typer.Option(0, help="World seed; same seed, same bytes."),
@@ -82,10 +166,16 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
         console.print(f"{out}: synthetic dataroot exists, kept (use --overwrite to regenerate)")
     else:
         t0 = time.time()
-        with _progress() as prog:
-            task = prog.add_task("synth scenes", total=scenes, info="")
+        prog = _progress()
+        task = prog.add_task("synth scenes", total=scenes, info="")
+
+        def progress(done, total):  # the bar appears once write_synth has checked its arguments
+            if not prog.live.is_started:
+                prog.start()
+            prog.update(task, completed=done, info="")
+        with _bar(prog):
             S.write_synth(out, scenes=scenes, seed=seed, version=version, duration=duration, overwrite=overwrite,
-                          progress=lambda done, total: prog.update(task, completed=done, info=""))
+                          progress=progress)
         console.print(f"wrote {out} ({scenes} scenes, version {version}) in {time.time() - t0:.1f} s")
     if stats:
         real = Path(__file__).resolve().parent.parent / "shared" / "nuscenes-real"
@@ -114,7 +204,7 @@ def _print_summary(s: dict):
 
 
 @app.command("build-dataset")
-@user_errors
+@user_errors(interrupted="interrupted; finished scenes are kept in --out's .partial folder, rerun the same command to resume")
 def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format dataroot."),
                   version: str = typer.Option(SYNTH_VERSION, help="Version folder, e.g. v1.0-trainval, v1.0-mini."),
                   out: Path = typer.Option(DEFAULT_STORE, help="The Zarr store to write."),
@@ -160,18 +250,15 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
             state["frames"] += res
         prog.update(task, advance=1, info=f"{name}: {res if isinstance(res, str) else str(res) + ' frames'}; "
                                           f"{state['frames']} frames")
-    try:
+    with _bar(prog):
         s = run(dataroot, version, out, cfg, scenes=sel, workers=workers, overwrite=overwrite,
                 on_scene=scene_done, on_start=start, scheduler=scheduler)
-    finally:
-        if prog.live.is_started:
-            prog.stop()
     _print_summary(s)
     console.print(f"built {out} in {s['seconds']:.1f} s")
 
 
 @app.command()
-@user_errors
+@user_errors(interrupted="interrupted")
 def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset.")):
     """Print the summary of an existing store: frames per split and channel, class fractions, size."""
     from labelgen.build import summarize
@@ -179,7 +266,7 @@ def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by
 
 
 @app.command("show-labels")
-@user_errors
+@user_errors(interrupted="interrupted; --out was not written")
 def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typer.Option(SYNTH_VERSION),
                 scene: Optional[str] = typer.Option(None, help="Scene name (default: the first)."),
                 out: Path = typer.Option(Path("labels.png"), help="PNG to write."),
@@ -195,7 +282,8 @@ def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typ
 # ---------------------------------------------------------------- learning
 
 @app.command()
-@user_errors
+@user_errors(interrupted="interrupted; last.pt in the run folder, if there, is a whole epoch: "
+                         "continue with --resume, or start over with --overwrite")
 def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build-dataset."),
           frames: int = typer.Option(20, help="Which inputs/k{K} to learn from."),
           out: Optional[Path] = typer.Option(None, help="Run folder (default runs/k{K})."),
@@ -208,21 +296,26 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           seed: int = typer.Option(0), workers: int = typer.Option(0, help="DataLoader worker processes."),
           cache: bool = typer.Option(False, help="Hold the training split in memory."),
           resume: bool = typer.Option(False, help="Continue from last.pt in --out."),
-          overwrite: bool = typer.Option(False, help="Replace an existing run in --out.")):
+          overwrite: bool = typer.Option(False, help="Replace an existing run in --out."),
+          ddp: bool = typer.Option(False, help="DistributedDataParallel under torchrun (--batch-size is the global batch).")):
     """Train the occupancy U-Net (SGD, Lovász-softmax) from the store; writes runs/NAME/."""
     from occnet.train import train as run
     kw = dict(epochs=epochs, batch_size=batch_size, lr=lr, loss=loss, preset=preset, device=device, seed=seed,
-              workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console)
+              workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp)
     if width is not None:
         kw["width"] = width
     if depth is not None:
         kw["depth"] = depth
     summary = run(store, frames=frames, out=out or Path(f"runs/k{frames}"), **kw)
-    out_console.print(json.dumps(summary, indent=1, default=str))
+    if not ddp or os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
+        out_console.print(json.dumps(summary, indent=1, default=str))
+    if summary.get("interrupted"):  # train() said where it stopped; a script must not go on as if it finished
+        raise typer.Exit(130)
 
 
 @app.command("eval")
-@user_errors
+@user_errors(interrupted="interrupted; results finished before are kept, none was half-written; "
+                         "rerun (with --overwrite to redo the finished ones)")
 def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(20),
           baseline: Optional[str] = typer.Option(None, help="delta | gaussian | raytrace | all"),
           checkpoint: Optional[Path] = typer.Option(None, help="A trained runs/NAME/best.pt."),
@@ -258,12 +351,19 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
 
 
 @app.command()
-@user_errors
-def report(results: Path = typer.Option(Path("results")), store: Optional[Path] = typer.Option(DEFAULT_STORE),
+@user_errors(interrupted="interrupted; REPORT.md was not updated")
+def report(results: Path = typer.Option(Path("results")),
+           store: Optional[Path] = typer.Option(None, help=f"The store for the dataset section (default {DEFAULT_STORE}, if it exists)."),
            runs: Path = typer.Option(Path("runs"))):
     """Collect results/*.json into results/REPORT.md (Table 1 vs the paper, frames curve, panels)."""
+    from labelgen.nuscenes_io import DataError
     from occnet.report import write_report
-    path = write_report(results, store=store if store and store.exists() else None, runs_dir=runs)
+    if not results.is_dir():
+        raise DataError(f"--results {results}: results folder does not exist; run `occ eval` first"
+                        if not results.exists() else f"--results {results}: not a folder")
+    if store is not None and not store.exists():
+        raise DataError(f"--store {store}: store does not exist")
+    path = write_report(results, store=store or (DEFAULT_STORE if DEFAULT_STORE.exists() else None), runs_dir=runs)
     console.print(f"wrote {path}")
     out_console.print(Path(path).read_text().split("\n## ")[1] if "\n## " in Path(path).read_text() else "")
 

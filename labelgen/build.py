@@ -8,10 +8,12 @@ rest, and the result equals an uninterrupted build whatever the number of worker
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import time
+import uuid
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -207,14 +209,16 @@ def official_splits() -> dict:
 # ---------------------------------------------------------------- driver
 
 def _atomic_savez(path: Path, arrays: dict) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    # a temporary name of this process alone: a task the scheduler re-ran elsewhere while the first
+    # run still writes (a worker declared dead that is not) never shares the file it renames
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     with open(tmp, "wb") as f:
         np.savez(f, **arrays)
     os.replace(tmp, path)
 
 
 def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(path.name + ".tmp")
+    tmp = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
     tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
     os.replace(tmp, path)
 
@@ -336,6 +340,8 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
 def run_on_dask(scheduler: str, jobs: list, workers: int, on_done: Callable) -> None:
     """Stage scenes on a dask.distributed cluster. Each task writes its own staged file
     atomically, so a task retried after a worker died simply writes it again."""
+    if not jobs:  # everything staged already (a resumed build): no cluster to start
+        return
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:
@@ -352,8 +358,11 @@ def run_on_dask(scheduler: str, jobs: list, workers: int, on_done: Callable) -> 
             raise DataError(f"--scheduler {scheduler}: cannot reach the dask scheduler ({e})") from None
     else:
         raise DataError(f"--scheduler {scheduler!r}: expected 'dask' or tcp://host:port")
+    # keys name the build (its staging folder) too: two builds sharing a cluster never share a task
+    build_id = hashlib.sha1(str(Path(jobs[0][3]).resolve()).encode()).hexdigest()[:10] if jobs else ""
     try:
-        futures = [client.submit(_stage_scene, job, key=f"occ-stage-{job[0]:05d}-{job[1].token}", retries=3, pure=False)
+        futures = [client.submit(_stage_scene, job, key=f"occ-stage-{build_id}-{job[0]:05d}-{job[1].token}",
+                                 retries=3, pure=False)
                    for job in jobs]
         for fut in as_completed(futures):
             i, res = fut.result()

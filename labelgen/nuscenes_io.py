@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import DataError  # noqa: F401  (re-exported: callers catch it from here too)
+
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
           "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
 
@@ -20,10 +22,6 @@ RADAR_FIELDS = ("x", "y", "z", "dyn_prop", "id", "rcs", "vx", "vy", "vx_comp", "
                 "vx_rms", "vy_rms")
 # Column index of each radar field in the (N, 18) float32 array, as the devkit orders them.
 RADAR_COL = {name: i for i, name in enumerate(RADAR_FIELDS)}
-
-
-class DataError(Exception):
-    """A user's data problem; the message is one line naming the file and what is wrong."""
 
 
 def quat_to_rot(q) -> np.ndarray:

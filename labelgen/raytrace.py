@@ -124,3 +124,17 @@ def raytrace(obstacles: np.ndarray, origin: tuple[float, float]) -> np.ndarray:
     """Obstacle grid (rows, cols) -> FREE / OCCUPIED / UNOBSERVED labels (uint8), see module doc."""
     obs = np.ascontiguousarray(obstacles, dtype=np.uint8)
     return _raytrace(obs, float(origin[0]), float(origin[1]))
+
+
+@nb.njit(cache=True, parallel=True)
+def _raytrace_batch(obstacles, r0, c0, out):
+    for f in nb.prange(obstacles.shape[0]):
+        out[f] = _raytrace(obstacles[f], r0, c0)
+
+
+def raytrace_batch(obstacles: np.ndarray, origin: tuple[float, float]) -> np.ndarray:
+    """`raytrace` over a stack (N, rows, cols) of obstacle grids, frames in parallel."""
+    obs = np.ascontiguousarray(obstacles, dtype=np.uint8)
+    out = np.empty(obs.shape, np.uint8)
+    _raytrace_batch(obs, float(origin[0]), float(origin[1]), out)
+    return out

@@ -14,7 +14,7 @@ import zarr
 from zarr.codecs import BloscCodec
 
 from .grid import CLASS_NAMES, LABEL_CODES, GridSpec
-from .nuscenes_io import DataError
+from .errors import DataError
 
 SCHEMA_VERSION = 1
 CHUNK_FRAMES = 64
@@ -128,7 +128,38 @@ def open_store(path, need_complete: bool = True):
         raise DataError(f"{p}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
     if need_complete and not a.get("complete"):
         raise DataError(f"{p}: store is unfinished (an interrupted build); rerun `occ build-dataset` to finish it")
+    if need_complete:
+        _check_arrays(g, a, p)
     return g
+
+
+def _check_arrays(g, a: dict, p: Path) -> None:
+    """Every array of the schema is there, readable and of consistent length (metadata only)."""
+    damaged = "the store is damaged; rebuild it with `occ build-dataset --overwrite`"
+    frame_arrays = ["labels"] + [f"inputs/k{k}" for k in a.get("frames", [])] + \
+        [f"frames/{f}" for f in ("scene", "channel", "token", "timestamp", "split", "pose")]
+    point_arrays = [f"points/{f}" for f in POINT_FIELDS]
+    lengths = {}
+    for name in frame_arrays + ["points/offsets"] + point_arrays:
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                arr = g[name]
+        except Exception as e:  # KeyError when zarr.json is gone, JSON/metadata errors when it is garbled
+            raise DataError(f"{p}: array {name} is missing or unreadable ({type(e).__name__}); {damaged}") from None
+        if not isinstance(arr, zarr.Array):
+            raise DataError(f"{p}: {name} is not an array; {damaged}")
+        lengths[name] = arr.shape[0] if arr.shape else None
+    n = lengths["labels"]
+    for name in frame_arrays:
+        if lengths[name] != n:
+            raise DataError(f"{p}: {name} has {lengths[name]} frames, labels has {n}; {damaged}")
+    if lengths["points/offsets"] != n + 1:
+        raise DataError(f"{p}: points/offsets has {lengths['points/offsets']} rows, expected {n + 1}; {damaged}")
+    m = lengths[point_arrays[0]]
+    for name in point_arrays:
+        if lengths[name] != m:
+            raise DataError(f"{p}: {name} has {lengths[name]} points, {point_arrays[0]} has {m}; {damaged}")
 
 
 def store_identity(g, path) -> dict:

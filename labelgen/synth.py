@@ -93,8 +93,8 @@ AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
 CLUTTER_PER_SWEEP = 4.0       # mean random false alarms per radar sweep (rain, side lobes)
 # Most radar "clutter" over a road is not random: manholes, drains, joints and cat's eyes sit
 # below the lidar height band (so the labels call them free) and return again sweep after sweep.
-SCATTER_SPACING = 1.5         # m of road per road-surface scatterer (mean)
-SCATTER_PD = 0.35             # detection probability per sweep of a visible scatterer in range
+SCATTER_SPACING = 3.0         # m of road per road-surface scatterer (mean)
+SCATTER_PD = 0.12             # detection probability per sweep of a visible scatterer in range
 SCATTER_RANGE = 60.0          # m
 RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
                  "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
@@ -572,7 +572,8 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     # more sensitive channels also raise more false alarms (about x2 per +6 dB)
     nc = int(rng.poisson(CLUTTER_PER_SWEEP * 2.0 ** (gain_db / 6.0)))
     ci = rng.integers(0, nray, nc)
-    c_r = np.minimum(t[ci], 100.0) * rng.uniform(0.1, 0.95, nc)
+    # false alarms arise near real reflectors (side lobes, multipath), rarely in open near field
+    c_r = np.minimum(t[ci], 100.0) * rng.uniform(0.6, 0.98, nc)
     c_rcs = rng.uniform(-12.0, 1.0, nc)
 
     # persistent road-surface scatterers: visible (nearer than the first surface on their
@@ -823,10 +824,13 @@ def write_synth(out: Path, scenes: int = 24, seed: int = 0, version: str = "v1.0
     if out.exists() and not overwrite:
         raise DataError(f"{out}: already exists; pass --overwrite to replace it")
     if not out.parent.is_dir():
-        raise DataError(f"{out.parent}: parent folder of --out does not exist")
+        raise DataError(f"{out.parent}: parent folder of --out " +
+                        ("is a file, not a folder" if out.parent.exists() else "does not exist"))
     scenes, seed, duration = int(scenes), int(seed), float(duration)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
+        if progress is not None:
+            progress(0, scenes)
         for sub in ("samples", "sweeps"):
             for ch in ("LIDAR_TOP",) + RADAR_CHANNELS:
                 (tmp / sub / ch).mkdir(parents=True)

@@ -39,7 +39,7 @@ import numba as nb
 import numpy as np
 
 from labelgen.grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
-from labelgen.raytrace import _raytrace, raytrace, segment_cells
+from labelgen.raytrace import raytrace, raytrace_batch, segment_cells
 
 N_CLASSES = 3
 ISM_RULE = ("per sweep (oldest first) a cell gets l_occ * G if G > 0, else l_free if a line of sight of the "
@@ -371,12 +371,6 @@ def grid_search_l(occ: np.ndarray, free: np.ndarray, labels: np.ndarray,
 
 
 # ----------------------------------------------------------------------------- ray trace baseline
-@nb.njit(cache=True, parallel=True)
-def _raytrace_batch(inputs, r0, c0, out):
-    for f in nb.prange(inputs.shape[0]):
-        out[f] = _raytrace(inputs[f], r0, c0)
-
-
 def raytrace_baseline(inputs: np.ndarray, grid: GridSpec) -> np.ndarray:
     """Binary input grids (n, rows, cols) -> class codes (n, rows, cols) uint8 by labelgen's raytrace
     from the radar origin (GridSpec.origin_cell): free before the first occupied input cell along a
@@ -384,7 +378,4 @@ def raytrace_baseline(inputs: np.ndarray, grid: GridSpec) -> np.ndarray:
     inputs = np.ascontiguousarray(inputs, np.uint8)
     if inputs.ndim == 2:
         return raytrace(inputs, grid.origin_cell())
-    r0, c0 = grid.origin_cell()
-    out = np.empty(inputs.shape, np.uint8)
-    _raytrace_batch(inputs, float(r0), float(c0), out)
-    return out
+    return raytrace_batch(inputs, grid.origin_cell())

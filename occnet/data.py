@@ -5,6 +5,13 @@ chunks holding frames of the split in a seeded random order, `buffer_chunks` chu
 and their frames shuffled, then yielded. DataLoader workers take disjoint chunks
 (chunk i -> worker i % n_workers). Order and flips depend only on (seed, epoch, worker), so a
 run is reproducible and a resumed run sees the same stream as an uninterrupted one.
+
+Distributed training (rank r of world_size W): every rank builds the same shuffled stream and
+keeps the frames at positions j with j % W == r (the stream cut to a multiple of W, so every
+rank makes the same number of steps). Consecutive runs of B/W frames on the W ranks together
+are exactly the B consecutive frames a single process takes as one batch. This costs every
+rank a read of every chunk of the split (the frames of a shuffled pool come from all its
+chunks). Evaluation (train=False) needs no such match: ranks take disjoint chunks.
 """
 from __future__ import annotations
 
@@ -16,7 +23,8 @@ import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
 from labelgen.grid import CLASS_NAMES, IGNORE, GridSpec
-from labelgen.nuscenes_io import DataError
+from labelgen.errors import DataError
+from labelgen.store import open_store as open_complete_store
 
 SPLITS = {"train": 0, "val": 1, "test": 2}
 
@@ -27,15 +35,8 @@ def open_store(store, frames: int):
     Raises DataError (one line naming the store) when it is missing, incomplete or lacks inputs/k{K}.
     """
     store = Path(store)
-    if not store.exists():
-        raise DataError(f"{store}: store not found (build it with `occ build-dataset`)")
-    try:
-        g = zarr.open_group(str(store), mode="r")
-    except Exception as e:  # a folder that is not a zarr group
-        raise DataError(f"{store}: not a zarr store ({type(e).__name__}: {e})") from None
+    g = open_complete_store(store)  # missing / not a store / other schema / unfinished
     attrs = g.attrs.asdict()
-    if attrs.get("complete") is not True:
-        raise DataError(f"{store}: store is incomplete (attr complete={attrs.get('complete')!r}, expected true); rebuild it")
     have = sorted(int(k[1:]) for k in g["inputs"].keys()) if "inputs" in g else []
     if frames not in have:
         raise DataError(f"{store}: no inputs/k{frames} for --frames {frames}; the store has k in {have}")
@@ -76,11 +77,15 @@ class FrameStream(IterableDataset):
     train=True: chunks in seeded random order, frames shuffled within a pool of `buffer_chunks`
     chunks, horizontal flip (columns, y -> -y) with p=0.5. train=False: store order, no flip.
     cache=True reads the split into memory once, up front, instead of chunk by chunk per epoch.
-    Call set_epoch(e) before iterating an epoch.
+    Call set_epoch(e) before iterating an epoch. rank / world_size: this process's share under
+    distributed training (see the module docstring); len() stays the split's frame count.
     """
 
     def __init__(self, store, frames: int, split: str, train: bool, seed: int = 0,
-                 buffer_chunks: int = 4, cache: bool = False):
+                 buffer_chunks: int = 4, cache: bool = False, rank: int = 0, world_size: int = 1):
+        if not 0 <= rank < world_size:
+            raise ValueError(f"FrameStream: rank {rank} outside world_size {world_size}")
+        self.rank, self.world_size = rank, world_size
         g, _, _ = open_store(store, frames)
         self.store, self.key = str(store), f"inputs/k{frames}"
         self.idx = split_indices(g, split)
@@ -124,6 +129,12 @@ class FrameStream(IterableDataset):
         rng = np.random.default_rng([self.seed, self.epoch, wid])
         order = rng.permutation(len(self.groups)) if self.train else np.arange(len(self.groups))
         mine = order[order % nw == wid] if nw > 1 else order  # a fixed chunk -> worker map
+        W, r = self.world_size, self.rank
+        if W > 1 and not self.train:  # evaluation: disjoint chunks per rank
+            mine, W, r = mine[r::W], 1, 0
+        # train under W ranks: the stream's frame positions j < keep with j % W == r
+        keep = sum(len(self.groups[int(i)][1]) for i in mine) // W * W
+        j = 0
         step = self.buffer_chunks if self.train else 1
         for s in range(0, len(mine), step):
             parts = [self._read(int(i)) for i in mine[s:s + step]]
@@ -134,7 +145,9 @@ class FrameStream(IterableDataset):
                 x, y = x[perm], y[perm]
                 flip = rng.random(len(x)) < 0.5
                 x[flip], y[flip] = x[flip, :, ::-1], y[flip, :, ::-1]  # columns = y; mirror y -> -y
-            for i in range(len(x)):
+            pos = np.arange(j, j + len(x))
+            j += len(x)
+            for i in np.flatnonzero((pos % W == r) & (pos < keep)) if W > 1 else range(len(x)):
                 yield torch.from_numpy(np.ascontiguousarray(x[i])), torch.from_numpy(np.ascontiguousarray(y[i]))
 
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
-from labelgen.nuscenes_io import DataError
+from labelgen.errors import DataError
 from occnet import baselines as B
 from occnet import metrics
 from occnet.data import open_store, split_indices

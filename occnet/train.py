@@ -5,6 +5,15 @@ out/ holds config.json, metrics.jsonl (one JSON line per epoch), last.pt (every 
 best.pt (best val mIoU), all written atomically. `resume=True` continues from last.pt and ends
 where an uninterrupted run would (same weights and metrics on CPU). On CPU a run is
 deterministic for a (seed, workers) pair; another worker count batches frames differently.
+
+ddp=True (under torchrun): DistributedDataParallel over WORLD_SIZE processes. batch_size stays
+the global batch (each rank takes batch_size / W frames of the same shuffled stream, see
+occnet.data), BatchNorm uses global-batch statistics (occnet.distributed), the val confusion
+matrix and the train loss are summed over ranks, and rank 0 alone prints and writes out/. With a
+loss that is a per-frame mean (ce; wce when every frame has the same number of valid cells) the
+run follows the single-process run of the same flags up to float rounding. Lovasz-softmax treats
+the batch as one image; under DDP each rank's B/W frames are that image, so the objective is the
+mean of the ranks' Lovasz losses, not the Lovasz loss of the global batch.
 """
 from __future__ import annotations
 
@@ -21,7 +30,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from labelgen.grid import CLASS_NAMES, IGNORE
-from labelgen.nuscenes_io import DataError
+from labelgen.errors import DataError
+from occnet import distributed as D
 from occnet import metrics
 from occnet.data import FrameStream, class_counts, make_loader, open_store, split_indices
 from occnet.lovasz import lovasz_softmax
@@ -119,14 +129,30 @@ def _summary_line(m: dict, epochs: int, best: bool) -> str:
 def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: int = 12, batch_size: int = 16,
           lr: float = 0.05, loss: str = "lovasz", width: int | None = None, depth: int | None = None,
           preset: str | None = None, device: str = "auto", seed: int = 0, workers: int = 0, resume: bool = False,
-          cache: bool = False, overwrite: bool = False, console: Console | None = None) -> dict:
+          cache: bool = False, overwrite: bool = False, console: Console | None = None, ddp: bool = False) -> dict:
     """Train on store's `inputs/k{frames}` (train split), validate on its val split every epoch.
 
     width/depth override the preset ('small' when neither is given: width 8, depth 4; see
     occnet.model). Returns a summary dict: out, epochs_done, best_val_miou, best_epoch, last
-    (the final metrics line), interrupted.
+    (the final metrics line), interrupted. ddp: join torchrun's process group (see the module doc).
     """
     console = console or Console()
+    if not ddp:
+        return _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
+                      cache, overwrite, console, D.Dist(), resolve_device(device))
+    dist_, dev = D.init(resolve_device(device))
+    try:
+        if not dist_.main:
+            console = Console(quiet=True)
+        return _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
+                      cache, overwrite, console, dist_, dev)
+    finally:
+        D.close(dist_)
+
+
+def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
+           cache, overwrite, console, dist_: D.Dist, dev: torch.device) -> dict:
+    main, world = dist_.main, dist_.world_size
     store, out = Path(store), Path(out)
     if loss not in LOSSES:
         raise DataError(f"--loss {loss}: unknown loss; expected one of {', '.join(LOSSES)}")
@@ -139,24 +165,29 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
             raise DataError(f"{store}: no {s} frames in frames/split (found {n_split}); need train and val")
     hp = dict(PRESETS[preset or "small"])
     hp.update({k: v for k, v in (("width", width), ("depth", depth)) if v is not None})
-    dev = resolve_device(device)
+    if batch_size % world:
+        raise DataError(f"--batch-size {batch_size}: the global batch must divide evenly over {world} DDP processes")
     amp = dev.type == "cuda"
 
     # out/: a run there needs resume or overwrite
     existing = [f for f in RUN_FILES if (out / f).exists()]
     if resume and not (out / "last.pt").exists():
         raise DataError(f"{out / 'last.pt'}: nothing to resume (found {existing or 'no run'} in {out})")
-    if existing and not resume:
-        if not overwrite:
-            raise DataError(f"{out}: already holds a run ({', '.join(existing)}); pass --resume or --overwrite")
-        for f in existing:
-            (out / f).unlink()
-    out.mkdir(parents=True, exist_ok=True)
+    if existing and not resume and not overwrite:
+        raise DataError(f"{out}: already holds a run ({', '.join(existing)}); pass --resume or --overwrite")
+    D.barrier(dist_)  # every rank has looked at out/ before rank 0 changes it
+    if main:
+        if existing and not resume:
+            for f in existing:
+                (out / f).unlink()
+        out.mkdir(parents=True, exist_ok=True)
 
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
-    model = UNet(in_channels=1, n_classes=len(CLASS_NAMES), **hp).to(dev)
+    net = model = UNet(in_channels=1, n_classes=len(CLASS_NAMES), **hp).to(dev)
+    if world > 1:  # global-batch BatchNorm statistics (same parameters and state_dict keys)
+        net = model = D.convert_batchnorm(net, dev)
     cfg = {
         "store": str(store.resolve()),
         "store_identity": {"scenes": attrs.get("scenes"), "frames": attrs.get("frames"), "grid": attrs.get("grid"),
@@ -168,6 +199,8 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
         "loss": loss, "augment": {"hflip_p": 0.5}, "seed": int(seed), "workers": int(workers), "cache": bool(cache),
         "device": str(dev), "amp": amp, "torch": torch.__version__,
     }
+    if dist_.active:
+        cfg["ddp"] = {"world_size": world, "backend": dist_.backend, "batch_per_rank": batch_size // world}
     opt = torch.optim.SGD(model.parameters(), lr=lr, momentum=MOMENTUM)
     sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, **PLATEAU)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
@@ -187,20 +220,25 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
         _set_rng_state(ck["rng"])
         # drop metric lines of epochs after the checkpoint (an interrupted save)
         lines = (out / "metrics.jsonl").read_text().splitlines() if (out / "metrics.jsonl").exists() else []
-        (out / "metrics.jsonl").write_text("".join(l + "\n" for l in lines if json.loads(l)["epoch"] <= start))
+        if main:
+            (out / "metrics.jsonl").write_text("".join(l + "\n" for l in lines if json.loads(l)["epoch"] <= start))
         console.print(f"resuming {out} after epoch {start} (best val mIoU {best:.4f} at epoch {best_epoch})")
     if loss == "wce" and cfg.get("class_weights") is None:
         counts = class_counts(g, split_indices(g, "train"))
         cfg["class_weights"] = class_weights(counts)
         cfg["class_weights_method"] = f"N/(3 n_c) from train-split label counts {counts.tolist()}"
-    (out / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
+    if main:
+        (out / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
     loss_fn = make_loss(loss, cfg.get("class_weights"), dev)
+    if dist_.active:  # DDP averages the gradients over ranks; `net` is the bare module (eval, state_dict)
+        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    train_ds = FrameStream(store, frames, "train", train=True, seed=seed, cache=cache)
-    val_ds = FrameStream(store, frames, "val", train=False, seed=seed, cache=cache)
+    share = dict(rank=dist_.rank, world_size=world)
+    train_ds = FrameStream(store, frames, "train", train=True, seed=seed, cache=cache, **share)
+    val_ds = FrameStream(store, frames, "val", train=False, seed=seed, cache=cache, **share)
     pin = dev.type == "cuda"
-    train_dl = make_loader(train_ds, batch_size, workers, pin)
-    val_dl = make_loader(val_ds, batch_size, workers, pin)
+    train_dl = make_loader(train_ds, batch_size // world, workers, pin)
+    val_dl = make_loader(val_ds, batch_size // world, workers, pin)
     console.print(f"training {out}: K={frames}, {n_split['train']} train / {n_split['val']} val frames, "
                   f"model {cfg['model']}, loss {loss}, device {dev}{' (amp)' if amp else ''}")
 
@@ -226,11 +264,13 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
                     scaler.step(opt)
                     scaler.update()
                     tot, n = tot + l.item() * len(x), n + len(x)
-                    rate = n / (time.time() - t0)
-                    prog.update(task, advance=len(x),
+                    rate = n * world / (time.time() - t0)
+                    prog.update(task, advance=len(x) * world,
                                 description=f"epoch {epoch + 1}/{epochs} loss {tot / n:.4f} {rate:.0f} samples/s")
             train_s = time.time() - t0
-            cm = evaluate(model, val_dl, dev, amp)
+            tot, n = D.all_sum(dist_, [tot, n]).tolist()
+            n = int(n)
+            cm = D.all_sum(dist_, evaluate(net, val_dl, dev, amp), torch.int64).numpy()  # summed, then IoU
             s = metrics.summary(cm)
             sched.step(s["miou"])
             last = {"epoch": epoch + 1, "train_loss": tot / max(n, 1), "val_iou": s["iou"], "val_miou": s["miou"],
@@ -238,20 +278,21 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
             improved = s["miou"] > best
             if improved:
                 best, best_epoch = s["miou"], epoch + 1
-            ck = {"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+            ck = {"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                   "scaler": scaler.state_dict() if amp else None, "epoch": epoch + 1, "best": best,
                   "best_epoch": best_epoch, "rng": _rng_state(), "config": cfg, "metrics": last}
             # metrics first, last.pt last: an interrupted save re-runs the epoch on resume
-            with open(out / "metrics.jsonl", "a") as f:
-                f.write(json.dumps(last) + "\n")
-            if improved:
-                save_atomic(ck, out / "best.pt")
-            save_atomic(ck, out / "last.pt")
+            if main:
+                with open(out / "metrics.jsonl", "a") as f:
+                    f.write(json.dumps(last) + "\n")
+                if improved:
+                    save_atomic(ck, out / "best.pt")
+                save_atomic(ck, out / "last.pt")
             done = epoch + 1
             console.print(_summary_line(last, epochs, improved))
     except KeyboardInterrupt:
         interrupted = True
-        for f in ("last.pt.tmp", "best.pt.tmp"):
+        for f in ("last.pt.tmp", "best.pt.tmp") if main else ():
             (out / f).unlink(missing_ok=True)
         console.print(f"[yellow]interrupted in epoch {epoch + 1}; " + (
             f"{out / 'last.pt'} holds epoch {done}; continue with --resume[/]" if done else "no epoch completed[/]"))
