@@ -22,7 +22,7 @@ app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=N
                   help="occ: radar occupancy grids learned from lidar (Sless et al. 2019) on nuScenes-format data.\n\n"
                        "Typical run: occ synth; occ build-dataset --frames 1,5,10,20; occ train; "
                        "occ eval --baseline all; occ report.")
-console = Console(stderr=True)
+console = Console(stderr=True, soft_wrap=True)  # a message stays one line, whatever the width
 out_console = Console()
 
 DEFAULT_SYNTH = Path("data/synth")
@@ -48,18 +48,20 @@ def _path_error(e: OSError, fn, kw: dict) -> str | None:
         return None  # mkdir of an existing folder: a bug, not the user's path
     else:
         why = (e.strerror or type(e).__name__).lower()
-    if f != blocker:
-        why = f"cannot write {f}: {why}"
-    fa = f.absolute()
-    for name, par in pyinspect.signature(fn).parameters.items():  # the flag whose path it is, if any
+    fa, best = f.absolute(), None
+    for name, par in pyinspect.signature(fn).parameters.items():  # the path flag it is about: nearest one
         v = kw.get(name)
         if isinstance(v, Path):
             va = v.absolute()
-            if fa == va or va in fa.parents or fa in va.parents or fa.parent == va.parent:
+            common = next((i for i, (x, y) in enumerate(zip(fa.parts, va.parts)) if x != y), min(len(fa.parts), len(va.parts)))
+            if common >= len(va.parts) - 1 and (best is None or common > best[0]):  # f is v, in v, or beside v
                 d = par.default
-                if isinstance(d, typer.models.OptionInfo):
-                    return f"{(d.param_decls or ('--' + name.replace('_', '-'),))[0]} {v}: {why}"
-                return f"{v}: {why}"
+                flag = (d.param_decls or ("--" + name.replace("_", "-"),))[0] if isinstance(d, typer.models.OptionInfo) else ""
+                best = (common, f"{flag} {v}".strip(), fa == va)
+    if f != blocker and not (best and best[2]):
+        why = f"cannot write {f}: {why}"
+    if best:
+        return f"{best[1]}: {why}"
     return why if f != blocker else f"{f}: {why}"
 
 
@@ -275,6 +277,7 @@ def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typ
     """Render lidar ground truth of a few target frames with the radar points overlaid (paper colours)."""
     from labelgen.show import render_scene_labels
     _missing_dataroot(dataroot, version)
+    out.parent.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after the rendering
     path = render_scene_labels(dataroot, version, scene, out, n_frames=frames, k=k)
     console.print(f"wrote {path}")
 
@@ -299,6 +302,8 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           overwrite: bool = typer.Option(False, help="Replace an existing run in --out."),
           ddp: bool = typer.Option(False, help="DistributedDataParallel under torchrun (--batch-size is the global batch).")):
     """Train the occupancy U-Net (SGD, Lovász-softmax) from the store; writes runs/NAME/."""
+    from labelgen.store import open_store
+    open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet.train import train as run
     kw = dict(epochs=epochs, batch_size=batch_size, lr=lr, loss=loss, preset=preset, device=device, seed=seed,
               workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp)
@@ -325,9 +330,16 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
           overwrite: bool = typer.Option(False, help="Replace existing result files.")):
     """Evaluate baselines and/or a trained net on the test split: IoU per class, mIoU, per channel and range."""
     from labelgen.nuscenes_io import DataError
-    from occnet import evaluate as E
+    from labelgen.store import open_store
     if not (baseline or checkpoint or frames_sweep):
         raise DataError("occ eval: pass --baseline, --checkpoint or --frames-sweep")
+    open_store(store)  # a missing or damaged store: one line now, before torch is even imported
+    if checkpoint and not checkpoint.is_file():
+        raise DataError(f"{checkpoint}: checkpoint not found (train one with `occ train`)")
+    if baseline and baseline != "all" and baseline not in ("delta", "gaussian", "raytrace"):
+        raise DataError(f"--baseline {baseline!r}: expected delta, gaussian, raytrace or all")
+    results.mkdir(parents=True, exist_ok=True)  # an unusable --results fails now, not after the evaluation
+    from occnet import evaluate as E
     done = []
     if baseline:
         names = ["delta", "gaussian", "raytrace"] if baseline == "all" else [baseline]

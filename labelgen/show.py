@@ -10,6 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .errors import DataError
 from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
 
 PAPER_GRAY = np.zeros(256, np.uint8)
@@ -58,7 +59,7 @@ def write_png(path: Path, img: np.ndarray) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.png")
     if not cv2.imwrite(str(tmp), img):
-        raise OSError(f"{path}: could not write PNG")
+        raise DataError(f"{path}: could not write the PNG (is {path.parent} a writable folder?)")
     os.replace(tmp, path)
     return path
 

@@ -380,6 +380,13 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
               for k, lab in ROWS if k in table] + [""]
     out = results_dir / "REPORT.md"
     tmp = out.with_name("REPORT.md.tmp")
-    tmp.write_text("\n".join(L) + "\n")
-    tmp.replace(out)
+    try:
+        tmp.write_text("\n".join(L) + "\n")
+        tmp.replace(out)
+    except BaseException:  # interrupted: the old REPORT.md (if any) stays, no half-written one
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+        raise
     return out

@@ -206,7 +206,11 @@ def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, prese
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     start, best, best_epoch = 0, -1.0, 0
     if resume:
-        ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+        try:
+            ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
+        except Exception as e:  # truncated / not a checkpoint: one line, not a traceback
+            raise DataError(f"{out / 'last.pt'}: cannot load checkpoint ({type(e).__name__}: {e}); "
+                            f"start over with --overwrite") from None
         _check_same(ck["config"], cfg, out / "last.pt")
         if ck["config"].get("store_identity", {}).get("scenes") != cfg["store_identity"]["scenes"]:
             console.print(f"[yellow]warning: {store} lists other scenes than the store last.pt was trained on[/]")

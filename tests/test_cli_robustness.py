@@ -1,0 +1,420 @@
+"""Robustness sweep of the `occ` CLI, run as a user would: a subprocess per command.
+
+Every command, given a missing path, a wrong --version, a corrupt file, an output folder it cannot
+write, or interrupted mid-run, must end with a non-zero exit (2 for a user's mistake, 130 for an
+interrupt), no traceback, one clear last line on stderr naming the path or flag, and no partial
+output that looks finished.
+
+Tiny data throughout: fake stores on a 64 x 16 grid, a 2-scene 2 s synthetic dataroot, and a
+symlinked copy of the real nuScenes scene (read-only, ../shared/nuscenes-real) where one file at a
+time is replaced by a corrupt copy.
+"""
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from fake_store import make_fake_store  # noqa: E402
+from labelgen.grid import GridSpec  # noqa: E402
+
+REAL = Path(os.environ.get("OCC_NUSCENES_REAL", "/work/shared/nuscenes-real"))
+MINI = "v1.0-mini"
+SMALL = GridSpec(x_max=25.6, y_min=-3.2, y_max=3.2, res=0.4)  # 64 x 16 cells: an epoch in about a second
+NET = ["--frames", "20", "--width", "4", "--depth", "2", "--device", "cpu", "--batch-size", "2"]
+need_real = pytest.mark.skipif(not (REAL / MINI).is_dir(), reason=f"real nuScenes scene not at {REAL}")
+
+
+# ---------------------------------------------------------------- helpers
+
+def _sigint_default():  # a shell's background job ignores SIGINT; the CLI must see it as a user would
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    return {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR") or str(tmp_path_factory.mktemp("numba")),
+            "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def occ(env, *args, timeout=120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=timeout, preexec_fn=_sigint_default)
+
+
+def start(env, *args, stderr):
+    return subprocess.Popen([sys.executable, "-m", "cli", *map(str, args)], cwd=REPO, env=env,
+                            stdout=subprocess.DEVNULL, stderr=stderr, preexec_fn=_sigint_default)
+
+
+def wait_for(cond, proc, what, limit=60.0):
+    t0 = time.time()
+    while not cond():
+        assert proc.poll() is None, f"the command ended (rc {proc.returncode}) before {what}"
+        assert time.time() - t0 < limit, f"no {what} after {limit} s"
+        time.sleep(0.01)
+
+
+def user_error(res: subprocess.CompletedProcess, *names, strict: bool = True) -> str:
+    """Exit 2, no traceback, one `error:` line, last on stderr, naming every one of `names`.
+    strict: it is the only non-empty stderr line (the command failed before doing any work)."""
+    assert res.returncode == 2, (res.returncode, res.stderr[-3000:])
+    assert "Traceback" not in res.stderr + res.stdout, res.stderr[-3000:]
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert lines and lines[-1].startswith("error:"), res.stderr[-3000:]
+    assert sum(ln.startswith("error:") for ln in lines) == 1, res.stderr
+    if strict:
+        assert len(lines) == 1, res.stderr
+    for n in names:
+        assert str(n) in lines[-1], (str(n), lines[-1])
+    return lines[-1]
+
+
+def leftovers(folder: Path) -> list[str]:
+    """Temporary files that could be taken for results."""
+    return sorted(str(p) for p in Path(folder).rglob("*") if ".tmp" in p.name)
+
+
+def symlinked_copy(src: Path, dst: Path) -> Path:
+    """dst mirrors src: real folders, every file a symlink (so a file can be swapped without touching src)."""
+    for d, dirs, files in os.walk(src):
+        rel = Path(d).relative_to(src)
+        (dst / rel).mkdir(parents=True, exist_ok=True)
+        for f in files:
+            os.symlink(Path(d) / f, dst / rel / f)
+    return dst
+
+
+def corrupt(link: Path, data: bytes) -> None:
+    """Replace a symlinked file by a regular file holding data."""
+    link.unlink()
+    link.write_bytes(data)
+
+
+# ---------------------------------------------------------------- fixtures (module scope: built once)
+
+@pytest.fixture(scope="module")
+def fake(tmp_path_factory) -> Path:
+    """40 frames (24 train / 8 val / 8 test), K 1 and 20, small grid."""
+    return make_fake_store(tmp_path_factory.mktemp("fake") / "fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    from labelgen.synth import write_synth
+    return write_synth(tmp_path_factory.mktemp("synth") / "root", scenes=2, duration=2.0)
+
+
+@pytest.fixture()
+def blocked(tmp_path) -> Path:
+    """A path under which nothing can be written: a folder of mode 0o555, or, where chmod does not
+    stop writes (root), a regular file (a folder cannot be made beneath it, whoever you are)."""
+    d = tmp_path / "ro"
+    d.mkdir()
+    d.chmod(0o555)
+    try:
+        (d / "probe").touch()
+    except PermissionError:
+        yield d
+        d.chmod(0o755)
+        return
+    (d / "probe").unlink()
+    d.chmod(0o755)
+    d.rmdir()
+    d.write_text("a regular file, not a folder\n")
+    yield d
+
+
+# ---------------------------------------------------------------- missing paths
+
+@pytest.mark.parametrize("cmd", ["synth", "build-dataset", "show-labels", "inspect", "train", "eval-store",
+                                 "eval-checkpoint", "report-results", "report-store"])
+def test_missing_path(env, fake, tmp_path, cmd):
+    nope = tmp_path / "does-not-exist"
+    args = {
+        "synth": ["synth", "--out", nope / "root", "--scenes", 1, "--duration", 1.0],
+        "build-dataset": ["build-dataset", "--dataroot", nope, "--out", tmp_path / "s.zarr"],
+        "show-labels": ["show-labels", "--dataroot", nope, "--out", tmp_path / "l.png"],
+        "inspect": ["inspect", nope],
+        "train": ["train", "--store", nope, "--out", tmp_path / "run", "--epochs", 1, *NET],
+        "eval-store": ["eval", "--store", nope, "--baseline", "raytrace", "--results", tmp_path / "res"],
+        "eval-checkpoint": ["eval", "--store", fake, "--checkpoint", nope, "--results", tmp_path / "res"],
+        "report-results": ["report", "--results", nope],
+        "report-store": ["report", "--results", tmp_path, "--store", nope],
+    }[cmd]
+    user_error(occ(env, *args), nope)
+    assert not nope.exists()
+    assert not (tmp_path / "s.zarr").exists() and not (tmp_path / "l.png").exists()
+    assert not (tmp_path / "run").exists() and not list(tmp_path.glob("res/*.json"))
+
+
+# ---------------------------------------------------------------- wrong --version / schema
+
+@need_real
+@pytest.mark.parametrize("cmd", ["build-dataset", "show-labels"])
+def test_wrong_version(env, tmp_path, cmd):
+    out = ["--out", tmp_path / ("s.zarr" if cmd == "build-dataset" else "l.png")]
+    line = user_error(occ(env, cmd, "--dataroot", REAL, "--version", "v1.0-trainval", *out))
+    assert "v1.0-trainval" in line and "--version" in line and MINI in line  # what was asked, what is there
+    assert not list(tmp_path.iterdir())
+
+
+def test_bad_synth_version(env, tmp_path):
+    user_error(occ(env, "synth", "--out", tmp_path / "root", "--version", "a/b", "--scenes", 1), "--version", "a/b")
+    assert not list(tmp_path.iterdir())
+
+
+def test_store_of_another_schema_version(env, fake, tmp_path):
+    s = tmp_path / "other.zarr"
+    shutil.copytree(fake, s)
+    zarr.open_group(str(s), mode="r+").attrs["schema_version"] = 99
+    user_error(occ(env, "inspect", s), s, "schema_version 99")
+
+
+# ---------------------------------------------------------------- corrupt files
+
+@need_real
+def test_truncated_json_table(env, tmp_path):
+    root = symlinked_copy(REAL, tmp_path / "root")
+    table = root / MINI / "sample_data.json"
+    corrupt(table, table.read_bytes()[: len(table.read_bytes()) // 2])
+    for cmd, out in (("build-dataset", tmp_path / "s.zarr"), ("show-labels", tmp_path / "l.png")):
+        line = user_error(occ(env, cmd, "--dataroot", root, "--version", MINI, "--out", out), table)
+        assert "JSON" in line
+        assert not out.exists()
+
+
+@need_real
+def test_corrupt_radar_pcd(env, tmp_path):
+    root = symlinked_copy(REAL, tmp_path / "root")
+    pcd = sorted((root / "samples" / "RADAR_FRONT").iterdir())[2]
+    data = pcd.read_bytes()
+    corrupt(pcd, data[:1000])  # header intact, points cut short (~4.7 kB of records follow it)
+    out = tmp_path / "s.zarr"
+    line = user_error(occ(env, "build-dataset", "--dataroot", root, "--version", MINI, "--out", out, "--frames", 1),
+                      pcd, strict=False)
+    assert "truncated" in line
+    assert not out.exists()  # a .partial folder (the staging area) may stay; no store
+    corrupt(pcd, b"not a point cloud\n")
+    line = user_error(occ(env, "show-labels", "--dataroot", root, "--version", MINI, "--out", tmp_path / "l.png",
+                          "--frames", 1, "--k", 1), pcd)
+    assert "PCD" in line and not (tmp_path / "l.png").exists()
+
+
+def _damage(fake: Path, tmp_path: Path, how: str) -> Path:
+    s = tmp_path / f"{how}.zarr"
+    shutil.copytree(fake, s)
+    if how == "no-array-meta":
+        (s / "labels" / "zarr.json").unlink()
+    elif how == "garbled-array-meta":
+        (s / "frames" / "split" / "zarr.json").write_text('{"zarr_format": 3, "node_ty')
+    elif how == "garbled-root-meta":
+        (s / "zarr.json").write_bytes((s / "zarr.json").read_bytes()[:40])
+    elif how == "garbage-chunk":
+        chunk = next(p for p in sorted((s / "labels").rglob("*")) if p.is_file() and p.name != "zarr.json")
+        chunk.write_bytes(np.random.default_rng(0).bytes(64))
+    elif how == "truncated-chunk":
+        chunk = next(p for p in sorted((s / "inputs" / "k20").rglob("*")) if p.is_file() and p.name != "zarr.json")
+        chunk.write_bytes(chunk.read_bytes()[:20])
+    return s
+
+
+@pytest.mark.parametrize("how,cmd", [("no-array-meta", "inspect"), ("no-array-meta", "train"),
+                                     ("no-array-meta", "eval"), ("garbled-array-meta", "inspect"),
+                                     ("garbled-root-meta", "eval"), ("garbage-chunk", "inspect"),
+                                     ("truncated-chunk", "eval")])
+def test_corrupt_store(env, fake, tmp_path, how, cmd):
+    s = _damage(fake, tmp_path, how)
+    args = {"inspect": ["inspect", s],
+            "train": ["train", "--store", s, "--out", tmp_path / "run", "--epochs", 1, *NET],
+            "eval": ["eval", "--store", s, "--baseline", "raytrace", "--frames", 20, "--results", tmp_path / "res"]}[cmd]
+    line = user_error(occ(env, *args), s)
+    assert ("damaged" in line or "not a Zarr store" in line), line
+    assert not (tmp_path / "run" / "last.pt").exists() and not list(tmp_path.glob("res/*"))
+
+
+def test_corrupt_chunk_while_training(env, fake, tmp_path):
+    """The chunk is read once training has started: the error is still the one last line, and
+    the run folder holds no checkpoint."""
+    s = _damage(fake, tmp_path, "garbage-chunk")
+    run = tmp_path / "run"
+    user_error(occ(env, "train", "--store", s, "--out", run, "--epochs", 1, *NET), s, "damaged", strict=False)
+    assert not (run / "last.pt").exists() and not (run / "best.pt").exists() and not leftovers(run)
+
+
+def test_corrupt_checkpoint(env, fake, tmp_path):
+    bad = tmp_path / "best.pt"
+    bad.write_bytes(np.random.default_rng(1).bytes(4096))
+    user_error(occ(env, "eval", "--store", fake, "--checkpoint", bad, "--results", tmp_path / "res"), bad)
+    assert not list(tmp_path.glob("res/*"))
+    # a run whose last.pt is garbage: --resume says so in one line
+    run = tmp_path / "run"
+    run.mkdir()
+    shutil.copy(bad, run / "last.pt")
+    user_error(occ(env, "train", "--store", fake, "--out", run, "--epochs", 2, "--resume", *NET),
+               run / "last.pt", "--overwrite")
+
+
+# ---------------------------------------------------------------- an output folder that cannot be written
+
+@pytest.mark.parametrize("cmd", ["synth", "build-dataset", "show-labels", "train", "eval", "report"])
+def test_unwritable_output(env, fake, blocked, cmd):
+    if cmd in ("build-dataset", "show-labels") and not (REAL / MINI).is_dir():
+        pytest.skip(f"real nuScenes scene not at {REAL}")
+    args, out = {
+        "synth": (["synth", "--scenes", 1, "--duration", 1.0, "--out"], blocked / "root"),
+        "build-dataset": (["build-dataset", "--dataroot", REAL, "--version", MINI, "--frames", 1, "--out"], blocked / "s.zarr"),
+        "show-labels": (["show-labels", "--dataroot", REAL, "--version", MINI, "--frames", 1, "--k", 1, "--out"],
+                        blocked / "l.png"),
+        "train": (["train", "--store", fake, "--epochs", 1, *NET, "--out"], blocked / "run"),
+        "eval": (["eval", "--store", fake, "--baseline", "raytrace", "--frames", 20, "--results"], blocked / "res"),
+        "report": (["report", "--store", fake, "--results"], blocked),
+    }[cmd]
+    line = user_error(occ(env, *args, out), blocked)
+    assert ("--results" if cmd in ("eval", "report") else "--out") in line
+    if blocked.is_dir():
+        assert not out.exists() or (cmd == "report" and not (out / "REPORT.md").exists())
+        assert not [p for p in blocked.iterdir()], "something was written into the read-only folder"
+
+
+def test_path_error_line_names_the_flag(tmp_path):
+    """What a permission error (not reproducible as root) turns into: one line with flag and path."""
+    import cli
+    e = PermissionError(errno.EACCES, "Permission denied", str(tmp_path / "ro" / "s.zarr.partial"))
+    line = cli._path_error(e, cli.build_dataset, {"dataroot": tmp_path / "root", "out": tmp_path / "ro" / "s.zarr"})
+    assert line == f"--out {tmp_path / 'ro' / 's.zarr'}: cannot write {tmp_path / 'ro' / 's.zarr.partial'}: permission denied"
+    # an OSError that is not about a path the user can fix is not swallowed
+    assert cli._path_error(OSError(errno.EIO, "Input/output error", str(tmp_path)), cli.build_dataset, {}) is None
+    assert cli._path_error(FileExistsError(errno.EEXIST, "File exists", str(tmp_path)), cli.build_dataset, {}) is None
+
+
+# ---------------------------------------------------------------- interrupted runs
+
+def test_sigint_train(env, fake, tmp_path):
+    run, err = tmp_path / "run", tmp_path / "stderr"
+    with open(err, "w") as fh:
+        proc = start(env, "train", "--store", fake, "--out", run, "--epochs", 50, *NET, stderr=fh)
+        try:
+            wait_for(lambda: "epoch 1/50" in err.read_text(), proc, "epoch 1 finished", limit=90)
+            time.sleep(0.3)  # into epoch 2
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    text = err.read_text()
+    assert proc.returncode == 130, text[-3000:]
+    assert "Traceback" not in text
+    last = [ln for ln in text.splitlines() if ln.strip()][-1]
+    assert "interrupted" in last and "--resume" in last, text[-2000:]
+    assert not leftovers(run) and not (run / "best.pt.tmp").exists() and not (run / "last.pt.tmp").exists()
+    import torch
+    ck = torch.load(run / "last.pt", map_location="cpu", weights_only=False)  # whole and loadable
+    done = ck["epoch"]
+    assert done >= 1 and ck["metrics"]["epoch"] == done
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(ln)["epoch"] for ln in lines][:done] == list(range(1, done + 1))
+    # it resumes from there and finishes
+    res = occ(env, "train", "--store", fake, "--out", run, "--epochs", done + 1, "--resume", *NET)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert torch.load(run / "last.pt", map_location="cpu", weights_only=False)["epoch"] == done + 1
+
+
+def _has_files(folder: Path) -> bool:
+    try:
+        return any(p.is_file() for p in folder.rglob("*"))
+    except OSError:  # renamed away meanwhile
+        return False
+
+
+def test_sigkill_synth(env, tmp_path):
+    out = tmp_path / "root"
+    cmd = ["synth", "--out", out, "--scenes", 3, "--duration", 2.0]
+    proc = start(env, *cmd, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: any(p.name.startswith(".root.tmp-") and _has_files(p / "samples") for p in tmp_path.iterdir()),
+                 proc, "synth started writing")
+        proc.kill()
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert not out.exists()  # only the hidden temporary folder beside it
+    assert all(p.name.startswith(".root.tmp-") for p in tmp_path.iterdir())
+    res = occ(env, *cmd)
+    assert res.returncode == 0, res.stderr[-3000:]
+    scenes = json.loads((out / "v1.0-synth" / "scene.json").read_text())
+    assert len(scenes) == 3
+
+
+def test_sigkill_build_dataset(env, synth_root, tmp_path):
+    out = tmp_path / "s.zarr"
+    staging = tmp_path / "s.zarr.partial" / "scenes"
+    cmd = ["build-dataset", "--dataroot", synth_root, "--out", out, "--frames", 1, "--split", "test"]
+    proc = start(env, *cmd, stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: staging.is_dir() and any(p.name.endswith((".npz", ".excluded.json")) for p in staging.iterdir()),
+                 proc, "a scene was staged")
+        proc.kill()
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == -signal.SIGKILL
+    assert not out.exists() and staging.is_dir()  # no store at --out, the staging area is kept
+    res = occ(env, *cmd)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert not (tmp_path / "s.zarr.partial").exists()
+    from labelgen.store import open_store
+    assert open_store(out).attrs["complete"] is True
+    user_error(occ(env, *cmd), out, "--overwrite")  # a finished store is not rebuilt silently
+
+
+def test_sigint_eval(env, tmp_path):
+    # default grid: the Gaussian ISM's grid search takes long enough to be interrupted in
+    store = make_fake_store(tmp_path / "fake.zarr", n_frames=40, frames=(20,))
+    res_dir, err = tmp_path / "res", tmp_path / "stderr"
+    with open(err, "w") as fh:
+        proc = start(env, "eval", "--store", store, "--baseline", "all", "--frames", 20, "--results", res_dir, stderr=fh)
+        try:
+            wait_for(lambda: (res_dir / "delta_k20.json").exists(), proc, "delta_k20.json written", limit=90)
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    text = err.read_text()
+    assert proc.returncode == 130, text[-3000:]
+    assert "Traceback" not in text and "interrupted" in text.splitlines()[-1]
+    assert not leftovers(res_dir)
+    for f in res_dir.glob("*.json"):  # whatever is there is whole
+        assert "miou" in json.loads(f.read_text()), f
+    assert not (res_dir / "raytrace_k20.json").exists()
+
+
+def test_interrupted_result_write_leaves_nothing(tmp_path, monkeypatch):
+    """An interrupt between writing the temporary file and the rename: neither a half-written
+    result nor the temporary file is left."""
+    from occnet import evaluate as E
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(E.os, "replace", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        E.write_json_atomic(tmp_path / "raytrace_k20.json", {"miou": 0.5})
+    assert list(tmp_path.iterdir()) == []
