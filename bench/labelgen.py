@@ -357,7 +357,38 @@ def run(args):
           f"with aggregation; naive {t_naive * 1e3:.0f} ms; speed-up {t_naive / (t_ours / len(sweeps)):.0f}x")
     print(f"CPU-time ratio (best of {args.repeat} each, robust to other load on the machine): "
           f"ours {c_ours * 1e3:.1f} ms / io floor {c_io * 1e3:.1f} ms = {c_ours / c_io:.2f}")
+    cold = cold_cache_ratio(paths, scene, params, grid, sweeps)
+    if cold:
+        print(f"cold page cache (caches dropped before each, best of 2): io floor {fmt_ms(cold[0])}, "
+              f"ours {fmt_ms(cold[1])}: ours / io floor = {cold[1] / cold[0]:.2f}")
+    else:
+        print("cold page cache: not measured (needs root to write /proc/sys/vm/drop_caches)")
     print(f"labelgen per-scene time / io-floor time: {t_ours / t_io:.2f}")
+
+
+def drop_page_cache() -> bool:
+    """Drop the Linux page cache (root only); False where that is not allowed."""
+    try:
+        os.sync()
+        with open("/proc/sys/vm/drop_caches", "w") as f:
+            f.write("3\n")
+        return True
+    except OSError:
+        return False
+
+
+def cold_cache_ratio(paths, scene, params, grid, sweeps, repeat=2):
+    """(io floor, ours) wall seconds with the lidar files read from disk, not from memory:
+    what a first pass over a real dataset on disk costs."""
+    floors, ours = [], []
+    for _ in range(repeat):
+        if not drop_page_cache():
+            return None
+        floors.append(io_floor(paths)[0])
+        drop_page_cache()
+        t_agg, t_frames, *_ = label_scene(scene, params, grid, sweeps)
+        ours.append(t_agg + t_frames)
+    return min(floors), min(ours)
 
 
 if __name__ == "__main__":

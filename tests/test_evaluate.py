@@ -104,12 +104,12 @@ def test_baseline_is_deterministic(store, tmp_path):
 def test_data_errors(store, tmp_path):
     with pytest.raises(DataError, match=r"no inputs/k5 .*\[1, 20\]"):
         E.evaluate_baseline(store, "raytrace", 5, tmp_path)
-    with pytest.raises(DataError, match="not found"):
+    with pytest.raises(DataError, match="does not exist"):
         E.evaluate_baseline(tmp_path / "nope.zarr", "raytrace", 20, tmp_path)
     with pytest.raises(DataError, match="unknown"):
         E.evaluate_baseline(store, "beam", 20, tmp_path)
     inc = make_fake_store(tmp_path / "inc.zarr", n_frames=16, complete=False)
-    with pytest.raises(DataError, match="incomplete"):
+    with pytest.raises(DataError, match="unfinished"):
         E.evaluate_baseline(inc, "raytrace", 20, tmp_path)
     with pytest.raises(DataError, match="checkpoint not found"):
         E.evaluate_checkpoint(store, tmp_path / "missing.pt", tmp_path)

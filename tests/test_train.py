@@ -193,7 +193,7 @@ def test_bad_inputs(store, tmp_path):
     with pytest.raises(DataError, match="does not exist"):
         train(tmp_path / "nope.zarr", 20, tmp_path / "o", **q)
     inc = make_fake_store(tmp_path / "inc.zarr", n_frames=40, frames=(20,), complete=False)
-    with pytest.raises(DataError, match="incomplete"):
+    with pytest.raises(DataError, match="unfinished"):
         train(inc, 20, tmp_path / "o", **q)
     with pytest.raises(DataError, match=r"no inputs/k5.*\[1, 20\]"):
         train(store, 5, tmp_path / "o", **q)
