@@ -9,7 +9,7 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # The synthetic study `make all` runs (sized to finish in ~20 min on 2 CPU cores).
 SCENES  ?= 24
 KS      ?= 1,5,10,20
-EPOCHS  ?= 12
+EPOCHS  ?= 8
 SYNTH   := data/synth
 STORE   := data/store.zarr
 RESULTS := results
