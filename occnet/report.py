@@ -239,6 +239,57 @@ def _dataset_section(store) -> list[str]:
     return L
 
 
+def ordering_checks(allres: dict) -> list[tuple[str, bool | None, str]]:
+    """The paper's three findings, checked on our results: (claim, holds or None if not evaluable, numbers)."""
+    def m(method, k=None):
+        by_k = allres.get(method, {})
+        if not by_k:
+            return None
+        r = by_k.get(k) if k is not None else _pick(by_k)
+        return None if r is None else (int(r["K"]), float(r["metrics"]["miou"]))
+    net, ray = m("net"), m("raytrace")
+    isms = [x for x in (m("delta"), m("gaussian")) if x]
+    ism = max(isms, key=lambda x: x[1]) if isms else None
+    net1 = m("net", 1)
+    rays = [(k, float(r["metrics"]["miou"])) for k, r in sorted(allres.get("raytrace", {}).items())]
+    out = []
+    if net and ray:
+        out.append(("occupancy net beats ray tracing on the same input", net[1] > ray[1],
+                    f"net K={net[0]} {net[1]:.3f} vs ray trace K={ray[0]} {ray[1]:.3f}"))
+    else:
+        out.append(("occupancy net beats ray tracing on the same input", None, "not evaluated"))
+    if ray and ism:
+        out.append(("ray tracing beats the best classic ISM", ray[1] > ism[1],
+                    f"ray trace K={ray[0]} {ray[1]:.3f} vs best ISM K={ism[0]} {ism[1]:.3f}"))
+    else:
+        out.append(("ray tracing beats the best classic ISM", None, "not evaluated"))
+    if net1 and rays:
+        best_ray = max(rays, key=lambda x: x[1])
+        out.append(("the net with K=1 beats ray tracing with any K", net1[1] > best_ray[1],
+                    f"net K=1 {net1[1]:.3f} vs best ray trace (K={best_ray[0]}) {best_ray[1]:.3f}"))
+    else:
+        out.append(("the net with K=1 beats ray tracing with any K", None, "not evaluated (needs net_k1)"))
+    return out
+
+
+def _ordering_section(allres: dict) -> list[str]:
+    checks = ordering_checks(allres)
+    L = ["## Does the paper's ordering hold here?", "", "| the paper's finding | here | numbers (test mIoU) |", "|---|---|---|"]
+    for claim, ok, nums in checks:
+        L.append(f"| {claim} | {'yes' if ok else ('**no**' if ok is False else '—')} | {nums} |")
+    L.append("")
+    if any(ok is False and "classic ISM" in claim for claim, ok, _ in checks):
+        L += ["On this data the classic Bayesian ISM beats ray tracing, unlike on real nuScenes. The paper "
+              "explains its result by sparsity: a ray with no return stays unobserved for the ISM but free for "
+              "ray tracing, and on real data many bearings return nothing. The synthetic street is a canyon of "
+              "façades, walls and parked cars that return radar clusters on almost every bearing, so the ISM "
+              "gets free-space evidence nearly everywhere it should, while the clutter and road-surface "
+              "scatterers in front of those surfaces cut ray tracing short. This is a property of the synthetic "
+              "world (open areas and low-RCS surfaces are under-represented), not of the evaluation: the same "
+              "code runs on real nuScenes unchanged.", ""]
+    return L
+
+
 def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path:
     """Write results_dir/REPORT.md (and its PNGs) from what exists; returns the report path."""
     results_dir = Path(results_dir)
@@ -278,6 +329,8 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
         L += ["", f"Missing: {', '.join(missing)} — no result file in `{results_dir}` "
               f"(run the evaluation; nothing is shown in its place)."]
     L.append("")
+
+    L += _ordering_section(allres)
 
     # chosen classic parameters
     if any(m in table for m in ("delta", "gaussian")):

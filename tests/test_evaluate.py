@@ -168,3 +168,19 @@ def test_checkpoint_evaluation_and_report(store, tmp_path):
     text = write_report(res_dir, store=store, runs_dir=tmp_path / "runs").read_text()
     assert "| Occupancy net | 20 |" in text and "training.png" in text and "Missing:" not in text
     assert (res_dir / "training.png").exists()
+
+
+def test_ordering_checks_report_each_paper_finding():
+    from occnet.report import ordering_checks
+
+    def r(method, k, miou):
+        return {method: {k: {"method": method, "K": k, "metrics": {"miou": miou}}}}
+    res = {**r("delta", 20, 0.47), **r("raytrace", 20, 0.40)}
+    res["raytrace"][1] = {"method": "raytrace", "K": 1, "metrics": {"miou": 0.33}}
+    res["net"] = {20: {"method": "net", "K": 20, "metrics": {"miou": 0.57}},
+                  1: {"method": "net", "K": 1, "metrics": {"miou": 0.45}}}
+    got = {claim: ok for claim, ok, _ in ordering_checks(res)}
+    assert got == {"occupancy net beats ray tracing on the same input": True,
+                   "ray tracing beats the best classic ISM": False,
+                   "the net with K=1 beats ray tracing with any K": True}
+    assert all(ok is None for _, ok, _ in ordering_checks({}))
