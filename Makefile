@@ -55,10 +55,18 @@ all: setup report
 	@echo "report: $(RESULTS)/REPORT.md"
 
 # The same pipeline on the one real nuScenes scene (keyframes only): every frame is a test frame.
+# One scene has no val split: the ISMs take the parameters chosen on the synthetic val split
+# (results/ from `make all`); without them only ray tracing is evaluated.
 real: setup
 	$(OCC) build-dataset --dataroot $(REAL) --version v1.0-mini --out data/real.zarr --frames 1,5,10,20 --split test --overwrite
-	$(OCC) eval --store data/real.zarr --baseline raytrace --frames 20 --results results-real --overwrite
+	@if [ -f $(RESULTS)/delta_k20.json ] && [ -f $(RESULTS)/gaussian_k20.json ]; then \
+	  $(OCC) eval --store data/real.zarr --baseline all --frames 20 --results results-real --ism-params $(RESULTS) --overwrite; \
+	else echo "no $(RESULTS)/delta_k20.json: run make all for ISM parameters; evaluating ray tracing only"; \
+	  $(OCC) eval --store data/real.zarr --baseline raytrace --frames 20 --results results-real --overwrite; fi
+	@if [ -f runs/k20/best.pt ]; then $(OCC) eval --store data/real.zarr --checkpoint runs/k20/best.pt --results results-real --overwrite; fi
 	$(OCC) show-labels --dataroot $(REAL) --version v1.0-mini --out results-real/labels.png
+	$(OCC) report --results results-real --store data/real.zarr --runs runs
+	@echo "report: results-real/REPORT.md"
 
 bench: setup
 	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done

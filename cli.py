@@ -327,6 +327,8 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
           frames_sweep: Optional[str] = typer.Option(None, help="e.g. 1,5,10,20: the frames-vs-mIoU curve (uses runs/k{K}/best.pt)."),
           runs: Path = typer.Option(Path("runs"), help="Where --frames-sweep finds runs/k{K}."),
           results: Path = typer.Option(Path("results")), device: str = typer.Option("auto"),
+          ism_params: Optional[Path] = typer.Option(None, help="Take the ISM parameters from an earlier results folder "
+                                                    "instead of searching on val (for a store without val, e.g. the real scene)."),
           overwrite: bool = typer.Option(False, help="Replace existing result files.")):
     """Evaluate baselines and/or a trained net on the test split: IoU per class, mIoU, per channel and range."""
     from labelgen.nuscenes_io import DataError
@@ -346,7 +348,8 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
         for n in names:
             if n not in ("delta", "gaussian", "raytrace"):
                 raise DataError(f"--baseline {n!r}: expected delta, gaussian, raytrace or all")
-            done.append(E.evaluate_baseline(store, n, frames=frames, results_dir=results, overwrite=overwrite))
+            done.append(E.evaluate_baseline(store, n, frames=frames, results_dir=results, overwrite=overwrite,
+                                            ism_params=ism_params if n != "raytrace" else None))
     if checkpoint:
         done.append(E.evaluate_checkpoint(store, checkpoint, results_dir=results, device=device, overwrite=overwrite))
     if frames_sweep:

@@ -229,12 +229,28 @@ def fit_ism(g, val_idx: np.ndarray, grid: GridSpec, k: int, ism: str, sigma_grid
 
 
 # ----------------------------------------------------------------------------- entry points
+def load_ism_params(params_from, name: str, frames: int) -> B.ISMParams:
+    """The ISM parameters chosen by an earlier evaluation: params_from is a results folder holding
+    {name}_k{frames}.json (or that file itself), e.g. the synthetic study's, for a store without val."""
+    f = Path(params_from)
+    if f.is_dir():
+        f = result_path(f, name, frames)
+    try:
+        p = json.loads(f.read_text())["params"]
+        return B.ISMParams(**{k: p[k] for k in ("ism", "l_occ", "l_free", "tau_occ", "tau_free", "sigma_r", "sigma_theta_deg")})
+    except FileNotFoundError:
+        raise DataError(f"--ism-params {f}: no such result file (evaluate the {name} ISM on a store with a val split first)") from None
+    except (KeyError, TypeError, json.JSONDecodeError) as e:
+        raise DataError(f"--ism-params {f}: not an occ {name} ISM result ({type(e).__name__}: {e})") from None
+
+
 def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("results"), overwrite: bool = False,
-                      *, sigma_grid=SIGMA_GRID) -> dict:
+                      *, sigma_grid=SIGMA_GRID, ism_params=None) -> dict:
     """Evaluate baseline `name` ('delta', 'gaussian', 'raytrace') with K = frames on the test split.
 
-    ISMs: parameters and thresholds by grid search on the val split, then the test split is
-    scored. Writes results_dir/{name}_k{K}.json and returns its content.
+    ISMs: parameters and thresholds by grid search on the val split, or taken from an earlier
+    result (`ism_params`: a results folder or file, see load_ism_params), then the test split
+    is scored. Writes results_dir/{name}_k{K}.json and returns its content.
     """
     if name not in BASELINES:
         raise DataError(f"baseline {name!r}: unknown; expected one of {', '.join(BASELINES)}")
@@ -256,12 +272,19 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
         res["params"] = {"origin_cell": list(grid.origin_cell()), "input": f"inputs/k{frames}",
                          "rule": "labelgen.raytrace: free before the first occupied input cell, that run occupied, unobserved after"}
     else:
-        val_idx = split_indices(g, "val")
-        if val_idx.size == 0:
-            raise DataError(f"{store}: no val frames in frames/split; the {name} ISM grid search needs the val split")
-        t = time.perf_counter()
-        p, record = fit_ism(g, val_idx, grid, frames, name, sigma_grid)
-        timing["search_s"] = time.perf_counter() - t
+        if ism_params is not None:
+            p = load_ism_params(ism_params, name, frames)
+            if p.ism != name:
+                raise DataError(f"--ism-params {ism_params}: parameters are for the {p.ism} ISM, not {name}")
+            record = {"params_from": str(ism_params), "val_frames": 0, "val": {"miou": None}, "table": []}
+        else:
+            val_idx = split_indices(g, "val")
+            if val_idx.size == 0:
+                raise DataError(f"{store}: no val frames in frames/split; the {name} ISM grid search needs the val "
+                                "split (or pass --ism-params RESULTS_DIR with parameters chosen elsewhere)")
+            t = time.perf_counter()
+            p, record = fit_ism(g, val_idx, grid, frames, name, sigma_grid)
+            timing["search_s"] = time.perf_counter() - t
         t = time.perf_counter()
         pred = ism_predict(g, test_idx, grid, frames, p)
         timing["predict_s"] = time.perf_counter() - t

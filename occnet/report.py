@@ -272,13 +272,13 @@ def ordering_checks(allres: dict) -> list[tuple[str, bool | None, str]]:
     return out
 
 
-def _ordering_section(allres: dict) -> list[str]:
+def _ordering_section(allres: dict, synthetic: bool) -> list[str]:
     checks = ordering_checks(allres)
     L = ["## Does the paper's ordering hold here?", "", "| the paper's finding | here | numbers (test mIoU) |", "|---|---|---|"]
     for claim, ok, nums in checks:
         L.append(f"| {claim} | {'yes' if ok else ('**no**' if ok is False else '—')} | {nums} |")
     L.append("")
-    if any(ok is False and "classic ISM" in claim for claim, ok, _ in checks):
+    if synthetic and any(ok is False and "classic ISM" in claim for claim, ok, _ in checks):
         L += ["On this data the classic Bayesian ISM beats ray tracing, unlike on real nuScenes. The paper "
               "explains its result by sparsity: a ray with no return stays unobserved for the ISM but free for "
               "ray tracing, and on real data many bearings return nothing. The synthetic street is a canyon of "
@@ -330,7 +330,8 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
               f"(run the evaluation; nothing is shown in its place)."]
     L.append("")
 
-    L += _ordering_section(allres)
+    versions = {str(r.get("store", {}).get("version", "")) for r in table.values()}
+    L += _ordering_section(allres, synthetic=bool(versions) and all(v.startswith("v1.0-synth") for v in versions))
 
     # chosen classic parameters
     if any(m in table for m in ("delta", "gaussian")):

@@ -184,3 +184,13 @@ def test_ordering_checks_report_each_paper_finding():
                    "ray tracing beats the best classic ISM": False,
                    "the net with K=1 beats ray tracing with any K": True}
     assert all(ok is None for _, ok, _ in ordering_checks({}))
+
+
+def test_ism_params_from_earlier_results(store, tmp_path):
+    tuned = E.evaluate_baseline(store, "delta", 20, tmp_path / "a")
+    reused = E.evaluate_baseline(store, "delta", 20, tmp_path / "b", ism_params=tmp_path / "a")
+    keys = ("l_occ", "l_free", "tau_occ", "tau_free")
+    assert {k: reused["params"][k] for k in keys} == {k: tuned["params"][k] for k in keys}
+    assert reused["metrics"] == tuned["metrics"] and reused["search"]["params_from"] == str(tmp_path / "a")
+    with pytest.raises(DataError, match="no such result file"):
+        E.evaluate_baseline(store, "gaussian", 20, tmp_path / "c", ism_params=tmp_path / "a")
