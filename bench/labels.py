@@ -1,7 +1,7 @@
 """Lidar ground-truth labelling cost per scene, against the I/O floor and a naive reference.
 
     .venv/bin/python bench/labelgen.py                      (one synthetic 20 s scene, generated into a tempdir)
-    .venv/bin/python bench/labelgen.py --dataroot /work/shared/nuscenes-real --version v1.0-mini
+    .venv/bin/python bench/labels.py --dataroot ../shared/nuscenes-real --version v1.0-mini
 
 Single thread throughout (NUMBA/OMP/MKL/OPENBLAS threads = 1, set before any import).
   io floor : np.fromfile of every LIDAR_TOP file of the scene, warm page cache (read once, then

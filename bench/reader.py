@@ -1,6 +1,6 @@
 """Sensor-file readers: labelgen.nuscenes_io vs the nuScenes devkit, on the real scene.
 
-    python bench/reader.py [DATAROOT]      (default /work/shared/nuscenes-real or $OCC_NUSCENES_REAL)
+    python bench/reader.py [DATAROOT]      (default ../shared/nuscenes-real beside the repository, or $OCC_NUSCENES_REAL)
 
 Per file, the best of REPEAT runs of each reader; the outputs are checked equal first. Radar is
 compared unfiltered on both sides (devkit filters disabled, restored afterwards), since
@@ -48,7 +48,7 @@ def bench(kind, files, ours, devkit, check):
 
 
 def main(argv):
-    root = Path(argv[1] if len(argv) > 1 else os.environ.get("OCC_NUSCENES_REAL", "/work/shared/nuscenes-real"))
+    root = Path(argv[1] if len(argv) > 1 else os.environ.get("OCC_NUSCENES_REAL", Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real"))
     radar = sorted(root.glob("samples/RADAR_*/*.pcd"))
     lidar = sorted(root.glob("samples/LIDAR_TOP/*.pcd.bin"))
     if not radar or not lidar:

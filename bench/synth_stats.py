@@ -21,7 +21,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataroot", type=Path, help="synthetic dataroot (default: generate one)")
     ap.add_argument("--version", default="v1.0-synth")
-    ap.add_argument("--real", type=Path, default=Path("/work/shared/nuscenes-real"))
+    ap.add_argument("--real", type=Path, default=Path(__file__).resolve().parents[2] / "shared" / "nuscenes-real")
     ap.add_argument("--real-version", default="v1.0-mini")
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)

@@ -88,14 +88,17 @@ RADAR_MAX_POINTS = 125
 RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surfaces, sensor frame
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
 R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
-CLUSTER_SPACING = (0.5, 1.0)  # per-sweep factor on the kinds' cluster spacing
+CLUSTER_SPACING = (0.35, 0.7)  # per-sweep factor on the kinds' cluster spacing
 AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
-CLUTTER_PER_SWEEP = 4.0       # mean random false alarms per radar sweep (rain, side lobes)
+CLUTTER_PER_SWEEP = 3.0       # mean random false alarms per radar sweep (rain, side lobes)
 # Most radar "clutter" over a road is not random: manholes, drains, joints and cat's eyes sit
 # below the lidar height band (so the labels call them free) and return again sweep after sweep.
 SCATTER_SPACING = 3.0         # m of road per road-surface scatterer (mean)
 SCATTER_PD = 0.12             # detection probability per sweep of a visible scatterer in range
 SCATTER_RANGE = 60.0          # m
+# Share of frontage left open on a side of the street, one value drawn per side and scene.
+OPEN_FRONTAGE = (0.2, 0.5, 0.8, 1.0)
+GHOSTS_PER_SWEEP = 10.0       # mean returns per sweep from behind a detected surface
 RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
                  "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
 
@@ -328,12 +331,14 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
                     cw = rng.uniform(2.5, 5.0)
                     add(s, d, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
             s += rng.uniform(12.0, 40.0)
-        # frontage: buildings at varying setbacks, some walls/fences with buildings behind
+        # frontage: buildings at varying setbacks, some walls/fences with buildings behind, and
+        # open stretches (lots, plazas, fields) where neither sensor finds anything to hit
         s = s_lo
+        open_p = OPEN_FRONTAGE[int(rng.integers(len(OPEN_FRONTAGE)))]
         while s < s_hi:
             length = rng.uniform(10.0, 45.0)
             setback = walk + rng.uniform(3.0, 14.0)            # 5-18 m from the road edge
-            if in_gap(s + length / 2.0, length / 2.0):
+            if in_gap(s + length / 2.0, length / 2.0) or rng.random() < open_p:
                 s += length + rng.uniform(0.0, 3.0)
                 continue
             r = rng.random()
@@ -543,7 +548,7 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     along = np.maximum(kt[:, 3] * rng.uniform(*CLUSTER_SPACING) * np.maximum(cos_inc, 0.15),
                        r * np.radians(AZ_RESOLUTION_DEG))
     # moving vehicles split into more clusters: wheels and body separate in Doppler
-    along = along * np.where(np.hypot(vel[b, 0], vel[b, 1]) > 0.4, 0.45, 1.0)
+    along = along * np.where(np.hypot(vel[b, 0], vel[b, 1]) > 0.4, 0.7, 1.0)
     k = np.maximum(1, np.round(along / (r * step))).astype(np.int64)
     phase = (b * 7919) % 13
     sel_ext = ext & (((ray + phase) % k) == 0)
@@ -563,10 +568,11 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     ray, b, r, rcs, snr, az = ray[det], b[det], r[det], rcs[det], snr[det], az[det]
     ext_det = _KIND_TABLE[kinds[b], 3] > 1.4   # walls and façades make ghosts
 
-    # multipath ghosts behind extended reflectors, weaker, same bearing
-    ng = min(int(rng.poisson(1.5)), int(ext_det.sum()))
-    gi = rng.choice(np.nonzero(ext_det)[0], size=ng, replace=False) if ng else np.zeros(0, np.int64)
-    g_r = r[gi] + rng.uniform(2.0, 15.0, ng)
+    # returns from behind the first surface, weaker, same bearing: multipath off walls and
+    # façades, and the road bounce under car bodies that lets the ARS408 see the next object
+    ng = min(int(rng.poisson(GHOSTS_PER_SWEEP)), len(r))
+    gi = rng.choice(len(r), size=ng, replace=False) if ng else np.zeros(0, np.int64)
+    g_r = r[gi] + rng.uniform(1.0, 20.0, ng)
     g_rcs = rcs[gi] - rng.uniform(4.0, 12.0, ng)
     # clutter in free space in front of the first surface (road surface, rain, side lobes)
     # more sensitive channels also raise more false alarms (about x2 per +6 dB)
@@ -622,7 +628,7 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     cosang = np.where(moving, vr_comp / np.maximum(speed, 1e-6), 0.0)
     dyn = np.where(moving, np.where(cosang < -0.7, 2, np.where(cosang > 0.7, 0, 6)), dyn)
     # the ARS408 often calls a mover "crossing" when its clusters' Doppler is split (wheels, body)
-    dyn = np.where(moving & (dyn == 0) & (rng.random(n) < 0.4), 6, dyn)
+    dyn = np.where(moving & (dyn == 0) & (rng.random(n) < 0.35), 6, dyn)
     stopped = (all_b >= 0) & (kinds[np.maximum(all_b, 0)] == K_CAR) & (speed <= 0.4) & (all_b >= first_dynamic)
     dyn = np.where(stopped, 7, dyn)
     dyn = np.where(kind_of == 3, _pick(rng, _DYN_CLUTTER, n), dyn)

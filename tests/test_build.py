@@ -30,12 +30,11 @@ from labelgen.radar_input import RadarParams, keep_mask, rasterize
 from labelgen.store import SCHEMA_VERSION, open_store, token_str
 
 REPO = Path(__file__).resolve().parent.parent
-REAL = Path(os.environ.get("OCC_NUSCENES_REAL", "/work/shared/nuscenes-real"))
+from realdata import REAL  # noqa: E402
 VERSION = "v1.0-mini"
 SCENE = "scene-0916"
 H, W = DEFAULT_GRID.shape
 
-pytestmark = pytest.mark.skipif(not (REAL / VERSION).is_dir(), reason=f"real nuScenes scene not at {REAL}")
 
 
 # ---------------------------------------------------------------- helpers
@@ -482,14 +481,9 @@ def test_config_errors_name_the_flag(tmp_path):
 
 @pytest.fixture(scope="module")
 def synth_root(tmp_path_factory):
-    synth = pytest.importorskip("labelgen.synth")
-    if not hasattr(synth, "write_synth"):
-        pytest.skip("labelgen.synth.write_synth not there yet")
+    from labelgen.synth import write_synth
     out = tmp_path_factory.mktemp("synth") / "dataroot"
-    try:
-        synth.write_synth(out, scenes=2, seed=0, duration=3.0)
-    except Exception as e:  # another module, tested by its own tests
-        pytest.skip(f"write_synth failed: {type(e).__name__}: {e}")
+    write_synth(out, scenes=2, seed=0, duration=3.0)
     return out
 
 

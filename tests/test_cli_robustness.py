@@ -32,11 +32,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fake_store import make_fake_store  # noqa: E402
 from labelgen.grid import GridSpec  # noqa: E402
 
-REAL = Path(os.environ.get("OCC_NUSCENES_REAL", "/work/shared/nuscenes-real"))
+from realdata import REAL  # noqa: E402
 MINI = "v1.0-mini"
 SMALL = GridSpec(x_max=25.6, y_min=-3.2, y_max=3.2, res=0.4)  # 64 x 16 cells: an epoch in about a second
 NET = ["--frames", "20", "--width", "4", "--depth", "2", "--device", "cpu", "--batch-size", "2"]
-need_real = pytest.mark.skipif(not (REAL / MINI).is_dir(), reason=f"real nuScenes scene not at {REAL}")
+need_real = pytest.mark.real  # the real scene in ../shared is part of the test data
 
 
 # ---------------------------------------------------------------- helpers
@@ -273,8 +273,7 @@ def test_corrupt_checkpoint(env, fake, tmp_path):
 
 @pytest.mark.parametrize("cmd", ["synth", "build-dataset", "show-labels", "train", "eval", "report"])
 def test_unwritable_output(env, fake, blocked, cmd):
-    if cmd in ("build-dataset", "show-labels") and not (REAL / MINI).is_dir():
-        pytest.skip(f"real nuScenes scene not at {REAL}")
+    assert (REAL / MINI).is_dir(), f"the real nuScenes scene is expected at {REAL}"
     args, out = {
         "synth": (["synth", "--scenes", 1, "--duration", 1.0, "--out"], blocked / "root"),
         "build-dataset": (["build-dataset", "--dataroot", REAL, "--version", MINI, "--frames", 1, "--out"], blocked / "s.zarr"),

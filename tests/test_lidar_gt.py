@@ -389,8 +389,8 @@ def test_clean_obstacles_closing():
 
 # ---------------------------------------------------------------- (f) the real scene
 
-REAL = Path(os.environ.get("OCC_NUSCENES_REAL", "/work/shared/nuscenes-real"))
-real_only = pytest.mark.skipif(not (REAL / "v1.0-mini").is_dir(), reason=f"real nuScenes scene not at {REAL}")
+from realdata import REAL  # noqa: E402
+real_only = pytest.mark.real  # the real scene in ../shared is part of the test data
 
 
 @pytest.fixture(scope="module")

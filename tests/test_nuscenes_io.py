@@ -11,13 +11,12 @@ import pytest
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.nuscenes_io import DataError, NuScenesIndex, radar_quality_mask, read_lidar, read_pcd_structured, read_radar
 
-REAL = Path(os.environ.get("OCC_NUSCENES_REAL", "/work/shared/nuscenes-real"))
+from realdata import REAL  # noqa: E402
 VERSION = "v1.0-mini"
 SCENE = "scene-0916"
 
-pytestmark = pytest.mark.skipif(not (REAL / VERSION).is_dir(), reason=f"real nuScenes scene not at {REAL}")
 
-data_classes = pytest.importorskip("nuscenes.utils.data_classes")
+import nuscenes.utils.data_classes as data_classes  # noqa: E402
 RadarPointCloud, LidarPointCloud = data_classes.RadarPointCloud, data_classes.LidarPointCloud
 
 

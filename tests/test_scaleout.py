@@ -32,7 +32,7 @@ from labelgen.synth import write_synth  # noqa: E402
 from occnet.data import FrameStream, make_loader  # noqa: E402
 from occnet.train import train  # noqa: E402
 
-distributed = pytest.importorskip("distributed")
+import distributed  # noqa: E402
 torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -13,7 +13,7 @@ from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_rada
 from labelgen.synth import (RADAR_MAX_POINTS, build_world, compare_stats, is_stationary_scene, synth_stats,
                             write_synth)
 
-REAL = Path("/work/shared/nuscenes-real")
+from realdata import REAL  # noqa: E402
 VERSION = "v1.0-synth"
 
 
@@ -155,7 +155,6 @@ def test_tables_field_names(synth):
     assert any(a["num_lidar_pts"] > 20 for a in anns) and any(a["num_radar_pts"] > 0 for a in anns)
 
 
-@pytest.mark.skipif(not (REAL / "v1.0-mini").is_dir(), reason="reference scene not present")
 def test_stats_within_factor_two_of_real(tmp_path):
     # 3 scenes x 4 s, all sweeps: enough points that one street layout does not decide the result
     root = write_synth(tmp_path / "stats", scenes=3, seed=0, duration=4.0)
