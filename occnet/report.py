@@ -263,6 +263,12 @@ def ordering_checks(allres: dict) -> list[tuple[str, bool | None, str]]:
                     f"ray trace K={ray[0]} {ray[1]:.3f} vs best ISM K={ism[0]} {ism[1]:.3f}"))
     else:
         out.append(("ray tracing beats the best classic ISM", None, "not evaluated"))
+    ray1 = m("raytrace", 1)
+    if net1 and ray1:
+        out.append(("the net with K=1 beats ray tracing with K=1", net1[1] > ray1[1],
+                    f"net K=1 {net1[1]:.3f} vs ray trace K=1 {ray1[1]:.3f}"))
+    else:
+        out.append(("the net with K=1 beats ray tracing with K=1", None, "not evaluated (needs net_k1, raytrace_k1)"))
     if net1 and rays:
         best_ray = max(rays, key=lambda x: x[1])
         out.append(("the net with K=1 beats ray tracing with any K", net1[1] > best_ray[1],

@@ -182,6 +182,7 @@ def test_ordering_checks_report_each_paper_finding():
     got = {claim: ok for claim, ok, _ in ordering_checks(res)}
     assert got == {"occupancy net beats ray tracing on the same input": True,
                    "ray tracing beats the best classic ISM": False,
+                   "the net with K=1 beats ray tracing with K=1": True,
                    "the net with K=1 beats ray tracing with any K": True}
     assert all(ok is None for _, ok, _ in ordering_checks({}))
 
