@@ -90,7 +90,7 @@ RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surf
 R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
 CLUSTER_SPACING = (0.35, 0.7)  # per-sweep factor on the kinds' cluster spacing
 AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
-CLUTTER_PER_SWEEP = 3.0       # mean random false alarms per radar sweep (rain, side lobes)
+CLUTTER_PER_SWEEP = 1.5       # mean random false alarms per radar sweep (rain, side lobes)
 # Most radar "clutter" over a road is not random: manholes, drains, joints and cat's eyes sit
 # below the lidar height band (so the labels call them free) and return again sweep after sweep.
 SCATTER_SPACING = 3.0         # m of road per road-surface scatterer (mean)
@@ -98,7 +98,7 @@ SCATTER_PD = 0.12             # detection probability per sweep of a visible sca
 SCATTER_RANGE = 60.0          # m
 # Share of frontage left open on a side of the street, one value drawn per side and scene.
 OPEN_FRONTAGE = (0.2, 0.5, 0.8, 1.0)
-GHOSTS_PER_SWEEP = 10.0       # mean returns per sweep from behind a detected surface
+GHOSTS_PER_SWEEP = 18.0       # mean returns per sweep from behind a detected surface
 RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
                  "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
 
@@ -628,7 +628,7 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     cosang = np.where(moving, vr_comp / np.maximum(speed, 1e-6), 0.0)
     dyn = np.where(moving, np.where(cosang < -0.7, 2, np.where(cosang > 0.7, 0, 6)), dyn)
     # the ARS408 often calls a mover "crossing" when its clusters' Doppler is split (wheels, body)
-    dyn = np.where(moving & (dyn == 0) & (rng.random(n) < 0.35), 6, dyn)
+    dyn = np.where(moving & (dyn == 0) & (rng.random(n) < 0.2), 6, dyn)
     stopped = (all_b >= 0) & (kinds[np.maximum(all_b, 0)] == K_CAR) & (speed <= 0.4) & (all_b >= first_dynamic)
     dyn = np.where(stopped, 7, dyn)
     dyn = np.where(kind_of == 3, _pick(rng, _DYN_CLUTTER, n), dyn)

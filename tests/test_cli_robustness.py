@@ -273,7 +273,8 @@ def test_corrupt_checkpoint(env, fake, tmp_path):
 
 @pytest.mark.parametrize("cmd", ["synth", "build-dataset", "show-labels", "train", "eval", "report"])
 def test_unwritable_output(env, fake, blocked, cmd):
-    assert (REAL / MINI).is_dir(), f"the real nuScenes scene is expected at {REAL}"
+    if cmd in ("build-dataset", "show-labels"):
+        assert (REAL / MINI).is_dir(), f"the real nuScenes scene is expected at {REAL}"
     args, out = {
         "synth": (["synth", "--scenes", 1, "--duration", 1.0, "--out"], blocked / "root"),
         "build-dataset": (["build-dataset", "--dataroot", REAL, "--version", MINI, "--frames", 1, "--out"], blocked / "s.zarr"),
