@@ -90,11 +90,11 @@ RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surf
 R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
 CLUSTER_SPACING = (0.35, 0.7)  # per-sweep factor on the kinds' cluster spacing
 AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
-CLUTTER_PER_SWEEP = 1.5       # mean random false alarms per radar sweep (rain, side lobes)
+CLUTTER_PER_SWEEP = 0.75      # mean random false alarms per radar sweep (rain, side lobes)
 # Most radar "clutter" over a road is not random: manholes, drains, joints and cat's eyes sit
 # below the lidar height band (so the labels call them free) and return again sweep after sweep.
 SCATTER_SPACING = 3.0         # m of road per road-surface scatterer (mean)
-SCATTER_PD = 0.12             # detection probability per sweep of a visible scatterer in range
+SCATTER_PD = 0.08             # detection probability per sweep of a visible scatterer in range
 SCATTER_RANGE = 60.0          # m
 # Share of frontage left open on a side of the street, one value drawn per side and scene.
 OPEN_FRONTAGE = (0.2, 0.5, 0.8, 1.0)
