@@ -7,10 +7,9 @@ import functools
 import inspect as pyinspect  # `inspect` is the name of a command below
 import json
 import os
-import sys
 import time
 from pathlib import Path
-from typing import List, Optional
+from typing import Optional
 
 import typer
 from rich.console import Console
@@ -345,9 +344,7 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
     done = []
     if baseline:
         names = ["delta", "gaussian", "raytrace"] if baseline == "all" else [baseline]
-        for n in names:
-            if n not in ("delta", "gaussian", "raytrace"):
-                raise DataError(f"--baseline {n!r}: expected delta, gaussian, raytrace or all")
+        for n in names:  # --baseline was validated above, before any work
             done.append(E.evaluate_baseline(store, n, frames=frames, results_dir=results, overwrite=overwrite,
                                             ism_params=ism_params if n != "raytrace" else None))
     if checkpoint:
