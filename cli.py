@@ -215,7 +215,9 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   input_radars: str = typer.Option("self", help="self: the target radar's sweeps (paper); all: all five radars."),
                   dynamic_filter: str = typer.Option("velocity", help="velocity | dynprop | both | none."),
                   max_speed: float = typer.Option(1.0, help="m/s; clusters with faster compensated velocity are dynamic."),
-                  split: str = typer.Option("random", help="random (seeded 80/5/15 by scene) | official | test (all frames test)."),
+                  split: str = typer.Option("random", help="random (seeded by scene, --val-fraction / --test-fraction) | official | test (all frames test)."),
+                  val_fraction: float = typer.Option(0.05, help="Share of scenes in val (random split; paper 0.05)."),
+                  test_fraction: float = typer.Option(0.15, help="Share of scenes in test (random split; paper 0.15)."),
                   seed: int = typer.Option(0, help="Split seed."),
                   min_ego_travel: float = typer.Option(5.0, help="m; scenes where the ego travels less are excluded."),
                   workers: int = typer.Option(1, help="Scenes processed in parallel processes."),
@@ -237,7 +239,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
     except ValueError as e:
         raise DataError(str(e)) from None
     cfg = BuildConfig(frames=tuple(ks), stride=stride, input_radars=input_radars, split=split, seed=seed,
-                      min_ego_travel=min_ego_travel, radar=radar)
+                      val_fraction=val_fraction, test_fraction=test_fraction, min_ego_travel=min_ego_travel, radar=radar)
     prog = _progress()
     task = prog.add_task("scenes", total=None, info="")
     state = {"frames": 0}
@@ -291,9 +293,12 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           out: Optional[Path] = typer.Option(None, help="Run folder (default runs/k{K})."),
           epochs: int = typer.Option(12), batch_size: int = typer.Option(16), lr: float = typer.Option(0.05),
           loss: str = typer.Option("lovasz", help="lovasz | ce | wce | lovasz+ce"),
+          schedule: str = typer.Option("plateau", help="plateau (the paper's: lr x0.9 when val mIoU stalls 2 epochs) | cosine (down to 2% of --lr at the last epoch)."),
           width: Optional[int] = typer.Option(None, help="Base channels of the U-Net."),
           depth: Optional[int] = typer.Option(None, help="Down-sampling levels of the U-Net."),
           preset: Optional[str] = typer.Option(None, help="'paper' for the paper-sized U-Net."),
+          coords: Optional[bool] = typer.Option(None, "--coords/--no-coords",
+                                                help="Add range / lateral position channels to the input (default: the preset's)."),
           device: str = typer.Option("auto", help="auto | cpu | cuda"),
           seed: int = typer.Option(0), workers: int = typer.Option(0, help="DataLoader worker processes."),
           cache: bool = typer.Option(False, help="Hold the training split in memory."),
@@ -304,12 +309,14 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
     from labelgen.store import open_store
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet.train import train as run
-    kw = dict(epochs=epochs, batch_size=batch_size, lr=lr, loss=loss, preset=preset, device=device, seed=seed,
+    kw = dict(epochs=epochs, batch_size=batch_size, lr=lr, loss=loss, schedule=schedule, preset=preset, device=device, seed=seed,
               workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp)
     if width is not None:
         kw["width"] = width
     if depth is not None:
         kw["depth"] = depth
+    if coords is not None:
+        kw["coords"] = coords
     summary = run(store, frames=frames, out=out or Path(f"runs/k{frames}"), **kw)
     if not ddp or os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
         out_console.print(json.dumps(summary, indent=1, default=str))

@@ -74,6 +74,12 @@ def validate_config(cfg: BuildConfig) -> None:
         raise DataError(f"--input-radars {cfg.input_radars!r}: expected self or all")
     if cfg.split not in SPLIT_MODES:
         raise DataError(f"--split {cfg.split!r}: expected one of {', '.join(SPLIT_MODES)}")
+    for flag, v in (("--val-fraction", cfg.val_fraction), ("--test-fraction", cfg.test_fraction)):
+        if not 0.0 <= v < 1.0:
+            raise DataError(f"{flag} {v}: expected a share of the scenes in [0, 1)")
+    if cfg.val_fraction + cfg.test_fraction >= 1.0:
+        raise DataError(f"--val-fraction {cfg.val_fraction} + --test-fraction {cfg.test_fraction}: "
+                        f"expected a sum below 1 (the rest is the train split)")
 
 
 def ego_travel(scene: Scene) -> float:
@@ -171,7 +177,8 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
 # ---------------------------------------------------------------- split
 
 def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = None) -> dict[str, list[str]]:
-    """Scene names -> {train, val, test}: seeded 80/5/15 by scene, nuScenes official, or all test."""
+    """Scene names -> {train, val, test}: seeded by scene (cfg.val_fraction / test_fraction, paper
+    80/5/15), nuScenes official, or all test."""
     if cfg.split == "test":
         return {"train": [], "val": [], "test": list(names)}
     rng = np.random.default_rng(cfg.seed)

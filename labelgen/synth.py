@@ -28,7 +28,7 @@ import numpy as np
 
 from .grid import RADAR_CHANNELS
 from .nuscenes_io import RADAR_COL, DataError, NuScenesIndex, read_lidar, read_radar
-from .raycast import GROUND, MISS, cast_rays, surface_normals
+from .raycast import FACE_X, GROUND, MISS, cast_rays, surface_normals
 
 # ---------------------------------------------------------------- constants copied from real nuScenes
 
@@ -88,7 +88,12 @@ RADAR_MAX_POINTS = 125
 RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surfaces, sensor frame
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
 R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
-CLUSTER_SPACING = (0.35, 0.7)  # per-sweep factor on the kinds' cluster spacing
+CLUSTER_SPACING = (0.35, 0.7)  # per-box factor on the kinds' cluster spacing
+# Real clusters come back sweep after sweep from the same scattering centres (corners, window
+# frames, wheel arches): measured on scene-0916, 42 % of the points of a keyframe have one within
+# 1 m in the keyframe 0.5 s before. So clusters sit at fixed places on each surface and most of
+# their RCS is fixed too; RCS_PERSIST is the correlation of a cluster's RCS between sweeps.
+RCS_PERSIST = 0.85
 AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
 CLUTTER_PER_SWEEP = 0.75      # mean random false alarms per radar sweep (rain, side lobes)
 # Most radar "clutter" over a road is not random: manholes, drains, joints and cat's eyes sit
@@ -98,6 +103,10 @@ SCATTER_PD = 0.08             # detection probability per sweep of a visible sca
 SCATTER_RANGE = 60.0          # m
 # Share of frontage left open on a side of the street, one value drawn per side and scene.
 OPEN_FRONTAGE = (0.2, 0.5, 0.8, 1.0)
+# Hedges and shrubs: the lidar sees foliage, the radar sees through it (to the façade behind),
+# so no number of aggregated sweeps shows them to ray tracing. Chance per frontage stretch.
+HEDGE_P = 0.45                # in front of a building (front garden)
+OPEN_HEDGE_P = 0.5            # along an open stretch (park, field, lot edge)
 GHOSTS_PER_SWEEP = 18.0       # mean returns per sweep from behind a detected surface
 RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
                  "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
@@ -105,7 +114,9 @@ RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGH
 # Box kinds: world object classes. Columns of _KIND_TABLE: lidar reflectivity (0-255),
 # radar RCS mean and sd (dBsm), cluster spacing along the visible surface (m; 0 = compact
 # target) and expected clusters of a compact target.
-K_BUILDING, K_WALL, K_FENCE, K_RAIL, K_KERB, K_POLE, K_TRUNK, K_CANOPY, K_CAR, K_TRUCK, K_PED, K_BARRIER = range(12)
+(K_BUILDING, K_WALL, K_FENCE, K_RAIL, K_KERB, K_POLE, K_TRUNK, K_CANOPY, K_CAR, K_TRUCK, K_PED, K_BARRIER,
+ K_HEDGE) = range(13)
+RADAR_TRANSPARENT = (K_HEDGE,)
 _KIND_TABLE = np.array([
     # refl, rcs_mu, rcs_sd, spacing, clusters
     [60.0, 12.0, 5.0, 1.5, 0.0],   # building façade
@@ -120,6 +131,7 @@ _KIND_TABLE = np.array([
     [70.0, 16.0, 4.0, 1.5, 0.0],   # truck / bus
     [40.0, -6.0, 3.0, 0.0, 1.0],   # pedestrian
     [60.0, 4.0, 3.0, 0.0, 1.0],    # barrier
+    [20.0, -15.0, 3.0, 0.0, 0.0],  # hedge / shrub (radar-transparent, see RADAR_TRANSPARENT)
 ])
 
 PCD_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("dyn_prop", "i1"), ("id", "<i2"), ("rcs", "<f4"),
@@ -331,6 +343,15 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
                     cw = rng.uniform(2.5, 5.0)
                     add(s, d, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
             s += rng.uniform(12.0, 40.0)
+        def hedge(s0, length, off):
+            """A hedge row along [s0, s0 + length] at `off` m beyond the kerb line, with gaps (gates, paths)."""
+            a = s0
+            while a < s0 + length - 1.0:
+                seg = min(rng.uniform(4.0, 15.0), s0 + length - a)
+                w = rng.uniform(0.6, 1.4)
+                add(a + seg / 2.0, edge + side * (off + w / 2.0), 0.0, rng.uniform(0.8, 2.0), seg, w, K_HEDGE)
+                a += seg + (rng.uniform(1.0, 3.0) if rng.random() < 0.4 else 0.0)
+
         # frontage: buildings at varying setbacks, some walls/fences with buildings behind, and
         # open stretches (lots, plazas, fields) where neither sensor finds anything to hit
         s = s_lo
@@ -339,10 +360,14 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
             length = rng.uniform(10.0, 45.0)
             setback = walk + rng.uniform(3.0, 14.0)            # 5-18 m from the road edge
             if in_gap(s + length / 2.0, length / 2.0) or rng.random() < open_p:
+                if not in_gap(s + length / 2.0, length / 2.0) and rng.random() < OPEN_HEDGE_P:
+                    hedge(s, length, walk + rng.uniform(0.3, 3.0))
                 s += length + rng.uniform(0.0, 3.0)
                 continue
             r = rng.random()
             if r < 0.65:
+                if rng.random() < HEDGE_P and setback > walk + 2.5:   # front garden
+                    hedge(s, length, walk + rng.uniform(0.3, min(3.0, setback - walk - 1.5)))
                 depth = rng.uniform(8.0, 25.0)
                 add(s + length / 2.0, edge + side * (setback + depth / 2.0), 0.0, rng.uniform(4.0, 25.0),
                     length, depth, K_BUILDING)
@@ -516,6 +541,21 @@ _DYN_STATIC = (np.array([1, 3, 4, 5]), np.array([0.61, 0.28, 0.10, 0.01]))
 _DYN_CLUTTER = (np.array([3, 4, 1, 0]), np.array([0.40, 0.30, 0.20, 0.10]))
 
 
+def _hash_unit(key: np.ndarray, salt: int) -> np.ndarray:
+    """Integer keys -> uniform (0, 1), the same for the same key in every sweep (splitmix64)."""
+    h = np.asarray(key).astype(np.uint64) + np.uint64((salt * 0x9E3779B97F4A7C15) % 2 ** 64)
+    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    h = h ^ (h >> np.uint64(31))
+    return ((h >> np.uint64(11)).astype(np.float64) + 0.5) / float(2 ** 53)
+
+
+def _hash_normal(key: np.ndarray, salt: int) -> np.ndarray:
+    """Integer keys -> standard normal, fixed per key (Box-Muller on two hashes)."""
+    u1, u2 = _hash_unit(key, salt), _hash_unit(key, salt + 1)
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+
+
 def _pick(rng, values_probs, n):
     v, p = values_probs
     return v[rng.choice(len(v), size=n, p=p)]
@@ -533,7 +573,9 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     R2 = sensor_to_global[:2, :2]
     origin = sensor_to_global[:3, 3].copy()
     dirs_g = np.ascontiguousarray(_FAN_DIRS @ sensor_to_global[:3, :3].T)
-    t, hit, face = cast_rays(origin, dirs_g, _FAN_RANGE, boxes, False, 720)
+    seen = np.flatnonzero(~np.isin(kinds, RADAR_TRANSPARENT))   # foliage: the radar looks through it
+    t, hit, face = cast_rays(origin, dirs_g, _FAN_RANGE, np.ascontiguousarray(boxes[seen]), False, 720)
+    hit = np.where(hit >= 0, seen[np.maximum(hit, 0)], hit)
     nray = len(t)
     ray = np.nonzero(hit >= 0)[0]
     b = hit[ray]
@@ -541,23 +583,42 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     kt = _KIND_TABLE[kinds[b]]
     nrm = surface_normals(dirs_g[ray], b, face[ray], boxes)
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_g[ray])), 0.0, 1.0)
-    step = np.radians(RADAR_FAN_DEG[1] - RADAR_FAN_DEG[0])
     ext = kt[:, 3] > 0
-    # surfaces: one cluster per `spacing` m of visible surface, but no finer than the
-    # azimuth resolution allows (clusters merge far away)
-    along = np.maximum(kt[:, 3] * rng.uniform(*CLUSTER_SPACING) * np.maximum(cos_inc, 0.15),
-                       r * np.radians(AZ_RESOLUTION_DEG))
+    # surfaces: scattering centres at fixed places, one per `spacing` m of each face (box-local
+    # coordinate along the face), the ray nearest each centre sees it; none finer than the
+    # azimuth resolution (clusters merge far away)
+    bx = boxes[b]
+    dx = origin[0] + r * dirs_g[ray, 0] - bx[:, 0]
+    dy = origin[1] + r * dirs_g[ray, 1] - bx[:, 1]
+    lx, ly = dx * bx[:, 6] + dy * bx[:, 7], -dx * bx[:, 7] + dy * bx[:, 6]
+    fx = face[ray] == FACE_X
+    u = np.where(fx, ly, lx)                                    # m along the face
+    side = np.where(fx, 2 * (lx > 0), 1 + 2 * (ly > 0))         # which of the four faces
+    spacing = kt[:, 3] * (CLUSTER_SPACING[0] + (CLUSTER_SPACING[1] - CLUSTER_SPACING[0]) * _hash_unit(b, 7))
     # moving vehicles split into more clusters: wheels and body separate in Doppler
-    along = along * np.where(np.hypot(vel[b, 0], vel[b, 1]) > 0.4, 0.7, 1.0)
-    k = np.maximum(1, np.round(along / (r * step))).astype(np.int64)
-    phase = (b * 7919) % 13
-    sel_ext = ext & (((ray + phase) % k) == 0)
+    spacing = spacing * np.where(np.hypot(vel[b, 0], vel[b, 1]) > 0.4, 0.7, 1.0)
+    cell = np.floor(u / np.maximum(spacing, 1e-6)).astype(np.int64)
+    off_centre = np.abs(u - (cell + 0.5) * spacing)
+    key = (b * 8 + side) * 100003 + cell
+    order = np.lexsort((off_centre, key))
+    first = np.zeros(len(b), bool)
+    if len(b):
+        first[order[np.r_[True, key[order][1:] != key[order][:-1]]]] = True
+    sel_ext = ext & first
+    # azimuth resolution: of two selected rays of one box closer than it, the later one merges
+    min_gap = max(1, int(round(AZ_RESOLUTION_DEG / (RADAR_FAN_DEG[1] - RADAR_FAN_DEG[0]))))
+    cand = np.flatnonzero(sel_ext)
+    cand = cand[np.lexsort((ray[cand], b[cand]))]
+    close = (b[cand][1:] == b[cand][:-1]) & (ray[cand][1:] - ray[cand][:-1] < min_gap)
+    sel_ext[cand[1:][close]] = False
     # compact targets: `clusters` detections expected from all rays that hit the object
     nhits = np.bincount(b, minlength=len(boxes))[b]
     sel_pt = (~ext) & (rng.random(len(b)) < kt[:, 4] / np.maximum(nhits, 1))
     sel = sel_ext | sel_pt
-    ray, b, r, kt, cos_inc = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel]
-    rcs = kt[:, 1] + kt[:, 2] * rng.standard_normal(len(b))
+    ray, b, r, kt, cos_inc, key = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], np.where(ext[sel], key[sel], b[sel])
+    z_fixed = _hash_normal(key, 11)
+    z = RCS_PERSIST * z_fixed + math.sqrt(1.0 - RCS_PERSIST ** 2) * rng.standard_normal(len(b))
+    rcs = kt[:, 1] + kt[:, 2] * z
     rcs = np.where(kt[:, 3] > 1.4, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
     az = _FAN[ray]
     far = (np.abs(az) <= np.radians(9.0)) & (r > 80.0)
@@ -565,15 +626,16 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     snr = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
     pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / 2.0))
     det = rng.random(len(b)) < pd
-    ray, b, r, rcs, snr, az = ray[det], b[det], r[det], rcs[det], snr[det], az[det]
+    ray, b, r, rcs, snr, az, key = ray[det], b[det], r[det], rcs[det], snr[det], az[det], key[det]
     ext_det = _KIND_TABLE[kinds[b], 3] > 1.4   # walls and façades make ghosts
 
     # returns from behind the first surface, weaker, same bearing: multipath off walls and
     # façades, and the road bounce under car bodies that lets the ARS408 see the next object
     ng = min(int(rng.poisson(GHOSTS_PER_SWEEP)), len(r))
     gi = rng.choice(len(r), size=ng, replace=False) if ng else np.zeros(0, np.int64)
-    g_r = r[gi] + rng.uniform(1.0, 20.0, ng)
-    g_rcs = rcs[gi] - rng.uniform(4.0, 12.0, ng)
+    # the multipath geometry is fixed, so a scattering centre's ghost comes back at the same depth
+    g_r = r[gi] + 1.0 + 19.0 * _hash_unit(key[gi], 13) + rng.normal(0.0, 0.3, ng)
+    g_rcs = rcs[gi] - 4.0 - 8.0 * _hash_unit(key[gi], 17)
     # clutter in free space in front of the first surface (road surface, rain, side lobes)
     # more sensitive channels also raise more false alarms (about x2 per +6 dB)
     nc = int(rng.poisson(CLUTTER_PER_SWEEP * 2.0 ** (gain_db / 6.0)))

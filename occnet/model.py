@@ -35,21 +35,35 @@ def block(cin: int, cout: int) -> nn.Sequential:
         nn.Conv2d(cout, cout, 3, padding=1, bias=False), nn.BatchNorm2d(cout), nn.ReLU(inplace=True))
 
 
+def coord_channels(b: int, h: int, w: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """(b, 2, h, w): cell-centre row position in [0, 1] (range, sensor at row 0) and column
+    position in [-1, 1] (lateral): a convolution is translation-invariant, so without them the
+    net cannot tell a return at 5 m from one at 80 m (CoordConv, Liu et al. 2018)."""
+    r = (torch.arange(h, device=device, dtype=dtype) + 0.5) / h
+    c = (torch.arange(w, device=device, dtype=dtype) + 0.5) / w * 2.0 - 1.0
+    return torch.stack(torch.broadcast_tensors(r[:, None], c[None, :])).expand(b, 2, h, w)
+
+
 class UNet(nn.Module):
     """(B, in_channels, H, W) float -> (B, n_classes, H, W) logits."""
 
-    def __init__(self, in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, depth: int = 3):
+    def __init__(self, in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, depth: int = 3,
+                 coords: bool = False):
         super().__init__()
         if depth < 1 or width < 1:
             raise ValueError(f"UNet needs depth >= 1 and width >= 1, got depth={depth} width={width}")
         self.in_channels, self.n_classes, self.width, self.depth = in_channels, n_classes, width, depth
+        self.coords = bool(coords)
         ch = [width * 2 ** i for i in range(depth + 1)]
-        self.down = nn.ModuleList([block(in_channels, ch[0])] + [block(ch[i - 1], ch[i]) for i in range(1, depth + 1)])
+        c0 = in_channels + (2 if self.coords else 0)
+        self.down = nn.ModuleList([block(c0, ch[0])] + [block(ch[i - 1], ch[i]) for i in range(1, depth + 1)])
         self.up = nn.ModuleList([block(ch[i + 1] + ch[i], ch[i]) for i in reversed(range(depth))])
         self.head = nn.Conv2d(ch[0], n_classes, 3, padding=1)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         H, W = x.shape[-2:]
+        if self.coords:
+            x = torch.cat([x, coord_channels(x.shape[0], H, W, x.device, x.dtype)], 1)
         m = 2 ** self.depth
         x = F.pad(x, (0, -W % m, 0, -H % m))  # zero = no radar return
         skips = []
@@ -62,7 +76,10 @@ class UNet(nn.Module):
         return self.head(x)[..., :H, :W]
 
     def hparams(self) -> dict:
-        return {"in_channels": self.in_channels, "n_classes": self.n_classes, "width": self.width, "depth": self.depth}
+        hp = {"in_channels": self.in_channels, "n_classes": self.n_classes, "width": self.width, "depth": self.depth}
+        if self.coords:  # absent = False, so checkpoints from before the option load unchanged
+            hp["coords"] = True
+        return hp
 
 
 def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:

@@ -8,6 +8,7 @@ Grid images are drawn with x (range, forward) up and y (left) to the left, as se
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import matplotlib
@@ -159,7 +160,9 @@ def plot_panels(store, results: dict, path: Path) -> tuple[Path | None, str]:
 
 def plot_training(runs_dir: Path, path: Path) -> tuple[Path | None, list[str]]:
     """Val mIoU and train loss per epoch of every metrics.jsonl under runs_dir (one line per run)."""
-    files = sorted(Path(runs_dir).rglob("metrics.jsonl"))
+    # natural order: k1, k5, k10, k20 (not k1, k10, k20, k5)
+    files = sorted(Path(runs_dir).rglob("metrics.jsonl"),
+                   key=lambda f: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(f.parent))])
     runs = []
     for f in files:
         lines = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
@@ -211,6 +214,30 @@ def _pick(by_k: dict[int, dict]) -> dict:
     return by_k[20] if 20 in by_k else by_k[max(by_k)]
 
 
+def read_timings(results_dir: Path) -> list[tuple[str, float]]:
+    """(stage, seconds) from results_dir/timings.jsonl, one line per stage (the last run of a stage wins)."""
+    f = Path(results_dir) / "timings.jsonl"
+    if not f.exists():
+        return []
+    stages: dict[str, float] = {}
+    for line in f.read_text().splitlines():
+        try:
+            d = json.loads(line)
+            stages[str(d["stage"])] = float(d["seconds"])
+        except (ValueError, KeyError, TypeError):
+            continue      # a line cut short by an interrupted write
+    return list(stages.items())
+
+
+def _fractions(attrs: dict) -> str:
+    """' (train / val / test 60 / 10 / 30 % of scenes)' for a random split, else ''."""
+    b = attrs.get("build") or {}
+    if attrs.get("split_mode") != "random" or "val_fraction" not in b:
+        return ""
+    v, t = float(b["val_fraction"]), float(b["test_fraction"])
+    return f" (train / val / test {100 * (1 - v - t):.0f} / {100 * v:.0f} / {100 * t:.0f} % of scenes)"
+
+
 def _dataset_section(store) -> list[str]:
     from occnet.data import class_counts, split_indices
     from occnet.evaluate import open_eval_store
@@ -221,7 +248,7 @@ def _dataset_section(store) -> list[str]:
          f"version `{attrs.get('version')}`, dataroot `{attrs.get('dataroot')}`).", "",
          f"- grid: {attrs.get('grid')} -> {grid.rows} x {grid.cols} cells",
          f"- K (aggregated sweeps) available: {attrs.get('frames')}; stride {attrs.get('stride')}",
-         f"- scenes: {len(attrs.get('scenes', []))}; split mode `{attrs.get('split_mode')}`, seed {attrs.get('seed')}; "
+         f"- scenes: {len(attrs.get('scenes', []))}; split mode `{attrs.get('split_mode')}`{_fractions(attrs)}, seed {attrs.get('seed')}; "
          f"excluded: {attrs.get('excluded') or 'none'}",
          f"- label parameters: `{json.dumps(attrs.get('labelgen'))}`",
          f"- radar input parameters: `{json.dumps(attrs.get('radar_input'))}`", "",
@@ -429,13 +456,15 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
 
     # timings
     L += ["## Times", ""]
-    tj = results_dir / "timings.json"
-    if tj.exists():
-        t = json.loads(tj.read_text())
-        L += ["| stage | seconds |", "|---|---|"] + [f"| {k} | {v:.1f} |" if isinstance(v, (int, float)) else f"| {k} | {v} |"
-                                                     for k, v in t.items()] + [""]
+    stages = read_timings(results_dir)
+    if stages:
+        L += ["Wall time of each stage of the run that made these results (`scripts/timed.py`):", "",
+              "| stage | seconds | minutes |", "|---|---|---|"]
+        L += [f"| {name} | {sec:.1f} | {sec / 60:.1f} |" for name, sec in stages]
+        total = sum(sec for _, sec in stages)
+        L += [f"| **total** | {total:.1f} | {total / 60:.1f} |", ""]
     else:
-        L += ["No `timings.json`.", ""]
+        L += ["No `timings.jsonl` (stage times are recorded when the stages run through `make all`).", ""]
     if table:
         L += ["Evaluation speed on the test split (frames per second, prediction only):", "",
               "| method | K | frames | fps |", "|---|---|---|---|"]

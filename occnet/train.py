@@ -41,6 +41,8 @@ LOSSES = ("lovasz", "ce", "wce", "lovasz+ce")
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
 MOMENTUM = 0.9
 PLATEAU = {"mode": "max", "factor": 0.9, "patience": 2}  # torch semantics: decay after the 3rd flat epoch
+COSINE_FLOOR = 0.02     # cosine schedule ends at lr x this
+SCHEDULES = ("plateau", "cosine")
 
 
 def resolve_device(device: str) -> torch.device:
@@ -129,33 +131,38 @@ def _summary_line(m: dict, epochs: int, best: bool) -> str:
 def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: int = 12, batch_size: int = 16,
           lr: float = 0.05, loss: str = "lovasz", width: int | None = None, depth: int | None = None,
           preset: str | None = None, device: str = "auto", seed: int = 0, workers: int = 0, resume: bool = False,
-          cache: bool = False, overwrite: bool = False, console: Console | None = None, ddp: bool = False) -> dict:
+          cache: bool = False, overwrite: bool = False, console: Console | None = None, ddp: bool = False,
+          coords: bool | None = None, schedule: str = "plateau") -> dict:
     """Train on store's `inputs/k{frames}` (train split), validate on its val split every epoch.
 
-    width/depth override the preset ('small' when neither is given: width 8, depth 4; see
-    occnet.model). Returns a summary dict: out, epochs_done, best_val_miou, best_epoch, last
+    width/depth/coords override the preset ('small' when none is given: width 8, depth 4; see
+    occnet.model). schedule: 'plateau' (the paper's: lr x0.9 when val mIoU stalls) or 'cosine'
+    (per epoch, from lr down to lr x COSINE_FLOOR at the last epoch: for short budgets). Returns a summary dict: out, epochs_done, best_val_miou, best_epoch, last
     (the final metrics line), interrupted. ddp: join torchrun's process group (see the module doc).
     """
     console = console or Console()
     if not ddp:
         return _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
-                      cache, overwrite, console, D.Dist(), resolve_device(device))
+                      cache, overwrite, console, D.Dist(), resolve_device(device), coords, schedule)
     dist_, dev = D.init(resolve_device(device))
     try:
         if not dist_.main:
             console = Console(quiet=True)
         return _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
-                      cache, overwrite, console, dist_, dev)
+                      cache, overwrite, console, dist_, dev, coords, schedule)
     finally:
         D.close(dist_)
 
 
 def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
-           cache, overwrite, console, dist_: D.Dist, dev: torch.device) -> dict:
+           cache, overwrite, console, dist_: D.Dist, dev: torch.device, coords: bool | None = None,
+           schedule: str = "plateau") -> dict:
     main, world = dist_.main, dist_.world_size
     store, out = Path(store), Path(out)
     if loss not in LOSSES:
         raise DataError(f"--loss {loss}: unknown loss; expected one of {', '.join(LOSSES)}")
+    if schedule not in SCHEDULES:
+        raise DataError(f"--schedule {schedule}: unknown schedule; expected one of {', '.join(SCHEDULES)}")
     if preset is not None and preset not in PRESETS:
         raise DataError(f"--preset {preset}: unknown preset; expected one of {', '.join(PRESETS)}")
     g, attrs, grid = open_store(store, frames)
@@ -164,7 +171,7 @@ def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, prese
         if n_split[s] == 0:
             raise DataError(f"{store}: no {s} frames in frames/split (found {n_split}); need train and val")
     hp = dict(PRESETS[preset or "small"])
-    hp.update({k: v for k, v in (("width", width), ("depth", depth)) if v is not None})
+    hp.update({k: v for k, v in (("width", width), ("depth", depth), ("coords", coords)) if v is not None})
     if batch_size % world:
         raise DataError(f"--batch-size {batch_size}: the global batch must divide evenly over {world} DDP processes")
     amp = dev.type == "cuda"
@@ -195,14 +202,19 @@ def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, prese
                            "n_frames": int(g["labels"].shape[0]), "split_frames": n_split},
         "frames": int(frames), "in_channels": 1, "grid": grid.to_dict(), "class_names": list(CLASS_NAMES),
         "model": model.hparams(), "preset": preset, "epochs": int(epochs), "batch_size": int(batch_size),
-        "lr": float(lr), "momentum": MOMENTUM, "scheduler": {"type": "ReduceLROnPlateau(val_miou)", **PLATEAU},
+        "lr": float(lr), "momentum": MOMENTUM, "scheduler": ({"type": "ReduceLROnPlateau(val_miou)", **PLATEAU} if schedule == "plateau" else
+                                                       {"type": "CosineAnnealingLR(per epoch)", "T_max": int(epochs),
+                                                        "eta_min": float(lr) * COSINE_FLOOR}),
         "loss": loss, "augment": {"hflip_p": 0.5}, "seed": int(seed), "workers": int(workers), "cache": bool(cache),
         "device": str(dev), "amp": amp, "torch": torch.__version__,
     }
     if dist_.active:
         cfg["ddp"] = {"world_size": world, "backend": dist_.backend, "batch_per_rank": batch_size // world}
     opt = torch.optim.SGD(model.parameters(), lr=lr, momentum=MOMENTUM)
-    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, **PLATEAU)
+    if schedule == "plateau":
+        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, **PLATEAU)
+    else:
+        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(int(epochs), 1), eta_min=float(lr) * COSINE_FLOOR)
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     start, best, best_epoch = 0, -1.0, 0
     if resume:
@@ -276,7 +288,7 @@ def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, prese
             n = int(n)
             cm = D.all_sum(dist_, evaluate(net, val_dl, dev, amp), torch.int64).numpy()  # summed, then IoU
             s = metrics.summary(cm)
-            sched.step(s["miou"])
+            sched.step(s["miou"]) if schedule == "plateau" else sched.step()
             last = {"epoch": epoch + 1, "train_loss": tot / max(n, 1), "val_iou": s["iou"], "val_miou": s["miou"],
                     "lr": lr_now, "samples_per_s": n / train_s, "seconds": time.time() - t0}
             improved = s["miou"] > best

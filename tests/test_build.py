@@ -22,7 +22,7 @@ import numpy as np
 import pytest
 import zarr
 
-from labelgen.build import BuildConfig, assign_split, build_dataset
+from labelgen.build import BuildConfig, assign_split, build_dataset, validate_config
 from labelgen.grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS
 from labelgen.lidar_gt import LabelParams, aggregate_scene, label_frame
 from labelgen.nuscenes_io import DataError, NuScenesIndex, read_radar
@@ -239,6 +239,16 @@ def test_assign_split_random_80_5_15():
     other = assign_split(names, BuildConfig(split="random", seed=1))
     assert other != s and {k: len(v) for k, v in other.items()} == {"train": 80, "val": 5, "test": 15}
     assert assign_split(names, BuildConfig(split="random", seed=0, val_fraction=0.1, test_fraction=0.2))["test"] != []
+
+
+def test_split_fractions():
+    names = [f"s{i}" for i in range(30)]
+    s = assign_split(names, BuildConfig(split="random", seed=0, val_fraction=0.1, test_fraction=0.3))
+    assert (len(s["train"]), len(s["val"]), len(s["test"])) == (18, 3, 9)
+    for bad, flag in (({"val_fraction": -0.1}, "--val-fraction"), ({"test_fraction": 1.0}, "--test-fraction"),
+                      ({"val_fraction": 0.5, "test_fraction": 0.5}, "sum below 1")):
+        with pytest.raises(DataError, match=flag):
+            validate_config(BuildConfig(**bad))
 
 
 @pytest.mark.parametrize("n, sizes", [(3, (1, 1, 1)), (20, (16, 1, 3)), (40, (32, 2, 6)), (1, (1, 0, 0))])

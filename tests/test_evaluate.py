@@ -127,13 +127,17 @@ def test_report_with_baselines_only(store, tmp_path):
     assert {p.name for p in res_dir.glob("*_k*.json")} == {"raytrace_k1.json", "raytrace_k20.json",
                                                            "delta_k20.json", "gaussian_k20.json"}
     E.frames_sweep(store, [1, 20], None, res_dir)  # the second call reuses the result files
-    (res_dir / "timings.json").write_text(json.dumps({"build-dataset": 12.5}))
+    # scripts/timed.py lines; a rerun stage counts once (the last), a cut-off line is skipped
+    (res_dir / "timings.jsonl").write_text(json.dumps({"stage": "build-dataset", "seconds": 99.0}) + "\n"
+                                           + json.dumps({"stage": "build-dataset", "seconds": 12.5}) + "\n"
+                                           + json.dumps({"stage": "train-k20", "seconds": 60.0}) + "\n" + '{"stage": "ev')
     out = write_report(res_dir, store=store)
     text = out.read_text()
     assert out == res_dir / "REPORT.md"
     for s in ("| Delta ISM | 20 |", "| Gaussian ISM | 20 |", "| Ray trace | 20 |", "0.439", "0.349",
               "| Occupancy net | — | not evaluated", "Missing: Occupancy net", "frames_curve.png", "panels.png",
-              "Per radar channel", "Per range band", "| test |", "build-dataset", "real nuScenes"):
+              "Per radar channel", "Per range band", "| test |", "| build-dataset | 12.5 | 0.2 |",
+              "| **total** | 72.5 | 1.2 |", "real nuScenes"):
         assert s in text, s
     assert (res_dir / "panels.png").stat().st_size > 0
     # the report finds the store from the result files, and renders without one too

@@ -10,8 +10,8 @@ import pytest
 
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_radar
-from labelgen.synth import (RADAR_MAX_POINTS, build_world, compare_stats, is_stationary_scene, synth_stats,
-                            write_synth)
+from labelgen.synth import (K_HEDGE, K_WALL, RADAR_MAX_POINTS, _box_row, build_world, compare_stats,
+                            is_stationary_scene, simulate_lidar, simulate_radar, synth_stats, write_synth)
 
 from realdata import REAL  # noqa: E402
 VERSION = "v1.0-synth"
@@ -164,3 +164,37 @@ def test_stats_within_factor_two_of_real(tmp_path):
         if "fraction" in name and r < 0.05:
             continue          # bins without meaningful mass in the reference
         assert 0.5 <= ratio <= 2.0, f"{name}: synth {s:.3f} real {r:.3f}"
+
+
+def _street_wall(with_hedge: bool, at: float = 20.0):
+    """A wall `at` m ahead across the radar's view (30 m wide); optionally a hedge at 10 m."""
+    rows = [_box_row(at, 0.0, 0.0, 3.0, 0.3, 30.0, 0.0)]
+    kinds = [K_WALL]
+    if with_hedge:
+        rows.append(_box_row(10.0, 0.0, 0.0, 1.5, 1.0, 30.0, 0.0))
+        kinds.append(K_HEDGE)
+    boxes = np.asarray(rows, np.float64)
+    s2g = np.eye(4)
+    s2g[2, 3] = 0.5
+    return boxes, np.asarray(kinds, np.int64), np.zeros((len(rows), 2)), s2g
+
+
+def test_radar_sees_through_hedges_lidar_does_not():
+    boxes, kinds, vel, s2g = _street_wall(with_hedge=True)
+    rec, box = simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, len(boxes), np.random.default_rng(0))
+    assert not np.any(box == 1)                                  # no cluster from the hedge
+    wall = box == 0
+    assert wall.sum() > 10 and np.allclose(rec["x"][wall], 20.0 - 0.15, atol=1.0)   # the wall behind it
+    pts, hit = simulate_lidar(boxes, kinds, s2g, np.random.default_rng(0))
+    low = (np.abs(pts[:, 1]) < 5.0) & (pts[:, 2] < 0.9) & (hit >= 0)   # sensor frame: below the hedge top
+    assert low.sum() > 50 and np.all(pts[low, 0] < 10.0)         # the lidar stops at the hedge
+
+
+def test_wall_clusters_come_back_at_the_same_places():
+    # same pose, independent per-sweep noise: a strong wall's scattering centres are fixed
+    # (8 m away, so the azimuth noise, 0.11 m sd across, is well below the 0.5-1 m cluster spacing)
+    boxes, kinds, vel, s2g = _street_wall(with_hedge=False, at=8.0)
+    sweeps = [simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, 1, np.random.default_rng(s)) for s in (1, 2)]
+    ys = [np.sort(rec["y"][box == 0]) for rec, box in sweeps]
+    assert len(ys[0]) == len(ys[1]) > 10
+    assert np.abs(ys[0] - ys[1]).max() < 0.5                    # measurement noise only

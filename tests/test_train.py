@@ -15,7 +15,7 @@ from fake_store import make_fake_store  # noqa: E402
 from labelgen.nuscenes_io import DataError  # noqa: E402
 from occnet import train as train_mod  # noqa: E402
 from occnet.data import FrameStream, class_counts, make_loader, split_indices  # noqa: E402
-from occnet.model import PRESETS, UNet, load_model, predict  # noqa: E402
+from occnet.model import PRESETS, UNet, coord_channels, load_model, predict  # noqa: E402
 from occnet.train import class_weights, train  # noqa: E402
 
 TINY = dict(width=4, depth=2, batch_size=8)
@@ -63,6 +63,30 @@ def test_model_shapes_and_presets():
     assert UNet(in_channels=2, width=4, depth=2)(torch.zeros(1, 2, 37, 11)).shape == (1, 3, 37, 11)
     with torch.no_grad():
         assert UNet(**PRESETS["paper"]).eval()(torch.zeros(1, 1, 215, 50)).shape == (1, 3, 215, 50)
+
+
+def test_coord_channels_and_coords_model():
+    c = coord_channels(2, 4, 5)
+    assert c.shape == (2, 2, 4, 5)
+    assert torch.allclose(c[0, 0, :, 0], torch.tensor([0.125, 0.375, 0.625, 0.875]))  # row centres, range
+    assert torch.allclose(c[1, 1, 0], torch.tensor([-0.8, -0.4, 0.0, 0.4, 0.8]))       # column centres, lateral
+    m = UNet(width=4, depth=2, coords=True)
+    assert m(torch.zeros(2, 1, 37, 11)).shape == (2, 3, 37, 11)
+    assert m.down[0][0].in_channels == 3 and m.hparams()["coords"] is True
+    assert "coords" not in UNet(width=4, depth=2).hparams()   # old checkpoints' model dicts still match
+
+
+def test_cosine_schedule_and_coords_run(store, tmp_path):
+    r = train(store, 20, tmp_path / "c", epochs=3, schedule="cosine", coords=True, lr=0.04, console=quiet(), **TINY)
+    assert r["epochs_done"] == 3
+    lrs = [json.loads(l)["lr"] for l in (tmp_path / "c/metrics.jsonl").read_text().splitlines()]
+    lo = 0.04 * train_mod.COSINE_FLOOR   # cosine from 0.04 to lo over T_max = 3 epochs
+    want = [lo + (0.04 - lo) * (1 + np.cos(np.pi * e / 3)) / 2 for e in range(3)]
+    assert np.allclose(lrs, want)
+    model, cfg = load_model(tmp_path / "c/best.pt")
+    assert model.coords and cfg["scheduler"]["type"].startswith("Cosine")
+    with pytest.raises(DataError, match="--schedule"):
+        train(store, 20, tmp_path / "d", schedule="step", console=quiet(), **TINY)
 
 
 def _stream(store, **kw):
