@@ -39,7 +39,7 @@ test: setup
 
 $(SYNTH)/v1.0-synth/scene.json: | $(STAMP)
 	@rm -f $(TIMES)
-	$(TIMED) synth $(TIMES) -- $(OCC) synth --out $(SYNTH) --scenes $(SCENES) --seed 0
+	$(TIMED) synth $(TIMES) -- $(OCC) synth --out $(SYNTH) --scenes $(SCENES) --seed 0 --workers 2
 
 $(STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 	$(TIMED) build-dataset $(TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(STORE) --frames $(KS) $(SPLIT) --workers 2 --overwrite

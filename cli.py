@@ -158,6 +158,7 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
           seed: int = typer.Option(0, help="World seed; same seed, same bytes."),
           version: str = typer.Option(SYNTH_VERSION, help="Version folder name (what --version reads)."),
           duration: float = typer.Option(20.0, help="Seconds per scene (nuScenes: 20)."),
+          workers: int = typer.Option(1, help="Scenes simulated in parallel processes (same bytes for any number)."),
           overwrite: bool = typer.Option(False, help="Replace an existing --out."),
           skip_existing: bool = typer.Option(False, help="Do nothing if --out already holds a dataroot of this version."),
           stats: bool = typer.Option(False, help="Print sensor statistics vs the real scene in ../shared/nuscenes-real.")):
@@ -176,7 +177,7 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
             prog.update(task, completed=done, info="")
         with _bar(prog):
             S.write_synth(out, scenes=scenes, seed=seed, version=version, duration=duration, overwrite=overwrite,
-                          progress=progress)
+                          progress=progress, workers=workers)
         console.print(f"wrote {out} ({scenes} scenes, version {version}) in {time.time() - t0:.1f} s")
     if stats:
         real = Path(__file__).resolve().parent.parent / "shared" / "nuscenes-real"

@@ -1,9 +1,11 @@
 """Synthetic nuScenes-format dataroot: procedural street worlds seen by LIDAR_TOP and five radars.
 
 Each scene is a curved street (lanes, kerbs, parking strips with parked cars, façades, walls,
-fences, guard rails, poles, trees, intersections) with moving vehicles and pedestrians, and an
-ego vehicle driving along it. The lidar (32 beams, 20 Hz) and the ARS408-like radars (~13 Hz)
-are ray cast against the same geometry (labelgen.raycast), so occlusion is consistent.
+fences, hedges, guard rails, poles, trees, intersections) with moving vehicles and pedestrians,
+and an ego vehicle driving along it. The lidar (32 beams, 20 Hz) and the ARS408-like radars
+(~13 Hz) are ray cast against the same geometry (labelgen.raycast), so occlusion is consistent;
+only foliage (RADAR_TRANSPARENT) stops the lidar but not the radar. Radar clusters come from
+fixed scattering centres on each surface, so they recur from sweep to sweep as real ones do.
 
 Frames: world geometry, ego poses and annotations are global (metres, z up, ground z = 0);
 sensor files hold points in their sensor frame, as nuScenes does. Timestamps: integer µs.
@@ -20,6 +22,7 @@ import math
 import os
 import shutil
 import tempfile
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -873,12 +876,23 @@ def _scene(out: Path, seed: int, index: int, duration: float, calib_tokens: dict
                                    "last_annotation_token": chain[-1]})
 
 
+_TABLES = ("log", "scene", "sample", "sample_data", "ego_pose", "sample_annotation", "instance")
+
+
+def _scene_tables(tmp: Path, seed: int, index: int, duration: float, calib_tokens: dict) -> dict:
+    """One scene's files under tmp; returns its table records (a worker process's unit of work)."""
+    tables = {name: [] for name in _TABLES}
+    _scene(tmp, seed, index, duration, calib_tokens, tables)
+    return tables
+
+
 def write_synth(out: Path, scenes: int = 24, seed: int = 0, version: str = "v1.0-synth", duration: float = 20.0,
-                overwrite: bool = False, progress: Callable[[int, int], None] | None = None) -> Path:
+                overwrite: bool = False, progress: Callable[[int, int], None] | None = None, workers: int = 1) -> Path:
     """Write a synthetic nuScenes dataroot with `scenes` scenes of `duration` s at `out`; returns out.
 
     Atomic: everything is written into a temporary folder beside `out`, which replaces `out`
-    only when complete. Same (scenes, seed, version, duration) -> byte-identical files.
+    only when complete. Same (scenes, seed, version, duration) -> byte-identical files, for any
+    number of `workers` (scene i draws only from its own seed; tables are joined in scene order).
     """
     out = Path(out)
     if isinstance(scenes, bool) or not isinstance(scenes, (int, np.integer)) or scenes < 1:
@@ -889,6 +903,8 @@ def write_synth(out: Path, scenes: int = 24, seed: int = 0, version: str = "v1.0
         raise DataError(f"--duration: got {duration!r}, expected a number of seconds > 0")
     if not version or "/" in version or version.startswith("."):
         raise DataError(f"--version: got {version!r}, expected a folder name such as v1.0-synth")
+    if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
+        raise DataError(f"--workers: got {workers!r}, expected an integer >= 1")
     if out.exists() and not overwrite:
         raise DataError(f"{out}: already exists; pass --overwrite to replace it")
     if not out.parent.is_dir():
@@ -904,13 +920,21 @@ def write_synth(out: Path, scenes: int = 24, seed: int = 0, version: str = "v1.0
                 (tmp / sub / ch).mkdir(parents=True)
         (tmp / "maps").mkdir()
         (tmp / version).mkdir()
-        tables = {name: [] for name in ("log", "scene", "sample", "sample_data", "ego_pose",
-                                        "sample_annotation", "instance")}
         calib_tokens = {ch: _token(seed, -1, "calibrated_sensor", i) for i, ch in enumerate(CALIB)}
-        for i in range(scenes):
-            _scene(tmp, seed, i, duration, calib_tokens, tables)
-            if progress is not None:
-                progress(i + 1, scenes)
+        per_scene: list[dict | None] = [None] * scenes
+        if workers == 1 or scenes == 1:
+            for i in range(scenes):
+                per_scene[i] = _scene_tables(tmp, seed, i, duration, calib_tokens)
+                if progress is not None:
+                    progress(i + 1, scenes)
+        else:
+            with ProcessPoolExecutor(max_workers=min(int(workers), scenes)) as pool:
+                futs = {pool.submit(_scene_tables, tmp, seed, i, duration, calib_tokens): i for i in range(scenes)}
+                for n, fut in enumerate(as_completed(futs), 1):
+                    per_scene[futs[fut]] = fut.result()
+                    if progress is not None:
+                        progress(n, scenes)
+        tables = {name: [r for t in per_scene for r in t[name]] for name in _TABLES}
         map_token = _token(seed, -1, "map", 0)
         (tmp / "maps" / f"{map_token}.png").write_bytes(_PNG_1x1)
         tables["map"] = [{"token": map_token, "log_tokens": [r["token"] for r in tables["log"]],

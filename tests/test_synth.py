@@ -102,6 +102,13 @@ def test_same_seed_same_bytes(synth, tmp_path):
     assert _tree_hash(other) != _tree_hash(synth)
 
 
+def test_workers_same_bytes(synth, tmp_path):
+    # two worker processes, scenes finishing in any order: the same dataroot byte for byte
+    assert _tree_hash(write_synth(tmp_path / "w2", scenes=2, seed=0, duration=3.0, workers=2)) == _tree_hash(synth)
+    with pytest.raises(DataError, match="--workers"):
+        write_synth(tmp_path / "w0", scenes=2, workers=0)
+
+
 @pytest.mark.parametrize("kwargs, flag", [({"scenes": 0}, "--scenes"), ({"seed": -1}, "--seed"),
                                           ({"duration": 0.0}, "--duration"), ({"duration": -2.0}, "--duration")])
 def test_bad_arguments(tmp_path, kwargs, flag):
