@@ -299,7 +299,7 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           depth: Optional[int] = typer.Option(None, help="Down-sampling levels of the U-Net."),
           preset: Optional[str] = typer.Option(None, help="'paper' for the paper-sized U-Net."),
           coords: Optional[bool] = typer.Option(None, "--coords/--no-coords",
-                                                help="Add range / lateral position channels to the input (default: the preset's)."),
+                                                help="Add range and lateral position channels (CoordConv) to the input; off by default."),
           device: str = typer.Option("auto", help="auto | cpu | cuda"),
           seed: int = typer.Option(0), workers: int = typer.Option(0, help="DataLoader worker processes."),
           cache: bool = typer.Option(False, help="Hold the training split in memory."),

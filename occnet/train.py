@@ -120,6 +120,11 @@ def _check_same(ck_cfg: dict, cfg: dict, path: Path):
         if ck_cfg.get(key) != cfg[key]:
             raise DataError(f"{path}: checkpoint {key} {ck_cfg.get(key)} differs from this run's {cfg[key]}; "
                             f"use another --out or --overwrite")
+    old, new = ck_cfg.get("scheduler") or {}, cfg["scheduler"]
+    # a cosine schedule is laid out over --epochs from --lr: resuming it with others would bend it
+    if old.get("type") != new["type"] or (new["type"].startswith("Cosine") and old != new):
+        raise DataError(f"{path}: checkpoint scheduler {old} differs from this run's {new}; resume with the same "
+                        f"--schedule, --epochs and --lr, or use another --out or --overwrite")
 
 
 def _summary_line(m: dict, epochs: int, best: bool) -> str:

@@ -87,6 +87,10 @@ def test_cosine_schedule_and_coords_run(store, tmp_path):
     assert model.coords and cfg["scheduler"]["type"].startswith("Cosine")
     with pytest.raises(DataError, match="--schedule"):
         train(store, 20, tmp_path / "d", schedule="step", console=quiet(), **TINY)
+    # resuming a cosine run needs its schedule: another --epochs or --schedule would bend it
+    for kw in ({"epochs": 4, "schedule": "cosine"}, {"epochs": 3, "schedule": "plateau"}):
+        with pytest.raises(DataError, match="scheduler"):
+            train(store, 20, tmp_path / "c", resume=True, coords=True, lr=0.04, console=quiet(), **kw, **TINY)
 
 
 def _stream(store, **kw):
