@@ -22,8 +22,10 @@ import math
 import os
 import shutil
 import tempfile
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Callable
 
@@ -362,8 +364,9 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> 
         while s < s_hi:
             length = rng.uniform(10.0, 45.0)
             setback = walk + rng.uniform(3.0, 14.0)            # 5-18 m from the road edge
-            if in_gap(s + length / 2.0, length / 2.0) or rng.random() < open_p:
-                if not in_gap(s + length / 2.0, length / 2.0) and rng.random() < OPEN_HEDGE_P:
+            gap = in_gap(s + length / 2.0, length / 2.0)
+            if gap or rng.random() < open_p:
+                if not gap and rng.random() < OPEN_HEDGE_P:
                     hedge(s, length, walk + rng.uniform(0.3, 3.0))
                 s += length + rng.uniform(0.0, 3.0)
                 continue
@@ -921,19 +924,14 @@ def write_synth(out: Path, scenes: int = 24, seed: int = 0, version: str = "v1.0
         (tmp / "maps").mkdir()
         (tmp / version).mkdir()
         calib_tokens = {ch: _token(seed, -1, "calibrated_sensor", i) for i, ch in enumerate(CALIB)}
-        per_scene: list[dict | None] = [None] * scenes
-        if workers == 1 or scenes == 1:
-            for i in range(scenes):
-                per_scene[i] = _scene_tables(tmp, seed, i, duration, calib_tokens)
+        one = partial(_scene_tables, tmp, seed, duration=duration, calib_tokens=calib_tokens)
+        per_scene = []
+        parallel = workers > 1 and scenes > 1
+        with ProcessPoolExecutor(max_workers=min(int(workers), scenes)) if parallel else nullcontext() as pool:
+            for t in (pool.map(one, range(scenes)) if parallel else map(one, range(scenes))):  # scene order
+                per_scene.append(t)
                 if progress is not None:
-                    progress(i + 1, scenes)
-        else:
-            with ProcessPoolExecutor(max_workers=min(int(workers), scenes)) as pool:
-                futs = {pool.submit(_scene_tables, tmp, seed, i, duration, calib_tokens): i for i in range(scenes)}
-                for n, fut in enumerate(as_completed(futs), 1):
-                    per_scene[futs[fut]] = fut.result()
-                    if progress is not None:
-                        progress(n, scenes)
+                    progress(len(per_scene), scenes)
         tables = {name: [r for t in per_scene for r in t[name]] for name in _TABLES}
         map_token = _token(seed, -1, "map", 0)
         (tmp / "maps" / f"{map_token}.png").write_bytes(_PNG_1x1)

@@ -267,7 +267,7 @@ def _dataset_section(store) -> list[str]:
 
 
 def ordering_checks(allres: dict) -> list[tuple[str, bool | None, str]]:
-    """The paper's three findings, checked on our results: (claim, holds or None if not evaluable, numbers)."""
+    """The paper's four findings, checked on our results: (claim, holds or None if not evaluable, numbers)."""
     def m(method, k=None):
         by_k = allres.get(method, {})
         if not by_k:
@@ -279,30 +279,21 @@ def ordering_checks(allres: dict) -> list[tuple[str, bool | None, str]]:
     ism = max(isms, key=lambda x: x[1]) if isms else None
     net1 = m("net", 1)
     rays = [(k, float(r["metrics"]["miou"])) for k, r in sorted(allres.get("raytrace", {}).items())]
-    out = []
-    if net and ray:
-        out.append(("occupancy net beats ray tracing on the same input", net[1] > ray[1],
-                    f"net K={net[0]} {net[1]:.3f} vs ray trace K={ray[0]} {ray[1]:.3f}"))
-    else:
-        out.append(("occupancy net beats ray tracing on the same input", None, "not evaluated"))
-    if ray and ism:
-        out.append(("ray tracing beats the best classic ISM", ray[1] > ism[1],
-                    f"ray trace K={ray[0]} {ray[1]:.3f} vs best ISM K={ism[0]} {ism[1]:.3f}"))
-    else:
-        out.append(("ray tracing beats the best classic ISM", None, "not evaluated"))
     ray1 = m("raytrace", 1)
-    if net1 and ray1:
-        out.append(("the net with K=1 beats ray tracing with K=1", net1[1] > ray1[1],
-                    f"net K=1 {net1[1]:.3f} vs ray trace K=1 {ray1[1]:.3f}"))
-    else:
-        out.append(("the net with K=1 beats ray tracing with K=1", None, "not evaluated (needs net_k1, raytrace_k1)"))
-    if net1 and rays:
-        best_ray = max(rays, key=lambda x: x[1])
-        out.append(("the net with K=1 beats ray tracing with any K", net1[1] > best_ray[1],
-                    f"net K=1 {net1[1]:.3f} vs best ray trace (K={best_ray[0]}) {best_ray[1]:.3f}"))
-    else:
-        out.append(("the net with K=1 beats ray tracing with any K", None, "not evaluated (needs net_k1)"))
-    return out
+    best_ray = max(rays, key=lambda x: x[1]) if rays else None
+    # (claim, method a, method b, numbers as a format of (a, b), what is missing): holds if a > b
+    table = [
+        ("occupancy net beats ray tracing on the same input", net, ray,
+         "net K={0[0]} {0[1]:.3f} vs ray trace K={1[0]} {1[1]:.3f}", "not evaluated"),
+        ("ray tracing beats the best classic ISM", ray, ism,
+         "ray trace K={0[0]} {0[1]:.3f} vs best ISM K={1[0]} {1[1]:.3f}", "not evaluated"),
+        ("the net with K=1 beats ray tracing with K=1", net1, ray1,
+         "net K=1 {0[1]:.3f} vs ray trace K=1 {1[1]:.3f}", "not evaluated (needs net_k1, raytrace_k1)"),
+        ("the net with K=1 beats ray tracing with any K", net1, best_ray,
+         "net K=1 {0[1]:.3f} vs best ray trace (K={1[0]}) {1[1]:.3f}", "not evaluated (needs net_k1)"),
+    ]
+    return [(claim, a[1] > b[1], nums.format(a, b)) if a and b else (claim, None, missing)
+            for claim, a, b, nums, missing in table]
 
 
 def _ordering_section(allres: dict, synthetic: bool) -> list[str]:

@@ -45,6 +45,19 @@ COSINE_FLOOR = 0.02     # cosine schedule ends at lr x this
 SCHEDULES = ("plateau", "cosine")
 
 
+def scheduler_config(schedule: str, epochs: int, lr: float) -> dict:
+    """What config.json records of the lr schedule; make_scheduler builds it from exactly this."""
+    if schedule == "plateau":
+        return {"type": "ReduceLROnPlateau(val_miou)", **PLATEAU}
+    return {"type": "CosineAnnealingLR(per epoch)", "T_max": max(int(epochs), 1), "eta_min": float(lr) * COSINE_FLOOR}
+
+
+def make_scheduler(opt, cfg: dict):
+    if cfg["type"].startswith("ReduceLROnPlateau"):
+        return torch.optim.lr_scheduler.ReduceLROnPlateau(opt, **PLATEAU)
+    return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg["T_max"], eta_min=cfg["eta_min"])
+
+
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -142,8 +155,9 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
 
     width/depth/coords override the preset ('small' when none is given: width 8, depth 4; see
     occnet.model). schedule: 'plateau' (the paper's: lr x0.9 when val mIoU stalls) or 'cosine'
-    (per epoch, from lr down to lr x COSINE_FLOOR at the last epoch: for short budgets). Returns a summary dict: out, epochs_done, best_val_miou, best_epoch, last
-    (the final metrics line), interrupted. ddp: join torchrun's process group (see the module doc).
+    (per epoch, from lr down to lr x COSINE_FLOOR at the last epoch: for short budgets).
+    Returns a summary dict: out, epochs_done, best_val_miou, best_epoch, last (the final
+    metrics line), interrupted. ddp: join torchrun's process group (see the module doc).
     """
     console = console or Console()
     if not ddp:
@@ -207,19 +221,14 @@ def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, prese
                            "n_frames": int(g["labels"].shape[0]), "split_frames": n_split},
         "frames": int(frames), "in_channels": 1, "grid": grid.to_dict(), "class_names": list(CLASS_NAMES),
         "model": model.hparams(), "preset": preset, "epochs": int(epochs), "batch_size": int(batch_size),
-        "lr": float(lr), "momentum": MOMENTUM, "scheduler": ({"type": "ReduceLROnPlateau(val_miou)", **PLATEAU} if schedule == "plateau" else
-                                                       {"type": "CosineAnnealingLR(per epoch)", "T_max": int(epochs),
-                                                        "eta_min": float(lr) * COSINE_FLOOR}),
+        "lr": float(lr), "momentum": MOMENTUM, "scheduler": scheduler_config(schedule, epochs, lr),
         "loss": loss, "augment": {"hflip_p": 0.5}, "seed": int(seed), "workers": int(workers), "cache": bool(cache),
         "device": str(dev), "amp": amp, "torch": torch.__version__,
     }
     if dist_.active:
         cfg["ddp"] = {"world_size": world, "backend": dist_.backend, "batch_per_rank": batch_size // world}
     opt = torch.optim.SGD(model.parameters(), lr=lr, momentum=MOMENTUM)
-    if schedule == "plateau":
-        sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, **PLATEAU)
-    else:
-        sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=max(int(epochs), 1), eta_min=float(lr) * COSINE_FLOOR)
+    sched = make_scheduler(opt, cfg["scheduler"])
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     start, best, best_epoch = 0, -1.0, 0
     if resume:
@@ -293,7 +302,10 @@ def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, prese
             n = int(n)
             cm = D.all_sum(dist_, evaluate(net, val_dl, dev, amp), torch.int64).numpy()  # summed, then IoU
             s = metrics.summary(cm)
-            sched.step(s["miou"]) if schedule == "plateau" else sched.step()
+            if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
+                sched.step(s["miou"])
+            else:
+                sched.step()
             last = {"epoch": epoch + 1, "train_loss": tot / max(n, 1), "val_iou": s["iou"], "val_miou": s["miou"],
                     "lr": lr_now, "samples_per_s": n / train_s, "seconds": time.time() - t0}
             improved = s["miou"] > best

@@ -69,6 +69,21 @@ def wait_for(cond, proc, what, limit=60.0):
         time.sleep(0.01)
 
 
+def signal_when(env, *args, when, what, sig=signal.SIGINT, stderr=subprocess.DEVNULL, limit=60.0, settle=0.0,
+                timeout=60):
+    """Start `occ args`, send `sig` once `when()` holds (and `settle` s more), wait for the exit."""
+    proc = start(env, *args, stderr=stderr)
+    try:
+        wait_for(when, proc, what, limit=limit)
+        time.sleep(settle)
+        proc.send_signal(sig)
+        proc.wait(timeout=timeout)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return proc
+
+
 def user_error(res: subprocess.CompletedProcess, *names, strict: bool = True) -> str:
     """Exit 2, no traceback, one `error:` line, last on stderr, naming every one of `names`.
     strict: it is the only non-empty stderr line (the command failed before doing any work)."""
@@ -306,16 +321,9 @@ def test_path_error_line_names_the_flag(tmp_path):
 
 def test_sigint_train(env, fake, tmp_path):
     run, err = tmp_path / "run", tmp_path / "stderr"
-    with open(err, "w") as fh:
-        proc = start(env, "train", "--store", fake, "--out", run, "--epochs", 50, *NET, stderr=fh)
-        try:
-            wait_for(lambda: "epoch 1/50" in err.read_text(), proc, "epoch 1 finished", limit=90)
-            time.sleep(0.3)  # into epoch 2
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
+    with open(err, "w") as fh:  # SIGINT 0.3 s into epoch 2
+        proc = signal_when(env, "train", "--store", fake, "--out", run, "--epochs", 50, *NET, stderr=fh,
+                           when=lambda: "epoch 1/50" in err.read_text(), what="epoch 1 finished", limit=90, settle=0.3)
     text = err.read_text()
     assert proc.returncode == 130, text[-3000:]
     assert "Traceback" not in text
@@ -344,15 +352,9 @@ def _has_files(folder: Path) -> bool:
 def test_sigkill_synth(env, tmp_path):
     out = tmp_path / "root"
     cmd = ["synth", "--out", out, "--scenes", 3, "--duration", 2.0]
-    proc = start(env, *cmd, stderr=subprocess.DEVNULL)
-    try:
-        wait_for(lambda: any(p.name.startswith(".root.tmp-") and _has_files(p / "samples") for p in tmp_path.iterdir()),
-                 proc, "synth started writing")
-        proc.kill()
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    proc = signal_when(env, *cmd, sig=signal.SIGKILL, timeout=30, what="synth started writing",
+                       when=lambda: any(p.name.startswith(".root.tmp-") and _has_files(p / "samples")
+                                        for p in tmp_path.iterdir()))
     assert proc.returncode == -signal.SIGKILL
     assert not out.exists()  # only the hidden temporary folder beside it
     assert all(p.name.startswith(".root.tmp-") for p in tmp_path.iterdir())
@@ -366,15 +368,9 @@ def test_sigkill_build_dataset(env, synth_root, tmp_path):
     out = tmp_path / "s.zarr"
     staging = tmp_path / "s.zarr.partial" / "scenes"
     cmd = ["build-dataset", "--dataroot", synth_root, "--out", out, "--frames", 1, "--split", "test"]
-    proc = start(env, *cmd, stderr=subprocess.DEVNULL)
-    try:
-        wait_for(lambda: staging.is_dir() and any(p.name.endswith((".npz", ".excluded.json")) for p in staging.iterdir()),
-                 proc, "a scene was staged")
-        proc.kill()
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
+    proc = signal_when(env, *cmd, sig=signal.SIGKILL, timeout=30, what="a scene was staged",
+                       when=lambda: staging.is_dir() and any(p.name.endswith((".npz", ".excluded.json"))
+                                                            for p in staging.iterdir()))
     assert proc.returncode == -signal.SIGKILL
     assert not out.exists() and staging.is_dir()  # no store at --out, the staging area is kept
     res = occ(env, *cmd)
@@ -390,14 +386,9 @@ def test_sigint_eval(env, tmp_path):
     store = make_fake_store(tmp_path / "fake.zarr", n_frames=40, frames=(20,))
     res_dir, err = tmp_path / "res", tmp_path / "stderr"
     with open(err, "w") as fh:
-        proc = start(env, "eval", "--store", store, "--baseline", "all", "--frames", 20, "--results", res_dir, stderr=fh)
-        try:
-            wait_for(lambda: (res_dir / "delta_k20.json").exists(), proc, "delta_k20.json written", limit=90)
-            proc.send_signal(signal.SIGINT)
-            proc.wait(timeout=60)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
+        proc = signal_when(env, "eval", "--store", store, "--baseline", "all", "--frames", 20, "--results", res_dir,
+                           stderr=fh, when=lambda: (res_dir / "delta_k20.json").exists(), what="delta_k20.json written",
+                           limit=90)
     text = err.read_text()
     assert proc.returncode == 130, text[-3000:]
     assert "Traceback" not in text and "interrupted" in text.splitlines()[-1]
