@@ -214,6 +214,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   stride: int = typer.Option(0, help="Sweeps between target frames (default: the largest K, non-overlapping)."),
                   scenes: Optional[str] = typer.Option(None, help="A count N (the first N) or comma-separated scene names."),
                   input_radars: str = typer.Option("self", help="self: the target radar's sweeps (paper); all: all five radars."),
+                  sweeps: str = typer.Option("all", help="all: every sweep (radar ~13 Hz, lidar 20 Hz); keyframes: keyframes only (2 Hz), as a dataroot without sweeps/ — K then counts keyframes."),
                   dynamic_filter: str = typer.Option("velocity", help="velocity | dynprop | both | none."),
                   max_speed: float = typer.Option(1.0, help="m/s; clusters with faster compensated velocity are dynamic."),
                   split: str = typer.Option("random", help="random (seeded by scene, --val-fraction / --test-fraction) | official | test (all frames test)."),
@@ -239,7 +240,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
         radar = RadarParams(dynamic_filter=dynamic_filter, max_speed=max_speed)
     except ValueError as e:
         raise DataError(str(e)) from None
-    cfg = BuildConfig(frames=tuple(ks), stride=stride, input_radars=input_radars, split=split, seed=seed,
+    cfg = BuildConfig(frames=tuple(ks), stride=stride, input_radars=input_radars, sweeps=sweeps, split=split, seed=seed,
                       val_fraction=val_fraction, test_fraction=test_fraction, min_ego_travel=min_ego_travel, radar=radar)
     prog = _progress()
     task = prog.add_task("scenes", total=None, info="")

@@ -30,6 +30,7 @@ from .store import POINT_FIELDS, SPLITS, atomic_replace_dir, token_bytes, write_
 
 SPLIT_MODES = ("random", "official", "test")
 INPUT_RADARS = ("self", "all")
+SWEEP_MODES = ("all", "keyframes")
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,7 @@ class BuildConfig:
     frames: tuple = (20,)
     stride: int = 0                  # 0 means the largest K: non-overlapping windows, as the paper
     input_radars: str = "self"
+    sweeps: str = "all"              # keyframes: as if the dataroot had no sweeps/ (2 Hz, the real scene's regime)
     split: str = "random"
     val_fraction: float = 0.05       # paper: 80 / 5 / 15 by scene
     test_fraction: float = 0.15
@@ -58,6 +60,7 @@ class BuildConfig:
 
     def to_dict(self) -> dict:
         return {"frames": list(self.frames), "stride": self.window_stride, "input_radars": self.input_radars,
+                "sweeps": self.sweeps,
                 "split": self.split, "val_fraction": self.val_fraction, "test_fraction": self.test_fraction,
                 "seed": self.seed, "min_ego_travel": self.min_ego_travel, "labels": self.labels.to_dict(),
                 "radar": self.radar.to_dict(), "grid": self.grid.to_dict()}
@@ -72,6 +75,8 @@ def validate_config(cfg: BuildConfig) -> None:
         raise DataError(f"--stride {cfg.stride}: expected a positive number of sweeps")
     if cfg.input_radars not in INPUT_RADARS:
         raise DataError(f"--input-radars {cfg.input_radars!r}: expected self or all")
+    if cfg.sweeps not in SWEEP_MODES:
+        raise DataError(f"--sweeps {cfg.sweeps!r}: expected all or keyframes")
     if cfg.split not in SPLIT_MODES:
         raise DataError(f"--split {cfg.split!r}: expected one of {', '.join(SPLIT_MODES)}")
     for flag, v in (("--val-fraction", cfg.val_fraction), ("--test-fraction", cfg.test_fraction)):
@@ -133,6 +138,8 @@ def _window(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
 
 def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     """All target frames of one scene -> arrays (see labelgen/SCHEMA.md), or {'excluded': reason}."""
+    if cfg.sweeps == "keyframes":
+        scene = scene.keyframes_only()
     reason = exclusion_reason(scene, cfg)
     if reason:
         return {"excluded": reason}

@@ -198,6 +198,12 @@ class Scene:
     sweeps: dict = field(default_factory=dict)  # channel -> list[Sweep], by timestamp
     boxes: list = field(default_factory=list)   # list[Box], by timestamp
 
+    def keyframes_only(self) -> "Scene":
+        """The scene as a dataroot without `sweeps/` would give it: keyframe sample_data only."""
+        kept = {ch: [s for s in sw if s.is_key_frame] for ch, sw in self.sweeps.items()}
+        return Scene(self.name, self.token, self.description, self.location,
+                     {ch: sw for ch, sw in kept.items() if sw}, list(self.boxes))
+
 
 class NuScenesIndex:
     """The tables of one dataroot/version, read once and indexed by token."""

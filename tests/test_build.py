@@ -512,3 +512,42 @@ def test_synth_workers_determinism_all_radars(synth_root, tmp_path):
         assert (np.diff(age[s].astype(int)) <= 0).all()
         for k in (1, 5, 20):
             assert np.array_equal(g[f"inputs/k{k}"][f], rasterize(xy[s][age[s] < k])), (f, k)
+
+
+def _keyframes_copy(root: Path, dst: Path, version: str) -> Path:
+    """A copy of a dataroot as nuScenes keyframe-only extracts are: no sweeps/, no non-keyframe rows."""
+    shutil.copytree(root, dst, ignore=shutil.ignore_patterns("sweeps"))
+    p = dst / version / "sample_data.json"
+    rows = json.loads(p.read_text())
+    p.write_text(json.dumps([r for r in rows if r["is_key_frame"]]))
+    return dst
+
+
+def test_sweeps_keyframes_equals_a_dataroot_without_sweeps(synth_root, tmp_path):
+    version = next(p.name for p in synth_root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+    stripped = _keyframes_copy(synth_root, tmp_path / "keyframes_root", version)
+    assert not (stripped / "sweeps").exists()
+    a, b = tmp_path / "kf.zarr", tmp_path / "stripped.zarr"
+    build_dataset(synth_root, version, a, BuildConfig(frames=(1, 3), stride=1, sweeps="keyframes", split="test"))
+    build_dataset(stripped, version, b, BuildConfig(frames=(1, 3), stride=1, split="test"))
+    xa, xb = store_arrays(a), store_arrays(b)
+    assert sorted(xa) == sorted(xb)
+    for k in xa:
+        assert np.array_equal(xa[k], xb[k]), k
+    g = open_store(a)
+    assert g.attrs["build"]["sweeps"] == "keyframes" and g.attrs["stride"] == 1
+    keyframes = {r["token"] for r in json.loads((stripped / version / "sample_data.json").read_text())}
+    tokens = [token_str(t) for t in g["frames/token"][:]]
+    assert tokens and set(tokens) <= keyframes
+    # stride 1: every keyframe with 2 predecessors of its radar is a target (3 keyframes of history for K=3)
+    full = NuScenesIndex(synth_root, version)
+    n_expected = 0
+    for name in g.attrs["scenes"]:
+        sc = full.scene(name).keyframes_only()
+        n_expected += sum(max(0, len(sc.sweeps.get(ch, [])) - 2) for ch in RADAR_CHANNELS)
+    assert len(tokens) == n_expected
+
+
+def test_bad_sweeps_mode():
+    with pytest.raises(DataError, match="--sweeps"):
+        validate_config(BuildConfig(sweeps="some"))
