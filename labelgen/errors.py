@@ -1,6 +1,28 @@
-"""The one exception for a user's mistake: its message is one line naming the file or flag,
-what was found and what was expected. The CLI prints it and exits 2, without a traceback."""
+"""Typed errors for a user's mistake or unusable input.
+
+The message is one line naming the parameter or file, what was found and what was expected.
+`param` names the library parameter it is about (e.g. "frames"), so a front end can name its own
+flag for it; the CLI prints the line and exits 2, without a traceback.
+"""
+from __future__ import annotations
 
 
-class DataError(Exception):
-    """Bad input data, path or flag value."""
+class OccError(Exception):
+    """Base of every error the CLI reports as one line and exit code 2."""
+
+    def __init__(self, message: str, *, param: str | None = None, value=None):
+        super().__init__(message)
+        self.param = param
+        self.value = value
+
+
+class DataError(OccError):
+    """Bad input data: a dataroot, a table, a sensor file, a path."""
+
+
+class StoreError(OccError):
+    """A store, prediction store or checkpoint that is missing, damaged, incomplete or of another schema."""
+
+
+class ConfigError(OccError):
+    """A parameter value outside what is accepted."""
