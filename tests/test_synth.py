@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from labelgen.errors import ConfigError
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_radar
 from labelgen.synth import (K_HEDGE, K_WALL, RADAR_MAX_POINTS, _box_row, build_world, compare_stats,
@@ -105,15 +106,17 @@ def test_same_seed_same_bytes(synth, tmp_path):
 def test_workers_same_bytes(synth, tmp_path):
     # two worker processes, scenes finishing in any order: the same dataroot byte for byte
     assert _tree_hash(write_synth(tmp_path / "w2", scenes=2, seed=0, duration=3.0, workers=2)) == _tree_hash(synth)
-    with pytest.raises(DataError, match="--workers"):
+    with pytest.raises(ConfigError, match="^workers 0") as e:   # the parameter and the value; the CLI says --workers
         write_synth(tmp_path / "w0", scenes=2, workers=0)
+    assert e.value.param == "workers"
 
 
-@pytest.mark.parametrize("kwargs, flag", [({"scenes": 0}, "--scenes"), ({"seed": -1}, "--seed"),
-                                          ({"duration": 0.0}, "--duration"), ({"duration": -2.0}, "--duration")])
-def test_bad_arguments(tmp_path, kwargs, flag):
-    with pytest.raises(DataError, match=flag):
+@pytest.mark.parametrize("kwargs, param", [({"scenes": 0}, "scenes"), ({"seed": -1}, "seed"),
+                                           ({"duration": 0.0}, "duration"), ({"duration": -2.0}, "duration")])
+def test_bad_arguments(tmp_path, kwargs, param):
+    with pytest.raises(ConfigError, match=f"^{param} ") as e:
         write_synth(tmp_path / "x", **kwargs)
+    assert e.value.param == param
     assert not (tmp_path / "x").exists()
 
 
@@ -205,3 +208,26 @@ def test_wall_clusters_come_back_at_the_same_places():
     ys = [np.sort(rec["y"][box == 0]) for rec, box in sweeps]
     assert len(ys[0]) == len(ys[1]) > 10
     assert np.abs(ys[0] - ys[1]).max() < 0.5                    # measurement noise only
+
+
+def test_devkit_reads_every_sensor_file(tmp_path):
+    """nuscenes-devkit's own readers load every radar and lidar file of a one-scene world and see
+    exactly our points; radar files carry the real files' trailing padding (the devkit asserts bytes follow)."""
+    from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
+    from labelgen.synth.writer import RADAR_PCD_PADDING
+    root = write_synth(tmp_path / "one", scenes=1, seed=3, duration=1.0)
+    n_radar = n_lidar = 0
+    for f in sorted((root / "samples").rglob("*")) + sorted((root / "sweeps").rglob("*")):
+        if f.suffix == ".pcd":
+            ours = read_radar(f)
+            theirs = RadarPointCloud.from_file(str(f), invalid_states=list(range(32)),
+                                               dynprop_states=list(range(8)), ambig_states=list(range(5))).points
+            assert theirs.shape == (18, len(ours)) and np.array_equal(theirs, ours.T), f
+            assert f.read_bytes().endswith(bytes(RADAR_PCD_PADDING))
+            n_radar += 1
+        elif f.name.endswith(".pcd.bin"):
+            ours = read_lidar(f)
+            theirs = LidarPointCloud.from_file(str(f)).points
+            assert theirs.shape == (4, len(ours)) and np.array_equal(theirs, ours[:, :4].T), f
+            n_lidar += 1
+    assert n_lidar == 21 and n_radar >= 5 * 12   # 1 s: 21 lidar sweeps at 20 Hz, ~13 radar sweeps per radar

@@ -1,4 +1,4 @@
-"""Numba ray casting against oriented boxes and the ground plane, for the synthetic sensors.
+"""Numba ray casting of the synthetic sensors: 3-D rays against oriented boxes and the ground plane.
 
 Geometry lives in the global frame (metres). A box is one row of a float64 (N, 8) array:
     cx, cy, z0, z1, hl, hw, cos(yaw), sin(yaw)

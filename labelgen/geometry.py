@@ -1,0 +1,80 @@
+"""Rigid-body geometry: quaternions, 4x4 homogeneous transforms and yaw.
+
+Quaternions are nuScenes' [w, x, y, z]. A transform `a_to_b` is a 4x4 float64 matrix mapping
+homogeneous points of frame a to frame b (metres). Yaw is the rotation about z (rad, counter-clockwise).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def quat_to_rot(q) -> np.ndarray:
+    """nuScenes quaternion [w, x, y, z] -> 3x3 rotation matrix."""
+    w, x, y, z = (float(v) for v in q)
+    n = w * w + x * x + y * y + z * z
+    s = 2.0 / n if n > 0 else 0.0
+    return np.array([
+        [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
+        [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
+        [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
+    ])
+
+
+def rot_to_quat(r: np.ndarray) -> list[float]:
+    """3x3 rotation -> [w, x, y, z] with w >= 0."""
+    m = r
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    if tr > 0:
+        s = 0.5 / np.sqrt(tr + 1.0)
+        q = [0.25 / s, (m[2, 1] - m[1, 2]) * s, (m[0, 2] - m[2, 0]) * s, (m[1, 0] - m[0, 1]) * s]
+    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
+        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    elif m[1, 1] > m[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
+        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    else:
+        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
+        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    q = np.array(q, dtype=float)
+    q /= np.linalg.norm(q)
+    return list(q if q[0] >= 0 else -q)
+
+
+def make_transform(translation, rotation_wxyz) -> np.ndarray:
+    """4x4 transform from a translation (m) and a quaternion [w, x, y, z]."""
+    t = np.eye(4)
+    t[:3, :3] = quat_to_rot(rotation_wxyz)
+    t[:3, 3] = np.asarray(translation, dtype=float)
+    return t
+
+
+def invert_transform(t: np.ndarray) -> np.ndarray:
+    """Inverse of a rigid 4x4 transform (transpose of the rotation, no general inverse)."""
+    inv = np.eye(4)
+    inv[:3, :3] = t[:3, :3].T
+    inv[:3, 3] = -t[:3, :3].T @ t[:3, 3]
+    return inv
+
+
+def rot_z(yaw: float) -> np.ndarray:
+    """3x3 rotation by yaw (rad) about z."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def quat_z(yaw: float) -> list[float]:
+    """Quaternion [w, x, y, z] of a rotation by yaw (rad) about z."""
+    return [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
+
+
+def yaw_of_rot(r: np.ndarray) -> float:
+    """Yaw (rad) of a rotation (3x3, or the rotation part of a 4x4): the heading of its x axis."""
+    return math.atan2(r[1, 0], r[0, 0])
+
+
+def yaw_of_quat(q) -> float:
+    """Yaw (rad) of a quaternion [w, x, y, z]."""
+    return yaw_of_rot(quat_to_rot(q))

@@ -1,0 +1,281 @@
+"""Radar model: an ARS408-like cluster list per sweep (~13 Hz), ray cast against the world.
+
+Clusters come from fixed scattering centres on each surface, so they recur from sweep to sweep
+as real ones do; foliage (RADAR_TRANSPARENT) stops the lidar but not the radar. Output records
+are in the radar's sensor frame (x forward, y left, m; velocities m/s; z = 0), as nuScenes stores them.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .cast import FACE_X, cast_rays, surface_normals
+from .world import K_CAR, K_HEDGE
+
+RADAR_HZ = 13.0
+RADAR_MAX_POINTS = 125          # the ARS408 reports at most 125 clusters per sweep
+RADAR_FAN_DEG = np.arange(-60.0, 60.0001, 0.25)  # ray fan that finds first surfaces, sensor frame
+R_REF = 140.0                # range (m) at which a 0 dBsm target has detection probability 1/2
+CLUSTER_SPACING = (0.35, 0.7)  # per-box factor on the kinds' cluster spacing
+# Real clusters come back sweep after sweep from the same scattering centres (corners, window
+# frames, wheel arches): measured on scene-0916, 42 % of the points of a keyframe have one within
+# 1 m in the keyframe 0.5 s before. So clusters sit at fixed places on each surface and most of
+# their RCS is fixed too; RCS_PERSIST is the correlation of a cluster's RCS between sweeps.
+RCS_PERSIST = 0.85
+AZ_RESOLUTION_DEG = 0.5      # clusters closer in azimuth than this merge
+CLUTTER_PER_SWEEP = 0.75      # mean random false alarms per radar sweep (rain, side lobes)
+SCATTER_PD = 0.08             # detection probability per sweep of a visible road-surface scatterer in range
+SCATTER_RANGE = 60.0          # m
+GHOSTS_PER_SWEEP = 18.0       # mean returns per sweep from behind a detected surface
+# Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
+RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
+                 "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
+RADAR_TRANSPARENT = (K_HEDGE,)
+# Per world kind (labelgen.synth.world K_*): RCS mean and sd (dBsm), cluster spacing along the
+# visible surface (m; 0 = compact target) and expected clusters of a compact target.
+RADAR_KINDS = np.array([
+    # rcs_mu, rcs_sd, spacing, clusters
+    [12.0, 5.0, 1.5, 0.0],    # building façade
+    [9.0, 5.0, 1.5, 0.0],     # wall
+    [4.0, 5.0, 2.0, 0.0],     # fence
+    [11.0, 4.0, 2.5, 0.0],    # guard rail
+    [-20.0, 1.0, 0.0, 0.0],   # kerb (below the radar beam anyway)
+    [3.0, 3.0, 0.0, 1.0],     # pole
+    [1.0, 3.0, 0.0, 1.0],     # tree trunk
+    [-10.0, 3.0, 0.0, 0.0],   # tree canopy (above the radar beam)
+    [10.0, 4.0, 3.2, 0.0],    # car
+    [16.0, 4.0, 1.5, 0.0],    # truck / bus
+    [-6.0, 3.0, 0.0, 1.0],    # pedestrian
+    [4.0, 3.0, 0.0, 1.0],     # barrier
+    [-15.0, 3.0, 0.0, 0.0],   # hedge / shrub (radar-transparent, see RADAR_TRANSPARENT)
+])
+_MU, _SD, _SPACING, _CLUSTERS = range(4)
+SPECULAR_SPACING = 1.4       # kinds spaced wider than this are walls/façades: specular, and make ghosts
+
+PCD_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("dyn_prop", "i1"), ("id", "<i2"), ("rcs", "<f4"),
+              ("vx", "<f4"), ("vy", "<f4"), ("vx_comp", "<f4"), ("vy_comp", "<f4"),
+              ("is_quality_valid", "i1"), ("ambig_state", "i1"), ("x_rms", "i1"), ("y_rms", "i1"),
+              ("invalid_state", "i1"), ("pdh0", "i1"), ("vx_rms", "i1"), ("vy_rms", "i1")]
+PCD_DTYPE = np.dtype(PCD_FIELDS)
+
+_FAN = np.radians(RADAR_FAN_DEG)
+_FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
+# ARS408 coverage: far scan +-9 deg to 250 m; near scan +-40 deg to 100 m (nuScenes radars
+# report near-scan clusters that far) narrowing to 50 m at +-60 deg.
+_FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
+                      np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
+# dyn_prop of static targets and of clutter: shares measured on scene-0916.
+_DYN_STATIC = (np.array([1, 3, 4, 5]), np.array([0.61, 0.28, 0.10, 0.01]))
+_DYN_CLUTTER = (np.array([3, 4, 1, 0]), np.array([0.40, 0.30, 0.20, 0.10]))
+
+
+def _hash_unit(key: np.ndarray, salt: int) -> np.ndarray:
+    """Integer keys -> uniform (0, 1), the same for the same key in every sweep (splitmix64)."""
+    h = np.asarray(key).astype(np.uint64) + np.uint64((salt * 0x9E3779B97F4A7C15) % 2 ** 64)
+    h = (h ^ (h >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    h = (h ^ (h >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    h = h ^ (h >> np.uint64(31))
+    return ((h >> np.uint64(11)).astype(np.float64) + 0.5) / float(2 ** 53)
+
+
+def _hash_normal(key: np.ndarray, salt: int) -> np.ndarray:
+    """Integer keys -> standard normal, fixed per key (Box-Muller on two hashes)."""
+    u1, u2 = _hash_unit(key, salt), _hash_unit(key, salt + 1)
+    return np.sqrt(-2.0 * np.log(u1)) * np.cos(2.0 * np.pi * u2)
+
+
+def _pick(rng, values_probs, n):
+    v, p = values_probs
+    return v[rng.choice(len(v), size=n, p=p)]
+
+
+def _first_surfaces(boxes, kinds, sensor_to_global):
+    """Cast the fan: per ray range t (m) and box hit; for the rays that hit, ray index, box, range,
+    cosine of incidence and face, plus the global ray directions."""
+    origin = sensor_to_global[:3, 3].copy()
+    dirs_g = np.ascontiguousarray(_FAN_DIRS @ sensor_to_global[:3, :3].T)
+    seen = np.flatnonzero(~np.isin(kinds, RADAR_TRANSPARENT))   # foliage: the radar looks through it
+    t, hit, face = cast_rays(origin, dirs_g, _FAN_RANGE, np.ascontiguousarray(boxes[seen]), False, 720)
+    hit = np.where(hit >= 0, seen[np.maximum(hit, 0)], hit)
+    ray = np.nonzero(hit >= 0)[0]
+    b = hit[ray]
+    nrm = surface_normals(dirs_g[ray], b, face[ray], boxes)
+    cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_g[ray])), 0.0, 1.0)
+    return t, ray, b, t[ray], cos_inc, face[ray], dirs_g, origin
+
+
+def _scattering_centres(boxes, vel, origin, dirs_g, ray, b, r, face, spacing_kind):
+    """Extended surfaces: one scattering centre per `spacing` m of each face (box-local coordinate
+    along the face), seen by the ray nearest it, none finer than the azimuth resolution.
+    Returns the selection mask over the hit rays and each ray's centre key."""
+    bx = boxes[b]
+    dx = origin[0] + r * dirs_g[ray, 0] - bx[:, 0]
+    dy = origin[1] + r * dirs_g[ray, 1] - bx[:, 1]
+    lx, ly = dx * bx[:, 6] + dy * bx[:, 7], -dx * bx[:, 7] + dy * bx[:, 6]
+    fx = face == FACE_X
+    u = np.where(fx, ly, lx)                                    # m along the face
+    side = np.where(fx, 2 * (lx > 0), 1 + 2 * (ly > 0))         # which of the four faces
+    spacing = spacing_kind * (CLUSTER_SPACING[0] + (CLUSTER_SPACING[1] - CLUSTER_SPACING[0]) * _hash_unit(b, 7))
+    # moving vehicles split into more clusters: wheels and body separate in Doppler
+    spacing = spacing * np.where(np.hypot(vel[b, 0], vel[b, 1]) > 0.4, 0.7, 1.0)
+    cell = np.floor(u / np.maximum(spacing, 1e-6)).astype(np.int64)
+    off_centre = np.abs(u - (cell + 0.5) * spacing)
+    key = (b * 8 + side) * 100003 + cell
+    order = np.lexsort((off_centre, key))
+    first = np.zeros(len(b), bool)
+    if len(b):
+        first[order[np.r_[True, key[order][1:] != key[order][:-1]]]] = True
+    sel_ext = (spacing_kind > 0) & first
+    # azimuth resolution: of two selected rays of one box closer than it, the later one merges
+    min_gap = max(1, int(round(AZ_RESOLUTION_DEG / (RADAR_FAN_DEG[1] - RADAR_FAN_DEG[0]))))
+    cand = np.flatnonzero(sel_ext)
+    cand = cand[np.lexsort((ray[cand], b[cand]))]
+    close = (b[cand][1:] == b[cand][:-1]) & (ray[cand][1:] - ray[cand][:-1] < min_gap)
+    sel_ext[cand[1:][close]] = False
+    return sel_ext, key
+
+
+def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng):
+    """Target detections: scattering centres and compact targets that pass the radar equation.
+
+    Returns ray range t of every fan ray, and per detection: box, range (m), RCS (dBsm), SNR (dB),
+    azimuth (rad, sensor frame) and centre key."""
+    t, ray, b, r, cos_inc, face, dirs_g, origin = _first_surfaces(boxes, kinds, sensor_to_global)
+    kt = RADAR_KINDS[kinds[b]]
+    ext = kt[:, _SPACING] > 0
+    sel_ext, key = _scattering_centres(boxes, vel, origin, dirs_g, ray, b, r, face, kt[:, _SPACING])
+    # compact targets: `clusters` detections expected from all rays that hit the object
+    nhits = np.bincount(b, minlength=len(boxes))[b]
+    sel_pt = (~ext) & (rng.random(len(b)) < kt[:, _CLUSTERS] / np.maximum(nhits, 1))
+    sel = sel_ext | sel_pt
+    ray, b, r, kt, cos_inc, key = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], np.where(ext[sel], key[sel], b[sel])
+    z_fixed = _hash_normal(key, 11)
+    z = RCS_PERSIST * z_fixed + math.sqrt(1.0 - RCS_PERSIST ** 2) * rng.standard_normal(len(b))
+    rcs = kt[:, _MU] + kt[:, _SD] * z
+    specular = kt[:, _SPACING] > SPECULAR_SPACING
+    rcs = np.where(specular, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
+    az = _FAN[ray]
+    far = (np.abs(az) <= np.radians(9.0)) & (r > 80.0)
+    # radar equation: SNR falls 40 dB per decade of range; far scan has higher antenna gain
+    snr = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
+    pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / 2.0))
+    det = rng.random(len(b)) < pd
+    return t, b[det], r[det], rcs[det], snr[det], az[det], key[det]
+
+
+def _ghosts(r, rcs, key, rng):
+    """Returns from behind the first surface, weaker, same bearing: multipath off walls and
+    façades, and the road bounce under car bodies that lets the ARS408 see the next object.
+    Returns the source detection indices, ranges (m) and RCS (dBsm)."""
+    ng = min(int(rng.poisson(GHOSTS_PER_SWEEP)), len(r))
+    gi = rng.choice(len(r), size=ng, replace=False) if ng else np.zeros(0, np.int64)
+    # the multipath geometry is fixed, so a scattering centre's ghost comes back at the same depth
+    g_r = r[gi] + 1.0 + 19.0 * _hash_unit(key[gi], 13) + rng.normal(0.0, 0.3, ng)
+    g_rcs = rcs[gi] - 4.0 - 8.0 * _hash_unit(key[gi], 17)
+    return gi, g_r, g_rcs
+
+
+def _clutter(t, sensor_to_global, gain_db, rng, scatter):
+    """False alarms in front of the first surface and persistent road-surface scatterers:
+    ranges (m), azimuths (rad) and RCS (dBsm), sensor frame."""
+    nray = len(t)
+    # more sensitive channels also raise more false alarms (about x2 per +6 dB)
+    nc = int(rng.poisson(CLUTTER_PER_SWEEP * 2.0 ** (gain_db / 6.0)))
+    ci = rng.integers(0, nray, nc)
+    # false alarms arise near real reflectors (side lobes, multipath), rarely in open near field
+    c_r = np.minimum(t[ci], 100.0) * rng.uniform(0.6, 0.98, nc)
+    c_rcs = rng.uniform(-12.0, 1.0, nc)
+    if scatter is None or not len(scatter):
+        return c_r, _FAN[ci], c_rcs
+    # scatterers visible (nearer than the first surface on their bearing), in range and in the
+    # near field of view, each detected with SCATTER_PD
+    loc = (scatter[:, :2] - sensor_to_global[:2, 3]) @ sensor_to_global[:2, :2]
+    s_r = np.hypot(loc[:, 0], loc[:, 1])
+    s_az = np.arctan2(loc[:, 1], loc[:, 0])
+    fan_i = np.clip(np.round((np.degrees(s_az) - RADAR_FAN_DEG[0]) / (RADAR_FAN_DEG[1] - RADAR_FAN_DEG[0])),
+                    0, nray - 1).astype(np.int64)
+    vis = (np.abs(np.degrees(s_az)) <= RADAR_FAN_DEG[-1]) & (s_r < SCATTER_RANGE) & (s_r > 1.0) & (s_r < t[fan_i])
+    vis &= rng.random(len(scatter)) < SCATTER_PD
+    return (np.concatenate([c_r, s_r[vis]]), np.concatenate([_FAN[ci], s_az[vis]]),
+            np.concatenate([c_rcs, scatter[vis, 2]]))
+
+
+def _dyn_prop(rng, n, vr_comp, speed, all_b, kind_of, kinds, first_dynamic):
+    """ARS408 dynamic property per cluster from its true motion and compensated Doppler."""
+    dyn = _pick(rng, _DYN_STATIC, n)
+    moving = speed > 0.4
+    cosang = np.where(moving, vr_comp / np.maximum(speed, 1e-6), 0.0)
+    dyn = np.where(moving, np.where(cosang < -0.7, 2, np.where(cosang > 0.7, 0, 6)), dyn)
+    # the ARS408 often calls a mover "crossing" when its clusters' Doppler is split (wheels, body)
+    dyn = np.where(moving & (dyn == 0) & (rng.random(n) < 0.2), 6, dyn)
+    stopped = (all_b >= 0) & (kinds[np.maximum(all_b, 0)] == K_CAR) & (speed <= 0.4) & (all_b >= first_dynamic)
+    dyn = np.where(stopped, 7, dyn)
+    return np.where(kind_of == 3, _pick(rng, _DYN_CLUTTER, n), dyn)
+
+
+def _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_global, sensor_vel, first_dynamic):
+    """Noisy measurements of the reported clusters as PCD records, sorted by range, and their box ids."""
+    R2 = sensor_to_global[:2, :2]
+    n = len(all_r)
+    # measurement noise: range 0.1-0.4 m, azimuth ~0.5-1 deg
+    rn = all_r + rng.normal(0.0, 1.0, n) * (0.1 + 0.0015 * all_r)
+    azn = all_az + rng.normal(0.0, 1.0, n) * np.radians(np.where(all_r > 70.0, 0.4, 0.8))
+    ux, uy = np.cos(all_az), np.sin(all_az)          # line of sight, sensor frame
+    u_g = np.stack([ux, uy], -1) @ R2.T              # line of sight, global frame
+    v_t = np.where(all_b[:, None] >= 0, vel[np.maximum(all_b, 0)], 0.0)
+    vr_comp = np.einsum("ij,ij->i", v_t, u_g)
+    vr_raw = vr_comp - u_g @ sensor_vel
+    vr_comp = vr_comp + rng.normal(0.0, 0.08, n)
+    vr_raw = vr_raw + rng.normal(0.0, 0.08, n)
+    speed = np.hypot(v_t[:, 0], v_t[:, 1])
+    dyn = _dyn_prop(rng, n, vr_comp, speed, all_b, kind_of, kinds, first_dynamic)
+    rec = np.zeros(n, PCD_DTYPE)
+    rec["x"], rec["y"] = rn * np.cos(azn), rn * np.sin(azn)
+    rec["dyn_prop"] = dyn
+    rec["rcs"] = np.round(np.clip(all_rcs, -64.0, 63.5) * 2.0) / 2.0
+    rec["vx"], rec["vy"] = vr_raw * ux, vr_raw * uy
+    rec["vx_comp"], rec["vy_comp"] = vr_comp * ux, vr_comp * uy
+    rec["is_quality_valid"] = 1
+    # state and rms codes: shares as in the ARS408 lists of scene-0916
+    rec["ambig_state"] = rng.choice([3, 0, 1, 2], size=n, p=[0.88, 0.08, 0.03, 0.01])
+    rec["invalid_state"] = rng.choice([0, 4, 7, 11, 9, 16], size=n, p=[0.84, 0.05, 0.04, 0.03, 0.02, 0.02])
+    base = np.clip(19 + (rn > 40.0) + (rn > 90.0) + (rng.random(n) < 0.2), 19, 22)
+    rec["x_rms"] = base
+    rec["y_rms"] = np.clip(base + (rng.random(n) < 0.3), 19, 22)
+    rec["vx_rms"] = np.clip(16 + (rn > 60.0) + (rng.random(n) < 0.2), 16, 19)
+    rec["vy_rms"] = np.clip(16 + (rn > 60.0) + (rng.random(n) < 0.25), 16, 19)
+    rec["pdh0"] = rng.choice([1, 3, 6], size=n, p=[0.55, 0.33, 0.12])
+    order = np.argsort(np.hypot(rec["x"], rec["y"]), kind="stable")
+    rec = rec[order]
+    rec["id"] = np.arange(n)
+    return rec, all_b[order]
+
+
+def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng, scatter=None):
+    """One radar sweep (ARS408-like cluster list).
+
+    boxes (N, 8) / kinds (N,) / vel (N, 2) global m/s; sensor_to_global 4x4; sensor_vel (2,)
+    global m/s of the sensor; boxes from index first_dynamic on are movers (a still one is
+    'stopped', dyn_prop 7). Returns the PCD record array (sensor frame: x forward, y left, m;
+    velocities m/s in the sensor frame; z = 0) sorted by range, and the box id of each point
+    (-1 for clutter and ghosts). scatter: (M, 3) road-surface scatterers, global x, y, rcs.
+    """
+    t, b, r, rcs, snr, az, key = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng)
+    specular = RADAR_KINDS[kinds[b], _SPACING] > SPECULAR_SPACING   # walls and façades make ghosts
+    gi, g_r, g_rcs = _ghosts(r, rcs, key, rng)
+    c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter)
+    ng, nc = len(gi), len(c_r)
+    all_r = np.concatenate([r, g_r, c_r])
+    all_az = np.concatenate([az, az[gi], c_az])
+    all_rcs = np.concatenate([rcs, g_rcs, c_rcs])
+    all_snr = np.concatenate([snr, g_rcs - 40.0 * np.log10(np.maximum(g_r, 1.0) / R_REF) + gain_db,
+                              c_rcs - 40.0 * np.log10(np.maximum(c_r, 1.0) / R_REF)])
+    all_b = np.concatenate([b, -np.ones(ng + nc, np.int64)])
+    kind_of = np.concatenate([np.where(specular, 0, 1), np.full(ng, 2), np.full(nc, 3)])  # 0 ext 1 pt 2 ghost 3 clutter
+    if len(all_r) > RADAR_MAX_POINTS:
+        # the ARS408 reports at most 125 clusters: the strongest survive
+        keep = np.sort(np.argsort(-all_snr, kind="stable")[:RADAR_MAX_POINTS])
+        all_r, all_az, all_rcs, all_b, kind_of = all_r[keep], all_az[keep], all_rcs[keep], all_b[keep], kind_of[keep]
+    return _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_global, sensor_vel,
+                    first_dynamic)
