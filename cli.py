@@ -7,6 +7,7 @@ import functools
 import inspect as pyinspect  # `inspect` is the name of a command below
 import json
 import os
+import re
 import time
 from pathlib import Path
 from typing import Optional
@@ -64,49 +65,67 @@ def _path_error(e: OSError, fn, kw: dict) -> str | None:
     return why if f != blocker else f"{f}: {why}"
 
 
-def _corrupt_chunk(e: BaseException) -> bool:
-    """The exception was raised while a Zarr codec decoded stored bytes: a damaged store."""
+def _decode_failure(e: BaseException) -> bool:
+    """Transitional, until occnet reads chunks through labelgen.store.read_array (which raises
+    StoreError itself): the exception came from a Zarr codec decoding stored bytes."""
     tb = e.__traceback__
     while tb is not None:
-        mod = tb.tb_frame.f_globals.get("__name__", "")
-        if mod.startswith(("numcodecs", "zarr.codecs")):
+        if tb.tb_frame.f_globals.get("__name__", "").startswith(("numcodecs", "zarr.codecs")):
             return True
         tb = tb.tb_next
     return False
 
 
-def user_errors(fn=None, *, interrupted: str = _INTERRUPTED):
-    """Turn a user's mistake (DataError, bad value, an unusable path, a damaged store) into one line
-    on stderr and exit code 2; an interrupt into one line and exit code 130."""
+_MENTION = re.compile(r"`([a-z][a-z0-9_]*)`")  # a library message's mention of another parameter
+
+
+def _flag(param: str, flags: dict) -> str:
+    return flags.get(param, "--" + param.replace("_", "-"))
+
+
+def cli_message(e, flags: dict | None = None) -> str:
+    """An OccError's line with the library's parameter names replaced by this command's flags:
+    the leading `param` (messages about a parameter begin with its name) and every `name` mention."""
+    flags = flags or {}
+    msg = str(e)
+    p = getattr(e, "param", None)
+    if p and (msg == p or msg.startswith((p + " ", p + ":"))):
+        msg = _flag(p, flags) + msg[len(p):]
+    return _MENTION.sub(lambda m: _flag(m[1], flags), msg)
+
+
+def _fail(line: str):
+    console.print(f"[red]error:[/red] {escape(line)}", highlight=False, soft_wrap=True)
+    raise typer.Exit(2)
+
+
+def user_errors(fn=None, *, interrupted: str = _INTERRUPTED, flags: dict | None = None):
+    """Turn a user's mistake (an OccError, an unusable path, a damaged store) into one line on
+    stderr and exit code 2; an interrupt into one line and exit code 130. `flags`: library
+    parameter -> flag, where the flag is not `--` + the parameter with dashes."""
     if fn is None:
-        return functools.partial(user_errors, interrupted=interrupted)
+        return functools.partial(user_errors, interrupted=interrupted, flags=flags)
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
-        from labelgen.nuscenes_io import DataError
+        from labelgen.errors import OccError
         try:
             return fn(*a, **kw)
-        except DataError as e:
-            console.print(f"[red]error:[/red] {escape(str(e))}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2)
+        except OccError as e:
+            _fail(cli_message(e, flags))
         except OSError as e:
             line = _path_error(e, fn, kw)
             if line is None:
                 raise
-            console.print(f"[red]error:[/red] {escape(line)}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2)
+            _fail(line)
         except KeyboardInterrupt:
             console.print(f"[yellow]{escape(interrupted)}[/yellow]", highlight=False, soft_wrap=True)
             raise typer.Exit(130)
         except Exception as e:
-            if not _corrupt_chunk(e):
+            if not _decode_failure(e):
                 raise
-            where = kw.get("store") or "the store"
-            console.print(f"[red]error:[/red] {escape(str(where))}: a chunk cannot be decoded "
-                          f"({type(e).__name__}: {escape(str(e))}); "
-                          f"the store is damaged, rebuild it with `occ build-dataset --overwrite`",
-                          highlight=False, soft_wrap=True)
-            raise typer.Exit(2)
+            _fail(f"{kw.get('store') or 'the store'}: a chunk cannot be decoded ({type(e).__name__}: {e}); "
+                  f"the store is damaged, rebuild it with `occ build-dataset --overwrite`")
     return wrapper
 
 
@@ -131,22 +150,16 @@ def _progress():
                     TimeElapsedColumn(), TimeRemainingColumn(), console=console, transient=False)
 
 
-def _parse_ints(flag: str, text: str) -> list[int]:
-    from labelgen.nuscenes_io import DataError
+def _parse_ints(flag: str, text: str, positive: bool = True) -> list[int]:
+    """Comma-separated integers -> sorted distinct list; `positive`: also refuse < 1 (where no library checks)."""
+    from labelgen.errors import ConfigError
     try:
         vals = [int(x) for x in str(text).split(",") if x.strip()]
     except ValueError:
-        raise DataError(f"{flag} {text!r}: expected comma-separated positive integers, e.g. 1,5,10,20") from None
-    if not vals or any(v < 1 for v in vals):
-        raise DataError(f"{flag} {text!r}: expected positive integers, e.g. 1,5,10,20")
+        raise ConfigError(f"{flag} {text!r}: expected comma-separated positive integers, e.g. 1,5,10,20") from None
+    if positive and (not vals or any(v < 1 for v in vals)):
+        raise ConfigError(f"{flag} {text!r}: expected positive integers, e.g. 1,5,10,20")
     return sorted(set(vals))
-
-
-def _missing_dataroot(dataroot: Path, version: str):
-    from labelgen.nuscenes_io import DataError
-    if not dataroot.exists():
-        hint = "run `occ synth` first" if dataroot == DEFAULT_SYNTH else "check the path"
-        raise DataError(f"{dataroot}: dataroot does not exist; {hint}, or pass --dataroot PATH --version {version}")
 
 
 # ---------------------------------------------------------------- synth
@@ -227,19 +240,12 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   overwrite: bool = typer.Option(False, help="Replace an existing store / unfinished build.")):
     """Build the chunked Zarr store: lidar ground truth + radar inputs for every target radar sweep."""
     from labelgen.build import BuildConfig, build_dataset as run
-    from labelgen.nuscenes_io import DataError
     from labelgen.radar_input import RadarParams
-    ks = _parse_ints("--frames", frames)
-    _missing_dataroot(dataroot, version)
-    if workers < 1:
-        raise DataError(f"--workers {workers}: expected at least 1")
+    ks = _parse_ints("--frames", frames, positive=False)  # the build checks the values
     sel = None
     if scenes:
         sel = int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
-    try:
-        radar = RadarParams(dynamic_filter=dynamic_filter, max_speed=max_speed)
-    except ValueError as e:
-        raise DataError(str(e)) from None
+    radar = RadarParams(dynamic_filter=dynamic_filter, max_speed=max_speed)
     cfg = BuildConfig(frames=tuple(ks), stride=stride, input_radars=input_radars, sweeps=sweeps, split=split, seed=seed,
                       val_fraction=val_fraction, test_fraction=test_fraction, min_ego_travel=min_ego_travel, radar=radar)
     prog = _progress()
@@ -279,7 +285,6 @@ def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typ
                 k: int = typer.Option(20, help="Radar sweeps overlaid.")):
     """Render lidar ground truth of a few target frames with the radar points overlaid (paper colours)."""
     from labelgen.show import render_scene_labels
-    _missing_dataroot(dataroot, version)
     out.parent.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after the rendering
     path = render_scene_labels(dataroot, version, scene, out, n_frames=frames, k=k)
     console.print(f"wrote {path}")

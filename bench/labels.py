@@ -42,7 +42,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED  # noqa: E402
 from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fov_mask, label_frame,  # noqa: E402
                                moving_boxes_at, moving_instances)
-from labelgen.nuscenes_io import NuScenesIndex, invert_transform  # noqa: E402
+from labelgen.geometry import invert_transform  # noqa: E402
+from labelgen.nuscenes_io import NuScenesIndex  # noqa: E402
 from labelgen.radar_input import target_indices  # noqa: E402
 
 import cv2  # noqa: E402

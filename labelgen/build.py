@@ -9,11 +9,10 @@ rest, and the result equals an uninterrupted build whatever the number of worker
 from __future__ import annotations
 
 import hashlib
+import io
 import json
-import os
 import shutil
 import time
-import uuid
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,11 +21,13 @@ from typing import Callable
 import numpy as np
 
 from . import __version__
-from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
+from .atomic import replace_dir, write_bytes, write_json
+from .errors import ConfigError
+from .grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS, GridSpec
 from .lidar_gt import LabelParams, aggregate_scene, fov_mask, label_frame
 from .nuscenes_io import DataError, NuScenesIndex, Scene, read_radar
 from .radar_input import RadarParams, input_grids, target_indices, window_points
-from .store import POINT_FIELDS, SPLITS, atomic_replace_dir, token_bytes, write_store
+from .store import POINT_FIELDS, SPLITS, read_array, token_bytes, write_store
 
 SPLIT_MODES = ("random", "official", "test")
 INPUT_RADARS = ("self", "all")
@@ -67,24 +68,25 @@ class BuildConfig:
 
 
 def validate_config(cfg: BuildConfig) -> None:
+    """ConfigError naming the first parameter of `cfg` outside what a build accepts."""
+    frames = ",".join(map(str, cfg.frames))
     if not cfg.frames or any(int(k) < 1 for k in cfg.frames):
-        raise DataError(f"--frames {','.join(map(str, cfg.frames))}: expected positive integers, e.g. 1,5,10,20")
+        raise ConfigError(f"frames {frames}: expected positive integers, e.g. 1,5,10,20", param="frames", value=frames)
     if cfg.k_max > 255:
-        raise DataError(f"--frames {cfg.k_max}: at most 255 sweeps per window")
+        raise ConfigError(f"frames {cfg.k_max}: at most 255 sweeps per window", param="frames", value=frames)
     if cfg.stride < 0:
-        raise DataError(f"--stride {cfg.stride}: expected a positive number of sweeps")
-    if cfg.input_radars not in INPUT_RADARS:
-        raise DataError(f"--input-radars {cfg.input_radars!r}: expected self or all")
-    if cfg.sweeps not in SWEEP_MODES:
-        raise DataError(f"--sweeps {cfg.sweeps!r}: expected all or keyframes")
-    if cfg.split not in SPLIT_MODES:
-        raise DataError(f"--split {cfg.split!r}: expected one of {', '.join(SPLIT_MODES)}")
-    for flag, v in (("--val-fraction", cfg.val_fraction), ("--test-fraction", cfg.test_fraction)):
+        raise ConfigError(f"stride {cfg.stride}: expected a positive number of sweeps", param="stride", value=cfg.stride)
+    for name, v, allowed in (("input_radars", cfg.input_radars, INPUT_RADARS), ("sweeps", cfg.sweeps, SWEEP_MODES),
+                             ("split", cfg.split, SPLIT_MODES)):
+        if v not in allowed:
+            raise ConfigError(f"{name} {v!r}: expected one of {', '.join(allowed)}", param=name, value=v)
+    for name, v in (("val_fraction", cfg.val_fraction), ("test_fraction", cfg.test_fraction)):
         if not 0.0 <= v < 1.0:
-            raise DataError(f"{flag} {v}: expected a share of the scenes in [0, 1)")
+            raise ConfigError(f"{name} {v}: expected a share of the scenes in [0, 1)", param=name, value=v)
     if cfg.val_fraction + cfg.test_fraction >= 1.0:
-        raise DataError(f"--val-fraction {cfg.val_fraction} + --test-fraction {cfg.test_fraction}: "
-                        f"expected a sum below 1 (the rest is the train split)")
+        raise ConfigError(f"val_fraction {cfg.val_fraction} + `test_fraction` {cfg.test_fraction}: "
+                          f"expected a sum below 1 (the rest is the train split)", param="val_fraction",
+                          value=cfg.val_fraction)
 
 
 def ego_travel(scene: Scene) -> float:
@@ -191,12 +193,12 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
     rng = np.random.default_rng(cfg.seed)
     if cfg.split == "official":
         if official is None:
-            raise DataError("--split official: the devkit's official split lists are not available")
+            raise ConfigError("split official: the devkit's official split lists are not available", param="split")
         train_pool = [n for n in names if n in official["train"]]
         test = [n for n in names if n in official["val"]]
         if not train_pool or not test:
-            raise DataError("--split official: none of the dataroot's scenes are in the official "
-                            "train and val lists; use --split random")
+            raise ConfigError("split official: none of the dataroot's scenes are in the official "
+                              "train and val lists; use split random", param="split")
         perm = list(rng.permutation(len(train_pool)))
         n_val = max(1, int(round(cfg.val_fraction * len(train_pool))))
         val = sorted(train_pool[i] for i in perm[:n_val])
@@ -222,19 +224,16 @@ def official_splits() -> dict:
 
 # ---------------------------------------------------------------- driver
 
-def _atomic_savez(path: Path, arrays: dict) -> None:
-    # a temporary name of this process alone: a task the scheduler re-ran elsewhere while the first
-    # run still writes (a worker declared dead that is not) never shares the file it renames
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "wb") as f:
-        np.savez(f, **arrays)
-    os.replace(tmp, path)
+def _stage_npz(path: Path, arrays: dict) -> None:
+    # atomic, under a temporary name of this process alone: a task the scheduler re-ran elsewhere
+    # while the first run still writes (a worker declared dead that is not) never shares it
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    write_bytes(path, buf.getvalue())
 
 
-def _atomic_json(path: Path, obj) -> None:
-    tmp = path.with_name(f"{path.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, sort_keys=True))
-    os.replace(tmp, path)
+def _stage_json(path: Path, obj) -> None:
+    write_json(path, obj, indent=1, sort_keys=True)
 
 
 def _stage_scene(args):
@@ -242,25 +241,25 @@ def _stage_scene(args):
     i, scene, cfg, staging = args
     res = process_scene(scene, cfg)
     if "excluded" in res:
-        _atomic_json(staging / f"{i:05d}.excluded.json", {"scene": scene.name, "reason": res["excluded"]})
+        _stage_json(staging / f"{i:05d}.excluded.json", {"scene": scene.name, "reason": res["excluded"]})
         return i, res["excluded"]
-    _atomic_savez(staging / f"{i:05d}.npz", res)
+    _stage_npz(staging / f"{i:05d}.npz", res)
     return i, int(res["labels"].shape[0])
 
 
 def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
-    """--scenes: None (all), an int N (the first N), or a list of names."""
+    """scenes: None (all), an int N (the first N), or a list of names."""
     names = index.scene_names
     if scenes is None:
         return names
     if isinstance(scenes, int):
         if scenes < 1:
-            raise DataError(f"--scenes {scenes}: expected a positive count or scene names")
+            raise ConfigError(f"scenes {scenes}: expected a positive count or scene names", param="scenes", value=scenes)
         return names[:scenes]
     unknown = [s for s in scenes if s not in index.scene_by_name]
     if unknown:
-        raise DataError(f"--scenes: unknown scene {unknown[0]!r} in {index.dataroot / index.version} "
-                        f"(it has {len(names)} scenes, e.g. {', '.join(names[:3])})")
+        raise ConfigError(f"scenes: unknown scene {unknown[0]!r} in {index.dataroot / index.version} "
+                          f"(it has {len(names)} scenes, e.g. {', '.join(names[:3])})", param="scenes", value=scenes)
     return list(dict.fromkeys(scenes))
 
 
@@ -274,11 +273,14 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
     (its workers must see the dataroot and `out` on a shared filesystem).
     """
     validate_config(cfg)
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"workers {workers}: expected at least 1", param="workers", value=workers)
     if scheduler and scheduler != "dask" and not scheduler.startswith("tcp://"):
-        raise DataError(f"--scheduler {scheduler!r}: expected 'dask' or tcp://host:port")
+        raise ConfigError(f"scheduler {scheduler!r}: expected 'dask' or tcp://host:port", param="scheduler",
+                          value=scheduler)
     out = Path(out)
     if out.exists() and not overwrite:
-        raise DataError(f"{out}: store already exists; pass --overwrite to rebuild it")
+        raise DataError(f"{out}: store already exists; pass `overwrite` to rebuild it", param="overwrite")
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
     partial = out.with_name(out.name + ".partial")
@@ -291,11 +293,12 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
         if old != manifest:
             if not overwrite:
                 raise DataError(f"{partial}: an unfinished build with other parameters is here; "
-                                "rerun it with the same flags, or pass --overwrite to start over")
+                                "rerun it with the same parameters, or pass `overwrite` to start over",
+                                param="overwrite")
             shutil.rmtree(partial)
     staging.mkdir(parents=True, exist_ok=True)
     if not mpath.exists():
-        _atomic_json(mpath, manifest)
+        _stage_json(mpath, manifest)
     done = {}
     for i in range(len(names)):
         if (staging / f"{i:05d}.npz").exists() or (staging / f"{i:05d}.excluded.json").exists():
@@ -344,7 +347,7 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
     if tmp_store.exists():
         shutil.rmtree(tmp_store)
     write_store(tmp_store, results, attrs, list(cfg.frames), cfg.grid)
-    atomic_replace_dir(tmp_store, out)
+    replace_dir(tmp_store, out)
     shutil.rmtree(partial, ignore_errors=True)
     summary = summarize(out)
     summary["seconds"] = time.time() - t0
@@ -359,7 +362,7 @@ def run_on_dask(scheduler: str, jobs: list, workers: int, on_done: Callable) -> 
     try:
         from dask.distributed import Client, LocalCluster, as_completed
     except ImportError:
-        raise DataError("--scheduler: dask is not installed; pip install -e '.[dask]'") from None
+        raise ConfigError("scheduler: dask is not installed; pip install -e '.[dask]'", param="scheduler") from None
     cluster = None
     if scheduler == "dask":
         cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True,
@@ -369,9 +372,11 @@ def run_on_dask(scheduler: str, jobs: list, workers: int, on_done: Callable) -> 
         try:
             client = Client(scheduler, timeout=20)
         except OSError as e:
-            raise DataError(f"--scheduler {scheduler}: cannot reach the dask scheduler ({e})") from None
+            raise ConfigError(f"scheduler {scheduler}: cannot reach the dask scheduler ({e})", param="scheduler",
+                              value=scheduler) from None
     else:
-        raise DataError(f"--scheduler {scheduler!r}: expected 'dask' or tcp://host:port")
+        raise ConfigError(f"scheduler {scheduler!r}: expected 'dask' or tcp://host:port", param="scheduler",
+                          value=scheduler)
     # keys name the build (its staging folder) too: two builds sharing a cluster never share a task
     build_id = hashlib.sha1(str(Path(jobs[0][3]).resolve()).encode()).hexdigest()[:10] if jobs else ""
     try:
@@ -404,8 +409,8 @@ def summarize(path: Path) -> dict:
     from .store import open_store
     g = open_store(path)
     a = g.attrs.asdict()
-    split = g["frames/split"][:]
-    chan = g["frames/channel"][:]
+    split = read_array(g, "frames/split")
+    chan = read_array(g, "frames/channel")
     n = len(split)
     per_split = {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}
     per_channel = {c: int((chan == i).sum()) for i, c in enumerate(a["channels"])}
@@ -413,14 +418,13 @@ def summarize(path: Path) -> dict:
     dens = {k: 0 for k in a["frames"]}
     step = g["labels"].chunks[0]
     for s in range(0, n, step):
-        counts += np.bincount(g["labels"][s:s + step].ravel(), minlength=256)
+        counts += np.bincount(read_array(g, "labels", slice(s, s + step)).ravel(), minlength=256)
         for k in a["frames"]:
-            dens[k] += int(g[f"inputs/k{k}"][s:s + step].sum())
+            dens[k] += int(read_array(g, f"inputs/k{k}", slice(s, s + step)).sum())
     cells = max(1, counts.sum())
     size = sum(f.stat().st_size for f in Path(path).rglob("*") if f.is_file())
     return {"path": str(path), "frames": n, "per_split": per_split, "per_channel": per_channel,
-            "class_fraction": {"free": counts[0] / cells, "occupied": counts[1] / cells,
-                               "unobserved": counts[2] / cells, "ignore": counts[255] / cells},
+            "class_fraction": {name: counts[code] / cells for name, code in LABEL_CODES.items()},
             "input_density": {k: dens[k] / max(1, g["labels"].size) for k in a["frames"]},
             "scenes": len(a["scenes"]), "excluded": a.get("excluded", {}), "size_bytes": size,
             "k": a["frames"], "split_scenes": {s: len(v) for s, v in a["split"].items()}}

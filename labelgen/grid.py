@@ -13,6 +13,10 @@ import numpy as np
 FREE, OCCUPIED, UNOBSERVED, IGNORE = 0, 1, 2, 255
 LABEL_CODES = {"free": FREE, "occupied": OCCUPIED, "unobserved": UNOBSERVED, "ignore": IGNORE}
 CLASS_NAMES = ("free", "occupied", "unobserved")  # index == label code for the 3 classes
+N_CLASSES = len(CLASS_NAMES)
+# The paper's colours as gray levels (0 black .. 1 white): white occupied, black free, light gray
+# unobserved, dark gray ignore. Every picture of labels (show-labels, the report's figures) uses these.
+LABEL_COLORS = {FREE: 0.0, OCCUPIED: 1.0, UNOBSERVED: 0.75, IGNORE: 0.35}
 
 RADAR_CHANNELS = ("RADAR_FRONT", "RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")
 
@@ -51,10 +55,16 @@ class GridSpec:
         """Sensor origin (x=0, y=0) in continuous cell coordinates (row, col)."""
         return ((0.0 - self.x_min) / self.res, (0.0 - self.y_min) / self.res)
 
+    def to_fractional(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Metres (N, 2) in the sensor frame -> continuous cell coordinates (row_f, col_f), float;
+        cell (i, j) covers [i, i + 1) x [j, j + 1), its centre is (i + 0.5, j + 0.5)."""
+        return (xy[:, 0] - self.x_min) / self.res, (xy[:, 1] - self.y_min) / self.res
+
     def to_cells(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Metres (N, 2) in the sensor frame -> integer (row, col) and an in-grid mask."""
-        r = np.floor((xy[:, 0] - self.x_min) / self.res).astype(np.int64)
-        c = np.floor((xy[:, 1] - self.y_min) / self.res).astype(np.int64)
+        rf, cf = self.to_fractional(xy)
+        r = np.floor(rf).astype(np.int64)
+        c = np.floor(cf).astype(np.int64)
         inside = (r >= 0) & (r < self.rows) & (c >= 0) & (c < self.cols)
         return r, c, inside
 

@@ -20,7 +20,8 @@ import numpy as np
 import shapely
 
 from .grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
-from .nuscenes_io import DataError, Scene, invert_transform, quat_to_rot, read_lidar
+from .geometry import invert_transform, yaw_of_quat
+from .nuscenes_io import DataError, Scene, read_lidar
 from .raytrace import raytrace
 
 
@@ -154,11 +155,6 @@ def moving_instances(scene: Scene, min_displacement: float) -> set:
     return moving
 
 
-def _yaw(q) -> float:
-    r = quat_to_rot(q)
-    return math.atan2(r[1, 0], r[0, 0])
-
-
 class MovingTracks:
     """Keyframe boxes of moving instances, arranged once per scene for interpolation at any time."""
 
@@ -172,7 +168,7 @@ class MovingTracks:
         for seq in seqs.values():
             ts = np.array([b.timestamp for b in seq], np.int64)
             c = np.array([b.center[:2] for b in seq])
-            yaw = np.unwrap(np.array([_yaw(b.rotation) for b in seq]))  # no jump across +-pi
+            yaw = np.unwrap(np.array([yaw_of_quat(b.rotation) for b in seq]))  # no jump across +-pi
             size = np.array([b.size[:2] for b in seq])
             self.tracks.append((ts, c, yaw, size))
 
@@ -361,8 +357,8 @@ def rasterize_polygon(poly, global_to_sensor: np.ndarray, grid: GridSpec) -> np.
     pts_list = []
     for ring in rings:
         xy = ring[:, :2] @ global_to_sensor[:2, :2].T + global_to_sensor[:2, 3]
-        r = (xy[:, 0] - grid.x_min) / grid.res - 0.5  # cv2 pixel centres are integer coordinates
-        c = (xy[:, 1] - grid.y_min) / grid.res - 0.5
+        r, c = grid.to_fractional(xy)
+        r, c = r - 0.5, c - 0.5  # cv2 pixel centres are integer coordinates
         pts_list.append(np.round(np.stack([c, r], 1) * (1 << shift)).astype(np.int32))
     # even-odd fill of exterior + holes; clip far-away coordinates so int32 fixed point cannot overflow
     pts_list = [np.clip(p, -(1 << 26), 1 << 26) for p in pts_list]

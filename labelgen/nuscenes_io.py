@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import DataError  # noqa: F401  (re-exported: callers catch it from here too)
+from .geometry import make_transform
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
           "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
@@ -22,53 +23,6 @@ RADAR_FIELDS = ("x", "y", "z", "dyn_prop", "id", "rcs", "vx", "vy", "vx_comp", "
                 "vx_rms", "vy_rms")
 # Column index of each radar field in the (N, 18) float32 array, as the devkit orders them.
 RADAR_COL = {name: i for i, name in enumerate(RADAR_FIELDS)}
-
-
-def quat_to_rot(q) -> np.ndarray:
-    """nuScenes quaternion [w, x, y, z] -> 3x3 rotation matrix."""
-    w, x, y, z = (float(v) for v in q)
-    n = w * w + x * x + y * y + z * z
-    s = 2.0 / n if n > 0 else 0.0
-    return np.array([
-        [1 - s * (y * y + z * z), s * (x * y - z * w), s * (x * z + y * w)],
-        [s * (x * y + z * w), 1 - s * (x * x + z * z), s * (y * z - x * w)],
-        [s * (x * z - y * w), s * (y * z + x * w), 1 - s * (x * x + y * y)],
-    ])
-
-
-def rot_to_quat(r: np.ndarray) -> list[float]:
-    """3x3 rotation -> [w, x, y, z] with w >= 0."""
-    m = r
-    tr = m[0, 0] + m[1, 1] + m[2, 2]
-    if tr > 0:
-        s = 0.5 / np.sqrt(tr + 1.0)
-        q = [0.25 / s, (m[2, 1] - m[1, 2]) * s, (m[0, 2] - m[2, 0]) * s, (m[1, 0] - m[0, 1]) * s]
-    elif m[0, 0] > m[1, 1] and m[0, 0] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[0, 0] - m[1, 1] - m[2, 2])
-        q = [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
-    elif m[1, 1] > m[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + m[1, 1] - m[0, 0] - m[2, 2])
-        q = [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
-    else:
-        s = 2.0 * np.sqrt(1.0 + m[2, 2] - m[0, 0] - m[1, 1])
-        q = [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
-    q = np.array(q, dtype=float)
-    q /= np.linalg.norm(q)
-    return list(q if q[0] >= 0 else -q)
-
-
-def make_transform(translation, rotation_wxyz) -> np.ndarray:
-    t = np.eye(4)
-    t[:3, :3] = quat_to_rot(rotation_wxyz)
-    t[:3, 3] = np.asarray(translation, dtype=float)
-    return t
-
-
-def invert_transform(t: np.ndarray) -> np.ndarray:
-    inv = np.eye(4)
-    inv[:3, :3] = t[:3, :3].T
-    inv[:3, 3] = -t[:3, :3].T @ t[:3, 3]
-    return inv
 
 
 # ---------------------------------------------------------------- sensor files
@@ -212,11 +166,12 @@ class NuScenesIndex:
         self.dataroot = Path(dataroot)
         self.version = version
         if not self.dataroot.is_dir():
-            raise DataError(f"{self.dataroot}: dataroot does not exist")
+            raise DataError(f"{self.dataroot}: dataroot does not exist; check `dataroot`", param="dataroot")
         vdir = self.dataroot / version
         if not vdir.is_dir():
             found = sorted(p.name for p in self.dataroot.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
-            raise DataError(f"{vdir}: version folder does not exist (found {found or 'none'}); pass --version")
+            raise DataError(f"{vdir}: version folder does not exist (found {found or 'none'}); pass `version`",
+                            param="version")
         self.tables = {}
         for name in TABLES:
             p = vdir / f"{name}.json"

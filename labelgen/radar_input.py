@@ -12,7 +12,9 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .grid import DEFAULT_GRID, GridSpec
-from .nuscenes_io import RADAR_COL, Sweep, invert_transform
+from .errors import ConfigError
+from .geometry import invert_transform
+from .nuscenes_io import RADAR_COL, Sweep
 
 DYNAMIC_FILTERS = ("velocity", "dynprop", "both", "none")
 # ARS408 dyn_prop codes that describe a stationary target: 1 stationary, 3 stationary candidate,
@@ -33,7 +35,8 @@ class RadarParams:
 
     def __post_init__(self):
         if self.dynamic_filter not in DYNAMIC_FILTERS:
-            raise ValueError(f"--dynamic-filter {self.dynamic_filter!r}: expected one of {', '.join(DYNAMIC_FILTERS)}")
+            raise ConfigError(f"dynamic_filter {self.dynamic_filter!r}: expected one of {', '.join(DYNAMIC_FILTERS)}",
+                              param="dynamic_filter", value=self.dynamic_filter)
 
     def to_dict(self) -> dict:
         d = asdict(self)

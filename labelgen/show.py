@@ -1,20 +1,17 @@
-"""Pictures of grids for people: paper colours, x (forward) up, y (left) to the left.
-
-Colours as the paper: white occupied, black free, light gray unobserved, dark gray ignore.
-"""
+"""Pictures of grids for people: paper colours (grid.LABEL_COLORS), x (forward) up, y (left) to the left."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from .atomic import write_bytes
 from .errors import DataError
-from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
+from .grid import DEFAULT_GRID, LABEL_COLORS, RADAR_CHANNELS, GridSpec
 
-PAPER_GRAY = np.zeros(256, np.uint8)
-PAPER_GRAY[0], PAPER_GRAY[1], PAPER_GRAY[2], PAPER_GRAY[255] = 0, 255, 170, 80
+PAPER_GRAY = np.zeros(256, np.uint8)   # label code -> 8-bit gray of LABEL_COLORS
+PAPER_GRAY[list(LABEL_COLORS)] = [round(255 * v) for v in LABEL_COLORS.values()]
 
 
 def label_image(labels: np.ndarray, scale: int = 3) -> np.ndarray:
@@ -27,9 +24,8 @@ def label_image(labels: np.ndarray, scale: int = 3) -> np.ndarray:
 def overlay_points(img: np.ndarray, xy: np.ndarray, grid: GridSpec, scale: int = 3, color=(40, 40, 255)) -> np.ndarray:
     """Draw points (M, 2), sensor frame metres, onto a label_image of the same grid."""
     out = img.copy()
-    for x, y in xy:
-        r = (x - grid.x_min) / grid.res
-        c = (y - grid.y_min) / grid.res
+    rf, cf = grid.to_fractional(np.asarray(xy, np.float64).reshape(-1, 2))
+    for r, c in zip(rf, cf):
         if 0 <= r < grid.rows and 0 <= c < grid.cols:
             px = int((grid.cols - c) * scale)
             py = int((grid.rows - r) * scale)
@@ -57,11 +53,10 @@ def write_png(path: Path, img: np.ndarray) -> Path:
     """Atomic PNG write."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.png")
-    if not cv2.imwrite(str(tmp), img):
-        raise DataError(f"{path}: could not write the PNG (is {path.parent} a writable folder?)")
-    os.replace(tmp, path)
-    return path
+    ok, png = cv2.imencode(".png", img)
+    if not ok:
+        raise DataError(f"{path}: could not encode the PNG")
+    return write_bytes(path, png.tobytes())
 
 
 def render_scene_labels(dataroot, version, scene_name, out, n_frames: int = 4, k: int = 20,

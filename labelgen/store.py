@@ -5,7 +5,6 @@ results staged as .npz files; `complete` is set last, so a reader never sees a h
 """
 from __future__ import annotations
 
-import os
 import warnings
 from pathlib import Path
 
@@ -13,12 +12,13 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec
 
+from .errors import DataError, StoreError
 from .grid import CLASS_NAMES, LABEL_CODES, GridSpec
-from .errors import DataError
 
 SCHEMA_VERSION = 1
 CHUNK_FRAMES = 64
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test")   # frames/split code == index
+_DAMAGED = "the store is damaged; rebuild it (`overwrite`)"
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "rcs": (np.float32, None),
                 "v": (np.float32, 2), "age": (np.uint8, None), "radar": (np.uint8, None)}
@@ -116,7 +116,7 @@ def open_store(path, need_complete: bool = True):
     """Open a store read-only; DataError if it is missing, not a store, or unfinished."""
     p = Path(path)
     if not p.exists():
-        raise DataError(f"{p}: store does not exist; build it with `occ build-dataset --out {p}`")
+        raise DataError(f"{p}: store does not exist; build it first (build-dataset)")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -127,7 +127,7 @@ def open_store(path, need_complete: bool = True):
     if a.get("schema_version") != SCHEMA_VERSION:
         raise DataError(f"{p}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
     if need_complete and not a.get("complete"):
-        raise DataError(f"{p}: store is unfinished (an interrupted build); rerun `occ build-dataset` to finish it")
+        raise DataError(f"{p}: store is unfinished (an interrupted build); rerun the same build to finish it")
     if need_complete:
         _check_arrays(g, a, p)
     return g
@@ -135,7 +135,7 @@ def open_store(path, need_complete: bool = True):
 
 def _check_arrays(g, a: dict, p: Path) -> None:
     """Every array of the schema is there, readable and of consistent length (metadata only)."""
-    damaged = "the store is damaged; rebuild it with `occ build-dataset --overwrite`"
+    damaged = _DAMAGED
     frame_arrays = ["labels"] + [f"inputs/k{k}" for k in a.get("frames", [])] + \
         [f"frames/{f}" for f in ("scene", "channel", "token", "timestamp", "split", "pose")]
     point_arrays = [f"points/{f}" for f in POINT_FIELDS]
@@ -170,13 +170,13 @@ def store_identity(g, path) -> dict:
             "n_frames": a.get("n_frames"), "dataroot": a.get("dataroot"), "version": a.get("version")}
 
 
-def atomic_replace_dir(tmp: Path, dest: Path) -> None:
-    """Move a finished folder into place; an old `dest` is removed only after the move."""
-    import shutil
-    old = None
-    if dest.exists():
-        old = dest.with_name(dest.name + f".old-{os.getpid()}")
-        os.replace(dest, old)
-    os.replace(tmp, dest)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+def read_array(g, name: str, selection=slice(None)) -> np.ndarray:
+    """`g[name][selection]` as numpy; stored bytes that cannot be decoded (a damaged chunk) raise
+    StoreError naming the store and the array, instead of a codec's exception."""
+    try:
+        return g[name][selection]
+    except (IndexError, TypeError, KeyError):
+        raise  # a wrong selection or name: the caller's bug, not the store's
+    except Exception as e:  # blosc/zstd raise RuntimeError or ValueError on garbage, zarr others on short chunks
+        where = getattr(g.store, "root", g.store)
+        raise StoreError(f"{where}: a chunk of {name} cannot be decoded ({type(e).__name__}: {e}); {_DAMAGED}") from None

@@ -3,8 +3,8 @@ inverse sensor model (ISM), the two-threshold posterior-to-class rule and its gr
 the ray-trace baseline on the binary input grid.
 
 Frames and units: points and sensor positions are metres in the target radar's sensor frame
-(x forward, y left); they become continuous cell coordinates row = (x - x_min) / res,
-col = (y - y_min) / res with the store's GridSpec. Log-odds are natural-log odds; the prior is
+(x forward, y left); they become continuous cell coordinates (GridSpec.to_fractional
+of the store's grid). Log-odds are natural-log odds; the prior is
 p = 0.5, l0 = 0, so an untouched cell stays at 0.
 
 Bayesian filtering: l_t = l_{t-1} + ism_t (l0 = 0), one update per sweep (age slot), oldest
@@ -188,15 +188,15 @@ def ism_evidence(offsets: np.ndarray, xy: np.ndarray, sensor_xy: np.ndarray, age
         raise ValueError(f"k={k}: need 1 <= k <= 255 sweeps")
     if ism == "gaussian" and (sigma_r <= 0 or sigma_theta_deg <= 0):
         raise ValueError("Gaussian ISM needs sigma_r > 0 and sigma_theta_deg > 0")
-    x_min, y_min, res, rows, cols = grid.params()
+    _, _, res, rows, cols = grid.params()
     xy = np.asarray(xy, np.float64)
     sxy = np.asarray(sensor_xy, np.float64)
     n = len(offsets) - 1
     occ = np.zeros((n, rows, cols), np.float32)
     free = np.zeros((n, rows, cols), np.uint8)
     _evidence_batch(np.ascontiguousarray(offsets, np.int64),
-                    np.ascontiguousarray((xy[:, 0] - x_min) / res), np.ascontiguousarray((xy[:, 1] - y_min) / res),
-                    np.ascontiguousarray((sxy[:, 0] - x_min) / res), np.ascontiguousarray((sxy[:, 1] - y_min) / res),
+                    *(np.ascontiguousarray(v) for v in grid.to_fractional(xy)),
+                    *(np.ascontiguousarray(v) for v in grid.to_fractional(sxy)),
                     np.ascontiguousarray(age, np.uint8), int(k), ism == "gaussian",
                     float(sigma_r) / res, math.radians(float(sigma_theta_deg)), occ, free)
     return occ, free

@@ -23,6 +23,7 @@ import pytest
 import zarr
 
 from labelgen.build import BuildConfig, assign_split, build_dataset, validate_config
+from labelgen.errors import ConfigError
 from labelgen.grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS
 from labelgen.lidar_gt import LabelParams, aggregate_scene, label_frame
 from labelgen.nuscenes_io import DataError, NuScenesIndex, read_radar
@@ -245,10 +246,12 @@ def test_split_fractions():
     names = [f"s{i}" for i in range(30)]
     s = assign_split(names, BuildConfig(split="random", seed=0, val_fraction=0.1, test_fraction=0.3))
     assert (len(s["train"]), len(s["val"]), len(s["test"])) == (18, 3, 9)
-    for bad, flag in (({"val_fraction": -0.1}, "--val-fraction"), ({"test_fraction": 1.0}, "--test-fraction"),
-                      ({"val_fraction": 0.5, "test_fraction": 0.5}, "sum below 1")):
-        with pytest.raises(DataError, match=flag):
+    for bad, param, needle in (({"val_fraction": -0.1}, "val_fraction", "^val_fraction -0.1"),
+                               ({"test_fraction": 1.0}, "test_fraction", "^test_fraction 1.0"),
+                               ({"val_fraction": 0.5, "test_fraction": 0.5}, "val_fraction", "sum below 1")):
+        with pytest.raises(ConfigError, match=needle) as e:
             validate_config(BuildConfig(**bad))
+        assert e.value.param == param
 
 
 @pytest.mark.parametrize("n, sizes", [(3, (1, 1, 1)), (20, (16, 1, 3)), (40, (32, 2, 6)), (1, (1, 0, 0))])
@@ -262,11 +265,11 @@ def test_assign_split_small(n, sizes):
 def test_assign_split_test_and_official():
     names = ["a", "b", "c", "d"]
     assert assign_split(names, BuildConfig(split="test")) == {"train": [], "val": [], "test": names}
-    with pytest.raises(DataError, match="official"):
+    with pytest.raises(ConfigError, match="^split official"):
         assign_split(names, BuildConfig(split="official"), None)
     s = assign_split(names, BuildConfig(split="official"), {"train": {"a", "b", "c"}, "val": {"d"}})
     assert s["test"] == ["d"] and len(s["val"]) == 1 and sorted(s["train"] + s["val"]) == ["a", "b", "c"]
-    with pytest.raises(DataError, match="official"):
+    with pytest.raises(ConfigError, match="^split official"):
         assign_split(names, BuildConfig(split="official"), {"train": {"x"}, "val": {"y"}})
 
 
@@ -477,13 +480,15 @@ def test_cli_bad_inputs(case, real_store, truncated_root, tmp_path):
 
 def test_config_errors_name_the_flag(tmp_path):
     out = tmp_path / "x.zarr"
-    for cfg, flag in [(BuildConfig(frames=()), "--frames"), (BuildConfig(frames=(0, 5)), "--frames"),
-                      (BuildConfig(frames=(256,)), "--frames"), (BuildConfig(stride=-1), "--stride"),
-                      (BuildConfig(input_radars="both"), "--input-radars"), (BuildConfig(split="half"), "--split")]:
-        with pytest.raises(DataError, match=flag):
+    for cfg, param in [(BuildConfig(frames=()), "frames"), (BuildConfig(frames=(0, 5)), "frames"),
+                       (BuildConfig(frames=(256,)), "frames"), (BuildConfig(stride=-1), "stride"),
+                       (BuildConfig(input_radars="both"), "input_radars"), (BuildConfig(split="half"), "split")]:
+        with pytest.raises(ConfigError, match=f"^{param} ") as e:   # the CLI names the flag (test_cli_robustness)
             build_dataset(REAL, VERSION, out, cfg)
-    with pytest.raises(DataError, match="--scenes"):
+        assert e.value.param == param
+    with pytest.raises(ConfigError, match="^scenes 0") as e:
         build_dataset(REAL, VERSION, out, BuildConfig(split="test"), scenes=0)
+    assert e.value.param == "scenes"
     assert not out.exists()
 
 
@@ -549,5 +554,5 @@ def test_sweeps_keyframes_equals_a_dataroot_without_sweeps(synth_root, tmp_path)
 
 
 def test_bad_sweeps_mode():
-    with pytest.raises(DataError, match="--sweeps"):
+    with pytest.raises(ConfigError, match="^sweeps 'some'"):
         validate_config(BuildConfig(sweeps="some"))

@@ -18,7 +18,8 @@ import pytest
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
 from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fill_holes, fov_mask, label_frame,
                                moving_boxes_at, moving_instances, rasterize_polygon)
-from labelgen.nuscenes_io import Box, DataError, NuScenesIndex, Scene, Sweep, invert_transform
+from labelgen.geometry import invert_transform
+from labelgen.nuscenes_io import Box, DataError, NuScenesIndex, Scene, Sweep
 
 G = DEFAULT_GRID
 LIDAR_H = 1.8

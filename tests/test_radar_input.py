@@ -8,7 +8,9 @@ import numpy as np
 import pytest
 
 from labelgen.grid import DEFAULT_GRID, GridSpec
-from labelgen.nuscenes_io import RADAR_COL, RADAR_FIELDS, Sweep, invert_transform
+from labelgen.errors import ConfigError
+from labelgen.geometry import invert_transform
+from labelgen.nuscenes_io import RADAR_COL, RADAR_FIELDS, Sweep
 from labelgen.radar_input import (STATIC_DYNPROP, RadarParams, WindowPoints, input_grids, keep_mask, rasterize,
                                   target_indices, warp_sweep, window_points)
 
@@ -78,8 +80,9 @@ def test_keep_mask_quality_and_speed_parameters():
 
 
 def test_radar_params_rejects_unknown_filter():
-    with pytest.raises(ValueError, match="dynamic-filter"):
+    with pytest.raises(ConfigError, match="^dynamic_filter 'speed'") as e:
         RadarParams(dynamic_filter="speed")
+    assert e.value.param == "dynamic_filter"
     d = RadarParams().to_dict()
     assert d == {"dynamic_filter": "velocity", "max_speed": 1.0, "invalid_states": [0], "ambig_states": [3]}
 
