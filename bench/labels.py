@@ -37,8 +37,6 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED  # noqa: E402
 from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fov_mask, label_frame,  # noqa: E402
                                moving_boxes_at, moving_instances)

@@ -24,12 +24,9 @@ os.environ.setdefault("NUMBA_CACHE_DIR", "/tmp/nbc_f")
 import argparse  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from labelgen.build import BuildConfig, build_dataset, process_scene  # noqa: E402
 from labelgen.nuscenes_io import NuScenesIndex  # noqa: E402

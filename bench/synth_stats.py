@@ -12,8 +12,6 @@ import tempfile
 import time
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
 from labelgen.synth import compare_stats, synth_stats, write_synth  # noqa: E402
 
 

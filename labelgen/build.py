@@ -14,6 +14,7 @@ import json
 import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -287,39 +288,44 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
     staging = partial / "scenes"
     manifest = {"config": cfg.to_dict(), "scenes": names, "dataroot": str(Path(dataroot).resolve()),
                 "version": version, "package_version": __version__}
-    mpath = partial / "build.json"
-    if mpath.exists():
-        old = json.loads(mpath.read_text())
-        if old != manifest:
-            if not overwrite:
-                raise DataError(f"{partial}: an unfinished build with other parameters is here; "
-                                "rerun it with the same parameters, or pass `overwrite` to start over",
-                                param="overwrite")
-            shutil.rmtree(partial)
-    staging.mkdir(parents=True, exist_ok=True)
-    if not mpath.exists():
-        _stage_json(mpath, manifest)
-    done = {}
-    for i in range(len(names)):
-        if (staging / f"{i:05d}.npz").exists() or (staging / f"{i:05d}.excluded.json").exists():
-            done[i] = True
-    todo = [i for i in range(len(names)) if i not in done]
+    _open_staging(partial, manifest, overwrite)
+    todo = [i for i in range(len(names))
+            if not ((staging / f"{i:05d}.npz").exists() or (staging / f"{i:05d}.excluded.json").exists())]
     if on_start:
-        on_start(len(names), len(done))
+        on_start(len(names), len(names) - len(todo))
     t0 = time.time()
     jobs = ((i, index.scene(names[i]), cfg, staging) for i in todo)
     if scheduler:
         run_on_dask(scheduler, list(jobs), workers, lambda i, res: on_scene and on_scene(names[i], res))
-    elif workers > 1 and len(todo) > 1:
-        with ProcessPoolExecutor(max_workers=workers) as pool:
-            for i, res in pool.map(_stage_scene, jobs):
+    else:
+        parallel = workers > 1 and len(todo) > 1
+        with ProcessPoolExecutor(max_workers=workers) if parallel else nullcontext() as pool:
+            for i, res in (pool.map(_stage_scene, jobs) if parallel else map(_stage_scene, jobs)):
                 if on_scene:
                     on_scene(names[i], res)
-    else:
-        for job in jobs:
-            i, res = _stage_scene(job)
-            if on_scene:
-                on_scene(names[i], res)
+    _assemble(out, partial, names, cfg, manifest, dataroot, version)
+    summary = summarize(out)
+    summary["seconds"] = time.time() - t0
+    return summary
+
+
+def _open_staging(partial: Path, manifest: dict, overwrite: bool) -> None:
+    """The staging folder of this build: resumed if its manifest matches, else refused (or wiped with overwrite)."""
+    mpath = partial / "build.json"
+    if mpath.exists() and json.loads(mpath.read_text()) != manifest:
+        if not overwrite:
+            raise DataError(f"{partial}: an unfinished build with other parameters is here; "
+                            "rerun it with the same parameters, or pass `overwrite` to start over",
+                            param="overwrite")
+        shutil.rmtree(partial)
+    (partial / "scenes").mkdir(parents=True, exist_ok=True)
+    if not mpath.exists():
+        _stage_json(mpath, manifest)
+
+
+def _assemble(out: Path, partial: Path, names: list, cfg: BuildConfig, manifest: dict, dataroot, version: str) -> None:
+    """Split the staged scenes, write the store in scene order and move it into place."""
+    staging = partial / "scenes"
     excluded, included = {}, []
     for i, name in enumerate(names):
         ex = staging / f"{i:05d}.excluded.json"
@@ -349,9 +355,6 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
     write_store(tmp_store, results, attrs, list(cfg.frames), cfg.grid)
     replace_dir(tmp_store, out)
     shutil.rmtree(partial, ignore_errors=True)
-    summary = summarize(out)
-    summary["seconds"] = time.time() - t0
-    return summary
 
 
 def run_on_dask(scheduler: str, jobs: list, workers: int, on_done: Callable) -> None:

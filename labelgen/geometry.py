@@ -65,6 +65,14 @@ def rot_z(yaw: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def yaw_transform(x: float = 0.0, y: float = 0.0, z: float = 0.0, yaw: float = 0.0) -> np.ndarray:
+    """4x4 transform: rotation by yaw (rad) about z, then translation (x, y, z) m."""
+    t = np.eye(4)
+    t[:3, :3] = rot_z(yaw)
+    t[:3, 3] = (x, y, z)
+    return t
+
+
 def quat_z(yaw: float) -> list[float]:
     """Quaternion [w, x, y, z] of a rotation by yaw (rad) about z."""
     return [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]

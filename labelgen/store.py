@@ -20,6 +20,7 @@ CHUNK_FRAMES = 64
 SPLITS = ("train", "val", "test")   # frames/split code == index
 _DAMAGED = "the store is damaged; rebuild it (`overwrite`)"
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
+FRAME_FIELDS = ("scene", "channel", "token", "timestamp", "split", "pose")   # frames/<field>, one row per frame
 POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "rcs": (np.float32, None),
                 "v": (np.float32, 2), "age": (np.uint8, None), "radar": (np.uint8, None)}
 
@@ -41,6 +42,31 @@ def _create(g, name, shape, dtype, chunk0):
     chunks = (chunk0,) + tuple(shape[1:])
     return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=_COMPRESSOR,
                           fill_value=0)
+
+
+class _ChunkBuffer:
+    """Buffers rows per array so every chunk is written once, whole: no read-modify-write across scenes."""
+
+    def __init__(self, arrs: dict):
+        self.arrs = arrs
+        self.pending = {k: [] for k in arrs}
+        self.written = {k: 0 for k in arrs}
+
+    def add(self, key: str, rows: np.ndarray) -> None:
+        self.pending[key].append(rows)
+
+    def flush(self, final: bool = False) -> None:
+        """Write the whole chunks buffered (every row when final)."""
+        for key, a in self.arrs.items():
+            if not self.pending[key]:
+                continue
+            data = np.concatenate(self.pending[key])
+            c = a.chunks[0]
+            take = len(data) if final else (len(data) // c) * c
+            if take:
+                a[self.written[key]:self.written[key] + take] = data[:take]
+                self.written[key] += take
+            self.pending[key] = [data[take:]] if take < len(data) else []
 
 
 def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int], grid: GridSpec) -> None:
@@ -68,42 +94,22 @@ def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int],
     pchunk = 1 << 18
     for f, (dt, width) in POINT_FIELDS.items():
         arrs[f"points/{f}"] = _create(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, pchunk)
-    # Buffer writes so every chunk is written once, whole: no read-modify-write across scenes.
-    buffers: dict[str, list] = {k: [] for k in arrs}
-    written = {k: 0 for k in arrs}
-
-    def flush(key, final=False):
-        a = arrs[key]
-        if not buffers[key]:
-            return
-        data = np.concatenate(buffers[key])
-        c = a.chunks[0]
-        take = len(data) if final else (len(data) // c) * c
-        if take:
-            a[written[key]:written[key] + take] = data[:take]
-            written[key] += take
-        buffers[key] = [data[take:]] if take < len(data) else []
-
-    frame_base, point_base = 0, 0
-    offsets_head = [np.zeros(1, np.int64)]
-    buffers["points/offsets"] = offsets_head
-    for i, r in enumerate(scene_results):
+    buf = _ChunkBuffer(arrs)
+    point_base = 0
+    buf.add("points/offsets", np.zeros(1, np.int64))
+    for r in scene_results:
         r = r["load"]() if "load" in r else r
-        nf = r["labels"].shape[0]
-        buffers["labels"].append(r["labels"])
+        buf.add("labels", r["labels"])
         for k in frames:
-            buffers[f"inputs/k{k}"].append(r["inputs"][k])
-        for f in ("scene", "channel", "token", "timestamp", "split", "pose"):
-            buffers[f"frames/{f}"].append(r[f])
-        buffers["points/offsets"].append(r["offsets"][1:].astype(np.int64) + point_base)
+            buf.add(f"inputs/k{k}", r["inputs"][k])
+        for f in FRAME_FIELDS:
+            buf.add(f"frames/{f}", r[f])
+        buf.add("points/offsets", r["offsets"][1:].astype(np.int64) + point_base)
         for f in POINT_FIELDS:
-            buffers[f"points/{f}"].append(r[f])
-        frame_base += nf
+            buf.add(f"points/{f}", r[f])
         point_base += int(r["offsets"][-1])
-        for key in arrs:
-            flush(key)
-    for key in arrs:
-        flush(key, final=True)
+        buf.flush()
+    buf.flush(final=True)
     attrs = dict(attrs)
     attrs.update(schema_version=SCHEMA_VERSION, grid=grid.to_dict(), label_codes=LABEL_CODES,
                  class_names=list(CLASS_NAMES), frames=list(frames), n_frames=n, n_points=m)
@@ -137,7 +143,7 @@ def _check_arrays(g, a: dict, p: Path) -> None:
     """Every array of the schema is there, readable and of consistent length (metadata only)."""
     damaged = _DAMAGED
     frame_arrays = ["labels"] + [f"inputs/k{k}" for k in a.get("frames", [])] + \
-        [f"frames/{f}" for f in ("scene", "channel", "token", "timestamp", "split", "pose")]
+        [f"frames/{f}" for f in FRAME_FIELDS]
     point_arrays = [f"points/{f}" for f in POINT_FIELDS]
     lengths = {}
     for name in frame_arrays + ["points/offsets"] + point_arrays:

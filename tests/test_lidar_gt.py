@@ -18,7 +18,7 @@ import pytest
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
 from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fill_holes, fov_mask, label_frame,
                                moving_boxes_at, moving_instances, rasterize_polygon)
-from labelgen.geometry import invert_transform
+from labelgen.geometry import invert_transform, yaw_transform as T
 from labelgen.nuscenes_io import Box, DataError, NuScenesIndex, Scene, Sweep
 
 G = DEFAULT_GRID
@@ -27,14 +27,6 @@ DX = 0.5             # m of ego travel per sweep
 DT = 50_000          # µs between sweeps
 TARGET_X = 5.0
 GROUND_X, GROUND_Y = (-20.0, 70.0), (-20.0, 20.0)
-
-
-def T(x=0.0, y=0.0, z=0.0, yaw=0.0) -> np.ndarray:
-    m = np.eye(4)
-    c, s = math.cos(yaw), math.sin(yaw)
-    m[:2, :2] = [[c, -s], [s, c]]
-    m[:3, 3] = (x, y, z)
-    return m
 
 
 TARGET = T(TARGET_X, 0.0, 0.5)

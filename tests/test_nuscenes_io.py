@@ -11,7 +11,7 @@ import pytest
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.nuscenes_io import DataError, NuScenesIndex, radar_quality_mask, read_lidar, read_pcd_structured, read_radar
 
-from realdata import REAL  # noqa: E402
+from realdata import REAL, devkit_chain  # noqa: E402
 VERSION = "v1.0-mini"
 SCENE = "scene-0916"
 
@@ -102,18 +102,6 @@ def test_read_lidar_equals_devkit():
 
 # ---------------------------------------------------------------- tables vs the devkit
 
-def _devkit_chain(nusc, first_sd_token):
-    """A channel's sample_data tokens in prev/next order, from any record of the chain."""
-    sd = nusc.get("sample_data", first_sd_token)
-    while sd["prev"]:
-        sd = nusc.get("sample_data", sd["prev"])
-    chain = [sd]
-    while sd["next"]:
-        sd = nusc.get("sample_data", sd["next"])
-        chain.append(sd)
-    return chain
-
-
 def test_index_sweeps_equal_devkit(index, nusc):
     from nuscenes.utils.geometry_utils import transform_matrix
     from pyquaternion import Quaternion
@@ -125,7 +113,7 @@ def test_index_sweeps_equal_devkit(index, nusc):
     first = nusc.get("sample", rec["first_sample_token"])
     assert set(scene.sweeps) == set(RADAR_CHANNELS) | {"LIDAR_TOP"}
     for ch, sweeps in scene.sweeps.items():
-        chain = _devkit_chain(nusc, first["data"][ch])
+        chain = devkit_chain(nusc, first["data"][ch])
         assert [s.token for s in sweeps] == [sd["token"] for sd in chain], ch
         assert [s.timestamp for s in sweeps] == [sd["timestamp"] for sd in chain], ch
         assert all(isinstance(s.timestamp, int) for s in sweeps)

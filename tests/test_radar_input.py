@@ -9,20 +9,12 @@ import pytest
 
 from labelgen.grid import DEFAULT_GRID, GridSpec
 from labelgen.errors import ConfigError
-from labelgen.geometry import invert_transform
+from labelgen.geometry import invert_transform, yaw_transform as T
 from labelgen.nuscenes_io import RADAR_COL, RADAR_FIELDS, Sweep
 from labelgen.radar_input import (STATIC_DYNPROP, RadarParams, WindowPoints, input_grids, keep_mask, rasterize,
                                   target_indices, warp_sweep, window_points)
 
 C = RADAR_COL
-
-
-def T(x=0.0, y=0.0, z=0.0, yaw=0.0) -> np.ndarray:
-    m = np.eye(4)
-    c, s = math.cos(yaw), math.sin(yaw)
-    m[:2, :2] = [[c, -s], [s, c]]
-    m[:3, 3] = (x, y, z)
-    return m
 
 
 def clusters(rows: list[dict]) -> np.ndarray:

@@ -14,7 +14,7 @@ from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_rada
 from labelgen.synth import (K_HEDGE, K_WALL, RADAR_MAX_POINTS, _box_row, build_world, compare_stats,
                             is_stationary_scene, simulate_lidar, simulate_radar, synth_stats, write_synth)
 
-from realdata import REAL  # noqa: E402
+from realdata import REAL, devkit_chain  # noqa: E402
 VERSION = "v1.0-synth"
 
 
@@ -46,13 +46,7 @@ def test_devkit_and_index_agree(synth):
             n += 1
         assert n == rec["nbr_samples"] == 7                      # 3 s at 2 Hz, both ends included
         for ch in ("LIDAR_TOP",) + RADAR_CHANNELS:
-            sd = nusc.get("sample_data", nusc.get("sample", rec["first_sample_token"])["data"][ch])
-            while sd["prev"]:
-                sd = nusc.get("sample_data", sd["prev"])
-            chain = [sd]
-            while sd["next"]:
-                sd = nusc.get("sample_data", sd["next"])
-                chain.append(sd)
+            chain = devkit_chain(nusc, nusc.get("sample", rec["first_sample_token"])["data"][ch])
             sweeps = sc.sweeps[ch]
             assert len(chain) == len(sweeps)
             assert sum(s.is_key_frame for s in sweeps) == 7

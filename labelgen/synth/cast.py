@@ -24,6 +24,22 @@ _INF = 1e30
 
 
 @nb.njit(cache=True, inline="always")
+def _slab(o, d, lo, hi, tmin, tmax, face, axis):
+    """Clip the ray interval [tmin, tmax] to one slab lo <= o + t d <= hi; ok False on a miss."""
+    if abs(d) < 1e-12:
+        return not (o < lo or o > hi), tmin, tmax, face
+    t1 = (lo - o) / d
+    t2 = (hi - o) / d
+    if t1 > t2:
+        t1, t2 = t2, t1
+    if t1 > tmin:
+        tmin, face = t1, axis
+    if t2 < tmax:
+        tmax = t2
+    return True, tmin, tmax, face
+
+
+@nb.njit(cache=True, inline="always")
 def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
     """Entry distance of a ray into one box and the slab (0 x, 1 y, 2 z) it entered through.
 
@@ -35,46 +51,14 @@ def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
     ldx = c * dx + s * dy
     ldy = -s * dx + c * dy
     tmin, tmax, face = -_INF, _INF, -1
-    # slab along the box heading
-    if abs(ldx) < 1e-12:
-        if abs(lx) > hl:
-            return _INF, -1
-    else:
-        t1 = (-hl - lx) / ldx
-        t2 = (hl - lx) / ldx
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > tmin:
-            tmin, face = t1, 0
-        if t2 < tmax:
-            tmax = t2
-    # slab across the heading
-    if abs(ldy) < 1e-12:
-        if abs(ly) > hw:
-            return _INF, -1
-    else:
-        t1 = (-hw - ly) / ldy
-        t2 = (hw - ly) / ldy
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > tmin:
-            tmin, face = t1, 1
-        if t2 < tmax:
-            tmax = t2
-    # vertical slab
-    if abs(dz) < 1e-12:
-        if oz < z0 or oz > z1:
-            return _INF, -1
-    else:
-        t1 = (z0 - oz) / dz
-        t2 = (z1 - oz) / dz
-        if t1 > t2:
-            t1, t2 = t2, t1
-        if t1 > tmin:
-            tmin, face = t1, 2
-        if t2 < tmax:
-            tmax = t2
-    if tmax < tmin or tmin <= 0.0:
+    ok, tmin, tmax, face = _slab(lx, ldx, -hl, hl, tmin, tmax, face, 0)   # along the box heading
+    if not ok:
+        return _INF, -1
+    ok, tmin, tmax, face = _slab(ly, ldy, -hw, hw, tmin, tmax, face, 1)   # across the heading
+    if not ok:
+        return _INF, -1
+    ok, tmin, tmax, face = _slab(oz, dz, z0, z1, tmin, tmax, face, 2)     # vertical
+    if not ok or tmax < tmin or tmin <= 0.0:
         return _INF, -1
     return tmin, face
 

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..geometry import rot_z
+from ..geometry import yaw_transform
 
 # Box kinds: world object classes (the sensor models give each kind its reflectivity and RCS).
 (K_BUILDING, K_WALL, K_FENCE, K_RAIL, K_KERB, K_POLE, K_TRUNK, K_CANOPY, K_CAR, K_TRUCK, K_PED, K_BARRIER,
@@ -431,7 +431,5 @@ def ego_state(world: World, t: float):
     v = float(np.interp(t, world.ego_t, world.ego_v))
     x, y, h = world.road.at(s, world.ego_d)
     h = float(h)
-    T = np.eye(4)
-    T[:3, :3] = rot_z(h)
-    T[0, 3], T[1, 3] = float(x), float(y)
+    T = yaw_transform(float(x), float(y), 0.0, h)
     return T, np.array([v * math.cos(h), v * math.sin(h)]), v * float(world.road.curvature(s))
