@@ -4,7 +4,6 @@ from __future__ import annotations
 import contextlib
 import errno
 import functools
-import inspect as pyinspect  # `inspect` is the name of a command below
 import json
 import os
 import re
@@ -36,8 +35,10 @@ _PATH_ERRNOS = {errno.EACCES, errno.EPERM, errno.EROFS, errno.ENOTDIR, errno.EIS
 _INTERRUPTED = "interrupted; finished work is kept, rerun the same command to resume"
 
 
-def _path_error(e: OSError, fn, kw: dict) -> str | None:
-    """One line for an OSError about a path the user gave (or a default one); None if it is not one."""
+def _path_error(e: OSError, command, kw: dict) -> str | None:
+    """One line for an OSError about a path the user gave (or a default one) to `command` (called
+    with `kw`), naming its flag; None if it is not one."""
+    flags = getattr(command, "cli_flags", {})
     if e.errno not in _PATH_ERRNOS or not e.filename:
         return None
     f = Path(os.fsdecode(e.filename))
@@ -49,15 +50,12 @@ def _path_error(e: OSError, fn, kw: dict) -> str | None:
     else:
         why = (e.strerror or type(e).__name__).lower()
     fa, best = f.absolute(), None
-    for name, par in pyinspect.signature(fn).parameters.items():  # the path flag it is about: nearest one
-        v = kw.get(name)
+    for name, v in kw.items():  # the path parameter it is about: the nearest one
         if isinstance(v, Path):
             va = v.absolute()
             common = next((i for i, (x, y) in enumerate(zip(fa.parts, va.parts)) if x != y), min(len(fa.parts), len(va.parts)))
             if common >= len(va.parts) - 1 and (best is None or common > best[0]):  # f is v, in v, or beside v
-                d = par.default
-                flag = (d.param_decls or ("--" + name.replace("_", "-"),))[0] if isinstance(d, typer.models.OptionInfo) else ""
-                best = (common, f"{flag} {v}".strip(), fa == va)
+                best = (common, f"{_flag(name, flags)} {v}".strip(), fa == va)
     if f != blocker and not (best and best[2]):
         why = f"cannot write {f}: {why}"
     if best:
@@ -114,7 +112,7 @@ def user_errors(fn=None, *, interrupted: str = _INTERRUPTED, flags: dict | None 
         except OccError as e:
             _fail(cli_message(e, flags))
         except OSError as e:
-            line = _path_error(e, fn, kw)
+            line = _path_error(e, wrapper, kw)
             if line is None:
                 raise
             _fail(line)
@@ -126,6 +124,7 @@ def user_errors(fn=None, *, interrupted: str = _INTERRUPTED, flags: dict | None 
                 raise
             _fail(f"{kw.get('store') or 'the store'}: a chunk cannot be decoded ({type(e).__name__}: {e}); "
                   f"the store is damaged, rebuild it with `occ build-dataset --overwrite`")
+    wrapper.cli_flags = flags or {}
     return wrapper
 
 
@@ -269,7 +268,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
 
 
 @app.command()
-@user_errors(interrupted="interrupted")
+@user_errors(interrupted="interrupted", flags={"store": ""})  # a positional argument: no flag
 def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset.")):
     """Print the summary of an existing store: frames per split and channel, class fractions, size."""
     from labelgen.build import summarize

@@ -556,3 +556,18 @@ def test_sweeps_keyframes_equals_a_dataroot_without_sweeps(synth_root, tmp_path)
 def test_bad_sweeps_mode():
     with pytest.raises(ConfigError, match="^sweeps 'some'"):
         validate_config(BuildConfig(sweeps="some"))
+
+
+def test_read_array_names_store_and_array_of_a_damaged_chunk(tmp_path):
+    from labelgen.errors import StoreError
+    from labelgen.store import read_array
+    g = zarr.open_group(str(tmp_path / "s.zarr"), mode="w", zarr_format=3)
+    g.create_array("labels", shape=(8, 4), chunks=(4, 4), dtype="uint8", fill_value=0)[:] = np.arange(32).reshape(8, 4)
+    assert np.array_equal(read_array(g, "labels", slice(4, 8)), np.arange(16, 32).reshape(4, 4))
+    chunk = next(p for p in sorted((tmp_path / "s.zarr" / "labels").rglob("*")) if p.is_file() and p.name != "zarr.json")
+    chunk.write_bytes(b"\x01garbage")
+    g = zarr.open_group(str(tmp_path / "s.zarr"), mode="r")
+    with pytest.raises(StoreError, match=r"s\.zarr: a chunk of labels cannot be decoded.*damaged"):
+        read_array(g, "labels")
+    with pytest.raises(IndexError):   # the caller's wrong selection stays the caller's error
+        read_array(g, "labels", (slice(None), 9))
