@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from fake_store import make_fake_store  # noqa: E402
 
 from labelgen.build import BuildConfig, build_dataset  # noqa: E402
-from labelgen.errors import DataError  # noqa: E402
+from labelgen.errors import ConfigError, DataError  # noqa: E402
 from labelgen.synth import write_synth  # noqa: E402
 from occnet.data import FrameStream, make_loader  # noqa: E402
 from occnet.train import train  # noqa: E402
@@ -147,8 +147,9 @@ def test_dask_worker_killed_mid_scene_build_completes(dataroot, reference, tmp_p
 
 
 def test_dask_bad_scheduler_address_is_one_line(dataroot, tmp_path):
-    with pytest.raises(DataError, match="scheduler"):
+    with pytest.raises(ConfigError, match="^scheduler 'localhost:1'") as e:
         build_dataset(dataroot, VERSION, tmp_path / "x.zarr", CFG, scheduler="localhost:1")
+    assert e.value.param == "scheduler"
 
 
 def test_default_build_does_not_import_dask(dataroot, tmp_path):
