@@ -348,16 +348,14 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
     if not (baseline or checkpoint or frames_sweep):
         raise DataError("occ eval: pass --baseline, --checkpoint or --frames-sweep")
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
-    if checkpoint and not checkpoint.is_file():
-        raise DataError(f"{checkpoint}: checkpoint not found (train one with `occ train`)")
-    if baseline and baseline != "all" and baseline not in ("delta", "gaussian", "raytrace"):
-        raise DataError(f"--baseline {baseline!r}: expected delta, gaussian, raytrace or all")
-    results.mkdir(parents=True, exist_ok=True)  # an unusable --results fails now, not after the evaluation
     from occnet import evaluate as E
+    names = E.baseline_names(baseline) if baseline else []  # every argument checked before any work
+    if checkpoint:
+        E.check_checkpoint(checkpoint)
+    results.mkdir(parents=True, exist_ok=True)  # an unusable --results fails now, not after the evaluation
     done = []
     if baseline:
-        names = ["delta", "gaussian", "raytrace"] if baseline == "all" else [baseline]
-        for n in names:  # --baseline was validated above, before any work
+        for n in names:
             done.append(E.evaluate_baseline(store, n, frames=frames, results_dir=results, overwrite=overwrite,
                                             ism_params=ism_params if n != "raytrace" else None))
     if checkpoint:

@@ -1,6 +1,6 @@
 """Frames per second of each classical baseline (Delta ISM, Gaussian ISM, ray trace), one run.
 
-Default: a fake store (tests/fake_store.py) of --n-frames frames with --clutter extra returns per
+Default: a fake store (occnet.fake_store) of --n-frames frames with --clutter extra returns per
 sweep (30 gives ~40 returns a sweep, ~800 a 20-sweep window, about a dynamic-filtered nuScenes
 radar); or --store a real one. Timed over all frames of the store with fixed ISM parameters
 (prediction only, numba kernels compiled/loaded before timing); the val grid search is timed
@@ -10,20 +10,16 @@ from __future__ import annotations
 
 import argparse
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
-
-from occnet import baselines as B  # noqa: E402
-from occnet.data import split_indices  # noqa: E402
-from occnet.evaluate import SIGMA_GRID, fit_ism, ism_predict, open_eval_store, read_frames  # noqa: E402
+from occnet import baselines as B
+from occnet.data import open_store, read_frames, split_indices
+from occnet.evaluate import SIGMA_GRID, fit_ism, ism_predict
+from occnet.fake_store import make_fake_store
 
 
 def main(argv=None):
@@ -36,13 +32,12 @@ def main(argv=None):
     tmp = None
     store = a.store
     if store is None:
-        from fake_store import make_fake_store
         tmp = tempfile.TemporaryDirectory()
         t = time.perf_counter()
         store = make_fake_store(Path(tmp.name) / "bench.zarr", n_frames=a.n_frames, frames=(1, a.frames),
                                 clutter=a.clutter, seed=0)
         print(f"fake store: {a.n_frames} frames, clutter {a.clutter} ({time.perf_counter() - t:.1f} s to write)")
-    g, attrs, grid = open_eval_store(store, a.frames)
+    g, attrs, grid = open_store(store, a.frames)
     idx = np.arange(g["labels"].shape[0])
     n_pts = np.diff(g["points/offsets"][:])
     print(f"store {store}: {len(idx)} frames, {n_pts.mean():.0f} points a frame (all ages), K={a.frames}, "

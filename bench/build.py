@@ -10,9 +10,9 @@
   read  : from the workers=1 store, `labels` + `inputs/k20`: random batches of 16 random frame indices,
           random single frames (each decodes its own chunk: the large-store case of a random batch),
           chunk-sequential reads, and occnet.data.FrameStream (what training iterates).
-  train : samples/s of a few training steps (occnet.train's defaults: preset 'small', SGD 0.05 momentum
-          0.9, Lovasz-softmax, batch 16) on batches preloaded in memory, on torch's default device
-          ('auto'); torch uses all CPUs here. --train-rate overrides it with an assumed rate.
+  train : samples/s of a few occnet.train.train_step calls (training's defaults: preset 'small', SGD 0.05
+          momentum 0.9, Lovasz-softmax, batch 16; autocast + loss scaling on CUDA) on batches preloaded in
+          memory, on torch's default device ('auto'); torch uses all CPUs here. --train-rate overrides it with an assumed rate.
 Numbers come from one run; nothing is asserted.
 """
 from __future__ import annotations
@@ -24,15 +24,12 @@ for _v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_
 os.environ.setdefault("NUMBA_CACHE_DIR", "/tmp/nbc_f")
 
 import argparse  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from labelgen.build import BuildConfig, build_dataset, process_scene, resolve_scenes  # noqa: E402
 from labelgen.nuscenes_io import NuScenesIndex  # noqa: E402
@@ -104,38 +101,25 @@ def read_rates(store, seconds):
 
 def train_rate(store, steps):
     import torch
+    from occnet.config import DEFAULT_LR
     from occnet.data import FrameStream, make_loader
     from occnet.model import PRESETS, UNet
-    from occnet.train import LOSSES, MOMENTUM, make_loss, resolve_device
+    from occnet.train import LOSSES, make_loss, make_optimizer, make_scaler, resolve_device, train_step
     torch.set_num_threads(os.cpu_count())
     torch.manual_seed(0)
     dev = resolve_device("auto")
-    hp = dict(PRESETS["small"])
-    model = UNet(in_channels=1, n_classes=3, **hp).to(dev)
+    model = UNet(in_channels=1, **PRESETS["small"]).to(dev)
     loss_fn = make_loss(LOSSES[0], None, dev)
-    opt = torch.optim.SGD(model.parameters(), lr=0.05, momentum=MOMENTUM)
+    opt, scaler = make_optimizer(model, DEFAULT_LR), make_scaler(dev)
     ds = FrameStream(store, 20, "train", train=True, seed=0)
     batches = [b for b in make_loader(ds, BATCH) if len(b[0]) == BATCH]
     batches = (batches * (steps // max(1, len(batches)) + 1))[:steps + 2]
-    amp = dev.type == "cuda"
-
-    def step(x, y):
-        x = x.to(dev, non_blocking=True).float().unsqueeze(1)
-        y = y.to(dev, non_blocking=True).long()
-        with torch.autocast(dev.type, enabled=amp):
-            z = model(x)
-        loss = loss_fn(z.float(), y)
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        return loss.item()
-
     model.train()
-    for x, y in batches[:2]:
-        step(x, y)
+    for batch in batches[:2]:
+        train_step(model, batch, loss_fn, opt, scaler)
     t0 = time.perf_counter()
-    for x, y in batches[2:]:
-        step(x, y)
+    for batch in batches[2:]:
+        train_step(model, batch, loss_fn, opt, scaler)
     el = time.perf_counter() - t0
     return steps * BATCH / el, f"{dev}, {torch.get_num_threads()} torch threads, UNet {model.hparams()}, lovasz, batch {BATCH}"
 

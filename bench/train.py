@@ -2,26 +2,24 @@
 
     python bench/train.py [--store data/store.zarr] [--frames 20] [--batch-size 16] [--steps 20]
 
-Without --store a fake store (tests/fake_store.py, 640 frames in 64-frame chunks) is written to
+Without --store a fake store (occnet.fake_store, 640 frames in 64-frame chunks) is written to
 a temporary folder. The loader must outrun training by >= 5x so it never bounds an epoch; the
 last line printed is `loader samples/s / train samples/s: X.XX`.
 """
 from __future__ import annotations
 
 import argparse
-import sys
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
-
-from occnet.data import FrameStream, make_loader  # noqa: E402
-from occnet.model import PRESETS, UNet  # noqa: E402
-from occnet.train import make_loss  # noqa: E402
+from occnet.config import DEFAULT_LR
+from occnet.data import FrameStream, make_loader
+from occnet.fake_store import make_fake_store
+from occnet.model import PRESETS, UNet
+from occnet.train import make_loss, make_optimizer, make_scaler, train_step
 
 
 def loader_rate(store, frames, batch_size, workers, min_seconds=2.0) -> float:
@@ -37,10 +35,11 @@ def loader_rate(store, frames, batch_size, workers, min_seconds=2.0) -> float:
 
 
 def train_rate(store, frames, batch_size, steps, width, depth, workers) -> float:
-    """Samples/s of SGD steps (forward, Lovász loss, backward, step) fed by the same loader."""
+    """Samples/s of occnet.train.train_step (forward, Lovász loss, backward, SGD step) fed by the same loader."""
     torch.manual_seed(0)
     model = UNet(width=width, depth=depth).train()
-    opt = torch.optim.SGD(model.parameters(), lr=0.05, momentum=0.9)
+    opt = make_optimizer(model, DEFAULT_LR)
+    scaler = make_scaler(torch.device("cpu"))
     loss_fn = make_loss("lovasz", None, "cpu")
     ds = FrameStream(store, frames, "train", train=True, seed=0)
     done, n, t0, epoch, warm = 0, 0, None, 0, 2
@@ -49,10 +48,7 @@ def train_rate(store, frames, batch_size, steps, width, depth, workers) -> float
         for x, y in make_loader(ds, batch_size, workers):
             if done == warm:
                 t0, n = time.perf_counter(), 0
-            loss = loss_fn(model(x.float().unsqueeze(1)), y.long())
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
+            train_step(model, (x, y), loss_fn, opt, scaler)
             done, n = done + 1, n + len(x)
             if done == steps + warm:
                 break
@@ -73,7 +69,6 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         store = a.store
         if store is None:
-            from fake_store import make_fake_store
             store = make_fake_store(Path(tmp) / "store.zarr", n_frames=640, frames=(1, a.frames))
         print(f"store {store}  K={a.frames}  batch {a.batch_size}  model width {a.width} depth {a.depth}  "
               f"torch threads {torch.get_num_threads()}  workers {a.workers}")

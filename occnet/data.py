@@ -15,6 +15,8 @@ chunks). Evaluation (train=False) needs no such match: ranks take disjoint chunk
 """
 from __future__ import annotations
 
+import base64
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -22,11 +24,11 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from labelgen.grid import CLASS_NAMES, IGNORE, GridSpec
 from labelgen.errors import DataError
+from labelgen.grid import CLASS_NAMES, IGNORE, GridSpec
+from labelgen.store import SPLITS
 from labelgen.store import open_store as open_complete_store
-
-SPLITS = {"train": 0, "val": 1, "test": 2}
+from labelgen.store import store_identity as labelgen_store_identity
 
 
 def open_store(store, frames: int):
@@ -39,7 +41,7 @@ def open_store(store, frames: int):
     attrs = g.attrs.asdict()
     have = sorted(int(k[1:]) for k in g["inputs"].keys()) if "inputs" in g else []
     if frames not in have:
-        raise DataError(f"{store}: no inputs/k{frames} for --frames {frames}; the store has k in {have}")
+        raise DataError(f"{store}: no inputs/k{frames} for frames {frames}; the store has k in {have}")
     grid = GridSpec.from_dict(attrs["grid"])
     if tuple(g["labels"].shape[1:]) != grid.shape:
         raise DataError(f"{store}: labels are {tuple(g['labels'].shape[1:])} per frame, grid says {grid.shape}")
@@ -48,7 +50,33 @@ def open_store(store, frames: int):
 
 def split_indices(g, split: str) -> np.ndarray:
     """Sorted frame indices (int64) of a split name ('train', 'val', 'test')."""
-    return np.flatnonzero(g["frames/split"][:] == SPLITS[split])
+    return np.flatnonzero(g["frames/split"][:] == SPLITS.index(split))
+
+
+def store_identity(store, g) -> dict:
+    """labelgen's store identity (path resolved) plus what training and results also depend on:
+    frame count, split mode and seed, frames per split."""
+    attrs = g.attrs.asdict()
+    split = g["frames/split"][:]
+    return {**labelgen_store_identity(g, Path(store).resolve()), "n_frames": int(g["labels"].shape[0]),
+            "split_mode": attrs.get("split_mode"), "seed": attrs.get("seed"),
+            "split_frames": {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}}
+
+
+def frame_runs(idx: np.ndarray):
+    """Sorted frame indices -> (start, stop) runs of consecutive frames."""
+    if idx.size == 0:
+        return []
+    br = np.flatnonzero(np.diff(idx) != 1) + 1
+    starts = np.concatenate([[0], br])
+    stops = np.concatenate([br, [idx.size]])
+    return [(int(idx[a]), int(idx[b - 1]) + 1) for a, b in zip(starts, stops)]
+
+
+def read_frames(arr, idx: np.ndarray) -> np.ndarray:
+    """Rows idx (sorted) of a per-frame zarr array, read as slices of consecutive frames."""
+    parts = [arr[a:b] for a, b in frame_runs(idx)]
+    return np.concatenate(parts) if parts else np.empty((0,) + tuple(arr.shape[1:]), arr.dtype)
 
 
 def class_counts(g, idx: np.ndarray) -> np.ndarray:
@@ -160,3 +188,15 @@ def make_loader(ds: FrameStream, batch_size: int, workers: int = 0, pin: bool = 
     return torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=workers, pin_memory=pin,
                                        worker_init_fn=worker_init if workers else None,
                                        persistent_workers=False)
+
+
+def encode_codes(codes: np.ndarray) -> dict:
+    """uint8 class-code grids -> a JSON-safe record (shape, zlib-compressed bytes in base64)."""
+    codes = np.ascontiguousarray(codes, np.uint8)
+    return {"shape": list(codes.shape), "dtype": "uint8", "zlib_base64": base64.b64encode(zlib.compress(codes.tobytes(), 9)).decode("ascii")}
+
+
+def decode_codes(rec: dict) -> np.ndarray:
+    """encode_codes' record -> the uint8 grids."""
+    raw = zlib.decompress(base64.b64decode(rec["zlib_base64"]))
+    return np.frombuffer(raw, np.uint8).reshape(rec["shape"]).copy()

@@ -44,12 +44,13 @@ def init(device: torch.device) -> tuple[Dist, torch.device]:
     """Join torchrun's process group -> (Dist, this rank's device). DataError outside torchrun."""
     missing = [v for v in ENV if v not in os.environ]
     if missing:
-        raise DataError(f"--ddp: {', '.join(missing)} not set; launch with "
-                        f"`torchrun --nproc_per_node N -m cli train --ddp ...`")
+        raise DataError(f"ddp: {', '.join(missing)} not set; launch the training under torchrun "
+                        f"(torchrun --nproc_per_node N), which sets them", param="ddp", value=True)
     rank, world, local = (int(os.environ[v]) for v in ENV[:3])
     if device.type == "cuda":
         if local >= torch.cuda.device_count():
-            raise DataError(f"--ddp: LOCAL_RANK {local} but only {torch.cuda.device_count()} CUDA devices here")
+            raise DataError(f"ddp: LOCAL_RANK {local} but only {torch.cuda.device_count()} CUDA devices here",
+                            param="ddp", value=True)
         device = torch.device("cuda", local)
         torch.cuda.set_device(device)
         backend = "nccl"

@@ -1,6 +1,7 @@
 """Evaluation on the store's test split: the classical baselines and a trained occupancy net,
 scored with occnet.metrics (whole-split confusion matrix, per radar channel, per range band),
-written as results/{name}_k{K}.json (atomically) with everything needed to recompute them.
+written as results/{name}_k{K}.json (atomically) with everything needed to recompute them,
+and, for the ISMs and the net, the predictions of the few test frames the report's panels show.
 
 Reads only the store (labelgen/SCHEMA.md) and, for the net, a checkpoint of occnet.train.
 Range bands use the cell-centre x (metres, sensor frame) of each grid row.
@@ -10,22 +11,24 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
+import os  # noqa: F401  (tests interrupt the atomic rename through E.os.replace)
 import time
 from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 
-from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
+from labelgen.atomic import write_text
 from labelgen.errors import DataError
+from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from occnet import baselines as B
 from occnet import metrics
-from occnet.data import open_store, split_indices
+from occnet.data import frame_runs, encode_codes, open_store, read_frames, split_indices, store_identity
+from occnet.figures import plot_frames_curve
 
 BASELINES = ("delta", "gaussian", "raytrace")
 ISMS = ("delta", "gaussian")
-SCHEMA_VERSION = 1
+PANEL_CHANNELS = ("RADAR_FRONT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")  # the paper's 3 radar positions
 RANGE_EDGES = (0.0, 30.0, 60.0)  # band starts, metres; the last band ends at the grid's x_max
 # Gaussian ISM sigmas searched (sigma_r m, sigma_theta deg); the first is the default, see REPORT notes:
 # ARS408 accuracy is ~0.1-0.4 m in range and ~0.1-1 deg in azimuth per cluster, but the K-sweep
@@ -36,45 +39,11 @@ CHUNK = 512  # frames per evidence chunk (bounds memory at ~30 MB per chunk)
 
 
 # ----------------------------------------------------------------------------- store access
-def open_eval_store(store, k: int):
-    """occnet.data.open_store plus the schema-version check -> (group, attrs, grid)."""
-    g, attrs, grid = open_store(Path(store), int(k))
-    if attrs.get("schema_version") != SCHEMA_VERSION:
-        raise DataError(f"{store}: schema_version {attrs.get('schema_version')!r}, this evaluator reads {SCHEMA_VERSION}")
-    return g, attrs, grid
-
-
-def store_identity(store, g, attrs) -> dict:
-    """What a result depends on in the store: path, schema, scenes, K list, grid, frame counts."""
-    split = g["frames/split"][:]
-    return {"path": str(Path(store).resolve()), "schema_version": attrs.get("schema_version"),
-            "scenes": attrs.get("scenes"), "frames": attrs.get("frames"), "grid": attrs.get("grid"),
-            "n_frames": int(g["labels"].shape[0]), "version": attrs.get("version"),
-            "split_mode": attrs.get("split_mode"), "seed": attrs.get("seed"),
-            "split_frames": {s: int((split == i).sum()) for i, s in enumerate(("train", "val", "test"))}}
-
-
-def _runs(idx: np.ndarray):
-    """Sorted frame indices -> (start, stop) runs of consecutive frames."""
-    if idx.size == 0:
-        return []
-    br = np.flatnonzero(np.diff(idx) != 1) + 1
-    starts = np.concatenate([[0], br])
-    stops = np.concatenate([br, [idx.size]])
-    return [(int(idx[a]), int(idx[b - 1]) + 1) for a, b in zip(starts, stops)]
-
-
-def read_frames(arr, idx: np.ndarray) -> np.ndarray:
-    """Rows idx (sorted) of a per-frame zarr array, read as slices of consecutive frames."""
-    parts = [arr[a:b] for a, b in _runs(idx)]
-    return np.concatenate(parts) if parts else np.empty((0,) + tuple(arr.shape[1:]), arr.dtype)
-
-
 def read_points(g, idx: np.ndarray, offsets: np.ndarray | None = None):
     """Points of frames idx -> (offsets (n+1,), xy (M, 2), sensor_xy (M, 2), age (M,)), metres, target frame."""
     off = g["points/offsets"][:] if offsets is None else offsets
     xy, sxy, age, counts = [], [], [], []
-    for a, b in _runs(idx):
+    for a, b in frame_runs(idx):
         lo, hi = int(off[a]), int(off[b])
         xy.append(g["points/xy"][lo:hi])
         sxy.append(g["points/sensor_xy"][lo:hi])
@@ -88,7 +57,7 @@ def read_points(g, idx: np.ndarray, offsets: np.ndarray | None = None):
 # ----------------------------------------------------------------------------- scoring
 def range_bands(grid: GridSpec) -> list[tuple[str, int, int]]:
     """(name, row_start, row_stop) per range band, rows chosen by cell-centre x (m)."""
-    x = grid.x_min + (np.arange(grid.rows) + 0.5) * grid.res
+    x = grid.cell_centers()[0][:, 0]
     edges = [e for e in RANGE_EDGES if e < grid.x_max] + [grid.x_max]
     out = []
     for lo, hi in zip(edges[:-1], edges[1:]):
@@ -142,24 +111,14 @@ def result_path(results_dir, name: str, k: int) -> Path:
 
 def _check_free(path: Path, overwrite: bool):
     if path.exists() and not overwrite:
-        raise DataError(f"{path}: result exists; pass overwrite=True (--overwrite) to replace it")
+        raise DataError(f"{path}: result exists; pass overwrite to replace it")
 
 
 def write_json_atomic(path: Path, obj: dict) -> Path:
-    """Write JSON to path via a temporary file in the same folder and a rename."""
+    """obj as indented JSON (NaN -> null) at path, written atomically (labelgen.atomic)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + f".tmp{os.getpid()}")
-    try:
-        tmp.write_text(json.dumps(_clean(obj), indent=1) + "\n")
-        os.replace(tmp, path)
-    except BaseException:  # an interrupt or a full disk: no half-written file is left behind
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise
-    return path
+    return write_text(path, json.dumps(_clean(obj), indent=1) + "\n")
 
 
 def sha256_file(path) -> str:
@@ -183,6 +142,27 @@ def _header(kind: str, name: str, k: int, ident: dict, n_test: int) -> dict:
             "n_frames": int(n_test), "store": ident, "class_names": list(CLASS_NAMES),
             "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "package_version": _package_version()}
+
+
+def panel_frames(g, test_idx: np.ndarray, channels: list[str], per_channel: int = 2) -> list[tuple[int, str]]:
+    """Test frames the panels show: for each of front / back-left / back-right present in the test
+    split, the frames at 1/3 and 2/3 of that channel's test frames (store order): spread out, not hand-picked."""
+    ch = g["frames/channel"][:][test_idx]
+    want = [c for c in PANEL_CHANNELS if c in channels] or list(channels)
+    out = []
+    for name in want:
+        sel = test_idx[ch == channels.index(name)]
+        for q in range(1, per_channel + 1):
+            if sel.size:
+                out.append((int(sel[min(sel.size - 1, sel.size * q // (per_channel + 1))]), name))
+    return sorted(set(out), key=out.index)[:6]
+
+
+def panel_record(g, attrs: dict, test_idx: np.ndarray, pred: np.ndarray) -> dict:
+    """The panel frames (in panel order), their channels and pred's class codes for them."""
+    chosen = panel_frames(g, test_idx, list(attrs.get("channels", [])))
+    pos = np.searchsorted(test_idx, [f for f, _ in chosen]).astype(np.int64)
+    return {"frames": [f for f, _ in chosen], "channels": [c for _, c in chosen], "pred": encode_codes(pred[pos])}
 
 
 # ----------------------------------------------------------------------------- classic ISM
@@ -229,6 +209,24 @@ def fit_ism(g, val_idx: np.ndarray, grid: GridSpec, k: int, ism: str, sigma_grid
 
 
 # ----------------------------------------------------------------------------- entry points
+def baseline_names(baseline: str) -> list[str]:
+    """'all' or one baseline name -> the baselines to evaluate; DataError for another name."""
+    if baseline == "all":
+        return list(BASELINES)
+    if baseline not in BASELINES:
+        raise DataError(f"baseline {baseline!r}: unknown; expected one of {', '.join(BASELINES)} or all",
+                        param="baseline", value=baseline)
+    return [baseline]
+
+
+def check_checkpoint(checkpoint) -> Path:
+    """The checkpoint path, if it is a file; DataError naming it otherwise."""
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise DataError(f"{checkpoint}: checkpoint not found (train one first: occnet.train)")
+    return checkpoint
+
+
 def load_ism_params(params_from, name: str, frames: int) -> B.ISMParams:
     """The ISM parameters chosen by an earlier evaluation: params_from is a results folder holding
     {name}_k{frames}.json (or that file itself), e.g. the synthetic study's, for a store without val."""
@@ -239,9 +237,11 @@ def load_ism_params(params_from, name: str, frames: int) -> B.ISMParams:
         p = json.loads(f.read_text())["params"]
         return B.ISMParams(**{k: p[k] for k in ("ism", "l_occ", "l_free", "tau_occ", "tau_free", "sigma_r", "sigma_theta_deg")})
     except FileNotFoundError:
-        raise DataError(f"--ism-params {f}: no such result file (evaluate the {name} ISM on a store with a val split first)") from None
+        raise DataError(f"ism_params {f}: no such result file (evaluate the {name} ISM on a store with a val split "
+                        "first)", param="ism_params", value=str(f)) from None
     except (KeyError, TypeError, json.JSONDecodeError) as e:
-        raise DataError(f"--ism-params {f}: not an occ {name} ISM result ({type(e).__name__}: {e})") from None
+        raise DataError(f"ism_params {f}: not an occ {name} ISM result ({type(e).__name__}: {e})",
+                        param="ism_params", value=str(f)) from None
 
 
 def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("results"), overwrite: bool = False,
@@ -252,16 +252,15 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
     result (`ism_params`: a results folder or file, see load_ism_params), then the test split
     is scored. Writes results_dir/{name}_k{K}.json and returns its content.
     """
-    if name not in BASELINES:
-        raise DataError(f"baseline {name!r}: unknown; expected one of {', '.join(BASELINES)}")
+    baseline_names(name)
     path = result_path(results_dir, name, frames)
     _check_free(path, overwrite)
-    g, attrs, grid = open_eval_store(store, frames)
+    g, attrs, grid = open_store(store, frames)
     test_idx = split_indices(g, "test")
     if test_idx.size == 0:
         raise DataError(f"{store}: no test frames in frames/split")
     t0 = time.perf_counter()
-    res = _header("baseline", name, frames, store_identity(store, g, attrs), len(test_idx))
+    res = _header("baseline", name, frames, store_identity(store, g), len(test_idx))
     timing = {}
     if name == "raytrace":
         inputs = read_frames(g[f"inputs/k{frames}"], test_idx)
@@ -275,13 +274,14 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
         if ism_params is not None:
             p = load_ism_params(ism_params, name, frames)
             if p.ism != name:
-                raise DataError(f"--ism-params {ism_params}: parameters are for the {p.ism} ISM, not {name}")
+                raise DataError(f"ism_params {ism_params}: parameters are for the {p.ism} ISM, not {name}",
+                                param="ism_params", value=str(ism_params))
             record = {"params_from": str(ism_params), "val_frames": 0, "val": {"miou": None}, "table": []}
         else:
             val_idx = split_indices(g, "val")
             if val_idx.size == 0:
                 raise DataError(f"{store}: no val frames in frames/split; the {name} ISM grid search needs the val "
-                                "split (or pass --ism-params RESULTS_DIR with parameters chosen elsewhere)")
+                                "split (or ism_params: a results folder with parameters chosen elsewhere)")
             t = time.perf_counter()
             p, record = fit_ism(g, val_idx, grid, frames, name, sigma_grid)
             timing["search_s"] = time.perf_counter() - t
@@ -291,6 +291,7 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
         res["params"] = {**p.to_dict(), "prior_p": 0.5, "points": f"age < {frames}, sweep by sweep, oldest first",
                          "rule": B.ISM_RULE}
         res["search"] = record
+        res["panels"] = panel_record(g, attrs, test_idx, pred)
     labels = read_frames(g["labels"], test_idx)
     channel = read_frames(g["frames/channel"], test_idx)
     res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
@@ -304,9 +305,7 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
 
 def _load_net(checkpoint, device: str):
     """(model, config, torch device) of an occnet.train checkpoint; DataError when missing or unreadable."""
-    checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise DataError(f"{checkpoint}: checkpoint not found (train one with `occ train`)")
+    checkpoint = check_checkpoint(checkpoint)
     from occnet.model import load_model
     from occnet.train import resolve_device
     dev = resolve_device(device)
@@ -330,14 +329,14 @@ def evaluate_checkpoint(store, checkpoint, results_dir=Path("results"), device: 
     k = int(cfg["frames"])
     path = result_path(results_dir, "net", k)
     _check_free(path, overwrite)
-    g, attrs, grid = open_eval_store(store, k)
+    g, attrs, grid = open_store(store, k)
     if GridSpec.from_dict(cfg["grid"]) != grid:
         raise DataError(f"{checkpoint}: trained on grid {cfg['grid']}, but {store} has grid {attrs['grid']}")
     test_idx = split_indices(g, "test")
     if test_idx.size == 0:
         raise DataError(f"{store}: no test frames in frames/split")
     t0 = time.perf_counter()
-    res = _header("net", "net", k, store_identity(store, g, attrs), len(test_idx))
+    res = _header("net", "net", k, store_identity(store, g), len(test_idx))
     inputs = read_frames(g[f"inputs/k{k}"], test_idx)
     t = time.perf_counter()
     pred = predict(model, inputs, batch_size)
@@ -351,6 +350,7 @@ def evaluate_checkpoint(store, checkpoint, results_dir=Path("results"), device: 
                                                         ("frames", "model", "loss", "epochs", "lr", "seed", "grid", "store")}}
     res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
     res.update(iou=res["metrics"]["iou"], miou=res["metrics"]["miou"])  # top-level copies for quick reading
+    res["panels"] = panel_record(g, attrs, test_idx, pred)
     res["timing"] = {"predict_s": predict_s, "total_s": time.perf_counter() - t0,
                      "fps": len(test_idx) / max(predict_s, 1e-9)}
     write_json_atomic(path, res)
@@ -389,7 +389,7 @@ def frames_sweep(store, ks: list[int], checkpoints: dict[int, Path] | None = Non
     ks = sorted({int(k) for k in ks})
     if not ks:
         raise DataError("frames sweep: no K given")
-    g, attrs, _ = open_eval_store(store, ks[0])
+    g, attrs, _ = open_store(store, ks[0])
     have = sorted(int(k) for k in attrs.get("frames", []))
     missing = [k for k in ks if k not in have]
     if missing:
@@ -397,7 +397,7 @@ def frames_sweep(store, ks: list[int], checkpoints: dict[int, Path] | None = Non
     for k, c in checkpoints.items():
         if not c.is_file():
             raise DataError(f"{c}: checkpoint for k={k} not found")
-    ident = store_identity(store, g, attrs)
+    ident = store_identity(store, g)
     ism_k = int(ism_k) if ism_k is not None else (20 if 20 in have else have[-1])
     out = {"store": ident, "ks": ks, "raytrace": {}, "net": {}, "ism": None}
     for k in ks:
@@ -420,7 +420,6 @@ def frames_sweep(store, ks: list[int], checkpoints: dict[int, Path] | None = Non
     out["ism"] = {"method": best, "K": ism_k, "miou": isms[best], "all": isms}
     ref_name = "net" if out["net"] and min(out["net"]) == ks[0] else "raytrace"
     out["reference"] = {"method": ref_name, "k": ks[0], "miou": out[ref_name][ks[0]]}
-    from occnet.report import plot_frames_curve
     out["figure"] = str(plot_frames_curve(out, results_dir / "frames_curve.png"))
     write_json_atomic(results_dir / "frames_sweep.json", out)
     return _clean(out)

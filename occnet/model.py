@@ -24,8 +24,9 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from occnet.metrics import N_CLASSES
+
 PRESETS = {"small": {"width": 8, "depth": 4}, "paper": {"width": 64, "depth": 4}}
-N_CLASSES = 3
 
 
 def block(cin: int, cout: int) -> nn.Sequential:
@@ -76,10 +77,15 @@ class UNet(nn.Module):
         return self.head(x)[..., :H, :W]
 
     def hparams(self) -> dict:
-        hp = {"in_channels": self.in_channels, "n_classes": self.n_classes, "width": self.width, "depth": self.depth}
-        if self.coords:  # absent = False, so checkpoints from before the option load unchanged
-            hp["coords"] = True
-        return hp
+        return hparams(self.in_channels, self.n_classes, self.width, self.depth, self.coords)
+
+
+def hparams(in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, depth: int = 3, coords: bool = False) -> dict:
+    """The UNet kwargs a checkpoint records (UNet(**hparams(...)) rebuilds the net)."""
+    hp = {"in_channels": in_channels, "n_classes": n_classes, "width": width, "depth": depth}
+    if coords:  # absent = False, so checkpoints from before the option load unchanged
+        hp["coords"] = True
+    return hp
 
 
 def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:

@@ -1,23 +1,21 @@
 """results/REPORT.md from the result files (results/*.json), the store and the training runs:
 Table 1 beside the paper's published numbers, per-channel and per-range tables, the frames
 curve, qualitative panels, training curves, the dataset and stage times. A missing piece is
-stated as missing; nothing is filled in.
-
-Grid images are drawn with x (range, forward) up and y (left) to the left, as seen from above.
+stated as missing; nothing is filled in. Markdown only: the figures are occnet.figures', and
+nothing is evaluated here.
 """
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED  # noqa: E402
+from labelgen.atomic import write_text
+from labelgen.store import SPLITS
+from occnet.data import class_counts, open_store, split_indices
+from occnet.figures import plot_panels, plot_training
+from occnet.metrics import N_CLASSES
 
 # Sless et al. 2019, Table 1: test-set IoU on real nuScenes (100 scenes), ray trace and net with 20 frames.
 PAPER_TABLE1 = {
@@ -28,162 +26,6 @@ PAPER_TABLE1 = {
 }
 ROWS = (("delta", "Delta ISM"), ("gaussian", "Gaussian ISM"), ("raytrace", "Ray trace"), ("net", "Occupancy net"))
 COLS = ("occupied", "free", "unobserved")
-# The paper's colours: white occupied, black free, light gray unobserved, dark gray ignore.
-GRAY = {OCCUPIED: 1.0, FREE: 0.0, UNOBSERVED: 0.75, IGNORE: 0.35}
-PANEL_CHANNELS = ("RADAR_FRONT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")  # the paper's 3 radar positions
-
-
-# ----------------------------------------------------------------------------- images
-def label_image(codes: np.ndarray) -> np.ndarray:
-    """Class codes (rows, cols) -> gray image in the paper's colours, x up, y left."""
-    img = np.full(codes.shape, np.nan)
-    for c, v in GRAY.items():
-        img[codes == c] = v
-    return img[::-1, ::-1]
-
-
-def input_image(inp: np.ndarray) -> np.ndarray:
-    """Binary radar grid -> white returns on black, x up, y left."""
-    return (inp > 0).astype(float)[::-1, ::-1]
-
-
-def plot_frames_curve(sweep: dict, path: Path) -> Path:
-    """Frames figure: mIoU vs K (net blue, ray trace red, best classic ISM green line), absolute and
-    relative to the reference method at the smallest K (the net if it has that K, else ray trace)."""
-    ks = sweep["ks"]
-    ref = sweep["reference"]["miou"]
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4))
-    for ax, rel in zip(axes, (False, True)):
-        f = (lambda v: 100.0 * (v / ref - 1.0)) if rel else (lambda v: v)
-        for key, colour, lab in (("net", "tab:blue", "Occupancy net"), ("raytrace", "tab:red", "Ray trace")):
-            pts = sorted((int(k), v) for k, v in sweep[key].items() if v is not None)
-            if pts:
-                ax.plot([k for k, _ in pts], [f(v) for _, v in pts], "o-", color=colour, label=lab)
-        ism = sweep.get("ism")
-        if ism and ism.get("miou") is not None:
-            ax.axhline(f(ism["miou"]), color="tab:green", label=f"best classic ISM ({ism['method']}, K={ism['K']})")
-        ax.set_xscale("log")
-        ax.set_xticks(ks)
-        ax.set_xticklabels([str(k) for k in ks])
-        ax.set_xlabel("aggregated radar sweeps K")
-        ax.set_ylabel(f"mIoU change vs {sweep['reference']['method']} at K={sweep['reference']['k']} (%)" if rel
-                      else "test mIoU")
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
-
-
-def _panel_frames(g, test_idx: np.ndarray, channels: list[str], per_channel: int = 2) -> list[tuple[int, str]]:
-    """Test frames shown: for each of front / back-left / back-right present in the test split, the
-    frames at 1/3 and 2/3 of that channel's test frames (store order): spread out, not hand-picked."""
-    ch = g["frames/channel"][:][test_idx]
-    want = [c for c in PANEL_CHANNELS if c in channels] or list(channels)
-    out = []
-    for name in want:
-        sel = test_idx[ch == channels.index(name)]
-        for q in range(1, per_channel + 1):
-            if sel.size:
-                out.append((int(sel[min(sel.size - 1, sel.size * q // (per_channel + 1))]), name))
-    return sorted(set(out), key=out.index)[:6]
-
-
-def plot_panels(store, results: dict, path: Path) -> tuple[Path | None, str]:
-    """Qualitative figure: rows ground truth | radar input | classic ISM | occupancy net (masked
-    with the ground truth's ignore), columns chosen test frames. Returns (path or None, note)."""
-    from occnet.evaluate import ism_predict, open_eval_store, read_frames
-    from occnet.baselines import ISMParams
-    from occnet.data import split_indices
-    isms = [results[n] for n in ("delta", "gaussian") if n in results]
-    if not isms:
-        return None, "no classic ISM result, so no qualitative panels"
-    ism = max(isms, key=lambda r: r["search"]["val"]["miou"] or -1)  # chosen on val, not test
-    k = int(ism["K"])
-    g, attrs, grid = open_eval_store(store, k)
-    test_idx = split_indices(g, "test")
-    chosen = _panel_frames(g, test_idx, list(attrs.get("channels", [])))
-    if not chosen:
-        return None, "no test frames for panels"
-    idx = np.array([f for f, _ in chosen])
-    order = np.argsort(idx)
-    idx_sorted = idx[order]
-    lab = read_frames(g["labels"], idx_sorted)
-    inp = read_frames(g[f"inputs/k{k}"], idx_sorted)
-    p = ism["params"]
-    pr = ISMParams(ism=p["ism"], l_occ=p["l_occ"], l_free=p["l_free"], tau_occ=p["tau_occ"], tau_free=p["tau_free"],
-                   sigma_r=p.get("sigma_r"), sigma_theta_deg=p.get("sigma_theta_deg"))
-    ism_pred = ism_predict(g, idx_sorted, grid, k, pr)
-    net_pred, net_note = None, "no net result with this K"
-    net = results.get("net")
-    if net is not None and int(net["K"]) == k:
-        ck = Path(net["checkpoint"]["path"])
-        if ck.is_file():
-            from occnet.model import load_model, predict
-            model, _ = load_model(ck, "cpu")
-            net_pred = predict(model, inp)
-            net_note = f"net {ck}"
-        else:
-            net_note = f"checkpoint {ck} is gone"
-    inv = np.argsort(order)  # back to the chosen (channel) order
-    lab, inp, ism_pred = lab[inv], inp[inv], ism_pred[inv]
-    net_pred = net_pred[inv] if net_pred is not None else None
-    rows = [("ground truth", [label_image(x) for x in lab]), (f"radar input K={k}", [input_image(x) for x in inp]),
-            (f"classic ISM ({ism['method']})", [label_image(np.where(l == IGNORE, IGNORE, x)) for x, l in zip(ism_pred, lab)]),
-            ("occupancy net", [label_image(np.where(l == IGNORE, IGNORE, x)) for x, l in zip(net_pred, lab)]
-             if net_pred is not None else None)]
-    n = len(chosen)
-    fig, axes = plt.subplots(4, n, figsize=(1.5 * n + 0.8, 4 * 3.2), squeeze=False)
-    for r, (title, imgs) in enumerate(rows):
-        for c in range(n):
-            ax = axes[r, c]
-            ax.set_xticks([])
-            ax.set_yticks([])
-            if imgs is None:
-                ax.set_facecolor("white")
-                ax.text(0.5, 0.5, "no net\nresult", ha="center", va="center", transform=ax.transAxes, fontsize=8)
-            else:
-                ax.imshow(imgs[c], cmap="gray", vmin=0, vmax=1, interpolation="nearest", aspect="auto")
-            if c == 0:
-                ax.set_ylabel(title, fontsize=8)
-            if r == 0:
-                ax.set_title(f"{chosen[c][1].replace('RADAR_', '')}\nframe {chosen[c][0]}", fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path, f"frames {[f for f, _ in chosen]} (K={k}); ISM: {ism['method']} (best val mIoU); {net_note}"
-
-
-def plot_training(runs_dir: Path, path: Path) -> tuple[Path | None, list[str]]:
-    """Val mIoU and train loss per epoch of every metrics.jsonl under runs_dir (one line per run)."""
-    # natural order: k1, k5, k10, k20 (not k1, k10, k20, k5)
-    files = sorted(Path(runs_dir).rglob("metrics.jsonl"),
-                   key=lambda f: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", str(f.parent))])
-    runs = []
-    for f in files:
-        lines = [json.loads(x) for x in f.read_text().splitlines() if x.strip()]
-        if lines:
-            runs.append((str(f.parent.relative_to(runs_dir)) if f.parent != Path(runs_dir) else f.parent.name, lines))
-    if not runs:
-        return None, []
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.8))
-    for name, lines in runs:
-        ep = [m["epoch"] for m in lines]
-        a1.plot(ep, [m.get("val_miou") for m in lines], "o-", ms=3, label=name)
-        a2.plot(ep, [m.get("train_loss") for m in lines], "o-", ms=3, label=name)
-    a1.set(xlabel="epoch", ylabel="val mIoU")
-    a2.set(xlabel="epoch", ylabel="train loss")
-    for a in (a1, a2):
-        a.grid(alpha=0.3)
-    a1.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path, [f"{n}: {len(l)} epochs, best val mIoU {max((m.get('val_miou') or 0) for m in l):.4f}" for n, l in runs]
 
 
 # ----------------------------------------------------------------------------- tables
@@ -239,11 +81,9 @@ def _fractions(attrs: dict) -> str:
 
 
 def _dataset_section(store) -> list[str]:
-    from occnet.data import class_counts, split_indices
-    from occnet.evaluate import open_eval_store
     import zarr
     attrs = zarr.open_group(str(store), mode="r").attrs.asdict()
-    g, attrs, grid = open_eval_store(store, int(attrs["frames"][0]))
+    g, attrs, grid = open_store(store, int(attrs["frames"][0]))
     L = [f"Store `{Path(store).resolve()}` (schema_version {attrs.get('schema_version')}, "
          f"version `{attrs.get('version')}`, dataroot `{attrs.get('dataroot')}`).", "",
          f"- grid: {attrs.get('grid')} -> {grid.rows} x {grid.cols} cells",
@@ -253,9 +93,9 @@ def _dataset_section(store) -> list[str]:
          f"- label parameters: `{json.dumps(attrs.get('labelgen'))}`",
          f"- radar input parameters: `{json.dumps(attrs.get('radar_input'))}`", "",
          "| split | scenes | frames | free | occupied | unobserved | ignore |", "|---|---|---|---|---|---|---|"]
-    for s in ("train", "val", "test"):
+    for s in SPLITS:
         idx = split_indices(g, s)
-        c = class_counts(g, idx) if idx.size else np.zeros(3, np.int64)
+        c = class_counts(g, idx) if idx.size else np.zeros(N_CLASSES, np.int64)
         total_cells = idx.size * grid.rows * grid.cols
         frac = c / max(total_cells, 1)
         L.append(f"| {s} | {len(attrs.get('split', {}).get(s, []))} | {idx.size} | " +
@@ -461,15 +301,4 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
               "| method | K | frames | fps |", "|---|---|---|---|"]
         L += [f"| {lab} | {table[k]['K']} | {table[k]['n_frames']} | {table[k]['timing']['fps']:.0f} |"
               for k, lab in ROWS if k in table] + [""]
-    out = results_dir / "REPORT.md"
-    tmp = out.with_name("REPORT.md.tmp")
-    try:
-        tmp.write_text("\n".join(L) + "\n")
-        tmp.replace(out)
-    except BaseException:  # interrupted: the old REPORT.md (if any) stays, no half-written one
-        try:
-            tmp.unlink(missing_ok=True)
-        except OSError:
-            pass
-        raise
-    return out
+    return write_text(results_dir / "REPORT.md", "\n".join(L) + "\n")

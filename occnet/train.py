@@ -18,9 +18,9 @@ mean of the ranks' Lovasz losses, not the Lovasz loss of the global batch.
 from __future__ import annotations
 
 import json
-import os
 import random
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,20 +29,27 @@ import torch.nn.functional as F
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from labelgen.grid import CLASS_NAMES, IGNORE
-from labelgen.errors import DataError
+from labelgen.atomic import atomic_file, remove_stale_temporaries, write_text
+from labelgen.errors import ConfigError, DataError
+from labelgen.grid import IGNORE
 from occnet import distributed as D
 from occnet import metrics
-from occnet.data import FrameStream, class_counts, make_loader, open_store, split_indices
+from occnet.config import DEFAULT_BATCH, DEFAULT_LR, MOMENTUM, TrainConfig
+from occnet.data import FrameStream, class_counts, make_loader, open_store, split_indices, store_identity
 from occnet.lovasz import lovasz_softmax
-from occnet.model import PRESETS, UNet
+from occnet.model import PRESETS, UNet, hparams
 
 LOSSES = ("lovasz", "ce", "wce", "lovasz+ce")
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
-MOMENTUM = 0.9
 PLATEAU = {"mode": "max", "factor": 0.9, "patience": 2}  # torch semantics: decay after the 3rd flat epoch
 COSINE_FLOOR = 0.02     # cosine schedule ends at lr x this
 SCHEDULES = ("plateau", "cosine")
+
+
+def _choice(param: str, value, allowed) -> None:
+    if value not in allowed:
+        raise ConfigError(f"{param} {value}: unknown {param}; expected one of {', '.join(allowed)}",
+                          param=param, value=value)
 
 
 def scheduler_config(schedule: str, epochs: int, lr: float) -> dict:
@@ -58,11 +65,21 @@ def make_scheduler(opt, cfg: dict):
     return torch.optim.lr_scheduler.CosineAnnealingLR(opt, T_max=cfg["T_max"], eta_min=cfg["eta_min"])
 
 
+def make_optimizer(model, lr: float):
+    """SGD with the paper's momentum."""
+    return torch.optim.SGD(model.parameters(), lr=lr, momentum=MOMENTUM)
+
+
+def make_scaler(dev: torch.device):
+    """Loss scaling for mixed precision on CUDA; disabled (a plain step) elsewhere."""
+    return torch.amp.GradScaler("cuda", enabled=dev.type == "cuda")
+
+
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():
-        raise DataError(f"--device {device}: CUDA is not available here (use --device cpu or auto)")
+        raise ConfigError(f"device {device}: CUDA is not available here (use cpu or auto)", param="device", value=device)
     return torch.device(device)
 
 
@@ -82,8 +99,7 @@ def _ce(logits, y, weight=None):
 
 def make_loss(name: str, weights: list[float] | None, device):
     """Loss name -> fn(logits (B, 3, H, W) float32, labels (B, H, W) int64) -> scalar."""
-    if name not in LOSSES:
-        raise DataError(f"--loss {name}: unknown loss; expected one of {', '.join(LOSSES)}")
+    _choice("loss", name, LOSSES)
     w = torch.tensor(weights, dtype=torch.float32, device=device) if weights else None
     return {
         "lovasz": lambda z, y: lovasz_softmax(z.softmax(1), y, ignore=IGNORE),
@@ -93,11 +109,30 @@ def make_loss(name: str, weights: list[float] | None, device):
     }[name]
 
 
+def train_step(model, batch, loss, optimizer, scaler) -> float:
+    """One SGD step on batch (x uint8 (B, H, W) radar grids, y (B, H, W) class codes) -> the loss value.
+
+    On the model's device; with an enabled scaler (CUDA) the forward runs under autocast and the
+    loss is scaled, with a disabled one (CPU) it is a plain step. The loss sees float32 logits.
+    """
+    dev = next(model.parameters()).device
+    x = batch[0].to(dev, non_blocking=True).float().unsqueeze(1)
+    y = batch[1].to(dev, non_blocking=True).long()
+    with torch.autocast(dev.type, enabled=scaler.is_enabled()):
+        z = model(x)
+    value = loss(z.float(), y)
+    optimizer.zero_grad(set_to_none=True)
+    scaler.scale(value).backward()
+    scaler.step(optimizer)
+    scaler.update()
+    return value.item()
+
+
 @torch.no_grad()
 def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
     """(3, 3) confusion matrix (rows truth, cols prediction) over every frame the loader yields."""
     model.eval()
-    cm = np.zeros((3, 3), np.int64)
+    cm = np.zeros((metrics.N_CLASSES, metrics.N_CLASSES), np.int64)
     for x, y in loader:
         with torch.autocast(device.type, enabled=amp):
             z = model(x.to(device).float().unsqueeze(1))
@@ -106,10 +141,9 @@ def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
 
 
 def save_atomic(obj, path: Path):
-    """torch.save to a temporary file then os.replace, so path is always a whole checkpoint."""
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    """torch.save through labelgen.atomic, so path is always a whole checkpoint."""
+    with atomic_file(path, "wb") as f:
+        torch.save(obj, f)
 
 
 def _rng_state() -> dict:
@@ -132,12 +166,12 @@ def _check_same(ck_cfg: dict, cfg: dict, path: Path):
     for key in ("grid", "frames", "in_channels", "model"):
         if ck_cfg.get(key) != cfg[key]:
             raise DataError(f"{path}: checkpoint {key} {ck_cfg.get(key)} differs from this run's {cfg[key]}; "
-                            f"use another --out or --overwrite")
+                            f"use another out folder or overwrite")
     old, new = ck_cfg.get("scheduler") or {}, cfg["scheduler"]
-    # a cosine schedule is laid out over --epochs from --lr: resuming it with others would bend it
+    # a cosine schedule is laid out over epochs from lr: resuming it with others would bend it
     if old.get("type") != new["type"] or (new["type"].startswith("Cosine") and old != new):
         raise DataError(f"{path}: checkpoint scheduler {old} differs from this run's {new}; resume with the same "
-                        f"--schedule, --epochs and --lr, or use another --out or --overwrite")
+                        f"schedule, epochs and lr, or use another out folder or overwrite")
 
 
 def _summary_line(m: dict, epochs: int, best: bool) -> str:
@@ -146,8 +180,9 @@ def _summary_line(m: dict, epochs: int, best: bool) -> str:
             f"lr {m['lr']:.4g}  {m['samples_per_s']:.0f} samples/s  {m['seconds']:.1f} s" + ("  [best]" if best else ""))
 
 
-def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: int = 12, batch_size: int = 16,
-          lr: float = 0.05, loss: str = "lovasz", width: int | None = None, depth: int | None = None,
+# ----------------------------------------------------------------------------- the run
+def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: int = 12,
+          batch_size: int = DEFAULT_BATCH, lr: float = DEFAULT_LR, loss: str = "lovasz", width: int | None = None, depth: int | None = None,
           preset: str | None = None, device: str = "auto", seed: int = 0, workers: int = 0, resume: bool = False,
           cache: bool = False, overwrite: bool = False, console: Console | None = None, ddp: bool = False,
           coords: bool | None = None, schedule: str = "plateau") -> dict:
@@ -160,175 +195,218 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
     metrics line), interrupted. ddp: join torchrun's process group (see the module doc).
     """
     console = console or Console()
-    if not ddp:
-        return _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
-                      cache, overwrite, console, D.Dist(), resolve_device(device), coords, schedule)
-    dist_, dev = D.init(resolve_device(device))
+    dist_, dev = D.init(resolve_device(device)) if ddp else (D.Dist(), resolve_device(device))
     try:
         if not dist_.main:
             console = Console(quiet=True)
-        return _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
-                      cache, overwrite, console, dist_, dev, coords, schedule)
+        cfg, g = make_config(store, frames, epochs=epochs, batch_size=batch_size, lr=lr, loss=loss,
+                             schedule=schedule, preset=preset, width=width, depth=depth, coords=coords, seed=seed,
+                             workers=workers, cache=cache, dist_=dist_, dev=dev)
+        return _train(cfg, g, Path(out), resume, overwrite, console, dist_, dev)
     finally:
         D.close(dist_)
 
 
-def _train(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, seed, workers, resume,
-           cache, overwrite, console, dist_: D.Dist, dev: torch.device, coords: bool | None = None,
-           schedule: str = "plateau") -> dict:
-    main, world = dist_.main, dist_.world_size
-    store, out = Path(store), Path(out)
-    if loss not in LOSSES:
-        raise DataError(f"--loss {loss}: unknown loss; expected one of {', '.join(LOSSES)}")
-    if schedule not in SCHEDULES:
-        raise DataError(f"--schedule {schedule}: unknown schedule; expected one of {', '.join(SCHEDULES)}")
-    if preset is not None and preset not in PRESETS:
-        raise DataError(f"--preset {preset}: unknown preset; expected one of {', '.join(PRESETS)}")
+def make_config(store, frames: int, *, epochs, batch_size, lr, loss, schedule, preset, width, depth, coords,
+                seed, workers, cache, dist_: D.Dist, dev: torch.device) -> tuple[TrainConfig, object]:
+    """Check the options against the store -> (TrainConfig of the run, the store's zarr group)."""
+    store = Path(store)
+    _choice("loss", loss, LOSSES)
+    _choice("schedule", schedule, SCHEDULES)
+    if preset is not None:
+        _choice("preset", preset, tuple(PRESETS))
     g, attrs, grid = open_store(store, frames)
-    n_split = {s: len(split_indices(g, s)) for s in ("train", "val", "test")}
+    ident = store_identity(store, g)
+    n_split = ident["split_frames"]
     for s in ("train", "val"):
         if n_split[s] == 0:
             raise DataError(f"{store}: no {s} frames in frames/split (found {n_split}); need train and val")
     hp = dict(PRESETS[preset or "small"])
     hp.update({k: v for k, v in (("width", width), ("depth", depth), ("coords", coords)) if v is not None})
-    if batch_size % world:
-        raise DataError(f"--batch-size {batch_size}: the global batch must divide evenly over {world} DDP processes")
-    amp = dev.type == "cuda"
+    if batch_size % dist_.world_size:
+        raise ConfigError(f"batch_size {batch_size}: the global batch must divide evenly over "
+                          f"{dist_.world_size} DDP processes", param="batch_size", value=batch_size)
+    ddp = None
+    if dist_.active:
+        ddp = {"world_size": dist_.world_size, "backend": dist_.backend, "batch_per_rank": batch_size // dist_.world_size}
+    cfg = TrainConfig(store=str(store.resolve()), store_identity=ident, frames=int(frames), grid=grid.to_dict(),
+                      model=hparams(in_channels=1, **hp), preset=preset, epochs=int(epochs),
+                      batch_size=int(batch_size), lr=float(lr), scheduler=scheduler_config(schedule, epochs, lr),
+                      loss=loss, seed=int(seed), workers=int(workers), cache=bool(cache), device=str(dev),
+                      amp=dev.type == "cuda", torch=torch.__version__, ddp=ddp)
+    return cfg, g
 
-    # out/: a run there needs resume or overwrite
+
+@dataclass
+class _Run:
+    """What the epochs of one run share."""
+    cfg: TrainConfig
+    out: Path
+    net: torch.nn.Module      # the bare module: eval, state_dict
+    model: torch.nn.Module    # what trains: net, or net under DistributedDataParallel
+    opt: torch.optim.Optimizer
+    sched: object
+    scaler: torch.amp.GradScaler
+    console: Console
+    dist_: D.Dist
+    dev: torch.device
+    start: int = 0
+    best: float = -1.0
+    best_epoch: int = 0
+
+
+def _prepare_out(out: Path, resume: bool, overwrite: bool, dist_: D.Dist) -> None:
+    """out/: a run there needs resume or overwrite; with overwrite its files are removed."""
     existing = [f for f in RUN_FILES if (out / f).exists()]
     if resume and not (out / "last.pt").exists():
         raise DataError(f"{out / 'last.pt'}: nothing to resume (found {existing or 'no run'} in {out})")
     if existing and not resume and not overwrite:
-        raise DataError(f"{out}: already holds a run ({', '.join(existing)}); pass --resume or --overwrite")
+        raise DataError(f"{out}: already holds a run ({', '.join(existing)}); resume it or overwrite it")
     D.barrier(dist_)  # every rank has looked at out/ before rank 0 changes it
-    if main:
+    if dist_.main:
         if existing and not resume:
             for f in existing:
                 (out / f).unlink()
         out.mkdir(parents=True, exist_ok=True)
+        for f in RUN_FILES:
+            remove_stale_temporaries(out / f)
 
+
+def _seed(seed: int) -> None:
     torch.manual_seed(seed)
     np.random.seed(seed)
     random.seed(seed)
-    net = model = UNet(in_channels=1, n_classes=len(CLASS_NAMES), **hp).to(dev)
-    if world > 1:  # global-batch BatchNorm statistics (same parameters and state_dict keys)
-        net = model = D.convert_batchnorm(net, dev)
-    cfg = {
-        "store": str(store.resolve()),
-        "store_identity": {"scenes": attrs.get("scenes"), "frames": attrs.get("frames"), "grid": attrs.get("grid"),
-                           "schema_version": attrs.get("schema_version"), "version": attrs.get("version"),
-                           "n_frames": int(g["labels"].shape[0]), "split_frames": n_split},
-        "frames": int(frames), "in_channels": 1, "grid": grid.to_dict(), "class_names": list(CLASS_NAMES),
-        "model": model.hparams(), "preset": preset, "epochs": int(epochs), "batch_size": int(batch_size),
-        "lr": float(lr), "momentum": MOMENTUM, "scheduler": scheduler_config(schedule, epochs, lr),
-        "loss": loss, "augment": {"hflip_p": 0.5}, "seed": int(seed), "workers": int(workers), "cache": bool(cache),
-        "device": str(dev), "amp": amp, "torch": torch.__version__,
-    }
-    if dist_.active:
-        cfg["ddp"] = {"world_size": world, "backend": dist_.backend, "batch_per_rank": batch_size // world}
-    opt = torch.optim.SGD(model.parameters(), lr=lr, momentum=MOMENTUM)
-    sched = make_scheduler(opt, cfg["scheduler"])
-    scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    start, best, best_epoch = 0, -1.0, 0
-    if resume:
-        try:
-            ck = torch.load(out / "last.pt", map_location="cpu", weights_only=False)
-        except Exception as e:  # truncated / not a checkpoint: one line, not a traceback
-            raise DataError(f"{out / 'last.pt'}: cannot load checkpoint ({type(e).__name__}: {e}); "
-                            f"start over with --overwrite") from None
-        _check_same(ck["config"], cfg, out / "last.pt")
-        if ck["config"].get("store_identity", {}).get("scenes") != cfg["store_identity"]["scenes"]:
-            console.print(f"[yellow]warning: {store} lists other scenes than the store last.pt was trained on[/]")
-        cfg["class_weights"] = ck["config"].get("class_weights")
-        model.load_state_dict(ck["model"])
-        opt.load_state_dict(ck["optimizer"])
-        sched.load_state_dict(ck["scheduler"])
-        if amp and ck.get("scaler"):
-            scaler.load_state_dict(ck["scaler"])
-        start, best, best_epoch = ck["epoch"], ck["best"], ck["best_epoch"]
-        _set_rng_state(ck["rng"])
-        # drop metric lines of epochs after the checkpoint (an interrupted save)
-        lines = (out / "metrics.jsonl").read_text().splitlines() if (out / "metrics.jsonl").exists() else []
-        if main:
-            (out / "metrics.jsonl").write_text("".join(l + "\n" for l in lines if json.loads(l)["epoch"] <= start))
-        console.print(f"resuming {out} after epoch {start} (best val mIoU {best:.4f} at epoch {best_epoch})")
-    if loss == "wce" and cfg.get("class_weights") is None:
-        counts = class_counts(g, split_indices(g, "train"))
-        cfg["class_weights"] = class_weights(counts)
-        cfg["class_weights_method"] = f"N/(3 n_c) from train-split label counts {counts.tolist()}"
-    if main:
-        (out / "config.json").write_text(json.dumps(cfg, indent=2) + "\n")
-    loss_fn = make_loss(loss, cfg.get("class_weights"), dev)
-    if dist_.active:  # DDP averages the gradients over ranks; `net` is the bare module (eval, state_dict)
-        model = torch.nn.parallel.DistributedDataParallel(net, device_ids=[dev.index] if dev.type == "cuda" else None)
 
-    share = dict(rank=dist_.rank, world_size=world)
-    train_ds = FrameStream(store, frames, "train", train=True, seed=seed, cache=cache, **share)
-    val_ds = FrameStream(store, frames, "val", train=False, seed=seed, cache=cache, **share)
-    pin = dev.type == "cuda"
-    train_dl = make_loader(train_ds, batch_size // world, workers, pin)
-    val_dl = make_loader(val_ds, batch_size // world, workers, pin)
-    console.print(f"training {out}: K={frames}, {n_split['train']} train / {n_split['val']} val frames, "
-                  f"model {cfg['model']}, loss {loss}, device {dev}{' (amp)' if amp else ''}")
 
-    last, interrupted, done = None, False, start
-    epoch = start
+def _setup(cfg: TrainConfig, out: Path, console: Console, dist_: D.Dist, dev: torch.device) -> _Run:
+    """Seeded model (initialised first, so the seed fixes its weights), optimizer, schedule, scaler."""
+    _seed(cfg.seed)
+    net = UNet(**cfg.model).to(dev)
+    if dist_.world_size > 1:  # global-batch BatchNorm statistics (same parameters and state_dict keys)
+        net = D.convert_batchnorm(net, dev)
+    opt = make_optimizer(net, cfg.lr)
+    return _Run(cfg, out, net, net, opt, make_scheduler(opt, cfg.scheduler), make_scaler(dev), console, dist_, dev)
+
+
+def _resume(r: _Run) -> None:
+    """Load last.pt into r (weights, optimizer, schedule, scaler, RNG, best so far) and cut
+    metrics.jsonl back to its epoch."""
+    path = r.out / "last.pt"
     try:
-        for epoch in range(start, epochs):
-            train_ds.set_epoch(epoch)
-            model.train()
-            lr_now = opt.param_groups[0]["lr"]
-            t0, tot, n = time.time(), 0.0, 0
-            with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                          console=console, transient=True) as prog:
-                task = prog.add_task(f"epoch {epoch + 1}/{epochs}", total=len(train_ds))
-                for x, y in train_dl:
-                    x = x.to(dev, non_blocking=True).float().unsqueeze(1)
-                    y = y.to(dev, non_blocking=True).long()
-                    with torch.autocast(dev.type, enabled=amp):
-                        z = model(x)
-                    l = loss_fn(z.float(), y)
-                    opt.zero_grad(set_to_none=True)
-                    scaler.scale(l).backward()
-                    scaler.step(opt)
-                    scaler.update()
-                    tot, n = tot + l.item() * len(x), n + len(x)
-                    rate = n * world / (time.time() - t0)
-                    prog.update(task, advance=len(x) * world,
-                                description=f"epoch {epoch + 1}/{epochs} loss {tot / n:.4f} {rate:.0f} samples/s")
-            train_s = time.time() - t0
-            tot, n = D.all_sum(dist_, [tot, n]).tolist()
-            n = int(n)
-            cm = D.all_sum(dist_, evaluate(net, val_dl, dev, amp), torch.int64).numpy()  # summed, then IoU
+        ck = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # truncated / not a checkpoint: one line, not a traceback
+        raise DataError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e}); start over with overwrite") from None
+    _check_same(ck["config"], r.cfg.to_dict(), path)
+    if ck["config"].get("store_identity", {}).get("scenes") != r.cfg.store_identity["scenes"]:
+        r.console.print(f"[yellow]warning: {r.cfg.store} lists other scenes than the store last.pt was trained on[/]")
+    r.cfg = r.cfg.replace(class_weights=ck["config"].get("class_weights"))
+    r.net.load_state_dict(ck["model"])
+    r.opt.load_state_dict(ck["optimizer"])
+    r.sched.load_state_dict(ck["scheduler"])
+    if r.cfg.amp and ck.get("scaler"):
+        r.scaler.load_state_dict(ck["scaler"])
+    r.start, r.best, r.best_epoch = ck["epoch"], ck["best"], ck["best_epoch"]
+    _set_rng_state(ck["rng"])
+    # drop metric lines of epochs after the checkpoint (an interrupted save)
+    f = r.out / "metrics.jsonl"
+    lines = f.read_text().splitlines() if f.exists() else []
+    if r.dist_.main:
+        write_text(f, "".join(line + "\n" for line in lines if json.loads(line)["epoch"] <= r.start))
+    r.console.print(f"resuming {r.out} after epoch {r.start} (best val mIoU {r.best:.4f} at epoch {r.best_epoch})")
+
+
+def _with_class_weights(cfg: TrainConfig, g) -> TrainConfig:
+    """wce: inverse-frequency weights from the train split (unless a resumed run brought them)."""
+    if cfg.loss != "wce" or cfg.class_weights is not None:
+        return cfg
+    counts = class_counts(g, split_indices(g, "train"))
+    return cfg.replace(class_weights=class_weights(counts),
+                       class_weights_method=f"N/(3 n_c) from train-split label counts {counts.tolist()}")
+
+
+def _train(cfg: TrainConfig, g, out: Path, resume: bool, overwrite: bool, console: Console, dist_: D.Dist,
+           dev: torch.device) -> dict:
+    _prepare_out(out, resume, overwrite, dist_)
+    r = _setup(cfg, out, console, dist_, dev)
+    if resume:
+        _resume(r)
+    r.cfg = _with_class_weights(r.cfg, g)
+    if dist_.main:
+        write_text(out / "config.json", json.dumps(r.cfg.to_dict(), indent=2) + "\n")
+    loss_fn = make_loss(r.cfg.loss, r.cfg.class_weights, dev)
+    if dist_.active:  # DDP averages the gradients over ranks
+        r.model = torch.nn.parallel.DistributedDataParallel(r.net, device_ids=[dev.index] if dev.type == "cuda" else None)
+    share = dict(rank=dist_.rank, world_size=dist_.world_size)
+    train_ds = FrameStream(cfg.store, cfg.frames, "train", train=True, seed=cfg.seed, cache=cfg.cache, **share)
+    val_ds = FrameStream(cfg.store, cfg.frames, "val", train=False, seed=cfg.seed, cache=cfg.cache, **share)
+    per_rank, pin = cfg.batch_size // dist_.world_size, dev.type == "cuda"
+    loaders = (train_ds, make_loader(train_ds, per_rank, cfg.workers, pin), make_loader(val_ds, per_rank, cfg.workers, pin))
+    n_split = cfg.store_identity["split_frames"]
+    console.print(f"training {out}: K={cfg.frames}, {n_split['train']} train / {n_split['val']} val frames, "
+                  f"model {cfg.model}, loss {cfg.loss}, device {dev}{' (amp)' if cfg.amp else ''}")
+    return _fit(r, loss_fn, *loaders)
+
+
+def _train_epoch(r: _Run, epoch: int, loss_fn, train_ds, train_dl) -> tuple[float, int, float]:
+    """One pass over the train split -> (summed loss x frames, frames, seconds), summed over ranks."""
+    train_ds.set_epoch(epoch)
+    r.model.train()
+    world, epochs = r.dist_.world_size, r.cfg.epochs
+    t0, tot, n = time.time(), 0.0, 0
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=r.console, transient=True) as prog:
+        task = prog.add_task(f"epoch {epoch + 1}/{epochs}", total=len(train_ds))
+        for x, y in train_dl:
+            tot, n = tot + train_step(r.model, (x, y), loss_fn, r.opt, r.scaler) * len(x), n + len(x)
+            rate = n * world / (time.time() - t0)
+            prog.update(task, advance=len(x) * world,
+                        description=f"epoch {epoch + 1}/{epochs} loss {tot / n:.4f} {rate:.0f} samples/s")
+    train_s = time.time() - t0
+    tot, n = D.all_sum(r.dist_, [tot, n]).tolist()
+    return tot, int(n), train_s
+
+
+def _save_epoch(r: _Run, last: dict, improved: bool) -> None:
+    """metrics first, last.pt last: an interrupted save re-runs the epoch on resume."""
+    if not r.dist_.main:
+        return
+    ck = {"model": r.net.state_dict(), "optimizer": r.opt.state_dict(), "scheduler": r.sched.state_dict(),
+          "scaler": r.scaler.state_dict() if r.cfg.amp else None, "epoch": last["epoch"], "best": r.best,
+          "best_epoch": r.best_epoch, "rng": _rng_state(), "config": r.cfg.to_dict(), "metrics": last}
+    f = r.out / "metrics.jsonl"
+    write_text(f, (f.read_text() if f.exists() else "") + json.dumps(last) + "\n")
+    if improved:
+        save_atomic(ck, r.out / "best.pt")
+    save_atomic(ck, r.out / "last.pt")
+
+
+def _fit(r: _Run, loss_fn, train_ds, train_dl, val_dl) -> dict:
+    """Epochs start .. cfg.epochs: train, validate, step the schedule, save; Ctrl-C keeps the last whole epoch."""
+    out, last, interrupted, done, epoch = r.out, None, False, r.start, r.start
+    try:
+        for epoch in range(r.start, r.cfg.epochs):
+            lr_now = r.opt.param_groups[0]["lr"]
+            t0 = time.time()
+            tot, n, train_s = _train_epoch(r, epoch, loss_fn, train_ds, train_dl)
+            cm = D.all_sum(r.dist_, evaluate(r.net, val_dl, r.dev, r.cfg.amp), torch.int64).numpy()  # summed, then IoU
             s = metrics.summary(cm)
-            if isinstance(sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
-                sched.step(s["miou"])
+            if isinstance(r.sched, torch.optim.lr_scheduler.ReduceLROnPlateau):
+                r.sched.step(s["miou"])
             else:
-                sched.step()
+                r.sched.step()
             last = {"epoch": epoch + 1, "train_loss": tot / max(n, 1), "val_iou": s["iou"], "val_miou": s["miou"],
                     "lr": lr_now, "samples_per_s": n / train_s, "seconds": time.time() - t0}
-            improved = s["miou"] > best
+            improved = s["miou"] > r.best
             if improved:
-                best, best_epoch = s["miou"], epoch + 1
-            ck = {"model": net.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                  "scaler": scaler.state_dict() if amp else None, "epoch": epoch + 1, "best": best,
-                  "best_epoch": best_epoch, "rng": _rng_state(), "config": cfg, "metrics": last}
-            # metrics first, last.pt last: an interrupted save re-runs the epoch on resume
-            if main:
-                with open(out / "metrics.jsonl", "a") as f:
-                    f.write(json.dumps(last) + "\n")
-                if improved:
-                    save_atomic(ck, out / "best.pt")
-                save_atomic(ck, out / "last.pt")
+                r.best, r.best_epoch = s["miou"], epoch + 1
+            _save_epoch(r, last, improved)
             done = epoch + 1
-            console.print(_summary_line(last, epochs, improved))
-    except KeyboardInterrupt:
+            r.console.print(_summary_line(last, r.cfg.epochs, improved))
+    except KeyboardInterrupt:  # labelgen.atomic removed any half-written checkpoint
         interrupted = True
-        for f in ("last.pt.tmp", "best.pt.tmp") if main else ():
-            (out / f).unlink(missing_ok=True)
-        console.print(f"[yellow]interrupted in epoch {epoch + 1}; " + (
+        r.console.print(f"[yellow]interrupted in epoch {epoch + 1}; " + (
             f"{out / 'last.pt'} holds epoch {done}; continue with --resume[/]" if done else "no epoch completed[/]"))
+    best = r.best
     return {"out": str(out), "epochs_done": int(done), "best_val_miou": best if best >= 0 else None,
-            "best_epoch": best_epoch, "last": last, "interrupted": interrupted,
+            "best_epoch": r.best_epoch, "last": last, "interrupted": interrupted,
             "best_path": str(out / "best.pt"), "last_path": str(out / "last.pt")}

@@ -12,6 +12,7 @@ from rich.console import Console
 sys.path.insert(0, str(Path(__file__).parent))
 from fake_store import make_fake_store  # noqa: E402
 
+from labelgen.errors import ConfigError  # noqa: E402
 from labelgen.nuscenes_io import DataError  # noqa: E402
 from occnet import train as train_mod  # noqa: E402
 from occnet.data import FrameStream, class_counts, make_loader, split_indices  # noqa: E402
@@ -85,7 +86,7 @@ def test_cosine_schedule_and_coords_run(store, tmp_path):
     assert np.allclose(lrs, want)
     model, cfg = load_model(tmp_path / "c/best.pt")
     assert model.coords and cfg["scheduler"]["type"].startswith("Cosine")
-    with pytest.raises(DataError, match="--schedule"):
+    with pytest.raises(ConfigError, match="^schedule step: unknown"):
         train(store, 20, tmp_path / "d", schedule="step", console=quiet(), **TINY)
     # resuming a cosine run needs its schedule: another --epochs or --schedule would bend it
     for kw in ({"epochs": 4, "schedule": "cosine"}, {"epochs": 3, "schedule": "plateau"}):
@@ -230,7 +231,7 @@ def test_bad_inputs(store, tmp_path):
         train(only_train, 20, tmp_path / "o", **q)
     with pytest.raises(DataError, match="nothing to resume"):
         train(store, 20, tmp_path / "o", resume=True, **q)
-    with pytest.raises(DataError, match="--loss"):
+    with pytest.raises(ConfigError, match="^loss dice: unknown"):
         train(store, 20, tmp_path / "o", loss="dice", **q)
     train(store, 20, tmp_path / "o", epochs=1, **q)
     with pytest.raises(DataError, match="already holds a run"):

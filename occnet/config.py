@@ -1,0 +1,67 @@
+"""TrainConfig: what a training run is, exactly as runs/NAME/config.json holds it.
+
+The same record goes into every checkpoint (`config`), and `--resume` reloads it from last.pt.
+Keys and their order are those of config.json; `ddp`, `class_weights` and `class_weights_method`
+appear only when set (a single-process run, a loss without class weights), as in files written before.
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+from labelgen.grid import CLASS_NAMES
+
+MOMENTUM = 0.9
+DEFAULT_LR = 0.05       # SGD learning rate (paper)
+DEFAULT_BATCH = 16
+HFLIP_P = 0.5           # horizontal-flip augmentation probability (occnet.data.FrameStream)
+_OMIT_WHEN_NONE = ("ddp", "class_weights", "class_weights_method")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. store: resolved store path; store_identity: occnet.data.store_identity;
+    grid: GridSpec dict (metres); model: UNet kwargs; scheduler: occnet.train.scheduler_config."""
+
+    store: str
+    store_identity: dict
+    frames: int
+    grid: dict
+    model: dict
+    in_channels: int = 1
+    class_names: list = field(default_factory=lambda: list(CLASS_NAMES))
+    preset: str | None = None
+    epochs: int = 12
+    batch_size: int = DEFAULT_BATCH
+    lr: float = DEFAULT_LR
+    momentum: float = MOMENTUM
+    scheduler: dict = field(default_factory=dict)
+    loss: str = "lovasz"
+    augment: dict = field(default_factory=lambda: {"hflip_p": HFLIP_P})
+    seed: int = 0
+    workers: int = 0
+    cache: bool = False
+    device: str = "cpu"
+    amp: bool = False
+    torch: str = ""
+    ddp: dict | None = None
+    class_weights: list | None = None
+    class_weights_method: str | None = None
+
+    _ORDER = ("store", "store_identity", "frames", "in_channels", "grid", "class_names", "model", "preset",
+              "epochs", "batch_size", "lr", "momentum", "scheduler", "loss", "augment", "seed", "workers",
+              "cache", "device", "amp", "torch", "ddp", "class_weights", "class_weights_method")
+
+    def to_dict(self) -> dict:
+        """The config.json / checkpoint record (plain JSON types, config.json's key order)."""
+        d = dataclasses.asdict(self)
+        return {k: d[k] for k in self._ORDER if not (k in _OMIT_WHEN_NONE and d[k] is None)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "TrainConfig":
+        """A config.json or checkpoint record, of this or an earlier version (unknown keys are dropped)."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in d.items() if k in names})
+
+    def replace(self, **kw) -> "TrainConfig":
+        return dataclasses.replace(self, **kw)
