@@ -157,6 +157,138 @@ def _ordering_section(allres: dict, synthetic: bool) -> list[str]:
     return L
 
 
+def _table1_section(table: dict, results_dir: Path) -> list[str]:
+    L = ["## Table 1: test-set IoU", "",
+         "| Method | K | ours occupied | ours free | ours unobs. | ours mIoU | paper occupied | paper free | paper unobs. | paper mIoU |",
+         "|---|---|---|---|---|---|---|---|---|---|"]
+    missing = []
+    for key, label in ROWS:
+        pp = PAPER_TABLE1[key]
+        paper = " | ".join(_f(pp[c]) for c in (*COLS, "miou"))
+        if key in table:
+            r = table[key]
+            ours = " | ".join(_f(r["metrics"]["iou"][c]) for c in COLS) + f" | **{_f(r['metrics']['miou'])}**"
+            L.append(f"| {label} | {r['K']} | {ours} | {paper} |")
+        else:
+            L.append(f"| {label} | — | not evaluated | — | — | — | {paper} |")
+            missing.append(label)
+    L += ["", "Paper columns: real nuScenes, 100 scenes, 20 aggregated frames for ray trace and net. "
+          "Ours: the store described under *Dataset*; K as listed (20 where the store has it)."]
+    if missing:
+        L += ["", f"Missing: {', '.join(missing)} — no result file in `{results_dir}` "
+              f"(run the evaluation; nothing is shown in its place)."]
+    return L + [""]
+
+
+def _ism_section(table: dict) -> list[str]:
+    """The classic ISMs' parameters chosen on val."""
+    if not any(m in table for m in ("delta", "gaussian")):
+        return []
+    L = ["## Classic ISM: parameters chosen on the val split", "",
+         "Bayesian log-odds filtering sweep by sweep (prior p = 0.5), see `occnet/baselines.py`; "
+         "ISM log-odds and the two posterior thresholds by grid search maximising val mIoU.", "",
+         "| ISM | K | p_occ (l_occ) | p_free (l_free) | sigma_r m | sigma_theta deg | t_occ (log-odds) | t_free (log-odds) "
+         "| val frames | val mIoU | settings x threshold pairs |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for m in ("delta", "gaussian"):
+        if m not in table:
+            continue
+        r, p, s = table[m], table[m]["params"], table[m]["search"]
+        n_pairs = sum(row["n_pairs"] for row in s["table"])
+        L.append(f"| {m} | {r['K']} | {p['p_occ']:.3f} ({p['l_occ']:.3f}) | {p['p_free']:.3f} ({p['l_free']:.3f}) | "
+                 f"{_f(p.get('sigma_r'), 2)} | {_f(p.get('sigma_theta_deg'), 2)} | {p['t_occ']:.6g} ({p['tau_occ']:.3f}) | "
+                 f"{p['t_free']:.6g} ({p['tau_free']:.3f}) | {s['val_frames']} | {_f(s['val']['miou'])} | "
+                 f"{len(s['table'])} x {n_pairs // max(len(s['table']), 1)} |")
+    return L + [""]
+
+
+def _breakdown_sections(table: dict) -> list[str]:
+    """mIoU per radar channel and per range band, one column per method."""
+    L = []
+    meths = [(k, lab) for k, lab in ROWS if k in table]
+    for key, title in (("per_channel", "Per radar channel"), ("per_range", "Per range band (cell-centre x, m)")):
+        groups = []
+        for k, _ in meths:
+            groups += [g for g in table[k][key] if g not in groups]
+        L += [f"## {title}: mIoU (occupied / free / unobserved)", "",
+              "| " + ("channel" if key == "per_channel" else "range m") + " | " +
+              " | ".join(f"{lab} (K={table[k]['K']})" for k, lab in meths) + " |",
+              "|---" * (len(meths) + 1) + "|"]
+        for grp in groups:
+            L.append(f"| {grp} | " + " | ".join(_cell(table[k][key][grp]) if grp in table[k][key] else "—"
+                                                for k, _ in meths) + " |")
+        L.append("")
+    return L
+
+
+def _frames_section(results_dir: Path) -> list[str]:
+    L = ["## mIoU vs aggregated sweeps K", ""]
+    fs = results_dir / "frames_sweep.json"
+    if not fs.exists():
+        return L + ["Not run (no `frames_sweep.json`; run the frames sweep).", ""]
+    sw = json.loads(fs.read_text())
+    return L + ["![frames curve](frames_curve.png)", "",
+                "| K | " + " | ".join(str(k) for k in sw["ks"]) + " |", "|---" * (len(sw["ks"]) + 1) + "|",
+                "| ray trace | " + " | ".join(_f(sw["raytrace"].get(str(k))) for k in sw["ks"]) + " |",
+                "| occupancy net | " + " | ".join(_f(sw["net"].get(str(k))) for k in sw["ks"]) + " |", "",
+                f"Flat line: best classic ISM, {sw['ism']['method']} at K={sw['ism']['K']}, mIoU {_f(sw['ism']['miou'])}. "
+                f"Right panel: change relative to {sw['reference']['method']} at K={sw['reference']['k']}."
+                + ("" if sw["net"] else " No net checkpoints were given, so the net curve is absent."), ""]
+
+
+def _panels_section(store, table: dict, results_dir: Path) -> list[str]:
+    L = ["## Qualitative results", ""]
+    if store is None:
+        return L + ["No store available, so no panels.", ""]
+    try:
+        pth, note = plot_panels(store, table, results_dir / "panels.png")
+    except Exception as e:  # the report must still render; say why the figure is missing
+        pth, note = None, f"panels failed: {type(e).__name__}: {e}"
+    if not pth:
+        return L + [f"No panels: {note}.", ""]
+    return L + ["![panels](panels.png)", "",
+                f"Rows: ground truth, radar input (white returns on black), classic ISM, occupancy net; "
+                f"columns: test frames of the front and back radars. White occupied, black free, light gray "
+                f"unobserved, dark gray ignore (predictions are shown with the ground truth's ignore mask). {note}.", ""]
+
+
+def _training_section(runs_dir, results_dir: Path) -> list[str]:
+    L = ["## Training", ""]
+    if runs_dir is None or not Path(runs_dir).exists():
+        return L + ["No runs directory given or found; no training curves.", ""]
+    pth, lines = plot_training(Path(runs_dir), results_dir / "training.png")
+    return L + ((["![training curves](training.png)", ""] + [f"- {x}" for x in lines] + [""]) if pth else
+                [f"No metrics.jsonl under `{runs_dir}`.", ""])
+
+
+def _times_section(table: dict, results_dir: Path) -> list[str]:
+    L = ["## Times", ""]
+    stages = read_timings(results_dir)
+    if stages:
+        L += ["Wall time of each stage of the run that made these results (`scripts/timed.py`):", "",
+              "| stage | seconds | minutes |", "|---|---|---|"]
+        L += [f"| {name} | {sec:.1f} | {sec / 60:.1f} |" for name, sec in stages]
+        total = sum(sec for _, sec in stages)
+        L += [f"| **total** | {total:.1f} | {total / 60:.1f} |", ""]
+    else:
+        L += ["No `timings.jsonl` (stage times are recorded when the stages run through `make all`).", ""]
+    if table:
+        L += ["Evaluation speed on the test split (frames per second, prediction only):", "",
+              "| method | K | frames | fps |", "|---|---|---|---|"]
+        L += [f"| {lab} | {table[k]['K']} | {table[k]['n_frames']} | {table[k]['timing']['fps']:.0f} |"
+              for k, lab in ROWS if k in table] + [""]
+    return L
+
+
+def _dataset_or_missing(store) -> list[str]:
+    L = ["## Dataset", ""]
+    if store is None:
+        return L + ["No store available.", ""]
+    try:
+        return L + _dataset_section(store) + [""]
+    except Exception as e:
+        return L + [f"Cannot describe the store: {type(e).__name__}: {e}", ""]
+
+
 def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path:
     """Write results_dir/REPORT.md (and its PNGs) from what exists; returns the report path."""
     results_dir = Path(results_dir)
@@ -174,131 +306,10 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
     stores = {r["store"]["path"] for r in table.values()}
     if len(stores) > 1:
         L += [f"**Warning:** the results come from different stores: {sorted(stores)}.", ""]
-
-    # Table 1
-    L += ["## Table 1: test-set IoU", "",
-          "| Method | K | ours occupied | ours free | ours unobs. | ours mIoU | paper occupied | paper free | paper unobs. | paper mIoU |",
-          "|---|---|---|---|---|---|---|---|---|---|"]
-    missing = []
-    for key, label in ROWS:
-        pp = PAPER_TABLE1[key]
-        paper = " | ".join(_f(pp[c]) for c in (*COLS, "miou"))
-        if key in table:
-            r = table[key]
-            ours = " | ".join(_f(r["metrics"]["iou"][c]) for c in COLS) + f" | **{_f(r['metrics']['miou'])}**"
-            L.append(f"| {label} | {r['K']} | {ours} | {paper} |")
-        else:
-            L.append(f"| {label} | — | not evaluated | — | — | — | {paper} |")
-            missing.append(label)
-    L += ["", "Paper columns: real nuScenes, 100 scenes, 20 aggregated frames for ray trace and net. "
-          "Ours: the store described under *Dataset*; K as listed (20 where the store has it)."]
-    if missing:
-        L += ["", f"Missing: {', '.join(missing)} — no result file in `{results_dir}` "
-              f"(run the evaluation; nothing is shown in its place)."]
-    L.append("")
-
     versions = {str(r.get("store", {}).get("version", "")) for r in table.values()}
+    L += _table1_section(table, results_dir)
     L += _ordering_section(allres, synthetic=bool(versions) and all(v.startswith("v1.0-synth") for v in versions))
-
-    # chosen classic parameters
-    if any(m in table for m in ("delta", "gaussian")):
-        L += ["## Classic ISM: parameters chosen on the val split", "",
-              "Bayesian log-odds filtering sweep by sweep (prior p = 0.5), see `occnet/baselines.py`; "
-              "ISM log-odds and the two posterior thresholds by grid search maximising val mIoU.", "",
-              "| ISM | K | p_occ (l_occ) | p_free (l_free) | sigma_r m | sigma_theta deg | t_occ (log-odds) | t_free (log-odds) "
-              "| val frames | val mIoU | settings x threshold pairs |", "|---|---|---|---|---|---|---|---|---|---|---|"]
-        for m in ("delta", "gaussian"):
-            if m not in table:
-                continue
-            r, p, s = table[m], table[m]["params"], table[m]["search"]
-            n_pairs = sum(row["n_pairs"] for row in s["table"])
-            L.append(f"| {m} | {r['K']} | {p['p_occ']:.3f} ({p['l_occ']:.3f}) | {p['p_free']:.3f} ({p['l_free']:.3f}) | "
-                     f"{_f(p.get('sigma_r'), 2)} | {_f(p.get('sigma_theta_deg'), 2)} | {p['t_occ']:.6g} ({p['tau_occ']:.3f}) | "
-                     f"{p['t_free']:.6g} ({p['tau_free']:.3f}) | {s['val_frames']} | {_f(s['val']['miou'])} | "
-                     f"{len(s['table'])} x {n_pairs // max(len(s['table']), 1)} |")
-        L.append("")
-
-    # breakdowns
-    if table:
-        meths = [(k, lab) for k, lab in ROWS if k in table]
-        for key, title in (("per_channel", "Per radar channel"), ("per_range", "Per range band (cell-centre x, m)")):
-            groups = []
-            for k, _ in meths:
-                groups += [g for g in table[k][key] if g not in groups]
-            L += [f"## {title}: mIoU (occupied / free / unobserved)", "",
-                  "| " + ("channel" if key == "per_channel" else "range m") + " | " +
-                  " | ".join(f"{lab} (K={table[k]['K']})" for k, lab in meths) + " |",
-                  "|---" * (len(meths) + 1) + "|"]
-            for grp in groups:
-                L.append(f"| {grp} | " + " | ".join(_cell(table[k][key][grp]) if grp in table[k][key] else "—"
-                                                    for k, _ in meths) + " |")
-            L.append("")
-
-    # frames curve
-    L += ["## mIoU vs aggregated sweeps K", ""]
-    fs = results_dir / "frames_sweep.json"
-    if fs.exists():
-        sw = json.loads(fs.read_text())
-        L += ["![frames curve](frames_curve.png)", "",
-              "| K | " + " | ".join(str(k) for k in sw["ks"]) + " |", "|---" * (len(sw["ks"]) + 1) + "|",
-              "| ray trace | " + " | ".join(_f(sw["raytrace"].get(str(k))) for k in sw["ks"]) + " |",
-              "| occupancy net | " + " | ".join(_f(sw["net"].get(str(k))) for k in sw["ks"]) + " |", "",
-              f"Flat line: best classic ISM, {sw['ism']['method']} at K={sw['ism']['K']}, mIoU {_f(sw['ism']['miou'])}. "
-              f"Right panel: change relative to {sw['reference']['method']} at K={sw['reference']['k']}."
-              + ("" if sw["net"] else " No net checkpoints were given, so the net curve is absent."), ""]
-    else:
-        L += ["Not run (no `frames_sweep.json`; run the frames sweep).", ""]
-
-    # qualitative panels
-    L += ["## Qualitative results", ""]
-    if store is None:
-        L += ["No store available, so no panels.", ""]
-    else:
-        try:
-            pth, note = plot_panels(store, table, results_dir / "panels.png")
-        except Exception as e:  # the report must still render; say why the figure is missing
-            pth, note = None, f"panels failed: {type(e).__name__}: {e}"
-        if pth:
-            L += ["![panels](panels.png)", "",
-                  f"Rows: ground truth, radar input (white returns on black), classic ISM, occupancy net; "
-                  f"columns: test frames of the front and back radars. White occupied, black free, light gray "
-                  f"unobserved, dark gray ignore (predictions are shown with the ground truth's ignore mask). {note}.", ""]
-        else:
-            L += [f"No panels: {note}.", ""]
-
-    # training
-    L += ["## Training", ""]
-    if runs_dir is not None and Path(runs_dir).exists():
-        pth, lines = plot_training(Path(runs_dir), results_dir / "training.png")
-        L += (["![training curves](training.png)", ""] + [f"- {x}" for x in lines] + [""]) if pth else \
-            [f"No metrics.jsonl under `{runs_dir}`.", ""]
-    else:
-        L += ["No runs directory given or found; no training curves.", ""]
-
-    # dataset
-    L += ["## Dataset", ""]
-    if store is not None:
-        try:
-            L += _dataset_section(store) + [""]
-        except Exception as e:
-            L += [f"Cannot describe the store: {type(e).__name__}: {e}", ""]
-    else:
-        L += ["No store available.", ""]
-
-    # timings
-    L += ["## Times", ""]
-    stages = read_timings(results_dir)
-    if stages:
-        L += ["Wall time of each stage of the run that made these results (`scripts/timed.py`):", "",
-              "| stage | seconds | minutes |", "|---|---|---|"]
-        L += [f"| {name} | {sec:.1f} | {sec / 60:.1f} |" for name, sec in stages]
-        total = sum(sec for _, sec in stages)
-        L += [f"| **total** | {total:.1f} | {total / 60:.1f} |", ""]
-    else:
-        L += ["No `timings.jsonl` (stage times are recorded when the stages run through `make all`).", ""]
-    if table:
-        L += ["Evaluation speed on the test split (frames per second, prediction only):", "",
-              "| method | K | frames | fps |", "|---|---|---|---|"]
-        L += [f"| {lab} | {table[k]['K']} | {table[k]['n_frames']} | {table[k]['timing']['fps']:.0f} |"
-              for k, lab in ROWS if k in table] + [""]
+    L += _ism_section(table) + (_breakdown_sections(table) if table else [])
+    L += _frames_section(results_dir) + _panels_section(store, table, results_dir)
+    L += _training_section(runs_dir, results_dir) + _dataset_or_missing(store) + _times_section(table, results_dir)
     return write_text(results_dir / "REPORT.md", "\n".join(L) + "\n")
