@@ -199,3 +199,27 @@ def test_ism_params_from_earlier_results(store, tmp_path):
     assert reused["metrics"] == tuned["metrics"] and reused["search"]["params_from"] == str(tmp_path / "a")
     with pytest.raises(DataError, match="no such result file"):
         E.evaluate_baseline(store, "gaussian", 20, tmp_path / "c", ism_params=tmp_path / "a")
+
+
+def test_report_draws_panels_from_results_without_evaluating(store, tmp_path, monkeypatch):
+    import subprocess
+    from occnet.data import decode_codes
+    res_dir = tmp_path / "results"
+    E.evaluate_baseline(store, "delta", 20, res_dir)
+    r = json.loads((res_dir / "delta_k20.json").read_text())
+    frames, pred = r["panels"]["frames"], decode_codes(r["panels"]["pred"])
+    g = zarr.open_group(str(store), mode="r")
+    test_idx = E.split_indices(g, "test")
+    assert frames and set(frames) <= set(test_idx.tolist()) and pred.shape == (len(frames), 215, 50)
+    p = E.load_ism_params(res_dir, "delta", 20)
+    assert np.array_equal(pred, E.ism_predict(g, np.array(frames), GridSpec.from_dict(g.attrs["grid"]), 20, p))
+
+    def no_evaluation(*a, **k):
+        raise AssertionError("the report evaluated")
+    monkeypatch.setattr(E, "ism_predict", no_evaluation)
+    monkeypatch.setattr(E.B, "ism_evidence", no_evaluation)
+    text = write_report(res_dir, store=store).read_text()
+    assert "![panels](panels.png)" in text and (res_dir / "panels.png").stat().st_size > 0
+    # report and figures do not import evaluate: no circle
+    code = "import sys, occnet.report; sys.exit('occnet.evaluate' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0

@@ -241,3 +241,37 @@ def test_bad_inputs(store, tmp_path):
     with pytest.raises(DataError, match="frames"):
         train(store, 1, tmp_path / "o", epochs=2, resume=True, **q)
     assert train(store, 20, tmp_path / "o", epochs=1, overwrite=True, **q)["epochs_done"] == 1
+
+
+def test_train_config_round_trips_config_json(store, tmp_path):
+    from occnet.config import TrainConfig
+    train(store, 20, tmp_path / "run", epochs=1, loss="wce", console=quiet(), **TINY)
+    text = (tmp_path / "run/config.json").read_text()
+    cfg = TrainConfig.from_dict(json.loads(text))
+    assert json.dumps(cfg.to_dict(), indent=2) + "\n" == text   # config.json is exactly TrainConfig
+    assert cfg.loss == "wce" and len(cfg.class_weights) == 3 and cfg.batch_size == 8
+    ck = torch.load(tmp_path / "run/last.pt", weights_only=False)
+    assert TrainConfig.from_dict(ck["config"]) == cfg             # what resume reloads
+    old = {k: v for k, v in cfg.to_dict().items() if k not in ("class_weights", "class_weights_method")}
+    old["store_identity"] = {k: cfg.store_identity[k] for k in ("scenes", "frames", "grid", "schema_version")}
+    assert TrainConfig.from_dict(old).class_weights is None       # a file of an earlier version loads
+
+
+def test_train_step_is_the_plain_sgd_step_on_cpu(store):
+    x, y = next(iter(make_loader(FrameStream(store, 20, "train", train=True), batch_size=8)))
+    fn = train_mod.make_loss("lovasz+ce", None, "cpu")
+    torch.manual_seed(0)
+    a = UNet(width=4, depth=2)
+    b = UNet(width=4, depth=2)
+    b.load_state_dict(a.state_dict())
+    opt_a, opt_b = train_mod.make_optimizer(a, 0.05), train_mod.make_optimizer(b, 0.05)
+    scaler = train_mod.make_scaler(torch.device("cpu"))
+    assert not scaler.is_enabled()
+    for _ in range(2):
+        la = train_mod.train_step(a, (x, y), fn, opt_a, scaler)
+        lb = fn(b(x.float().unsqueeze(1)), y.long())
+        opt_b.zero_grad()
+        lb.backward()
+        opt_b.step()
+        assert la == lb.item()
+    assert all(torch.equal(a.state_dict()[k], b.state_dict()[k]) for k in a.state_dict())
