@@ -31,6 +31,26 @@ def _world(grid, wall_row: int) -> np.ndarray:
     return lab
 
 
+def _world_frame(grid, seed: int, w: int, kmax: int, p_hit: float, clutter: int):
+    """World w: (labels (rows, cols) uint8, points xy (M, 2) float32 metres, ages (M,) uint8)."""
+    wrng = np.random.default_rng([seed, w])
+    lab = _world(grid, int(wrng.integers(20, grid.rows - 20)))
+    wall_cells = np.argwhere(lab == OCCUPIED)
+    fov_cells = np.argwhere(lab != IGNORE)
+    pts, ages = [], []
+    for age in range(kmax - 1, -1, -1):  # oldest sweep first, as the schema orders points
+        hit = wall_cells[wrng.random(len(wall_cells)) < p_hit]
+        noise = fov_cells[wrng.integers(0, len(fov_cells), clutter)]
+        cells = np.concatenate([hit, noise])
+        pts.append(cells)
+        ages.append(np.full(len(cells), age, np.uint8))
+    cells, ages = np.concatenate(pts), np.concatenate(ages)
+    jitter = wrng.uniform(-0.45, 0.45, (len(cells), 2)) * grid.res
+    x_c, y_c = grid.cell_centers()
+    xy = np.stack([x_c[cells[:, 0], cells[:, 1]], y_c[cells[:, 0], cells[:, 1]]], 1) + jitter
+    return lab, xy.astype(np.float32), ages
+
+
 def make_fake_store(path, n_frames: int = 96, frames=(1, 20), seed: int = 0, *, chunk: int = 64,
                     scene_len: int = 8, n_worlds: int | None = None, p_hit: float = 0.12,
                     clutter: int = 2, complete: bool = True, grid=DEFAULT_GRID) -> Path:
@@ -54,27 +74,11 @@ def make_fake_store(path, n_frames: int = 96, frames=(1, 20), seed: int = 0, *, 
     inputs = {k: np.zeros((n_frames, H, W), np.uint8) for k in frames}
     offsets = np.zeros(n_frames + 1, np.int64)
     xy_all, age_all = [], []
-    x_c, y_c = grid.cell_centers()
     cache = {}
     for f in range(n_frames):
         w = f % n_worlds if n_worlds else f
         if w not in cache:
-            wrng = np.random.default_rng([seed, w])
-            wall = int(wrng.integers(20, H - 20))
-            lab = _world(grid, wall)
-            wall_cells = np.argwhere(lab == OCCUPIED)
-            fov_cells = np.argwhere(lab != IGNORE)
-            pts, ages = [], []
-            for age in range(kmax - 1, -1, -1):  # oldest sweep first, as the schema orders points
-                hit = wall_cells[wrng.random(len(wall_cells)) < p_hit]
-                noise = fov_cells[wrng.integers(0, len(fov_cells), clutter)]
-                cells = np.concatenate([hit, noise])
-                pts.append(cells)
-                ages.append(np.full(len(cells), age, np.uint8))
-            cells, ages = np.concatenate(pts), np.concatenate(ages)
-            jitter = wrng.uniform(-0.45, 0.45, (len(cells), 2)) * grid.res
-            xy = np.stack([x_c[cells[:, 0], cells[:, 1]], y_c[cells[:, 0], cells[:, 1]]], 1) + jitter
-            cache[w] = (lab, xy.astype(np.float32), ages)
+            cache[w] = _world_frame(grid, seed, w, kmax, p_hit, clutter)
         lab, xy, ages = cache[w]
         labels[f] = lab
         r, c, inside = grid.to_cells(xy.astype(np.float64))
