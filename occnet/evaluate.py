@@ -111,7 +111,7 @@ def result_path(results_dir, name: str, k: int) -> Path:
 
 def _check_free(path: Path, overwrite: bool):
     if path.exists() and not overwrite:
-        raise DataError(f"{path}: result exists; pass overwrite to replace it")
+        raise DataError(f"{path}: result exists; pass `overwrite` to replace it")
 
 
 def write_json_atomic(path: Path, obj: dict) -> Path:
@@ -281,7 +281,7 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
             val_idx = split_indices(g, "val")
             if val_idx.size == 0:
                 raise DataError(f"{store}: no val frames in frames/split; the {name} ISM grid search needs the val "
-                                "split (or ism_params: a results folder with parameters chosen elsewhere)")
+                                "split (or pass `ism_params`: a results folder with parameters chosen elsewhere)")
             t = time.perf_counter()
             p, record = fit_ism(g, val_idx, grid, frames, name, sigma_grid)
             timing["search_s"] = time.perf_counter() - t
@@ -367,9 +367,9 @@ def _reuse_or_run(path: Path, ident: dict, run, overwrite: bool, sha: str | None
     if path.exists() and not overwrite:
         old = json.loads(path.read_text())
         if not _same_store(old.get("store", {}), ident):
-            raise DataError(f"{path}: result is from another store ({old.get('store', {}).get('path')}); pass overwrite=True")
+            raise DataError(f"{path}: result is from another store ({old.get('store', {}).get('path')}); pass `overwrite`")
         if sha is not None and old.get("checkpoint", {}).get("sha256") != sha:
-            raise DataError(f"{path}: result is from another checkpoint; pass overwrite=True")
+            raise DataError(f"{path}: result is from another checkpoint; pass `overwrite`")
         return old
     return run()
 

@@ -166,12 +166,12 @@ def _check_same(ck_cfg: dict, cfg: dict, path: Path):
     for key in ("grid", "frames", "in_channels", "model"):
         if ck_cfg.get(key) != cfg[key]:
             raise DataError(f"{path}: checkpoint {key} {ck_cfg.get(key)} differs from this run's {cfg[key]}; "
-                            f"use another out folder or overwrite")
+                            f"use another `out` or `overwrite`")
     old, new = ck_cfg.get("scheduler") or {}, cfg["scheduler"]
     # a cosine schedule is laid out over epochs from lr: resuming it with others would bend it
     if old.get("type") != new["type"] or (new["type"].startswith("Cosine") and old != new):
         raise DataError(f"{path}: checkpoint scheduler {old} differs from this run's {new}; resume with the same "
-                        f"schedule, epochs and lr, or use another out folder or overwrite")
+                        f"`schedule`, `epochs` and `lr`, or use another `out` or `overwrite`")
 
 
 def _summary_line(m: dict, epochs: int, best: bool) -> str:
@@ -261,7 +261,7 @@ def _prepare_out(out: Path, resume: bool, overwrite: bool, dist_: D.Dist) -> Non
     if resume and not (out / "last.pt").exists():
         raise DataError(f"{out / 'last.pt'}: nothing to resume (found {existing or 'no run'} in {out})")
     if existing and not resume and not overwrite:
-        raise DataError(f"{out}: already holds a run ({', '.join(existing)}); resume it or overwrite it")
+        raise DataError(f"{out}: already holds a run ({', '.join(existing)}); pass `resume` or `overwrite`")
     D.barrier(dist_)  # every rank has looked at out/ before rank 0 changes it
     if dist_.main:
         if existing and not resume:
@@ -295,7 +295,7 @@ def _resume(r: _Run) -> None:
     try:
         ck = torch.load(path, map_location="cpu", weights_only=False)
     except Exception as e:  # truncated / not a checkpoint: one line, not a traceback
-        raise DataError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e}); start over with overwrite") from None
+        raise DataError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e}); start over with `overwrite`") from None
     _check_same(ck["config"], r.cfg.to_dict(), path)
     if ck["config"].get("store_identity", {}).get("scenes") != r.cfg.store_identity["scenes"]:
         r.console.print(f"[yellow]warning: {r.cfg.store} lists other scenes than the store last.pt was trained on[/]")
