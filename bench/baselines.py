@@ -42,7 +42,7 @@ def main(argv=None):
     n_pts = np.diff(g["points/offsets"][:])
     print(f"store {store}: {len(idx)} frames, {n_pts.mean():.0f} points a frame (all ages), K={a.frames}, "
           f"{os.cpu_count()} CPUs")
-    inputs = read_frames(g[f"inputs/k{a.frames}"], idx)
+    inputs = read_frames(g, f"inputs/k{a.frames}", idx)
     # compile / load the numba cache on one frame, outside the timings
     t = time.perf_counter()
     B.raytrace_baseline(inputs[:1], grid)

@@ -38,9 +38,8 @@ from dataclasses import asdict, dataclass
 import numba as nb
 import numpy as np
 
-from labelgen.grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
+from labelgen.grid import FREE, N_CLASSES, OCCUPIED, UNOBSERVED, GridSpec
 from labelgen.raytrace import raytrace, raytrace_batch, segment_cells
-from occnet.metrics import N_CLASSES
 ISM_RULE = ("per sweep (oldest first) a cell gets l_occ * G if G > 0, else l_free if a line of sight of the "
             "sweep crosses it, else 0; G = max over the sweep's returns of the occupied weight (Delta: 1 in the "
             "return's cell; Gaussian: exp(-dr^2/2sr^2 - dphi^2/2st^2) truncated at 3 sigma, 1 in the return's "

@@ -28,6 +28,7 @@ from labelgen.errors import DataError
 from labelgen.grid import CLASS_NAMES, IGNORE, GridSpec
 from labelgen.store import SPLITS
 from labelgen.store import open_store as open_complete_store
+from labelgen.store import read_array
 from labelgen.store import store_identity as labelgen_store_identity
 
 
@@ -50,14 +51,14 @@ def open_store(store, frames: int):
 
 def split_indices(g, split: str) -> np.ndarray:
     """Sorted frame indices (int64) of a split name ('train', 'val', 'test')."""
-    return np.flatnonzero(g["frames/split"][:] == SPLITS.index(split))
+    return np.flatnonzero(read_array(g, "frames/split") == SPLITS.index(split))
 
 
 def store_identity(store, g) -> dict:
     """labelgen's store identity (path resolved) plus what training and results also depend on:
     frame count, split mode and seed, frames per split."""
     attrs = g.attrs.asdict()
-    split = g["frames/split"][:]
+    split = read_array(g, "frames/split")
     return {**labelgen_store_identity(g, Path(store).resolve()), "n_frames": int(g["labels"].shape[0]),
             "split_mode": attrs.get("split_mode"), "seed": attrs.get("seed"),
             "split_frames": {s: int((split == i).sum()) for i, s in enumerate(SPLITS)}}
@@ -73,10 +74,11 @@ def frame_runs(idx: np.ndarray):
     return [(int(idx[a]), int(idx[b - 1]) + 1) for a, b in zip(starts, stops)]
 
 
-def read_frames(arr, idx: np.ndarray) -> np.ndarray:
-    """Rows idx (sorted) of a per-frame zarr array, read as slices of consecutive frames."""
-    parts = [arr[a:b] for a, b in frame_runs(idx)]
-    return np.concatenate(parts) if parts else np.empty((0,) + tuple(arr.shape[1:]), arr.dtype)
+def read_frames(g, name: str, idx: np.ndarray) -> np.ndarray:
+    """Rows idx (sorted) of the per-frame array g[name], read as slices of consecutive frames
+    (labelgen.store.read_array: a damaged chunk is a StoreError)."""
+    parts = [read_array(g, name, slice(a, b)) for a, b in frame_runs(idx)]
+    return np.concatenate(parts) if parts else np.empty((0,) + tuple(g[name].shape[1:]), g[name].dtype)
 
 
 def class_counts(g, idx: np.ndarray) -> np.ndarray:
@@ -84,10 +86,10 @@ def class_counts(g, idx: np.ndarray) -> np.ndarray:
 
     Reads the labels chunk by chunk, so memory stays at one chunk.
     """
-    lab = g["labels"]
+    n = g["labels"].chunks[0]
     counts = np.zeros(256, np.int64)
-    for c, rows in _chunk_groups(idx, lab.chunks[0]):
-        counts += np.bincount(lab[c * lab.chunks[0]:(c + 1) * lab.chunks[0]][rows].ravel(), minlength=256)
+    for c, rows in _chunk_groups(idx, n):
+        counts += np.bincount(read_array(g, "labels", slice(c * n, (c + 1) * n))[rows].ravel(), minlength=256)
     counts[IGNORE] = 0
     return counts[:len(CLASS_NAMES)]
 
@@ -142,7 +144,7 @@ class FrameStream(IterableDataset):
         if self._g is None:
             self._g = zarr.open_group(self.store, mode="r")
         sl = slice(c * self.chunk, (c + 1) * self.chunk)
-        return self._g[self.key][sl][rows], self._g["labels"][sl][rows]
+        return read_array(self._g, self.key, sl)[rows], read_array(self._g, "labels", sl)[rows]
 
     def _fill_cache(self):
         parts = [self._read(i) for i in range(len(self.groups))]

@@ -23,6 +23,7 @@ from labelgen.errors import DataError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from occnet import baselines as B
 from occnet import metrics
+from labelgen.store import read_array
 from occnet.data import frame_runs, encode_codes, open_store, read_frames, split_indices, store_identity
 from occnet.figures import plot_frames_curve
 
@@ -41,13 +42,13 @@ CHUNK = 512  # frames per evidence chunk (bounds memory at ~30 MB per chunk)
 # ----------------------------------------------------------------------------- store access
 def read_points(g, idx: np.ndarray, offsets: np.ndarray | None = None):
     """Points of frames idx -> (offsets (n+1,), xy (M, 2), sensor_xy (M, 2), age (M,)), metres, target frame."""
-    off = g["points/offsets"][:] if offsets is None else offsets
+    off = read_array(g, "points/offsets") if offsets is None else offsets
     xy, sxy, age, counts = [], [], [], []
     for a, b in frame_runs(idx):
         lo, hi = int(off[a]), int(off[b])
-        xy.append(g["points/xy"][lo:hi])
-        sxy.append(g["points/sensor_xy"][lo:hi])
-        age.append(g["points/age"][lo:hi])
+        xy.append(read_array(g, "points/xy", slice(lo, hi)))
+        sxy.append(read_array(g, "points/sensor_xy", slice(lo, hi)))
+        age.append(read_array(g, "points/age", slice(lo, hi)))
         counts.append(np.diff(off[a:b + 1]))
     cat = (lambda p, shape, dt: np.concatenate(p) if p else np.empty(shape, dt))
     new_off = np.concatenate([[0], np.cumsum(cat(counts, (0,), np.int64))]).astype(np.int64)
@@ -147,7 +148,7 @@ def _header(kind: str, name: str, k: int, ident: dict, n_test: int) -> dict:
 def panel_frames(g, test_idx: np.ndarray, channels: list[str], per_channel: int = 2) -> list[tuple[int, str]]:
     """Test frames the panels show: for each of front / back-left / back-right present in the test
     split, the frames at 1/3 and 2/3 of that channel's test frames (store order): spread out, not hand-picked."""
-    ch = g["frames/channel"][:][test_idx]
+    ch = read_array(g, "frames/channel")[test_idx]
     want = [c for c in PANEL_CHANNELS if c in channels] or list(channels)
     out = []
     for name in want:
@@ -169,7 +170,7 @@ def panel_record(g, attrs: dict, test_idx: np.ndarray, pred: np.ndarray) -> dict
 def ism_predict(g, idx: np.ndarray, grid: GridSpec, k: int, p: B.ISMParams, chunk: int = CHUNK) -> np.ndarray:
     """Class codes (n, rows, cols) uint8 of frames idx under the classic ISM with parameters p."""
     out = np.empty((len(idx),) + grid.shape, np.uint8)
-    off = g["points/offsets"][:]
+    off = read_array(g, "points/offsets")
     for s in range(0, len(idx), chunk):
         part = idx[s:s + chunk]
         o, xy, sxy, age = read_points(g, part, off)
@@ -185,7 +186,7 @@ def fit_ism(g, val_idx: np.ndarray, grid: GridSpec, k: int, ism: str, sigma_grid
     Evidence grids are computed once per sigma setting; every (l_occ, l_free) is a linear
     combination of them and every threshold pair an O(1) look-up (occnet.baselines).
     """
-    labels = read_frames(g["labels"], val_idx)
+    labels = read_frames(g, "labels", val_idx)
     o, xy, sxy, age = read_points(g, val_idx)
     sigmas = [(None, None)] if ism == "delta" else [tuple(map(float, s)) for s in sigma_grid]
     table, best, best_ev = [], None, None
@@ -263,7 +264,7 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
     res = _header("baseline", name, frames, store_identity(store, g), len(test_idx))
     timing = {}
     if name == "raytrace":
-        inputs = read_frames(g[f"inputs/k{frames}"], test_idx)
+        inputs = read_frames(g, f"inputs/k{frames}", test_idx)
         B.raytrace_baseline(inputs[:1], grid)  # compile / load the numba cache outside the timing
         t = time.perf_counter()
         pred = B.raytrace_baseline(inputs, grid)
@@ -292,8 +293,8 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
                          "rule": B.ISM_RULE}
         res["search"] = record
         res["panels"] = panel_record(g, attrs, test_idx, pred)
-    labels = read_frames(g["labels"], test_idx)
-    channel = read_frames(g["frames/channel"], test_idx)
+    labels = read_frames(g, "labels", test_idx)
+    channel = read_frames(g, "frames/channel", test_idx)
     res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
     res.update(iou=res["metrics"]["iou"], miou=res["metrics"]["miou"])  # top-level copies for quick reading
     timing["total_s"] = time.perf_counter() - t0
@@ -337,14 +338,14 @@ def evaluate_checkpoint(store, checkpoint, results_dir=Path("results"), device: 
         raise DataError(f"{store}: no test frames in frames/split")
     t0 = time.perf_counter()
     res = _header("net", "net", k, store_identity(store, g), len(test_idx))
-    inputs = read_frames(g[f"inputs/k{k}"], test_idx)
+    inputs = read_frames(g, f"inputs/k{k}", test_idx)
     t = time.perf_counter()
     pred = predict(model, inputs, batch_size)
     predict_s = time.perf_counter() - t
     if pred.shape != inputs.shape:
         raise DataError(f"{checkpoint}: predicts {pred.shape[1:]} grids, store {store} has {inputs.shape[1:]}")
-    labels = read_frames(g["labels"], test_idx)
-    channel = read_frames(g["frames/channel"], test_idx)
+    labels = read_frames(g, "labels", test_idx)
+    channel = read_frames(g, "frames/channel", test_idx)
     res["checkpoint"] = {"path": str(Path(checkpoint).resolve()), "sha256": sha256_file(checkpoint),
                          "device": str(dev), "config": {k_: cfg.get(k_) for k_ in
                                                         ("frames", "model", "loss", "epochs", "lr", "seed", "grid", "store")}}

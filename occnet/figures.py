@@ -16,11 +16,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from labelgen.atomic import atomic_file  # noqa: E402
-from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED  # noqa: E402
+from labelgen.grid import IGNORE, LABEL_COLORS  # noqa: E402
 from occnet.data import decode_codes, open_store, read_frames  # noqa: E402
-
-# The paper's colours: white occupied, black free, light gray unobserved, dark gray ignore.
-GRAY = {OCCUPIED: 1.0, FREE: 0.0, UNOBSERVED: 0.75, IGNORE: 0.35}
 
 
 def save(fig, path, dpi: int) -> Path:
@@ -34,9 +31,9 @@ def save(fig, path, dpi: int) -> Path:
 
 
 def label_image(codes: np.ndarray) -> np.ndarray:
-    """Class codes (rows, cols) -> gray image in the paper's colours, x up, y left."""
+    """Class codes (rows, cols) -> gray image in the paper's colours (labelgen.grid.LABEL_COLORS), x up, y left."""
     img = np.full(codes.shape, np.nan)
-    for c, v in GRAY.items():
+    for c, v in LABEL_COLORS.items():
         img[codes == c] = v
     return img[::-1, ::-1]
 
@@ -83,8 +80,8 @@ def _panel_rows(store, ism: dict, net: dict | None):
     idx = np.array([f for f, _ in chosen])
     order = np.argsort(idx)
     inv = np.argsort(order)  # store order back to the chosen (channel) order
-    lab = read_frames(g["labels"], idx[order])[inv]
-    inp = read_frames(g[f"inputs/k{k}"], idx[order])[inv]
+    lab = read_frames(g, "labels", idx[order])[inv]
+    inp = read_frames(g, f"inputs/k{k}", idx[order])[inv]
     ism_pred = decode_codes(rec["pred"])
     net_pred, net_note = None, "no net result with this K"
     if net is not None and int(net["K"]) == k and net.get("panels", {}).get("frames") == rec["frames"]:

@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labelgen.grid import CLASS_NAMES, IGNORE
-
-N_CLASSES = len(CLASS_NAMES)
+from labelgen.grid import CLASS_NAMES, IGNORE, N_CLASSES
 
 
 def confusion(pred: np.ndarray, label: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:

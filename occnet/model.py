@@ -24,7 +24,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from occnet.metrics import N_CLASSES
+from labelgen.grid import N_CLASSES
 
 PRESETS = {"small": {"width": 8, "depth": 4}, "paper": {"width": 64, "depth": 4}}
 

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.atomic import write_text
+from labelgen.grid import N_CLASSES
 from labelgen.store import SPLITS
 from occnet.data import class_counts, open_store, split_indices
 from occnet.figures import plot_panels, plot_training
-from occnet.metrics import N_CLASSES
 
 # Sless et al. 2019, Table 1: test-set IoU on real nuScenes (100 scenes), ray trace and net with 20 frames.
 PAPER_TABLE1 = {

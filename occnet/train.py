@@ -31,7 +31,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from labelgen.atomic import atomic_file, remove_stale_temporaries, write_text
 from labelgen.errors import ConfigError, DataError
-from labelgen.grid import IGNORE
+from labelgen.grid import IGNORE, N_CLASSES
 from occnet import distributed as D
 from occnet import metrics
 from occnet.config import DEFAULT_BATCH, DEFAULT_LR, MOMENTUM, TrainConfig
@@ -132,7 +132,7 @@ def train_step(model, batch, loss, optimizer, scaler) -> float:
 def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
     """(3, 3) confusion matrix (rows truth, cols prediction) over every frame the loader yields."""
     model.eval()
-    cm = np.zeros((metrics.N_CLASSES, metrics.N_CLASSES), np.int64)
+    cm = np.zeros((N_CLASSES, N_CLASSES), np.int64)
     for x, y in loader:
         with torch.autocast(device.type, enabled=amp):
             z = model(x.to(device).float().unsqueeze(1))
