@@ -343,7 +343,7 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
                                                     "instead of searching on val (for a store without val, e.g. the real scene)."),
           overwrite: bool = typer.Option(False, help="Replace existing result files.")):
     """Evaluate baselines and/or a trained net on the test split: IoU per class, mIoU, per channel and range."""
-    from labelgen.nuscenes_io import DataError
+    from labelgen.errors import DataError
     from labelgen.store import open_store
     if not (baseline or checkpoint or frames_sweep):
         raise DataError("occ eval: pass --baseline, --checkpoint or --frames-sweep")
@@ -379,7 +379,7 @@ def report(results: Path = typer.Option(Path("results")),
            store: Optional[Path] = typer.Option(None, help=f"The store for the dataset section (default {DEFAULT_STORE}, if it exists)."),
            runs: Path = typer.Option(Path("runs"))):
     """Collect results/*.json into results/REPORT.md (Table 1 vs the paper, frames curve, panels)."""
-    from labelgen.nuscenes_io import DataError
+    from labelgen.errors import DataError
     from occnet.report import write_report
     if not results.is_dir():
         raise DataError(f"--results {results}: results folder does not exist; run `occ eval` first"
