@@ -63,17 +63,6 @@ def _path_error(e: OSError, command, kw: dict) -> str | None:
     return why if f != blocker else f"{f}: {why}"
 
 
-def _decode_failure(e: BaseException) -> bool:
-    """Transitional, until occnet reads chunks through labelgen.store.read_array (which raises
-    StoreError itself): the exception came from a Zarr codec decoding stored bytes."""
-    tb = e.__traceback__
-    while tb is not None:
-        if tb.tb_frame.f_globals.get("__name__", "").startswith(("numcodecs", "zarr.codecs")):
-            return True
-        tb = tb.tb_next
-    return False
-
-
 _MENTION = re.compile(r"`([a-z][a-z0-9_]*)`")  # a library message's mention of another parameter
 
 
@@ -119,11 +108,6 @@ def user_errors(fn=None, *, interrupted: str = _INTERRUPTED, flags: dict | None 
         except KeyboardInterrupt:
             console.print(f"[yellow]{escape(interrupted)}[/yellow]", highlight=False, soft_wrap=True)
             raise typer.Exit(130)
-        except Exception as e:
-            if not _decode_failure(e):
-                raise
-            _fail(f"{kw.get('store') or 'the store'}: a chunk cannot be decoded ({type(e).__name__}: {e}); "
-                  f"the store is damaged, rebuild it with `occ build-dataset --overwrite`")
     wrapper.cli_flags = flags or {}
     return wrapper
 
