@@ -17,6 +17,8 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
+from labelgen.locks import output_lock
+
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="occ: radar occupancy grids learned from lidar (Sless et al. 2019) on nuScenes-format data.\n\n"
                        "Typical run: occ synth; occ build-dataset --frames 1,5,10,20; occ train; "
@@ -75,6 +77,8 @@ def cli_message(e, flags: dict | None = None) -> str:
     the leading `param` (messages about a parameter begin with its name) and every `name` mention."""
     flags = flags or {}
     msg = str(e)
+    if "\n" in msg:  # re-raised from a DataLoader worker: torch prepends the worker's traceback
+        msg = msg.strip().splitlines()[-1].split(f"{type(e).__name__}: ", 1)[-1]
     p = getattr(e, "param", None)
     if p and (msg == p or msg.startswith((p + " ", p + ":"))):
         msg = _flag(p, flags) + msg[len(p):]
@@ -171,7 +175,7 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
             if not prog.live.is_started:
                 prog.start()
             prog.update(task, completed=done, info="")
-        with _bar(prog):
+        with output_lock(out, "the dataroot"), _bar(prog):
             S.write_synth(out, scenes=scenes, seed=seed, version=version, duration=duration, overwrite=overwrite,
                           progress=progress, workers=workers)
         console.print(f"wrote {out} ({scenes} scenes, version {version}) in {time.time() - t0:.1f} s")
@@ -259,6 +263,30 @@ def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by
     _print_summary(summarize(store))
 
 
+@app.command()
+@user_errors(interrupted="interrupted; nothing was written")
+def verify(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset.")):
+    """Read every chunk of a store and check its checksum and the manifest: exit 0 if sound, 1 naming each damaged chunk."""
+    from labelgen.verify import verify_store
+    prog = _progress()
+    task = prog.add_task("chunks", total=None, info="")
+
+    def progress(done, total):
+        if not prog.live.is_started:
+            prog.start()
+        prog.update(task, total=total, completed=done)
+    with _bar(prog):
+        r = verify_store(store, progress=progress)
+    for line in r["problems"]:
+        console.print(f"[red]damaged:[/red] {escape(line)}", highlight=False, soft_wrap=True)
+    if r["problems"]:
+        console.print(f"{store}: {len(r['problems'])} damaged of {r['chunks']} chunks; {escape('rebuild it with `occ build-dataset --overwrite`')}",
+                      highlight=False, soft_wrap=True)
+        raise typer.Exit(1)
+    out_console.print(f"{store}: ok, {r['arrays']} arrays, {r['chunks']} chunks, {r['bytes'] / 1e6:.1f} MB read, "
+                      f"every checksum and the manifest match", highlight=False, soft_wrap=True)
+
+
 @app.command("show-labels")
 @user_errors(interrupted="interrupted; --out was not written")
 def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typer.Option(SYNTH_VERSION),
@@ -307,7 +335,10 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
         kw["depth"] = depth
     if coords is not None:
         kw["coords"] = coords
-    summary = run(store, frames=frames, out=out or Path(f"runs/k{frames}"), **kw)
+    out = out or Path(f"runs/k{frames}")
+    # under torchrun only rank 0 writes the run folder, so only it holds the lock
+    with output_lock(out, "the run folder") if os.environ.get("RANK", "0") == "0" else contextlib.nullcontext():
+        summary = run(store, frames=frames, out=out, **kw)
     if not ddp or os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
         out_console.print(json.dumps(summary, indent=1, default=str))
     if summary.get("interrupted"):  # train() said where it stopped; a script must not go on as if it finished

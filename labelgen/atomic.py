@@ -44,8 +44,10 @@ def atomic_file(path, mode: str = "wb"):
         with open(tmp, mode) as f:
             yield f
         os.replace(tmp, path)
-    except BaseException:  # an interrupt or a full disk: no half-written file is left behind
+    except BaseException as e:  # an interrupt or a full disk: no half-written file is left behind
         _discard(tmp)
+        if isinstance(e, OSError) and e.filename is None:
+            e.filename = str(path)  # a failed write() names no file: name the one being written
         raise
 
 
@@ -119,4 +121,17 @@ def remove_stale_temporaries(path) -> list[Path]:
     found = stale_temporaries(path)
     for p in found:
         _discard(p)
+    return found
+
+
+def remove_stale_temporaries_in(folder) -> list[Path]:
+    """Remove every temporary in `folder` whose writer is gone (a folder a single command owns,
+    e.g. a build's staging area); returns what was removed."""
+    folder = Path(folder)
+    found = []
+    for p in sorted(folder.iterdir()) if folder.is_dir() else ():
+        m = _TMP.match(p.name)
+        if m and int(m["pid"]) != os.getpid() and not _pid_alive(int(m["pid"])):
+            _discard(p)
+            found.append(p)
     return found

@@ -22,9 +22,10 @@ from typing import Callable
 import numpy as np
 
 from . import __version__
-from .atomic import replace_dir, write_bytes, write_json
+from .atomic import remove_stale_temporaries, remove_stale_temporaries_in, replace_dir, write_bytes, write_json
 from .errors import ConfigError
 from .grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS, GridSpec
+from .locks import output_lock
 from .lidar_gt import LabelParams, aggregate_scene, fov_mask, label_frame
 from .nuscenes_io import DataError, NuScenesIndex, Scene, read_radar
 from .radar_input import RadarParams, input_grids, target_indices, window_points
@@ -227,7 +228,8 @@ def official_splits() -> dict:
 
 def _stage_npz(path: Path, arrays: dict) -> None:
     # atomic, under a temporary name of this process alone: a task the scheduler re-ran elsewhere
-    # while the first run still writes (a worker declared dead that is not) never shares it
+    # while the first run still writes (a worker declared dead that is not) never shares it;
+    # through memory, as zipfile's own error on a full disk would hide the OSError
     buf = io.BytesIO()
     np.savez(buf, **arrays)
     write_bytes(path, buf.getvalue())
@@ -251,6 +253,8 @@ def _stage_scene(args):
 def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
     """scenes: None (all), an int N (the first N), or a list of names."""
     names = index.scene_names
+    if not names:
+        raise DataError(f"{index.dataroot / index.version / 'scene.json'}: no scenes, expected at least one")
     if scenes is None:
         return names
     if isinstance(scenes, int):
@@ -280,6 +284,12 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
         raise ConfigError(f"scheduler {scheduler!r}: expected 'dask' or tcp://host:port", param="scheduler",
                           value=scheduler)
     out = Path(out)
+    with output_lock(out, "the store"):  # one build at a time into `out` (and its .partial)
+        return _build(dataroot, version, out, cfg, scenes, workers, overwrite, on_scene, on_start, scheduler)
+
+
+def _build(dataroot, version, out: Path, cfg: BuildConfig, scenes, workers, overwrite, on_scene, on_start,
+           scheduler) -> dict:
     if out.exists() and not overwrite:
         raise DataError(f"{out}: store already exists; pass `overwrite` to rebuild it", param="overwrite")
     index = NuScenesIndex(dataroot, version)
@@ -289,6 +299,9 @@ def build_dataset(dataroot: Path, version: str, out: Path, cfg: BuildConfig, sce
     manifest = {"config": cfg.to_dict(), "scenes": names, "dataroot": str(Path(dataroot).resolve()),
                 "version": version, "package_version": __version__}
     _open_staging(partial, manifest, overwrite)
+    # what killed earlier runs of this build left: half-written staged scenes, a half-moved old store
+    remove_stale_temporaries_in(staging)
+    remove_stale_temporaries(out)
     todo = [i for i in range(len(names))
             if not ((staging / f"{i:05d}.npz").exists() or (staging / f"{i:05d}.excluded.json").exists())]
     if on_start:
@@ -352,7 +365,13 @@ def _assemble(out: Path, partial: Path, names: list, cfg: BuildConfig, manifest:
     tmp_store = partial / "store.zarr"
     if tmp_store.exists():
         shutil.rmtree(tmp_store)
-    write_store(tmp_store, results, attrs, list(cfg.frames), cfg.grid)
+    try:
+        write_store(tmp_store, results, attrs, list(cfg.frames), cfg.grid)
+    except BaseException as e:  # a full disk, an interrupt: no half-written store stays (staged scenes do)
+        shutil.rmtree(tmp_store, ignore_errors=True)
+        if isinstance(e, OSError) and e.filename is None:
+            e.filename = str(tmp_store)  # zarr's chunk write() names no file
+        raise
     replace_dir(tmp_store, out)
     shutil.rmtree(partial, ignore_errors=True)
 

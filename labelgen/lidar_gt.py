@@ -215,6 +215,9 @@ class SceneLidar:
     n_points: int
 
 
+MAX_RASTER_CELLS = 4e8  # 0.1 m cells: a 2 x 2 km scene; a 20 s nuScenes scene spans a few hundred metres
+
+
 def aggregate_scene(scene: Scene, params: LabelParams = LabelParams(), lidar_channel: str = "LIDAR_TOP",
                     max_range: float = 120.0) -> SceneLidar:
     """Read every lidar sweep of the scene once and build the static hit raster and coverage hull."""
@@ -227,6 +230,9 @@ def aggregate_scene(scene: Scene, params: LabelParams = LabelParams(), lidar_cha
     fres = params.fine_res
     H = int(math.ceil((ego_xy[:, 0].max() + pad - x0) / fres))
     W = int(math.ceil((ego_xy[:, 1].max() + pad - y0) / fres))
+    if H * W > MAX_RASTER_CELLS:  # an ego pose kilometres off: refuse rather than allocate gigabytes
+        raise DataError(f"scene {scene.name}: the {lidar_channel} ego poses span {H * fres:.0f} x {W * fres:.0f} m, "
+                        f"expected a scene of at most a few km (an ego_pose translation is wrong?)")
     hits = np.zeros((H, W), np.uint16)
     last = np.full((H, W), -1, np.int32)
     cw = int(math.ceil(H * fres / params.hull_voxel)) + 1

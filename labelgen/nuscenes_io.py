@@ -6,6 +6,7 @@ to global, both 4x4 float64 (metres). Timestamps are integer microseconds.
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,41 @@ RADAR_FIELDS = ("x", "y", "z", "dyn_prop", "id", "rcs", "vx", "vy", "vx_comp", "
                 "vx_rms", "vy_rms")
 # Column index of each radar field in the (N, 18) float32 array, as the devkit orders them.
 RADAR_COL = {name: i for i, name in enumerate(RADAR_FIELDS)}
+# What the fields the pipeline reads can hold; a value outside (NaN and inf included) is a damaged
+# file, not a measurement. Column: (lo, hi, integer-valued). Radar, Continental ARS 408-21 as the
+# devkit documents it: range <= 250 m (1000 m admits any real return), cluster RCS -64..63.5 dBsm,
+# relative velocity -128..127.75 m/s (compensated: plus the ego's, < 100 m/s), dyn_prop 0-7,
+# ambig_state 0-4, invalid_state 0-17. Lidar, Velodyne HDL-32E: range ~100 m, intensity 0-255,
+# ring (laser) index an integer.
+_RADAR_RANGES = {RADAR_COL["x"]: (-1e3, 1e3, False), RADAR_COL["y"]: (-1e3, 1e3, False),
+                 RADAR_COL["z"]: (-1e3, 1e3, False), RADAR_COL["rcs"]: (-64.0, 64.0, False),
+                 RADAR_COL["vx_comp"]: (-300.0, 300.0, False), RADAR_COL["vy_comp"]: (-300.0, 300.0, False),
+                 RADAR_COL["dyn_prop"]: (0, 7, True), RADAR_COL["ambig_state"]: (0, 4, True),
+                 RADAR_COL["invalid_state"]: (0, 17, True)}
+_LIDAR_RANGES = {0: (-1e3, 1e3, False), 1: (-1e3, 1e3, False), 2: (-1e3, 1e3, False), 3: (0.0, 255.0, False),
+                 4: (0, 255, True)}
+_LIDAR_NAMES = ("x", "y", "z", "intensity", "ring")
+
+
+def _check_ranges(path, kind: str, pts: np.ndarray, ranges: dict) -> None:
+    """DataError naming the file, the field and the first bad value when a column leaves its range."""
+    names = _LIDAR_NAMES if kind == "lidar" else RADAR_FIELDS
+    for col, (lo, hi, integer) in ranges.items():
+        v = pts[:, col]
+        bad = ~((v >= lo) & (v <= hi))  # NaN compares False: caught here too
+        if integer:
+            bad |= v != np.round(v)
+        if bad.any():
+            first = v[bad][0]
+            raise DataError(f"{os.fspath(path)}: {kind} file has {int(bad.sum())} of {len(v)} points with "
+                            f"{names[col]} {float(first)!r}, expected {'an integer ' if integer else ''}in [{lo}, {hi}] "
+                            f"(finite); damaged?")
+
+
+QUAT_TOLERANCE = 1e-3   # |norm - 1| a pose or calibration quaternion may have (JSON rounding); more is damage
+MAX_EGO_SPEED = 100.0   # m/s between consecutive sweeps of one sensor: 360 km/h, beyond any road vehicle
+NEEDED = ("scene", "sample", "sample_data", "sensor", "calibrated_sensor", "ego_pose", "log")
+MAX_COORD = 1e7         # m: any translation beyond is not a map coordinate (a nuScenes map spans a few km)
 
 
 # ---------------------------------------------------------------- sensor files
@@ -41,7 +77,11 @@ def read_lidar(path) -> np.ndarray:
     if size % 20:
         raise DataError(f"{path}: lidar file is {size} bytes, expected a multiple of 20 "
                         "(5 float32: x y z intensity ring); truncated?")
-    return raw.reshape(-1, 5)
+    if size == 0:  # nuScenes has no empty lidar sweep (the HDL-32E always sees the ego's own body)
+        raise DataError(f"{path}: lidar file is empty, expected points of 5 float32; truncated download?")
+    pts = raw.reshape(-1, 5)
+    _check_ranges(path, "lidar", pts, _LIDAR_RANGES)
+    return pts
 
 
 _PCD_TYPES = {("F", 4): "<f4", ("F", 8): "<f8", ("I", 1): "i1", ("I", 2): "<i2", ("I", 4): "<i4",
@@ -79,9 +119,19 @@ def read_pcd_structured(path) -> np.ndarray:
         fields, sizes, types = header["FIELDS"], [int(s) for s in header["SIZE"]], header["TYPE"]
         n_points = int(header["POINTS"][0])
         counts = [int(c) for c in header.get("COUNT", ["1"] * len(fields))]
+        if not len(fields) == len(sizes) == len(types) == len(counts):  # zip would silently drop fields
+            raise DataError(f"{path}: malformed PCD header: {len(fields)} FIELDS but {len(sizes)} SIZE, "
+                            f"{len(types)} TYPE and {len(counts)} COUNT entries, expected one each")
+        if n_points < 0 or any(c < 1 for c in counts) or len(set(fields)) != len(fields):
+            raise DataError(f"{path}: malformed PCD header: POINTS {n_points}, COUNT {counts}, FIELDS {fields}; "
+                            f"expected POINTS >= 0, counts >= 1, distinct field names")
+        if "WIDTH" in header and "HEIGHT" in header:
+            w, h = int(header["WIDTH"][0]), int(header["HEIGHT"][0])
+            if w * h != n_points:
+                raise DataError(f"{path}: malformed PCD header: WIDTH {w} x HEIGHT {h} != POINTS {n_points}")
         dtype = np.dtype([(f, _PCD_TYPES[(t, s)]) if c == 1 else (f, _PCD_TYPES[(t, s)], (c,))
                           for f, s, t, c in zip(fields, sizes, types, counts)])
-    except (KeyError, ValueError, IndexError):
+    except (KeyError, ValueError, IndexError, TypeError):
         raise DataError(f"{path}: malformed PCD header {header}") from None
     need = n_points * dtype.itemsize
     if len(blob) - pos < need:
@@ -98,7 +148,10 @@ def read_radar(path) -> np.ndarray:
         raise DataError(f"{os.fspath(path)}: radar PCD lacks fields {missing}")
     out = np.empty((rec.shape[0], len(RADAR_FIELDS)), np.float32)
     for i, f in enumerate(RADAR_FIELDS):
+        if rec.dtype[f].shape:  # a COUNT > 1 field: one column per field is what the devkit reads
+            raise DataError(f"{os.fspath(path)}: radar PCD field {f} has COUNT {rec.dtype[f].shape[0]}, expected 1")
         out[:, i] = rec[f]
+    _check_ranges(path, "radar", out, _RADAR_RANGES)
     return out
 
 
@@ -185,17 +238,95 @@ class NuScenesIndex:
             except UnicodeDecodeError as e:
                 raise DataError(f"{p}: not valid JSON (not UTF-8 text: {e.reason} at byte {e.start})") from None
         t = self.tables
-        self.by_token = {name: {r["token"]: r for r in t[name]} for name in TABLES if name != "map"}
-        self._sensor_channel = {c["token"]: self.by_token["sensor"][c["sensor_token"]]["channel"]
+        self._vdir = vdir
+        for name in TABLES:
+            if not isinstance(t[name], list) or not all(isinstance(r, dict) for r in t[name]):
+                raise DataError(f"{vdir / (name + '.json')}: expected a JSON list of records (objects)")
+        for name in NEEDED:  # without records there, no scene has a sweep: say which table, not "no sweeps"
+            if not t[name]:
+                raise DataError(f"{vdir / (name + '.json')}: table {name} is empty, expected records")
+        self.by_token = {name: self._tokens(name) for name in TABLES if name != "map"}
+        self._sensor_channel = {c["token"]: self._field("sensor", self._ref("calibrated_sensor", c, "sensor_token",
+                                                                           "sensor"), "channel", str)
                                 for c in t["calibrated_sensor"]}
-        self._scene_of_sample = {s["token"]: s["scene_token"] for s in t["sample"]}
+        self._scene_of_sample = {s["token"]: self._ref("sample", s, "scene_token", "scene")["token"]
+                                 for s in t["sample"]}
         self._sd_by_scene: dict[str, list] = {}
         for sd in t["sample_data"]:
-            self._sd_by_scene.setdefault(self._scene_of_sample[sd["sample_token"]], []).append(sd)
+            smp = self._ref("sample_data", sd, "sample_token", "sample")
+            self._sd_by_scene.setdefault(self._scene_of_sample[smp["token"]], []).append(sd)
         self._ann_by_scene: dict[str, list] = {}
         for a in t["sample_annotation"]:
-            self._ann_by_scene.setdefault(self._scene_of_sample[a["sample_token"]], []).append(a)
-        self.scene_by_name = {s["name"]: s for s in t["scene"]}
+            smp = self._ref("sample_annotation", a, "sample_token", "sample")
+            self._ann_by_scene.setdefault(self._scene_of_sample[smp["token"]], []).append(a)
+        self.scene_by_name = {self._field("scene", s, "name", str): s for s in t["scene"]}
+
+    # ------------------------------------------------------------ record checks (one line naming table and token)
+
+    def _where(self, table: str, rec) -> str:
+        tok = rec.get("token") if isinstance(rec, dict) else None
+        return f"{self._vdir / (table + '.json')}: record {tok!r}"
+
+    def _tokens(self, table: str) -> dict:
+        out = {}
+        for r in self.tables[table]:
+            tok = r.get("token")
+            if not isinstance(tok, str) or not tok:
+                raise DataError(f"{self._vdir / (table + '.json')}: a record has token {tok!r}, expected a string")
+            if tok in out:
+                raise DataError(f"{self._where(table, r)} appears twice, expected unique tokens")
+            out[tok] = r
+        return out
+
+    def _field(self, table: str, rec: dict, key: str, kind=None):
+        if key not in rec:
+            raise DataError(f"{self._where(table, rec)} has no field {key!r}")
+        v = rec[key]
+        if kind is int:  # timestamps: integer microseconds (an integral float is accepted, as json gives it)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v == int(v) and v >= 0
+            if not ok:
+                raise DataError(f"{self._where(table, rec)} {key} is {v!r}, expected integer microseconds >= 0")
+            return int(v)
+        if kind is not None and not isinstance(v, kind):
+            raise DataError(f"{self._where(table, rec)} {key} is {v!r}, expected a {kind.__name__}")
+        return v
+
+    def _ref(self, table: str, rec: dict, key: str, target: str) -> dict:
+        tok = self._field(table, rec, key)
+        try:
+            return self.by_token[target][tok]
+        except (KeyError, TypeError):
+            raise DataError(f"{self._where(table, rec)} {key} {tok!r} is not in {self._vdir / (target + '.json')} "
+                            "(a dangling token)") from None
+
+    def _vector(self, table: str, rec: dict, key: str, n: int) -> np.ndarray:
+        v = self._field(table, rec, key)
+        try:
+            a = np.asarray(v, dtype=np.float64)
+        except (TypeError, ValueError):
+            a = None
+        if a is None or a.shape != (n,) or not np.isfinite(a).all():
+            raise DataError(f"{self._where(table, rec)} {key} is {v!r}, expected {n} finite numbers")
+        return a
+
+    def _transform(self, table: str, rec: dict) -> np.ndarray:
+        t = self._vector(table, rec, "translation", 3)
+        q = self._vector(table, rec, "rotation", 4)
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUAT_TOLERANCE:  # within it: JSON rounding, normalised as the devkit does
+            raise DataError(f"{self._where(table, rec)} rotation {list(q)} has norm {norm:.4g}, expected a unit "
+                            f"quaternion [w, x, y, z]")
+        if np.abs(t).max() > MAX_COORD:
+            raise DataError(f"{self._where(table, rec)} translation {list(t)} is beyond {MAX_COORD:g} m, expected "
+                            "map coordinates (m)")
+        return make_transform(t, q)  # quat_to_rot normalises
+
+    def _ref_token(self, table: str, rec: dict, tok, target: str) -> dict:
+        try:
+            return self.by_token[target][tok]
+        except (KeyError, TypeError):
+            raise DataError(f"{self._where(table, rec)} refers to {tok!r}, which is not in "
+                            f"{self._vdir / (target + '.json')} (a dangling token)") from None
 
     @property
     def scene_names(self) -> list[str]:
@@ -205,30 +336,57 @@ class NuScenesIndex:
         if name not in self.scene_by_name:
             raise DataError(f"{self.dataroot / self.version}: no scene named {name!r}")
         rec = self.scene_by_name[name]
-        log = self.by_token["log"].get(rec["log_token"], {})
+        log = self._ref("scene", rec, "log_token", "log")
         scene = Scene(name=name, token=rec["token"], description=rec.get("description", ""),
                       location=log.get("location", ""))
         bt = self.by_token
+        calib, poses = {}, {}
         for sd in self._sd_by_scene.get(rec["token"], []):
-            ch = self._sensor_channel[sd["calibrated_sensor_token"]]
-            cs = bt["calibrated_sensor"][sd["calibrated_sensor_token"]]
-            ep = bt["ego_pose"][sd["ego_pose_token"]]
+            cs = self._ref("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
+            ep = self._ref("sample_data", sd, "ego_pose_token", "ego_pose")
+            ch = self._sensor_channel[cs["token"]]
+            if cs["token"] not in calib:
+                calib[cs["token"]] = self._transform("calibrated_sensor", cs)
+            if ep["token"] not in poses:
+                poses[ep["token"]] = self._transform("ego_pose", ep)
+            fname = self._field("sample_data", sd, "filename", str)
             scene.sweeps.setdefault(ch, []).append(Sweep(
-                token=sd["token"], channel=ch, timestamp=int(sd["timestamp"]),
-                path=self.dataroot / sd["filename"], is_key_frame=bool(sd["is_key_frame"]),
+                token=sd["token"], channel=ch, timestamp=self._field("sample_data", sd, "timestamp", int),
+                path=self.dataroot / fname, is_key_frame=bool(self._field("sample_data", sd, "is_key_frame", bool)),
                 sample_token=sd["sample_token"],
-                sensor_to_ego=make_transform(cs["translation"], cs["rotation"]),
-                ego_to_global=make_transform(ep["translation"], ep["rotation"])))
-        for ch in scene.sweeps:
-            scene.sweeps[ch].sort(key=lambda s: s.timestamp)
+                sensor_to_ego=calib[cs["token"]], ego_to_global=poses[ep["token"]]))
+        for ch, sweeps in scene.sweeps.items():
+            # out of table order is fine (the devkit follows prev/next, which is time order); a repeated
+            # timestamp on one channel is not a sweep chain
+            sweeps.sort(key=lambda s: s.timestamp)
+            for a, b in zip(sweeps, sweeps[1:]):
+                if a.timestamp == b.timestamp:
+                    raise DataError(f"{self._vdir / 'sample_data.json'}: records {a.token!r} and {b.token!r} of "
+                                    f"scene {name} {ch} share timestamp {a.timestamp}, expected one sweep per time")
+                step = float(np.linalg.norm(b.ego_to_global[:2, 3] - a.ego_to_global[:2, 3]))
+                speed = step / ((b.timestamp - a.timestamp) * 1e-6)
+                if speed > MAX_EGO_SPEED:  # a pose kilometres off would put its sweep's points anywhere
+                    ea, eb = (self.by_token["sample_data"][x.token]["ego_pose_token"] for x in (a, b))
+                    raise DataError(f"{self._vdir / 'ego_pose.json'}: records {ea!r} and {eb!r} (scene {name} {ch}, "
+                                    f"consecutive sweeps) are {step:.0f} m apart, {speed:.0f} m/s; expected "
+                                    f"a vehicle's motion (< {MAX_EGO_SPEED:g} m/s)")
         samples = bt["sample"]
         for a in self._ann_by_scene.get(rec["token"], []):
-            inst = bt["instance"][a["instance_token"]]
+            inst = self._ref("sample_annotation", a, "instance_token", "instance")
+            cat = self._ref("instance", inst, "category_token", "category")
+            attrs = self._field("sample_annotation", a, "attribute_tokens", list)
+            rot = self._vector("sample_annotation", a, "rotation", 4)
+            if not np.linalg.norm(rot) > 0:
+                raise DataError(f"{self._where('sample_annotation', a)} rotation {list(rot)}: expected a non-zero "
+                                "quaternion [w, x, y, z]")
             scene.boxes.append(Box(
-                instance=a["instance_token"], timestamp=int(samples[a["sample_token"]]["timestamp"]),
-                center=np.asarray(a["translation"], float), size=np.asarray(a["size"], float),
-                rotation=np.asarray(a["rotation"], float),
-                category=bt["category"][inst["category_token"]]["name"],
-                attributes=tuple(bt["attribute"][t]["name"] for t in a["attribute_tokens"])))
+                instance=a["instance_token"],
+                timestamp=self._field("sample", samples[a["sample_token"]], "timestamp", int),
+                center=self._vector("sample_annotation", a, "translation", 3),
+                size=self._vector("sample_annotation", a, "size", 3),
+                rotation=rot,
+                category=self._field("category", cat, "name", str),
+                attributes=tuple(self._field("attribute", self._ref_token("sample_annotation", a, t, "attribute"),
+                                             "name", str) for t in attrs)))
         scene.boxes.sort(key=lambda b: b.timestamp)
         return scene

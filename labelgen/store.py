@@ -2,6 +2,9 @@
 
 Schema: labelgen/SCHEMA.md. The store is written once, by a single writer, from per-scene
 results staged as .npz files; `complete` is set last, so a reader never sees a half-built store.
+Every chunk carries a crc32c checksum and every chunk is written (all-fill ones too); the
+attribute `manifest` lists each array's chunk file sizes, so a missing or cut chunk is found by
+a stat on open (`check_manifest`) and a flipped bit by a full read (`labelgen.verify`).
 """
 from __future__ import annotations
 
@@ -10,17 +13,22 @@ from pathlib import Path
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 from .errors import DataError, StoreError
 from .grid import CLASS_NAMES, LABEL_CODES, GridSpec
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: crc32c per chunk, every chunk written, attribute `manifest`
 CHUNK_FRAMES = 64
 SPLITS = ("train", "val", "test")   # frames/split code == index
 _DAMAGED = "the store is damaged; rebuild it (`overwrite`)"
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 FRAME_FIELDS = ("scene", "channel", "token", "timestamp", "split", "pose")   # frames/<field>, one row per frame
+# crc32c last: it checksums the bytes as stored, so a flipped bit or a cut file fails the read
+COMPRESSORS = (_COMPRESSOR, Crc32cCodec())
+# all-fill chunks are written too: a chunk file that is not there is then damage, never zeros
+ARRAY_CONFIG = {"write_empty_chunks": True}
+REBUILD = "rebuild it (`overwrite`)"
 POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "rcs": (np.float32, None),
                 "v": (np.float32, 2), "age": (np.uint8, None), "radar": (np.uint8, None)}
 
@@ -40,8 +48,8 @@ def token_str(row: np.ndarray) -> str:
 
 def _create(g, name, shape, dtype, chunk0):
     chunks = (chunk0,) + tuple(shape[1:])
-    return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=_COMPRESSOR,
-                          fill_value=0)
+    return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=COMPRESSORS,
+                          fill_value=0, config=ARRAY_CONFIG)
 
 
 class _ChunkBuffer:
@@ -114,12 +122,78 @@ def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int],
     attrs.update(schema_version=SCHEMA_VERSION, grid=grid.to_dict(), label_codes=LABEL_CODES,
                  class_names=list(CLASS_NAMES), frames=list(frames), n_frames=n, n_points=m)
     attrs["complete"] = False
+    attrs["manifest"] = chunk_manifest(path, arrs)
     g.attrs.update(attrs)
     g.attrs["complete"] = True  # last: a store without it is unfinished
 
 
-def open_store(path, need_complete: bool = True):
-    """Open a store read-only; DataError if it is missing, not a store, or unfinished."""
+def chunk_file(path, arr, coords) -> Path:
+    """The file of chunk `coords` (chunk-grid indices) of array `arr` in the store at `path`."""
+    return Path(path) / arr.path / arr.metadata.encode_chunk_key(tuple(int(c) for c in coords))
+
+
+def chunk_manifest(path, arrays: dict) -> dict:
+    """{array name: [size in bytes of each chunk file, chunk grid in C order]}: what the store must have."""
+    out = {}
+    for name in sorted(arrays):
+        a = arrays[name]
+        out[name] = [chunk_file(path, a, c).stat().st_size for c in np.ndindex(*a.cdata_shape)]
+    return out
+
+
+def chunk_label(arr, coords) -> str:
+    """`c/1/0/0 (rows 64-127)`: a chunk as a user can find it, file key and the rows it holds."""
+    lo = int(coords[0]) * arr.chunks[0] if coords else 0
+    hi = min(lo + (arr.chunks[0] if arr.chunks else 1), arr.shape[0] if arr.shape else 1) - 1
+    return f"{arr.metadata.encode_chunk_key(tuple(int(c) for c in coords))} (rows {lo}-{hi})"
+
+
+def manifest_problems(g, path, stop_at_first: bool = False) -> list[tuple]:
+    """Chunks of the manifest that are missing or of another size (stat only, no read)
+    -> [(array name, chunk coords or None, one line)]."""
+    p = Path(path)
+    man = g.attrs.get("manifest")
+    if not isinstance(man, dict):
+        return [(None, None, f"{p}: no chunk manifest in the store attributes")]
+    problems = []
+    for name in sorted(man):
+        sizes = man[name]
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                arr = g[name]
+        except Exception as e:  # a manifest array whose metadata is gone
+            problems.append((name, None, f"{p}: array {name} is missing or unreadable ({type(e).__name__})"))
+            continue
+        coords = list(np.ndindex(*arr.cdata_shape))
+        if len(coords) != len(sizes):
+            problems.append((name, None, f"{p}: array {name} has {len(coords)} chunks, the manifest lists {len(sizes)}"))
+            continue
+        for c, want in zip(coords, sizes):
+            f = chunk_file(p, arr, c)
+            try:
+                have = f.stat().st_size
+            except FileNotFoundError:
+                problems.append((name, c, f"{p}: array {name} chunk {chunk_label(arr, c)} is missing"))
+            else:
+                if have != want:
+                    problems.append((name, c, f"{p}: array {name} chunk {chunk_label(arr, c)} is {have} bytes, "
+                                              f"the manifest says {want} (truncated or overwritten)"))
+            if stop_at_first and problems:
+                return problems
+    return problems
+
+
+def check_manifest(g, path) -> None:
+    """StoreError (one line) if a chunk the store must have is missing or of the wrong size."""
+    problems = manifest_problems(g, path, stop_at_first=True)
+    if problems:
+        raise StoreError(f"{problems[0][2]}; the store is damaged, {REBUILD}")
+
+
+def open_store(path, need_complete: bool = True, check_chunks: bool = True):
+    """Open a store read-only; DataError if it is missing, not a store, or unfinished, StoreError if it
+    is of schema 1 or a chunk of its manifest is missing or of the wrong size (check_chunks)."""
     p = Path(path)
     if not p.exists():
         raise DataError(f"{p}: store does not exist; build it first (build-dataset)")
@@ -130,12 +204,17 @@ def open_store(path, need_complete: bool = True):
     except Exception as e:  # zarr raises several types for a folder that is not a group
         raise DataError(f"{p}: not a Zarr store ({type(e).__name__})") from None
     a = g.attrs.asdict()
+    if a.get("schema_version") == 1:
+        raise StoreError(f"{p}: schema_version 1, expected {SCHEMA_VERSION}: a store from before chunk checksums "
+                         f"and the chunk manifest; {REBUILD} with the parameters it was built with (its attribute 'build')")
     if a.get("schema_version") != SCHEMA_VERSION:
         raise DataError(f"{p}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
     if need_complete and not a.get("complete"):
         raise DataError(f"{p}: store is unfinished (an interrupted build); rerun the same build to finish it")
     if need_complete:
         _check_arrays(g, a, p)
+        if check_chunks:
+            check_manifest(g, p)
     return g
 
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import write_text
-from labelgen.errors import DataError
+from labelgen.atomic import remove_stale_temporaries, write_text
+from labelgen.errors import DataError, OccError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from occnet import baselines as B
 from occnet import metrics
@@ -116,9 +116,11 @@ def _check_free(path: Path, overwrite: bool):
 
 
 def write_json_atomic(path: Path, obj: dict) -> Path:
-    """obj as indented JSON (NaN -> null) at path, written atomically (labelgen.atomic)."""
+    """obj as indented JSON (NaN -> null) at path, written atomically (labelgen.atomic); first removes
+    what killed earlier writers of this path left."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(path)
     return write_text(path, json.dumps(_clean(obj), indent=1) + "\n")
 
 
@@ -312,6 +314,8 @@ def _load_net(checkpoint, device: str):
     dev = resolve_device(device)
     try:
         model, cfg = load_model(checkpoint, dev)
+    except OccError:  # already one line naming the file (damaged, not a checkpoint)
+        raise
     except Exception as e:
         raise DataError(f"{checkpoint}: cannot load checkpoint ({type(e).__name__}: {e})") from None
     if "frames" not in cfg or "grid" not in cfg:

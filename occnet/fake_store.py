@@ -15,7 +15,7 @@ import numpy as np
 import zarr
 
 from labelgen.grid import CLASS_NAMES, DEFAULT_GRID, FREE, IGNORE, LABEL_CODES, OCCUPIED, RADAR_CHANNELS, UNOBSERVED
-from labelgen.store import SCHEMA_VERSION, SPLITS
+from labelgen.store import ARRAY_CONFIG, SCHEMA_VERSION, SPLITS, chunk_manifest
 
 FOV_DEG = 50.0
 
@@ -96,11 +96,14 @@ def make_fake_store(path, n_frames: int = 96, frames=(1, 20), seed: int = 0, *, 
     scene_names = [f"scene-{i:04d}" for i in range(n_scenes)]
     g = zarr.open_group(str(path), mode="w")
 
-    blosc = zarr.codecs.BloscCodec(cname="zstd", clevel=3)
+    codecs = (zarr.codecs.BloscCodec(cname="zstd", clevel=3), zarr.codecs.Crc32cCodec())  # as the schema has it
+    arrays = {}
 
     def put(name, data, chunks):
-        a = g.create_array(name, shape=data.shape, chunks=chunks, dtype=data.dtype, compressors=blosc, fill_value=0)
+        a = g.create_array(name, shape=data.shape, chunks=chunks, dtype=data.dtype, compressors=codecs, fill_value=0,
+                           config=ARRAY_CONFIG)
         a[:] = data
+        arrays[name] = a
 
     put("labels", labels, (chunk, H, W))
     for k in frames:
@@ -122,7 +125,7 @@ def make_fake_store(path, n_frames: int = 96, frames=(1, 20), seed: int = 0, *, 
     put("points/radar", np.repeat(channel, np.diff(offsets)).astype(np.uint8), (pc,))
     names = {s: [n for n, sp in zip(scene_names, split_of_scene) if sp == i] for i, s in enumerate(SPLITS)}
     g.attrs.update({
-        "schema_version": SCHEMA_VERSION, "grid": grid.to_dict(), "label_codes": LABEL_CODES,
+        "schema_version": SCHEMA_VERSION, "manifest": chunk_manifest(path, arrays), "grid": grid.to_dict(), "label_codes": LABEL_CODES,
         "class_names": list(CLASS_NAMES), "frames": frames, "stride": 1,
         "channels": list(RADAR_CHANNELS), "scenes": scene_names, "split": names,
         "split_mode": "fake", "seed": seed, "excluded": {},

@@ -119,7 +119,7 @@ def test_store_schema(real_store):
     assert set(a) >= {"schema_version", "grid", "label_codes", "class_names", "frames", "stride", "channels", "scenes",
                       "split", "split_mode", "seed", "excluded", "labelgen", "radar_input", "dataroot", "version",
                       "package_version", "complete"}
-    assert a["schema_version"] == SCHEMA_VERSION == 1
+    assert a["schema_version"] == SCHEMA_VERSION == 2
     assert a["grid"] == DEFAULT_GRID.to_dict() and a["grid"] == {"x_min": 0.0, "x_max": 86.0, "y_min": -10.0,
                                                                  "y_max": 10.0, "res": 0.4}
     assert a["label_codes"] == LABEL_CODES == {"free": 0, "occupied": 1, "unobserved": 2, "ignore": 255}

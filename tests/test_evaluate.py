@@ -74,7 +74,7 @@ def test_evaluate_baselines_end_to_end(store, tmp_path):
         for key in ("name", "method", "K", "split", "n_frames", "store", "params", "metrics", "per_channel",
                     "per_range", "timing", "created"):
             assert key in on_disk, key
-        assert on_disk["K"] == 20 and on_disk["n_frames"] == 8 and on_disk["store"]["schema_version"] == 1
+        assert on_disk["K"] == 20 and on_disk["n_frames"] == 8 and on_disk["store"]["schema_version"] == 2
         assert on_disk["store"]["grid"] == zarr.open_group(str(store), mode="r").attrs["grid"]
         cm = np.array(on_disk["metrics"]["confusion"])
         assert on_disk["metrics"]["miou"] == pytest.approx(metrics.miou(cm))  # recomputable from the file

@@ -42,7 +42,7 @@ def repeat_store(tmp_path_factory):
 def test_fake_store_follows_schema(store):
     g = zarr.open_group(str(store), mode="r")
     a = g.attrs.asdict()
-    assert a["complete"] is True and a["frames"] == [1, 20] and a["schema_version"] == 1
+    assert a["complete"] is True and a["frames"] == [1, 20] and a["schema_version"] == 2
     assert g["labels"].shape == (64, 215, 50) and g["inputs/k20"].dtype == np.uint8
     lab = g["labels"][:]
     assert set(np.unique(lab)) == {0, 1, 2, 255}

@@ -21,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from ..atomic import atomic_dir
+from ..atomic import atomic_dir, remove_stale_temporaries
 from ..errors import ConfigError, DataError
 from ..geometry import make_transform, quat_z, yaw_of_rot
 from ..grid import RADAR_CHANNELS
@@ -337,6 +337,7 @@ def write_synth(out: Path, scenes: int = 24, seed: int = 0, version: str = "v1.0
     out = Path(out)
     _check_args(out, scenes, seed, version, duration, workers, overwrite)
     scenes, seed, duration = int(scenes), int(seed), float(duration)
+    remove_stale_temporaries(out)  # what killed earlier runs into `out` left (their pids are gone)
     with atomic_dir(out) as tmp:
         if progress is not None:
             progress(0, scenes)

@@ -1,0 +1,60 @@
+"""`occ verify`: read every chunk of a store and check it against its checksum and the manifest.
+
+open_store checks the manifest cheaply (chunk files there, of the recorded size); this module
+reads and decodes every chunk, so the crc32c codec finds a flipped bit too. A missing chunk is
+found by the manifest (Zarr would read it back as zeros), a cut one by its size and checksum.
+"""
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from .errors import OccError
+from .store import chunk_file, chunk_label, manifest_problems, open_store
+
+
+def verify_store(path, progress: Callable[[int, int], None] | None = None) -> dict:
+    """Check every chunk of the store at `path` -> {path, arrays, chunks, bytes, problems}.
+
+    problems: one line per damaged array or chunk (array name and chunk key, rows it holds);
+    empty for a sound store. Raises DataError/StoreError (one line) when `path` is not a
+    finished store of this schema at all. progress(done, total) is called per chunk.
+    """
+    p = Path(path)
+    try:
+        g = open_store(p, check_chunks=False)
+    except OccError as e:
+        if "damaged" not in str(e):
+            raise  # not a store, unfinished, other schema: nothing to verify
+        return {"path": str(p), "arrays": 0, "chunks": 0, "bytes": 0, "problems": [str(e)]}
+    found = manifest_problems(g, p)
+    problems = [line for _, _, line in found]
+    bad = {(name, c) for name, c, _ in found}
+    man = g.attrs.get("manifest") or {}
+    total = sum(len(v) for v in man.values())
+    done, nbytes = 0, 0
+    for name in sorted(man):
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                arr = g[name]
+        except Exception:
+            continue  # already a problem of the manifest check
+        for c in np.ndindex(*arr.cdata_shape):
+            done += 1
+            if (name, c) in bad or (name, None) in bad:  # missing or of the wrong size: reported once, not read (zeros or garbage)
+                continue
+            region = tuple(slice(i * s, (i + 1) * s) for i, s in zip(c, arr.chunks))
+            try:
+                arr[region]
+            except Exception as e:  # crc32c mismatch (ValueError) or an undecodable block (blosc)
+                why = "checksum mismatch" if "checksum" in str(e) else f"cannot be decoded ({type(e).__name__})"
+                problems.append(f"{p}: array {name} chunk {chunk_label(arr, c)}: {why}")
+            else:
+                nbytes += chunk_file(p, arr, c).stat().st_size
+            if progress:
+                progress(done, total)
+    return {"path": str(p), "arrays": len(man), "chunks": total, "bytes": nbytes, "problems": problems}
