@@ -94,7 +94,8 @@ def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
     config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels' and
     the rest of the training configuration.
     """
-    ck = torch.load(Path(checkpoint_path), map_location="cpu", weights_only=False)
+    from occnet.checkpoint import load_checkpoint
+    ck = load_checkpoint(Path(checkpoint_path))  # StoreError (one line) if damaged: weights checked by digest
     cfg = ck["config"]
     model = UNet(**cfg["model"])
     model.load_state_dict(ck["model"])

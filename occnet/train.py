@@ -18,6 +18,7 @@ mean of the ranks' Lovasz losses, not the Lovasz loss of the global batch.
 from __future__ import annotations
 
 import json
+import math
 import random
 import time
 from dataclasses import dataclass
@@ -29,15 +30,20 @@ import torch.nn.functional as F
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from labelgen.atomic import atomic_file, remove_stale_temporaries, write_text
-from labelgen.errors import ConfigError, DataError
+from labelgen.atomic import remove_stale_temporaries, write_text
+from labelgen.errors import ConfigError, DataError, OccError
 from labelgen.grid import IGNORE, N_CLASSES
 from occnet import distributed as D
 from occnet import metrics
+from occnet.checkpoint import load_checkpoint, save_checkpoint
 from occnet.config import DEFAULT_BATCH, DEFAULT_LR, MOMENTUM, TrainConfig
 from occnet.data import FrameStream, class_counts, make_loader, open_store, split_indices, store_identity
 from occnet.lovasz import lovasz_softmax
 from occnet.model import PRESETS, UNet, hparams
+
+class NonFiniteLoss(OccError):
+    """The loss became NaN or infinite: the run stops before the step, keeping the last good checkpoint."""
+
 
 LOSSES = ("lovasz", "ce", "wce", "lovasz+ce")
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
@@ -109,11 +115,13 @@ def make_loss(name: str, weights: list[float] | None, device):
     }[name]
 
 
-def train_step(model, batch, loss, optimizer, scaler) -> float:
+def train_step(model, batch, loss, optimizer, scaler, dist_: D.Dist | None = None) -> float:
     """One SGD step on batch (x uint8 (B, H, W) radar grids, y (B, H, W) class codes) -> the loss value.
 
     On the model's device; with an enabled scaler (CUDA) the forward runs under autocast and the
     loss is scaled, with a disabled one (CPU) it is a plain step. The loss sees float32 logits.
+    A loss that is not finite (on any rank of dist_) takes no step and returns NaN: the weights
+    stay the last good ones.
     """
     dev = next(model.parameters()).device
     x = batch[0].to(dev, non_blocking=True).float().unsqueeze(1)
@@ -121,6 +129,11 @@ def train_step(model, batch, loss, optimizer, scaler) -> float:
     with torch.autocast(dev.type, enabled=scaler.is_enabled()):
         z = model(x)
     value = loss(z.float(), y)
+    bad = not bool(torch.isfinite(value).item())
+    if dist_ is not None and dist_.active:  # every rank skips together, or the others wait in all-reduce
+        bad = bool(D.all_sum(dist_, [float(bad)])[0])
+    if bad:
+        return float("nan")
     optimizer.zero_grad(set_to_none=True)
     scaler.scale(value).backward()
     scaler.step(optimizer)
@@ -141,9 +154,9 @@ def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
 
 
 def save_atomic(obj, path: Path):
-    """torch.save through labelgen.atomic, so path is always a whole checkpoint."""
-    with atomic_file(path, "wb") as f:
-        torch.save(obj, f)
+    """torch.save through labelgen.atomic with the digest of its weights (occnet.checkpoint), so
+    path is always a whole checkpoint and a damaged one is refused on load."""
+    save_checkpoint(obj, path)
 
 
 def _rng_state() -> dict:
@@ -292,10 +305,7 @@ def _resume(r: _Run) -> None:
     """Load last.pt into r (weights, optimizer, schedule, scaler, RNG, best so far) and cut
     metrics.jsonl back to its epoch."""
     path = r.out / "last.pt"
-    try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as e:  # truncated / not a checkpoint: one line, not a traceback
-        raise DataError(f"{path}: cannot load checkpoint ({type(e).__name__}: {e}); start over with `overwrite`") from None
+    ck = load_checkpoint(path, hint="start over with `overwrite`")  # cut, garbage, a flipped weight: one line
     _check_same(ck["config"], r.cfg.to_dict(), path)
     if ck["config"].get("store_identity", {}).get("scenes") != r.cfg.store_identity["scenes"]:
         r.console.print(f"[yellow]warning: {r.cfg.store} lists other scenes than the store last.pt was trained on[/]")
@@ -357,7 +367,13 @@ def _train_epoch(r: _Run, epoch: int, loss_fn, train_ds, train_dl) -> tuple[floa
                   console=r.console, transient=True) as prog:
         task = prog.add_task(f"epoch {epoch + 1}/{epochs}", total=len(train_ds))
         for x, y in train_dl:
-            tot, n = tot + train_step(r.model, (x, y), loss_fn, r.opt, r.scaler) * len(x), n + len(x)
+            v = train_step(r.model, (x, y), loss_fn, r.opt, r.scaler, r.dist_)
+            if not math.isfinite(v):  # stopped before the step: last.pt stays the last whole epoch
+                raise NonFiniteLoss(
+                    f"{r.out}: the training loss is not finite (NaN or inf) in epoch {epoch + 1}; stopped "
+                    + (f"before its step: {r.out / 'last.pt'} holds epoch {epoch}, continue with `resume` (a lower "
+                       "`lr` if it recurs)" if epoch else "in the first epoch: no checkpoint was written; try a lower `lr`"))
+            tot, n = tot + v * len(x), n + len(x)
             rate = n * world / (time.time() - t0)
             prog.update(task, advance=len(x) * world,
                         description=f"epoch {epoch + 1}/{epochs} loss {tot / n:.4f} {rate:.0f} samples/s")
