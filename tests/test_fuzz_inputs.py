@@ -154,7 +154,7 @@ def _garble_radar_data(root, rng):
     f = first_nonempty_radar(root, rng)
     blob = f.read_bytes()
     head, data = pcd_split(blob)
-    n = len(data)
+    n = int(header_value(blob, "POINTS")[0]) * RADAR_DTYPE.itemsize  # the records, not the padding after them
     span = max(RADAR_DTYPE.itemsize * 4, n // 2)  # several whole records of random bytes
     lo = int(rng.integers(0, max(1, n - span)))
     data = data[:lo] + rng.bytes(min(span, n - lo)) + data[lo + span:]
