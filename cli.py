@@ -405,6 +405,136 @@ def report(results: Path = typer.Option(Path("results")),
     console.print(f"wrote {path}")
     out_console.print(Path(path).read_text().split("\n## ")[1] if "\n## " in Path(path).read_text() else "")
 
+# ---------------------------------------------------------------- deployment: predict, map, render, export
+
+def _scene_list(scenes: Optional[str], scenes_of: Optional[Path], split: str):
+    """--scenes (count or names) or the scenes of a split of a dataset store."""
+    if scenes_of is not None:
+        from labelgen.store import open_store
+        a = open_store(scenes_of).attrs.asdict()
+        if split not in a["split"]:
+            from labelgen.errors import ConfigError
+            raise ConfigError(f"--split {split!r}: expected train, val or test")
+        names = a["split"][split]
+        if not names:
+            from labelgen.errors import ConfigError
+            raise ConfigError(f"--split {split}: {scenes_of} has no {split} scenes")
+        return names
+    if scenes:
+        return int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
+    return None
+
+
+@app.command()
+@user_errors(interrupted="interrupted; finished scenes are kept in --out's .partial folder, rerun the same command to resume")
+def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format dataroot (radar only is read; lidar may be absent)."),
+            version: str = typer.Option(SYNTH_VERSION, help="Version folder."),
+            checkpoint: Optional[Path] = typer.Option(None, help="A trained runs/NAME/best.pt (torch)."),
+            onnx: Optional[Path] = typer.Option(None, help="A model written by `occ export` (onnxruntime; torch is not imported)."),
+            out: Path = typer.Option(Path("data/pred.zarr"), help="The prediction store to write (occnet/PRED_SCHEMA.md)."),
+            scenes: Optional[str] = typer.Option(None, help="A count N (the first N) or comma-separated scene names (default: all)."),
+            scenes_of: Optional[Path] = typer.Option(None, help="Predict the scenes of --split of this dataset store instead."),
+            split: str = typer.Option("test", help="With --scenes-of: train | val | test."),
+            sweeps: Optional[str] = typer.Option(None, help="all | keyframes (default: as the net's training store)."),
+            stride: int = typer.Option(1, help="Sweeps between target frames of one radar (1: every sweep)."),
+            workers: int = typer.Option(1, help="Scenes in parallel processes."),
+            batch_size: int = typer.Option(32, help="Frames per net call."),
+            device: str = typer.Option("auto", help="auto | cpu | cuda (torch backend)."),
+            overwrite: bool = typer.Option(False, help="Replace an existing --out / unfinished prediction.")):
+    """Run the net on every target sweep of each radar: per-frame class probabilities, pose and tokens."""
+    from occnet.predict import predict as run
+    _missing_dataroot(dataroot, version)
+    sel = _scene_list(scenes, scenes_of, split)
+    prog = _progress()
+    task = prog.add_task("predict scenes", total=None, info="")
+
+    def start(total, done):
+        prog.start()
+        prog.update(task, total=total, completed=done, info=f"{done} resumed" if done else "")
+
+    def scene_done(name, n):
+        prog.update(task, advance=1, info=f"{name}: {n} frames")
+    with _bar(prog):
+        s = run(dataroot, version, out, checkpoint=checkpoint, onnx=onnx, scenes=sel, sweeps=sweeps, stride=stride,
+                workers=workers, device=device, batch_size=batch_size, overwrite=overwrite, on_start=start,
+                on_scene=scene_done)
+    console.print(f"wrote {out}: {s['frames']} frames of {s['scenes']} scenes, K={s['K']}, {s['backend']} "
+                  f"in {s['seconds']:.1f} s ({s['frames'] / max(s['seconds'], 1e-9):.1f} frames/s)")
+
+
+@app.command("map")
+@user_errors(interrupted="interrupted; maps written so far are whole files, rerun with --overwrite")
+def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction store written by `occ predict`."),
+         out: Path = typer.Option(Path("results/maps"), help="Folder for <scene>/<model>.npz/.png, maps.json, map_eval.json."),
+         ism: str = typer.Option("net", help="Sensor model(s): net | delta | gaussian | raytrace, comma-separated, or all."),
+         res: float = typer.Option(0.2, help="Map cell size, m."),
+         evaluate: Optional[Path] = typer.Option(None, help="A dataset store: fuse its lidar ground truth as the reference map and score each model against it."),
+         ism_params: Optional[Path] = typer.Option(None, help="Results folder with the Delta/Gaussian ISM parameters chosen by `occ eval` (default: the mapper's hit/miss)."),
+         scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names (default: all of --pred)."),
+         overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
+    """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update)."""
+    from labelgen.errors import ConfigError
+    from occnet.mapping import SENSOR_MODELS, MapParams, build_maps
+    models = list(SENSOR_MODELS) if ism == "all" else [m.strip() for m in ism.split(",") if m.strip()]
+    try:
+        params = MapParams(res=res)
+    except ValueError as e:
+        raise ConfigError(f"--res {res}: {e}") from None
+    prog = _progress()
+    task = prog.add_task("map scenes", total=None, info="")
+
+    def progress(done, total, name):
+        if not prog.live.is_started:
+            prog.start()
+        prog.update(task, total=total, completed=done, info=name)
+    with _bar(prog):
+        s = build_maps(pred, out, models, params, evaluate=evaluate, ism_params=ism_params,
+                       scenes=[x.strip() for x in scenes.split(",")] if scenes else None, overwrite=overwrite,
+                       progress=progress)
+    if "evaluation" in s:
+        t = Table("sensor model", "free", "occupied", "mIoU", "cells", title=f"map IoU vs the lidar reference ({evaluate})")
+        for m, r in s["evaluation"].items():
+            t.add_row(m, *(f"{r['iou'][c]:.3f}" if r["iou"][c] is not None else "-" for c in ("free", "occupied")),
+                      f"{r['miou']:.3f}" if r["miou"] is not None else "-", str(r["cells"]))
+        out_console.print(t)
+    console.print(f"wrote {len(s['scenes'])} scenes x {len(models)} maps to {out} in {s['total_seconds']:.1f} s")
+
+
+@app.command()
+@user_errors(interrupted="interrupted; --out was not written")
+def render(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction store written by `occ predict`."),
+           scene: Optional[str] = typer.Option(None, help="Scene name (default: the first)."),
+           out: Path = typer.Option(Path("results/drive.mp4"), help="Video to write (.mp4; a .gif where no encoder is present)."),
+           every: int = typer.Option(1, help="Render every N-th RADAR_FRONT frame."),
+           max_frames: Optional[int] = typer.Option(None, help="At most this many video frames."),
+           overwrite: bool = typer.Option(False, help="Replace --out.")):
+    """A video of the drive: radar clusters, the net's grid of each radar, the fused map growing."""
+    from occnet.render import render_scene
+    prog = _progress()
+    task = prog.add_task("render", total=None, info="")
+
+    def progress(done, total):
+        if not prog.live.is_started:
+            prog.start()
+        prog.update(task, total=total, completed=done, info="")
+    with _bar(prog):
+        r = render_scene(pred, scene, out, every=every, max_frames=max_frames, overwrite=overwrite, progress=progress)
+    console.print(f"wrote {r['path']} ({r['format']}, {r['frames']} frames at {r['fps']:.1f} fps, scene {r['scene']})")
+
+
+@app.command()
+@user_errors(interrupted="interrupted; --out was not written")
+def export(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A trained checkpoint."),
+           out: Path = typer.Option(Path("model.onnx"), help="ONNX file to write."),
+           store: Optional[Path] = typer.Option(None, help="Store whose test split verifies the export (default: the training store)."),
+           max_frames: int = typer.Option(512, help="At most this many test frames for the check."),
+           overwrite: bool = typer.Option(False, help="Replace --out.")):
+    """Export the net to ONNX (opset 17, dynamic batch), verified with onnxruntime against torch."""
+    from occnet.export import export_onnx
+    r = export_onnx(checkpoint, out, store=store, overwrite=overwrite, max_frames=max_frames)
+    console.print(f"wrote {r['path']} (opset {r['opset']}); onnxruntime vs torch on {r['n_frames']} frames of "
+                  f"{r['store']}: max abs probability difference {r['max_abs_diff']:.2e} (tolerance {r['tolerance']:g})")
+
 
 if __name__ == "__main__":
     app()

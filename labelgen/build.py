@@ -140,6 +140,21 @@ def _window(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
     return items
 
 
+def window_input(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
+    """Target sweep t of radar RADAR_CHANNELS[ch_idx] -> (WindowPoints in its sensor frame, {K: binary
+    grid}): the network input, as build-dataset and occ predict both make it (one implementation).
+
+    raw: sweep token -> (N, 18) clusters of every radar sweep the window may take (`read_radar_scene`).
+    """
+    wp = window_points(_window(scene, ch_idx, t, cfg, raw), scene.sweeps[RADAR_CHANNELS[ch_idx]][t], cfg.radar)
+    return wp, input_grids(wp, list(cfg.frames), cfg.grid)
+
+
+def read_radar_scene(scene: Scene) -> dict:
+    """Sweep token -> (N, 18) raw clusters of every radar sweep of the scene (lidar is never read)."""
+    return _read_radar_scene(scene)
+
+
 def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     """All target frames of one scene -> arrays (see labelgen/SCHEMA.md), or {'excluded': reason}."""
     if cfg.sweeps == "keyframes":
@@ -158,9 +173,9 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
         own = scene.sweeps.get(name, [])
         for t in target_indices(len(own), cfg.k_max, cfg.window_stride):
             target = own[t]
-            wp = window_points(_window(scene, ch_idx, t, cfg, raw), target, cfg.radar)
+            wp, grids = window_input(scene, ch_idx, t, cfg, raw)
             labels.append(label_frame(agg, target.sensor_to_global, cfg.labels, cfg.grid, fov))
-            for k, g in input_grids(wp, list(cfg.frames), cfg.grid).items():
+            for k, g in grids.items():
                 inputs[k].append(g)
             channel.append(ch_idx)
             tokens.append(target.token)

@@ -229,7 +229,8 @@ def make_config(store, frames: int, *, epochs, batch_size, lr, loss, schedule, p
     if preset is not None:
         _choice("preset", preset, tuple(PRESETS))
     g, attrs, grid = open_store(store, frames)
-    ident = store_identity(store, g)
+    # with the store's build record: how inputs are made, so occ predict makes them the same way
+    ident = {**store_identity(store, g), "build": g.attrs.asdict().get("build")}
     n_split = ident["split_frames"]
     for s in ("train", "val"):
         if n_split[s] == 0:

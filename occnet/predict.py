@@ -1,0 +1,420 @@
+"""`occ predict`: the trained net applied to radar-only logs -> a prediction store (occnet/PRED_SCHEMA.md).
+
+For every target sweep of each radar the K-sweep input is built by labelgen.build.window_input,
+the very function build-dataset uses (same window, dynamic filter and grid), so the inputs are
+byte-equal to the store's for the same frames. Lidar is never read.
+
+Two backends share one interface (`Backend.probs`): the torch checkpoint and an ONNX model run by
+onnxruntime. torch is imported only inside TorchBackend, so `predict --onnx` runs without torch.
+
+Scenes stream one at a time: each is staged atomically as `<out>.partial/scenes/NNNNN.npz`; a
+killed run keeps its staged scenes and the same command resumes. When every scene is staged one
+writer assembles the Zarr store and moves it into place (`complete` set last).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from labelgen import __version__
+from labelgen.atomic import atomic_file, remove_stale_temporaries, replace_dir, write_json
+from labelgen.build import BuildConfig, read_radar_scene, resolve_scenes, window_input
+from labelgen.errors import ConfigError, DataError, StoreError
+from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
+from labelgen.nuscenes_io import NuScenesIndex
+from labelgen.radar_input import RadarParams, target_indices
+from labelgen.store import token_bytes
+
+PRED_KIND = "occ-pred"
+PRED_SCHEMA_VERSION = 1
+ONNX_FORMAT = "occ-onnx-1"      # metadata_props key occ_format of an exported model
+QUANT = 255                     # probabilities stored as round(p * 255) uint8 (PRED_SCHEMA.md says why)
+CHUNK_FRAMES = 64
+PRED_POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "age": (np.uint8, None),
+                     "radar": (np.uint8, None)}
+
+
+# ---------------------------------------------------------------- backends
+
+def input_config(net_cfg: dict) -> BuildConfig:
+    """The BuildConfig that makes a net's input: its K and grid, and the training store's radar input
+    (dynamic filter, input radars, sweeps). A net config without the store's build record gets the
+    build defaults, which is what `occ build-dataset` without input flags uses."""
+    b = net_cfg.get("build") or (net_cfg.get("store_identity") or {}).get("build") or {}
+    try:
+        k = int(net_cfg["frames"])
+        grid = GridSpec.from_dict(net_cfg["grid"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise StoreError(f"checkpoint config has no usable frames/grid ({type(e).__name__}: {e})") from None
+    r = b.get("radar") or {}
+    radar = RadarParams(**{**RadarParams().to_dict(), **r,
+                           "invalid_states": tuple(r.get("invalid_states", RadarParams().invalid_states)),
+                           "ambig_states": tuple(r.get("ambig_states", RadarParams().ambig_states))})
+    return BuildConfig(frames=(k,), input_radars=b.get("input_radars", "self"), sweeps=b.get("sweeps", "all"),
+                       radar=radar, grid=grid)
+
+
+def _training_store_build(store) -> dict | None:
+    """The build record of the store a checkpoint was trained on, if that store is still there
+    (checkpoints written before train recorded it)."""
+    try:
+        from labelgen.store import open_store
+        return open_store(store).attrs.asdict().get("build") if store else None
+    except Exception:
+        return None
+
+
+def sha256_file(path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class Backend:
+    """A net that maps binary input grids (B, H, W) uint8 to class probabilities (B, 3, H, W) float32."""
+
+    name = "?"
+    frames: int
+    grid: GridSpec
+    net_cfg: dict
+    identity: dict
+
+    @property
+    def input_cfg(self) -> BuildConfig:
+        return input_config(self.net_cfg)
+
+    def probs(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
+        raise NotImplementedError
+
+
+class TorchBackend(Backend):
+    """A checkpoint written by occnet.train (best.pt / last.pt), evaluated in torch eager mode."""
+
+    name = "torch"
+
+    def __init__(self, checkpoint, device: str = "auto", threads: int | None = None):
+        import torch  # only here: the onnx path must not import torch
+        from occnet.model import UNet
+        path = Path(checkpoint)
+        if not path.is_file():
+            raise StoreError(f"{path}: checkpoint not found (train one with `occ train`)")
+        if threads:
+            torch.set_num_threads(int(threads))
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=False)
+            cfg = ck["config"]
+            model = UNet(**cfg["model"])
+            model.load_state_dict(ck["model"])
+        except Exception as e:  # a truncated file, another pickle, a state dict of another net
+            raise StoreError(f"{path}: not an occ checkpoint ({type(e).__name__}: {str(e)[:120]})") from None
+        if model.in_channels != int(cfg.get("in_channels", 1)) or model.n_classes != len(CLASS_NAMES):
+            raise StoreError(f"{path}: net has {model.in_channels} input / {model.n_classes} output channels, "
+                             f"expected 1 / {len(CLASS_NAMES)}")
+        if not (cfg.get("store_identity") or {}).get("build") and cfg.get("build") is None:
+            cfg = dict(cfg, build=_training_store_build(cfg.get("store")))
+        self.torch = torch
+        self.device = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
+                                   ("cpu" if device == "auto" else device))
+        self.model = model.to(self.device).eval()
+        self.net_cfg = cfg
+        self.frames = int(cfg["frames"])
+        self.grid = GridSpec.from_dict(cfg["grid"])
+        self.identity = {"backend": "torch", "path": str(path.resolve()), "sha256": sha256_file(path),
+                         "frames": self.frames, "grid": self.grid.to_dict(), "model": cfg["model"],
+                         "store_identity": cfg.get("store_identity")}
+
+    def probs(self, x: np.ndarray) -> np.ndarray:
+        t = self.torch
+        with t.no_grad():
+            xb = t.from_numpy(np.ascontiguousarray(x, np.uint8)).to(self.device).float().unsqueeze(1)
+            return t.softmax(self.model(xb), 1).cpu().numpy().astype(np.float32, copy=False)
+
+
+class OnnxBackend(Backend):
+    """A model written by `occ export`, run by onnxruntime (CPU)."""
+
+    name = "onnx"
+
+    def __init__(self, path, threads: int | None = None):
+        import onnxruntime as ort
+        path = Path(path)
+        if not path.is_file():
+            raise StoreError(f"{path}: ONNX model not found (write one with `occ export`)")
+        so = ort.SessionOptions()
+        if threads:
+            so.intra_op_num_threads = int(threads)
+            so.inter_op_num_threads = 1
+        so.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own types for a file that is not a model
+            raise StoreError(f"{path}: not an ONNX model ({type(e).__name__}: {str(e).splitlines()[0][:120]})") from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if meta.get("occ_format") != ONNX_FORMAT:
+            raise StoreError(f"{path}: ONNX model without occ metadata (occ_format {meta.get('occ_format')!r}, "
+                             f"expected {ONNX_FORMAT!r}); export it with `occ export`")
+        self.net_cfg = json.loads(meta["occ_config"])
+        self.frames = int(self.net_cfg["frames"])
+        self.grid = GridSpec.from_dict(self.net_cfg["grid"])
+        self.input_name = self.session.get_inputs()[0].name
+        self.identity = {"backend": "onnx", "path": str(path.resolve()), "sha256": sha256_file(path),
+                         "frames": self.frames, "grid": self.grid.to_dict(), "model": self.net_cfg.get("model"),
+                         "checkpoint_sha256": meta.get("occ_checkpoint_sha256"),
+                         "store_identity": self.net_cfg.get("store_identity")}
+
+    def probs(self, x: np.ndarray) -> np.ndarray:
+        xb = np.ascontiguousarray(x, np.uint8).astype(np.float32)[:, None]
+        return self.session.run(None, {self.input_name: xb})[0]
+
+
+def load_backend(checkpoint=None, onnx=None, device: str = "auto", threads: int | None = None) -> Backend:
+    if (checkpoint is None) == (onnx is None):
+        raise ConfigError("checkpoint/onnx: expected exactly one of a checkpoint or an ONNX model", param="checkpoint")
+    return OnnxBackend(onnx, threads) if onnx is not None else TorchBackend(checkpoint, device, threads)
+
+
+def quantize(p: np.ndarray) -> np.ndarray:
+    """Probabilities in [0, 1] -> uint8 round(p * 255)."""
+    return np.rint(np.clip(p, 0.0, 1.0) * QUANT).astype(np.uint8)
+
+
+def dequantize(q: np.ndarray) -> np.ndarray:
+    return q.astype(np.float32) / QUANT
+
+
+# ---------------------------------------------------------------- per scene
+
+def check_radars(scene) -> None:
+    """Every radar channel must have sweeps: the map fuses all five."""
+    missing = [ch for ch in RADAR_CHANNELS if not scene.sweeps.get(ch)]
+    if missing:
+        raise DataError(f"scene {scene.name}: no sample_data of radar channel {', '.join(missing)}; "
+                        f"expected all of {', '.join(RADAR_CHANNELS)}")
+
+
+def scene_inputs(scene, cfg: BuildConfig, stride: int = 1) -> dict:
+    """Every target sweep (windows every `stride` sweeps) of every radar of a scene -> input grids,
+    window points, channel, token, timestamp, pose (target sensor -> global). Reads radar files only."""
+    if cfg.sweeps == "keyframes":
+        scene = scene.keyframes_only()
+    check_radars(scene)
+    raw = read_radar_scene(scene)
+    k = cfg.k_max
+    grids, channel, tokens, stamps, poses, offsets = [], [], [], [], [], [0]
+    pts = {f: [] for f in PRED_POINT_FIELDS}
+    for ch_idx, name in enumerate(RADAR_CHANNELS):
+        own = scene.sweeps[name]
+        for t in target_indices(len(own), k, stride):
+            wp, g = window_input(scene, ch_idx, t, cfg, raw)
+            grids.append(g[k])
+            channel.append(ch_idx)
+            tokens.append(own[t].token)
+            stamps.append(own[t].timestamp)
+            poses.append(own[t].sensor_to_global)
+            for f in PRED_POINT_FIELDS:
+                pts[f].append(getattr(wp, f))
+            offsets.append(offsets[-1] + wp.xy.shape[0])
+    n = len(grids)
+    H, W = cfg.grid.shape
+    out = {"inputs": np.array(grids, np.uint8).reshape(n, H, W), "channel": np.array(channel, np.uint8),
+           "token": token_bytes(tokens), "timestamp": np.array(stamps, np.int64),
+           "pose": np.array(poses, np.float64).reshape(n, 4, 4), "offsets": np.array(offsets, np.int64)}
+    for f, (dt, width) in PRED_POINT_FIELDS.items():
+        shape = (0,) if width is None else (0, width)
+        out[f"pt_{f}"] = np.concatenate(pts[f]).astype(dt) if pts[f] else np.zeros(shape, dt)
+    return out
+
+
+def predict_scene(scene, backend: Backend, stride: int = 1, batch_size: int = 32) -> dict:
+    """scene_inputs + the net's quantised probabilities (n, 3, H, W) uint8."""
+    res = scene_inputs(scene, backend.input_cfg, stride)
+    x = res["inputs"]
+    H, W = backend.grid.shape
+    q = np.empty((len(x), len(CLASS_NAMES), H, W), np.uint8)
+    for s in range(0, len(x), batch_size):
+        q[s:s + batch_size] = quantize(backend.probs(x[s:s + batch_size]))
+    res["probs"] = q
+    return res
+
+
+# ---------------------------------------------------------------- the store
+
+def _create(g, name, shape, dtype, chunk0):
+    from zarr.codecs import BloscCodec
+    return g.create_array(name, shape=shape, dtype=dtype, chunks=(chunk0,) + tuple(shape[1:]), fill_value=0,
+                          compressors=BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle"))
+
+
+def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec) -> None:
+    """Assemble the staged scenes (in order) into a new Zarr store at `path`; `complete` last."""
+    import zarr
+    sizes = []
+    for p in staged:
+        with np.load(p) as z:
+            sizes.append((z["channel"].shape[0], int(z["offsets"][-1])))
+    n, m = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
+    H, W = grid.shape
+    g = zarr.open_group(str(path), mode="w-", zarr_format=3)
+    arrs = {"probs": _create(g, "probs", (n, len(CLASS_NAMES), H, W), "uint8", CHUNK_FRAMES),
+            "inputs": _create(g, "inputs", (n, H, W), "uint8", CHUNK_FRAMES),
+            "frames/scene": _create(g, "frames/scene", (n,), "int32", 4096),
+            "frames/channel": _create(g, "frames/channel", (n,), "uint8", 4096),
+            "frames/token": _create(g, "frames/token", (n, 32), "uint8", 4096),
+            "frames/timestamp": _create(g, "frames/timestamp", (n,), "int64", 4096),
+            "frames/pose": _create(g, "frames/pose", (n, 4, 4), "float64", 4096),
+            "points/offsets": _create(g, "points/offsets", (n + 1,), "int64", 4096)}
+    for f, (dt, width) in PRED_POINT_FIELDS.items():
+        arrs[f"points/{f}"] = _create(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18)
+    # scenes are small next to a chunk of points; one scene at a time keeps memory at one scene
+    f0, p0 = 0, 0
+    for si, p in enumerate(staged):
+        with np.load(p) as z:
+            nf, npt = z["channel"].shape[0], int(z["offsets"][-1])
+            arrs["probs"][f0:f0 + nf] = z["probs"]
+            arrs["inputs"][f0:f0 + nf] = z["inputs"]
+            arrs["frames/scene"][f0:f0 + nf] = np.full(nf, si, np.int32)
+            for f in ("channel", "token", "timestamp", "pose"):
+                arrs[f"frames/{f}"][f0:f0 + nf] = z[f]
+            arrs["points/offsets"][f0 + 1:f0 + nf + 1] = z["offsets"][1:] + p0
+            for f in PRED_POINT_FIELDS:
+                arrs[f"points/{f}"][p0:p0 + npt] = z[f"pt_{f}"]
+        f0, p0 = f0 + nf, p0 + npt
+    attrs = dict(attrs, kind=PRED_KIND, pred_schema_version=PRED_SCHEMA_VERSION, grid=grid.to_dict(),
+                 class_names=list(CLASS_NAMES), channels=list(RADAR_CHANNELS), n_frames=n, n_points=m,
+                 quantization=f"uint8 round(p * {QUANT})", complete=False)
+    g.attrs.update(attrs)
+    g.attrs["complete"] = True  # last: a store without it is unfinished
+
+
+def open_pred(path):
+    """Open a prediction store read-only; StoreError if missing, of another kind/schema, or unfinished."""
+    import zarr
+    p = Path(path)
+    if not p.exists():
+        raise StoreError(f"{p}: prediction store does not exist; write it with `occ predict --out {p}`")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            g = zarr.open_group(str(p), mode="r")
+    except Exception as e:
+        raise StoreError(f"{p}: not a Zarr store ({type(e).__name__})") from None
+    a = g.attrs.asdict()
+    if a.get("kind") != PRED_KIND:
+        raise StoreError(f"{p}: not a prediction store (kind {a.get('kind')!r}, expected {PRED_KIND!r}; "
+                         f"a dataset store is read with --store)")
+    if a.get("pred_schema_version") != PRED_SCHEMA_VERSION:
+        raise StoreError(f"{p}: pred_schema_version {a.get('pred_schema_version')!r}, expected {PRED_SCHEMA_VERSION}")
+    if not a.get("complete"):
+        raise StoreError(f"{p}: prediction store is unfinished; rerun `occ predict` to finish it")
+    return g
+
+
+def scene_slices(g) -> dict[str, slice]:
+    """Scene name -> its frame rows (frames are stored scene by scene)."""
+    sc = g["frames/scene"][:]
+    names = g.attrs["scenes"]
+    out = {}
+    for i, name in enumerate(names):
+        rows = np.flatnonzero(sc == i)
+        if rows.size:
+            out[name] = slice(int(rows[0]), int(rows[-1]) + 1)
+    return out
+
+
+# ---------------------------------------------------------------- driver
+
+_WORKER: dict = {}
+
+
+def _worker_init(spec):
+    checkpoint, onnx, device = spec
+    _WORKER["backend"] = load_backend(checkpoint, onnx, device, threads=1)
+
+
+def _stage(args):
+    i, scene, staging, stride, batch_size, backend = args
+    backend = backend or _WORKER["backend"]
+    res = predict_scene(scene, backend, stride, batch_size)
+    with atomic_file(staging / f"{i:05d}.npz") as f:
+        np.savez(f, **res)
+    return i, int(res["channel"].shape[0])
+
+
+def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None, sweeps: str | None = None,
+            stride: int = 1, workers: int = 1, device: str = "auto", batch_size: int = 32, overwrite: bool = False,
+            on_start: Callable | None = None, on_scene: Callable | None = None, threads: int | None = None) -> dict:
+    """Predict every target sweep of the selected scenes into the prediction store `out`; resumable.
+
+    sweeps: None keeps the training store's mode (all | keyframes). stride: sweeps between target
+    frames of one radar (1: every sweep from the K-th on). Returns a summary dict.
+    """
+    out = Path(out)
+    if stride < 1:
+        raise ConfigError(f"stride {stride}: expected a positive number of sweeps", param="stride", value=stride)
+    if workers < 1:
+        raise ConfigError(f"workers {workers}: expected at least 1", param="workers", value=workers)
+    if out.exists() and not overwrite:
+        raise StoreError(f"{out}: prediction store already exists; pass --overwrite to replace it")
+    backend = load_backend(checkpoint, onnx, device, threads)
+    cfg = backend.input_cfg
+    if sweeps is not None:
+        if sweeps not in ("all", "keyframes"):
+            raise ConfigError(f"sweeps {sweeps!r}: expected all or keyframes", param="sweeps", value=sweeps)
+        backend.net_cfg = {**backend.net_cfg, "build": {**(backend.net_cfg.get("build") or {}), "sweeps": sweeps}}
+        cfg = backend.input_cfg
+    index = NuScenesIndex(dataroot, version)
+    names = resolve_scenes(index, scenes)
+    for name in names:  # every scene checked before anything is written
+        sc = index.scene(name)
+        check_radars(sc.keyframes_only() if cfg.sweeps == "keyframes" else sc)
+    partial = out.with_name(out.name + ".partial")
+    staging = partial / "scenes"
+    manifest = {"net": backend.identity, "input": cfg.to_dict(), "stride": int(stride), "scenes": names,
+                "dataroot": str(Path(dataroot).resolve()), "version": version, "package_version": __version__}
+    mpath = partial / "predict.json"
+    if mpath.exists() and json.loads(mpath.read_text()) != manifest:
+        if not overwrite:
+            raise StoreError(f"{partial}: an unfinished prediction with another net or other parameters is here; "
+                             "rerun it with the same flags, or pass --overwrite to start over")
+        shutil.rmtree(partial)
+    staging.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(partial / "store.zarr")
+    if not mpath.exists():
+        write_json(mpath, manifest, indent=1, sort_keys=True)
+    done = [i for i in range(len(names)) if (staging / f"{i:05d}.npz").exists()]
+    todo = [i for i in range(len(names)) if i not in set(done)]
+    if on_start:
+        on_start(len(names), len(done))
+    t0 = time.time()
+    if workers > 1 and len(todo) > 1:
+        spec = (checkpoint, onnx, device)
+        with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(spec,)) as pool:
+            jobs = ((i, index.scene(names[i]), staging, stride, batch_size, None) for i in todo)
+            for i, n in pool.map(_stage, jobs):
+                on_scene and on_scene(names[i], n)
+    else:
+        for i in todo:
+            _, n = _stage((i, index.scene(names[i]), staging, stride, batch_size, backend))
+            on_scene and on_scene(names[i], n)
+    attrs = {"scenes": names, "net": backend.identity, "input": cfg.to_dict(), "frames": backend.frames,
+             "stride": int(stride), "dataroot": manifest["dataroot"], "version": version,
+             "package_version": __version__}
+    tmp = partial / "store.zarr"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    write_pred_store(tmp, [staging / f"{i:05d}.npz" for i in range(len(names))], attrs, backend.grid)
+    replace_dir(tmp, out)
+    shutil.rmtree(partial, ignore_errors=True)
+    g = open_pred(out)
+    return {"path": str(out), "frames": int(g.attrs["n_frames"]), "scenes": len(names), "K": backend.frames,
+            "backend": backend.name, "seconds": time.time() - t0}

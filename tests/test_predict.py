@@ -1,0 +1,266 @@
+"""occ predict / map / render / export on a tiny synthetic dataroot (2 scenes of 2.5 s) and an
+analytic mapping scene. The net is a random tiny U-Net saved in occnet.train's checkpoint format:
+these tests check plumbing and exact equalities, not accuracy."""
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from labelgen.build import BuildConfig, build_dataset
+from labelgen.errors import StoreError
+from labelgen.grid import FREE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
+from labelgen.raytrace import raytrace
+from labelgen.store import open_store
+from occnet.mapping import MapParams, Mapper, build_maps, map_grid, map_iou
+from occnet.predict import open_pred, predict
+
+REPO = Path(__file__).resolve().parent.parent
+VERSION = "v1.0-synth"
+K = 3
+
+
+def occ(*args, timeout=180) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "cli", *map(str, args)], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def error_line(res) -> str:
+    assert res.returncode == 2, (res.returncode, res.stderr[-2000:])
+    assert "Traceback" not in res.stderr + res.stdout
+    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+    assert len(lines) >= 1 and lines[-1].startswith("error:") and sum(ln.startswith("error:") for ln in lines) == 1, res.stderr
+    return lines[-1]
+
+
+def save_checkpoint(path: Path, store: Path, frames: int = K, seed: int = 0) -> Path:
+    import torch
+    from occnet.model import UNet
+    torch.manual_seed(seed)
+    net = UNet(1, 3, width=2, depth=2)
+    a = open_store(store).attrs.asdict()
+    cfg = {"frames": frames, "grid": a["grid"], "model": net.hparams(), "in_channels": 1, "store": str(store),
+           "store_identity": {"scenes": a["scenes"], "frames": a["frames"], "grid": a["grid"], "build": a["build"]}}
+    torch.save({"model": net.state_dict(), "config": cfg}, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    from labelgen.synth import write_synth
+    d = tmp_path_factory.mktemp("pred")
+    root = write_synth(d / "root", scenes=2, seed=0, duration=2.5)
+    store = d / "store.zarr"
+    build_dataset(root, VERSION, store, BuildConfig(frames=(K,), stride=1, split="test"))
+    ck = save_checkpoint(d / "best.pt", store)
+    pred = d / "pred.zarr"
+    predict(root, VERSION, pred, checkpoint=ck)
+    return {"dir": d, "root": root, "store": store, "ck": ck, "pred": pred}
+
+
+def test_predict_inputs_equal_the_build(world):
+    s, p = open_store(world["store"]), open_pred(world["pred"])
+    assert p.attrs["frames"] == K and p.attrs["scenes"] == s.attrs["scenes"]
+    # same frames (target sweeps with stride 1), same order: scene, channel, time
+    assert np.array_equal(p["frames/token"][:], s["frames/token"][:])
+    assert np.array_equal(p["frames/pose"][:], s["frames/pose"][:])
+    assert np.array_equal(p["inputs"][:], s[f"inputs/k{K}"][:])  # byte-equal network inputs
+    assert np.array_equal(p["points/offsets"][:], s["points/offsets"][:])
+    for f in ("xy", "sensor_xy", "age", "radar"):
+        assert np.array_equal(p[f"points/{f}"][:], s[f"points/{f}"][:]), f
+    q = p["probs"][:]
+    assert q.dtype == np.uint8 and q.shape[1] == 3
+    assert np.abs(q.astype(int).sum(1) - 255).max() <= 2  # quantised probabilities sum to 1 (+- rounding)
+
+
+def test_predict_reads_no_lidar(world, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(world["root"], root)
+    gone = [f for f in root.rglob("*") if f.is_file() and "LIDAR_TOP" in f.name]
+    assert gone
+    for f in gone:
+        f.unlink()
+    out = tmp_path / "pred.zarr"
+    predict(root, VERSION, out, checkpoint=world["ck"])
+    a, b = open_pred(world["pred"]), open_pred(out)
+    for name in ("probs", "inputs", "frames/token", "points/xy"):
+        assert np.array_equal(a[name][:], b[name][:]), name
+
+
+def test_predict_resumes_after_an_interrupt(world, tmp_path):
+    out = tmp_path / "pred.zarr"
+
+    def stop(name, n):
+        raise KeyboardInterrupt
+    with pytest.raises(KeyboardInterrupt):
+        predict(world["root"], VERSION, out, checkpoint=world["ck"], on_scene=stop)
+    assert not out.exists() and len(list((tmp_path / "pred.zarr.partial" / "scenes").glob("*.npz"))) == 1
+    seen = []
+    predict(world["root"], VERSION, out, checkpoint=world["ck"], on_start=lambda total, done: seen.append(done))
+    assert seen == [1] and not (tmp_path / "pred.zarr.partial").exists()
+    a, b = open_pred(world["pred"]), open_pred(out)
+    for name in ("probs", "inputs", "frames/scene", "points/offsets"):
+        assert np.array_equal(a[name][:], b[name][:]), name
+    with pytest.raises(StoreError, match="already exists"):
+        predict(world["root"], VERSION, out, checkpoint=world["ck"])
+
+
+def test_onnx_export_parity_and_predict_without_torch(world, tmp_path):
+    from occnet.export import export_onnx
+    model = tmp_path / "model.onnx"
+    r = export_onnx(world["ck"], model)
+    assert r["n_frames"] > 0 and r["max_abs_diff"] <= 1e-4 and r["opset"] >= 17
+    import onnx
+    m = onnx.load(str(model))
+    assert m.graph.input[0].type.tensor_type.shape.dim[0].dim_param  # dynamic batch axis
+    assert max(o.version for o in m.opset_import if o.domain in ("", "ai.onnx")) >= 17
+    out = tmp_path / "pred_onnx.zarr"
+    code = ("import sys; from cli import app\n"
+            "try:\n    app(sys.argv[1:], standalone_mode=False)\n"
+            "finally:\n    print('TORCH_LOADED' if 'torch' in sys.modules else 'NO_TORCH')\n")
+    res = subprocess.run([sys.executable, "-c", code, "predict", "--dataroot", str(world["root"]), "--version", VERSION,
+                          "--onnx", str(model), "--out", str(out)], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.strip().splitlines()[-1] == "NO_TORCH"
+    a, b = open_pred(world["pred"]), open_pred(out)
+    assert np.array_equal(a["inputs"][:], b["inputs"][:])
+    assert np.abs(a["probs"][:].astype(int) - b["probs"][:].astype(int)).max() <= 1  # one quantisation step
+    assert b.attrs["net"]["backend"] == "onnx"
+
+
+def test_map_all_models_and_evaluate(world, tmp_path):
+    out = tmp_path / "maps"
+    s = build_maps(world["pred"], out, ("net", "delta", "gaussian", "raytrace"), MapParams(res=0.4),
+                   evaluate=world["store"])
+    ev = json.loads((out / "map_eval.json").read_text())
+    assert set(ev["models"]) == {"net", "delta", "gaussian", "raytrace"}
+    for m, r in ev["models"].items():
+        assert r["cells"] > 0 and (r["miou"] is None or 0.0 <= r["miou"] <= 1.0), m
+    name = s and next(iter(s["scenes"]))
+    z = np.load(out / name / "net.npz")
+    assert z["logodds"].dtype == np.float32 and z["classes"].shape == z["logodds"].shape
+    lo_min, lo_max = math.log(0.12 / 0.88), math.log(0.97 / 0.03)
+    assert z["logodds"].min() >= lo_min - 1e-5 and z["logodds"].max() <= lo_max + 1e-5  # clamped
+    assert (out / name / "reference.png").stat().st_size > 0
+    # the reference map scored against itself is perfect
+    ref = np.load(out / name / "reference.npz")["classes"]
+    assert map_iou(ref, ref)["miou"] == 1.0
+
+
+def test_render_writes_a_video(world, tmp_path):
+    from occnet.render import render_scene
+    r = render_scene(world["pred"], None, tmp_path / "drive.mp4", max_frames=4)
+    import imageio.v2 as iio
+    rd = iio.get_reader(r["path"])
+    assert r["format"] == "mp4" and rd.count_frames() == 4 and rd.get_data(0).shape[0] % 16 == 0
+
+
+# ---------------------------------------------------------------- bad input: one line, exit 2, nothing written
+
+def test_bad_inputs(world, tmp_path):
+    bad_ck = tmp_path / "bad.pt"
+    bad_ck.write_bytes(b"not a checkpoint")
+    out = tmp_path / "p.zarr"
+    line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", bad_ck, "--out", out))
+    assert str(bad_ck) in line and "not an occ checkpoint" in line and not out.exists()
+    bad_onnx = tmp_path / "bad.onnx"
+    bad_onnx.write_bytes(b"\x00garbage")
+    line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--onnx", bad_onnx, "--out", out))
+    assert str(bad_onnx) in line and "not an ONNX model" in line and not out.exists()
+    # a dataset store where a prediction store is expected
+    line = error_line(occ("map", "--pred", world["store"], "--out", tmp_path / "maps"))
+    assert "not a prediction store" in line and not (tmp_path / "maps").exists()
+    # a checkpoint for another K than the store it is verified on
+    ck5 = save_checkpoint(tmp_path / "k5.pt", world["store"], frames=5)
+    line = error_line(occ("export", "--checkpoint", ck5, "--out", tmp_path / "m.onnx", "--store", world["store"]))
+    assert "K=5" in line and not (tmp_path / "m.onnx").exists()
+    # a partial prediction of another net is not resumed with this one
+    part = tmp_path / "q.zarr.partial"
+    (part / "scenes").mkdir(parents=True)
+    (part / "predict.json").write_text(json.dumps({"net": {"frames": 5}}))
+    line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", world["ck"],
+                          "--out", tmp_path / "q.zarr"))
+    assert "another net" in line
+
+
+def test_missing_radar_channel(world, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(world["root"], root, symlinks=True)
+    t = root / VERSION
+    cs = {c["token"]: c for c in json.loads((t / "calibrated_sensor.json").read_text())}
+    sensors = {s["token"]: s["channel"] for s in json.loads((t / "sensor.json").read_text())}
+    sd = json.loads((t / "sample_data.json").read_text())
+    kept = [r for r in sd if sensors[cs[r["calibrated_sensor_token"]]["sensor_token"]] != "RADAR_BACK_LEFT"]
+    assert len(kept) < len(sd)
+    (t / "sample_data.json").write_text(json.dumps(kept))
+    out = tmp_path / "p.zarr"
+    line = error_line(occ("predict", "--dataroot", root, "--version", VERSION, "--checkpoint", world["ck"], "--out", out))
+    assert "RADAR_BACK_LEFT" in line and not out.exists() and not (tmp_path / "p.zarr.partial").exists()
+
+
+# ---------------------------------------------------------------- analytic scene: the mapper on a perfect sensor
+
+WALL_X = (35.0, 36.4)       # m, global; spans y in [-15, 15]
+PILLAR, PILLAR_R = np.array([20.0, 0.0]), 1.5
+
+
+def _poses(n=26):
+    """A weaving ego: x 0 -> 10 m, y = 0.5 sin(x), heading along the path; sensor = ego frame."""
+    out = []
+    for x in np.linspace(0.0, 10.0, n):
+        y, dy = 0.5 * math.sin(x), 0.5 * math.cos(x)
+        h = math.atan2(dy, 1.0)
+        p = np.eye(4)
+        p[:2, :2] = [[math.cos(h), -math.sin(h)], [math.sin(h), math.cos(h)]]
+        p[:2, 3] = (x, y)
+        out.append(p)
+    return np.array(out)
+
+
+def _world_obstacle(gxy):
+    wall = (gxy[..., 0] >= WALL_X[0]) & (gxy[..., 0] <= WALL_X[1]) & (np.abs(gxy[..., 1]) <= 15)
+    return wall | (np.hypot(gxy[..., 0] - PILLAR[0], gxy[..., 1] - PILLAR[1]) <= PILLAR_R)
+
+
+def _seg_dist(p, a, b):
+    """Distance of point p (2,) to segments a (N, 2) -> b (M, 2) (all pairs) -> (N, M)."""
+    d = b[None] - a[:, None]
+    t = np.clip(((p - a[:, None]) * d).sum(-1) / np.maximum((d * d).sum(-1), 1e-12), 0, 1)
+    return np.linalg.norm(a[:, None] + t[..., None] * d - p, axis=-1)
+
+
+def test_reference_map_of_an_analytic_scene():
+    sgrid = GridSpec(0.0, 40.0, -12.0, 12.0, 0.4)
+    poses = _poses()
+    xs, ys = sgrid.cell_centers()
+    frames = []
+    for p in poses:  # the perfect sensor: obstacles at cell centres, labelgen's ray trace from the sensor
+        gxy = np.stack([xs, ys], -1) @ p[:2, :2].T + p[:2, 3]
+        frames.append(raytrace(_world_obstacle(gxy).astype(np.uint8), sgrid.origin_cell()))
+    mgrid = map_grid(poses, sgrid, 0.2)
+    m = Mapper(mgrid, sgrid, MapParams(res=0.2))
+    for f, p in zip(frames, poses):
+        m.add(f, p)
+    cls = m.classes()
+    cx, cy = mgrid.cell_centers()
+    # wall: its inside by more than half a sensor cell's diagonal, away from the pillar's shadow on it
+    wall = (cx >= WALL_X[0] + 0.3) & (cx <= WALL_X[1] - 0.3) & (np.abs(cy) >= 4) & (np.abs(cy) <= 8)
+    # road in front: between the path and the pillar, clear of the pillar
+    road = (cx >= 12) & (cx <= 17) & (np.abs(cy) <= 4)
+    # shadow: cells whose line of sight from every pose crosses the pillar shrunk by 0.6 m (rasterisation)
+    ego = poses[:, :2, 3]
+    cand = (cx > PILLAR[0] + PILLAR_R) & (cx < WALL_X[0] - 0.5) & (np.abs(cy) < 4)
+    pts = np.stack([cx[cand], cy[cand]], -1)
+    shadowed = (_seg_dist(PILLAR, ego, pts) < PILLAR_R - 0.6).all(0)
+    shadow = np.zeros_like(cand)
+    shadow[np.flatnonzero(cand.ravel())[shadowed] // cand.shape[1], np.flatnonzero(cand.ravel())[shadowed] % cand.shape[1]] = True
+    for name, region, want in (("wall", wall, OCCUPIED), ("road", road, FREE), ("shadow", shadow, UNOBSERVED)):
+        assert region.sum() >= 50, name
+        assert (cls[region] == want).mean() >= 0.95, (name, (cls[region] == want).mean())
