@@ -22,7 +22,7 @@ RESULTS := results
 TIMES   := $(RESULTS)/timings.jsonl
 REAL    := ../shared/nuscenes-real
 
-.PHONY: setup test all bench clean real train eval report
+.PHONY: setup test all bench clean real train eval report predict maps render export
 
 setup: $(STAMP)
 
@@ -54,7 +54,26 @@ eval: train
 	$(TIMED) eval-net $(TIMES) -- $(OCC) eval --store $(STORE) --checkpoint runs/k20/best.pt --overwrite
 	$(TIMED) eval-frames-sweep $(TIMES) -- $(OCC) eval --store $(STORE) --frames-sweep $(KS) --overwrite
 
-report: eval
+# The net as the sensor model of a mapper: predict the test scenes from radar alone, fuse global maps
+# (net, both ISMs with the parameters eval chose, ray trace) scored against the lidar reference, one video.
+PRED    := data/pred.zarr
+PREDICT ?= --stride 2
+$(PRED)/zarr.json: runs/k20/best.pt
+	$(TIMED) predict $(TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint runs/k20/best.pt --scenes-of $(STORE) --split test --out $(PRED) $(PREDICT) --workers 2 --overwrite
+
+predict: $(PRED)/zarr.json
+
+maps: predict eval
+	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --ism all --evaluate $(STORE) --ism-params $(RESULTS) --overwrite
+
+render: predict
+	$(TIMED) render $(TIMES) -- $(OCC) render --pred $(PRED) --out $(RESULTS)/drive.mp4 --overwrite
+
+# the deployable net: ONNX, checked against torch on the test split (prints the max abs difference)
+export: runs/k20/best.pt
+	$(TIMED) export $(TIMES) -- $(OCC) export --checkpoint runs/k20/best.pt --out runs/k20/model.onnx --store $(STORE) --overwrite
+
+report: eval maps render export
 	$(OCC) report --results $(RESULTS) --store $(STORE) --runs runs
 
 all: setup report
@@ -70,6 +89,7 @@ real: setup
 	else echo "no $(RESULTS)/delta_k20.json: run make all for ISM parameters; evaluating ray tracing only"; \
 	  $(OCC) eval --store data/real.zarr --baseline raytrace --frames 20 --results results-real --overwrite; fi
 	@if [ -f runs/k20/best.pt ]; then $(OCC) eval --store data/real.zarr --checkpoint runs/k20/best.pt --results results-real --overwrite; fi
+	@if [ -f runs/k20/best.pt ]; then $(OCC) predict --dataroot $(REAL) --version v1.0-mini --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out results-real/maps --ism all --evaluate data/real.zarr $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out results-real/drive.mp4 --overwrite; fi
 	$(OCC) show-labels --dataroot $(REAL) --version v1.0-mini --out results-real/labels.png
 	$(OCC) report --results results-real --store data/real.zarr --runs runs
 	@echo "report: results-real/REPORT.md"
@@ -78,5 +98,5 @@ bench: setup
 	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf data/synth data/*.zarr data/*.partial runs results results-real .numba_cache .pytest_cache
+	rm -rf data/synth data/*.zarr model.onnx data/*.partial runs results results-real .numba_cache .pytest_cache
 

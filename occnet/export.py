@@ -46,9 +46,37 @@ def verification_inputs(store, frames: int, grid: GridSpec, split: str = "test",
     return read_frames(g[f"inputs/k{frames}"], idx)
 
 
+def onnx_bytes(tb: TorchBackend) -> bytes:
+    """The serialised ONNX model of a loaded checkpoint: probabilities out, occ metadata in metadata_props."""
+    import onnx
+    import torch
+
+    class Probs(torch.nn.Module):
+        def __init__(self, net):
+            super().__init__()
+            self.net = net
+
+        def forward(self, x):
+            return torch.softmax(self.net(x), 1)
+
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(Probs(tb.model).eval(), (torch.zeros(2, 1, *tb.grid.shape),), buf, dynamo=False,
+                          opset_version=OPSET, input_names=["input"], output_names=["probs"],
+                          dynamic_axes={"input": {0: "batch"}, "probs": {0: "batch"}})
+    m = onnx.load_from_string(buf.getvalue())
+    cfg = {k: tb.net_cfg.get(k) for k in ("frames", "grid", "model", "in_channels", "class_names", "store",
+                                          "store_identity", "build")}
+    for k, v in {"occ_format": ONNX_FORMAT, "occ_config": json.dumps(cfg, default=str),
+                 "occ_checkpoint_sha256": tb.identity["sha256"]}.items():
+        p = m.metadata_props.add()
+        p.key, p.value = k, v
+    return m.SerializeToString()
+
+
 def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames: int = 512, batch_size: int = 32) -> dict:
     """Export `checkpoint` to `out` and verify it; returns {path, max_abs_diff, n_frames, opset}."""
-    import torch
     out = Path(out)
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: already exists; pass --overwrite to replace it")
@@ -59,33 +87,10 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
                           value=str(store))
     x = verification_inputs(store, tb.frames, tb.grid, max_frames=max_frames)
 
-    class Probs(torch.nn.Module):
-        def __init__(self, net):
-            super().__init__()
-            self.net = net
-
-        def forward(self, x):
-            return torch.softmax(self.net(x), 1)
-
-    H, W = tb.grid.shape
-    dummy = torch.zeros(2, 1, H, W)
-    buf = io.BytesIO()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        torch.onnx.export(Probs(tb.model).eval(), (dummy,), buf, dynamo=False, opset_version=OPSET,
-                          input_names=["input"], output_names=["probs"],
-                          dynamic_axes={"input": {0: "batch"}, "probs": {0: "batch"}})
-    import onnx
-    m = onnx.load_from_string(buf.getvalue())
-    cfg = {k: tb.net_cfg.get(k) for k in ("frames", "grid", "model", "in_channels", "class_names", "store",
-                                          "store_identity", "build")}
-    for k, v in {"occ_format": ONNX_FORMAT, "occ_config": json.dumps(cfg),
-                 "occ_checkpoint_sha256": tb.identity["sha256"]}.items():
-        p = m.metadata_props.add()
-        p.key, p.value = k, v
+    blob = onnx_bytes(tb)
     tmp = temp_path(out)
     try:
-        tmp.write_bytes(m.SerializeToString())
+        tmp.write_bytes(blob)
         ob = OnnxBackend(tmp)
         diff = 0.0
         for s in range(0, len(x), batch_size):

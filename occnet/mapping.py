@@ -262,9 +262,8 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
     """Fuse every scene of the prediction store `pred` under each sensor model into out/<scene>/<model>.npz
     (log-odds float32, class uint8, the map grid) and .png; with `evaluate` (a dataset store) also the
     reference map and out/map_eval.json (per model: IoU over the cells the reference observes)."""
-    import json
     import time
-    from labelgen.atomic import atomic_file, write_json
+    from labelgen.atomic import write_json
     from labelgen.errors import ConfigError, StoreError
     from occnet.predict import open_pred, scene_slices
     out = Path(out)
@@ -355,3 +354,36 @@ def _save_map(stem: Path, m: Mapper, scene: str, model: str) -> None:
         np.savez_compressed(f, logodds=m.lo, classes=cls, grid=np.array(list(m.mgrid.params()[:3]), np.float64),
                             shape=np.array(m.mgrid.shape))
     render_png(cls, stem.with_suffix(".png"))
+
+
+def report_section(results_dir) -> list[str]:
+    """REPORT.md lines: 'map mIoU by sensor model' from results_dir/maps/map_eval.json, and the drive video."""
+    import json
+    results_dir = Path(results_dir)
+    L = ["## Map mIoU by sensor model", ""]
+    f = results_dir / "maps" / "map_eval.json"
+    if not f.exists():
+        return L + ["Not run (no `maps/map_eval.json`; run `occ map --evaluate STORE`).", ""]
+    ev = json.loads(f.read_text())
+    p = ev["params"]
+    fmt = (lambda v: "—" if v is None else f"{v:.3f}")
+    L += [f"One global map per scene from all five radars (`occ map`, K={ev['K']}): log-odds accumulation with "
+          f"clamping (hit {p['p_hit']}, miss {p['p_miss']}, clamp {p['p_min']}–{p['p_max']}, {p['res']} m cells), "
+          f"each sensor model's per-frame grid as the measurement. Scored against the reference map, the store's "
+          f"lidar ground-truth grids fused by the same mapper, over the cells the reference observes "
+          f"({len(ev['scenes'])} scenes).", "",
+          "| sensor model | free IoU | occupied IoU | mIoU | cells |", "|---|---|---|---|---|"]
+    for m, r in ev["models"].items():
+        L.append(f"| {m} | {fmt(r['iou']['free'])} | {fmt(r['iou']['occupied'])} | **{fmt(r['miou'])}** | {r['cells']} |")
+    L.append("")
+    pngs = sorted((results_dir / "maps").glob("*/net.png"))
+    if pngs:
+        rel = pngs[0].relative_to(results_dir)
+        L += [f"![net map of {pngs[0].parent.name}]({rel}) ![reference map]({rel.parent / 'reference.png'})", "",
+              "Left: the net's map, right: the lidar reference (white occupied, black free, light gray unobserved; "
+              "global x to the right).", ""]
+    vids = sorted(results_dir.glob("drive.*"))
+    if vids:
+        L += [f"Video of a drive: [{vids[0].name}]({vids[0].name}) (radar clusters, the net's grid of each radar, "
+              f"the fused map growing).", ""]
+    return L

@@ -16,6 +16,7 @@ from labelgen.grid import N_CLASSES
 from labelgen.store import SPLITS
 from occnet.data import class_counts, open_store, split_indices
 from occnet.figures import plot_panels, plot_training
+from occnet.mapping import report_section as map_report_section
 
 # Sless et al. 2019, Table 1: test-set IoU on real nuScenes (100 scenes), ray trace and net with 20 frames.
 PAPER_TABLE1 = {
@@ -310,6 +311,6 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
     L += _table1_section(table, results_dir)
     L += _ordering_section(allres, synthetic=bool(versions) and all(v.startswith("v1.0-synth") for v in versions))
     L += _ism_section(table) + (_breakdown_sections(table) if table else [])
-    L += _frames_section(results_dir) + _panels_section(store, table, results_dir)
+    L += _frames_section(results_dir) + map_report_section(results_dir) + _panels_section(store, table, results_dir)
     L += _training_section(runs_dir, results_dir) + _dataset_or_missing(store) + _times_section(table, results_dir)
     return write_text(results_dir / "REPORT.md", "\n".join(L) + "\n")

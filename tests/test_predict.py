@@ -152,6 +152,9 @@ def test_map_all_models_and_evaluate(world, tmp_path):
     # the reference map scored against itself is perfect
     ref = np.load(out / name / "reference.npz")["classes"]
     assert map_iou(ref, ref)["miou"] == 1.0
+    from occnet.mapping import report_section
+    text = "\n".join(report_section(tmp_path))
+    assert "## Map mIoU by sensor model" in text and all(f"| {m} |" in text for m in ev["models"])
 
 
 def test_render_writes_a_video(world, tmp_path):
