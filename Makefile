@@ -56,8 +56,10 @@ eval: train
 
 # The net as the sensor model of a mapper: predict the test scenes from radar alone, fuse global maps
 # (net, both ISMs with the parameters eval chose, ray trace) scored against the lidar reference, one video.
+# --stride 4 (a target every 4th sweep of each radar; with K=20 each sweep is still in 5 windows) keeps the
+# three stages near 2 min of make all's 20 (measured per scene on a 2-core machine, README).
 PRED    := data/pred.zarr
-PREDICT ?= --stride 2
+PREDICT ?= --stride 4
 $(PRED)/zarr.json: runs/k20/best.pt
 	$(TIMED) predict $(TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint runs/k20/best.pt --scenes-of $(STORE) --split test --out $(PRED) $(PREDICT) --workers 2 --overwrite
 

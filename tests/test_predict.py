@@ -112,6 +112,33 @@ def test_predict_resumes_after_an_interrupt(world, tmp_path):
         predict(world["root"], VERSION, out, checkpoint=world["ck"])
 
 
+def test_predict_resumes_after_kill_9(world, tmp_path):
+    import os
+    import signal
+    import time
+    out = tmp_path / "pred.zarr"
+    args = [sys.executable, "-m", "cli", "predict", "--dataroot", str(world["root"]), "--version", VERSION,
+            "--checkpoint", str(world["ck"]), "--out", str(out)]
+    staging = tmp_path / "pred.zarr.partial" / "scenes"
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        t0 = time.time()
+        while not (staging.is_dir() and any(staging.glob("*.npz"))):
+            assert proc.poll() is None and time.time() - t0 < 120, "predict ended before staging a scene"
+            time.sleep(0.01)
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert not out.exists()
+    res = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    a, b = open_pred(world["pred"]), open_pred(out)
+    for name in ("probs", "inputs", "frames/token", "points/xy"):
+        assert np.array_equal(a[name][:], b[name][:]), name
+
+
 def test_onnx_export_parity_and_predict_without_torch(world, tmp_path):
     from occnet.export import export_onnx
     model = tmp_path / "model.onnx"
@@ -191,6 +218,17 @@ def test_bad_inputs(world, tmp_path):
     line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", world["ck"],
                           "--out", tmp_path / "q.zarr"))
     assert "another net" in line
+
+
+def test_pred_store_of_another_schema(world, tmp_path):
+    other = tmp_path / "other.zarr"
+    shutil.copytree(world["pred"], other)
+    zarr.open_group(str(other), mode="r+").attrs["pred_schema_version"] = 99
+    with pytest.raises(StoreError, match="pred_schema_version 99, expected 1"):
+        open_pred(other)
+    with pytest.raises(StoreError, match="pred_schema_version 99"):
+        build_maps(other, tmp_path / "maps")
+    assert not (tmp_path / "maps").exists()
 
 
 def test_missing_radar_channel(world, tmp_path):
