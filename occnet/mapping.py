@@ -12,8 +12,8 @@ et al. 2013): a cell a frame calls OCCUPIED is a hit, FREE a miss, anything else
 We take OctoMap's defaults, p_hit 0.7, p_miss 0.4, clamp 0.12-0.97: they are the published values
 of a mapper built for noisy range sensors; a miss weighs less than a hit (|logit 0.4| = 0.41 <
 logit 0.7 = 0.85) so a thin obstacle seen now and then survives the free rays of other frames,
-and the clamp bounds how many contrary frames it takes to change a cell (at most
-(logit .97 - logit .12) / 0.41 = 13 misses, 6 hits), so the map follows a changing world. A cell
+and the clamp bounds how many contrary frames it takes to turn a cell from one bound to the other
+((logit .97 - logit .12) / 0.41 = 14 misses, / 0.85 = 7 hits), so the map follows a changing world. A cell
 is OCCUPIED if l > 0, FREE if l < 0, UNOBSERVED if it never got a measurement (or l is exactly 0).
 
 Frames: the global map is a GridSpec over global (x, y), metres, at its own resolution (`map_grid`);
