@@ -411,15 +411,13 @@ def _scene_list(scenes: Optional[str], scenes_of: Optional[Path], split: str):
     """--scenes (count or names) or the scenes of a split of a dataset store."""
     if scenes_of is not None:
         from labelgen.store import open_store
+        from labelgen.errors import ConfigError
         a = open_store(scenes_of).attrs.asdict()
         if split not in a["split"]:
-            from labelgen.errors import ConfigError
-            raise ConfigError(f"--split {split!r}: expected train, val or test")
-        names = a["split"][split]
-        if not names:
-            from labelgen.errors import ConfigError
-            raise ConfigError(f"--split {split}: {scenes_of} has no {split} scenes")
-        return names
+            raise ConfigError(f"split {split!r}: expected train, val or test", param="split", value=split)
+        if not a["split"][split]:
+            raise ConfigError(f"split {split}: {scenes_of} has no {split} scenes", param="split", value=split)
+        return a["split"][split]
     if scenes:
         return int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
     return None
@@ -443,7 +441,6 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
             overwrite: bool = typer.Option(False, help="Replace an existing --out / unfinished prediction.")):
     """Run the net on every target sweep of each radar: per-frame class probabilities, pose and tokens."""
     from occnet.predict import predict as run
-    _missing_dataroot(dataroot, version)
     sel = _scene_list(scenes, scenes_of, split)
     prog = _progress()
     task = prog.add_task("predict scenes", total=None, info="")
@@ -473,13 +470,9 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names (default: all of --pred)."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
     """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update)."""
-    from labelgen.errors import ConfigError
     from occnet.mapping import SENSOR_MODELS, MapParams, build_maps
     models = list(SENSOR_MODELS) if ism == "all" else [m.strip() for m in ism.split(",") if m.strip()]
-    try:
-        params = MapParams(res=res)
-    except ValueError as e:
-        raise ConfigError(f"--res {res}: {e}") from None
+    params = MapParams(res=res)
     prog = _progress()
     task = prog.add_task("map scenes", total=None, info="")
 

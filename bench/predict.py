@@ -15,15 +15,11 @@ os.environ.setdefault("NUMBA_NUM_THREADS", "1")  # before numba is imported: one
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
-import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
-
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
 
 REAL_TIME = 5 * 13.0  # frames/s: five radars at ~13 Hz
 

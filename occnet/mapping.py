@@ -49,10 +49,12 @@ class MapParams:
     res: float = 0.2
 
     def __post_init__(self):
+        from labelgen.errors import ConfigError
         if not (0.0 < self.p_min < self.p_miss < 0.5 < self.p_hit < self.p_max < 1.0):
-            raise ValueError(f"map params {self}: expected 0 < p_min < p_miss < 0.5 < p_hit < p_max < 1")
-        if self.res <= 0:
-            raise ValueError(f"res {self.res}: expected a positive cell size in metres")
+            raise ConfigError(f"p_hit {self.p_hit}, p_miss {self.p_miss}, p_min {self.p_min}, p_max {self.p_max}: "
+                              f"expected 0 < p_min < p_miss < 0.5 < p_hit < p_max < 1", param="p_hit", value=self.p_hit)
+        if not self.res > 0:
+            raise ConfigError(f"res {self.res}: expected a positive cell size in metres", param="res", value=self.res)
 
     def logodds(self) -> tuple[float, float, float, float]:
         return logit(self.p_hit), logit(self.p_miss), logit(self.p_min), logit(self.p_max)
@@ -188,6 +190,7 @@ def default_ism_params(ism: str, params: MapParams = MapParams()):
 
 def scene_classes(g, rows: slice, model: str, ism_params=None, chunk: int = 256) -> np.ndarray:
     """Class grids (n, H, W) uint8 of pred-store frames `rows` under a sensor model, in store order."""
+    from labelgen.store import read_array
     grid = GridSpec.from_dict(g.attrs["grid"])
     k = int(g.attrs["frames"])
     if model not in SENSOR_MODELS:
@@ -197,10 +200,10 @@ def scene_classes(g, rows: slice, model: str, ism_params=None, chunk: int = 256)
     for s in range(rows.start, rows.stop, chunk):
         e = min(s + chunk, rows.stop)
         if model == "net":
-            cls = g["probs"][s:e].argmax(1).astype(np.uint8)
+            cls = read_array(g, "probs", slice(s, e)).argmax(1).astype(np.uint8)
         elif model == "raytrace":
             from occnet.baselines import raytrace_baseline
-            cls = raytrace_baseline(g["inputs"][s:e], grid)
+            cls = raytrace_baseline(read_array(g, "inputs", slice(s, e)), grid)
         else:
             from occnet.baselines import classify_evidence, ism_evidence
             off = off_all[s - rows.start:e - rows.start + 1]
@@ -254,7 +257,8 @@ def reference_scene(store_g, scene: str):
         return None
     a, b = int(idx[0]), int(idx[-1]) + 1  # a scene's frames are consecutive in the store
     order = time_order(store_g["frames/timestamp"][a:b], store_g["frames/channel"][a:b])
-    return ignore_to_unobserved(store_g["labels"][a:b])[order], store_g["frames/pose"][a:b][order]
+    from labelgen.store import read_array
+    return ignore_to_unobserved(read_array(store_g, "labels", slice(a, b)))[order], store_g["frames/pose"][a:b][order]
 
 
 def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), evaluate=None, ism_params=None,
@@ -285,10 +289,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
     ref_g = None
     if evaluate is not None:
         from labelgen.store import open_store
-        try:
-            ref_g = open_store(evaluate)
-        except Exception as e:
-            raise StoreError(str(e)) from None
+        ref_g = open_store(evaluate)
         if not set(names) & set(ref_g.attrs["scenes"]):
             raise StoreError(f"{evaluate}: has none of the prediction store's scenes ({', '.join(names[:3])}, ...)")
     ism_p = {}

@@ -179,7 +179,7 @@ class OnnxBackend(Backend):
 
 def load_backend(checkpoint=None, onnx=None, device: str = "auto", threads: int | None = None) -> Backend:
     if (checkpoint is None) == (onnx is None):
-        raise ConfigError("checkpoint/onnx: expected exactly one of a checkpoint or an ONNX model", param="checkpoint")
+        raise ConfigError("`checkpoint` or `onnx`: expected exactly one of a checkpoint or an ONNX model", param="checkpoint")
     return OnnxBackend(onnx, threads) if onnx is not None else TorchBackend(checkpoint, device, threads)
 
 
@@ -194,11 +194,11 @@ def dequantize(q: np.ndarray) -> np.ndarray:
 
 # ---------------------------------------------------------------- per scene
 
-def check_radars(scene) -> None:
-    """Every radar channel must have sweeps: the map fuses all five."""
+def check_radars(scene, where: str = "") -> None:
+    """Every radar channel must have sweeps: the map fuses all five. where: the dataroot, for the message."""
     missing = [ch for ch in RADAR_CHANNELS if not scene.sweeps.get(ch)]
     if missing:
-        raise DataError(f"scene {scene.name}: no sample_data of radar channel {', '.join(missing)}; "
+        raise DataError(f"{where + ': ' if where else ''}scene {scene.name}: no sample_data of radar channel {', '.join(missing)}; "
                         f"expected all of {', '.join(RADAR_CHANNELS)}")
 
 
@@ -376,7 +376,7 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
     names = resolve_scenes(index, scenes)
     for name in names:  # every scene checked before anything is written
         sc = index.scene(name)
-        check_radars(sc.keyframes_only() if cfg.sweeps == "keyframes" else sc)
+        check_radars(sc.keyframes_only() if cfg.sweeps == "keyframes" else sc, f"{index.dataroot / version}")
     partial = out.with_name(out.name + ".partial")
     staging = partial / "scenes"
     manifest = {"net": backend.identity, "input": cfg.to_dict(), "stride": int(stride), "scenes": names,

@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.atomic import temp_path
-from labelgen.grid import FREE, IGNORE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
+from labelgen.grid import LABEL_COLORS, RADAR_CHANNELS, GridSpec
 
-# report.GRAY: white occupied, black free, light gray unobserved, dark gray ignore (0..1 -> 0..255)
-CLASS_RGB = {OCCUPIED: (255, 255, 255), FREE: (0, 0, 0), UNOBSERVED: (191, 191, 191), IGNORE: (89, 89, 89)}
+# the report's colours (labelgen.grid.LABEL_COLORS gray levels 0..1 -> 0..255)
+CLASS_RGB = {c: (int(round(v * 255)),) * 3 for c, v in LABEL_COLORS.items()}
 RADAR_RGB = ((255, 80, 80), (80, 200, 80), (80, 140, 255), (240, 200, 60), (200, 90, 230))  # one per channel
 
 
@@ -63,8 +63,9 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
     """Write the video of `scene` of the prediction store `pred` to `out` (.mp4, or .gif when no encoder)."""
     from labelgen.errors import ConfigError, StoreError
     from occnet.mapping import Mapper, MapParams, map_grid, time_order
+    from labelgen.store import read_array
     from occnet.predict import open_pred, scene_slices
-    from labelgen.nuscenes_io import invert_transform
+    from labelgen.geometry import invert_transform
     out = Path(out)
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: already exists; pass --overwrite to replace it")
@@ -78,7 +79,7 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
         raise ConfigError(f"scene {scene!r}: not in {pred} (it has {', '.join(list(slices)[:5])})", param="scene", value=scene)
     rows = slices[scene]
     grid = GridSpec.from_dict(g.attrs["grid"])
-    cls = g["probs"][rows].argmax(1).astype(np.uint8)
+    cls = read_array(g, "probs", rows).argmax(1).astype(np.uint8)
     poses, ts, ch = g["frames/pose"][rows], g["frames/timestamp"][rows], g["frames/channel"][rows]
     off = g["points/offsets"][rows.start:rows.stop + 1]
     a0 = int(off[0])
