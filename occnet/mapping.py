@@ -377,6 +377,11 @@ def report_section(results_dir) -> list[str]:
     for m, r in ev["models"].items():
         L.append(f"| {m} | {fmt(r['iou']['free'])} | {fmt(r['iou']['occupied'])} | **{fmt(r['miou'])}** | {r['cells']} |")
     L.append("")
+    for m, q in (ev.get("ism_params") or {}).items():
+        L.append(f"- {m} ISM per frame: p_occ {q['p_occ']:.3f}, p_free {q['p_free']:.3f}, thresholds t_occ "
+                 f"{q['t_occ']:.4g} / t_free {q['t_free']:.4g}" + (f", sigma_r {q['sigma_r']} m, sigma_theta "
+                 f"{q['sigma_theta_deg']} deg" if q.get("sigma_r") else ""))
+    L.append("")
     pngs = sorted((results_dir / "maps").glob("*/net.png"))
     if pngs:
         rel = pngs[0].relative_to(results_dir)
