@@ -337,8 +337,20 @@ _WORKER: dict = {}
 
 
 def _worker_init(spec):
-    checkpoint, onnx, device = spec
-    _WORKER["backend"] = load_backend(checkpoint, onnx, device, threads=1)
+    checkpoint, onnx, device, sweeps = spec
+    _WORKER["backend"] = with_sweeps(load_backend(checkpoint, onnx, device, threads=1), sweeps)
+
+
+def with_sweeps(backend: Backend, sweeps: str | None) -> Backend:
+    """The backend with its input made from all sweeps or keyframes only (None: as its training store)."""
+    if sweeps is None:
+        return backend
+    if sweeps not in ("all", "keyframes"):
+        raise ConfigError(f"sweeps {sweeps!r}: expected all or keyframes", param="sweeps", value=sweeps)
+    backend.net_cfg = {**backend.net_cfg, "build": {**(backend.net_cfg.get("build") or
+                                                       (backend.net_cfg.get("store_identity") or {}).get("build") or {}),
+                                                    "sweeps": sweeps}}
+    return backend
 
 
 def _stage(args):
@@ -365,13 +377,8 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
         raise ConfigError(f"workers {workers}: expected at least 1", param="workers", value=workers)
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: prediction store already exists; pass --overwrite to replace it")
-    backend = load_backend(checkpoint, onnx, device, threads)
+    backend = with_sweeps(load_backend(checkpoint, onnx, device, threads), sweeps)
     cfg = backend.input_cfg
-    if sweeps is not None:
-        if sweeps not in ("all", "keyframes"):
-            raise ConfigError(f"sweeps {sweeps!r}: expected all or keyframes", param="sweeps", value=sweeps)
-        backend.net_cfg = {**backend.net_cfg, "build": {**(backend.net_cfg.get("build") or {}), "sweeps": sweeps}}
-        cfg = backend.input_cfg
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
     for name in names:  # every scene checked before anything is written
@@ -397,7 +404,7 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
         on_start(len(names), len(done))
     t0 = time.time()
     if workers > 1 and len(todo) > 1:
-        spec = (checkpoint, onnx, device)
+        spec = (checkpoint, onnx, device, sweeps)
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(spec,)) as pool:
             jobs = ((i, index.scene(names[i]), staging, stride, batch_size, None) for i in todo)
             for i, n in pool.map(_stage, jobs):

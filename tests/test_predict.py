@@ -80,6 +80,17 @@ def test_predict_inputs_equal_the_build(world):
     assert np.abs(q.astype(int).sum(1) - 255).max() <= 2  # quantised probabilities sum to 1 (+- rounding)
 
 
+def test_predict_keyframes_with_two_workers_equals_a_keyframe_build(world, tmp_path):
+    store = tmp_path / "kf.zarr"
+    build_dataset(world["root"], VERSION, store, BuildConfig(frames=(K,), stride=1, split="test", sweeps="keyframes"))
+    out = tmp_path / "pred.zarr"
+    predict(world["root"], VERSION, out, checkpoint=world["ck"], sweeps="keyframes", workers=2)
+    s, p = open_store(store), open_pred(out)
+    assert p.attrs["input"]["sweeps"] == "keyframes" and p["inputs"].shape[0] == s["labels"].shape[0] > 0
+    assert np.array_equal(p["frames/token"][:], s["frames/token"][:])
+    assert np.array_equal(p["inputs"][:], s[f"inputs/k{K}"][:])
+
+
 def test_predict_reads_no_lidar(world, tmp_path):
     root = tmp_path / "root"
     shutil.copytree(world["root"], root)
