@@ -42,8 +42,8 @@ def verification_inputs(store, frames: int, grid: GridSpec, split: str = "test",
     if idx.size == 0:
         idx = np.arange(len(sp))
     idx = idx[:max_frames]
-    from occnet.evaluate import read_frames
-    return read_frames(g[f"inputs/k{frames}"], idx)
+    from occnet.data import read_frames
+    return read_frames(g, f"inputs/k{frames}", idx)
 
 
 def onnx_bytes(tb: TorchBackend) -> bytes:

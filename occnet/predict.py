@@ -104,17 +104,14 @@ class TorchBackend(Backend):
 
     def __init__(self, checkpoint, device: str = "auto", threads: int | None = None):
         import torch  # only here: the onnx path must not import torch
-        from occnet.model import UNet
+        from occnet.model import load_model
         path = Path(checkpoint)
         if not path.is_file():
             raise StoreError(f"{path}: checkpoint not found (train one with `occ train`)")
         if threads:
             torch.set_num_threads(int(threads))
         try:
-            ck = torch.load(path, map_location="cpu", weights_only=False)
-            cfg = ck["config"]
-            model = UNet(**cfg["model"])
-            model.load_state_dict(ck["model"])
+            model, cfg = load_model(path)
         except Exception as e:  # a truncated file, another pickle, a state dict of another net
             raise StoreError(f"{path}: not an occ checkpoint ({type(e).__name__}: {str(e)[:120]})") from None
         if model.in_channels != int(cfg.get("in_channels", 1)) or model.n_classes != len(CLASS_NAMES):
