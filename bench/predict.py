@@ -33,8 +33,8 @@ def make_checkpoint(path: Path, frames: int, width: int, depth: int) -> Path:
     net = UNet(1, 3, width=width, depth=depth)
     cfg = {"frames": frames, "grid": DEFAULT_GRID.to_dict(), "model": net.hparams(), "in_channels": 1,
            "build": BuildConfig(frames=(frames,)).to_dict()}
-    torch.save({"model": net.state_dict(), "config": cfg}, path)
-    return path
+    from occnet.checkpoint import save_checkpoint
+    return save_checkpoint({"model": net.state_dict(), "config": cfg}, path)
 
 
 def main(argv=None):

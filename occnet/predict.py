@@ -112,6 +112,8 @@ class TorchBackend(Backend):
             torch.set_num_threads(int(threads))
         try:
             model, cfg = load_model(path)
+        except StoreError:  # not loadable, or weights that do not match their digest: its own line
+            raise
         except Exception as e:  # a truncated file, another pickle, a state dict of another net
             raise StoreError(f"{path}: not an occ checkpoint ({type(e).__name__}: {str(e)[:120]})") from None
         if model.in_channels != int(cfg.get("in_channels", 1)) or model.n_classes != len(CLASS_NAMES):

@@ -48,8 +48,8 @@ def save_checkpoint(path: Path, store: Path, frames: int = K, seed: int = 0) -> 
     a = open_store(store).attrs.asdict()
     cfg = {"frames": frames, "grid": a["grid"], "model": net.hparams(), "in_channels": 1, "store": str(store),
            "store_identity": {"scenes": a["scenes"], "frames": a["frames"], "grid": a["grid"], "build": a["build"]}}
-    torch.save({"model": net.state_dict(), "config": cfg}, path)
-    return path
+    from occnet.checkpoint import save_checkpoint as save
+    return save({"model": net.state_dict(), "config": cfg}, path)
 
 
 @pytest.fixture(scope="module")
@@ -210,7 +210,7 @@ def test_bad_inputs(world, tmp_path):
     bad_ck.write_bytes(b"not a checkpoint")
     out = tmp_path / "p.zarr"
     line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", bad_ck, "--out", out))
-    assert str(bad_ck) in line and "not an occ checkpoint" in line and not out.exists()
+    assert str(bad_ck) in line and "cannot load checkpoint" in line and not out.exists()
     bad_onnx = tmp_path / "bad.onnx"
     bad_onnx.write_bytes(b"\x00garbage")
     line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--onnx", bad_onnx, "--out", out))
