@@ -225,3 +225,56 @@ def test_target_indices():
     assert target_indices(8, 5, 1) == [4, 5, 6, 7]
     assert target_indices(3, 1, 1) == [0, 1, 2]
     assert target_indices(0, 1, 1) == []
+
+
+# ---------------------------------------------------------------- keyframe windows (--sweeps keyframes)
+
+def test_keyframes_window_holds_only_keyframes_warped_by_their_poses():
+    """A radar at 12 Hz with every 6th sweep a keyframe (2 Hz), the ego driving 10 m/s and yawing
+    3 deg per sweep. Each sweep sees the static point P_GLOBAL and one tag point 0.1 m x its sweep
+    index east of it, so each warped tag says which sweep it came from.
+    A keyframes-only K = 3 window of the last keyframe must hold exactly keyframes 36, 42, 48 (ages
+    2, 1, 0), and every point must sit where the target pose puts it (computed here by hand)."""
+    from labelgen.build import BuildConfig, _window
+    from labelgen.nuscenes_io import Scene
+
+    sx, sy, syaw = 3.4, 0.6, math.radians(20)  # RADAR_TO_EGO
+    sws, raw = [], {}
+    for i in range(49):
+        ex, ey, eyaw = 100 + 10 / 12 * i, 30.0, math.radians(3 * i)
+        sw = Sweep(token=f"r{i}", channel="RADAR_FRONT", timestamp=83_333 * i, path=Path("/nonexistent"),
+                   is_key_frame=i % 6 == 0, sample_token=f"s{i // 6}", sensor_to_ego=RADAR_TO_EGO,
+                   ego_to_global=T(ex, ey, 0.0, yaw=eyaw))
+        sws.append(sw)
+        tag = P_GLOBAL + np.array([0.1 * i, 0.0, 0.0])
+        loc = [in_sensor(sw, p) for p in (P_GLOBAL, tag)]
+        raw[sw.token] = clusters([{"x": p[0], "y": p[1], "z": p[2]} for p in loc])
+    scene = Scene("analytic", "tok", "", "", {"RADAR_FRONT": sws})
+    kf = scene.keyframes_only()
+    assert [s.token for s in kf.sweeps["RADAR_FRONT"]] == [f"r{i}" for i in range(0, 49, 6)]
+    assert target_indices(len(kf.sweeps["RADAR_FRONT"]), 3, 1) == [2, 3, 4, 5, 6, 7, 8]
+
+    cfg = BuildConfig(frames=(1, 3), stride=1, sweeps="keyframes")
+    window = _window(kf, 0, 8, cfg, raw)
+    assert [(age, sw.token) for age, _, sw, _ in window] == [(2, "r36"), (1, "r42"), (0, "r48")]
+    assert all(sw.is_key_frame for _, _, sw, _ in window)
+
+    target = kf.sweeps["RADAR_FRONT"][-1]
+    wp = window_points(window, target, RadarParams())
+
+    def by_hand(p):  # global -> ego_t -> sensor_t with explicit trigonometry (ego at sweep 48)
+        ex, ey, eyaw = 100 + 10 / 12 * 48, 30.0, math.radians(3 * 48)
+        dx, dy = p[0] - ex, p[1] - ey
+        xe, ye = math.cos(eyaw) * dx + math.sin(eyaw) * dy, -math.sin(eyaw) * dx + math.cos(eyaw) * dy
+        xe, ye = xe - sx, ye - sy
+        return math.cos(syaw) * xe + math.sin(syaw) * ye, -math.sin(syaw) * xe + math.cos(syaw) * ye
+
+    exp = np.array([by_hand(p) for i in (36, 42, 48) for p in (P_GLOBAL, P_GLOBAL + [0.1 * i, 0.0, 0.0])])
+    np.testing.assert_allclose(wp.xy, exp, atol=1e-4)
+    assert wp.age.tolist() == [2, 2, 1, 1, 0, 0]
+    # the static point lands in one cell for K = 3; K = 1 holds the target keyframe only
+    grids = input_grids(wp, [1, 3])
+    assert np.array_equal(grids[3], rasterize(exp)) and np.array_equal(grids[1], rasterize(exp[4:]))
+    assert len({tuple(c) for c in np.array(DEFAULT_GRID.to_cells(exp[0::2].astype(np.float64))[:2]).T}) == 1
+    # the same target in the all-sweeps chain (index 48) has sweeps 46, 47, 48: not keyframes
+    assert [sw.token for _, _, sw, _ in _window(scene, 0, 48, cfg, raw)] == ["r46", "r47", "r48"]
