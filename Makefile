@@ -81,24 +81,41 @@ report: eval maps render export
 all: setup report
 	@echo "report: $(RESULTS)/REPORT.md"
 
-# The same pipeline on the one real nuScenes scene (keyframes only): every frame is a test frame.
-# One scene has no val split: the ISMs take the parameters chosen on the synthetic val split
-# (results/ from `make all`); without them only ray tracing is evaluated.
-real: setup
-	$(OCC) build-dataset --dataroot $(REAL) --version v1.0-mini --out data/real.zarr --frames 1,5,10,20 --split test --overwrite
-	@if [ -f $(RESULTS)/delta_k20.json ] && [ -f $(RESULTS)/gaussian_k20.json ]; then \
-	  $(OCC) eval --store data/real.zarr --baseline all --frames 20 --results results-real --ism-params $(RESULTS) --overwrite; \
-	else echo "no $(RESULTS)/delta_k20.json: run make all for ISM parameters; evaluating ray tracing only"; \
-	  $(OCC) eval --store data/real.zarr --baseline raytrace --frames 20 --results results-real --overwrite; fi
-	@if [ -f runs/k20/best.pt ]; then $(OCC) eval --store data/real.zarr --checkpoint runs/k20/best.pt --results results-real --overwrite; fi
-	@if [ -f runs/k20/best.pt ]; then $(OCC) predict --dataroot $(REAL) --version v1.0-mini --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out results-real/maps --ism all --evaluate data/real.zarr $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out results-real/drive.mp4 --overwrite; fi
-	$(OCC) show-labels --dataroot $(REAL) --version v1.0-mini --out results-real/labels.png
-	$(OCC) report --results results-real --store data/real.zarr --runs runs
-	@echo "report: results-real/REPORT.md"
+# The real scene's regime: nuScenes keyframe extracts have radar and lidar at 2 Hz only, so the nets
+# and the ISM parameters for `make real` come from a keyframes-only build of make all's synthetic
+# dataroot (K counts keyframes: K = 3 is 1.5 s, the paper's span). Nothing of the real scene trains
+# or tunes anything: every real frame (stride 1) is a test frame.
+REAL_KS     ?= 1,3,5,10
+REAL_EPOCHS ?= 3
+KF_STRIDE   ?= 1
+KF_STORE    := data/synth-kf.zarr
+KF_RUNS     := runs-kf
+KF_RESULTS  := results-kf
+REAL_STORE  := data/real.zarr
+REAL_OUT    := results-real
+REAL_TIMES  := $(REAL_OUT)/timings.jsonl
+
+$(KF_STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
+	@rm -f $(REAL_TIMES)
+	$(TIMED) build-synth-keyframes $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(KF_STORE) --sweeps keyframes --frames $(REAL_KS) --stride $(KF_STRIDE) $(SPLIT) --workers 2 --overwrite
+
+$(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
+	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --frames $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) --overwrite
+
+real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
+	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --frames $(REAL_KS) --stride 1 --split test --overwrite
+	@set -e; for k in $(subst $(comma), ,$(REAL_KS)); do \
+	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --baseline all --frames $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
+	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --baseline all --frames $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \
+	done
+	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --ism all --evaluate $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
+	v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
+	$(OCC) report-real --results $(REAL_OUT) --store $(REAL_STORE) --frames $(REAL_KS) --synth-results $(KF_RESULTS)
+	@echo "report: $(REAL_OUT)/REPORT.md"
 
 bench: setup
 	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
 
 clean:
-	rm -rf data/synth data/*.zarr model.onnx data/*.partial runs results results-real .numba_cache .pytest_cache
+	rm -rf data/synth data/*.zarr model.onnx data/*.partial runs runs-kf results results-kf results-real .numba_cache .pytest_cache
 

@@ -255,6 +255,14 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
     console.print(f"built {out} in {s['seconds']:.1f} s")
 
 
+@app.command("dataroot-version")
+@user_errors(interrupted="interrupted")
+def dataroot_version(dataroot: Path = typer.Argument(..., help="A nuScenes-format dataroot.")):
+    """Print the dataroot's version folder (v1.0-mini, v1.0-trainval, ...): the one holding the tables."""
+    from labelgen.nuscenes_io import find_version
+    out_console.print(find_version(dataroot))
+
+
 @app.command()
 @user_errors(interrupted="interrupted", flags={"store": ""})  # a positional argument: no flag
 def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset.")):
@@ -527,6 +535,26 @@ def export(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A tra
     r = export_onnx(checkpoint, out, store=store, overwrite=overwrite, max_frames=max_frames)
     console.print(f"wrote {r['path']} (opset {r['opset']}); onnxruntime vs torch on {r['n_frames']} frames of "
                   f"{r['store']}: max abs probability difference {r['max_abs_diff']:.2e} (tolerance {r['tolerance']:g})")
+
+
+@app.command("report-real")
+@user_errors(interrupted="interrupted; REPORT.md was not updated")
+def report_real(results: Path = typer.Option(Path("results-real"), help="Results of `occ eval` on the real store."),
+                store: Path = typer.Option(Path("data/real.zarr"), help="The real scene's store (all frames test)."),
+                frames: str = typer.Option("1,3,5,10", help="The K values to tabulate (keyframes)."),
+                synth_results: Optional[Path] = typer.Option(None, help="Results of the same methods on the synthetic "
+                                                             "keyframe store, shown for context.")):
+    """Write RESULTS/REPORT.md for a real scene: per-class IoU and mIoU of every method at every K (in
+    keyframes and seconds), whether the net beats every baseline, and each method's confusion matrix."""
+    from labelgen.nuscenes_io import DataError
+    from labelgen.store import open_store
+    from occnet.real_report import write_real_report
+    ks = _parse_ints("--frames", frames)
+    if not results.is_dir():
+        raise DataError(f"--results {results}: results folder does not exist; run `occ eval --results {results}` first")
+    open_store(store)
+    path = write_real_report(results, store, ks, synth_results=synth_results)
+    console.print(f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -1,8 +1,15 @@
 """Realism check: sensor statistics of a synthetic dataroot against the real reference scene.
 
 Usage: python bench/synth_stats.py [--dataroot DIR --version v1.0-synth] [--real DIR] [--scenes N]
+                                   [--synth-store S.zarr] [--real-store R.zarr]
 Without --dataroot, generates N (default 2) synthetic 20 s scenes into a temporary folder.
 Statistics are over keyframes for both (the reference scene has keyframes only).
+
+Then the label-statistics coverage table: per range band (0-30, 30-60, 60-86 m) the real scene's
+fractions of free / occupied / unobserved cells against the 10th-90th percentiles of the synthetic
+scenes' (labelgen.label_stats). Both come from keyframe-only builds at stride 1 (the real scene's
+regime): the given stores (e.g. make real's data/synth-kf.zarr and data/real.zarr), else ones built
+here from the dataroots. Percentiles over 2 scenes say little: pass --dataroot data/synth or a store.
 """
 from __future__ import annotations
 
@@ -12,7 +19,31 @@ import tempfile
 import time
 from pathlib import Path
 
-from labelgen.synth import compare_stats, synth_stats, write_synth  # noqa: E402
+from labelgen.build import BuildConfig, build_dataset
+from labelgen.grid import GridSpec
+from labelgen.label_stats import coverage_rows, scene_band_fractions
+from labelgen.store import open_store
+from labelgen.synth import compare_stats, synth_stats, write_synth
+
+
+def keyframe_store(root: Path, version: str, out: Path, split: str) -> Path:
+    """A keyframes-only, stride-1 build (K = 1): the labels of every keyframe target."""
+    build_dataset(root, version, out, BuildConfig(frames=(1,), stride=1, sweeps="keyframes", split=split), workers=2)
+    return out
+
+
+def print_coverage(synth_store: Path, real_store: Path) -> int:
+    gs, gr = open_store(synth_store), open_store(real_store)
+    grid = GridSpec.from_dict(gs.attrs["grid"])
+    syn, real = scene_band_fractions(gs, grid), scene_band_fractions(gr, grid)
+    rows = coverage_rows(syn, real)
+    print(f"\nlabel coverage: real {', '.join(real)} vs {len(syn)} synthetic scenes (keyframe targets, stride 1)")
+    print(f"{'band (m)':<10} {'class':<11} {'real':>7} {'synth p10':>10} {'median':>8} {'p90':>7}  inside")
+    for r in rows:
+        print(f"{r['band']:<10} {r['class']:<11} {r['real']:>7.3f} {r['p_lo']:>10.3f} {r['synth_median']:>8.3f} "
+              f"{r['p_hi']:>7.3f}  {'yes' if r['inside'] else 'NO'}")
+    print(f"covered: {sum(r['inside'] for r in rows)} of {len(rows)}")
+    return 0
 
 
 def main() -> int:
@@ -23,6 +54,8 @@ def main() -> int:
     ap.add_argument("--real-version", default="v1.0-mini")
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--synth-store", type=Path, help="keyframe store of the synthetic scenes (default: build one)")
+    ap.add_argument("--real-store", type=Path, help="keyframe store of the real scene (default: build one)")
     args = ap.parse_args()
     if not (args.real / args.real_version).is_dir():
         print(f"{args.real / args.real_version}: reference scene not found; pass --real")
@@ -36,11 +69,14 @@ def main() -> int:
             print(f"generated {args.scenes} x 20 s scenes in {dt:.1f} s ({dt / args.scenes:.1f} s per scene)")
         synth = synth_stats(root, args.version)
         real = synth_stats(args.real, args.real_version)
-    print(f"synth: {synth['n_lidar_sweeps']} lidar / {synth['n_radar_sweeps']} radar keyframe sweeps; "
-          f"real: {real['n_lidar_sweeps']} / {real['n_radar_sweeps']}")
-    print(f"{'quantity':<40} {'synth':>10} {'real':>10} {'ratio':>7}")
-    for name, s, r, ratio in compare_stats(synth, real):
-        print(f"{name:<40} {s:>10.3f} {r:>10.3f} {ratio:>7.2f}")
+        print(f"synth: {synth['n_lidar_sweeps']} lidar / {synth['n_radar_sweeps']} radar keyframe sweeps; "
+              f"real: {real['n_lidar_sweeps']} / {real['n_radar_sweeps']}")
+        print(f"{'quantity':<40} {'synth':>10} {'real':>10} {'ratio':>7}")
+        for name, s, r, ratio in compare_stats(synth, real):
+            print(f"{name:<40} {s:>10.3f} {r:>10.3f} {ratio:>7.2f}")
+        sstore = args.synth_store or keyframe_store(root, args.version, Path(tmp) / "synth-kf.zarr", "random")
+        rstore = args.real_store or keyframe_store(args.real, args.real_version, Path(tmp) / "real.zarr", "test")
+        print_coverage(sstore, rstore)
     return 0
 
 

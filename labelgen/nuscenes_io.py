@@ -212,6 +212,19 @@ class Scene:
                      {ch: sw for ch, sw in kept.items() if sw}, list(self.boxes))
 
 
+def find_version(dataroot) -> str:
+    """The one version folder (v1.0-mini, v1.0-trainval, ...) of a dataroot: the sub-folder that
+    holds the tables (scene.json). DataError when there is none, or several to choose from."""
+    root = Path(dataroot)
+    if not root.is_dir():
+        raise DataError(f"{root}: dataroot does not exist")
+    found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
+    if len(found) != 1:
+        raise DataError(f"{root}: expected one version folder holding scene.json, found "
+                        f"{', '.join(found) if found else 'none'}" + ("; pass the version explicitly" if found else ""))
+    return found[0]
+
+
 class NuScenesIndex:
     """The tables of one dataroot/version, read once and indexed by token."""
 

@@ -249,3 +249,20 @@ def test_lidar_size_not_multiple_of_20(tmp_path, delta):
 
 def test_lidar_directory_raises(tmp_path):
     _raises_naming(tmp_path, read_lidar, tmp_path)
+
+
+def test_find_version_from_the_table_folder(tmp_path):
+    from labelgen.nuscenes_io import find_version
+    assert find_version(REAL) == "v1.0-mini"
+    (tmp_path / "maps").mkdir()
+    (tmp_path / "v1.0-trainval").mkdir()  # a folder without tables is not a version
+    with pytest.raises(DataError, match="found none"):
+        find_version(tmp_path)
+    (tmp_path / "v1.0-trainval" / "scene.json").write_text("[]")
+    assert find_version(tmp_path) == "v1.0-trainval"
+    (tmp_path / "v1.0-test").mkdir()
+    (tmp_path / "v1.0-test" / "scene.json").write_text("[]")
+    with pytest.raises(DataError, match="v1.0-test, v1.0-trainval; pass the version"):
+        find_version(tmp_path)
+    with pytest.raises(DataError, match="does not exist"):
+        find_version(tmp_path / "nope")

@@ -1,0 +1,70 @@
+"""labelgen.label_stats (label fractions per range band, coverage) and occnet.real_report."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fake_store import make_fake_store
+from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, UNOBSERVED
+from labelgen.label_stats import band_fractions, bands, coverage_rows
+from labelgen.store import open_store
+
+
+def test_band_rows_follow_cell_centres():
+    got = {name: np.flatnonzero(rows) for name, rows in bands(DEFAULT_GRID)}
+    # 0.4 m rows from x = 0: centres (r + 0.5) * 0.4, so row 74 (29.8 m) is the last below 30 m
+    assert list(got) == ["0-30", "30-60", "60-86"]
+    assert (got["0-30"][[0, -1]].tolist(), got["30-60"][[0, -1]].tolist(), got["60-86"][[0, -1]].tolist()) == \
+        ([0, 74], [75, 149], [150, 214])
+
+
+def test_band_fractions_exact():
+    lab = np.full((2,) + DEFAULT_GRID.shape, IGNORE, np.uint8)
+    lab[:, :75] = FREE
+    lab[:, 75:150, :10] = OCCUPIED
+    lab[:, 75:150, 10:] = UNOBSERVED
+    lab[1, 150:] = FREE  # one of the two frames is free far out
+    f = band_fractions(lab, DEFAULT_GRID)
+    assert f["0-30"] == {"free": 1.0, "occupied": 0.0, "unobserved": 0.0, "ignore": 0.0}
+    assert f["30-60"] == {"free": 0.0, "occupied": 0.2, "unobserved": 0.8, "ignore": 0.0}
+    assert f["60-86"] == {"free": 0.5, "occupied": 0.0, "unobserved": 0.0, "ignore": 0.5}
+
+
+def test_coverage_rows_percentiles_and_inside():
+    def fr(free):
+        return {"0-30": {"free": free, "occupied": 0.1, "unobserved": 1 - free - 0.1, "ignore": 0.0}}
+    synth = {f"s{i}": fr(i / 10) for i in range(10)}  # free 0.0 .. 0.9
+    rows = coverage_rows(synth, {"real": fr(0.5)})
+    r = {x["class"]: x for x in rows}
+    assert r["free"]["p_lo"] == pytest.approx(0.09) and r["free"]["p_hi"] == pytest.approx(0.81)
+    assert r["free"]["inside"] and r["occupied"]["inside"]
+    assert not coverage_rows(synth, {"real": fr(0.85)})[0]["inside"]
+
+
+def test_verdict_states_both_questions_from_the_numbers():
+    from occnet.real_report import verdict
+
+    def r(v):
+        return {"miou": v}
+    res = {"delta": {1: r(0.30), 3: r(0.33), 10: r(0.36)}, "gaussian": {1: r(0.31), 3: r(0.34), 10: r(0.35)},
+           "raytrace": {1: r(0.10), 3: r(0.20), 10: r(0.25)}, "net": {1: r(0.32), 3: r(0.35), 10: r(0.30)}}
+    lines = verdict(res, [1, 3, 10])
+    assert lines[0] == "- K = 3: net 0.350 vs best baseline gaussian 0.340: **yes** (+0.010)."
+    assert lines[1] == "- K = 10, where the best baseline (delta) peaks: net 0.300 vs best baseline delta 0.360: **no** (-0.060)."
+    assert verdict({"delta": res["delta"]}, [1, 3, 10]) == ["Not answerable: baseline or net results are missing."]
+
+
+def test_real_report_from_measured_results(tmp_path):
+    from occnet.evaluate import evaluate_baseline
+    from occnet.real_report import keyframe_period_s, write_real_report
+    store = make_fake_store(tmp_path / "s.zarr", n_frames=40, frames=(1, 3))
+    res = tmp_path / "res"
+    got = {k: evaluate_baseline(store, "raytrace", k, res)["miou"] for k in (1, 3)}
+    assert keyframe_period_s(store) == pytest.approx(0.075)  # the fake store's sweeps are 75 ms apart
+    text = write_real_report(res, store, [1, 3]).read_text()
+    assert f"| Ray trace | {got[1]:.3f} | {got[3]:.3f} |" in text
+    assert "K=3 (0.2 s)" in text and "Not answerable" in text
+    assert "**Ray trace, K=1 (0.1 s)**" in text and "| true \\ predicted | free | occupied | unobserved | cells |" in text
+    assert "| Delta ISM | - | - |" in text  # a missing result is shown as missing, never filled in
+    g = open_store(store)
+    assert g["labels"].shape[0] == 40
