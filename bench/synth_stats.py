@@ -7,7 +7,7 @@ Statistics are over keyframes for both (the reference scene has keyframes only).
 
 Then the label-statistics coverage table: per range band (0-30, 30-60, 60-86 m) the real scene's
 fractions of free / occupied / unobserved cells against the 10th-90th percentiles of the synthetic
-scenes' (labelgen.label_stats). Both come from keyframe-only builds at stride 1 (the real scene's
+scenes' (labelgen.store_stats). Both come from keyframe-only builds at stride 1 (the real scene's
 regime): the given stores (e.g. make real's data/synth-kf.zarr and data/real.zarr), else ones built
 here from the dataroots. Percentiles over 2 scenes say little: pass --dataroot data/synth or a store.
 """
@@ -21,14 +21,22 @@ from pathlib import Path
 
 from labelgen.build import BuildConfig, build_dataset
 from labelgen.grid import GridSpec
-from labelgen.label_stats import coverage_rows, scene_band_fractions
 from labelgen.store import open_store
+from labelgen.store_stats import coverage_rows, radar_stats, scene_band_fractions
 from labelgen.synth import compare_stats, synth_stats, write_synth
 
 
 def keyframe_store(root: Path, version: str, out: Path, split: str) -> Path:
     """A keyframes-only, stride-1 build (K = 1): the labels of every keyframe target."""
     build_dataset(root, version, out, BuildConfig(frames=(1,), stride=1, sweeps="keyframes", split=split), workers=2)
+    return out
+
+
+def _flat(d: dict) -> dict:
+    """{'in_class': {'free': v}} -> {'in_class free': v}."""
+    out = {}
+    for k, v in d.items():
+        out.update({f"{k} {k2}": v2 for k2, v2 in v.items()} if isinstance(v, dict) else {k: v})
     return out
 
 
@@ -43,6 +51,12 @@ def print_coverage(synth_store: Path, real_store: Path) -> int:
         print(f"{r['band']:<10} {r['class']:<11} {r['real']:>7.3f} {r['p_lo']:>10.3f} {r['synth_median']:>8.3f} "
               f"{r['p_hi']:>7.3f}  {'yes' if r['inside'] else 'NO'}")
     print(f"covered: {sum(r['inside'] for r in rows)} of {len(rows)}")
+    rs, rr = radar_stats(gs, grid), radar_stats(gr, grid)
+    print("\nradar clusters of the target keyframe in the grid against the labels (synthetic / real)")
+    a, b = _flat(rs), _flat(rr)
+    for q in a:
+        if q != "frames":
+            print(f"{q:<24} {a[q]:>10.4f} {b[q]:>10.4f}")
     return 0
 
 

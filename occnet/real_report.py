@@ -15,7 +15,7 @@ import numpy as np
 
 from labelgen.atomic import write_text
 from labelgen.grid import CLASS_NAMES
-from labelgen.label_stats import band_fractions
+from labelgen.store_stats import band_fractions
 from labelgen.store import open_store
 
 METHODS = (("delta", "Delta ISM"), ("gaussian", "Gaussian ISM"), ("raytrace", "Ray trace"), ("net", "Occupancy net"))

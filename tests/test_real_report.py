@@ -1,4 +1,4 @@
-"""labelgen.label_stats (label fractions per range band, coverage) and occnet.real_report."""
+"""labelgen.store_stats (label fractions per range band, coverage) and occnet.real_report."""
 from __future__ import annotations
 
 import numpy as np
@@ -6,7 +6,7 @@ import pytest
 
 from fake_store import make_fake_store
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, UNOBSERVED
-from labelgen.label_stats import band_fractions, bands, coverage_rows
+from labelgen.store_stats import band_fractions, bands, coverage_rows
 from labelgen.store import open_store
 
 
@@ -68,3 +68,28 @@ def test_real_report_from_measured_results(tmp_path):
     assert "| Delta ISM | - | - |" in text  # a missing result is shown as missing, never filled in
     g = open_store(store)
     assert g["labels"].shape[0] == 40
+
+
+def test_radar_stats_exact_on_a_hand_made_frame(tmp_path):
+    import zarr
+    from labelgen.store_stats import radar_stats
+    grid = DEFAULT_GRID
+    lab = np.full((1,) + grid.shape, FREE, np.uint8)
+    lab[0, 100:102, :] = OCCUPIED  # a wall 40 m ahead, 2 rows x 50 columns
+    lab[0, 102:, :] = UNOBSERVED
+    # target sweep (age 0): 2 clusters on the wall, 1 in free space, 1 outside the grid;
+    # previous sweep (age 1): one 0.3 m from the first wall cluster, one far from everything
+    xy = np.array([[40.1, 0.1], [40.3, 5.0], [10.0, -3.0], [120.0, 0.0], [40.4, 0.1], [70.0, 8.0]], np.float32)
+    age = np.array([0, 0, 0, 0, 1, 1], np.uint8)
+    rcs = np.array([10.0, 0.0, -5.0, 3.0, 8.0, 1.0], np.float32)
+    g = zarr.open_group(str(tmp_path / "s.zarr"), mode="w")
+    for name, a in (("labels", lab), ("points/offsets", np.array([0, 6], np.int64)), ("points/xy", xy),
+                    ("points/age", age), ("points/rcs", rcs)):
+        g.create_array(name, data=a)
+    s = radar_stats(g, grid)
+    assert s["frames"] == 1 and s["points"] == 3
+    assert s["in_class"] == {"free": pytest.approx(1 / 3), "occupied": pytest.approx(2 / 3), "unobserved": 0.0, "ignore": 0.0}
+    assert s["per_cell"]["free"] == pytest.approx(1 / (100 * 50)) and s["per_cell"]["occupied"] == pytest.approx(2 / 100)
+    assert s["occ_hit"] == pytest.approx(2 / 100)
+    assert s["persist"] == pytest.approx(1 / 3) and s["nn_median_m"] == pytest.approx(0.3, abs=1e-5)
+    assert s["rcs_mean"] == pytest.approx(5 / 3)  # the age-0 clusters inside the grid

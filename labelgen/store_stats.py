@@ -1,0 +1,125 @@
+"""Label statistics of a store: per scene and range band, the share of cells of each class.
+
+Used to check that the synthetic world's variety covers a real scene: per band (0-30, 30-60,
+60-86 m, by the cell-centre range of each grid row, sensor frame) the real scene's fractions of
+free / occupied / unobserved cells should lie inside the 10th-90th percentile range of the
+synthetic scenes' fractions. Shares are of all the band's cells, ignore included, so the four
+classes sum to one.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from .grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
+
+BAND_EDGES_M = (0.0, 30.0, 60.0)  # band starts (m); the last band ends at the grid's far edge
+CLASSES = (("free", FREE), ("occupied", OCCUPIED), ("unobserved", UNOBSERVED), ("ignore", IGNORE))
+COVERED = ("free", "occupied", "unobserved")  # the classes the coverage check is about
+
+
+def bands(grid: GridSpec) -> list[tuple[str, np.ndarray]]:
+    """(name, boolean row mask) per range band, rows chosen by cell-centre x (m)."""
+    x = grid.cell_centers()[0][:, 0]
+    edges = [e for e in BAND_EDGES_M if e < grid.x_max] + [grid.x_max]
+    return [(f"{lo:g}-{hi:g}", (x >= lo) & ((x < hi) | (hi == grid.x_max)))
+            for lo, hi in zip(edges[:-1], edges[1:])]
+
+
+def band_fractions(labels: np.ndarray, grid: GridSpec) -> dict[str, dict[str, float]]:
+    """labels (n, rows, cols) uint8 -> {band: {class: share of the band's cells}}."""
+    out = {}
+    for name, rows in bands(grid):
+        counts = np.bincount(labels[:, rows].ravel(), minlength=256)
+        n = counts.sum()
+        out[name] = {c: float(counts[code]) / n if n else float("nan") for c, code in CLASSES}
+    return out
+
+
+def scene_band_fractions(g, grid: GridSpec) -> dict[str, dict[str, dict[str, float]]]:
+    """An open store -> {scene name: band_fractions of its frames}, read scene by scene."""
+    names = list(g.attrs["scenes"])
+    scene = g["frames/scene"][:]
+    out = {}
+    for i, name in enumerate(names):
+        idx = np.flatnonzero(scene == i)
+        if idx.size:  # a scene's frames are contiguous in the store
+            out[name] = band_fractions(g["labels"][int(idx[0]):int(idx[-1]) + 1], grid)
+    return out
+
+
+def coverage_rows(synth: dict, real: dict, lo_pct: float = 10, hi_pct: float = 90) -> list[dict]:
+    """Per band and class: the real value(s) against the synthetic scenes' percentile range.
+
+    synth, real: scene_band_fractions results. Returns rows {band, class, real, p_lo, p_hi, inside}
+    with real the mean over real scenes and inside True when every real scene lies in [p_lo, p_hi].
+    """
+    rows = []
+    for band in next(iter(synth.values())):
+        for c in COVERED:
+            s = np.array([v[band][c] for v in synth.values()])
+            r = np.array([v[band][c] for v in real.values()])
+            lo, hi = np.percentile(s, [lo_pct, hi_pct])
+            rows.append({"band": band, "class": c, "real": float(r.mean()), "p_lo": float(lo), "p_hi": float(hi),
+                         "synth_median": float(np.median(s)), "inside": bool(((r >= lo) & (r <= hi)).all())})
+    return rows
+
+
+def radar_stats(g, grid: GridSpec, max_frames: int | None = None) -> dict:
+    """Statistics of the radar clusters of a store against its labels, from the target sweep's
+    clusters (age 0, static-filtered, target sensor frame) inside the grid:
+
+    points: clusters per frame; in_class: share of them in free / occupied / unobserved / ignore
+    cells (clusters in free cells are false alarms as the lidar labels see them); occ_hit: share
+    of occupied cells holding a cluster (a detection-rate proxy); persist: share of clusters with a
+    cluster of the previous sweep (age 1) within 1 m; nn_median_m: median distance of those pairs
+    (measurement noise of both sweeps plus pose error); rcs_mean / rcs_sd (dBsm); rcs_corr: the
+    correlation of RCS within those pairs (how much of a cluster's RCS persists).
+    """
+    off = g["points/offsets"][:]
+    n = len(off) - 1 if max_frames is None else min(len(off) - 1, max_frames)
+    xy, age, rcs = g["points/xy"][:int(off[n])], g["points/age"][:int(off[n])], g["points/rcs"][:int(off[n])]
+    labels = g["labels"][:n]
+    cls, cells = np.zeros(4), np.zeros(4)
+    npts, occ_hit, pairs, persist_n, nn, ra, rb, cur_rcs = [], [], 0, 0, [], [], [], []
+    for f in range(n):
+        s = slice(int(off[f]), int(off[f + 1]))
+        p, a, q = xy[s], age[s], rcs[s]
+        r, c, inside = grid.to_cells(p.astype(np.float64))
+        cur = (a == 0) & inside
+        npts.append(int(cur.sum()))
+        cur_rcs.append(q[cur])
+        lab = labels[f]
+        hit_cls = lab[r[cur], c[cur]]
+        for i, (_, code) in enumerate(CLASSES):
+            cls[i] += (hit_cls == code).sum()
+            cells[i] += (lab == code).sum()
+        occ = lab == OCCUPIED
+        if occ.any():
+            hit = np.zeros(grid.shape, bool)
+            hit[r[cur], c[cur]] = True
+            occ_hit.append(float((hit & occ).sum()) / float(occ.sum()))
+        prev = (a == 1) & inside
+        if prev.any() and cur.any():
+            d = np.hypot(*(p[cur][:, None, :] - p[prev][None, :, :]).transpose(2, 0, 1))
+            j = d.argmin(1)  # nearest cluster of the previous sweep
+            dm = d[np.arange(len(j)), j]
+            close = dm < 1.0
+            pairs += int(cur.sum())
+            persist_n += int(close.sum())
+            nn.append(dm[close])
+            ra.append(q[cur][close])
+            rb.append(q[prev][j[close]])
+        elif cur.any() and (a >= 1).any():
+            pairs += int(cur.sum())
+    all_rcs = np.concatenate(cur_rcs) if cur_rcs else np.zeros(0)
+    ra, rb = (np.concatenate(ra), np.concatenate(rb)) if ra else (np.zeros(0), np.zeros(0))
+    tot = max(cls.sum(), 1)
+    return {"frames": n, "points": float(np.mean(npts)) if npts else 0.0,
+            "in_class": {name: float(v / tot) for (name, _), v in zip(CLASSES, cls)},
+            "per_cell": {name: float(v / m) if m else float("nan") for (name, _), v, m in zip(CLASSES, cls, cells)},
+            "occ_hit": float(np.mean(occ_hit)) if occ_hit else float("nan"),
+            "persist": float(persist_n / pairs) if pairs else float("nan"),
+            "nn_median_m": float(np.median(np.concatenate(nn))) if nn else float("nan"),
+            "rcs_mean": float(all_rcs.mean()) if all_rcs.size else float("nan"),
+            "rcs_sd": float(all_rcs.std()) if all_rcs.size else float("nan"),
+            "rcs_corr": float(np.corrcoef(ra, rb)[0, 1]) if ra.size > 2 else float("nan")}
