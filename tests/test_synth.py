@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import hashlib
+import math
 import json
 from pathlib import Path
 
@@ -225,3 +226,71 @@ def test_devkit_reads_every_sensor_file(tmp_path):
             assert theirs.shape == (4, len(ours)) and np.array_equal(theirs, ours[:, :4].T), f
             n_lidar += 1
     assert n_lidar == 21 and n_radar >= 5 * 12   # 1 s: 21 lidar sweeps at 20 Hz, ~13 radar sweeps per radar
+
+
+# ---------------------------------------------------------------- scene types and per-scene radar models
+
+def test_every_block_of_ten_scenes_holds_each_type():
+    from collections import Counter
+    from labelgen.synth.world import SCENE_TYPES, scene_type
+    for seed in (0, 1):
+        for block in range(3):
+            got = Counter(scene_type(seed, 10 * block + i) for i in range(10))
+            assert got == dict(SCENE_TYPES)
+    assert [scene_type(0, i) for i in range(20)] != [scene_type(1, i) for i in range(20)]  # seeded order
+
+
+def _yaw_to_road(world, i):
+    """Angle (rad, 0..pi/2) between static box i and the road heading at its position."""
+    b = world.static[i]
+    d = np.hypot(world.road.x - b[0], world.road.y - b[1])
+    a = abs((math.atan2(b[7], b[6]) - world.road.h[int(d.argmin())] + math.pi / 2) % math.pi - math.pi / 2)
+    return a
+
+
+def test_scene_types_have_their_structure():
+    from labelgen.synth.world import K_CAR, K_HEDGE
+    worlds = {t: build_world(np.random.default_rng(3), False, 10.0, t) for t in ("street", "parking", "wide", "green", "plaza")}
+    cars = {t: [i for i, k in enumerate(w.static_kind) if k == K_CAR] for t, w in worlds.items()}
+    perp = {t: np.mean([_yaw_to_road(worlds[t], i) > math.radians(80) for i in cars[t]]) for t in ("street", "parking")}
+    assert perp["parking"] > 0.9 and perp["street"] < 0.05          # 90-degree stalls vs kerbside parking
+    assert len(cars["parking"]) > 3 * len(cars["street"])
+    assert worlds["wide"].description.split(", ")[1] in {f"{a}+{b} lanes" for a in (3, 4) for b in (3, 4)}
+    hedge = {t: int((w.static_kind == K_HEDGE).sum()) for t, w in worlds.items()}
+    assert hedge["green"] > 2 * hedge["street"]
+    assert all(w.description.startswith(f"synthetic {t},") for t, w in worlds.items())
+    v = worlds["parking"].ego_v
+    assert 2.0 <= v.min() and v.max() <= 7.0                          # lot speed (scene-0916: 3.5-6.1 m/s)
+    again = build_world(np.random.default_rng(3), False, 10.0, "parking")
+    assert np.array_equal(again.static, worlds["parking"].static)
+
+
+def test_radar_models_drawn_within_their_ranges():
+    from labelgen.synth.radar import DEFAULT_RADAR, RADAR_MODEL_RANGES, RadarModel, draw_radar_model
+    ms = [draw_radar_model(np.random.default_rng(s)) for s in range(200)]
+    for name, (lo, hi) in RADAR_MODEL_RANGES.items():
+        v = np.array([getattr(m, name) for m in ms])
+        assert lo <= v.min() and v.max() <= hi and v.max() - v.min() > 0.6 * (hi - lo), name
+    assert draw_radar_model(np.random.default_rng(5)) == draw_radar_model(np.random.default_rng(5))
+    assert DEFAULT_RADAR == RadarModel() and DEFAULT_RADAR.rcs_persist == 0.85
+
+
+def test_radar_gain_adds_detections_of_the_same_centres():
+    # same draws up to the detection test, higher sensitivity: more of the wall's centres pass
+    # (a weak channel, so detection is far from certain)
+    from labelgen.synth.radar import RadarModel
+    boxes, kinds, vel, s2g = _street_wall(with_hedge=False, at=60.0)
+    runs = [simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), -30.0, 1, np.random.default_rng(4),
+                           model=RadarModel(gain_db=g, ghost_scale=1e-9, clutter_scale=1e-9)) for g in (-3.0, 3.0)]
+    n = [int((box == 0).sum()) for _, box in runs]
+    assert n[1] > n[0] > 0
+
+
+def test_scene_table_records_type_and_radar_model(synth):
+    from labelgen.synth.radar import draw_radar_model
+    from labelgen.synth.world import scene_type
+    rows = json.loads((synth / VERSION / "synth_scene.json").read_text())
+    assert [r["name"] for r in rows] == ["scene-0000", "scene-0001"]
+    for i, r in enumerate(rows):
+        assert r["scene_type"] == scene_type(0, i)
+        assert r["radar"] == draw_radar_model(np.random.default_rng(np.random.SeedSequence([0, i, 1]))).to_dict()

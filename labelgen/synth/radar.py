@@ -7,6 +7,7 @@ are in the radar's sensor frame (x forward, y left, m; velocities m/s; z = 0), a
 from __future__ import annotations
 
 import math
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -59,14 +60,71 @@ PCD_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("dyn_prop", "i1"), ("id
               ("invalid_state", "i1"), ("pdh0", "i1"), ("vx_rms", "i1"), ("vy_rms", "i1")]
 PCD_DTYPE = np.dtype(PCD_FIELDS)
 
+
+
+@dataclass(frozen=True)
+class RadarModel:
+    """One scene's radar: the sensor model's free parameters (the defaults are the fixed model of
+    earlier worlds). A real ARS408 varies from unit to unit, mounting to mounting and day to day
+    (bumper paint, rain, road surface), so each scene draws its own (see draw_radar_model)."""
+
+    gain_db: float = 0.0            # added to every channel's sensitivity (RADAR_GAIN_DB)
+    pd_width_db: float = 2.0        # width of the logistic detection curve around SNR 0 dB
+    rcs_sd_scale: float = 1.0       # on every kind's RCS spread (RADAR_KINDS sd)
+    rcs_persist: float = RCS_PERSIST
+    clutter_scale: float = 1.0      # on random false alarms and road-surface scatterer detection
+    ghost_scale: float = 1.0        # on returns from behind the first surface
+    range_noise_scale: float = 1.0  # on the range noise 0.1 m + 0.15 % of range
+    az_noise_scale: float = 1.0     # on the azimuth noise 0.4 deg (far) / 0.8 deg (near)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+DEFAULT_RADAR = RadarModel()
+
+# Per-scene ranges of RadarModel, each from a sensor specification or a statistic of scene-0916
+# (bench/synth_stats.py, labelgen.store_stats.radar_stats on keyframe stores, measured against the
+# fixed default model on the 30-scene world; none is chosen by a score):
+# - gain: the five channels of scene-0916 report 33-104 clusters per keyframe sweep, and under the
+#   fixed per-channel gains the synthetic/real point-count ratio spans 0.74-1.43 per channel;
+#   +-3 dB moves a channel's count by about that much.
+# - pd width: ARS408 detection is a threshold on a fluctuating SNR (Swerling-like targets); 1-3 dB
+#   brackets the default 2 dB, and it sets how often a fixed centre returns: the share of clusters
+#   with one of the previous keyframe within 1 m is 0.49 on scene-0916 against 0.41 with the default.
+# - RCS spread: in-grid clusters' RCS sd is 6.5 dB on scene-0916 against 7.3 dB with the default.
+# - RCS persistence: the RCS correlation of those 1 m pairs is 0.66 on both; 0.75-0.95 spans it.
+# - clutter: false alarms per free cell per sweep are 0.0009 on scene-0916 and 0.0011 with the
+#   default; x0.5-2 (log-uniform) covers that and other road surfaces and weather.
+# - ghosts: the share of clusters in unobserved cells is 0.47 on scene-0916 (0.26 on the default
+#   world's streets, where less lies behind surfaces); x0.5-2 (log-uniform).
+# - noise: ARS408-21 datasheet accuracy is 0.10 m (near) to 0.40 m (far) in range and 0.1 deg (far)
+#   to 0.3-1 deg (near) in azimuth; the 1 m pair distance is 0.39 m on scene-0916 against 0.36 m
+#   with the default, so both scales span x0.75-1.5.
+RADAR_MODEL_RANGES = {"gain_db": (-3.0, 3.0), "pd_width_db": (1.0, 3.0), "rcs_sd_scale": (0.8, 1.2),
+                      "rcs_persist": (0.75, 0.95), "clutter_scale": (0.5, 2.0), "ghost_scale": (0.5, 2.0),
+                      "range_noise_scale": (0.75, 1.5), "az_noise_scale": (0.75, 1.5)}
+_LOG_UNIFORM = ("clutter_scale", "ghost_scale")
+
+
+def draw_radar_model(rng: np.random.Generator) -> RadarModel:
+    """A scene's RadarModel, uniform (log-uniform for the rate scales) over RADAR_MODEL_RANGES."""
+    kw = {}
+    for name, (lo, hi) in RADAR_MODEL_RANGES.items():
+        kw[name] = float(math.exp(rng.uniform(math.log(lo), math.log(hi))) if name in _LOG_UNIFORM
+                         else rng.uniform(lo, hi))
+    return RadarModel(**kw)
+
 _FAN = np.radians(RADAR_FAN_DEG)
 _FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
 # ARS408 coverage: far scan +-9 deg to 250 m; near scan +-40 deg to 100 m (nuScenes radars
 # report near-scan clusters that far) narrowing to 50 m at +-60 deg.
 _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
                       np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
-# dyn_prop of static targets and of clutter: shares measured on scene-0916.
-_DYN_STATIC = (np.array([1, 3, 4, 5]), np.array([0.61, 0.28, 0.10, 0.01]))
+# dyn_prop of static targets and of clutter: shares measured on scene-0916. The ARS408 calls many
+# static clusters moving (0), oncoming (2) or crossing (6): the static shares are those of its
+# 13338 clusters with compensated speed < 1 m/s.
+_DYN_STATIC = (np.array([1, 3, 0, 2, 6, 4, 5, 7]), np.array([0.527, 0.272, 0.078, 0.063, 0.032, 0.015, 0.010, 0.003]))
 _DYN_CLUTTER = (np.array([3, 4, 1, 0]), np.array([0.40, 0.30, 0.20, 0.10]))
 
 
@@ -136,7 +194,7 @@ def _scattering_centres(boxes, vel, origin, dirs_g, ray, b, r, face, spacing_kin
     return sel_ext, key
 
 
-def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng):
+def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarModel = DEFAULT_RADAR):
     """Target detections: scattering centres and compact targets that pass the radar equation.
 
     Returns ray range t of every fan ray, and per detection: box, range (m), RCS (dBsm), SNR (dB),
@@ -151,24 +209,24 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng):
     sel = sel_ext | sel_pt
     ray, b, r, kt, cos_inc, key = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], np.where(ext[sel], key[sel], b[sel])
     z_fixed = _hash_normal(key, 11)
-    z = RCS_PERSIST * z_fixed + math.sqrt(1.0 - RCS_PERSIST ** 2) * rng.standard_normal(len(b))
-    rcs = kt[:, _MU] + kt[:, _SD] * z
+    z = model.rcs_persist * z_fixed + math.sqrt(1.0 - model.rcs_persist ** 2) * rng.standard_normal(len(b))
+    rcs = kt[:, _MU] + kt[:, _SD] * model.rcs_sd_scale * z
     specular = kt[:, _SPACING] > SPECULAR_SPACING
     rcs = np.where(specular, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
     az = _FAN[ray]
     far = (np.abs(az) <= np.radians(9.0)) & (r > 80.0)
     # radar equation: SNR falls 40 dB per decade of range; far scan has higher antenna gain
     snr = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
-    pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / 2.0))
+    pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / model.pd_width_db))
     det = rng.random(len(b)) < pd
     return t, b[det], r[det], rcs[det], snr[det], az[det], key[det]
 
 
-def _ghosts(r, rcs, key, rng):
+def _ghosts(r, rcs, key, rng, model: RadarModel = DEFAULT_RADAR):
     """Returns from behind the first surface, weaker, same bearing: multipath off walls and
     façades, and the road bounce under car bodies that lets the ARS408 see the next object.
     Returns the source detection indices, ranges (m) and RCS (dBsm)."""
-    ng = min(int(rng.poisson(GHOSTS_PER_SWEEP)), len(r))
+    ng = min(int(rng.poisson(GHOSTS_PER_SWEEP * model.ghost_scale)), len(r))
     gi = rng.choice(len(r), size=ng, replace=False) if ng else np.zeros(0, np.int64)
     # the multipath geometry is fixed, so a scattering centre's ghost comes back at the same depth
     g_r = r[gi] + 1.0 + 19.0 * _hash_unit(key[gi], 13) + rng.normal(0.0, 0.3, ng)
@@ -176,12 +234,12 @@ def _ghosts(r, rcs, key, rng):
     return gi, g_r, g_rcs
 
 
-def _clutter(t, sensor_to_global, gain_db, rng, scatter):
+def _clutter(t, sensor_to_global, gain_db, rng, scatter, model: RadarModel = DEFAULT_RADAR):
     """False alarms in front of the first surface and persistent road-surface scatterers:
     ranges (m), azimuths (rad) and RCS (dBsm), sensor frame."""
     nray = len(t)
     # more sensitive channels also raise more false alarms (about x2 per +6 dB)
-    nc = int(rng.poisson(CLUTTER_PER_SWEEP * 2.0 ** (gain_db / 6.0)))
+    nc = int(rng.poisson(CLUTTER_PER_SWEEP * model.clutter_scale * 2.0 ** (gain_db / 6.0)))
     ci = rng.integers(0, nray, nc)
     # false alarms arise near real reflectors (side lobes, multipath), rarely in open near field
     c_r = np.minimum(t[ci], 100.0) * rng.uniform(0.6, 0.98, nc)
@@ -196,7 +254,7 @@ def _clutter(t, sensor_to_global, gain_db, rng, scatter):
     fan_i = np.clip(np.round((np.degrees(s_az) - RADAR_FAN_DEG[0]) / (RADAR_FAN_DEG[1] - RADAR_FAN_DEG[0])),
                     0, nray - 1).astype(np.int64)
     vis = (np.abs(np.degrees(s_az)) <= RADAR_FAN_DEG[-1]) & (s_r < SCATTER_RANGE) & (s_r > 1.0) & (s_r < t[fan_i])
-    vis &= rng.random(len(scatter)) < SCATTER_PD
+    vis &= rng.random(len(scatter)) < min(1.0, SCATTER_PD * model.clutter_scale)
     return (np.concatenate([c_r, s_r[vis]]), np.concatenate([_FAN[ci], s_az[vis]]),
             np.concatenate([c_rcs, scatter[vis, 2]]))
 
@@ -209,18 +267,21 @@ def _dyn_prop(rng, n, vr_comp, speed, all_b, kind_of, kinds, first_dynamic):
     dyn = np.where(moving, np.where(cosang < -0.7, 2, np.where(cosang > 0.7, 0, 6)), dyn)
     # the ARS408 often calls a mover "crossing" when its clusters' Doppler is split (wheels, body)
     dyn = np.where(moving & (dyn == 0) & (rng.random(n) < 0.2), 6, dyn)
+    # and, most often, "unknown": 58.6 % of scene-0916's clusters with compensated speed >= 1 m/s
+    dyn = np.where(moving & (rng.random(n) < 0.586), 4, dyn)
     stopped = (all_b >= 0) & (kinds[np.maximum(all_b, 0)] == K_CAR) & (speed <= 0.4) & (all_b >= first_dynamic)
     dyn = np.where(stopped, 7, dyn)
     return np.where(kind_of == 3, _pick(rng, _DYN_CLUTTER, n), dyn)
 
 
-def _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_global, sensor_vel, first_dynamic):
+def _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_global, sensor_vel, first_dynamic,
+             model: RadarModel = DEFAULT_RADAR):
     """Noisy measurements of the reported clusters as PCD records, sorted by range, and their box ids."""
     R2 = sensor_to_global[:2, :2]
     n = len(all_r)
     # measurement noise: range 0.1-0.4 m, azimuth ~0.5-1 deg
-    rn = all_r + rng.normal(0.0, 1.0, n) * (0.1 + 0.0015 * all_r)
-    azn = all_az + rng.normal(0.0, 1.0, n) * np.radians(np.where(all_r > 70.0, 0.4, 0.8))
+    rn = all_r + rng.normal(0.0, 1.0, n) * (0.1 + 0.0015 * all_r) * model.range_noise_scale
+    azn = all_az + rng.normal(0.0, 1.0, n) * np.radians(np.where(all_r > 70.0, 0.4, 0.8)) * model.az_noise_scale
     ux, uy = np.cos(all_az), np.sin(all_az)          # line of sight, sensor frame
     u_g = np.stack([ux, uy], -1) @ R2.T              # line of sight, global frame
     v_t = np.where(all_b[:, None] >= 0, vel[np.maximum(all_b, 0)], 0.0)
@@ -252,7 +313,8 @@ def _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_
     return rec, all_b[order]
 
 
-def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng, scatter=None):
+def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng, scatter=None,
+                   model: RadarModel = DEFAULT_RADAR):
     """One radar sweep (ARS408-like cluster list).
 
     boxes (N, 8) / kinds (N,) / vel (N, 2) global m/s; sensor_to_global 4x4; sensor_vel (2,)
@@ -260,11 +322,13 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     'stopped', dyn_prop 7). Returns the PCD record array (sensor frame: x forward, y left, m;
     velocities m/s in the sensor frame; z = 0) sorted by range, and the box id of each point
     (-1 for clutter and ghosts). scatter: (M, 3) road-surface scatterers, global x, y, rcs.
+    model: the scene's RadarModel (its gain_db adds to the channel's gain_db).
     """
-    t, b, r, rcs, snr, az, key = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng)
+    gain_db = gain_db + model.gain_db
+    t, b, r, rcs, snr, az, key = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
     specular = RADAR_KINDS[kinds[b], _SPACING] > SPECULAR_SPACING   # walls and façades make ghosts
-    gi, g_r, g_rcs = _ghosts(r, rcs, key, rng)
-    c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter)
+    gi, g_r, g_rcs = _ghosts(r, rcs, key, rng, model)
+    c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter, model)
     ng, nc = len(gi), len(c_r)
     all_r = np.concatenate([r, g_r, c_r])
     all_az = np.concatenate([az, az[gi], c_az])
@@ -278,4 +342,4 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
         keep = np.sort(np.argsort(-all_snr, kind="stable")[:RADAR_MAX_POINTS])
         all_r, all_az, all_rcs, all_b, kind_of = all_r[keep], all_az[keep], all_rcs[keep], all_b[keep], kind_of[keep]
     return _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_global, sensor_vel,
-                    first_dynamic)
+                    first_dynamic, model)

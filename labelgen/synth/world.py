@@ -2,7 +2,9 @@
 
 Each scene is a curved street (lanes, kerbs, parking strips with parked cars, façades, walls,
 fences, hedges, guard rails, poles, trees, intersections) with moving vehicles and pedestrians,
-and an ego vehicle driving along it. Geometry is a (N, 8) box array (labelgen.synth.cast).
+and an ego vehicle driving along it; or another scene type laid along the same kind of centreline
+(LAYOUTS: a parking-lot aisle between rows of stalls, a wide arterial, a green road lined with
+vegetation, an open plaza). Geometry is a (N, 8) box array (labelgen.synth.cast).
 Every draw comes from the scene's generator, in a fixed order: same generator, same world.
 """
 from __future__ import annotations
@@ -29,6 +31,52 @@ OPEN_HEDGE_P = 0.5            # along an open stretch (park, field, lot edge)
 # below the lidar height band (so the labels call them free) and return again sweep after sweep.
 SCATTER_SPACING = 3.0         # m of road per road-surface scatterer (mean)
 PARK_WIDTH = 2.3              # m, parking strip
+
+
+@dataclass(frozen=True)
+class Layout:
+    """The cross-section and scenery parameters of one scene type (ranges are uniform draws)."""
+
+    lanes_f: tuple = (1, 2)             # lanes forward, inclusive range
+    lanes_o: tuple = (1, 2)             # lanes oncoming
+    lane_w: tuple = (3.2, 3.7)          # m
+    park_p: tuple = (0.75, 0.6)         # chance of a parking strip, right / left
+    open_frontage: tuple = OPEN_FRONTAGE
+    hedge_p: float = HEDGE_P
+    open_hedge_p: float = OPEN_HEDGE_P
+    setback: tuple = (3.0, 14.0)        # m beyond the sidewalk to a building or wall
+    sidewalk_gap: tuple = (12.0, 40.0)  # m between poles / trees on the sidewalk
+    pole_p: float = 0.55                # a sidewalk object is a pole, else a tree
+    ego_speed: tuple = (2.0, 15.0)      # m/s
+    median_rail_p: float = 0.0          # chance of a guard rail between the two directions
+
+
+# Scene types beyond the street, so that the world's variety covers real scenes (nuScenes logs
+# drive through streets, arterials, parking lots, plazas and green residential roads; scene-0916
+# is a parking lot). Dimensions are design-standard ones: 90-degree stalls 2.4-2.7 m x 5.0 m with
+# 6.0-7.3 m aisles, arterial lanes 3.3-3.7 m. Speeds: scene-0916's ego drives 3.5-6.1 m/s through
+# its lot (lidar poses). Every block of 10 consecutive scenes holds each type by SCENE_TYPES
+# (4 streets, 2 parking lots, 2 green roads, 1 wide road, 1 plaza, in a seeded order), so make all's
+# 30 scenes hold every type at least 3 times; the counts are not fitted to any score.
+LAYOUTS = {
+    "street": Layout(),
+    "parking": Layout(lanes_f=(1, 1), lanes_o=(1, 1), lane_w=(3.0, 3.6), park_p=(0.0, 0.0), ego_speed=(2.0, 7.0),
+                      sidewalk_gap=(25.0, 45.0), pole_p=0.7),
+    "wide": Layout(lanes_f=(3, 4), lanes_o=(3, 4), lane_w=(3.3, 3.7), park_p=(0.3, 0.3), open_frontage=(0.5, 0.8, 1.0),
+                   setback=(3.0, 30.0), sidewalk_gap=(15.0, 40.0), median_rail_p=0.5),
+    "green": Layout(park_p=(0.4, 0.3), open_frontage=(0.5, 0.8, 1.0), hedge_p=0.9, open_hedge_p=0.95,
+                    sidewalk_gap=(6.0, 15.0), pole_p=0.15, ego_speed=(2.0, 12.0)),
+    "plaza": Layout(park_p=(0.2, 0.2), open_frontage=(0.6, 0.8), setback=(20.0, 60.0), sidewalk_gap=(15.0, 30.0),
+                    ego_speed=(2.0, 10.0)),
+}
+SCENE_TYPES = (("street", 4), ("parking", 2), ("green", 2), ("wide", 1), ("plaza", 1))  # per 10 scenes
+
+
+def scene_type(seed: int, index: int) -> str:
+    """Scene `index`'s type: position index % 10 of its block's seeded order of SCENE_TYPES."""
+    block = [name for name, n in SCENE_TYPES for _ in range(n)]
+    order = np.random.default_rng([seed, index // len(block), 0x5CE]).permutation(len(block))
+    return block[int(order[index % len(block)])]
 
 
 def stationary_offset(seed: int) -> int:
@@ -113,6 +161,7 @@ class World:
     ego_d: float                # ego lane offset (m)
     description: str
     scatter: np.ndarray | None = None  # (M, 3) road-surface scatterers: global x, y (m), rcs (dBsm)
+    scene_type: str = "street"         # a LAYOUTS key
     mover_arrays: dict | None = None   # movers as arrays, built on first use
 
 
@@ -120,17 +169,17 @@ def _box_row(x, y, z0, z1, length, width, yaw) -> list[float]:
     return [x, y, z0, z1, length / 2.0, width / 2.0, math.cos(yaw), math.sin(yaw)]
 
 
-def _ego_profile(rng, stationary: bool, duration: float):
-    """Ego speed on a 10 ms grid from -0.5 s to duration + 0.5 s: smooth, 2-15 m/s, or zero."""
+def _ego_profile(rng, stationary: bool, duration: float, speed=(2.0, 15.0)):
+    """Ego speed on a 10 ms grid from -0.5 s to duration + 0.5 s: smooth, within `speed` m/s, or zero."""
     t = np.arange(-0.5, duration + 0.5 + 1e-9, 0.01)
     v = np.zeros_like(t)
     if not stationary:
-        cur = rng.uniform(2.0, 15.0)
-        target = rng.uniform(2.0, 15.0)
+        cur = rng.uniform(*speed)
+        target = rng.uniform(*speed)
         next_change = rng.uniform(3.0, 8.0)
         for i, ti in enumerate(t):
             if ti > next_change:
-                target, next_change = rng.uniform(2.0, 15.0), ti + rng.uniform(3.0, 8.0)
+                target, next_change = rng.uniform(*speed), ti + rng.uniform(3.0, 8.0)
             # first-order approach to the target, acceleration limited to comfortable values
             cur += float(np.clip((target - cur) / 2.0, -2.0, 1.5)) * 0.01
             v[i] = cur
@@ -155,6 +204,7 @@ class _Street:
     edge_r: float               # road edge (kerb line) offsets (m, left positive)
     edge_l: float
     ego_lane: int
+    layout: Layout = field(default_factory=Layout)
     inters: list = field(default_factory=list)   # (centre s, width) of intersections
     boxes: list = field(default_factory=list)
     kinds: list = field(default_factory=list)
@@ -180,16 +230,17 @@ class _Street:
             a += seg + (rng.uniform(1.0, 3.0) if rng.random() < 0.4 else 0.0)
 
 
-def _lay_street(rng, ego_s) -> _Street:
+def _lay_street(rng, ego_s, layout: Layout = LAYOUTS["street"]) -> _Street:
     """Road, lanes, parking sides, ego lane and intersections, drawn in this order."""
+    L = layout
     s_lo, s_hi = -130.0, float(ego_s[-1]) + 270.0   # radar sees 250 m ahead; back radars ~70 m
     road = _make_road(rng, s_lo - 20.0, s_hi + 20.0)
-    lw = rng.uniform(3.2, 3.7)
-    nf, no = int(rng.integers(1, 3)), int(rng.integers(1, 3))   # lanes forward / oncoming
-    park_r, park_l = rng.random() < 0.75, rng.random() < 0.6
+    lw = rng.uniform(*L.lane_w)
+    nf, no = int(rng.integers(L.lanes_f[0], L.lanes_f[1] + 1)), int(rng.integers(L.lanes_o[0], L.lanes_o[1] + 1))
+    park_r, park_l = rng.random() < L.park_p[0], rng.random() < L.park_p[1]
     edge_r = -(nf * lw + (PARK_WIDTH if park_r else 0.3))
     edge_l = no * lw + (PARK_WIDTH if park_l else 0.3)
-    st = _Street(rng, road, s_lo, s_hi, lw, nf, no, park_r, park_l, edge_r, edge_l, int(rng.integers(nf)))
+    st = _Street(rng, road, s_lo, s_hi, lw, nf, no, park_r, park_l, edge_r, edge_l, int(rng.integers(nf)), L)
     # intersections: gaps in kerbs, parking, façades on both sides
     n_int = int(rng.integers(0, 3))
     st.inters = [(rng.uniform(s_lo + 40, s_hi - 40), rng.uniform(12.0, 22.0)) for _ in range(n_int)]
@@ -234,13 +285,13 @@ def _sidewalk(st: _Street, edge: float, side: float) -> None:
     while s < st.s_hi:
         if not st.in_gap(s, 1.0):
             d = edge + side * rng.uniform(0.5, 1.0)
-            if rng.random() < 0.55:
+            if rng.random() < st.layout.pole_p:
                 st.add(s, d, 0.0, rng.uniform(5.0, 9.0), 0.22, 0.22, K_POLE)
             else:
                 st.add(s, d, 0.0, rng.uniform(2.5, 3.5), 0.4, 0.4, K_TRUNK)
                 cw = rng.uniform(2.5, 5.0)
                 st.add(s, d, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
-        s += rng.uniform(12.0, 40.0)
+        s += rng.uniform(*st.layout.sidewalk_gap)
 
 
 def _lot(st: _Street, edge: float, side: float, s: float, length: float, setback: float, walk: float) -> None:
@@ -248,7 +299,7 @@ def _lot(st: _Street, edge: float, side: float, s: float, length: float, setback
     rng = st.rng
     r = rng.random()
     if r < 0.65:
-        if rng.random() < HEDGE_P and setback > walk + 2.5:   # front garden
+        if rng.random() < st.layout.hedge_p and setback > walk + 2.5:   # front garden
             st.hedge(edge, side, s, length, walk + rng.uniform(0.3, min(3.0, setback - walk - 1.5)))
         depth = rng.uniform(8.0, 25.0)
         st.add(s + length / 2.0, edge + side * (setback + depth / 2.0), 0.0, rng.uniform(4.0, 25.0),
@@ -270,13 +321,14 @@ def _frontage(st: _Street, edge: float, side: float, walk: float) -> None:
     (lots, plazas, fields) where neither sensor finds anything to hit."""
     rng = st.rng
     s = st.s_lo
-    open_p = OPEN_FRONTAGE[int(rng.integers(len(OPEN_FRONTAGE)))]
+    L = st.layout
+    open_p = L.open_frontage[int(rng.integers(len(L.open_frontage)))]
     while s < st.s_hi:
         length = rng.uniform(10.0, 45.0)
-        setback = walk + rng.uniform(3.0, 14.0)            # 5-18 m from the road edge
+        setback = walk + rng.uniform(*L.setback)            # street: 5-18 m from the road edge
         gap = st.in_gap(s + length / 2.0, length / 2.0)
         if gap or rng.random() < open_p:
-            if not gap and rng.random() < OPEN_HEDGE_P:
+            if not gap and rng.random() < L.open_hedge_p:
                 st.hedge(edge, side, s, length, walk + rng.uniform(0.3, 3.0))
             s += length + rng.uniform(0.0, 3.0)
             continue
@@ -303,6 +355,127 @@ def _street_side(st: _Street, side: float, edge: float, park: bool, ego_end: flo
             st.add(c, edge + side * rng.uniform(25.0, 45.0), 0.0, rng.uniform(5.0, 20.0), w * 0.8, 10.0, K_BUILDING)
 
 
+# 90-degree parking (design standards): stalls 2.4-2.7 m wide and 5.0 m deep, two-way aisles
+# 6.0-7.3 m; lots fill to 50-95 % (scene-0916's lidar shows rows of mostly full stalls).
+STALL_W, STALL_DEPTH, AISLE_W, STALL_FILL = (2.4, 2.7), 5.0, (6.0, 7.3), (0.5, 0.95)
+
+
+def _parked_car(st: _Street, s: float, d: float, yaw_off: float) -> None:
+    """One parked car (or, 8 %, a van/truck) centred at (s, d), turned by yaw_off from the road."""
+    rng = st.rng
+    big = rng.random() < 0.08
+    length = rng.uniform(5.0, 6.0) if big else rng.uniform(3.9, 5.0)
+    width = rng.uniform(2.0, 2.3) if big else rng.uniform(1.75, 2.0)
+    height = rng.uniform(2.2, 2.8) if big else rng.uniform(1.4, 1.8)
+    i = st.add(s, d, 0.0, height, length, width, K_TRUCK if big else K_CAR, yaw_off)
+    st.ann.append((i, "vehicle.truck" if big else "vehicle.car", "vehicle.parked"))
+
+
+def _parking_side(st: _Street, side: float, edge: float) -> None:
+    """One side of a parking-lot aisle: 1-3 double rows of 90-degree stalls behind each other,
+    separated by aisles, light poles and trees between back-to-back rows, two-wheelers at a row
+    end, and the lot's edge (building, fence or hedge) beyond the last row."""
+    rng = st.rng
+    fill = rng.uniform(*STALL_FILL)
+    stall_w = rng.uniform(*STALL_W)
+    d0 = edge
+    n_rows = int(rng.integers(1, 4))
+    for row in range(n_rows):
+        for half in (0, 1):               # the two back-to-back rows of a double row
+            if row == 0 and half == 1 and rng.random() < 0.3:
+                continue                  # a single row along the first aisle
+            dc = d0 + side * (STALL_DEPTH * half + STALL_DEPTH / 2.0)
+            s = st.s_lo + rng.uniform(0.0, stall_w)
+            while s < st.s_hi:
+                if not st.in_gap(s, 1.5) and rng.random() < fill:
+                    yaw = (math.pi / 2.0 if rng.random() < 0.5 else -math.pi / 2.0) + rng.normal(0.0, 0.05)
+                    _parked_car(st, s + rng.uniform(-0.2, 0.2), dc + side * rng.uniform(-0.4, 0.4), yaw)
+                s += stall_w
+        mid = d0 + side * STALL_DEPTH     # the line between the two halves: poles and trees
+        s = st.s_lo + rng.uniform(0.0, 30.0)
+        while s < st.s_hi:
+            if st.in_gap(s, 1.0):
+                st.add(s, mid, 0.0, rng.uniform(6.0, 10.0), 0.25, 0.25, K_POLE)
+            elif rng.random() < 0.3:
+                st.add(s, mid, 0.0, rng.uniform(2.5, 3.5), 0.4, 0.4, K_TRUNK)
+                cw = rng.uniform(3.0, 6.0)
+                st.add(s, mid, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
+            s += rng.uniform(20.0, 40.0)
+        d0 += side * (2.0 * STALL_DEPTH + rng.uniform(*AISLE_W))
+    if rng.random() < 0.5:                # bicycles / scooters at a rack in the last aisle: 0.6 x 1.8 m targets
+        a = rng.uniform(-20.0, st.s_hi - 150.0)
+        for j in range(int(rng.integers(4, 16))):
+            st.add(a + j * 0.8, d0 - side * rng.uniform(1.5, 2.5), 0.0, 1.1, 1.8, 0.6, K_BARRIER, math.pi / 2.0)
+    far = d0 + side * rng.uniform(1.0, 4.0)
+    r = rng.random()
+    if r < 0.4:                            # a building along the lot's edge, with gaps
+        s = st.s_lo
+        while s < st.s_hi:
+            length = rng.uniform(20.0, 60.0)
+            depth = rng.uniform(10.0, 30.0)
+            st.add(s + length / 2.0, far + side * depth / 2.0, 0.0, rng.uniform(4.0, 20.0), length, depth, K_BUILDING)
+            s += length + rng.uniform(2.0, 15.0)
+    elif r < 0.7:
+        for s in np.arange(st.s_lo, st.s_hi, 10.0):
+            st.add(s + 5.0, far, 0.0, rng.uniform(1.2, 2.0), 10.0, 0.1, K_FENCE)
+    else:
+        st.hedge(0.0, side, st.s_lo, st.s_hi - st.s_lo, abs(far))
+
+
+def _lot_movers(st: _Street, s_end: float) -> list:
+    """A parking lot's traffic: 0-3 cars crawling along the oncoming half of the aisle (2-5 m/s),
+    0-2 leaving ahead of the ego in its half (7.5-9 m/s, faster than the ego's at most 7 m/s, so
+    it never reaches them) and 4-14 pedestrians walking between the rows."""
+    rng = st.rng
+    movers = []
+    for _ in range(int(rng.integers(0, 4))):
+        v = -rng.uniform(2.0, 5.0)
+        movers.append(_vehicle(rng, rng.uniform(0.0, s_end + 120.0), v, 0.5 * st.lw, True))
+    for j in range(int(rng.integers(0, 3))):
+        movers.append(_vehicle(rng, rng.uniform(12.0, 60.0) + 20.0 * j, rng.uniform(7.5, 9.0), -0.5 * st.lw, False))
+    for _ in range(int(rng.integers(4, 15))):
+        side = 1.0 if rng.random() < 0.5 else -1.0
+        edge = st.edge_l if side > 0 else st.edge_r
+        standing = rng.random() < 0.3
+        v = 0.0 if standing else rng.uniform(0.8, 1.6) * (1.0 if rng.random() < 0.5 else -1.0)
+        movers.append(Mover(rng.uniform(-20.0, s_end + 60.0), v, edge + side * rng.uniform(0.3, 12.0),
+                            rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.7), rng.uniform(1.5, 1.9), K_PED,
+                            "human.pedestrian.adult", "pedestrian.standing" if standing else "pedestrian.moving",
+                            v < 0))
+    return movers
+
+
+def _plaza_side(st: _Street, side: float, edge: float) -> None:
+    """An open plaza or lot beside the road: bollards, light poles, lone trees and a few cars
+    parked at random angles out to 40 m, buildings only far off (drawn by the frontage)."""
+    rng = st.rng
+    n = int(rng.poisson((st.s_hi - st.s_lo) / 15.0))
+    for _ in range(n):
+        s, d = rng.uniform(st.s_lo, st.s_hi), edge + side * rng.uniform(1.0, 40.0)
+        r = rng.random()
+        if r < 0.4:
+            st.add(s, d, 0.0, 1.0, 0.2, 0.2, K_POLE)                 # bollard
+        elif r < 0.6:
+            st.add(s, d, 0.0, rng.uniform(6.0, 10.0), 0.25, 0.25, K_POLE)
+        elif r < 0.8:
+            st.add(s, d, 0.0, rng.uniform(2.5, 3.5), 0.4, 0.4, K_TRUNK)
+            cw = rng.uniform(3.0, 6.0)
+            st.add(s, d, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
+        else:
+            _parked_car(st, s, d, rng.uniform(-math.pi, math.pi))
+
+
+def _vegetation_side(st: _Street, side: float, edge: float) -> None:
+    """Dense vegetation: shrub patches (foliage: lidar-opaque, radar-transparent) 1-4 m across,
+    scattered 1-25 m beyond the kerb, under the trees of the sidewalk."""
+    rng = st.rng
+    n = int(rng.poisson((st.s_hi - st.s_lo) / 6.0))
+    for _ in range(n):
+        w, l_ = rng.uniform(1.0, 4.0), rng.uniform(1.0, 4.0)
+        st.add(rng.uniform(st.s_lo, st.s_hi), edge + side * rng.uniform(1.0, 25.0), 0.0, rng.uniform(0.6, 2.5),
+               l_, w, K_HEDGE, rng.uniform(0.0, math.pi))
+
+
 def _vehicles(st: _Street, ego_t, ego_s, duration: float) -> list:
     """A standing queue (maybe), then oncoming and same-direction traffic in their lanes."""
     rng, nf, no, lw = st.rng, st.nf, st.no, st.lw
@@ -310,8 +483,9 @@ def _vehicles(st: _Street, ego_t, ego_s, duration: float) -> list:
     lanes = [(-(i + 0.5) * lw, 1.0) for i in range(nf)] + [((i + 0.5) * lw, -1.0) for i in range(no)]
     s_end = float(ego_s[-1])
     # oncoming traffic scales with scene length, so long scenes keep meeting vehicles
-    n_on = int(rng.integers(3, 8) * max(1.0, duration / 5.0))
-    n_veh = n_on + int(rng.integers(1, 4))
+    # and with the lanes beyond two per direction (a wide road carries more vehicles)
+    n_on = int(rng.integers(3, 8) * max(1.0, duration / 5.0) * max(1.0, no / 2.0))
+    n_veh = n_on + int(rng.integers(1, 4) * max(1.0, nf / 2.0))
     stopped_lane = -1
     if no == 2 and rng.random() < 0.4:
         # a queue standing at a light in the outer oncoming lane (vehicle.stopped)
@@ -391,21 +565,44 @@ def _scatterers(st: _Street) -> np.ndarray:
     return np.stack([sx, sy, rng.uniform(-8.0, 2.0, n_sc)], 1)
 
 
-def build_world(rng: np.random.Generator, stationary: bool, duration: float) -> World:
-    """One procedural street scene; all geometry in the global frame (metres)."""
-    ego_t, ego_s, ego_v = _ego_profile(rng, stationary, duration)
-    st = _lay_street(rng, ego_s)
+def build_world(rng: np.random.Generator, stationary: bool, duration: float, scene_type: str = "street") -> World:
+    """One procedural scene of `scene_type` (a LAYOUTS key); all geometry in the global frame (metres)."""
+    L = LAYOUTS[scene_type]
+    ego_t, ego_s, ego_v = _ego_profile(rng, stationary, duration, L.ego_speed)
+    st = _lay_street(rng, ego_s, L)
     ego_d = -(st.ego_lane + 0.5) * st.lw
-    for side, edge, park in ((-1.0, st.edge_r, st.park_r), (1.0, st.edge_l, st.park_l)):
-        _street_side(st, side, edge, park, float(ego_s[-1]))
-    movers = _vehicles(st, ego_t, ego_s, duration) + _pedestrians(st, float(ego_s[-1]))
+    s_end = float(ego_s[-1])
+    if scene_type == "parking":
+        # cross aisles every 35-70 m: gaps in the rows, light poles at their ends
+        c = st.s_lo + rng.uniform(10.0, 40.0)
+        st.inters = []
+        while c < st.s_hi:
+            st.inters.append((c, rng.uniform(*AISLE_W)))
+            c += rng.uniform(35.0, 70.0)
+        for side, edge in ((-1.0, st.edge_r), (1.0, st.edge_l)):
+            _parking_side(st, side, edge)
+        movers = _lot_movers(st, s_end)
+    else:
+        for side, edge, park in ((-1.0, st.edge_r, st.park_r), (1.0, st.edge_l, st.park_l)):
+            _street_side(st, side, edge, park, s_end)
+            if scene_type == "plaza":
+                _plaza_side(st, side, edge)
+            elif scene_type == "green":
+                _vegetation_side(st, side, edge)
+        if rng.random() < L.median_rail_p:     # a guard rail on the centre line of a wide road
+            for s in np.arange(st.s_lo, st.s_hi, 4.0):
+                if not st.in_gap(s):
+                    st.add(s + 2.0, 0.0, 0.3, 0.8, 4.0, 0.12, K_RAIL)
+        movers = _vehicles(st, ego_t, ego_s, duration) + _pedestrians(st, s_end)
     scatter = _scatterers(st)
     park = f"{'R' if st.park_r else ''}{'L' if st.park_l else ''}{'-' if not (st.park_r or st.park_l) else ''}"
-    desc = (f"synthetic street, {st.nf}+{st.no} lanes, parking {park}, {len(st.inters)} intersections, "
-            f"{len(movers)} dynamic objects, " + ("ego stationary" if stationary else f"ego mean {ego_v.mean():.1f} m/s"))
+    desc = (f"synthetic {scene_type}, {st.nf}+{st.no} lanes, parking {park}, {len(st.inters)} "
+            f"{'cross aisles' if scene_type == 'parking' else 'intersections'}, {len(movers)} dynamic objects, "
+            + ("ego stationary" if stationary else f"ego mean {ego_v.mean():.1f} m/s"))
     return World(road=st.road, static=np.asarray(st.boxes, np.float64).reshape(-1, 8),
                  static_kind=np.asarray(st.kinds, np.int64), static_ann=st.ann, movers=movers,
-                 ego_t=ego_t, ego_s=ego_s, ego_v=ego_v, ego_d=ego_d, description=desc, scatter=scatter)
+                 ego_t=ego_t, ego_s=ego_s, ego_v=ego_v, ego_d=ego_d, description=desc, scatter=scatter,
+                 scene_type=scene_type)
 
 
 def dynamic_state(world: World, t: float):

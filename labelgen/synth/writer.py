@@ -26,8 +26,8 @@ from ..errors import ConfigError, DataError
 from ..geometry import make_transform, quat_z, yaw_of_rot
 from ..grid import RADAR_CHANNELS
 from .lidar import LIDAR_AZ_STEPS, LIDAR_HZ, simulate_lidar
-from .radar import PCD_DTYPE, PCD_FIELDS, RADAR_GAIN_DB, RADAR_HZ, simulate_radar
-from .world import World, build_world, dynamic_state, ego_state, is_stationary_scene
+from .radar import DEFAULT_RADAR, PCD_DTYPE, PCD_FIELDS, RADAR_GAIN_DB, RADAR_HZ, RadarModel, draw_radar_model, simulate_radar
+from .world import World, build_world, dynamic_state, ego_state, is_stationary_scene, scene_type
 
 # ---------------------------------------------------------------- constants copied from real nuScenes
 
@@ -82,7 +82,8 @@ SAMPLE_HZ = 2.0                        # nuScenes keyframes
 EPOCH_US = 1_600_000_000_000_000      # scene i starts at EPOCH_US + i * SCENE_SPACING_US
 SCENE_SPACING_US = 10_000_000_000
 ANNOTATION_RANGE = 70.0                # m from the ego: movable objects annotated at a keyframe
-_TABLES = ("log", "scene", "sample", "sample_data", "ego_pose", "sample_annotation", "instance")
+# synth_scene is this world's own table (the devkit ignores it): each scene's type and radar model
+_TABLES = ("log", "scene", "sample", "sample_data", "ego_pose", "sample_annotation", "instance", "synth_scene")
 
 
 def _token(seed: int, scene: int, kind: str, index: int) -> str:
@@ -145,6 +146,7 @@ class _SceneRun:
     lidar_counts: list = field(default_factory=list)        # per sample: lidar points per box
     radar_counts: list = field(default_factory=list)        # per sample: radar points per box
     key_pose: list = field(default_factory=list)            # per sample: LIDAR_TOP position (global)
+    radar: RadarModel = DEFAULT_RADAR                       # the scene's radar model
 
     def tok(self, kind: str, i: int) -> str:
         return _token(self.seed, self.index, kind, i)
@@ -203,7 +205,8 @@ def _sense(run: _SceneRun, ch: str, st: int, rel: str, key: int | None, calib: n
         vel = np.concatenate([np.zeros((n_static, 2)), dyn_vel])
         lever = s2g[:2, 3] - ego_T[:2, 3]
         sensor_vel = ego_v + yaw_rate * np.array([-lever[1], lever[0]])
-        rec, pb = simulate_radar(boxes, kinds, vel, s2g, sensor_vel, RADAR_GAIN_DB[ch], n_static, rng, world.scatter)
+        rec, pb = simulate_radar(boxes, kinds, vel, s2g, sensor_vel, RADAR_GAIN_DB[ch], n_static, rng, world.scatter,
+                                 run.radar)
         write_pcd(run.out / rel, rec)
         if key is not None:
             run.radar_counts[key] += np.bincount(pb[pb >= 0], minlength=len(boxes))
@@ -280,9 +283,12 @@ def _scene_tables(out: Path, seed: int, index: int, duration: float, calib_token
     """Simulate scene `index`, writing its sensor files under out; returns its table records
     (a worker process's unit of work)."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
-    world = build_world(rng, is_stationary_scene(seed, index), duration)
+    # the radar model from a stream of its own, so the world's draws keep their order
+    radar = draw_radar_model(np.random.default_rng(np.random.SeedSequence([seed, index, 1])))
+    kind = scene_type(seed, index)
+    world = build_world(rng, is_stationary_scene(seed, index), duration, kind)
     run = _SceneRun(out, seed, index, world, rng, calib_tokens, {name: [] for name in _TABLES},
-                    epoch=EPOCH_US + index * SCENE_SPACING_US, logfile=f"n000-synth-s{seed}-{index:04d}")
+                    epoch=EPOCH_US + index * SCENE_SPACING_US, logfile=f"n000-synth-s{seed}-{index:04d}", radar=radar)
     _clock(run, duration)
     _scene_records(run)
     n_samples, n_boxes = len(run.sample_stamps), len(world.static) + len(world.movers)
@@ -291,6 +297,7 @@ def _scene_tables(out: Path, seed: int, index: int, duration: float, calib_token
     for ch in ("LIDAR_TOP",) + RADAR_CHANNELS:
         _channel(run, ch)
     _annotations(run)
+    run.tables["synth_scene"] = [{"name": f"scene-{index:04d}", "scene_type": kind, "radar": radar.to_dict()}]
     return run.tables
 
 
