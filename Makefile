@@ -84,10 +84,13 @@ all: setup report
 # The real scene's regime: nuScenes keyframe extracts have radar and lidar at 2 Hz only, so the nets
 # and the ISM parameters for `make real` come from a keyframes-only build of make all's synthetic
 # dataroot (K counts keyframes: K = 3 is 1.5 s, the paper's span). Nothing of the real scene trains
-# or tunes anything: every real frame (stride 1) is a test frame.
+# or tunes anything: every real frame (stride 1) is a test frame. The keyframe store takes every
+# 2nd keyframe as a target and each net trains 2 epochs: the configuration measured in the README
+# (4 nets x 2560 samples, about 4 min at the 41.7 samples/s of bench/train.py); more epochs fit the
+# 20 min budget, but choose them on the synthetic val split, never on the real scene.
 REAL_KS     ?= 1,3,5,10
-REAL_EPOCHS ?= 3
-KF_STRIDE   ?= 1
+REAL_EPOCHS ?= 2
+KF_STRIDE   ?= 2
 KF_STORE    := data/synth-kf.zarr
 KF_RUNS     := runs-kf
 KF_RESULTS  := results-kf

@@ -98,7 +98,7 @@ def write_real_report(results_dir, store, ks, synth_results=None, out: Path | No
         for m, title in METHODS:
             r = res[m].get(k)
             if r is None:
-                L.append(f"| {title} | {k} | {_f(k * period if period else None)} | - | - | - | missing |")
+                L.append(f"| {title} | {k} | {f'{k * period:.1f}' if period else '-'} | - | - | - | missing |")
                 continue
             L.append(f"| {title} | {k} | {k * period:.1f} | " if period else f"| {title} | {k} | - | ")
             L[-1] += " | ".join(_f(r["iou"].get(c)) for c in IOU_COLS) + f" | {_f(r['miou'])} |"
