@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
+from .store import read_array
 
 BAND_EDGES_M = (0.0, 30.0, 60.0)  # band starts (m); the last band ends at the grid's far edge
 CLASSES = (("free", FREE), ("occupied", OCCUPIED), ("unobserved", UNOBSERVED), ("ignore", IGNORE))
@@ -38,12 +39,12 @@ def band_fractions(labels: np.ndarray, grid: GridSpec) -> dict[str, dict[str, fl
 def scene_band_fractions(g, grid: GridSpec) -> dict[str, dict[str, dict[str, float]]]:
     """An open store -> {scene name: band_fractions of its frames}, read scene by scene."""
     names = list(g.attrs["scenes"])
-    scene = g["frames/scene"][:]
+    scene = read_array(g, "frames/scene")
     out = {}
     for i, name in enumerate(names):
         idx = np.flatnonzero(scene == i)
         if idx.size:  # a scene's frames are contiguous in the store
-            out[name] = band_fractions(g["labels"][int(idx[0]):int(idx[-1]) + 1], grid)
+            out[name] = band_fractions(read_array(g, "labels", slice(int(idx[0]), int(idx[-1]) + 1)), grid)
     return out
 
 
@@ -75,10 +76,11 @@ def radar_stats(g, grid: GridSpec, max_frames: int | None = None) -> dict:
     (measurement noise of both sweeps plus pose error); rcs_mean / rcs_sd (dBsm); rcs_corr: the
     correlation of RCS within those pairs (how much of a cluster's RCS persists).
     """
-    off = g["points/offsets"][:]
+    off = read_array(g, "points/offsets")
     n = len(off) - 1 if max_frames is None else min(len(off) - 1, max_frames)
-    xy, age, rcs = g["points/xy"][:int(off[n])], g["points/age"][:int(off[n])], g["points/rcs"][:int(off[n])]
-    labels = g["labels"][:n]
+    pts = slice(0, int(off[n]))
+    xy, age, rcs = (read_array(g, f"points/{f}", pts) for f in ("xy", "age", "rcs"))
+    labels = read_array(g, "labels", slice(0, n))
     cls, cells = np.zeros(4), np.zeros(4)
     npts, occ_hit, pairs, persist_n, nn, ra, rb, cur_rcs = [], [], 0, 0, [], [], [], []
     for f in range(n):

@@ -16,7 +16,7 @@ import numpy as np
 from labelgen.atomic import write_text
 from labelgen.grid import CLASS_NAMES
 from labelgen.store_stats import band_fractions
-from labelgen.store import open_store
+from labelgen.store import open_store, read_array
 
 METHODS = (("delta", "Delta ISM"), ("gaussian", "Gaussian ISM"), ("raytrace", "Ray trace"), ("net", "Occupancy net"))
 BASELINES = ("delta", "gaussian", "raytrace")
@@ -26,8 +26,8 @@ IOU_COLS = ("occupied", "free", "unobserved")
 def keyframe_period_s(store) -> float | None:
     """Median interval (s) between consecutive target frames of one scene and radar channel."""
     g = open_store(store)
-    ts = g["frames/timestamp"][:].astype(np.int64)
-    key = g["frames/scene"][:].astype(np.int64) * 256 + g["frames/channel"][:].astype(np.int64)
+    ts = read_array(g, "frames/timestamp").astype(np.int64)
+    key = read_array(g, "frames/scene").astype(np.int64) * 256 + read_array(g, "frames/channel").astype(np.int64)
     d = [np.diff(ts[key == k]) for k in np.unique(key)]
     d = np.concatenate(d) if d else np.zeros(0)
     d = d[d > 0]
@@ -122,7 +122,7 @@ def write_real_report(results_dir, store, ks, synth_results=None, out: Path | No
                 tot = cm[i].sum()
                 L.append(f"| {c} | " + " | ".join(f"{v / tot:.3f}" if tot else "-" for v in cm[i]) + f" | {int(tot)} |")
             L.append("")
-    fr = band_fractions(g["labels"][:], grid)
+    fr = band_fractions(read_array(g, "labels"), grid)
     L += ["## Label fractions of the real scene, per range band", "", "| band (m) | free | occupied | unobserved | ignore |",
           "|---|---|---|---|---|"]
     for b, d in fr.items():
