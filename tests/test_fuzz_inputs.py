@@ -523,7 +523,8 @@ def base(tmp_path_factory):
     """(dataroot, its store's arrays, attrs): 1 scene of 1 s, the build every case is compared with."""
     from labelgen.synth import write_synth
     d = tmp_path_factory.mktemp("fuzz")
-    root = write_synth(d / "base", scenes=1, duration=1.0, seed=0)
+    # seed 1: scene 0 is a street whose ego travels over 5 m in 1 s (seed 0's is a slow parking lot, excluded)
+    root = write_synth(d / "base", scenes=1, duration=1.0, seed=1)
     res = run_build(root, d / "base.zarr")
     assert res.exit_code == 0, res.stderr
     return root, arrays(d / "base.zarr"), zarr.open_group(str(d / "base.zarr"), mode="r").attrs.asdict()

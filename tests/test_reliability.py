@@ -41,7 +41,8 @@ def env(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory) -> Path:
     from labelgen.synth import write_synth
-    return write_synth(tmp_path_factory.mktemp("tiny") / "root", scenes=1, duration=1.0)
+    # seed 1: scene 0 is a street whose ego travels over 5 m in 1 s (seed 0's is a slow parking lot, excluded)
+    return write_synth(tmp_path_factory.mktemp("tiny") / "root", scenes=1, duration=1.0, seed=1)
 
 
 @pytest.fixture(scope="module")
