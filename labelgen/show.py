@@ -14,6 +14,11 @@ PAPER_GRAY = np.zeros(256, np.uint8)   # label code -> 8-bit gray of LABEL_COLOR
 PAPER_GRAY[list(LABEL_COLORS)] = [round(255 * v) for v in LABEL_COLORS.values()]
 
 
+def class_rgb(codes: np.ndarray) -> np.ndarray:
+    """Class codes (H, W) -> RGB uint8 (H, W, 3) in the paper's grays, no flip or scaling."""
+    return np.repeat(PAPER_GRAY[np.asarray(codes, np.uint8)][..., None], 3, axis=2)
+
+
 def label_image(labels: np.ndarray, scale: int = 3) -> np.ndarray:
     """(rows, cols) label codes -> BGR image, forward up, left on the left."""
     g = PAPER_GRAY[labels][::-1, ::-1]

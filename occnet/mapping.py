@@ -227,7 +227,7 @@ def render_png(cls: np.ndarray, path: Path, title: str | None = None) -> Path:
     global x to the right, y up."""
     import cv2
     from labelgen.atomic import write_bytes
-    from occnet.render import class_rgb
+    from labelgen.show import class_rgb
     img = class_rgb(cls.T[::-1])  # rows = y descending, cols = x
     ok, buf = cv2.imencode(".png", img[..., ::-1])
     if not ok:

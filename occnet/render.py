@@ -16,19 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.atomic import temp_path
-from labelgen.grid import LABEL_COLORS, RADAR_CHANNELS, GridSpec
-
-# the report's colours (labelgen.grid.LABEL_COLORS gray levels 0..1 -> 0..255)
-CLASS_RGB = {c: (int(round(v * 255)),) * 3 for c, v in LABEL_COLORS.items()}
-RADAR_RGB = ((255, 80, 80), (80, 200, 80), (80, 140, 255), (240, 200, 60), (200, 90, 230))  # one per channel
-
-
-def class_rgb(cls: np.ndarray) -> np.ndarray:
-    """Class codes (H, W) -> RGB uint8 (H, W, 3) in the report's colours."""
-    lut = np.zeros((256, 3), np.uint8)
-    for c, rgb in CLASS_RGB.items():
-        lut[c] = rgb
-    return lut[np.asarray(cls, np.uint8)]
+from labelgen.grid import RADAR_CHANNELS, GridSpec
+from labelgen.show import class_rgb
 
 
 def _fit(img: np.ndarray, h: int) -> np.ndarray:

@@ -433,16 +433,7 @@ def _lot_movers(st: _Street, s_end: float) -> list:
         movers.append(_vehicle(rng, rng.uniform(0.0, s_end + 120.0), v, 0.5 * st.lw, True))
     for j in range(int(rng.integers(0, 3))):
         movers.append(_vehicle(rng, rng.uniform(12.0, 60.0) + 20.0 * j, rng.uniform(7.5, 9.0), -0.5 * st.lw, False))
-    for _ in range(int(rng.integers(4, 15))):
-        side = 1.0 if rng.random() < 0.5 else -1.0
-        edge = st.edge_l if side > 0 else st.edge_r
-        standing = rng.random() < 0.3
-        v = 0.0 if standing else rng.uniform(0.8, 1.6) * (1.0 if rng.random() < 0.5 else -1.0)
-        movers.append(Mover(rng.uniform(-20.0, s_end + 60.0), v, edge + side * rng.uniform(0.3, 12.0),
-                            rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.7), rng.uniform(1.5, 1.9), K_PED,
-                            "human.pedestrian.adult", "pedestrian.standing" if standing else "pedestrian.moving",
-                            v < 0))
-    return movers
+    return movers + _pedestrians(st, s_end, count=(4, 15), offset=(0.3, 12.0))
 
 
 def _plaza_side(st: _Street, side: float, edge: float) -> None:
@@ -541,16 +532,17 @@ def _vehicle(rng, s0: float, v: float, d: float, flip: bool) -> Mover:
     return Mover(s0, v, d, *dims, kind, cat, "vehicle.moving", flip)
 
 
-def _pedestrians(st: _Street, s_end: float) -> list:
-    """3-9 pedestrians on the sidewalks, 30 % standing, the others walking 0.8-1.6 m/s."""
+def _pedestrians(st: _Street, s_end: float, count=(3, 10), offset=(1.3, 2.0)) -> list:
+    """count[0]..count[1]-1 pedestrians `offset` m beyond the kerbs (default: 3-9 on the sidewalks),
+    30 % standing, the others walking 0.8-1.6 m/s."""
     rng = st.rng
     movers = []
-    for _ in range(int(rng.integers(3, 10))):
+    for _ in range(int(rng.integers(*count))):
         side = 1.0 if rng.random() < 0.5 else -1.0
         edge = st.edge_l if side > 0 else st.edge_r
         standing = rng.random() < 0.3
         v = 0.0 if standing else rng.uniform(0.8, 1.6) * (1.0 if rng.random() < 0.5 else -1.0)
-        movers.append(Mover(rng.uniform(-20.0, s_end + 60.0), v, edge + side * rng.uniform(1.3, 2.0),
+        movers.append(Mover(rng.uniform(-20.0, s_end + 60.0), v, edge + side * rng.uniform(*offset),
                             rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.7), rng.uniform(1.5, 1.9), K_PED,
                             "human.pedestrian.adult", "pedestrian.standing" if standing else "pedestrian.moving",
                             v < 0))
