@@ -273,9 +273,15 @@ def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by
 
 @app.command()
 @user_errors(interrupted="interrupted; nothing was written")
-def verify(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset.")):
+def verify(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset, or a prediction store written by predict.")):
     """Read every chunk of a store and check its checksum and the manifest: exit 0 if sound, 1 naming each damaged chunk."""
+    from labelgen.store import store_kind
     from labelgen.verify import verify_store
+    opener, rebuild = None, "rebuild it with `occ build-dataset --overwrite`"
+    if store_kind(store) is not None:  # a store with a `kind`: a prediction store (imports no torch)
+        from occnet.predict import PRED_KIND, open_pred
+        if store_kind(store) == PRED_KIND:
+            opener, rebuild = open_pred, "rewrite it with `occ predict --overwrite`"
     prog = _progress()
     task = prog.add_task("chunks", total=None, info="")
 
@@ -284,11 +290,11 @@ def verify(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by 
             prog.start()
         prog.update(task, total=total, completed=done)
     with _bar(prog):
-        r = verify_store(store, progress=progress)
+        r = verify_store(store, progress=progress, **({"opener": opener} if opener else {}))
     for line in r["problems"]:
         console.print(f"[red]damaged:[/red] {escape(line)}", highlight=False, soft_wrap=True)
     if r["problems"]:
-        console.print(f"{store}: {len(r['problems'])} damaged of {r['chunks']} chunks; {escape('rebuild it with `occ build-dataset --overwrite`')}",
+        console.print(f"{store}: {len(r['problems'])} damaged of {r['chunks']} chunks; {escape(rebuild)}",
                       highlight=False, soft_wrap=True)
         raise typer.Exit(1)
     out_console.print(f"{store}: ok, {r['arrays']} arrays, {r['chunks']} chunks, {r['bytes'] / 1e6:.1f} MB read, "

@@ -29,6 +29,9 @@ COMPRESSORS = (_COMPRESSOR, Crc32cCodec())
 # all-fill chunks are written too: a chunk file that is not there is then damage, never zeros
 ARRAY_CONFIG = {"write_empty_chunks": True}
 REBUILD = "rebuild it (`overwrite`)"
+# how to remake a store of another kind (attribute `kind`; a dataset store has none): its writer
+# registers it, so labelgen's damage messages say it without importing that writer
+REBUILD_BY_KIND: dict[str, str] = {}
 POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "rcs": (np.float32, None),
                 "v": (np.float32, 2), "age": (np.uint8, None), "radar": (np.uint8, None)}
 
@@ -46,10 +49,13 @@ def token_str(row: np.ndarray) -> str:
     return bytes(np.asarray(row, np.uint8)).rstrip(b"\0").decode("ascii")
 
 
-def _create(g, name, shape, dtype, chunk0):
+def create_array(g, name, shape, dtype, chunk0):
+    """An array of a store (dataset or prediction): chunks of `chunk0` rows, Blosc then crc32c, every
+    chunk written. Every array of a checked store is made here, so every one is checksummed."""
     chunks = (chunk0,) + tuple(shape[1:])
     return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=COMPRESSORS,
                           fill_value=0, config=ARRAY_CONFIG)
+
 
 
 class _ChunkBuffer:
@@ -89,19 +95,19 @@ def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int],
     n, m = int(sum(counts)), int(sum(npts))
     H, W = grid.shape
     g = zarr.open_group(str(path), mode="w-", zarr_format=3)
-    arrs = {"labels": _create(g, "labels", (n, H, W), "uint8", CHUNK_FRAMES)}
+    arrs = {"labels": create_array(g, "labels", (n, H, W), "uint8", CHUNK_FRAMES)}
     for k in frames:
-        arrs[f"inputs/k{k}"] = _create(g, f"inputs/k{k}", (n, H, W), "uint8", CHUNK_FRAMES)
-    arrs["frames/scene"] = _create(g, "frames/scene", (n,), "int32", 4096)
-    arrs["frames/channel"] = _create(g, "frames/channel", (n,), "uint8", 4096)
-    arrs["frames/token"] = _create(g, "frames/token", (n, 32), "uint8", 4096)
-    arrs["frames/timestamp"] = _create(g, "frames/timestamp", (n,), "int64", 4096)
-    arrs["frames/split"] = _create(g, "frames/split", (n,), "uint8", 4096)
-    arrs["frames/pose"] = _create(g, "frames/pose", (n, 4, 4), "float64", 4096)
-    arrs["points/offsets"] = _create(g, "points/offsets", (n + 1,), "int64", 4096)
+        arrs[f"inputs/k{k}"] = create_array(g, f"inputs/k{k}", (n, H, W), "uint8", CHUNK_FRAMES)
+    arrs["frames/scene"] = create_array(g, "frames/scene", (n,), "int32", 4096)
+    arrs["frames/channel"] = create_array(g, "frames/channel", (n,), "uint8", 4096)
+    arrs["frames/token"] = create_array(g, "frames/token", (n, 32), "uint8", 4096)
+    arrs["frames/timestamp"] = create_array(g, "frames/timestamp", (n,), "int64", 4096)
+    arrs["frames/split"] = create_array(g, "frames/split", (n,), "uint8", 4096)
+    arrs["frames/pose"] = create_array(g, "frames/pose", (n, 4, 4), "float64", 4096)
+    arrs["points/offsets"] = create_array(g, "points/offsets", (n + 1,), "int64", 4096)
     pchunk = 1 << 18
     for f, (dt, width) in POINT_FIELDS.items():
-        arrs[f"points/{f}"] = _create(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, pchunk)
+        arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, pchunk)
     buf = _ChunkBuffer(arrs)
     point_base = 0
     buf.add("points/offsets", np.zeros(1, np.int64))
@@ -121,10 +127,14 @@ def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int],
     attrs = dict(attrs)
     attrs.update(schema_version=SCHEMA_VERSION, grid=grid.to_dict(), label_codes=LABEL_CODES,
                  class_names=list(CLASS_NAMES), frames=list(frames), n_frames=n, n_points=m)
-    attrs["complete"] = False
-    attrs["manifest"] = chunk_manifest(path, arrs)
-    g.attrs.update(attrs)
-    g.attrs["complete"] = True  # last: a store without it is unfinished
+    finish_store(g, path, arrs, attrs)
+
+
+def finish_store(g, path, arrays: dict, attrs: dict) -> None:
+    """Write a store's attributes with the chunk manifest of `arrays` (every array of the store), then
+    `complete` last: a store without it is unfinished, one with it has its manifest."""
+    g.attrs.update(dict(attrs, complete=False, manifest=chunk_manifest(path, arrays)))
+    g.attrs["complete"] = True
 
 
 def chunk_file(path, arr, coords) -> Path:
@@ -184,11 +194,31 @@ def manifest_problems(g, path, stop_at_first: bool = False) -> list[tuple]:
     return problems
 
 
+def rebuild_hint(g) -> str:
+    """How to remake the store `g` ("rebuild it (`overwrite`)" for a dataset store)."""
+    try:
+        kind = g.attrs.get("kind")
+    except Exception:  # attributes unreadable: say the dataset store's
+        kind = None
+    return REBUILD_BY_KIND.get(kind, REBUILD)
+
+
 def check_manifest(g, path) -> None:
     """StoreError (one line) if a chunk the store must have is missing or of the wrong size."""
     problems = manifest_problems(g, path, stop_at_first=True)
     if problems:
-        raise StoreError(f"{problems[0][2]}; the store is damaged, {REBUILD}")
+        raise StoreError(f"{problems[0][2]}; the store is damaged, {rebuild_hint(g)}")
+
+
+def store_kind(path) -> str | None:
+    """The attribute `kind` of the Zarr group at `path` (None: a dataset store, or not a store at all;
+    the opener of the store then says which)."""
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return zarr.open_group(str(path), mode="r").attrs.get("kind")
+    except Exception:
+        return None
 
 
 def open_store(path, need_complete: bool = True, check_chunks: bool = True):
@@ -264,4 +294,5 @@ def read_array(g, name: str, selection=slice(None)) -> np.ndarray:
         raise  # a wrong selection or name: the caller's bug, not the store's
     except Exception as e:  # blosc/zstd raise RuntimeError or ValueError on garbage, zarr others on short chunks
         where = getattr(g.store, "root", g.store)
-        raise StoreError(f"{where}: a chunk of {name} cannot be decoded ({type(e).__name__}: {e}); {_DAMAGED}") from None
+        raise StoreError(f"{where}: a chunk of {name} cannot be decoded ({type(e).__name__}: {e}); "
+                         f"the store is damaged; {rebuild_hint(g)}") from None

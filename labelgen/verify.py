@@ -1,5 +1,9 @@
 """`occ verify`: read every chunk of a store and check it against its checksum and the manifest.
 
+One implementation for every store with a manifest (labelgen.store.finish_store): the dataset
+store, opened by open_store, and the prediction store, whose opener (occnet.predict.open_pred) is
+passed in, so labelgen does not import occnet.
+
 open_store checks the manifest cheaply (chunk files there, of the recorded size); this module
 reads and decodes every chunk, so the crc32c codec finds a flipped bit too. A missing chunk is
 found by the manifest (Zarr would read it back as zeros), a cut one by its size and checksum.
@@ -16,16 +20,17 @@ from .errors import OccError
 from .store import chunk_file, chunk_label, manifest_problems, open_store
 
 
-def verify_store(path, progress: Callable[[int, int], None] | None = None) -> dict:
+def verify_store(path, progress: Callable[[int, int], None] | None = None, opener: Callable = open_store) -> dict:
     """Check every chunk of the store at `path` -> {path, arrays, chunks, bytes, problems}.
 
     problems: one line per damaged array or chunk (array name and chunk key, rows it holds);
     empty for a sound store. Raises DataError/StoreError (one line) when `path` is not a
     finished store of this schema at all. progress(done, total) is called per chunk.
+    opener(path, check_chunks=False): the store's own open (its kind, schema and completeness checks).
     """
     p = Path(path)
     try:
-        g = open_store(p, check_chunks=False)
+        g = opener(p, check_chunks=False)
     except OccError as e:
         if "damaged" not in str(e):
             raise  # not a store, unfinished, other schema: nothing to verify

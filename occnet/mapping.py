@@ -30,6 +30,7 @@ import numba as nb
 import numpy as np
 
 from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
+from labelgen.store import read_array
 
 SENSOR_MODELS = ("net", "delta", "gaussian", "raytrace")
 
@@ -190,12 +191,11 @@ def default_ism_params(ism: str, params: MapParams = MapParams()):
 
 def scene_classes(g, rows: slice, model: str, ism_params=None, chunk: int = 256) -> np.ndarray:
     """Class grids (n, H, W) uint8 of pred-store frames `rows` under a sensor model, in store order."""
-    from labelgen.store import read_array
     grid = GridSpec.from_dict(g.attrs["grid"])
     k = int(g.attrs["frames"])
     if model not in SENSOR_MODELS:
         raise ValueError(f"sensor model {model!r}: expected one of {', '.join(SENSOR_MODELS)}")
-    off_all = g["points/offsets"][rows.start:rows.stop + 1] if model in ("delta", "gaussian") else None
+    off_all = read_array(g, "points/offsets", slice(rows.start, rows.stop + 1)) if model in ("delta", "gaussian") else None
     parts = []
     for s in range(rows.start, rows.stop, chunk):
         e = min(s + chunk, rows.stop)
@@ -210,8 +210,8 @@ def scene_classes(g, rows: slice, model: str, ism_params=None, chunk: int = 256)
             a, b = int(off[0]), int(off[-1])
             p = ism_params or default_ism_params(model)
             kw = {"sigma_r": p.sigma_r, "sigma_theta_deg": p.sigma_theta_deg} if model == "gaussian" else {}
-            occ, free = ism_evidence(off - a, g["points/xy"][a:b], g["points/sensor_xy"][a:b], g["points/age"][a:b],
-                                     k, grid, model, **kw)
+            xy, sxy, age = (read_array(g, f"points/{f}", slice(a, b)) for f in ("xy", "sensor_xy", "age"))
+            occ, free = ism_evidence(off - a, xy, sxy, age, k, grid, model, **kw)
             cls = classify_evidence(occ, free, p.l_occ, p.l_free, p.tau_occ, p.tau_free)
         parts.append(cls)
     return np.concatenate(parts) if parts else np.zeros((0,) + grid.shape, np.uint8)
@@ -257,7 +257,6 @@ def reference_scene(store_g, scene: str):
         return None
     a, b = int(idx[0]), int(idx[-1]) + 1  # a scene's frames are consecutive in the store
     order = time_order(store_g["frames/timestamp"][a:b], store_g["frames/channel"][a:b])
-    from labelgen.store import read_array
     return ignore_to_unobserved(read_array(store_g, "labels", slice(a, b)))[order], store_g["frames/pose"][a:b][order]
 
 
@@ -305,8 +304,8 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
     per_scene, totals, seconds = {}, {m: np.zeros((2, 3), np.int64) for m in models}, {m: 0.0 for m in models}
     for si, name in enumerate(names):
         rows = slices[name]
-        poses = g["frames/pose"][rows]
-        order = time_order(g["frames/timestamp"][rows], g["frames/channel"][rows])
+        poses = read_array(g, "frames/pose", rows)
+        order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
         mgrid = map_grid(poses, sgrid, params.res)
         sdir = out / name
         sdir.mkdir(exist_ok=True)

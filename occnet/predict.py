@@ -25,16 +25,20 @@ from typing import Callable
 import numpy as np
 
 from labelgen import __version__
-from labelgen.atomic import atomic_file, remove_stale_temporaries, replace_dir, write_json
+from labelgen.atomic import (atomic_file, remove_stale_temporaries, remove_stale_temporaries_in, replace_dir,
+                             write_json)
 from labelgen.build import BuildConfig, read_radar_scene, resolve_scenes, window_input
 from labelgen.errors import ConfigError, DataError, StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from labelgen.nuscenes_io import NuScenesIndex
 from labelgen.radar_input import RadarParams, target_indices
-from labelgen.store import token_bytes
+from labelgen.locks import output_lock
+from labelgen.store import REBUILD_BY_KIND, check_manifest, create_array, finish_store, read_array, token_bytes
 
 PRED_KIND = "occ-pred"
-PRED_SCHEMA_VERSION = 1
+PRED_SCHEMA_VERSION = 2         # 2: crc32c per chunk, every chunk written, attribute `manifest` (as the dataset store)
+REWRITE = "rerun `occ predict` with `overwrite`"
+REBUILD_BY_KIND[PRED_KIND] = REWRITE  # labelgen's damage messages (read_array, check_manifest) say this for a pred store
 ONNX_FORMAT = "occ-onnx-1"      # metadata_props key occ_format of an exported model
 QUANT = 255                     # probabilities stored as round(p * 255) uint8 (PRED_SCHEMA.md says why)
 CHUNK_FRAMES = 64
@@ -248,12 +252,6 @@ def predict_scene(scene, backend: Backend, stride: int = 1, batch_size: int = 32
 
 # ---------------------------------------------------------------- the store
 
-def _create(g, name, shape, dtype, chunk0):
-    from zarr.codecs import BloscCodec
-    return g.create_array(name, shape=shape, dtype=dtype, chunks=(chunk0,) + tuple(shape[1:]), fill_value=0,
-                          compressors=BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle"))
-
-
 def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec) -> None:
     """Assemble the staged scenes (in order) into a new Zarr store at `path`; `complete` last."""
     import zarr
@@ -264,16 +262,16 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
     n, m = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
     H, W = grid.shape
     g = zarr.open_group(str(path), mode="w-", zarr_format=3)
-    arrs = {"probs": _create(g, "probs", (n, len(CLASS_NAMES), H, W), "uint8", CHUNK_FRAMES),
-            "inputs": _create(g, "inputs", (n, H, W), "uint8", CHUNK_FRAMES),
-            "frames/scene": _create(g, "frames/scene", (n,), "int32", 4096),
-            "frames/channel": _create(g, "frames/channel", (n,), "uint8", 4096),
-            "frames/token": _create(g, "frames/token", (n, 32), "uint8", 4096),
-            "frames/timestamp": _create(g, "frames/timestamp", (n,), "int64", 4096),
-            "frames/pose": _create(g, "frames/pose", (n, 4, 4), "float64", 4096),
-            "points/offsets": _create(g, "points/offsets", (n + 1,), "int64", 4096)}
+    arrs = {"probs": create_array(g, "probs", (n, len(CLASS_NAMES), H, W), "uint8", CHUNK_FRAMES),
+            "inputs": create_array(g, "inputs", (n, H, W), "uint8", CHUNK_FRAMES),
+            "frames/scene": create_array(g, "frames/scene", (n,), "int32", 4096),
+            "frames/channel": create_array(g, "frames/channel", (n,), "uint8", 4096),
+            "frames/token": create_array(g, "frames/token", (n, 32), "uint8", 4096),
+            "frames/timestamp": create_array(g, "frames/timestamp", (n,), "int64", 4096),
+            "frames/pose": create_array(g, "frames/pose", (n, 4, 4), "float64", 4096),
+            "points/offsets": create_array(g, "points/offsets", (n + 1,), "int64", 4096)}
     for f, (dt, width) in PRED_POINT_FIELDS.items():
-        arrs[f"points/{f}"] = _create(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18)
+        arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18)
     # scenes are small next to a chunk of points; one scene at a time keeps memory at one scene
     f0, p0 = 0, 0
     for si, p in enumerate(staged):
@@ -290,13 +288,13 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
         f0, p0 = f0 + nf, p0 + npt
     attrs = dict(attrs, kind=PRED_KIND, pred_schema_version=PRED_SCHEMA_VERSION, grid=grid.to_dict(),
                  class_names=list(CLASS_NAMES), channels=list(RADAR_CHANNELS), n_frames=n, n_points=m,
-                 quantization=f"uint8 round(p * {QUANT})", complete=False)
-    g.attrs.update(attrs)
-    g.attrs["complete"] = True  # last: a store without it is unfinished
+                 quantization=f"uint8 round(p * {QUANT})")
+    finish_store(g, path, arrs, attrs)  # the chunk manifest, then `complete` last
 
 
-def open_pred(path):
-    """Open a prediction store read-only; StoreError if missing, of another kind/schema, or unfinished."""
+def open_pred(path, check_chunks: bool = True):
+    """Open a prediction store read-only; StoreError if missing, of another kind/schema, unfinished, or
+    (check_chunks) a chunk of its manifest is missing or of the wrong size (a stat per chunk, no read)."""
     import zarr
     p = Path(path)
     if not p.exists():
@@ -311,16 +309,22 @@ def open_pred(path):
     if a.get("kind") != PRED_KIND:
         raise StoreError(f"{p}: not a prediction store (kind {a.get('kind')!r}, expected {PRED_KIND!r}; "
                          f"a dataset store is read with --store)")
+    if a.get("pred_schema_version") == 1:
+        raise StoreError(f"{p}: pred_schema_version 1, expected {PRED_SCHEMA_VERSION}: a prediction store from before "
+                         f"chunk checksums and the chunk manifest; {REWRITE} and the net and flags it was written "
+                         f"with (its attributes 'net', 'input', 'stride')")
     if a.get("pred_schema_version") != PRED_SCHEMA_VERSION:
         raise StoreError(f"{p}: pred_schema_version {a.get('pred_schema_version')!r}, expected {PRED_SCHEMA_VERSION}")
     if not a.get("complete"):
         raise StoreError(f"{p}: prediction store is unfinished; rerun `occ predict` to finish it")
+    if check_chunks:
+        check_manifest(g, p)
     return g
 
 
 def scene_slices(g) -> dict[str, slice]:
     """Scene name -> its frame rows (frames are stored scene by scene)."""
-    sc = g["frames/scene"][:]
+    sc = read_array(g, "frames/scene")
     names = g.attrs["scenes"]
     out = {}
     for i, name in enumerate(names):
@@ -374,6 +378,13 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
         raise ConfigError(f"stride {stride}: expected a positive number of sweeps", param="stride", value=stride)
     if workers < 1:
         raise ConfigError(f"workers {workers}: expected at least 1", param="workers", value=workers)
+    with output_lock(out, "the prediction store"):  # one predict at a time into `out` (and its .partial)
+        return _predict(dataroot, version, out, checkpoint, onnx, scenes, sweeps, stride, workers, device, batch_size,
+                        overwrite, on_start, on_scene, threads)
+
+
+def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, stride, workers, device, batch_size,
+             overwrite, on_start, on_scene, threads) -> dict:
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: prediction store already exists; pass --overwrite to replace it")
     backend = with_sweeps(load_backend(checkpoint, onnx, device, threads), sweeps)
@@ -394,7 +405,10 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
                              "rerun it with the same flags, or pass --overwrite to start over")
         shutil.rmtree(partial)
     staging.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(partial / "store.zarr")
+    # what killed earlier runs into `out` left: half-written staged scenes and run records, a half-moved old store
+    remove_stale_temporaries_in(staging)
+    remove_stale_temporaries(mpath)
+    remove_stale_temporaries(out)
     if not mpath.exists():
         write_json(mpath, manifest, indent=1, sort_keys=True)
     done = [i for i in range(len(names)) if (staging / f"{i:05d}.npz").exists()]

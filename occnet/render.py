@@ -18,6 +18,9 @@ import numpy as np
 from labelgen.atomic import temp_path
 from labelgen.grid import RADAR_CHANNELS, GridSpec
 from labelgen.show import class_rgb
+from labelgen.store import read_array
+
+RADAR_RGB = ((255, 80, 80), (80, 200, 80), (80, 140, 255), (240, 200, 60), (200, 90, 230))  # one per channel
 
 
 def _fit(img: np.ndarray, h: int) -> np.ndarray:
@@ -52,7 +55,6 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
     """Write the video of `scene` of the prediction store `pred` to `out` (.mp4, or .gif when no encoder)."""
     from labelgen.errors import ConfigError, StoreError
     from occnet.mapping import Mapper, MapParams, map_grid, time_order
-    from labelgen.store import read_array
     from occnet.predict import open_pred, scene_slices
     from labelgen.geometry import invert_transform
     out = Path(out)
@@ -69,10 +71,11 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
     rows = slices[scene]
     grid = GridSpec.from_dict(g.attrs["grid"])
     cls = read_array(g, "probs", rows).argmax(1).astype(np.uint8)
-    poses, ts, ch = g["frames/pose"][rows], g["frames/timestamp"][rows], g["frames/channel"][rows]
-    off = g["points/offsets"][rows.start:rows.stop + 1]
+    poses, ts, ch = (read_array(g, f"frames/{f}", rows) for f in ("pose", "timestamp", "channel"))
+    off = read_array(g, "points/offsets", slice(rows.start, rows.stop + 1))
     a0 = int(off[0])
-    xy, age, radar = g["points/xy"][a0:int(off[-1])], g["points/age"][a0:int(off[-1])], g["points/radar"][a0:int(off[-1])]
+    pts = slice(a0, int(off[-1]))
+    xy, age, radar = (read_array(g, f"points/{f}", pts) for f in ("xy", "age", "radar"))
     off = off - a0
     order = time_order(ts, ch)
     mgrid = map_grid(poses, grid, res=0.4)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import shutil
 import subprocess
 import sys
@@ -20,9 +21,10 @@ from labelgen.grid import FREE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
 from labelgen.raytrace import raytrace
 from labelgen.store import open_store
 from occnet.mapping import MapParams, Mapper, build_maps, map_grid, map_iou
-from occnet.predict import open_pred, predict
+from occnet.predict import PRED_SCHEMA_VERSION, open_pred, predict
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # test_reliability's lock and temporary helpers
 VERSION = "v1.0-synth"
 K = 3
 
@@ -143,8 +145,11 @@ def test_predict_resumes_after_kill_9(world, tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert not out.exists()
+    from labelgen.locks import lock_path
+    assert lock_path(out).read_text().startswith(f"{proc.pid} ")  # the killed run's lock, left behind
     res = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
+    assert not lock_path(out).exists()  # taken over (its pid gone), then released
     a, b = open_pred(world["pred"]), open_pred(out)
     for name in ("probs", "inputs", "frames/token", "points/xy"):
         assert np.array_equal(a[name][:], b[name][:]), name
@@ -235,7 +240,7 @@ def test_pred_store_of_another_schema(world, tmp_path):
     other = tmp_path / "other.zarr"
     shutil.copytree(world["pred"], other)
     zarr.open_group(str(other), mode="r+").attrs["pred_schema_version"] = 99
-    with pytest.raises(StoreError, match="pred_schema_version 99, expected 1"):
+    with pytest.raises(StoreError, match=f"pred_schema_version 99, expected {PRED_SCHEMA_VERSION}"):
         open_pred(other)
     with pytest.raises(StoreError, match="pred_schema_version 99"):
         build_maps(other, tmp_path / "maps")
@@ -255,6 +260,147 @@ def test_missing_radar_channel(world, tmp_path):
     out = tmp_path / "p.zarr"
     line = error_line(occ("predict", "--dataroot", root, "--version", VERSION, "--checkpoint", world["ck"], "--out", out))
     assert "RADAR_BACK_LEFT" in line and not out.exists() and not (tmp_path / "p.zarr.partial").exists()
+
+
+# ---------------------------------------------------------------- integrity (pred schema 2): checksums, manifest, verify
+
+def _pred_chunk(store: Path, array: str, coords) -> Path:
+    from labelgen.store import chunk_file
+    return chunk_file(store, zarr.open_group(str(store), mode="r")[array], coords)
+
+
+def _damage(f: Path, how: str) -> None:
+    if how == "missing":
+        f.unlink()
+    elif how == "truncated":
+        f.write_bytes(f.read_bytes()[:-7])
+    else:  # one flipped bit, same size: only the checksum can tell
+        b = bytearray(f.read_bytes())
+        b[len(b) // 2] ^= 1 << 3
+        f.write_bytes(bytes(b))
+
+
+def test_pred_store_checksummed_with_a_manifest_and_verified(world):
+    from labelgen.store import chunk_file
+    g = open_pred(world["pred"])
+    man = g.attrs["manifest"]
+    arrays = {n: a for n, a in g.members(max_depth=None) if isinstance(a, zarr.Array)}
+    assert sorted(man) == sorted(arrays) and g.attrs["pred_schema_version"] == PRED_SCHEMA_VERSION == 2
+    assert g["probs"].nchunks >= 2  # the damage tests below hit the second chunk
+    for name, a in arrays.items():
+        assert [type(c).__name__ for c in a.compressors][-1] == "Crc32cCodec", name
+        assert len(man[name]) == a.nchunks  # all-fill chunks are written too
+        for c, size in zip(np.ndindex(*a.cdata_shape), man[name]):
+            assert chunk_file(world["pred"], a, c).stat().st_size == size
+    res = occ("verify", world["pred"])
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert f"{world['pred']}: ok, {len(arrays)} arrays, {sum(map(len, man.values()))} chunks" in res.stdout
+
+
+@pytest.mark.parametrize("how", ["missing", "truncated", "flipped"])
+def test_verify_names_the_damaged_pred_chunk(world, tmp_path, how):
+    s = tmp_path / "p.zarr"
+    shutil.copytree(world["pred"], s)
+    _damage(_pred_chunk(s, "probs", (1, 0, 0, 0)), how)  # rows 64-127
+    res = occ("verify", s)
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-2000:]
+    damaged = [ln for ln in res.stderr.splitlines() if ln.startswith("damaged:")]
+    assert len(damaged) == 1, res.stderr
+    assert "array probs chunk c/1/0/0/0 (rows 64-127)" in damaged[0]
+    assert {"missing": "missing", "truncated": "bytes, the manifest says", "flipped": "checksum mismatch"}[how] in damaged[0]
+    assert "1 damaged of" in res.stderr.splitlines()[-1] and "occ predict --overwrite" in res.stderr.splitlines()[-1]
+
+
+def test_map_and_render_refuse_a_damaged_pred_store(world, tmp_path):
+    """A missing or cut chunk is found by the manifest on open (a missing one would read back as
+    zeros); a flipped bit by the crc32c of the read, through labelgen.store.read_array."""
+    from occnet.render import render_scene
+    s = tmp_path / "p.zarr"
+    shutil.copytree(world["pred"], s)
+    f = _pred_chunk(s, "probs", (0, 0, 0, 0))
+    good = f.read_bytes()
+    f.unlink()
+    line = error_line(occ("map", "--pred", s, "--out", tmp_path / "maps"))
+    assert f"{s}: array probs chunk c/0/0/0/0 (rows 0-63) is missing" in line
+    assert "damaged" in line and "rerun `occ predict` with --overwrite" in line and not (tmp_path / "maps").exists()
+    f.write_bytes(good[:-7])
+    with pytest.raises(StoreError, match=r"probs chunk c/0/0/0/0 \(rows 0-63\) is \d+ bytes, the manifest says"):
+        render_scene(s, None, tmp_path / "drive.mp4", max_frames=2)
+    b = bytearray(good)
+    b[len(b) // 2] ^= 1 << 3
+    f.write_bytes(bytes(b))
+    open_pred(s)  # same size: the open check passes, the read fails its checksum
+    with pytest.raises(StoreError, match=r"a chunk of probs cannot be decoded.*checksum.*damaged"):
+        build_maps(s, tmp_path / "maps2", ("net",))
+    with pytest.raises(StoreError, match=r"a chunk of probs cannot be decoded"):
+        render_scene(s, None, tmp_path / "drive.mp4", max_frames=2)
+    assert not (tmp_path / "drive.mp4").exists()
+
+
+def test_pred_schema_1_says_how_to_rewrite(world, tmp_path):
+    s = tmp_path / "old.zarr"
+    shutil.copytree(world["pred"], s)
+    zarr.open_group(str(s), mode="r+").attrs["pred_schema_version"] = 1
+    for args in (["map", "--pred", s, "--out", tmp_path / "maps"], ["verify", s]):
+        line = error_line(occ(*args))
+        assert f"{s}: pred_schema_version 1, expected {PRED_SCHEMA_VERSION}" in line
+        assert "rerun `occ predict` with --overwrite" in line
+
+
+# ---------------------------------------------------------------- writer lock and stale temporaries
+
+@pytest.fixture()
+def lock_env(tmp_path, monkeypatch):
+    locks = tmp_path / "locks"  # this test's own lock folder (as tests/test_reliability.py)
+    monkeypatch.setenv("OCC_LOCK_DIR", str(locks))
+    return {**os.environ, "OCC_LOCK_DIR": str(locks), "OMP_NUM_THREADS": "1"}
+
+
+def test_second_predict_into_the_same_out_exits_2(world, lock_env, tmp_path):
+    from test_reliability import holder, stop
+    out = tmp_path / "p.zarr"
+    h = holder(lock_env, out)  # a live process holding out's writer lock, as a running predict does
+    try:
+        res = subprocess.run([sys.executable, "-m", "cli", "predict", "--dataroot", str(world["root"]), "--version",
+                              VERSION, "--checkpoint", str(world["ck"]), "--out", str(out)], cwd=REPO, env=lock_env,
+                             capture_output=True, text=True, timeout=180)
+        line = error_line(res)
+        assert str(out) in line and f"being written by process {h.pid}" in line
+        assert not out.exists() and not (tmp_path / "p.zarr.partial").exists()
+    finally:
+        stop(h)
+
+
+def test_predict_rerun_removes_its_killed_runs_temporaries(world, lock_env, tmp_path):
+    """Temporaries of dead writers go (a half-staged scene, a half-written run record, a half-moved old
+    store); a live writer's, another output's and plain files stay. A dead pid's lock file is taken over."""
+    from test_reliability import _plant, dead_pid, stop
+    from labelgen.locks import lock_path
+    out = tmp_path / "p.zarr"
+    staging = tmp_path / "p.zarr.partial" / "scenes"
+    live = subprocess.Popen(["sleep", "60"])
+    try:
+        dead = dead_pid()
+        in_staging = _plant(staging, "00000.npz", live.pid, dead)
+        record = _plant(staging.parent, "predict.json", live.pid, dead)
+        beside = _plant(tmp_path, "p.zarr", live.pid, dead)
+        lock_path(out).parent.mkdir(parents=True, exist_ok=True)
+        lock_path(out).write_text(f"{dead} {out}\n")  # left by a killed predict
+        seen = []
+
+        def at_start(total, done):  # after the cleanup, before any work (the .partial goes once the store is in place)
+            assert not in_staging["dead"].exists() and not in_staging["other"].exists()  # staging is this run's alone
+            assert in_staging["live"].exists() and in_staging["plain"].exists()
+            for made in (record, beside):
+                assert not made["dead"].exists()
+                assert made["live"].exists() and made["other"].exists() and made["plain"].exists()
+            seen.append(done)
+        first = open_store(world["store"]).attrs["scenes"][0]
+        predict(world["root"], VERSION, out, checkpoint=world["ck"], scenes=[first], on_start=at_start)
+        assert seen == [0] and open_pred(out).attrs["scenes"] == [first] and not lock_path(out).exists()
+        assert beside["live"].exists() and beside["other"].exists() and beside["plain"].exists()
+    finally:
+        stop(live)
 
 
 # ---------------------------------------------------------------- analytic scene: the mapper on a perfect sensor
