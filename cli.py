@@ -8,6 +8,7 @@ import json
 import os
 import re
 import time
+import warnings
 from pathlib import Path
 from typing import Optional
 
@@ -110,6 +111,8 @@ def user_errors(fn=None, *, interrupted: str = _INTERRUPTED, flags: dict | None 
                 raise
             _fail(line)
         except KeyboardInterrupt:
+            # an interrupted async Zarr read leaves a never-awaited coroutine whose warning would follow our line
+            warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
             console.print(f"[yellow]{escape(interrupted)}[/yellow]", highlight=False, soft_wrap=True)
             raise typer.Exit(130)
     wrapper.cli_flags = flags or {}
