@@ -1,7 +1,10 @@
 """labelgen.store_stats (label fractions per range band, coverage) and occnet.real_report."""
 from __future__ import annotations
 
+import json
+
 import numpy as np
+
 import pytest
 
 from fake_store import make_fake_store
@@ -66,6 +69,13 @@ def test_real_report_from_measured_results(tmp_path):
     assert "K=3 (0.2 s)" in text and "Not answerable" in text
     assert "**Ray trace, K=1 (0.1 s)**" in text and "| true \\ predicted | free | occupied | unobserved | cells |" in text
     assert "| Delta ISM | - | - |" in text  # a missing result is shown as missing, never filled in
+    assert "Map mIoU by sensor model" not in text  # no `occ map --evaluate` ran: no map section
+    (res / "maps").mkdir()
+    (res / "maps" / "map_eval.json").write_text(json.dumps({
+        "K": 3, "scenes": ["fake"], "params": {"p_hit": 0.7, "p_miss": 0.4, "p_min": 0.12, "p_max": 0.97, "res": 0.2},
+        "models": {"net": {"iou": {"free": 0.5, "occupied": 0.25}, "miou": 0.375, "cells": 123}}}))
+    text = write_real_report(res, store, [1, 3]).read_text()
+    assert "## Map mIoU by sensor model" in text and "| net | 0.500 | 0.250 | **0.375** | 123 |" in text
     g = open_store(store)
     assert g["labels"].shape[0] == 40
 
