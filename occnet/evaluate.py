@@ -8,7 +8,6 @@ Range bands use the cell-centre x (metres, sensor frame) of each grid row.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os  # noqa: F401  (tests interrupt the atomic rename through E.os.replace)
@@ -19,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.atomic import remove_stale_temporaries, write_text
+from labelgen.verify import sha256_file
 from labelgen.errors import DataError, OccError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from occnet import baselines as B
@@ -122,14 +122,6 @@ def write_json_atomic(path: Path, obj: dict) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(path)
     return write_text(path, json.dumps(_clean(obj), indent=1) + "\n")
-
-
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 def _package_version() -> str:

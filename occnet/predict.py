@@ -13,7 +13,7 @@ writer assembles the Zarr store and moves it into place (`complete` set last).
 """
 from __future__ import annotations
 
-import hashlib
+import abc
 import json
 import shutil
 import time
@@ -28,6 +28,7 @@ from labelgen import __version__
 from labelgen.atomic import (atomic_file, remove_stale_temporaries, remove_stale_temporaries_in, replace_dir,
                              write_json)
 from labelgen.build import BuildConfig, read_radar_scene, resolve_scenes, window_input
+from labelgen.verify import sha256_file
 from labelgen.errors import ConfigError, DataError, StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from labelgen.nuscenes_io import NuScenesIndex
@@ -76,15 +77,7 @@ def _training_store_build(store) -> dict | None:
         return None
 
 
-def sha256_file(path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
-class Backend:
+class Backend(abc.ABC):
     """A net that maps binary input grids (B, H, W) uint8 to class probabilities (B, 3, H, W) float32."""
 
     name = "?"
@@ -97,8 +90,9 @@ class Backend:
     def input_cfg(self) -> BuildConfig:
         return input_config(self.net_cfg)
 
-    def probs(self, x: np.ndarray) -> np.ndarray:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abc.abstractmethod
+    def probs(self, x: np.ndarray) -> np.ndarray:
+        """(B, H, W) uint8 input grids -> (B, 3, H, W) float32 class probabilities."""
 
 
 class TorchBackend(Backend):
