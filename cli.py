@@ -23,7 +23,8 @@ from labelgen.locks import output_lock
 app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="occ: radar occupancy grids learned from lidar (Sless et al. 2019) on nuScenes-format data.\n\n"
                        "Typical run: occ synth; occ build-dataset --frames 1,5,10,20; occ train; "
-                       "occ eval --baseline all; occ report.")
+                       "occ eval --baseline all; occ report. Deployment: occ predict; occ map; occ render; "
+                       "occ export. Every command: --help.")
 console = Console(stderr=True, soft_wrap=True)  # a message stays one line, whatever the width
 out_console = Console()
 
