@@ -221,18 +221,23 @@ def store_kind(path) -> str | None:
         return None
 
 
+def open_group(p: Path, missing: str, error=DataError):
+    """The Zarr group at p, read-only; error(missing) if p does not exist, error if it is not a group."""
+    if not p.exists():
+        raise error(f"{p}: {missing}")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return zarr.open_group(str(p), mode="r")
+    except Exception as e:  # zarr raises several types for a folder that is not a group
+        raise error(f"{p}: not a Zarr store ({type(e).__name__})") from None
+
+
 def open_store(path, need_complete: bool = True, check_chunks: bool = True):
     """Open a store read-only; DataError if it is missing, not a store, or unfinished, StoreError if it
     is of schema 1 or a chunk of its manifest is missing or of the wrong size (check_chunks)."""
     p = Path(path)
-    if not p.exists():
-        raise DataError(f"{p}: store does not exist; build it first (build-dataset)")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            g = zarr.open_group(str(p), mode="r")
-    except Exception as e:  # zarr raises several types for a folder that is not a group
-        raise DataError(f"{p}: not a Zarr store ({type(e).__name__})") from None
+    g = open_group(p, "store does not exist; build it first (build-dataset)")
     a = g.attrs.asdict()
     if a.get("schema_version") == 1:
         raise StoreError(f"{p}: schema_version 1, expected {SCHEMA_VERSION}: a store from before chunk checksums "

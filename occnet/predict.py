@@ -17,7 +17,6 @@ import abc
 import json
 import shutil
 import time
-import warnings
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Callable
@@ -34,7 +33,8 @@ from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from labelgen.nuscenes_io import NuScenesIndex
 from labelgen.radar_input import RadarParams, target_indices
 from labelgen.locks import output_lock
-from labelgen.store import REBUILD_BY_KIND, check_manifest, create_array, finish_store, read_array, token_bytes
+from labelgen.store import (REBUILD_BY_KIND, check_manifest, create_array, finish_store, open_group, read_array,
+                            token_bytes)
 
 PRED_KIND = "occ-pred"
 PRED_SCHEMA_VERSION = 2         # 2: crc32c per chunk, every chunk written, attribute `manifest` (as the dataset store)
@@ -289,16 +289,8 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
 def open_pred(path, check_chunks: bool = True):
     """Open a prediction store read-only; StoreError if missing, of another kind/schema, unfinished, or
     (check_chunks) a chunk of its manifest is missing or of the wrong size (a stat per chunk, no read)."""
-    import zarr
     p = Path(path)
-    if not p.exists():
-        raise StoreError(f"{p}: prediction store does not exist; write it with `occ predict --out {p}`")
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            g = zarr.open_group(str(p), mode="r")
-    except Exception as e:
-        raise StoreError(f"{p}: not a Zarr store ({type(e).__name__})") from None
+    g = open_group(p, f"prediction store does not exist; write it with `occ predict --out {p}`", StoreError)
     a = g.attrs.asdict()
     if a.get("kind") != PRED_KIND:
         raise StoreError(f"{p}: not a prediction store (kind {a.get('kind')!r}, expected {PRED_KIND!r}; "
