@@ -265,6 +265,45 @@ def test_scene_types_have_their_structure():
     assert np.array_equal(again.static, worlds["parking"].static)
 
 
+def test_serpentine_turns_exactly_into_the_next_aisle():
+    # two 90-degree turns of radius r carry the path from aisle 0 (y = 0, heading +x) into aisle 1
+    # (y = pitch, heading -x) and, with right turns at the near end, into aisle 2 (heading +x)
+    from labelgen.synth.world import _serpentine
+    x0, lx, cw, pitch, r = 5.0, 40.0, 6.5, 16.5, 6.0
+    s, x, y, h, k = _serpentine(x0, lx, cw, pitch, 3, r, -50.0, 300.0)
+    assert np.interp(0.0, s, x) == pytest.approx(x0, abs=1e-9) and np.interp(0.0, s, y) == pytest.approx(0.0, abs=1e-9)
+    leg1 = (lx + cw / 2 - r - x0) + math.pi * r + (pitch - 2 * r)     # arc length where aisle 1 begins
+    at = lambda a, q: float(np.interp(q, s, a))
+    assert at(h, leg1 + 1.0) == pytest.approx(math.pi, abs=1e-9) and at(y, leg1 + 1.0) == pytest.approx(pitch, abs=0.02)
+    assert at(x, leg1 + 1.0) == pytest.approx(lx + cw / 2 - r - 1.0, abs=0.02)    # 1 m into the straight, heading -x
+    leg2 = leg1 + (lx + cw - 2 * r) + math.pi * r + (pitch - 2 * r)
+    assert at(h, leg2 + 1.0) == pytest.approx(0.0, abs=1e-9) and at(y, leg2 + 1.0) == pytest.approx(2 * pitch, abs=0.03)
+    assert at(x, leg2 + 1.0) == pytest.approx(-cw / 2 + r + 1.0, abs=0.03)
+    assert set(np.round(np.abs(k[k != 0]), 12)) == {round(1 / r, 12)}
+
+
+def test_enclosed_lot_ego_winds_between_the_parked_cars():
+    from labelgen.synth.world import K_CAR, ego_state
+    for seed in (0, 1, 2):
+        w = build_world(np.random.default_rng(seed), False, 20.0, "lot")
+        assert w.description.startswith("synthetic lot, an enclosed lot,")
+        yaw = np.unwrap([math.atan2(*ego_state(w, t)[0][1::-1, 0]) for t in np.arange(0.0, 20.0, 0.1)])
+        travel = w.ego_s[-1]
+        cars = w.static[w.static_kind == K_CAR]
+        assert len(cars) > 20
+        ground = w.static[w.static[:, 2] < 1.0]
+        for t in np.arange(0.0, 20.0, 0.25):     # the sensors never sit inside a box: >= 0.5 m from every footprint
+            p = ego_state(w, t)[0][:2, 3]
+            dx, dy = p[0] - ground[:, 0], p[1] - ground[:, 1]
+            ax = np.abs(dx * ground[:, 6] + dy * ground[:, 7]) - ground[:, 4]
+            ay = np.abs(-dx * ground[:, 7] + dy * ground[:, 6]) - ground[:, 5]
+            dist = np.hypot(np.maximum(ax, 0), np.maximum(ay, 0)) + np.minimum(np.maximum(ax, ay), 0)  # signed, m
+            assert dist.min() > 0.5
+        # a lot's first aisle is at most 70 + 2 x 7.3 m long: an ego that drives further has turned
+        if travel > 90.0:
+            assert np.ptp(yaw) > math.radians(170)
+
+
 def test_radar_models_drawn_within_their_ranges():
     from labelgen.synth.radar import DEFAULT_RADAR, RADAR_MODEL_RANGES, RadarModel, draw_radar_model
     ms = [draw_radar_model(np.random.default_rng(s)) for s in range(200)]

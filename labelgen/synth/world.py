@@ -68,8 +68,13 @@ LAYOUTS = {
                     sidewalk_gap=(6.0, 15.0), pole_p=0.15, ego_speed=(2.0, 12.0)),
     "plaza": Layout(park_p=(0.2, 0.2), open_frontage=(0.6, 0.8), setback=(20.0, 60.0), sidewalk_gap=(15.0, 30.0),
                     ego_speed=(2.0, 10.0)),
+    "lot": Layout(lanes_f=(1, 1), lanes_o=(1, 1), lane_w=(3.0, 3.6), park_p=(0.0, 0.0), ego_speed=(2.0, 7.0)),
 }
-SCENE_TYPES = (("street", 4), ("parking", 2), ("green", 2), ("wide", 1), ("plaza", 1))  # per 10 scenes
+# "lot": an enclosed parking lot the ego winds through (see _lay_lot). Two in ten because the
+# label-coverage check (bench/synth_stats.py) asks that at least a tenth of the scenes be as enclosed
+# as scene-0916 in every range band; the open aisles of "parking" never are (free 30-60 m 0.15-0.26
+# against scene-0916's 0.06), so one would sit on the 10th percentile's edge.
+SCENE_TYPES = (("street", 3), ("parking", 1), ("lot", 2), ("green", 2), ("wide", 1), ("plaza", 1))  # per 10 scenes
 
 
 def scene_type(seed: int, index: int) -> str:
@@ -209,10 +214,19 @@ class _Street:
     boxes: list = field(default_factory=list)
     kinds: list = field(default_factory=list)
     ann: list = field(default_factory=list)
+    frame: tuple | None = None  # enclosed lots: (cos, sin, x0, y0, angle) of the lot frame in the global frame
 
     def add(self, s, d, z0, z1, length, width, kind, yaw_off=0.0) -> int:
         x, y, h = self.road.at(s, d)
         self.boxes.append(_box_row(float(x), float(y), z0, z1, length, width, float(h) + yaw_off))
+        self.kinds.append(kind)
+        return len(self.boxes) - 1
+
+    def add_xy(self, x, y, z0, z1, length, width, kind, yaw=0.0) -> int:
+        """A box placed in the lot frame (enclosed lots: metres, x along the aisles) -> global."""
+        c, sn, ox, oy, th = self.frame
+        gx, gy = ox + c * x - sn * y, oy + sn * x + c * y
+        self.boxes.append(_box_row(float(gx), float(gy), z0, z1, length, width, th + yaw))
         self.kinds.append(kind)
         return len(self.boxes) - 1
 
@@ -360,14 +374,16 @@ def _street_side(st: _Street, side: float, edge: float, park: bool, ego_end: flo
 STALL_W, STALL_DEPTH, AISLE_W, STALL_FILL = (2.4, 2.7), 5.0, (6.0, 7.3), (0.5, 0.95)
 
 
-def _parked_car(st: _Street, s: float, d: float, yaw_off: float) -> None:
-    """One parked car (or, 8 %, a van/truck) centred at (s, d), turned by yaw_off from the road."""
+def _parked_car(st: _Street, s: float, d: float, yaw_off: float, add=None) -> None:
+    """One parked car (or, 8 %, a van/truck) centred at (s, d), turned by yaw_off from the road
+    (add=st.add_xy: at lot-frame (x, y), turned by yaw_off from the lot's x axis)."""
     rng = st.rng
+    add = add or st.add
     big = rng.random() < 0.08
     length = rng.uniform(5.0, 6.0) if big else rng.uniform(3.9, 5.0)
     width = rng.uniform(2.0, 2.3) if big else rng.uniform(1.75, 2.0)
     height = rng.uniform(2.2, 2.8) if big else rng.uniform(1.4, 1.8)
-    i = st.add(s, d, 0.0, height, length, width, K_TRUCK if big else K_CAR, yaw_off)
+    i = add(s, d, 0.0, height, length, width, K_TRUCK if big else K_CAR, yaw_off)
     st.ann.append((i, "vehicle.truck" if big else "vehicle.car", "vehicle.parked"))
 
 
@@ -422,7 +438,7 @@ def _parking_side(st: _Street, side: float, edge: float) -> None:
         st.hedge(0.0, side, st.s_lo, st.s_hi - st.s_lo, abs(far))
 
 
-def _lot_movers(st: _Street, s_end: float) -> list:
+def _lot_movers(st: _Street, s_end: float, ped_offset=(0.3, 12.0)) -> list:
     """A parking lot's traffic: 0-3 cars crawling along the oncoming half of the aisle (2-5 m/s),
     0-2 leaving ahead of the ego in its half (7.5-9 m/s, faster than the ego's at most 7 m/s, so
     it never reaches them) and 4-14 pedestrians walking between the rows."""
@@ -433,7 +449,133 @@ def _lot_movers(st: _Street, s_end: float) -> list:
         movers.append(_vehicle(rng, rng.uniform(0.0, s_end + 120.0), v, 0.5 * st.lw, True))
     for j in range(int(rng.integers(0, 3))):
         movers.append(_vehicle(rng, rng.uniform(12.0, 60.0) + 20.0 * j, rng.uniform(7.5, 9.0), -0.5 * st.lw, False))
-    return movers + _pedestrians(st, s_end, count=(4, 15), offset=(0.3, 12.0))
+    return movers + _pedestrians(st, s_end, count=(4, 15), offset=ped_offset)
+
+
+# Enclosed lots. scene-0916's ego (lidar poses) winds through its lot at 3.5-6.1 m/s: about 150 degrees
+# of right turn in its first 10 s, a 45 m straight, then 20 and 45 degrees, 93 m in all, in a lot closed
+# by buildings and trees (beyond 30 m its labels are 75 % unobserved). Here: 2-4 aisles between double
+# rows of 90-degree stalls 30-70 m long, cross aisles at both ends, an edge 1-4 m beyond the outer rows
+# and cross aisles with one entrance and one exit, and an ego that serpentines through the aisles: two
+# 90-degree turns from one aisle into the next, at the 5-7.5 m centreline radius of a car turning at
+# walking pace (its minimum is about 5 m).
+LOT_LENGTH, LOT_AISLES, TURN_R, LOT_MARGIN = (20.0, 45.0), (2, 4), (5.0, 7.5), (1.0, 4.0)
+
+
+def _serpentine(x0: float, lx: float, cw: float, pitch: float, n_aisles: int, r: float, s_lo: float,
+                s_hi: float, ds: float = 0.5):
+    """Lot-frame centreline (s, x, y, h, k) over [s_lo, s_hi]: in along aisle 0 (y = 0, heading +x,
+    at x = x0 when s = 0), then two turns of radius r into each next aisle (y = j * pitch, heading
+    alternating), and straight out of the last one. Heading integrates curvature exactly per segment."""
+    segs = [(lx + cw / 2.0 - r - (x0 + s_lo), 0.0)]
+    for j in range(1, n_aisles):
+        k = (1.0 if j % 2 else -1.0) / r            # left turns at the far end, right turns at the near end
+        segs += [(math.pi / 2.0 * r, k), (pitch - 2.0 * r, 0.0), (math.pi / 2.0 * r, k), (lx + cw - 2.0 * r, 0.0)]
+    segs.append((max(s_hi - s_lo, 1.0), 0.0))
+    s = np.arange(s_lo, s_hi + ds, ds)
+    h, k = np.zeros_like(s), np.zeros_like(s)
+    a = s_lo
+    for length, kk in segs:                         # H(s) = sum_j k_j clip(s - a_j, 0, L_j)
+        h += kk * np.clip(s - a, 0.0, length)
+        k[(s >= a) & (s < a + length)] = kk
+        a += length
+    hm = 0.5 * (h[1:] + h[:-1])
+    x = x0 + s_lo + np.concatenate([[0.0], np.cumsum(np.cos(hm) * ds)])
+    y = np.concatenate([[0.0], np.cumsum(np.sin(hm) * ds)])
+    return s, x, y, h, k
+
+
+def _lot_edge(st: _Street, a: tuple, b: tuple, out: tuple, gaps: list, r: float) -> None:
+    """A boundary from lot-frame point a to b (axis-parallel), `out` the outward unit normal:
+    buildings (r < 0.4), a wall (< 0.65), a fence (< 0.8) or a hedge, open at `gaps` [(t, width)]
+    (t: metres from a)."""
+    rng = st.rng
+    length = math.hypot(b[0] - a[0], b[1] - a[1])
+    ux, uy = (b[0] - a[0]) / length, (b[1] - a[1]) / length
+    yaw = math.atan2(uy, ux)
+    t = 0.0
+    while t < length:
+        if r < 0.4:
+            seg, depth, gap_after = rng.uniform(15.0, 50.0), rng.uniform(10.0, 30.0), rng.uniform(0.0, 4.0)
+        else:
+            seg, depth, gap_after = (rng.uniform(4.0, 15.0), rng.uniform(0.6, 1.4), 0.0) if r >= 0.8 else (10.0, 0.3 if r < 0.65 else 0.1, 0.0)
+        seg = min(seg, length - t)
+        mid = t + seg / 2.0
+        if seg > 0.5 and not any(abs(mid - c) < (w + seg) / 2.0 for c, w in gaps):
+            cx, cy = a[0] + ux * mid + out[0] * depth / 2.0, a[1] + uy * mid + out[1] * depth / 2.0
+            if r < 0.4:
+                st.add_xy(cx, cy, 0.0, rng.uniform(4.0, 20.0), seg, depth, K_BUILDING, yaw)
+            elif r < 0.8:
+                kind = K_WALL if r < 0.65 else K_FENCE
+                st.add_xy(cx, cy, 0.0, rng.uniform(1.2, 3.0) if kind == K_WALL else rng.uniform(1.0, 2.0), seg, depth, kind, yaw)
+            else:
+                st.add_xy(cx, cy, 0.0, rng.uniform(0.8, 2.0), seg, depth, K_HEDGE, yaw)
+        t += seg + gap_after
+
+
+def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
+    """An enclosed lot and the ego's serpentine path through it (the road of the scene), drawn in this order."""
+    s_lo, s_hi = -130.0, float(ego_s[-1]) + 270.0
+    aw, stall_w, fill = rng.uniform(*AISLE_W), rng.uniform(*STALL_W), rng.uniform(*STALL_FILL)
+    lx, n = rng.uniform(*LOT_LENGTH), int(rng.integers(LOT_AISLES[0], LOT_AISLES[1] + 1))
+    pitch, r = aw + 2.0 * STALL_DEPTH, rng.uniform(*TURN_R)
+    # the ego starts up to half-way along the serpentine (s_in m past the lot's entrance), so that
+    # what lies behind it is mostly the lot too, as on scene-0916's winding drive
+    s_in = rng.uniform(0.0, 0.5 * (n - 1) * (lx + aw + pitch))
+    s, x, y, h, k = _serpentine(0.0, lx, aw, pitch, n, r, s_lo - 20.0 + s_in, s_hi + 20.0 + s_in)
+    s = s - s_in
+    th = rng.uniform(-np.pi, np.pi)
+    c, sn = math.cos(th), math.sin(th)
+    ox, oy = rng.uniform(300.0, 2000.0), rng.uniform(300.0, 2000.0)
+    road = Road(s=s, x=ox + c * x - sn * y, y=oy + sn * x + c * y, h=h + th, k=k)
+    lw = aw / 2.0
+    st = _Street(rng, road, s_lo, s_hi, lw, 1, 1, False, False, -(lw + 0.3), lw + 0.3, 0, layout,
+                 frame=(c, sn, ox, oy, th))
+    y_last = (n - 1) * pitch
+    rows = [-aw / 2.0 - STALL_DEPTH / 2.0, y_last + aw / 2.0 + STALL_DEPTH / 2.0]
+    for j in range(n - 1):
+        rows += [j * pitch + aw / 2.0 + STALL_DEPTH / 2.0, j * pitch + aw / 2.0 + 1.5 * STALL_DEPTH]
+    isl = rng.uniform(1.0, 3.0)                       # end islands of the rows
+    for yr in sorted(rows):
+        xs = isl + stall_w / 2.0
+        while xs < lx - isl:
+            if rng.random() < fill:
+                yaw = (math.pi / 2.0 if rng.random() < 0.5 else -math.pi / 2.0) + rng.normal(0.0, 0.05)
+                _parked_car(st, xs + rng.uniform(-0.2, 0.2), yr + rng.uniform(-0.4, 0.4), yaw, add=st.add_xy)
+            xs += stall_w
+    for yi in [j * pitch + aw / 2.0 + STALL_DEPTH for j in range(n - 1)]:   # islands between back-to-back rows
+        for xi in (isl / 2.0, lx - isl / 2.0, *rng.uniform(0.0, lx, int(rng.integers(0, 3)))):
+            if rng.random() < 0.5:
+                st.add_xy(xi, yi, 0.0, rng.uniform(6.0, 10.0), 0.25, 0.25, K_POLE)
+            else:
+                st.add_xy(xi, yi, 0.0, rng.uniform(2.5, 3.5), 0.4, 0.4, K_TRUNK)
+                cw = rng.uniform(3.0, 6.0)
+                st.add_xy(xi, yi, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
+    m = rng.uniform(*LOT_MARGIN, 4)                   # the edge beyond the rows / cross aisles: near, far, bottom, top
+    xa, xb = -aw - m[0], lx + aw + m[1]
+    ya, yb = -aw / 2.0 - STALL_DEPTH - m[2], y_last + aw / 2.0 + STALL_DEPTH + m[3]
+    exit_far = n % 2 == 1                             # the last aisle is driven towards +x when n is odd
+    gate = aw + 2.0
+    edges = [((xa, ya), (xa, yb), (-1.0, 0.0), [(-ya, gate)] + ([] if exit_far else [(y_last - ya, gate)])),
+             ((xb, ya), (xb, yb), (1.0, 0.0), [(y_last - ya, gate)] if exit_far else []),
+             ((xa, ya), (xb, ya), (0.0, -1.0), []), ((xa, yb), (xb, yb), (0.0, 1.0), [])]
+    # a low edge (wall, fence, hedge), and buildings 4-60 m beyond it on 90 % of the sides, longer than
+    # the side: scene-0916's radar returns 32 % of its points from 50-100 m and its lidar hull covers
+    # 82 % of the 30-60 m band and 41 % of the 60-86 m band (bench/synth_stats.py), so the lot is low-
+    # edged and its surroundings stand within both sensors' range.
+    for a, b, out, gaps in edges:
+        _lot_edge(st, a, b, out, gaps, rng.uniform(0.4, 1.0))
+        if rng.random() < 0.9:
+            off = rng.uniform(4.0, 60.0)
+            ux, uy = np.sign(b[0] - a[0]), np.sign(b[1] - a[1])          # along the side (axis-parallel)
+            a2 = (a[0] + out[0] * off - ux * off, a[1] + out[1] * off - uy * off)
+            b2 = (b[0] + out[0] * off + ux * off, b[1] + out[1] * off + uy * off)
+            _lot_edge(st, a2, b2, out, [(t + off, w) for t, w in gaps], 0.0)
+    if rng.random() < 0.5:                            # bicycles / scooters at a rack along an edge: 0.6 x 1.8 m
+        a = rng.uniform(0.0, max(lx - 15.0, 1.0))
+        for j in range(int(rng.integers(4, 16))):
+            st.add_xy(a + j * 0.8, ya + 1.2, 0.0, 1.1, 1.8, 0.6, K_BARRIER, math.pi / 2.0)
+    return st
 
 
 def _plaza_side(st: _Street, side: float, edge: float) -> None:
@@ -549,11 +691,11 @@ def _pedestrians(st: _Street, s_end: float, count=(3, 10), offset=(1.3, 2.0)) ->
     return movers
 
 
-def _scatterers(st: _Street) -> np.ndarray:
-    """Road-surface scatterers over the road and pavement (kerb line to ~6 m beyond it): x, y, rcs."""
+def _scatterers(st: _Street, margin: float = 6.0) -> np.ndarray:
+    """Road-surface scatterers over the road and pavement (kerb line to `margin` m beyond it): x, y, rcs."""
     rng = st.rng
     n_sc = int(rng.poisson((st.s_hi - st.s_lo) / SCATTER_SPACING))
-    sx, sy, _ = st.road.at(rng.uniform(st.s_lo, st.s_hi, n_sc), rng.uniform(st.edge_r - 6.0, st.edge_l + 6.0, n_sc))
+    sx, sy, _ = st.road.at(rng.uniform(st.s_lo, st.s_hi, n_sc), rng.uniform(st.edge_r - margin, st.edge_l + margin, n_sc))
     return np.stack([sx, sy, rng.uniform(-8.0, 2.0, n_sc)], 1)
 
 
@@ -561,10 +703,13 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float, sce
     """One procedural scene of `scene_type` (a LAYOUTS key); all geometry in the global frame (metres)."""
     L = LAYOUTS[scene_type]
     ego_t, ego_s, ego_v = _ego_profile(rng, stationary, duration, L.ego_speed)
-    st = _lay_street(rng, ego_s, L)
+    st = _lay_lot(rng, ego_s, L) if scene_type == "lot" else _lay_street(rng, ego_s, L)
     ego_d = -(st.ego_lane + 0.5) * st.lw
     s_end = float(ego_s[-1])
-    if scene_type == "parking":
+    if scene_type == "lot":
+        # pedestrians at the stall fronts, scatterers over the aisle: offsets inside the turns' radius
+        movers = _lot_movers(st, s_end, ped_offset=(0.2, 0.8))
+    elif scene_type == "parking":
         # cross aisles every 35-70 m: gaps in the rows, light poles at their ends
         c = st.s_lo + rng.uniform(10.0, 40.0)
         st.inters = []
@@ -586,10 +731,12 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float, sce
                 if not st.in_gap(s):
                     st.add(s + 2.0, 0.0, 0.3, 0.8, 4.0, 0.12, K_RAIL)
         movers = _vehicles(st, ego_t, ego_s, duration) + _pedestrians(st, s_end)
-    scatter = _scatterers(st)
+    scatter = _scatterers(st, 1.0 if scene_type == "lot" else 6.0)
     park = f"{'R' if st.park_r else ''}{'L' if st.park_l else ''}{'-' if not (st.park_r or st.park_l) else ''}"
-    desc = (f"synthetic {scene_type}, {st.nf}+{st.no} lanes, parking {park}, {len(st.inters)} "
-            f"{'cross aisles' if scene_type == 'parking' else 'intersections'}, {len(movers)} dynamic objects, "
+    layout = ("an enclosed lot" if scene_type == "lot" else
+              f"{st.nf}+{st.no} lanes, parking {park}, {len(st.inters)} "
+              f"{'cross aisles' if scene_type == 'parking' else 'intersections'}")
+    desc = (f"synthetic {scene_type}, {layout}, {len(movers)} dynamic objects, "
             + ("ego stationary" if stationary else f"ego mean {ego_v.mean():.1f} m/s"))
     return World(road=st.road, static=np.asarray(st.boxes, np.float64).reshape(-1, 8),
                  static_kind=np.asarray(st.kinds, np.int64), static_ann=st.ann, movers=movers,
