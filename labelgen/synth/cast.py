@@ -6,7 +6,9 @@ centre (cx, cy), vertical extent z0..z1, half-length hl along the heading, half-
 it. The ground is the plane z = 0. Rays start at one origin and have unit directions.
 
 `cast_rays` bins the boxes by the azimuth interval they cover as seen from the origin, so each
-ray tests only the few boxes of its azimuth bin: occlusion is exact, cost is near-linear.
+ray tests only the few boxes of its azimuth bin: occlusion is exact, cost is near-linear. Each
+bin lists its boxes nearest first, so a ray stops at the first box that cannot be nearer than
+its hit so far (a ground hit at a few metres ends most downward lidar rays after one or two).
 """
 from __future__ import annotations
 
@@ -65,7 +67,8 @@ def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
 
 @nb.njit(cache=True)
 def _bin_boxes(ox, oy, boxes, rmax, nbins):
-    """CSR lists of box indices per azimuth bin (bin width 2*pi/nbins, global azimuth from origin).
+    """CSR lists of box indices per azimuth bin (bin width 2*pi/nbins, global azimuth from origin),
+    each list nearest first, and per box a lower bound (m) on the distance of any of its points.
 
     Boxes farther than rmax are culled; a box whose bounding circle holds the origin goes to every bin.
     """
@@ -73,10 +76,14 @@ def _bin_boxes(ox, oy, boxes, rmax, nbins):
     bw = 2.0 * math.pi / nbins
     lo = np.empty(n, np.int64)
     hi = np.empty(n, np.int64)
+    near = np.empty(n, np.float64)
     for i in range(n):
         cx, cy, hl, hw, c, s = boxes[i, 0], boxes[i, 1], boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7]
         rad = math.sqrt(hl * hl + hw * hw)
         d = math.hypot(cx - ox, cy - oy)
+        # horizontal distance to the bounding circle, less a margin for rounding: every entry distance
+        # of a ray into the box (3-D, so no shorter than its horizontal part) is at least this
+        near[i] = d - rad * (1.0 + 1e-9) - 1e-6
         if d - rad > rmax:
             lo[i], hi[i] = 0, -1
             continue
@@ -108,12 +115,12 @@ def _bin_boxes(ox, oy, boxes, rmax, nbins):
     start = np.cumsum(count)
     fill = start[:-1].copy()
     idx = np.empty(start[-1], np.int64)
-    for i in range(n):
+    for i in np.argsort(near):  # filled nearest first, so every bin's list is sorted by near
         for k in range(lo[i], hi[i] + 1):
             b = k % nbins
             idx[fill[b]] = i
             fill[b] += 1
-    return start, idx
+    return start, idx, near
 
 
 @nb.njit(cache=True)
@@ -129,7 +136,7 @@ def cast_rays(origin, dirs, max_range, boxes, ground, nbins):
     rmax = 0.0
     for j in range(m):
         rmax = max(rmax, max_range[j])
-    start, idx = _bin_boxes(ox, oy, boxes, rmax, nbins)
+    start, idx, near = _bin_boxes(ox, oy, boxes, rmax, nbins)
     bw = 2.0 * math.pi / nbins
     t_out = np.empty(m, np.float64)
     hit = np.empty(m, np.int64)
@@ -145,9 +152,12 @@ def cast_rays(origin, dirs, max_range, boxes, ground, nbins):
         b = int(math.floor(a / bw)) % nbins
         for q in range(start[b], start[b + 1]):
             i = idx[q]
+            if near[i] > best:  # this box and all after it in the bin are farther than the hit so far
+                break
             t, f = _ray_box(ox, oy, oz, dx, dy, dz, boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3],
                             boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7])
-            if t < best:
+            # the nearest hit, and of equal ones the lowest box index (the order-free rule)
+            if t < best or (t == best and bi >= 0 and i < bi):
                 best, bi, bf = t, i, f
         t_out[j], hit[j], face[j] = best, bi, bf
     return t_out, hit, face
