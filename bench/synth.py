@@ -1,5 +1,5 @@
 """Ray casting of `occ synth`: the kernel (labelgen.synth.cast.cast_rays) against the previous way,
-and one whole scene simulated both ways.
+and one whole scene simulated both ways (previous kernel and lidar model vs current).
 
     .venv/bin/python bench/synth.py [--scenes 0,2] [--sweeps 40] [--repeat 3]
 
@@ -10,9 +10,11 @@ current  : labelgen.synth.cast.cast_rays (bins nearest first, a ray stops at the
 kernel   : the LIDAR_TOP sweeps and the five radars' fans of `--sweeps` sweep times along each
            scene's drive; both ways on the same input, alternately, `--repeat` times; the outputs
            (t, hit, face) must be equal element for element.
-scene    : writer._scene_tables of the first scene, 20 s, once with each kernel (lidar and radar
-           modules patched), alternately; sha256 of every file written and of the tables must match.
-Prints the ratio previous / current; one core (the timing is single-threaded); nothing is asserted
+scene    : writer._scene_tables of the first scene, 20 s, the previous way (previous kernel in the
+           lidar and radar modules, the previous numpy simulate_lidar, both copied here) and the
+           current way, alternately; sha256 of every file written and of the tables must match.
+Times are process CPU seconds (all of it single-threaded here), steadier than wall time on a shared
+machine. Prints the ratio previous / current; nothing is asserted
 beyond the equality of outputs.
 """
 from __future__ import annotations
@@ -116,6 +118,29 @@ def cast_rays_prev(origin, dirs, max_range, boxes, ground, nbins):
     return t_out, hit, face
 
 
+def simulate_lidar_prev(boxes, kinds, sensor_to_global, rng):
+    """The previous simulate_lidar (numpy after the cast), with the previous kernel."""
+    R = sensor_to_global[:3, :3]
+    origin = sensor_to_global[:3, 3].copy()
+    dirs_g = np.ascontiguousarray(lidar._LIDAR_DIRS @ R.T)
+    m = len(dirs_g)
+    t, hit, face = cast_rays_prev(origin, dirs_g, np.full(m, lidar.LIDAR_MAX_RANGE), boxes, True, lidar.LIDAR_AZ_STEPS)
+    keep = (hit != cast.MISS) & (rng.random(m) > 0.015 + 0.25 * (t / lidar.LIDAR_MAX_RANGE) ** 2)
+    idx = np.nonzero(keep)[0]
+    t, hit, face = t[idx], hit[idx], face[idx]
+    nrm = cast.surface_normals(dirs_g[idx], hit, face, boxes)
+    cos_inc = np.abs(np.einsum("ij,ij->i", nrm, dirs_g[idx]))
+    refl = np.where(hit == cast.GROUND, lidar.GROUND_REFLECTIVITY,
+                    lidar.LIDAR_REFLECTIVITY[np.maximum(kinds[np.maximum(hit, 0)], 0)])
+    inten = np.clip(np.round(refl * (0.3 + 0.7 * cos_inc) * rng.uniform(0.7, 1.3, len(idx))), 0, 255)
+    r = t + rng.normal(0.0, 0.02, len(idx))
+    pts = np.empty((len(idx), 5), np.float32)
+    pts[:, :3] = lidar._LIDAR_DIRS[idx] * r[:, None]
+    pts[:, 3] = inten
+    pts[:, 4] = lidar._LIDAR_RING[idx]
+    return pts, hit
+
+
 def sweep_inputs(seed: int, index: int, n_sweeps: int) -> list:
     """(origin, dirs, max_range, boxes, ground, nbins) of LIDAR_TOP and the radars at n_sweeps times."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
@@ -140,10 +165,10 @@ def sweep_inputs(seed: int, index: int, n_sweeps: int) -> list:
 
 
 def time_kernel(fn, inputs) -> float:
-    t0 = time.perf_counter()
+    t0 = time.process_time()
     for a in inputs:
         fn(*a)
-    return time.perf_counter() - t0
+    return time.process_time() - t0
 
 
 def tree_digest(root: Path, tables: dict) -> str:
@@ -155,9 +180,11 @@ def tree_digest(root: Path, tables: dict) -> str:
     return h.hexdigest()
 
 
-def scene_once(fn, seed: int, index: int) -> tuple[float, str]:
-    """writer._scene_tables of one 20 s scene with cast kernel fn -> (seconds, digest of files + tables)."""
-    lidar.cast_rays, radar.cast_rays = fn, fn
+def scene_once(previous: bool, seed: int, index: int) -> tuple[float, str]:
+    """writer._scene_tables of one 20 s scene the previous or the current way -> (seconds, digest of
+    files + tables)."""
+    if previous:
+        radar.cast_rays, writer.simulate_lidar = cast_rays_prev, simulate_lidar_prev
     try:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp)
@@ -165,12 +192,12 @@ def scene_once(fn, seed: int, index: int) -> tuple[float, str]:
                 for ch in ("LIDAR_TOP",) + RADAR_CHANNELS:
                     (out / sub / ch).mkdir(parents=True)
             ct = {ch: writer._token(seed, -1, "calibrated_sensor", i) for i, ch in enumerate(writer.CALIB)}
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             tables = writer._scene_tables(out, seed, index, 20.0, ct)
-            dt = time.perf_counter() - t0
+            dt = time.process_time() - t0
             return dt, tree_digest(out, tables)
     finally:
-        lidar.cast_rays, radar.cast_rays = cast.cast_rays, cast.cast_rays
+        radar.cast_rays, writer.simulate_lidar = cast.cast_rays, lidar.simulate_lidar
 
 
 def main():
@@ -206,12 +233,12 @@ def main():
         index = scenes[0]
         tp, tc = [], []
         for _ in range(max(1, a.repeat - 1)):
-            t, dp = scene_once(cast_rays_prev, a.seed, index)
+            t, dp = scene_once(True, a.seed, index)
             tp.append(t)
-            t, dc = scene_once(cast.cast_rays, a.seed, index)
+            t, dc = scene_once(False, a.seed, index)
             tc.append(t)
             if dp != dc:
-                raise SystemExit(f"scene {index}: files or tables differ between the kernels")
+                raise SystemExit(f"scene {index}: files or tables differ between the previous and current way")
         print(f"scene {index} whole 20 s scene: previous {min(tp):.2f} s, current {min(tc):.2f} s, "
               f"ratio {min(tp) / min(tc):.2f} (every file and table identical)")
     print(f"load average {os.getloadavg()[0]:.2f} (2 cores shared)")

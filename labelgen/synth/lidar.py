@@ -4,9 +4,10 @@ Points are in the LIDAR_TOP sensor frame (metres), as nuScenes stores them: x y 
 """
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 
-from .cast import GROUND, MISS, cast_rays, surface_normals
+from .cast import GROUND, MISS, cast_rays
 
 # HDL-32E (nuScenes LIDAR_TOP): 32 beams from -30.67 to +10.67 deg, 20 Hz, ~70 m usable range.
 LIDAR_HZ = 20.0
@@ -45,6 +46,51 @@ def _lidar_dirs() -> tuple[np.ndarray, np.ndarray]:
 _LIDAR_DIRS, _LIDAR_RING = _lidar_dirs()
 
 
+@nb.njit(cache=True)
+def _kept(t, hit, u):
+    """Indices of the returns that survive dropout: weak returns fail more often far away."""
+    keep = np.empty(len(t), np.int64)
+    n = 0
+    for j in range(len(t)):
+        if hit[j] != MISS and u[j] > 0.015 + 0.25 * (t[j] / LIDAR_MAX_RANGE) ** 2:
+            keep[n] = j
+            n += 1
+    return keep[:n]
+
+
+@nb.njit(cache=True)
+def _points(idx, t, hit, face, dirs_g, dirs_s, ring, boxes, kinds, refl_kind, gain, noise):
+    """(N, 5) float32 x y z (sensor frame, m) intensity ring of the kept returns idx: intensity from
+    the surface's reflectivity and incidence (times the per-point gain), range t plus noise (m)."""
+    out = np.empty((len(idx), 5), np.float32)
+    for q in range(len(idx)):
+        j = idx[q]
+        i = hit[j]
+        dx, dy, dz = dirs_g[j, 0], dirs_g[j, 1], dirs_g[j, 2]
+        if i == GROUND:
+            nx, ny, nz = 0.0, 0.0, 1.0
+            refl = GROUND_REFLECTIVITY
+        else:
+            c, s = boxes[i, 6], boxes[i, 7]
+            if face[j] == 0:
+                nx, ny, nz = c, s, 0.0
+            elif face[j] == 1:
+                nx, ny, nz = -s, c, 0.0
+            else:
+                nx, ny, nz = 0.0, 0.0, 1.0
+            if nx * dx + ny * dy + nz * dz > 0.0:
+                nx, ny, nz = -nx, -ny, -nz
+            refl = refl_kind[max(kinds[i], 0)]
+        cos_inc = abs(nx * dx + ny * dy + nz * dz)
+        out[q, 3] = min(max(np.rint(refl * (0.3 + 0.7 * cos_inc) * gain[q]), 0.0), 255.0)
+        r = t[j] + noise[q]
+        out[q, 0] = dirs_s[j, 0] * r
+        out[q, 1] = dirs_s[j, 1] * r
+        out[q, 2] = dirs_s[j, 2] * r
+        out[q, 4] = ring[j]
+    return out
+
+
 def simulate_lidar(boxes, kinds, sensor_to_global, rng):
     """One LIDAR_TOP sweep: (N, 5) float32 x y z (sensor frame, m) intensity ring, and hit box ids (N,)."""
     R = sensor_to_global[:3, :3]
@@ -52,17 +98,9 @@ def simulate_lidar(boxes, kinds, sensor_to_global, rng):
     dirs_g = np.ascontiguousarray(_LIDAR_DIRS @ R.T)
     m = len(dirs_g)
     t, hit, face = cast_rays(origin, dirs_g, np.full(m, LIDAR_MAX_RANGE), boxes, True, LIDAR_AZ_STEPS)
-    # dropouts: weak returns fail more often far away
-    keep = (hit != MISS) & (rng.random(m) > 0.015 + 0.25 * (t / LIDAR_MAX_RANGE) ** 2)
-    idx = np.nonzero(keep)[0]
-    t, hit, face = t[idx], hit[idx], face[idx]
-    nrm = surface_normals(dirs_g[idx], hit, face, boxes)
-    cos_inc = np.abs(np.einsum("ij,ij->i", nrm, dirs_g[idx]))
-    refl = np.where(hit == GROUND, GROUND_REFLECTIVITY, LIDAR_REFLECTIVITY[np.maximum(kinds[np.maximum(hit, 0)], 0)])
-    inten = np.clip(np.round(refl * (0.3 + 0.7 * cos_inc) * rng.uniform(0.7, 1.3, len(idx))), 0, 255)
-    r = t + rng.normal(0.0, 0.02, len(idx))   # HDL-32E range accuracy 2 cm
-    pts = np.empty((len(idx), 5), np.float32)
-    pts[:, :3] = _LIDAR_DIRS[idx] * r[:, None]
-    pts[:, 3] = inten
-    pts[:, 4] = _LIDAR_RING[idx]
-    return pts, hit
+    idx = _kept(t, hit, rng.random(m))
+    gain = rng.uniform(0.7, 1.3, len(idx))
+    noise = rng.normal(0.0, 0.02, len(idx))   # HDL-32E range accuracy 2 cm
+    pts = _points(idx, t, hit, face, dirs_g, _LIDAR_DIRS, _LIDAR_RING, boxes, np.asarray(kinds, np.int64),
+                  LIDAR_REFLECTIVITY, gain, noise)
+    return pts, hit[idx]
