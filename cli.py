@@ -340,13 +340,17 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           cache: bool = typer.Option(False, help="Hold the training split in memory."),
           resume: bool = typer.Option(False, help="Continue from last.pt in --out."),
           overwrite: bool = typer.Option(False, help="Replace an existing run in --out."),
-          ddp: bool = typer.Option(False, help="DistributedDataParallel under torchrun (--batch-size is the global batch).")):
+          ddp: bool = typer.Option(False, help="DistributedDataParallel under torchrun (--batch-size is the global batch)."),
+          threads: Optional[int] = typer.Option(None, help="torch threads (default: every core); on 2 cores two runs of --threads 1 side by side are faster than one after the other (bench/train_layout.py)."),
+          channels_last: bool = typer.Option(False, "--channels-last/--no-channels-last",
+                                             help="NHWC memory format: faster CPU convolutions; the same net up to float rounding.")):
     """Train the occupancy U-Net (SGD, Lovász-softmax) from the store; writes runs/NAME/."""
     from labelgen.store import open_store
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet.train import train as run
     kw = dict(epochs=epochs, batch_size=batch_size, lr=lr, loss=loss, schedule=schedule, preset=preset, device=device, seed=seed,
-              workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp)
+              workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp,
+              threads=threads, channels_last=channels_last)
     if width is not None:
         kw["width"] = width
     if depth is not None:

@@ -15,7 +15,7 @@ MOMENTUM = 0.9
 DEFAULT_LR = 0.05       # SGD learning rate (paper)
 DEFAULT_BATCH = 16
 HFLIP_P = 0.5           # horizontal-flip augmentation probability (occnet.data.FrameStream)
-_OMIT_WHEN_NONE = ("ddp", "class_weights", "class_weights_method")
+_OMIT_WHEN_NONE = ("ddp", "class_weights", "class_weights_method", "threads", "channels_last")
 
 
 @dataclass(frozen=True)
@@ -47,10 +47,13 @@ class TrainConfig:
     ddp: dict | None = None
     class_weights: list | None = None
     class_weights_method: str | None = None
+    threads: int | None = None          # torch intra-op threads (None: torch's default, every core)
+    channels_last: bool | None = None   # True: NHWC model (faster CPU convolutions, same net up to float rounding)
 
     _ORDER = ("store", "store_identity", "frames", "in_channels", "grid", "class_names", "model", "preset",
               "epochs", "batch_size", "lr", "momentum", "scheduler", "loss", "augment", "seed", "workers",
-              "cache", "device", "amp", "torch", "ddp", "class_weights", "class_weights_method")
+              "cache", "device", "amp", "torch", "ddp", "class_weights", "class_weights_method", "threads",
+              "channels_last")
 
     def to_dict(self) -> dict:
         """The config.json / checkpoint record (plain JSON types, config.json's key order)."""

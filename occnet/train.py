@@ -198,7 +198,8 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
           batch_size: int = DEFAULT_BATCH, lr: float = DEFAULT_LR, loss: str = "lovasz", width: int | None = None, depth: int | None = None,
           preset: str | None = None, device: str = "auto", seed: int = 0, workers: int = 0, resume: bool = False,
           cache: bool = False, overwrite: bool = False, console: Console | None = None, ddp: bool = False,
-          coords: bool | None = None, schedule: str = "plateau") -> dict:
+          coords: bool | None = None, schedule: str = "plateau", threads: int | None = None,
+          channels_last: bool = False) -> dict:
     """Train on store's `inputs/k{frames}` (train split), validate on its val split every epoch.
 
     width/depth/coords override the preset ('small' when none is given: width 8, depth 4; see
@@ -206,7 +207,17 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
     (per epoch, from lr down to lr x COSINE_FLOOR at the last epoch: for short budgets).
     Returns a summary dict: out, epochs_done, best_val_miou, best_epoch, last (the final
     metrics line), interrupted. ddp: join torchrun's process group (see the module doc).
+    threads: torch's intra-op threads (None: its default, every core); channels_last: the net in
+    NHWC memory format. Both change only the speed and the float rounding of the run (its
+    reductions run in another order), so results are reproducible for the same values of both;
+    on a 2-core CPU two runs of one thread each side by side beat one run of two threads
+    (bench/train_layout.py), and channels_last speeds up the small net's convolutions.
     """
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
+        raise ConfigError(f"threads {threads!r}: expected an integer >= 1", param="threads", value=threads)
+    threads_before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)  # back to threads_before on return: the caller's process keeps its own
     console = console or Console()
     dist_, dev = D.init(resolve_device(device)) if ddp else (D.Dist(), resolve_device(device))
     try:
@@ -215,9 +226,11 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
         cfg, g = make_config(store, frames, epochs=epochs, batch_size=batch_size, lr=lr, loss=loss,
                              schedule=schedule, preset=preset, width=width, depth=depth, coords=coords, seed=seed,
                              workers=workers, cache=cache, dist_=dist_, dev=dev)
+        cfg = cfg.replace(threads=threads, channels_last=True if channels_last else None)
         return _train(cfg, g, Path(out), resume, overwrite, console, dist_, dev)
     finally:
         D.close(dist_)
+        torch.set_num_threads(threads_before)
 
 
 def make_config(store, frames: int, *, epochs, batch_size, lr, loss, schedule, preset, width, depth, coords,
@@ -298,6 +311,8 @@ def _setup(cfg: TrainConfig, out: Path, console: Console, dist_: D.Dist, dev: to
     net = UNet(**cfg.model).to(dev)
     if dist_.world_size > 1:  # global-batch BatchNorm statistics (same parameters and state_dict keys)
         net = D.convert_batchnorm(net, dev)
+    if cfg.channels_last:  # same parameters and state_dict keys; checkpoints load into either layout
+        net = net.to(memory_format=torch.channels_last)
     opt = make_optimizer(net, cfg.lr)
     return _Run(cfg, out, net, net, opt, make_scheduler(opt, cfg.scheduler), make_scaler(dev), console, dist_, dev)
 

@@ -94,6 +94,30 @@ def test_cosine_schedule_and_coords_run(store, tmp_path):
             train(store, 20, tmp_path / "c", resume=True, coords=True, lr=0.04, console=quiet(), **kw, **TINY)
 
 
+def test_threads_and_channels_last_are_recorded_and_load_anywhere(store, tmp_path):
+    before = torch.get_num_threads()
+    r = train(store, 20, tmp_path / "cl", epochs=1, threads=1, channels_last=True, console=quiet(), **TINY)
+    assert r["epochs_done"] == 1 and torch.get_num_threads() == before  # the caller's thread count is kept
+    cfg = json.loads((tmp_path / "cl/config.json").read_text())
+    assert cfg["threads"] == 1 and cfg["channels_last"] is True
+    model, _ = load_model(tmp_path / "cl/best.pt")  # an NCHW model from an NHWC run's weights
+    ck = torch.load(tmp_path / "cl/best.pt", weights_only=False)
+    ref = UNet(**ck["config"]["model"]).to(memory_format=torch.channels_last)
+    ref.load_state_dict(ck["model"])
+    x = torch.from_numpy(zarr.open_group(str(store), mode="r")["inputs/k20"][:4]).float().unsqueeze(1)
+    with torch.no_grad():  # the same net in either layout, up to float rounding
+        assert torch.allclose(model(x), ref.eval()(x), atol=1e-4, rtol=1e-4)
+    default = json.loads(_default_config(store, tmp_path))
+    assert "threads" not in default and "channels_last" not in default  # unset: config.json as before
+    with pytest.raises(ConfigError, match="^threads 0: expected an integer >= 1"):
+        train(store, 20, tmp_path / "t0", threads=0, console=quiet(), **TINY)
+
+
+def _default_config(store, tmp_path) -> str:
+    train(store, 20, tmp_path / "def", epochs=1, console=quiet(), **TINY)
+    return (tmp_path / "def/config.json").read_text()
+
+
 def _stream(store, **kw):
     ds = FrameStream(store, 20, "train", train=True, seed=3, **kw)
     ds.set_epoch(1)
