@@ -65,6 +65,24 @@ def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
     return tmin, face
 
 
+@nb.njit(cache=True, inline="always")
+def _azimuth(dy, dx):
+    """atan2(dy, dx) (rad) to within 2.1e-4 rad, faster: a ray only needs its azimuth bin, and the
+    one-bin margin of every box's bin range absorbs an error below a bin (nbins < 30000)."""
+    ax, ay = abs(dx), abs(dy)
+    hi = max(ax, ay)
+    if hi == 0.0:
+        return 0.0
+    a = min(ax, ay) / hi
+    s = a * a
+    r = ((-0.0464964749 * s + 0.15931422) * s - 0.327622764) * s * a + a  # atan on [0, 1]
+    if ay > ax:
+        r = 0.5 * math.pi - r
+    if dx < 0.0:
+        r = math.pi - r
+    return -r if dy < 0.0 else r
+
+
 @nb.njit(cache=True)
 def _bin_boxes(ox, oy, boxes, rmax, nbins):
     """CSR lists of box indices per azimuth bin (bin width 2*pi/nbins, global azimuth from origin),
@@ -148,8 +166,7 @@ def cast_rays(origin, dirs, max_range, boxes, ground, nbins):
             tg = -oz / dz
             if tg < best:
                 best, bi, bf = tg, GROUND, FACE_GROUND
-        a = math.atan2(dy, dx)
-        b = int(math.floor(a / bw)) % nbins
+        b = int(math.floor(_azimuth(dy, dx) / bw)) % nbins
         for q in range(start[b], start[b + 1]):
             i = idx[q]
             if near[i] > best:  # this box and all after it in the bin are farther than the hit so far
