@@ -44,6 +44,8 @@ def _lidar_dirs() -> tuple[np.ndarray, np.ndarray]:
 
 
 _LIDAR_DIRS, _LIDAR_RING = _lidar_dirs()
+_LIDAR_RANGE = np.full(len(_LIDAR_DIRS), LIDAR_MAX_RANGE)  # every ray's maximum range (m), read-only
+_LIDAR_RANGE.flags.writeable = False
 
 
 @nb.njit(cache=True)
@@ -97,7 +99,7 @@ def simulate_lidar(boxes, kinds, sensor_to_global, rng):
     origin = sensor_to_global[:3, 3].copy()
     dirs_g = np.ascontiguousarray(_LIDAR_DIRS @ R.T)
     m = len(dirs_g)
-    t, hit, face = cast_rays(origin, dirs_g, np.full(m, LIDAR_MAX_RANGE), boxes, True, LIDAR_AZ_STEPS)
+    t, hit, face = cast_rays(origin, dirs_g, _LIDAR_RANGE, boxes, True, LIDAR_AZ_STEPS)
     idx = _kept(t, hit, rng.random(m))
     gain = rng.uniform(0.7, 1.3, len(idx))
     noise = rng.normal(0.0, 0.02, len(idx))   # HDL-32E range accuracy 2 cm
