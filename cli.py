@@ -400,7 +400,7 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
     if frames_sweep:
         ks = _parse_ints("--frames-sweep", frames_sweep)
         cks = {k: runs / f"k{k}" / "best.pt" for k in ks if (runs / f"k{k}" / "best.pt").exists()}
-        done.append(E.frames_sweep(store, ks, cks, results_dir=results))
+        done.append(E.frames_sweep(store, ks, cks, results_dir=results, overwrite=overwrite))
     t = Table("result", "occupied", "free", "unobserved", "mIoU")
     for r in done:
         if "iou" in r:

@@ -8,6 +8,9 @@ a stat on open (`check_manifest`) and a flipped bit by a full read (`labelgen.ve
 """
 from __future__ import annotations
 
+import hashlib
+import json
+
 import warnings
 from pathlib import Path
 
@@ -283,11 +286,15 @@ def _check_arrays(g, a: dict, p: Path) -> None:
 
 
 def store_identity(g, path) -> dict:
-    """What identifies a store for results: path, schema, frames, grid, scenes, split."""
+    """What identifies a store for results: path, schema, frames, grid, scenes, split, and `content`
+    (sha256 of its chunk manifest: a rebuild from another world under the same scene names differs)."""
     a = g.attrs.asdict()
+    man = a.get("manifest")
+    content = hashlib.sha256(json.dumps(man, sort_keys=True).encode()).hexdigest() if man else None
     return {"path": str(path), "schema_version": a.get("schema_version"), "frames": a.get("frames"),
             "grid": a.get("grid"), "scenes": a.get("scenes"), "split": a.get("split"),
-            "n_frames": a.get("n_frames"), "dataroot": a.get("dataroot"), "version": a.get("version")}
+            "n_frames": a.get("n_frames"), "dataroot": a.get("dataroot"), "version": a.get("version"),
+            "content": content}
 
 
 def read_array(g, name: str, selection=slice(None)) -> np.ndarray:

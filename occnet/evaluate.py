@@ -355,7 +355,7 @@ def evaluate_checkpoint(store, checkpoint, results_dir=Path("results"), device: 
 
 
 def _same_store(a: dict, b: dict) -> bool:
-    keys = ("path", "schema_version", "scenes", "frames", "grid", "n_frames")
+    keys = ("path", "schema_version", "scenes", "frames", "grid", "n_frames", "content")
     return all(a.get(k) == b.get(k) for k in keys)
 
 

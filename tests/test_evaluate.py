@@ -223,3 +223,19 @@ def test_report_draws_panels_from_results_without_evaluating(store, tmp_path, mo
     # report and figures do not import evaluate: no circle
     code = "import sys, occnet.report; sys.exit('occnet.evaluate' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_results_of_a_rebuilt_store_are_not_reused(tmp_path):
+    # same path, scene names and frame counts, other content (another world): a result of the first
+    # build is refused rather than reused, and recomputed with overwrite
+    path, res_dir = tmp_path / "store.zarr", tmp_path / "results"
+    make_fake_store(path, n_frames=40, chunk=16, seed=1)
+    first = E.frames_sweep(path, [1], None, res_dir)["raytrace"]
+    import shutil
+    shutil.rmtree(path)
+    make_fake_store(path, n_frames=40, chunk=16, seed=2)
+    with pytest.raises(DataError, match="another store"):
+        E.frames_sweep(path, [1], None, res_dir)
+    again = E.frames_sweep(path, [1], None, res_dir, overwrite=True)["raytrace"]
+    rerun = E.evaluate_baseline(path, "raytrace", 1, tmp_path / "fresh")["metrics"]["miou"]
+    assert again["1"] == pytest.approx(rerun) and first != again
