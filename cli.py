@@ -343,14 +343,30 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           ddp: bool = typer.Option(False, help="DistributedDataParallel under torchrun (--batch-size is the global batch)."),
           threads: Optional[int] = typer.Option(None, help="torch threads (default: every core); on 2 cores two runs of --threads 1 side by side are faster than one after the other (bench/train_layout.py)."),
           channels_last: bool = typer.Option(False, "--channels-last/--no-channels-last",
-                                             help="NHWC memory format: faster CPU convolutions; the same net up to float rounding.")):
-    """Train the occupancy U-Net (SGD, Lovász-softmax) from the store; writes runs/NAME/."""
+                                             help="NHWC memory format: faster CPU convolutions; the same net up to float rounding."),
+          init: Optional[Path] = typer.Option(None, help="Start from this checkpoint's weights (e.g. a synthetic-trained "
+                                              "best.pt, to fine-tune on your store): fresh optimizer and schedule, epoch 0. "
+                                              "It must have this store's grid and the same --width/--depth/--preset/--coords; "
+                                              "another --frames is allowed. With --resume: leave it out, or name the one the run started from."),
+          aug_dropout: float = typer.Option(0.0, help="Transfer augmentation: clear each occupied input cell with this "
+                                            "probability (radar detection probability varies per scene and target). 0: off."),
+          aug_clutter: float = typer.Option(0.0, help="Transfer augmentation: add this many spurious clusters per frame on "
+                                            "average (Poisson), at random cells inside the field of view (label not ignore). 0: off."),
+          aug_rotate: float = typer.Option(0.0, help="Transfer augmentation: rotate input and label about the radar by a "
+                                           "uniform angle in [-DEG, DEG] degrees (pose / calibration error). 0: off."),
+          aug_shift: float = typer.Option(0.0, help="Transfer augmentation: shift input and label by uniform [-M, M] metres "
+                                          "in x and y (pose / calibration error). 0: off.")):
+    """Train the occupancy U-Net (SGD, Lovász-softmax) from the store; writes runs/NAME/.
+
+    The augmentations act on training frames only (never val); each is off by default and
+    config.json's `augment` records those that are on."""
     from labelgen.store import open_store
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet.train import train as run
     kw = dict(epochs=epochs, batch_size=batch_size, lr=lr, loss=loss, schedule=schedule, preset=preset, device=device, seed=seed,
               workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp,
-              threads=threads, channels_last=channels_last)
+              threads=threads, channels_last=channels_last, init=init,
+              aug_dropout=aug_dropout, aug_clutter=aug_clutter, aug_rotate=aug_rotate, aug_shift=aug_shift)
     if width is not None:
         kw["width"] = width
     if depth is not None:

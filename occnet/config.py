@@ -1,8 +1,10 @@
 """TrainConfig: what a training run is, exactly as runs/NAME/config.json holds it.
 
 The same record goes into every checkpoint (`config`), and `--resume` reloads it from last.pt.
-Keys and their order are those of config.json; `ddp`, `class_weights` and `class_weights_method`
-appear only when set (a single-process run, a loss without class weights), as in files written before.
+Keys and their order are those of config.json; `init`, `ddp`, `class_weights` and
+`class_weights_method` appear only when set (a run from random weights, a single-process run, a
+loss without class weights), as in files written before. `augment` holds hflip_p and, only when
+on, the transfer augmentations' values (occnet.augment.AUG_KEYS).
 """
 from __future__ import annotations
 
@@ -15,13 +17,14 @@ MOMENTUM = 0.9
 DEFAULT_LR = 0.05       # SGD learning rate (paper)
 DEFAULT_BATCH = 16
 HFLIP_P = 0.5           # horizontal-flip augmentation probability (occnet.data.FrameStream)
-_OMIT_WHEN_NONE = ("ddp", "class_weights", "class_weights_method", "threads", "channels_last")
+_OMIT_WHEN_NONE = ("init", "ddp", "class_weights", "class_weights_method", "threads", "channels_last")
 
 
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run. store: resolved store path; store_identity: occnet.data.store_identity;
-    grid: GridSpec dict (metres); model: UNet kwargs; scheduler: occnet.train.scheduler_config."""
+    grid: GridSpec dict (metres); model: UNet kwargs; scheduler: occnet.train.scheduler_config;
+    init: the pretrained checkpoint the weights started from (occnet.train.init_record), or None."""
 
     store: str
     store_identity: dict
@@ -31,6 +34,7 @@ class TrainConfig:
     in_channels: int = 1
     class_names: list = field(default_factory=lambda: list(CLASS_NAMES))
     preset: str | None = None
+    init: dict | None = None
     epochs: int = 12
     batch_size: int = DEFAULT_BATCH
     lr: float = DEFAULT_LR
@@ -51,7 +55,7 @@ class TrainConfig:
     channels_last: bool | None = None   # True: NHWC model (faster CPU convolutions, same net up to float rounding)
 
     _ORDER = ("store", "store_identity", "frames", "in_channels", "grid", "class_names", "model", "preset",
-              "epochs", "batch_size", "lr", "momentum", "scheduler", "loss", "augment", "seed", "workers",
+              "init", "epochs", "batch_size", "lr", "momentum", "scheduler", "loss", "augment", "seed", "workers",
               "cache", "device", "amp", "torch", "ddp", "class_weights", "class_weights_method", "threads",
               "channels_last")
 

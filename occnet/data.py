@@ -30,6 +30,8 @@ from labelgen.store import SPLITS
 from labelgen.store import open_store as open_complete_store
 from labelgen.store import read_array
 from labelgen.store import store_identity as labelgen_store_identity
+from occnet import augment
+from occnet.augment import AUG_KEYS, RNG_TAGS
 
 
 def open_store(store, frames: int):
@@ -106,17 +108,23 @@ class FrameStream(IterableDataset):
 
     train=True: chunks in seeded random order, frames shuffled within a pool of `buffer_chunks`
     chunks, horizontal flip (columns, y -> -y) with p=0.5. train=False: store order, no flip.
+    augment: config.json's `augment` dict; its keys beyond hflip_p (occnet.augment.AUG_KEYS:
+    cluster dropout, clutter, pose jitter) act on train=True pools after the flip, each with its
+    own generator seeded (seed, epoch, worker, tag), so the shuffle and flips stay those of a
+    stream without them.
     cache=True reads the split into memory once, up front, instead of chunk by chunk per epoch.
     Call set_epoch(e) before iterating an epoch. rank / world_size: this process's share under
     distributed training (see the module docstring); len() stays the split's frame count.
     """
 
     def __init__(self, store, frames: int, split: str, train: bool, seed: int = 0,
-                 buffer_chunks: int = 4, cache: bool = False, rank: int = 0, world_size: int = 1):
+                 buffer_chunks: int = 4, cache: bool = False, rank: int = 0, world_size: int = 1,
+                 augment: dict | None = None):
         if not 0 <= rank < world_size:
             raise ValueError(f"FrameStream: rank {rank} outside world_size {world_size}")
         self.rank, self.world_size = rank, world_size
-        g, _, _ = open_store(store, frames)
+        g, _, self.grid = open_store(store, frames)
+        self.aug = {k: float(v) for k, v in (augment or {}).items() if k in AUG_KEYS and v}
         self.store, self.key = str(store), f"inputs/k{frames}"
         self.idx = split_indices(g, split)
         self.chunk = g[self.key].chunks[0]
@@ -157,6 +165,7 @@ class FrameStream(IterableDataset):
         info = get_worker_info()
         wid, nw = (info.id, info.num_workers) if info else (0, 1)
         rng = np.random.default_rng([self.seed, self.epoch, wid])
+        aug_rngs = {t: np.random.default_rng([self.seed, self.epoch, wid, n]) for t, n in RNG_TAGS.items()}
         order = rng.permutation(len(self.groups)) if self.train else np.arange(len(self.groups))
         mine = order[order % nw == wid] if nw > 1 else order  # a fixed chunk -> worker map
         W, r = self.world_size, self.rank
@@ -175,6 +184,8 @@ class FrameStream(IterableDataset):
                 x, y = x[perm], y[perm]
                 flip = rng.random(len(x)) < 0.5
                 x[flip], y[flip] = x[flip, :, ::-1], y[flip, :, ::-1]  # columns = y; mirror y -> -y
+                if self.aug:
+                    x, y = augment.apply(x, y, self.aug, self.grid, aug_rngs)
             pos = np.arange(j, j + len(x))
             j += len(x)
             for i in np.flatnonzero((pos % W == r) & (pos < keep)) if W > 1 else range(len(x)):

@@ -32,11 +32,13 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from labelgen.atomic import remove_stale_temporaries, write_text
 from labelgen.errors import ConfigError, DataError, OccError
-from labelgen.grid import IGNORE, N_CLASSES
+from labelgen.grid import IGNORE, N_CLASSES, GridSpec
+from labelgen.verify import sha256_file
 from occnet import distributed as D
 from occnet import metrics
+from occnet.augment import augment_config
 from occnet.checkpoint import load_checkpoint, save_checkpoint
-from occnet.config import DEFAULT_BATCH, DEFAULT_LR, MOMENTUM, TrainConfig
+from occnet.config import DEFAULT_BATCH, DEFAULT_LR, HFLIP_P, MOMENTUM, TrainConfig
 from occnet.data import FrameStream, class_counts, make_loader, open_store, split_indices, store_identity
 from occnet.lovasz import lovasz_softmax
 from occnet.model import PRESETS, UNet, hparams
@@ -180,6 +182,11 @@ def _check_same(ck_cfg: dict, cfg: dict, path: Path):
         if ck_cfg.get(key) != cfg[key]:
             raise DataError(f"{path}: checkpoint {key} {ck_cfg.get(key)} differs from this run's {cfg[key]}; "
                             f"use another `out` or `overwrite`")
+    old_aug = ck_cfg.get("augment", {"hflip_p": HFLIP_P})
+    if old_aug != cfg["augment"]:  # another stream than the epochs before: not the run it continues
+        raise DataError(f"{path}: checkpoint augment {old_aug} differs from this run's {cfg['augment']}; resume with "
+                        f"the same `aug_dropout`, `aug_clutter`, `aug_rotate` and `aug_shift`, or use another `out` "
+                        f"or `overwrite`")
     old, new = ck_cfg.get("scheduler") or {}, cfg["scheduler"]
     # a cosine schedule is laid out over epochs from lr: resuming it with others would bend it
     if old.get("type") != new["type"] or (new["type"].startswith("Cosine") and old != new):
@@ -199,12 +206,22 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
           preset: str | None = None, device: str = "auto", seed: int = 0, workers: int = 0, resume: bool = False,
           cache: bool = False, overwrite: bool = False, console: Console | None = None, ddp: bool = False,
           coords: bool | None = None, schedule: str = "plateau", threads: int | None = None,
-          channels_last: bool = False) -> dict:
+          channels_last: bool = False, init: Path | None = None, aug_dropout: float = 0.0,
+          aug_clutter: float = 0.0, aug_rotate: float = 0.0, aug_shift: float = 0.0) -> dict:
     """Train on store's `inputs/k{frames}` (train split), validate on its val split every epoch.
 
     width/depth/coords override the preset ('small' when none is given: width 8, depth 4; see
     occnet.model). schedule: 'plateau' (the paper's: lr x0.9 when val mIoU stalls) or 'cosine'
     (per epoch, from lr down to lr x COSINE_FLOOR at the last epoch: for short budgets).
+    init: a checkpoint of occnet.train whose weights (model state only) the run starts from, with
+    a fresh optimizer and schedule at epoch 0 (fine-tuning, e.g. a synthetic-trained net on a
+    user's real store); it must have this run's grid, input depth and architecture (another K is
+    allowed: one binary grid per frame either way) and config.json records it (init_record). With
+    resume, last.pt holds the weights: init may be left out, or must be the checkpoint last.pt's
+    run recorded (same sha256), else the run is refused.
+    aug_dropout (probability), aug_clutter (clusters per frame), aug_rotate (degrees), aug_shift
+    (metres): the transfer augmentations of the train stream (occnet.augment), off at 0; config.json's
+    `augment` records those that are on.
     Returns a summary dict: out, epochs_done, best_val_miou, best_epoch, last (the final
     metrics line), interrupted. ddp: join torchrun's process group (see the module doc).
     threads: torch's intra-op threads (None: its default, every core); channels_last: the net in
@@ -225,18 +242,28 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
             console = Console(quiet=True)
         cfg, g = make_config(store, frames, epochs=epochs, batch_size=batch_size, lr=lr, loss=loss,
                              schedule=schedule, preset=preset, width=width, depth=depth, coords=coords, seed=seed,
-                             workers=workers, cache=cache, dist_=dist_, dev=dev)
+                             workers=workers, cache=cache, dist_=dist_, dev=dev, aug_dropout=aug_dropout,
+                             aug_clutter=aug_clutter, aug_rotate=aug_rotate, aug_shift=aug_shift)
         cfg = cfg.replace(threads=threads, channels_last=True if channels_last else None)
-        return _train(cfg, g, Path(out), resume, overwrite, console, dist_, dev)
+        state = None
+        if init is not None:
+            rec, state = init_record(init, cfg)
+            cfg = cfg.replace(init=rec)
+            if rec["frames"] != cfg.frames:
+                console.print(f"note: {init} was trained with K={rec['frames']}, this run trains K={cfg.frames} "
+                              f"(same input shape: one binary grid per frame)")
+        return _train(cfg, g, Path(out), resume, overwrite, console, dist_, dev, None if resume else state)
     finally:
         D.close(dist_)
         torch.set_num_threads(threads_before)
 
 
 def make_config(store, frames: int, *, epochs, batch_size, lr, loss, schedule, preset, width, depth, coords,
-                seed, workers, cache, dist_: D.Dist, dev: torch.device) -> tuple[TrainConfig, object]:
+                seed, workers, cache, dist_: D.Dist, dev: torch.device, aug_dropout: float = 0.0,
+                aug_clutter: float = 0.0, aug_rotate: float = 0.0, aug_shift: float = 0.0) -> tuple[TrainConfig, object]:
     """Check the options against the store -> (TrainConfig of the run, the store's zarr group)."""
     store = Path(store)
+    aug = {"hflip_p": HFLIP_P, **augment_config(aug_dropout, aug_clutter, aug_rotate, aug_shift)}
     _choice("loss", loss, LOSSES)
     _choice("schedule", schedule, SCHEDULES)
     if preset is not None:
@@ -259,7 +286,7 @@ def make_config(store, frames: int, *, epochs, batch_size, lr, loss, schedule, p
     cfg = TrainConfig(store=str(store.resolve()), store_identity=ident, frames=int(frames), grid=grid.to_dict(),
                       model=hparams(in_channels=1, **hp), preset=preset, epochs=int(epochs),
                       batch_size=int(batch_size), lr=float(lr), scheduler=scheduler_config(schedule, epochs, lr),
-                      loss=loss, seed=int(seed), workers=int(workers), cache=bool(cache), device=str(dev),
+                      loss=loss, augment=aug, seed=int(seed), workers=int(workers), cache=bool(cache), device=str(dev),
                       amp=dev.type == "cuda", torch=torch.__version__, ddp=ddp)
     return cfg, g
 
@@ -305,10 +332,39 @@ def _seed(seed: int) -> None:
     random.seed(seed)
 
 
-def _setup(cfg: TrainConfig, out: Path, console: Console, dist_: D.Dist, dev: torch.device) -> _Run:
-    """Seeded model (initialised first, so the seed fixes its weights), optimizer, schedule, scaler."""
+def init_record(path, cfg: TrainConfig) -> tuple[dict, dict]:
+    """The pretrained checkpoint at path (occnet.checkpoint.load_checkpoint: digest checked), checked
+    against run cfg -> (config.json's `init` record, its model state). DataError naming the file when
+    its grid, input depth or architecture differ from the run's (another K is allowed)."""
+    path = Path(path)
+    ck = load_checkpoint(path)
+    c = ck.get("config")
+    if not isinstance(c, dict) or not isinstance(c.get("grid"), dict) or not isinstance(c.get("model"), dict):
+        raise DataError(f"{path}: not an occnet.train checkpoint (its config has no grid or model)")
+    if GridSpec.from_dict(c["grid"]) != GridSpec.from_dict(cfg.grid):
+        raise DataError(f"{path}: checkpoint grid {c['grid']} differs from this run's {cfg.grid} (the store's grid); "
+                        f"`init` needs a net trained on this grid")
+    in_ch = c.get("in_channels", c["model"].get("in_channels", 1))
+    if in_ch != cfg.in_channels or c["model"].get("in_channels", 1) != cfg.model["in_channels"]:
+        raise DataError(f"{path}: checkpoint in_channels {in_ch} differs from this run's {cfg.in_channels}; "
+                        f"`init` needs a net of this input depth")
+    if c["model"] != cfg.model:
+        raise DataError(f"{path}: checkpoint model {c['model']} differs from this run's {cfg.model}; set `width`, "
+                        f"`depth`, `preset` and `coords` to the checkpoint's")
+    rec = {"checkpoint": str(path.resolve()), "sha256": sha256_file(path), "frames": c.get("frames"),
+           "store": c.get("store"), "epoch": ck.get("epoch")}
+    return rec, ck["model"]
+
+
+def _setup(cfg: TrainConfig, out: Path, console: Console, dist_: D.Dist, dev: torch.device,
+           init_state: dict | None = None) -> _Run:
+    """Seeded model (initialised first, so the seed fixes its weights; then init_state's weights
+    when given), optimizer, schedule, scaler."""
     _seed(cfg.seed)
-    net = UNet(**cfg.model).to(dev)
+    net = UNet(**cfg.model)
+    if init_state is not None:
+        net.load_state_dict(init_state)
+    net = net.to(dev)
     if dist_.world_size > 1:  # global-batch BatchNorm statistics (same parameters and state_dict keys)
         net = D.convert_batchnorm(net, dev)
     if cfg.channels_last:  # same parameters and state_dict keys; checkpoints load into either layout
@@ -325,7 +381,12 @@ def _resume(r: _Run) -> None:
     _check_same(ck["config"], r.cfg.to_dict(), path)
     if ck["config"].get("store_identity", {}).get("scenes") != r.cfg.store_identity["scenes"]:
         r.console.print(f"[yellow]warning: {r.cfg.store} lists other scenes than the store last.pt was trained on[/]")
-    r.cfg = r.cfg.replace(class_weights=ck["config"].get("class_weights"))
+    old_init = ck["config"].get("init")
+    if r.cfg.init is not None and (old_init or {}).get("sha256") != r.cfg.init["sha256"]:
+        raise DataError(f"{path}: its run started from {old_init['checkpoint'] if old_init else 'random weights'}, "
+                        f"not `init` {r.cfg.init['checkpoint']}; resume without `init` (last.pt holds the weights), "
+                        f"or use another `out` or `overwrite`")
+    r.cfg = r.cfg.replace(class_weights=ck["config"].get("class_weights"), init=old_init)
     r.net.load_state_dict(ck["model"])
     r.opt.load_state_dict(ck["optimizer"])
     r.sched.load_state_dict(ck["scheduler"])
@@ -351,9 +412,9 @@ def _with_class_weights(cfg: TrainConfig, g) -> TrainConfig:
 
 
 def _train(cfg: TrainConfig, g, out: Path, resume: bool, overwrite: bool, console: Console, dist_: D.Dist,
-           dev: torch.device) -> dict:
+           dev: torch.device, init_state: dict | None = None) -> dict:
     _prepare_out(out, resume, overwrite, dist_)
-    r = _setup(cfg, out, console, dist_, dev)
+    r = _setup(cfg, out, console, dist_, dev, init_state)
     if resume:
         _resume(r)
     r.cfg = _with_class_weights(r.cfg, g)
@@ -363,13 +424,16 @@ def _train(cfg: TrainConfig, g, out: Path, resume: bool, overwrite: bool, consol
     if dist_.active:  # DDP averages the gradients over ranks
         r.model = torch.nn.parallel.DistributedDataParallel(r.net, device_ids=[dev.index] if dev.type == "cuda" else None)
     share = dict(rank=dist_.rank, world_size=dist_.world_size)
-    train_ds = FrameStream(cfg.store, cfg.frames, "train", train=True, seed=cfg.seed, cache=cfg.cache, **share)
+    train_ds = FrameStream(cfg.store, cfg.frames, "train", train=True, seed=cfg.seed, cache=cfg.cache,
+                           augment=cfg.augment, **share)
     val_ds = FrameStream(cfg.store, cfg.frames, "val", train=False, seed=cfg.seed, cache=cfg.cache, **share)
     per_rank, pin = cfg.batch_size // dist_.world_size, dev.type == "cuda"
     loaders = (train_ds, make_loader(train_ds, per_rank, cfg.workers, pin), make_loader(val_ds, per_rank, cfg.workers, pin))
     n_split = cfg.store_identity["split_frames"]
     console.print(f"training {out}: K={cfg.frames}, {n_split['train']} train / {n_split['val']} val frames, "
-                  f"model {cfg.model}, loss {cfg.loss}, device {dev}{' (amp)' if cfg.amp else ''}")
+                  f"model {cfg.model}, loss {cfg.loss}, device {dev}{' (amp)' if cfg.amp else ''}"
+                  + (f", augment {r.cfg.augment}" if len(r.cfg.augment) > 1 else "")
+                  + (f", initialised from {r.cfg.init['checkpoint']}" if r.cfg.init else ""))
     return _fit(r, loss_fn, *loaders)
 
 
