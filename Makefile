@@ -22,7 +22,7 @@ RESULTS := results
 TIMES   := $(RESULTS)/timings.jsonl
 REAL    := ../shared/nuscenes-real
 
-.PHONY: setup test all bench clean real train eval report predict maps render export
+.PHONY: setup test all bench clean real transfer train eval report predict maps render export
 
 setup: $(STAMP)
 
@@ -115,6 +115,15 @@ real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
 	$(OCC) report-real --results $(REAL_OUT) --store $(REAL_STORE) --frames $(REAL_KS) --synth-results $(KF_RESULTS)
 	@echo "report: $(REAL_OUT)/REPORT.md"
+
+# The transfer ablation (#13, after make real: it needs the real store and the ISMs' real results):
+# one net per training augmentation (none; cluster dropout, clutter, pose jitter alone; those chosen
+# together) on the synthetic keyframe store, as make real trains. An augmentation is chosen when it
+# raises the synthetic val mIoU; each net's real-scene mIoU is reported, never used to choose.
+# Not part of make all or make real (5 nets, about 12 min on 2 cores).
+TRANSFER_K ?= 3
+transfer: setup $(KF_STORE)/zarr.json
+	$(PY) bench/transfer.py --synth $(KF_STORE) --real $(REAL_STORE) --frames $(TRANSFER_K) --epochs $(REAL_EPOCHS) --ism-results $(REAL_OUT) --out $(REAL_OUT)/transfer
 
 bench: setup
 	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
