@@ -125,8 +125,9 @@ TRANSFER_K ?= 3
 transfer: setup $(KF_STORE)/zarr.json
 	$(PY) bench/transfer.py --synth $(KF_STORE) --real $(REAL_STORE) --frames $(TRANSFER_K) --epochs $(REAL_EPOCHS) --ism-results $(REAL_OUT) --out $(REAL_OUT)/transfer
 
+# bench/transfer.py is `make transfer` (it needs make real's stores and trains 5 nets)
 bench: setup
-	@for f in bench/*.py; do echo "== $$f"; $(PY) $$f || exit 1; done
+	@for f in $(filter-out bench/transfer.py,$(wildcard bench/*.py)); do echo "== $$f"; $(PY) $$f || exit 1; done
 
 clean:
 	rm -rf data/synth data/*.zarr model.onnx data/*.partial runs runs-kf results results-kf results-real .numba_cache .pytest_cache
