@@ -351,6 +351,11 @@ def init_record(path, cfg: TrainConfig) -> tuple[dict, dict]:
     if c["model"] != cfg.model:
         raise DataError(f"{path}: checkpoint model {c['model']} differs from this run's {cfg.model}; set `width`, "
                         f"`depth`, `preset` and `coords` to the checkpoint's")
+    try:  # the config matches; the weights must fit it too (a hand-edited or foreign file may not)
+        UNet(**cfg.model).load_state_dict(ck["model"])
+    except (RuntimeError, TypeError, ValueError) as e:
+        raise DataError(f"{path}: checkpoint weights do not fit its model {c['model']} "
+                        f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
     rec = {"checkpoint": str(path.resolve()), "sha256": sha256_file(path), "frames": c.get("frames"),
            "store": c.get("store"), "epoch": ck.get("epoch")}
     return rec, ck["model"]

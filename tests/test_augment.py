@@ -286,9 +286,13 @@ def test_init_refuses_another_grid_depth_or_architecture(store, base, tmp_path):
                                                                 "model": two.hparams()}}, tmp_path / "in2.pt")
     one_line(cli_train("--store", store, "--out", tmp_path / "o2", "--init", tmp_path / "in2.pt", *CLI_NET),
              tmp_path / "in2.pt", "in_channels 2", "this run's 1")
+    wide = UNet(**hparams(width=8, depth=2))  # config says width 4, the weights are width 8's
+    save_checkpoint({**c, "model": wide.state_dict()}, tmp_path / "foreign.pt")
+    one_line(cli_train("--store", store, "--out", tmp_path / "o5", "--init", tmp_path / "foreign.pt", *CLI_NET),
+             tmp_path / "foreign.pt", "do not fit")
     line = one_line(cli_train("--store", store, "--out", tmp_path / "o3", "--init", ck, "--frames", 20,
                               "--width", 8, "--depth", 2, "--device", "cpu"), ck, "'width': 4", "'width': 8", "--width")
     assert "--coords" in line
     one_line(cli_train("--store", store, "--out", tmp_path / "o4", "--init", tmp_path / "nope.pt", *CLI_NET),
              tmp_path / "nope.pt", "not found")
-    assert not any((tmp_path / f"o{i}").exists() and list((tmp_path / f"o{i}").iterdir()) for i in range(1, 5))
+    assert not any((tmp_path / f"o{i}").exists() and list((tmp_path / f"o{i}").iterdir()) for i in range(1, 6))
