@@ -30,8 +30,8 @@ from labelgen.store import SPLITS
 from labelgen.store import open_store as open_complete_store
 from labelgen.store import read_array
 from labelgen.store import store_identity as labelgen_store_identity
-from occnet import augment
 from occnet.augment import AUG_KEYS, RNG_TAGS
+from occnet.augment import apply as apply_augmentations
 
 
 def open_store(store, frames: int):
@@ -185,7 +185,7 @@ class FrameStream(IterableDataset):
                 flip = rng.random(len(x)) < 0.5
                 x[flip], y[flip] = x[flip, :, ::-1], y[flip, :, ::-1]  # columns = y; mirror y -> -y
                 if self.aug:
-                    x, y = augment.apply(x, y, self.aug, self.grid, aug_rngs)
+                    x, y = apply_augmentations(x, y, self.aug, self.grid, aug_rngs)
             pos = np.arange(j, j + len(x))
             j += len(x)
             for i in np.flatnonzero((pos % W == r) & (pos < keep)) if W > 1 else range(len(x)):
