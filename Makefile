@@ -11,10 +11,12 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # 1 val scene make noisy numbers, and the train split keeps about as many frames as 80 % of 24.
 # Lovasz+CE with a cosine schedule: in 8 CPU epochs Lovasz alone (the paper's, run to convergence)
 # is still far from converged (K=1 test mIoU 0.407 vs 0.471 with +CE, measured on 24 scenes).
+# 6 epochs, not 8: the enclosed-lot world's make all took about 21 min with 8 (4 nets of about
+# 230 s each of the 20 min budget); the README gives the measured stage times.
 SCENES  ?= 30
 SPLIT   ?= --val-fraction 0.1 --test-fraction 0.3
 KS      ?= 1,5,10,20
-EPOCHS  ?= 8
+EPOCHS  ?= 6
 TRAIN   ?= --loss lovasz+ce --schedule cosine
 SYNTH   := data/synth
 STORE   := data/store.zarr
@@ -85,11 +87,12 @@ all: setup report
 # and the ISM parameters for `make real` come from a keyframes-only build of make all's synthetic
 # dataroot (K counts keyframes: K = 3 is 1.5 s, the paper's span). Nothing of the real scene trains
 # or tunes anything: every real frame (stride 1) is a test frame. The keyframe store takes every
-# 2nd keyframe as a target and each net trains 2 epochs: the configuration measured in the README
-# (4 nets x 2560 samples, about 4 min at the 41.7 samples/s of bench/train.py); more epochs fit the
-# 20 min budget, but choose them on the synthetic val split, never on the real scene.
+# 2nd keyframe as a target and each net trains 6 epochs (4 nets x 7680 samples, about 9 min at the
+# ~57 samples/s of an idle 2-core machine): 2 epochs left the nets noisy on the synthetic val split
+# itself (the K=3 net's val mIoU fell from 0.443 after epoch 1 to 0.398 after epoch 2), and 6 keep
+# make real within its 20 min. Never chosen on the real scene.
 REAL_KS     ?= 1,3,5,10
-REAL_EPOCHS ?= 2
+REAL_EPOCHS ?= 6
 KF_STRIDE   ?= 2
 KF_STORE    := data/synth-kf.zarr
 KF_RUNS     := runs-kf
