@@ -11,12 +11,10 @@ export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 # 1 val scene make noisy numbers, and the train split keeps about as many frames as 80 % of 24.
 # Lovasz+CE with a cosine schedule: in 8 CPU epochs Lovasz alone (the paper's, run to convergence)
 # is still far from converged (K=1 test mIoU 0.407 vs 0.471 with +CE, measured on 24 scenes).
-# 6 epochs, not 8: the enclosed-lot world's make all took about 21 min with 8 (4 nets of about
-# 230 s each of the 20 min budget); the README gives the measured stage times.
 SCENES  ?= 30
 SPLIT   ?= --val-fraction 0.1 --test-fraction 0.3
 KS      ?= 1,5,10,20
-EPOCHS  ?= 6
+EPOCHS  ?= 8
 TRAIN   ?= --loss lovasz+ce --schedule cosine
 SYNTH   := data/synth
 STORE   := data/store.zarr
