@@ -183,9 +183,14 @@ def main(argv=None):
             runs.append(run_setting("chosen", {k: v for n in chosen for k, v in vals[n].items()}, a, a.out, log))
         else:
             note = (f"With {len(chosen)} chosen, the `chosen` run is the " + (f"`{chosen[0]}` run." if chosen else "`none` run."))
+    # what a user should train with: the run of highest synthetic val mIoU (the union of the chosen
+    # ones can fall below its parts; the val split decides that too)
+    adopt = max(runs, key=lambda r: r["synth_val_miou"])["setting"]
+    note = (note + " " if note else "") + (f"Best on the synthetic val split, and so the one to adopt: `{adopt}` "
+                                           f"(a margin over `none` within the seed-to-seed spread is no evidence).")
     rep = {"synth": str(a.synth.resolve()), "real": str(a.real.resolve()), "frames": a.frames, "epochs": a.epochs,
            "train": f"loss {TRAIN['loss']}, schedule {TRAIN['schedule']}, seed {a.seed}", "values": vals,
-           "settings": settings, "chosen": chosen, "chosen_note": note, "runs": runs,
+           "settings": settings, "chosen": chosen, "chosen_note": note, "adopt": adopt, "runs": runs,
            "isms": ism_context(a.ism_results, a.frames, a.real), "seconds": round(time.time() - t0, 1)}
     write_json_atomic(a.out / "transfer.json", rep)
     write_text(a.out / "TRANSFER.md", markdown(rep))
