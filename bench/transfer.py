@@ -186,8 +186,8 @@ def main(argv=None):
     # what a user should train with: the run of highest synthetic val mIoU (the union of the chosen
     # ones can fall below its parts; the val split decides that too)
     adopt = max(runs, key=lambda r: r["synth_val_miou"])["setting"]
-    note = (note + " " if note else "") + (f"Best on the synthetic val split, and so the one to adopt: `{adopt}` "
-                                           f"(a margin over `none` within the seed-to-seed spread is no evidence).")
+    note = (note + " " if note else "") + (f"Best on the synthetic val split: `{adopt}`; adopt it only if its margin "
+                                           f"over `none` exceeds `none`'s seed-to-seed spread (rerun with --seed).")
     rep = {"synth": str(a.synth.resolve()), "real": str(a.real.resolve()), "frames": a.frames, "epochs": a.epochs,
            "train": f"loss {TRAIN['loss']}, schedule {TRAIN['schedule']}, seed {a.seed}", "values": vals,
            "settings": settings, "chosen": chosen, "chosen_note": note, "adopt": adopt, "runs": runs,
