@@ -23,6 +23,7 @@ from rich.console import Console
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import SMALL  # noqa: E402
+from test_train_guards import cli_train, one_line  # noqa: E402
 
 from labelgen.errors import ConfigError  # noqa: E402
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, GridSpec  # noqa: E402
@@ -198,22 +199,6 @@ def test_each_augmentation_leaves_the_other_draws_alone(store):
 
 
 # ---------------------------------------------------------------- train: config.json, --init
-
-def cli_train(*args):
-    from typer.testing import CliRunner
-    import cli
-    return CliRunner().invoke(cli.app, ["train", *map(str, args)])
-
-
-def one_line(res, *names) -> str:
-    assert res.exit_code == 2, (res.exit_code, res.stderr[-2000:], res.exception)
-    lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
-    assert lines[-1].startswith("error:") and sum(ln.startswith("error:") for ln in lines) == 1, res.stderr
-    assert "Traceback" not in res.stderr
-    for n in names:
-        assert str(n) in lines[-1], (n, lines[-1])
-    return lines[-1]
-
 
 CLI_NET = ["--width", "4", "--depth", "2", "--device", "cpu", "--batch-size", "4"]
 

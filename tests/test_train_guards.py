@@ -31,7 +31,7 @@ def fake(tmp_path_factory) -> Path:
     return make_fake_store(tmp_path_factory.mktemp("fake") / "fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
 
 
-def cli_train(monkeypatch, *args):
+def cli_train(*args):
     from typer.testing import CliRunner
     import cli
     return CliRunner().invoke(cli.app, ["train", *map(str, args)])
@@ -62,7 +62,7 @@ def test_non_finite_loss_stops_and_resume_continues(fake, tmp_path, monkeypatch,
         return loss
     monkeypatch.setattr(train_mod, "make_loss", poisoned)
     run = tmp_path / "run"
-    line = one_line(cli_train(monkeypatch, "--store", fake, "--out", run, *ARGS), run, "not finite")
+    line = one_line(cli_train("--store", fake, "--out", run, *ARGS), run, "not finite")
     assert len(calls) == bad_step  # stopped at once
     assert not [p for p in run.iterdir() if ".tmp-" in p.name]
     monkeypatch.setattr(train_mod, "make_loss", real)
@@ -73,10 +73,10 @@ def test_non_finite_loss_stops_and_resume_continues(fake, tmp_path, monkeypatch,
     ck = load_checkpoint(run / "last.pt")
     assert ck["epoch"] == 1 and all(torch.isfinite(v).all() for v in ck["model"].values() if v.is_floating_point())
     assert len((run / "metrics.jsonl").read_text().splitlines()) == 1
-    res = cli_train(monkeypatch, "--store", fake, "--out", run, *ARGS, "--resume")
+    res = cli_train("--store", fake, "--out", run, *ARGS, "--resume")
     assert res.exit_code == 0, res.stderr[-2000:]
     ref = tmp_path / "ref"
-    assert cli_train(monkeypatch, "--store", fake, "--out", ref, *ARGS).exit_code == 0
+    assert cli_train("--store", fake, "--out", ref, *ARGS).exit_code == 0
     a, b = load_checkpoint(run / "last.pt"), load_checkpoint(ref / "last.pt")
     assert a["epoch"] == b["epoch"] == 2
     for k in a["model"]:
@@ -128,7 +128,7 @@ def test_damaged_checkpoint_refused(env, fake, trained, tmp_path, how):
     assert not list(tmp_path.glob("res/*"))
 
 
-def test_train_rerun_removes_its_killed_runs_temporaries(fake, trained, tmp_path, monkeypatch):
+def test_train_rerun_removes_its_killed_runs_temporaries(fake, trained, tmp_path):
     run = tmp_path / "run"
     shutil.copytree(trained, run)
     dead = subprocess.Popen(["true"])
@@ -139,7 +139,7 @@ def test_train_rerun_removes_its_killed_runs_temporaries(fake, trained, tmp_path
         keep = [run / f".last.pt.tmp-{live.pid}-0123abcd", run / f".notes.tmp-{dead.pid}-00000000", run / "notes.txt"]
         for p in stale + keep:
             p.write_bytes(b"half a checkpoint")
-        res = cli_train(monkeypatch, "--store", fake, "--out", run, *ARGS, "--resume")
+        res = cli_train("--store", fake, "--out", run, *ARGS, "--resume")
         assert res.exit_code == 0, res.stderr[-2000:]
         assert not any(p.exists() for p in stale) and all(p.exists() for p in keep)
     finally:
