@@ -68,7 +68,7 @@ LAYOUTS = {
                     sidewalk_gap=(6.0, 15.0), pole_p=0.15, ego_speed=(2.0, 12.0)),
     "plaza": Layout(park_p=(0.2, 0.2), open_frontage=(0.6, 0.8), setback=(20.0, 60.0), sidewalk_gap=(15.0, 30.0),
                     ego_speed=(2.0, 10.0)),
-    "lot": Layout(lanes_f=(1, 1), lanes_o=(1, 1), lane_w=(3.0, 3.6), park_p=(0.0, 0.0), ego_speed=(2.0, 7.0)),
+    "lot": Layout(ego_speed=(2.0, 7.0)),  # _lay_lot lays its own cross-section: only the ego's speed applies
 }
 # "lot": an enclosed parking lot the ego winds through (see _lay_lot). Two in ten because the
 # label-coverage check (bench/synth_stats.py) asks that at least a tenth of the scenes be as enclosed
