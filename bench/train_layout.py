@@ -27,13 +27,14 @@ import torch
 def _worker(store, frames, steps, threads, channels_last, start, q):
     torch.set_num_threads(threads)
     from occnet.data import FrameStream, make_loader
-    from occnet.model import UNet
+    from occnet.config import DEFAULT_LR
+    from occnet.model import PRESETS, UNet
     from occnet.train import make_loss, make_optimizer, make_scaler, train_step
     torch.manual_seed(0)
-    model = UNet(width=8, depth=4).train()
+    model = UNet(**PRESETS["small"]).train()
     if channels_last:
         model = model.to(memory_format=torch.channels_last)
-    opt, scaler = make_optimizer(model, 0.05), make_scaler(torch.device("cpu"))
+    opt, scaler = make_optimizer(model, DEFAULT_LR), make_scaler(torch.device("cpu"))
     loss = make_loss("lovasz+ce", None, "cpu")
     ds = FrameStream(store, frames, "train", train=True, seed=0)
     batches = []

@@ -33,20 +33,18 @@ from __future__ import annotations
 import argparse
 import io
 import json
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
 
-sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-from labelgen.atomic import write_text  # noqa: E402
-from labelgen.grid import IGNORE  # noqa: E402
-from labelgen.store import read_array  # noqa: E402
-from occnet.data import open_store, split_indices  # noqa: E402
-from occnet.evaluate import evaluate_checkpoint, result_path, write_json_atomic  # noqa: E402
-from occnet.train import train  # noqa: E402
+from labelgen.atomic import write_text
+from labelgen.grid import IGNORE
+from labelgen.store import read_array
+from occnet.data import open_store, split_indices
+from occnet.evaluate import evaluate_checkpoint, result_path, write_json_atomic
+from occnet.train import train
 
 FA_PER_FREE_CELL_SWEEP = 0.0009  # scene-0916 false alarms per free cell per sweep (labelgen/synth/radar.py)
 DROPOUT_P = 0.26                  # 1 - 0.74, the lowest synthetic/real per-channel count ratio (see above)
