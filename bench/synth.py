@@ -125,7 +125,7 @@ def simulate_lidar_prev(boxes, kinds, sensor_to_global, rng):
     dirs_g = np.ascontiguousarray(lidar._LIDAR_DIRS @ R.T)
     m = len(dirs_g)
     t, hit, face = cast_rays_prev(origin, dirs_g, np.full(m, lidar.LIDAR_MAX_RANGE), boxes, True, lidar.LIDAR_AZ_STEPS)
-    keep = (hit != cast.MISS) & (rng.random(m) > 0.015 + 0.25 * (t / lidar.LIDAR_MAX_RANGE) ** 2)
+    keep = (hit != cast.MISS) & (rng.random(m) > 0.015 + 0.25 * (t / lidar.DROPOUT_RANGE) ** 2)
     idx = np.nonzero(keep)[0]
     t, hit, face = t[idx], hit[idx], face[idx]
     nrm = cast.surface_normals(dirs_g[idx], hit, face, boxes)

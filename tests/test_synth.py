@@ -88,7 +88,8 @@ def test_rates_and_files(synth):
     assert len(set(np.round(phases, 3))) >= 3   # own phase per radar (two may coincide by chance)
     lid = read_lidar(sc.sweeps["LIDAR_TOP"][0].path)
     assert 25_000 < len(lid) < 35_000 and set(np.unique(lid[:, 4])) <= set(range(32))
-    assert np.hypot(lid[:, 0], lid[:, 1]).max() <= 71.0
+    from labelgen.synth.lidar import LIDAR_MAX_RANGE
+    assert np.hypot(lid[:, 0], lid[:, 1]).max() <= LIDAR_MAX_RANGE + 1.0 == 101.0   # HDL-32E: up to 100 m
 
 
 def test_same_seed_same_bytes(synth, tmp_path):
@@ -195,14 +196,18 @@ def test_radar_sees_through_hedges_lidar_does_not():
     assert low.sum() > 50 and np.all(pts[low, 0] < 10.0)         # the lidar stops at the hedge
 
 
-def test_wall_clusters_come_back_at_the_same_places():
-    # same pose, independent per-sweep noise: a strong wall's scattering centres are fixed
-    # (8 m away, so the azimuth noise, 0.11 m sd across, is well below the 0.5-1 m cluster spacing)
+def test_wall_clusters_come_back_at_the_same_places(monkeypatch):
+    # same pose, independent per-sweep draws, measurement noise and the near-field reporting loss
+    # (random per sweep) switched off: a strong wall's scattering centres are fixed, to the float
+    from labelgen.synth import radar
+    monkeypatch.setattr(radar, "near_field_share", lambda r: np.ones(len(r)))
+    quiet = radar.RadarModel(range_noise_scale=0.0, az_noise_scale=0.0)
     boxes, kinds, vel, s2g = _street_wall(with_hedge=False, at=8.0)
-    sweeps = [simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, 1, np.random.default_rng(s)) for s in (1, 2)]
+    sweeps = [simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, 1, np.random.default_rng(s), model=quiet)
+              for s in (1, 2)]
     ys = [np.sort(rec["y"][box == 0]) for rec, box in sweeps]
     assert len(ys[0]) == len(ys[1]) > 10
-    assert np.abs(ys[0] - ys[1]).max() < 0.5                    # measurement noise only
+    assert np.abs(ys[0] - ys[1]).max() < 1e-4
 
 
 def test_devkit_reads_every_sensor_file(tmp_path):
@@ -333,3 +338,34 @@ def test_scene_table_records_type_and_radar_model(synth):
     for i, r in enumerate(rows):
         assert r["scene_type"] == scene_type(0, i)
         assert r["radar"] == draw_radar_model(np.random.default_rng(np.random.SeedSequence([0, i, 1]))).to_dict()
+
+
+def test_cluster_states_follow_the_ars408_rules_measured_on_the_real_scene():
+    from labelgen.synth.radar import (OTHER_INVALID, P_OTHER_INVALID, STATE_RANGE_EDGES, _cluster_states,
+                                      low_rcs_threshold)
+    # the low-RCS flag's threshold: -5 dBsm at 15 m, rising 0.2 dB/m, 0 dBsm from 40 m on
+    assert np.allclose(low_rcs_threshold([0.0, 15.0, 25.0, 40.0, 90.0]), [-8.0, -5.0, -3.0, 0.0, 0.0])
+    rng = np.random.default_rng(0)
+    r = rng.uniform(0.5, 200.0, 200_000)
+    rcs = np.round(rng.uniform(-5.0, 20.0, r.size) * 2.0) / 2.0
+    dyn = rng.choice([1, 3, 4], size=r.size, p=[0.6, 0.3, 0.1])
+    inv, amb = _cluster_states(rng, r, rcs, dyn)
+    unknown = dyn == 4                      # "unknown" dynamics: state 7, ambiguous
+    assert np.all(inv[unknown] == 7) and np.all(amb[unknown] == 0) and not np.any(inv[~unknown] == 7)
+    base = np.isin(inv, (0, 4))
+    assert np.isin(inv[~base & ~unknown], OTHER_INVALID[0]).all() and np.isin(amb, (0, 1, 2, 3)).all()
+    # among the clusters not in another invalid state, 4 exactly where the RCS is below the threshold
+    assert np.array_equal(inv[base] == 4, rcs[base] < low_rcs_threshold(r[base]))
+    band = np.searchsorted(STATE_RANGE_EDGES, r, side="right") - 1
+    for b, p in enumerate(P_OTHER_INVALID):
+        assert abs((~base)[(band == b) & ~unknown].mean() - p) < 0.015
+    assert 0.85 < (amb[base] == 3).mean() < 0.97
+
+
+def test_radar_reports_no_cluster_below_the_rcs_floor():
+    from labelgen.synth.radar import RCS_FLOOR, RadarModel
+    boxes, kinds, vel, s2g = _street_wall(with_hedge=False, at=20.0)
+    for s in range(5):
+        rec, _ = simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, 1, np.random.default_rng(s),
+                                model=RadarModel(clutter_scale=2.0, ghost_scale=2.0))
+        assert len(rec) and rec["rcs"].min() >= RCS_FLOOR

@@ -9,11 +9,13 @@ import numpy as np
 
 from .cast import GROUND, MISS, cast_rays
 
-# HDL-32E (nuScenes LIDAR_TOP): 32 beams from -30.67 to +10.67 deg, 20 Hz, ~70 m usable range.
+# HDL-32E (nuScenes LIDAR_TOP): 32 beams from -30.67 to +10.67 deg, 20 Hz, range up to 100 m (datasheet
+# 80-100 m; scene-0916's keyframe sweeps hold 296 returns per sweep beyond 70 m, the farthest at 104.8 m).
 LIDAR_HZ = 20.0
 LIDAR_ELEV_DEG = np.linspace(-30.67, 10.67, 32)
 LIDAR_AZ_STEPS = 1080           # azimuth columns per revolution (0.33 deg, HDL-32E at 20 Hz)
-LIDAR_MAX_RANGE = 70.0
+LIDAR_MAX_RANGE = 100.0
+DROPOUT_RANGE = 70.0            # m: weak returns drop out 0.015 + 0.25 (t / DROPOUT_RANGE)^2 of the time
 # Reflectivity (0-255) per world kind (labelgen.synth.world K_*), in the range of nuScenes intensities.
 LIDAR_REFLECTIVITY = np.array([
     60.0,   # building façade
@@ -54,7 +56,7 @@ def _kept(t, hit, u):
     keep = np.empty(len(t), np.int64)
     n = 0
     for j in range(len(t)):
-        if hit[j] != MISS and u[j] > 0.015 + 0.25 * (t[j] / LIDAR_MAX_RANGE) ** 2:
+        if hit[j] != MISS and u[j] > 0.015 + 0.25 * (t[j] / DROPOUT_RANGE) ** 2:
             keep[n] = j
             n += 1
     return keep[:n]

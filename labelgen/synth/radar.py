@@ -121,11 +121,48 @@ _FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
 # report near-scan clusters that far) narrowing to 50 m at +-60 deg.
 _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
                       np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
-# dyn_prop of static targets and of clutter: shares measured on scene-0916. The ARS408 calls many
+# dyn_prop of static targets and of clutter (a static return too): shares measured on scene-0916. The ARS408 calls many
 # static clusters moving (0), oncoming (2) or crossing (6): the static shares are those of its
 # 13338 clusters with compensated speed < 1 m/s.
 _DYN_STATIC = (np.array([1, 3, 0, 2, 6, 4, 5, 7]), np.array([0.527, 0.272, 0.078, 0.063, 0.032, 0.015, 0.010, 0.003]))
-_DYN_CLUTTER = (np.array([3, 4, 1, 0]), np.array([0.40, 0.30, 0.20, 0.10]))
+# Reported RCS and cluster states, measured on scene-0916's 15,691 keyframe clusters (bench/synth_stats.py
+# prints them against the synthetic lists). The weakest reported RCS is exactly -5.0 dBsm and the -5.0
+# bin (0.5 dB steps) holds half as many as its neighbours: a report threshold, not a clip.
+RCS_FLOOR = -5.0
+# invalid_state 4 ("valid cluster with low RCS") is a sharp threshold: of the clusters in state 0 or 4
+# at 15-40 m, all below -8 + 0.2 r dBsm are 4 and all above are 0 (the 50 % point per 5 m band:
+# -4.6 / -3.5 / -2.7 / -1.6 / -0.6 dBsm at 17.5 ... 37.5 m), and from 40 m on every cluster below 0 dBsm.
+def low_rcs_threshold(r):
+    """RCS (dBsm) below which an ARS408 cluster at range r (m) is flagged invalid_state 4."""
+    return np.minimum(0.0, -8.0 + 0.2 * np.asarray(r))
+
+
+# Near the sensor the ARS408 reports far fewer clusters than the surfaces there offer: scene-0916's radars
+# give 0.76 / 2.7 / 5.6 / 6.0 clusters per keyframe sweep at 3-6 / 6-10 / 10-15 / 15-20 m against 2.8 /
+# 6.5 / 6.6 / 6.0 from the same model without this loss in the synthetic enclosed lots (fewer obstacles
+# near the ego there: occupied share at 0-30 m 0.05 against 0.079), while from 20 m on the real radars
+# report as many or more. A share min(1, (r / 14 m)^1.2) of the clusters at range r is reported
+# (0.26 / 0.51 / 0.87 at 4.5 / 8 / 12.5 m, the ratios measured 0.26 / 0.42 / 0.84).
+NEAR_FIELD_R, NEAR_FIELD_EXP = 14.0, 1.2
+
+
+def near_field_share(r):
+    """Share of the clusters at range r (m) that the radar reports (1 from NEAR_FIELD_R on)."""
+    return np.minimum(1.0, np.maximum(np.asarray(r, np.float64), 0.0) / NEAR_FIELD_R) ** NEAR_FIELD_EXP
+
+
+# Every cluster the ARS408 calls dyn_prop 4 ("unknown", mostly movers) is invalid_state 7 and ambig_state 0
+# (1565 of scene-0916's 1580). Of the others, a range-dependent share carries another invalid state (all
+# dropped by the devkit's default filter), the same for weak and strong clusters; the codes in the shares
+# measured (11 no local maximum, 9 high child probability, 16 high multi-target probability, 3 far range
+# not confirmed in near range, ...). ambig_state 3 (unambiguous) for 0.83-0.96 of them, else 0 / 1 / 2.
+STATE_RANGE_EDGES = np.array([0.0, 6.0, 15.0, 100.0])
+P_OTHER_INVALID = np.array([0.198, 0.208, 0.305, 0.370])
+P_UNAMBIG_VALID = np.array([0.961, 0.947, 0.881, 0.890])
+P_UNAMBIG_OTHER = np.array([0.947, 0.831, 0.831, 0.961])
+OTHER_INVALID = (np.array([11, 9, 16, 3, 10, 15, 8, 6, 12]),
+                 np.array([1679, 977, 908, 288, 158, 111, 27, 27, 2]) / 4177.0)
+AMBIGUOUS = (np.array([0, 1, 2]), np.array([315, 1080, 376]) / 1771.0)
 
 
 def _hash_unit(key: np.ndarray, salt: int) -> np.ndarray:
@@ -259,7 +296,7 @@ def _clutter(t, sensor_to_global, gain_db, rng, scatter, model: RadarModel = DEF
             np.concatenate([c_rcs, scatter[vis, 2]]))
 
 
-def _dyn_prop(rng, n, vr_comp, speed, all_b, kind_of, kinds, first_dynamic):
+def _dyn_prop(rng, n, vr_comp, speed, all_b, kinds, first_dynamic):
     """ARS408 dynamic property per cluster from its true motion and compensated Doppler."""
     dyn = _pick(rng, _DYN_STATIC, n)
     moving = speed > 0.4
@@ -271,10 +308,27 @@ def _dyn_prop(rng, n, vr_comp, speed, all_b, kind_of, kinds, first_dynamic):
     dyn = np.where(moving & (rng.random(n) < 0.586), 4, dyn)
     stopped = (all_b >= 0) & (kinds[np.maximum(all_b, 0)] == K_CAR) & (speed <= 0.4) & (all_b >= first_dynamic)
     dyn = np.where(stopped, 7, dyn)
-    return np.where(kind_of == 3, _pick(rng, _DYN_CLUTTER, n), dyn)
+    return dyn
 
 
-def _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_global, sensor_vel, first_dynamic,
+def _cluster_states(rng, r, rcs, dyn):
+    """ARS408 invalid_state and ambig_state per cluster from its range r (m), reported RCS (dBsm) and dyn_prop.
+
+    As scene-0916's 15,691 keyframe clusters show them (not drawn apart from the geometry, since the
+    devkit's default filter keeps only invalid_state 0 and ambig_state 3): dyn_prop 4 is state 7 and
+    ambiguous; of the others a range-dependent share carries one of OTHER_INVALID, and of the rest
+    every cluster weaker than low_rcs_threshold(r) is 4, "valid cluster with low RCS", the others 0."""
+    n = len(r)
+    b = np.searchsorted(STATE_RANGE_EDGES, r, side="right") - 1
+    other = rng.random(n) < P_OTHER_INVALID[b]
+    inv = np.where(other, _pick(rng, OTHER_INVALID, n), np.where(rcs < low_rcs_threshold(r), 4, 0))
+    unamb = rng.random(n) < np.where(other, P_UNAMBIG_OTHER[b], P_UNAMBIG_VALID[b])
+    amb = np.where(unamb, 3, _pick(rng, AMBIGUOUS, n))
+    unknown = dyn == 4
+    return np.where(unknown, 7, inv), np.where(unknown, 0, amb)
+
+
+def _records(rng, all_r, all_az, all_rcs, all_b, kinds, vel, sensor_to_global, sensor_vel, first_dynamic,
              model: RadarModel = DEFAULT_RADAR):
     """Noisy measurements of the reported clusters as PCD records, sorted by range, and their box ids."""
     R2 = sensor_to_global[:2, :2]
@@ -290,7 +344,7 @@ def _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_
     vr_comp = vr_comp + rng.normal(0.0, 0.08, n)
     vr_raw = vr_raw + rng.normal(0.0, 0.08, n)
     speed = np.hypot(v_t[:, 0], v_t[:, 1])
-    dyn = _dyn_prop(rng, n, vr_comp, speed, all_b, kind_of, kinds, first_dynamic)
+    dyn = _dyn_prop(rng, n, vr_comp, speed, all_b, kinds, first_dynamic)
     rec = np.zeros(n, PCD_DTYPE)
     rec["x"], rec["y"] = rn * np.cos(azn), rn * np.sin(azn)
     rec["dyn_prop"] = dyn
@@ -298,9 +352,7 @@ def _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_
     rec["vx"], rec["vy"] = vr_raw * ux, vr_raw * uy
     rec["vx_comp"], rec["vy_comp"] = vr_comp * ux, vr_comp * uy
     rec["is_quality_valid"] = 1
-    # state and rms codes: shares as in the ARS408 lists of scene-0916
-    rec["ambig_state"] = rng.choice([3, 0, 1, 2], size=n, p=[0.88, 0.08, 0.03, 0.01])
-    rec["invalid_state"] = rng.choice([0, 4, 7, 11, 9, 16], size=n, p=[0.84, 0.05, 0.04, 0.03, 0.02, 0.02])
+    rec["invalid_state"], rec["ambig_state"] = _cluster_states(rng, rn, rec["rcs"], dyn)
     base = np.clip(19 + (rn > 40.0) + (rn > 90.0) + (rng.random(n) < 0.2), 19, 22)
     rec["x_rms"] = base
     rec["y_rms"] = np.clip(base + (rng.random(n) < 0.3), 19, 22)
@@ -326,7 +378,6 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     """
     gain_db = gain_db + model.gain_db
     t, b, r, rcs, snr, az, key = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
-    specular = RADAR_KINDS[kinds[b], _SPACING] > SPECULAR_SPACING   # walls and façades make ghosts
     gi, g_r, g_rcs = _ghosts(r, rcs, key, rng, model)
     c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter, model)
     ng, nc = len(gi), len(c_r)
@@ -336,10 +387,12 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     all_snr = np.concatenate([snr, g_rcs - 40.0 * np.log10(np.maximum(g_r, 1.0) / R_REF) + gain_db,
                               c_rcs - 40.0 * np.log10(np.maximum(c_r, 1.0) / R_REF)])
     all_b = np.concatenate([b, -np.ones(ng + nc, np.int64)])
-    kind_of = np.concatenate([np.where(specular, 0, 1), np.full(ng, 2), np.full(nc, 3)])  # 0 ext 1 pt 2 ghost 3 clutter
+    rep = all_rcs >= RCS_FLOOR                  # the ARS408 reports no cluster weaker than RCS_FLOOR
+    rep &= rng.random(len(all_r)) < near_field_share(all_r)
+    all_r, all_az, all_rcs, all_snr, all_b = (a[rep] for a in (all_r, all_az, all_rcs, all_snr, all_b))
     if len(all_r) > RADAR_MAX_POINTS:
         # the ARS408 reports at most 125 clusters: the strongest survive
         keep = np.sort(np.argsort(-all_snr, kind="stable")[:RADAR_MAX_POINTS])
-        all_r, all_az, all_rcs, all_b, kind_of = all_r[keep], all_az[keep], all_rcs[keep], all_b[keep], kind_of[keep]
-    return _records(rng, all_r, all_az, all_rcs, all_b, kind_of, kinds, vel, sensor_to_global, sensor_vel,
+        all_r, all_az, all_rcs, all_b = all_r[keep], all_az[keep], all_rcs[keep], all_b[keep]
+    return _records(rng, all_r, all_az, all_rcs, all_b, kinds, vel, sensor_to_global, sensor_vel,
                     first_dynamic, model)
