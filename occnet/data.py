@@ -149,10 +149,15 @@ class FrameStream(IterableDataset):
         if self._mem is not None:
             s = self._mem_off[gi]
             return self._mem[0][s:s + len(rows)], self._mem[1][s:s + len(rows)]
-        if self._g is None:
-            self._g = zarr.open_group(self.store, mode="r")
         sl = slice(c * self.chunk, (c + 1) * self.chunk)
-        return read_array(self._g, self.key, sl)[rows], read_array(self._g, "labels", sl)[rows]
+        try:
+            if self._g is None:
+                self._g = zarr.open_group(self.store, mode="r")
+            return read_array(self._g, self.key, sl)[rows], read_array(self._g, "labels", sl)[rows]
+        except (FileNotFoundError, KeyError) as e:  # the store went away under a running job
+            raise DataError(f"{self.store}: frames {sl.start}-{sl.stop - 1} of {self.key} / labels cannot be read "
+                            f"any more ({type(e).__name__}: {e}); was the store moved, deleted or rebuilt "
+                            f"during the run?") from None
 
     def _fill_cache(self):
         parts = [self._read(i) for i in range(len(self.groups))]

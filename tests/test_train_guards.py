@@ -145,3 +145,21 @@ def test_train_rerun_removes_its_killed_runs_temporaries(fake, trained, tmp_path
     finally:
         live.kill()
         live.wait()
+
+
+def test_store_deleted_during_training_stops_in_one_line(tmp_path, monkeypatch):
+    # the store is removed after training has read its first chunk: one line naming it, no traceback
+    import occnet.data as data_mod
+    store = make_fake_store(tmp_path / "gone.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
+    real_read, calls = data_mod.FrameStream._read, []
+
+    def read_then_delete(self, gi):
+        out = real_read(self, gi)
+        calls.append(gi)
+        if len(calls) == 1:
+            shutil.rmtree(store)
+        return out
+
+    monkeypatch.setattr(data_mod.FrameStream, "_read", read_then_delete)
+    line = one_line(cli_train("--store", store, "--out", tmp_path / "run", *ARGS), store, "cannot be read any more")
+    assert "during the run" in line
