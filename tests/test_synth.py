@@ -89,7 +89,8 @@ def test_rates_and_files(synth):
     lid = read_lidar(sc.sweeps["LIDAR_TOP"][0].path)
     assert 25_000 < len(lid) < 35_000 and set(np.unique(lid[:, 4])) <= set(range(32))
     from labelgen.synth.lidar import LIDAR_MAX_RANGE
-    assert np.hypot(lid[:, 0], lid[:, 1]).max() <= LIDAR_MAX_RANGE + 1.0 == 101.0   # HDL-32E: up to 100 m
+    assert LIDAR_MAX_RANGE == 100.0                               # HDL-32E: up to 100 m
+    assert np.hypot(lid[:, 0], lid[:, 1]).max() <= LIDAR_MAX_RANGE + 1.0
 
 
 def test_same_seed_same_bytes(synth, tmp_path):
@@ -197,10 +198,12 @@ def test_radar_sees_through_hedges_lidar_does_not():
 
 
 def test_wall_clusters_come_back_at_the_same_places(monkeypatch):
-    # same pose, independent per-sweep draws, measurement noise and the near-field reporting loss
-    # (random per sweep) switched off: a strong wall's scattering centres are fixed, to the float
+    # same pose, independent per-sweep draws, measurement noise and what drops clusters at random per
+    # sweep (the near-field loss; the RCS floor under the RCS's per-sweep part) switched off: a strong
+    # wall's scattering centres are fixed, to the float
     from labelgen.synth import radar
     monkeypatch.setattr(radar, "near_field_share", lambda r: np.ones(len(r)))
+    monkeypatch.setattr(radar, "RCS_FLOOR", -100.0)
     quiet = radar.RadarModel(range_noise_scale=0.0, az_noise_scale=0.0)
     boxes, kinds, vel, s2g = _street_wall(with_hedge=False, at=8.0)
     sweeps = [simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, 1, np.random.default_rng(s), model=quiet)
@@ -346,7 +349,8 @@ def test_cluster_states_follow_the_ars408_rules_measured_on_the_real_scene():
     # the low-RCS flag's threshold: -5 dBsm at 15 m, rising 0.2 dB/m, 0 dBsm from 40 m on
     assert np.allclose(low_rcs_threshold([0.0, 15.0, 25.0, 40.0, 90.0]), [-8.0, -5.0, -3.0, 0.0, 0.0])
     rng = np.random.default_rng(0)
-    r = rng.uniform(0.5, 200.0, 200_000)
+    spans = ((0.5, 6.0), (6.0, 15.0), (15.0, 100.0), (100.0, 200.0))   # 50 000 clusters in each band
+    r = np.concatenate([rng.uniform(lo, hi, 50_000) for lo, hi in spans])
     rcs = np.round(rng.uniform(-5.0, 20.0, r.size) * 2.0) / 2.0
     dyn = rng.choice([1, 3, 4], size=r.size, p=[0.6, 0.3, 0.1])
     inv, amb = _cluster_states(rng, r, rcs, dyn)
@@ -356,9 +360,10 @@ def test_cluster_states_follow_the_ars408_rules_measured_on_the_real_scene():
     assert np.isin(inv[~base & ~unknown], OTHER_INVALID[0]).all() and np.isin(amb, (0, 1, 2, 3)).all()
     # among the clusters not in another invalid state, 4 exactly where the RCS is below the threshold
     assert np.array_equal(inv[base] == 4, rcs[base] < low_rcs_threshold(r[base]))
-    band = np.searchsorted(STATE_RANGE_EDGES, r, side="right") - 1
-    for b, p in enumerate(P_OTHER_INVALID):
-        assert abs((~base)[(band == b) & ~unknown].mean() - p) < 0.015
+    assert np.array_equal(STATE_RANGE_EDGES, [0.0, 6.0, 15.0, 100.0])
+    for (lo, hi), p in zip(spans, P_OTHER_INVALID):   # 3 sd of 45 000 draws: bands 0.01 apart differ
+        m = (r >= lo) & (r < hi) & ~unknown
+        assert abs((~base)[m].mean() - p) < 0.006
     assert 0.85 < (amb[base] == 3).mean() < 0.97
 
 

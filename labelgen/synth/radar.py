@@ -52,7 +52,7 @@ RADAR_KINDS = np.array([
     [-15.0, 3.0, 0.0, 0.0],   # hedge / shrub (radar-transparent, see RADAR_TRANSPARENT)
 ])
 _MU, _SD, _SPACING, _CLUSTERS = range(4)
-SPECULAR_SPACING = 1.4       # kinds spaced wider than this are walls/façades: specular, and make ghosts
+SPECULAR_SPACING = 1.4       # kinds spaced wider than this are walls/façades: specular
 
 PCD_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("dyn_prop", "i1"), ("id", "<i2"), ("rcs", "<f4"),
               ("vx", "<f4"), ("vy", "<f4"), ("vx_comp", "<f4"), ("vy_comp", "<f4"),
@@ -126,7 +126,7 @@ _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
 # 13338 clusters with compensated speed < 1 m/s.
 _DYN_STATIC = (np.array([1, 3, 0, 2, 6, 4, 5, 7]), np.array([0.527, 0.272, 0.078, 0.063, 0.032, 0.015, 0.010, 0.003]))
 # Reported RCS and cluster states, measured on scene-0916's 15,691 keyframe clusters (bench/synth_stats.py
-# prints them against the synthetic lists). The weakest reported RCS is exactly -5.0 dBsm and the -5.0
+# prints the resulting share passing the state filter per range band against the real lists). The weakest reported RCS is exactly -5.0 dBsm and the -5.0
 # bin (0.5 dB steps) holds half as many as its neighbours: a report threshold, not a clip.
 RCS_FLOOR = -5.0
 # invalid_state 4 ("valid cluster with low RCS") is a sharp threshold: of the clusters in state 0 or 4
@@ -142,7 +142,7 @@ def low_rcs_threshold(r):
 # 6.5 / 6.6 / 6.0 from the same model without this loss in the synthetic enclosed lots (fewer obstacles
 # near the ego there: occupied share at 0-30 m 0.05 against 0.079), while from 20 m on the real radars
 # report as many or more. A share min(1, (r / 14 m)^1.2) of the clusters at range r is reported
-# (0.26 / 0.51 / 0.87 at 4.5 / 8 / 12.5 m, the ratios measured 0.26 / 0.42 / 0.84).
+# (0.26 / 0.51 / 0.87 at 4.5 / 8 / 12.5 m, the ratios measured 0.27 / 0.42 / 0.84).
 NEAR_FIELD_R, NEAR_FIELD_EXP = 14.0, 1.2
 
 
@@ -153,7 +153,7 @@ def near_field_share(r):
 
 # Every cluster the ARS408 calls dyn_prop 4 ("unknown", mostly movers) is invalid_state 7 and ambig_state 0
 # (1565 of scene-0916's 1580). Of the others, a range-dependent share carries another invalid state (all
-# dropped by the devkit's default filter), the same for weak and strong clusters; the codes in the shares
+# dropped by the devkit's default state filter), the same for weak and strong clusters; the codes in the shares
 # measured (11 no local maximum, 9 high child probability, 16 high multi-target probability, 3 far range
 # not confirmed in near range, ...). ambig_state 3 (unambiguous) for 0.83-0.96 of them, else 0 / 1 / 2.
 STATE_RANGE_EDGES = np.array([0.0, 6.0, 15.0, 100.0])
@@ -315,11 +315,11 @@ def _cluster_states(rng, r, rcs, dyn):
     """ARS408 invalid_state and ambig_state per cluster from its range r (m), reported RCS (dBsm) and dyn_prop.
 
     As scene-0916's 15,691 keyframe clusters show them (not drawn apart from the geometry, since the
-    devkit's default filter keeps only invalid_state 0 and ambig_state 3): dyn_prop 4 is state 7 and
+    devkit's default state filter keeps only invalid_state 0 and ambig_state 3): dyn_prop 4 is state 7 and
     ambiguous; of the others a range-dependent share carries one of OTHER_INVALID, and of the rest
     every cluster weaker than low_rcs_threshold(r) is 4, "valid cluster with low RCS", the others 0."""
     n = len(r)
-    b = np.searchsorted(STATE_RANGE_EDGES, r, side="right") - 1
+    b = np.clip(np.searchsorted(STATE_RANGE_EDGES, r, side="right") - 1, 0, len(STATE_RANGE_EDGES) - 1)  # r < 0: band 0
     other = rng.random(n) < P_OTHER_INVALID[b]
     inv = np.where(other, _pick(rng, OTHER_INVALID, n), np.where(rcs < low_rcs_threshold(r), 4, 0))
     unamb = rng.random(n) < np.where(other, P_UNAMBIG_OTHER[b], P_UNAMBIG_VALID[b])

@@ -17,8 +17,8 @@ def synth_stats(dataroot, version, keyframes_only: bool = True) -> dict:
     speed < 1 m/s: sensor behaviour, not traffic); moving_unknown: the share of dyn_prop 4 ("unknown")
     among the moving ones (>= 1 m/s);
     radar_range: fractions of radar points per RANGE_BINS bin (range in the sensor frame);
-    radar_valid: per RANGE_BINS bin, the share of points that pass the devkit's default quality
-    filter (invalid_state 0, ambig_state 3): the clusters a store's input is made of.
+    radar_valid: per RANGE_BINS bin, the share of points that pass the devkit's default state
+    filter (invalid_state 0, ambig_state 3; dyn_prop not filtered): the clusters a store's input is made of.
     """
     idx = NuScenesIndex(dataroot, version)
     n_lidar, radar_n, radar_pts = [], {ch: [] for ch in RADAR_CHANNELS}, []

@@ -81,7 +81,10 @@ RADAR_PCD_PADDING = 3726
 SAMPLE_HZ = 2.0                        # nuScenes keyframes
 EPOCH_US = 1_600_000_000_000_000      # scene i starts at EPOCH_US + i * SCENE_SPACING_US
 SCENE_SPACING_US = 10_000_000_000
-ANNOTATION_RANGE = 70.0                # m from the ego: movable objects annotated at a keyframe
+# m from the ego: movable objects annotated at a keyframe. Not the lidar's 100 m: 99 % of scene-0916's
+# 2424 annotations lie within 69.9 m of the ego (the farthest at 80.7 m), so farther movers go unannotated
+# there too, and their few hits stay under the labels' per-cell sweep threshold.
+ANNOTATION_RANGE = 70.0
 # synth_scene is this world's own table (the devkit ignores it): each scene's type and radar model
 _TABLES = ("log", "scene", "sample", "sample_data", "ego_pose", "sample_annotation", "instance", "synth_scene")
 
