@@ -147,7 +147,8 @@ def test_train_rerun_removes_its_killed_runs_temporaries(fake, trained, tmp_path
         live.wait()
 
 
-def test_store_deleted_during_training_stops_in_one_line(tmp_path, monkeypatch):
+@pytest.mark.parametrize("workers", [0, 1])   # read in this process, or in a DataLoader worker
+def test_store_deleted_during_training_stops_in_one_line(tmp_path, monkeypatch, workers):
     # the store is removed after training has read its first chunk: one line naming it, no traceback
     import occnet.data as data_mod
     store = make_fake_store(tmp_path / "gone.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
@@ -161,5 +162,6 @@ def test_store_deleted_during_training_stops_in_one_line(tmp_path, monkeypatch):
         return out
 
     monkeypatch.setattr(data_mod.FrameStream, "_read", read_then_delete)
-    line = one_line(cli_train("--store", store, "--out", tmp_path / "run", *ARGS), store, "cannot be read any more")
+    line = one_line(cli_train("--store", store, "--out", tmp_path / "run", *ARGS, "--workers", workers), store,
+                    "cannot be read any more")
     assert "during the run" in line
