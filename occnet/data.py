@@ -155,9 +155,9 @@ class FrameStream(IterableDataset):
                 self._g = zarr.open_group(self.store, mode="r")
             return read_array(self._g, self.key, sl)[rows], read_array(self._g, "labels", sl)[rows]
         except (FileNotFoundError, KeyError) as e:  # the store went away under a running job
-            raise DataError(f"{self.store}: frames {sl.start + rows[0]}-{sl.start + rows[-1]} of {self.key} / labels cannot be read "
-                            f"any more ({type(e).__name__}: {e}); was the store moved, deleted or rebuilt "
-                            f"during the run?") from None
+            raise DataError(f"{self.store}: frames {sl.start + rows[0]}-{sl.start + rows[-1]} of {self.key} / labels "
+                            f"cannot be read any more ({type(e).__name__}: {e}); was the store moved, deleted or "
+                            f"rebuilt during the run?") from None
 
     def _fill_cache(self):
         parts = [self._read(i) for i in range(len(self.groups))]

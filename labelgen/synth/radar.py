@@ -121,13 +121,14 @@ _FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
 # report near-scan clusters that far) narrowing to 50 m at +-60 deg.
 _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
                       np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
-# dyn_prop of static targets and of clutter (a static return too): shares measured on scene-0916. The ARS408 calls many
-# static clusters moving (0), oncoming (2) or crossing (6): the static shares are those of its
-# 13338 clusters with compensated speed < 1 m/s.
+# dyn_prop of static targets and of clutter (a static return too): shares measured on scene-0916.
+# The ARS408 calls many static clusters moving (0), oncoming (2) or crossing (6): the static shares
+# are those of its 13338 clusters with compensated speed < 1 m/s.
 _DYN_STATIC = (np.array([1, 3, 0, 2, 6, 4, 5, 7]), np.array([0.527, 0.272, 0.078, 0.063, 0.032, 0.015, 0.010, 0.003]))
 # Reported RCS and cluster states, measured on scene-0916's 15,691 keyframe clusters (bench/synth_stats.py
-# prints the resulting share passing the state filter per range band against the real lists). The weakest reported RCS is exactly -5.0 dBsm and the -5.0
-# bin (0.5 dB steps) holds half as many as its neighbours: a report threshold, not a clip.
+# prints the resulting share passing the state filter per range band against the real lists). The
+# weakest reported RCS is exactly -5.0 dBsm and the -5.0 bin (0.5 dB steps) holds half as many as its
+# neighbours: a report threshold, not a clip.
 RCS_FLOOR = -5.0
 # invalid_state 4 ("valid cluster with low RCS") is a sharp threshold: of the clusters in state 0 or 4
 # at 15-40 m, all below -8 + 0.2 r dBsm are 4 and all above are 0 (the 50 % point per 5 m band:

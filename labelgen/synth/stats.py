@@ -41,9 +41,10 @@ def synth_stats(dataroot, version, keyframes_only: bool = True) -> dict:
     static, moving = pts[:, 4] < 1.0, pts[:, 4] >= 1.0
     dyn = np.bincount(pts[static, 2].astype(np.int64).clip(0, 7), minlength=8)[:8] / max(static.sum(), 1)
     moving_unknown = float((pts[moving, 2] == 4).mean()) if moving.any() else 0.0
-    rng = np.hypot(pts[:, 0], pts[:, 1])
-    rng_hist = np.histogram(rng, bins=RANGE_BINS)[0] / total
-    valid = np.histogram(rng, bins=RANGE_BINS, weights=pts[:, 3])[0] / np.maximum(np.histogram(rng, bins=RANGE_BINS)[0], 1)
+    ranges = np.hypot(pts[:, 0], pts[:, 1])
+    per_bin = np.histogram(ranges, bins=RANGE_BINS)[0]
+    rng_hist = per_bin / total
+    valid = np.histogram(ranges, bins=RANGE_BINS, weights=pts[:, 3])[0] / np.maximum(per_bin, 1)
     return {"lidar_points": float(np.mean(n_lidar)) if n_lidar else 0.0,
             "radar_points": {ch: float(np.mean(v)) if v else 0.0 for ch, v in radar_n.items()},
             "dyn_prop": [float(v) for v in dyn], "moving_unknown": moving_unknown,
