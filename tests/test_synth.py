@@ -278,7 +278,8 @@ def test_serpentine_turns_exactly_into_the_next_aisle():
     # (y = pitch, heading -x) and, with right turns at the near end, into aisle 2 (heading +x)
     from labelgen.synth.world import _serpentine
     x0, lx, cw, pitch, r = 5.0, 40.0, 6.5, 16.5, 6.0
-    s, x, y, h, k = _serpentine(x0, lx, cw, pitch, 3, r, -50.0, 300.0)
+    x_in, x_out = -cw - 3.0, lx + cw + 3.0
+    s, x, y, h, k = _serpentine(x0, lx, cw, pitch, 3, r, -50.0, 300.0, x_in, x_out)
     assert np.interp(0.0, s, x) == pytest.approx(x0, abs=1e-9) and np.interp(0.0, s, y) == pytest.approx(0.0, abs=1e-9)
     leg1 = (lx + cw / 2 - r - x0) + math.pi * r + (pitch - 2 * r)     # arc length where aisle 1 begins
     at = lambda a, q: float(np.interp(q, s, a))
@@ -288,6 +289,15 @@ def test_serpentine_turns_exactly_into_the_next_aisle():
     assert at(h, leg2 + 1.0) == pytest.approx(0.0, abs=1e-9) and at(y, leg2 + 1.0) == pytest.approx(2 * pitch, abs=0.03)
     assert at(x, leg2 + 1.0) == pytest.approx(-cw / 2 + r + 1.0, abs=0.03)
     assert set(np.round(np.abs(k[k != 0]), 12)) == {round(1 / r, 12)}
+    # the access road: heading +y along x = x_in - r, a right turn ending at (x_in, 0) heading +x
+    s_a0, q = x_in - x0, math.pi / 2 * r
+    assert at(h, s_a0 - q - 1.0) == pytest.approx(math.pi / 2, abs=1e-9)
+    assert at(x, s_a0 - q - 1.0) == pytest.approx(x_in - r, abs=0.02) and at(y, s_a0 - q - 1.0) == pytest.approx(-r - 1.0, abs=0.02)
+    assert at(x, s_a0) == pytest.approx(x_in, abs=1e-9) and at(y, s_a0) == pytest.approx(0.0, abs=1e-9)
+    # out of the last aisle (heading +x) to x_out, then a left turn onto +y along x = x_out + r
+    end = leg2 + (lx + cw - 2 * r) + (x_out - (lx + cw / 2 - r)) + q
+    assert at(h, end + 1.0) == pytest.approx(math.pi / 2, abs=1e-9)
+    assert at(x, end + 1.0) == pytest.approx(x_out + r, abs=0.03) and at(y, end + 1.0) == pytest.approx(2 * pitch + r + 1.0, abs=0.03)
 
 
 def test_enclosed_lot_ego_winds_between_the_parked_cars():

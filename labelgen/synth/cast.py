@@ -65,6 +65,18 @@ def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
     return tmin, face
 
 
+@nb.njit(cache=True)
+def box_exit(ox, oy, oz, dx, dy, dz, box):
+    """Distance (m) at which a ray that entered box (one row of the (N, 8) array) leaves it again."""
+    cx, cy, z0, z1, hl, hw, c, s = box[0], box[1], box[2], box[3], box[4], box[5], box[6], box[7]
+    rx, ry = ox - cx, oy - cy
+    tmin, tmax, face = -_INF, _INF, -1
+    _, tmin, tmax, face = _slab(c * rx + s * ry, c * dx + s * dy, -hl, hl, tmin, tmax, face, 0)
+    _, tmin, tmax, face = _slab(-s * rx + c * ry, -s * dx + c * dy, -hw, hw, tmin, tmax, face, 1)
+    _, tmin, tmax, face = _slab(oz, dz, z0, z1, tmin, tmax, face, 2)
+    return tmax
+
+
 @nb.njit(cache=True, inline="always")
 def _azimuth(dy, dx):
     """atan2(dy, dx) (rad) to within 2.1e-4 rad, faster: a ray only needs its azimuth bin, and the

@@ -7,7 +7,8 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .cast import GROUND, MISS, cast_rays
+from .cast import FACE_Z, GROUND, MISS, box_exit, cast_rays
+from .world import K_CAR
 
 # HDL-32E (nuScenes LIDAR_TOP): 32 beams from -30.67 to +10.67 deg, 20 Hz, range up to 100 m (datasheet
 # 80-100 m; scene-0916's keyframe sweeps hold 296 returns per sweep beyond 70 m, the farthest at 104.8 m).
@@ -33,6 +34,13 @@ LIDAR_REFLECTIVITY = np.array([
     20.0,   # hedge / shrub
 ])
 GROUND_REFLECTIVITY = 8.0       # asphalt returns weakly
+# Car cabins are glass above the beltline (0.6 of the height): a share of the beams on it pass and return
+# from the interior (seats, the far pillar), at a depth uniform along the chord through the box. The share
+# from a real statistic: scene-0916's parked cars within 15 m of the ego have 34 % of their 0.4 m footprint
+# cells over the labels' hit threshold (lidar sees into them); opaque boxes gave 24 % on a 10-scene world,
+# a pass share of 0.1 gave 34 % and 0.2 gave 44 % (measured on that world, not on any score).
+GLASS_PASS = 0.1
+BELTLINE = 0.6
 
 
 def _lidar_dirs() -> tuple[np.ndarray, np.ndarray]:
@@ -60,6 +68,21 @@ def _kept(t, hit, u):
             keep[n] = j
             n += 1
     return keep[:n]
+
+
+@nb.njit(cache=True)
+def _through_glass(t, hit, face, origin, dirs, boxes, kinds, u, v, glass_kind, glass_pass, beltline):
+    """Move the returns of rays that pass a car's cabin glass (side faces above the beltline, share
+    glass_pass, drawn by u) to a depth along the box's chord drawn by v; in place on t (m)."""
+    for j in range(len(t)):
+        i = hit[j]
+        if i < 0 or kinds[i] != glass_kind or face[j] == FACE_Z or u[j] >= glass_pass:
+            continue
+        z = origin[2] + t[j] * dirs[j, 2]
+        if z < boxes[i, 2] + beltline * (boxes[i, 3] - boxes[i, 2]):
+            continue
+        t_out = box_exit(origin[0], origin[1], origin[2], dirs[j, 0], dirs[j, 1], dirs[j, 2], boxes[i])
+        t[j] += v[j] * max(t_out - t[j], 0.0)
 
 
 @nb.njit(cache=True)
@@ -102,9 +125,11 @@ def simulate_lidar(boxes, kinds, sensor_to_global, rng):
     dirs_g = np.ascontiguousarray(_LIDAR_DIRS @ R.T)
     m = len(dirs_g)
     t, hit, face = cast_rays(origin, dirs_g, _LIDAR_RANGE, boxes, True, LIDAR_AZ_STEPS)
+    kinds = np.asarray(kinds, np.int64)
+    _through_glass(t, hit, face, origin, dirs_g, boxes, kinds, rng.random(m), rng.random(m), K_CAR, GLASS_PASS,
+                   BELTLINE)
     idx = _kept(t, hit, rng.random(m))
     gain = rng.uniform(0.7, 1.3, len(idx))
     noise = rng.normal(0.0, 0.02, len(idx))   # HDL-32E range accuracy 2 cm
-    pts = _points(idx, t, hit, face, dirs_g, _LIDAR_DIRS, _LIDAR_RING, boxes, np.asarray(kinds, np.int64),
-                  LIDAR_REFLECTIVITY, gain, noise)
+    pts = _points(idx, t, hit, face, dirs_g, _LIDAR_DIRS, _LIDAR_RING, boxes, kinds, LIDAR_REFLECTIVITY, gain, noise)
     return pts, hit[idx]

@@ -387,6 +387,47 @@ def _parked_car(st: _Street, s: float, d: float, yaw_off: float, add=None) -> No
     st.ann.append((i, "vehicle.truck" if big else "vehicle.car", "vehicle.parked"))
 
 
+# Lots hold more than cars. scene-0916's annotations, per keyframe within 30 m of the ego: 24.7 parked
+# cars and trucks, 4.4 parked two-wheelers and 5.6 standing or sitting people (0.18 and 0.23 per car);
+# the lots here had no two-wheelers among the stalls and 0.5-2 people standing. So a share of the stalls
+# is a bay of 2-3 motorcycles side by side, and a share has a group of 1-3 people standing at its aisle
+# end; both shares are drawn per lot (or per side of a parking aisle) from 0 to about twice scene-0916's
+# ratio to cars, so lots range from cars only to busier than scene-0916.
+MOTO_BAY_SHARE = (0.0, 0.15)    # of filled stalls; 2.5 motorcycles a bay: 0.18 per car at 0.07
+PED_STALL_SHARE = (0.0, 0.23)   # of filled stalls; 2 people a group: 0.23 per car at 0.11
+MOTO_DIMS = ((1.8, 2.1), (0.7, 0.9), (1.1, 1.4))   # m, length, width, height of a scooter / motorcycle
+
+
+def _stall(st: _Street, x: float, y: float, front: float, share: tuple, add) -> None:
+    """A filled stall centred at (x, y) of `add`'s frame, its aisle end `front` m from the centre across
+    the row: a parked car, or (share[0]) a bay of 2-3 two-wheelers; then (share[1]) people standing at
+    its aisle end, static all scene (annotated pedestrian.standing)."""
+    rng = st.rng
+    if rng.random() < share[0]:
+        n = int(rng.integers(2, 4))
+        pitch = STALL_W[0] / n
+        for j in range(n):
+            ln, wd, ht = (rng.uniform(*d) for d in MOTO_DIMS)
+            i = add(x + (j - (n - 1) / 2.0) * pitch, y + rng.uniform(-0.3, 0.3), 0.0, ht, ln, wd, K_BARRIER,
+                    math.pi / 2.0 + rng.normal(0.0, 0.1))
+            st.ann.append((i, "vehicle.motorcycle", "cycle.without_rider"))
+    else:
+        yaw = (math.pi / 2.0 if rng.random() < 0.5 else -math.pi / 2.0) + rng.normal(0.0, 0.05)
+        _parked_car(st, x + rng.uniform(-0.2, 0.2), y + rng.uniform(-0.4, 0.4), yaw, add=add)
+    if rng.random() < share[1]:
+        y_front = y + front + math.copysign(rng.uniform(0.0, 0.8), front)   # at the row's end, up to 0.8 m into the aisle
+        x_p = x + rng.uniform(-1.0, 1.0)
+        for j in range(int(rng.integers(1, 4))):
+            i = add(x_p + 0.8 * j, y_front + rng.uniform(-0.3, 0.3), 0.0, rng.uniform(1.5, 1.9),
+                    rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.7), K_PED, rng.uniform(-math.pi, math.pi))
+            st.ann.append((i, "human.pedestrian.adult", "pedestrian.standing"))
+
+
+def _clutter_share(rng) -> tuple:
+    """One lot's (two-wheeler bay share, standing-people share) of its filled stalls."""
+    return rng.uniform(*MOTO_BAY_SHARE), rng.uniform(*PED_STALL_SHARE)
+
+
 def _parking_side(st: _Street, side: float, edge: float) -> None:
     """One side of a parking-lot aisle: 1-3 double rows of 90-degree stalls behind each other,
     separated by aisles, light poles and trees between back-to-back rows, two-wheelers at a row
@@ -394,6 +435,7 @@ def _parking_side(st: _Street, side: float, edge: float) -> None:
     rng = st.rng
     fill = rng.uniform(*STALL_FILL)
     stall_w = rng.uniform(*STALL_W)
+    share = _clutter_share(rng)
     d0 = edge
     n_rows = int(rng.integers(1, 4))
     for row in range(n_rows):
@@ -404,8 +446,8 @@ def _parking_side(st: _Street, side: float, edge: float) -> None:
             s = st.s_lo + rng.uniform(0.0, stall_w)
             while s < st.s_hi:
                 if not st.in_gap(s, 1.5) and rng.random() < fill:
-                    yaw = (math.pi / 2.0 if rng.random() < 0.5 else -math.pi / 2.0) + rng.normal(0.0, 0.05)
-                    _parked_car(st, s + rng.uniform(-0.2, 0.2), dc + side * rng.uniform(-0.4, 0.4), yaw)
+                    # the first half's aisle end faces d0's aisle, the second half's the next one
+                    _stall(st, s, dc, side * STALL_DEPTH / 2.0 * (1.0 if half else -1.0), share, st.add)
                 s += stall_w
         mid = d0 + side * STALL_DEPTH     # the line between the two halves: poles and trees
         s = st.s_lo + rng.uniform(0.0, 30.0)
@@ -421,7 +463,8 @@ def _parking_side(st: _Street, side: float, edge: float) -> None:
     if rng.random() < 0.5:                # bicycles / scooters at a rack in the last aisle: 0.6 x 1.8 m targets
         a = rng.uniform(-20.0, st.s_hi - 150.0)
         for j in range(int(rng.integers(4, 16))):
-            st.add(a + j * 0.8, d0 - side * rng.uniform(1.5, 2.5), 0.0, 1.1, 1.8, 0.6, K_BARRIER, math.pi / 2.0)
+            i = st.add(a + j * 0.8, d0 - side * rng.uniform(1.5, 2.5), 0.0, 1.1, 1.8, 0.6, K_BARRIER, math.pi / 2.0)
+            st.ann.append((i, "vehicle.bicycle", "cycle.without_rider"))
     far = d0 + side * rng.uniform(1.0, 4.0)
     r = rng.random()
     if r < 0.4:                            # a building along the lot's edge, with gaps
@@ -463,25 +506,32 @@ LOT_LENGTH, LOT_AISLES, TURN_R, LOT_MARGIN = (20.0, 45.0), (2, 4), (5.0, 7.5), (
 
 
 def _serpentine(x0: float, lx: float, cw: float, pitch: float, n_aisles: int, r: float, s_lo: float,
-                s_hi: float, ds: float = 0.5):
-    """Lot-frame centreline (s, x, y, h, k) over [s_lo, s_hi]: in along aisle 0 (y = 0, heading +x,
-    at x = x0 when s = 0), then two turns of radius r into each next aisle (y = j * pitch, heading
-    alternating), and straight out of the last one. Heading integrates curvature exactly per segment."""
-    segs = [(lx + cw / 2.0 - r - (x0 + s_lo), 0.0)]
+                s_hi: float, x_in: float, x_out: float, ds: float = 0.5):
+    """Lot-frame centreline (s, x, y, h, k) over [s_lo, s_hi]: an access road from -y turning right at
+    radius r onto aisle 0 (y = 0, heading +x) at x = x_in (outside the lot's near edge; x = x0 at s = 0),
+    then two turns into each next aisle (y = j * pitch, heading alternating), straight out of the last
+    one and a turn to +y at x = x_out (outside its edge). Heading integrates curvature exactly per segment."""
+    q = math.pi / 2.0 * r                           # length of a 90-degree turn
+    s_a0 = x_in - x0                                # arc length where the entry turn ends
+    segs = [(max(s_a0 - q - s_lo, 0.0), 0.0), (q, -1.0 / r), (lx + cw / 2.0 - r - x_in, 0.0)]
     for j in range(1, n_aisles):
         k = (1.0 if j % 2 else -1.0) / r            # left turns at the far end, right turns at the near end
-        segs += [(math.pi / 2.0 * r, k), (pitch - 2.0 * r, 0.0), (math.pi / 2.0 * r, k), (lx + cw - 2.0 * r, 0.0)]
-    segs.append((max(s_hi - s_lo, 1.0), 0.0))
+        segs += [(q, k), (pitch - 2.0 * r, 0.0), (q, k), (lx + cw - 2.0 * r, 0.0)]
+    east = n_aisles % 2 == 1                        # the last aisle heads +x
+    out_len = x_out - (lx + cw / 2.0 - r) if east else (-cw / 2.0 + r) - x_out
+    segs += [(max(out_len, 0.0), 0.0), (q, (1.0 if east else -1.0) / r), (max(s_hi - s_lo, 1.0), 0.0)]
     s = np.arange(s_lo, s_hi + ds, ds)
-    h, k = np.zeros_like(s), np.zeros_like(s)
-    a = s_lo
-    for length, kk in segs:                         # H(s) = sum_j k_j clip(s - a_j, 0, L_j)
+    h, k = np.full_like(s, math.pi / 2.0), np.zeros_like(s)
+    a = min(s_lo, s_a0 - q)                         # (the entry turn may begin before s_lo)
+    for length, kk in segs:                         # H(s) = h0 + sum_j k_j clip(s - a_j, 0, L_j)
         h += kk * np.clip(s - a, 0.0, length)
         k[(s >= a) & (s < a + length)] = kk
         a += length
     hm = 0.5 * (h[1:] + h[:-1])
-    x = x0 + s_lo + np.concatenate([[0.0], np.cumsum(np.cos(hm) * ds)])
+    x = np.concatenate([[0.0], np.cumsum(np.cos(hm) * ds)])
     y = np.concatenate([[0.0], np.cumsum(np.sin(hm) * ds)])
+    x += x_in - np.interp(s_a0, s, x)
+    y -= np.interp(s_a0, s, y)
     return s, x, y, h, k
 
 
@@ -500,8 +550,15 @@ def _lot_edge(st: _Street, a: tuple, b: tuple, out: tuple, gaps: list, r: float)
         else:
             seg, depth, gap_after = (rng.uniform(4.0, 15.0), rng.uniform(0.6, 1.4), 0.0) if r >= 0.8 else (10.0, 0.3 if r < 0.65 else 0.1, 0.0)
         seg = min(seg, length - t)
+        inside = [c + w / 2.0 for c, w in gaps if c - w / 2.0 <= t < c + w / 2.0]
+        if inside:                        # in a gate: resume at its far side
+            t = max(inside)
+            continue
+        for c, w in gaps:                 # a segment reaching into a gate stops at its near side
+            if t < c - w / 2.0 < t + seg:
+                seg = c - w / 2.0 - t
         mid = t + seg / 2.0
-        if seg > 0.5 and not any(abs(mid - c) < (w + seg) / 2.0 for c, w in gaps):
+        if seg > 0.5:
             cx, cy = a[0] + ux * mid + out[0] * depth / 2.0, a[1] + uy * mid + out[1] * depth / 2.0
             if r < 0.4:
                 st.add_xy(cx, cy, 0.0, rng.uniform(4.0, 20.0), seg, depth, K_BUILDING, yaw)
@@ -513,6 +570,33 @@ def _lot_edge(st: _Street, a: tuple, b: tuple, out: tuple, gaps: list, r: float)
         t += seg + gap_after
 
 
+# Lots are ringed by vegetation. scene-0916's keyframe lidar holds 767 / 442 / 195 returns per sweep
+# 0.3-2.5 m above the ground at 20-30 / 30-45 / 45-60 m from the ego (trees and shrubs all round its lot,
+# its labels 75 % unobserved at 30-60 m) against 310-720 / 150-360 / 95-155 in lots edged by a wall or
+# fence alone. So beyond each edge lies a belt of shrubs (lidar-opaque, radar-transparent foliage) and
+# trees, its depth and density drawn per lot from none to denser than scene-0916's surroundings.
+LOT_GREEN_DENSITY = (0.0, 0.05)   # shrub patches per m^2 of the belt (1-4 m across: up to ~30 % cover)
+LOT_GREEN_DEPTH = (5.0, 30.0)     # m beyond the edge
+
+
+def _green_belt(st: _Street, a: tuple, b: tuple, out: tuple, density: float, depth: float) -> None:
+    """Shrubs and trees (one in five) scattered over a belt `depth` m deep beyond the lot edge a-b
+    (lot frame), outward direction `out` (what lands on the access roads is cleared by _clear_road)."""
+    rng = st.rng
+    ux, uy = np.sign(b[0] - a[0]), np.sign(b[1] - a[1])
+    length = abs(b[0] - a[0]) + abs(b[1] - a[1]) + 2.0 * depth
+    for _ in range(int(rng.poisson(density * length * depth))):
+        t, d = rng.uniform(-depth, length - depth), rng.uniform(0.5, depth)
+        x, y = a[0] + ux * t + out[0] * d, a[1] + uy * t + out[1] * d
+        if rng.random() < 0.2:
+            st.add_xy(x, y, 0.0, rng.uniform(2.5, 3.5), 0.4, 0.4, K_TRUNK)
+            cw = rng.uniform(3.0, 6.0)
+            st.add_xy(x, y, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
+        else:
+            st.add_xy(x, y, 0.0, rng.uniform(0.6, 2.5), rng.uniform(1.0, 4.0), rng.uniform(1.0, 4.0), K_HEDGE,
+                      rng.uniform(0.0, math.pi))
+
+
 def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     """An enclosed lot and the ego's serpentine path through it (the road of the scene), drawn in this order."""
     s_lo, s_hi = -130.0, float(ego_s[-1]) + 270.0
@@ -522,7 +606,13 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     # the ego starts up to half-way along the serpentine (s_in m past the lot's entrance), so that
     # what lies behind it is mostly the lot too, as on scene-0916's winding drive
     s_in = rng.uniform(0.0, 0.5 * (n - 1) * (lx + aw + pitch))
-    s, x, y, h, k = _serpentine(0.0, lx, aw, pitch, n, r, s_lo - 20.0 + s_in, s_hi + 20.0 + s_in)
+    m = rng.uniform(*LOT_MARGIN, 4)                   # the edge beyond the rows / cross aisles: near, far, bottom, top
+    xa, xb = -aw - m[0], lx + aw + m[1]
+    exit_far = n % 2 == 1                             # the last aisle is driven towards +x when n is odd
+    # the access roads turn 1 m outside the gates (a lot opens onto a street, not onto a straight
+    # corridor: scene-0916's labels hold no free cell at 60-86 m, behind or ahead)
+    s, x, y, h, k = _serpentine(0.0, lx, aw, pitch, n, r, s_lo - 20.0 + s_in, s_hi + 20.0 + s_in,
+                                xa - 1.0, xb + 1.0 if exit_far else xa - 1.0)
     s = s - s_in
     th = rng.uniform(-np.pi, np.pi)
     c, sn = math.cos(th), math.sin(th)
@@ -536,12 +626,14 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     for j in range(n - 1):
         rows += [j * pitch + aw / 2.0 + STALL_DEPTH / 2.0, j * pitch + aw / 2.0 + 1.5 * STALL_DEPTH]
     isl = rng.uniform(1.0, 3.0)                       # end islands of the rows
+    share = _clutter_share(rng)
     for yr in sorted(rows):
+        # aisles run along y = j * pitch: a stall's aisle end is its half-depth towards the nearest one
+        front = math.copysign(STALL_DEPTH / 2.0, round(yr / pitch) * pitch - yr)
         xs = isl + stall_w / 2.0
         while xs < lx - isl:
             if rng.random() < fill:
-                yaw = (math.pi / 2.0 if rng.random() < 0.5 else -math.pi / 2.0) + rng.normal(0.0, 0.05)
-                _parked_car(st, xs + rng.uniform(-0.2, 0.2), yr + rng.uniform(-0.4, 0.4), yaw, add=st.add_xy)
+                _stall(st, xs, yr, front, share, st.add_xy)
             xs += stall_w
     for yi in [j * pitch + aw / 2.0 + STALL_DEPTH for j in range(n - 1)]:   # islands between back-to-back rows
         for xi in (isl / 2.0, lx - isl / 2.0, *rng.uniform(0.0, lx, int(rng.integers(0, 3)))):
@@ -551,10 +643,7 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
                 st.add_xy(xi, yi, 0.0, rng.uniform(2.5, 3.5), 0.4, 0.4, K_TRUNK)
                 cw = rng.uniform(3.0, 6.0)
                 st.add_xy(xi, yi, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
-    m = rng.uniform(*LOT_MARGIN, 4)                   # the edge beyond the rows / cross aisles: near, far, bottom, top
-    xa, xb = -aw - m[0], lx + aw + m[1]
     ya, yb = -aw / 2.0 - STALL_DEPTH - m[2], y_last + aw / 2.0 + STALL_DEPTH + m[3]
-    exit_far = n % 2 == 1                             # the last aisle is driven towards +x when n is odd
     gate = aw + 2.0
     edges = [((xa, ya), (xa, yb), (-1.0, 0.0), [(-ya, gate)] + ([] if exit_far else [(y_last - ya, gate)])),
              ((xb, ya), (xb, yb), (1.0, 0.0), [(y_last - ya, gate)] if exit_far else []),
@@ -571,11 +660,39 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
             a2 = (a[0] + out[0] * off - ux * off, a[1] + out[1] * off - uy * off)
             b2 = (b[0] + out[0] * off + ux * off, b[1] + out[1] * off + uy * off)
             _lot_edge(st, a2, b2, out, [(t + off, w) for t, w in gaps], 0.0)
+    density, depth = rng.uniform(*LOT_GREEN_DENSITY), rng.uniform(*LOT_GREEN_DEPTH)
+    for a, b, out, _ in edges:
+        _green_belt(st, a, b, out, density, depth)
     if rng.random() < 0.5:                            # bicycles / scooters at a rack along an edge: 0.6 x 1.8 m
         a = rng.uniform(0.0, max(lx - 15.0, 1.0))
         for j in range(int(rng.integers(4, 16))):
-            st.add_xy(a + j * 0.8, ya + 1.2, 0.0, 1.1, 1.8, 0.6, K_BARRIER, math.pi / 2.0)
+            i = st.add_xy(a + j * 0.8, ya + 1.2, 0.0, 1.1, 1.8, 0.6, K_BARRIER, math.pi / 2.0)
+            st.ann.append((i, "vehicle.bicycle", "cycle.without_rider"))
+    _clear_road(st, ROAD_CLEARANCE)
     return st
+
+
+# m from the centreline of a lot's path that no box may reach (its aisles are 6-7.3 m wide: stall rows
+# start 3-3.65 m out, people at the stall ends 2.2 m out at the nearest; what the edge buildings, the
+# green belt or the rows of another part of the lot put on the access roads goes)
+ROAD_CLEARANCE = 2.0
+
+
+def _clear_road(st: _Street, clearance: float) -> None:
+    """Drop the static boxes that reach within `clearance` m of the road centreline (and their annotations)."""
+    b = np.asarray(st.boxes, np.float64).reshape(-1, 8)
+    if not len(b):
+        return
+    px, py = st.road.x[::2], st.road.y[::2]          # every metre
+    rx, ry = px[None, :] - b[:, 0:1], py[None, :] - b[:, 1:2]
+    lx = np.abs(b[:, 6:7] * rx + b[:, 7:8] * ry) - b[:, 4:5]
+    ly = np.abs(-b[:, 7:8] * rx + b[:, 6:7] * ry) - b[:, 5:6]
+    dist = np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0)).min(1)   # box to nearest road point (m)
+    keep = dist > clearance
+    new = np.cumsum(keep) - 1
+    st.boxes = [row for row, k in zip(st.boxes, keep) if k]
+    st.kinds = [kd for kd, k in zip(st.kinds, keep) if k]
+    st.ann = [(int(new[i]), c, a) for i, c, a in st.ann if keep[i]]
 
 
 def _plaza_side(st: _Street, side: float, edge: float) -> None:

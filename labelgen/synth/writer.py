@@ -68,8 +68,10 @@ VISIBILITY = [("1", "v0-40", "visibility of whole object is between 0 and 40%"),
 CATEGORIES = {
     "human.pedestrian.adult": ("1fa93b757fc74fb197cdd60001ad8abf", 2, "Adult subcategory."),
     "movable_object.barrier": ("653f7efbb9514ce7b81d44070d6208c1", 9, "Temporary road barrier."),
+    "vehicle.bicycle": ("fc95c87b806f48f8a1faea2dcc2222a4", 14, "Human or electric powered 2-wheeled vehicle."),
     "vehicle.bus.rigid": ("fedb11688db84088883945752e480c2c", 16, "Rigid bus subcategory."),
     "vehicle.car": ("fd69059b62a3469fbaef25340c0eab7f", 17, "Vehicle designed primarily for personal use."),
+    "vehicle.motorcycle": ("dfd26f200ade4d24b540184e16050022", 21, "Motorcycles, vespas and scooters."),
     "vehicle.truck": ("6021b5187b924d64be64a702e5570edf", 23, "Vehicles primarily designed to haul cargo."),
 }
 _PNG_1x1 = bytes.fromhex("89504e470d0a1a0a0000000d49484452000000010000000108000000003a7e9b55"
