@@ -384,3 +384,61 @@ def test_radar_reports_no_cluster_below_the_rcs_floor():
         rec, _ = simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, 1, np.random.default_rng(s),
                                 model=RadarModel(clutter_scale=2.0, ghost_scale=2.0))
         assert len(rec) and rec["rcs"].min() >= RCS_FLOOR
+
+
+def test_cabin_glass_moves_only_cabin_side_returns_into_the_car():
+    # a 4.5 x 1.8 x 1.5 m car centred 10 m ahead: a ray at 1.3 m (above the 0.9 m beltline) enters at
+    # 7.75 m and leaves at 12.25 m, so a pass drawn at v = 0.5 returns from 10.0 m
+    from labelgen.synth.cast import cast_rays
+    from labelgen.synth.lidar import _through_glass
+    from labelgen.synth.world import K_CAR, K_WALL as WALL
+    box = np.array([_box_row(10.0, 0.0, 0.0, 1.5, 4.5, 1.8, 0.0)])
+    origin = np.array([0.0, 0.0, 1.3])
+    dirs = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [10.0, 0.0, -0.9]])
+    dirs[2] /= np.linalg.norm(dirs[2])      # hits the front face at 0.60 m: below the beltline
+    origin_hi = np.array([0.0, 0.0, 4.0])   # a ray from above that enters through the roof (FACE_Z)
+    for kind, expect in ((K_CAR, 10.0), (WALL, 7.75)):
+        t, hit, face = cast_rays(origin, dirs[:3], np.full(3, 100.0), box, True, 64)
+        t0 = t.copy()
+        u = np.array([0.0, 0.5, 0.0])         # ray 1's draw is above the pass share 0.1
+        _through_glass(t, hit, face, origin, dirs[:3], box, np.array([kind]), u, np.full(3, 0.5), K_CAR, 0.1, 0.6)
+        assert t0[0] == pytest.approx(7.75) and t[0] == pytest.approx(expect)
+        assert t[1] == t0[1] and t[2] == t0[2]
+    roof = np.array([[10.0, 0.0, -2.5]]) / math.hypot(10.0, 2.5)
+    t, hit, face = cast_rays(origin_hi, roof, np.full(1, 100.0), box, True, 64)
+    t0 = t.copy()
+    _through_glass(t, hit, face, origin_hi, roof, box, np.array([K_CAR]), np.zeros(1), np.full(1, 0.5), K_CAR, 0.1, 0.6)
+    assert hit[0] == 0 and face[0] == 2 and t[0] == t0[0]
+
+
+def test_lot_edge_runs_up_to_both_sides_of_every_gate():
+    from labelgen.synth.world import _lot_edge, _Street
+    gaps = [(12.0, 8.5), (40.0, 8.5)]
+    for r in (0.5, 0.7, 0.9, 0.2):             # wall, fence, hedge, buildings
+        st = _Street(np.random.default_rng(1), None, 0.0, 0.0, 3.0, 1, 1, False, False, -3.3, 3.3, 0,
+                     frame=(1.0, 0.0, 0.0, 0.0, 0.0))
+        _lot_edge(st, (0.0, 0.0), (0.0, 60.0), (-1.0, 0.0), gaps, r)
+        b = np.asarray(st.boxes)
+        lo, hi = b[:, 1] - b[:, 4], b[:, 1] + b[:, 4]     # along the side (lot-frame y; yaw 90 deg)
+        for c, w in gaps:
+            assert ((hi <= c - w / 2 + 1e-9) | (lo >= c + w / 2 - 1e-9)).all()
+            if r >= 0.4:                                   # low edges are continuous: they end at the gate
+                assert np.isclose(hi, c - w / 2).any() and np.isclose(lo, c + w / 2).any()
+
+
+def test_enclosed_lot_keeps_its_path_clear_and_annotates_what_it_holds():
+    from labelgen.synth.world import K_BARRIER, K_CAR, K_PED, K_TRUCK, ROAD_CLEARANCE
+    cats = set()
+    for seed in range(6):
+        w = build_world(np.random.default_rng(seed), False, 20.0, "lot")
+        b = w.static
+        rx, ry = w.road.x[None, ::2] - b[:, :1], w.road.y[None, ::2] - b[:, 1:2]
+        ax = np.abs(b[:, 6:7] * rx + b[:, 7:8] * ry) - b[:, 4:5]
+        ay = np.abs(-b[:, 7:8] * rx + b[:, 6:7] * ry) - b[:, 5:6]
+        assert np.hypot(np.maximum(ax, 0), np.maximum(ay, 0)).min() > ROAD_CLEARANCE
+        want = {"vehicle.car": K_CAR, "vehicle.truck": K_TRUCK, "vehicle.motorcycle": K_BARRIER,
+                "vehicle.bicycle": K_BARRIER, "human.pedestrian.adult": K_PED}
+        for i, cat, att in w.static_ann:        # indices still point at the right boxes after the clearing
+            assert w.static_kind[i] == want[cat]
+            cats.add((cat, att))
+    assert {("vehicle.motorcycle", "cycle.without_rider"), ("human.pedestrian.adult", "pedestrian.standing")} <= cats
