@@ -499,8 +499,11 @@ def make_cases() -> list[Case]:
         add("dangling-token", _record_edit(name, key, "f" * 32), 1, needs="dangling", tag=f"-{name}-{key}")
     add("dangling-token", _record_edit("sample_annotation", "attribute_tokens", ["e" * 32],
                                        which=lambda recs, rng: 0), 1, needs="dangling", tag="-attribute")
+    # a category no instance uses is never read (the table lists every category, as nuScenes' does)
+    car = lambda recs, rng: next(i for i, r in enumerate(recs) if r.get("name") == "vehicle.car")  # noqa: E731
     for name, key in FIELDS:
-        add("record-field-missing", _record_edit(name, key, KeyError), 1, needs=key, tag=f"-{name}-{key}")
+        add("record-field-missing", _record_edit(name, key, KeyError, which=car if name == "category" else None), 1,
+            needs=key, tag=f"-{name}-{key}")
     for name in ("sample_data", "ego_pose", "sensor", "scene"):
         add("token-duplicated", _dup_token(name), 1, needs="twice", tag=f"-{name}")
     add("record-field-wrong-type", _record_edit("sample_data", "filename", 42, which=_radar_sd), 1, needs="filename",

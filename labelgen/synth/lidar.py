@@ -36,10 +36,10 @@ LIDAR_REFLECTIVITY = np.array([
 GROUND_REFLECTIVITY = 8.0       # asphalt returns weakly
 # Car cabins are glass above the beltline (0.6 of the height): a share of the beams on it pass and return
 # from the interior (seats, the far pillar), at a depth uniform along the chord through the box. The share
-# from a real statistic: scene-0916's parked cars within 15 m of the ego have 34 % of their 0.4 m footprint
-# cells over the labels' hit threshold (lidar sees into them); opaque boxes gave 24 % on a 10-scene world,
-# a pass share of 0.1 gave 34 % and 0.2 gave 44 % (measured on that world, not on any score).
-GLASS_PASS = 0.1
+# from a real statistic: scene-0916's parked cars within 15 m of the ego have a median 34 % of their 0.4 m
+# footprint cells over the labels' hit threshold (lidar sees into them); in the synthetic lots (5 of a
+# 30-scene world) opaque boxes gave 16-24 %, a pass share of 0.1 gave 25 % and 0.2 gave 34 %.
+GLASS_PASS = 0.2
 BELTLINE = 0.6
 
 

@@ -391,8 +391,9 @@ def _parked_car(st: _Street, s: float, d: float, yaw_off: float, add=None) -> No
 # cars and trucks, 4.4 parked two-wheelers and 5.6 standing or sitting people (0.18 and 0.23 per car);
 # the lots here had no two-wheelers among the stalls and 0.5-2 people standing. So a share of the stalls
 # is a bay of 2-3 motorcycles side by side, and a share has a group of 1-3 people standing at its aisle
-# end; both shares are drawn per lot (or per side of a parking aisle) from 0 to about twice scene-0916's
-# ratio to cars, so lots range from cars only to busier than scene-0916.
+# end; both shares are drawn per lot (or per side of a parking aisle) from 0 to twice the share that
+# gives scene-0916's ratio to cars, so lots range from cars only to busier than scene-0916 (over 40
+# lots, two-wheelers per car: median 0.22, 90th percentile 0.44; people: 0.22 and 0.49).
 MOTO_BAY_SHARE = (0.0, 0.15)    # of filled stalls; 2.5 motorcycles a bay: 0.18 per car at 0.07
 PED_STALL_SHARE = (0.0, 0.23)   # of filled stalls; 2 people a group: 0.23 per car at 0.11
 MOTO_DIMS = ((1.8, 2.1), (0.7, 0.9), (1.1, 1.4))   # m, length, width, height of a scooter / motorcycle
@@ -570,13 +571,16 @@ def _lot_edge(st: _Street, a: tuple, b: tuple, out: tuple, gaps: list, r: float)
         t += seg + gap_after
 
 
-# Lots are ringed by vegetation. scene-0916's keyframe lidar holds 767 / 442 / 195 returns per sweep
-# 0.3-2.5 m above the ground at 20-30 / 30-45 / 45-60 m from the ego (trees and shrubs all round its lot,
-# its labels 75 % unobserved at 30-60 m) against 310-720 / 150-360 / 95-155 in lots edged by a wall or
-# fence alone. So beyond each edge lies a belt of shrubs (lidar-opaque, radar-transparent foliage) and
-# trees, its depth and density drawn per lot from none to denser than scene-0916's surroundings.
-LOT_GREEN_DENSITY = (0.0, 0.05)   # shrub patches per m^2 of the belt (1-4 m across: up to ~30 % cover)
+# Lots are ringed by vegetation: trees and shrubs stand all round scene-0916's lot. So beyond each edge
+# lies a belt of low shrubs (lidar-opaque, radar-transparent foliage) and trees, its depth and density
+# drawn per lot from none to a closed thicket. scene-0916's keyframe lidar holds 1639 returns per sweep
+# 4-8 m above the ground at 20-40 m from the ego (tree crowns, façades) and 371 at 0.3-1.0 m; the lots
+# with this belt 710-1470 and 155-300, so it is no denser than scene-0916's surroundings (a density
+# bound of 0.2 moved neither count; shrubs 0.5-2.0 m instead of 0.3-1.5 m gave 148-256 at 0.3-1.0 m).
+LOT_GREEN_DENSITY = (0.0, 0.12)   # plants per m^2 of the belt
 LOT_GREEN_DEPTH = (5.0, 30.0)     # m beyond the edge
+LOT_GREEN_TREES = 0.4             # share of trees among the belt's plants
+LOT_GREEN_SHRUB_H = (0.3, 1.5)    # m
 
 
 def _green_belt(st: _Street, a: tuple, b: tuple, out: tuple, density: float, depth: float) -> None:
@@ -588,12 +592,12 @@ def _green_belt(st: _Street, a: tuple, b: tuple, out: tuple, density: float, dep
     for _ in range(int(rng.poisson(density * length * depth))):
         t, d = rng.uniform(-depth, length - depth), rng.uniform(0.5, depth)
         x, y = a[0] + ux * t + out[0] * d, a[1] + uy * t + out[1] * d
-        if rng.random() < 0.2:
+        if rng.random() < LOT_GREEN_TREES:
             st.add_xy(x, y, 0.0, rng.uniform(2.5, 3.5), 0.4, 0.4, K_TRUNK)
             cw = rng.uniform(3.0, 6.0)
             st.add_xy(x, y, rng.uniform(2.3, 3.0), rng.uniform(5.0, 8.0), cw, cw, K_CANOPY)
         else:
-            st.add_xy(x, y, 0.0, rng.uniform(0.6, 2.5), rng.uniform(1.0, 4.0), rng.uniform(1.0, 4.0), K_HEDGE,
+            st.add_xy(x, y, 0.0, rng.uniform(*LOT_GREEN_SHRUB_H), rng.uniform(1.0, 4.0), rng.uniform(1.0, 4.0), K_HEDGE,
                       rng.uniform(0.0, math.pi))
 
 
@@ -655,11 +659,13 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     for a, b, out, gaps in edges:
         _lot_edge(st, a, b, out, gaps, rng.uniform(0.4, 1.0))
         if rng.random() < 0.9:
-            off = rng.uniform(4.0, 60.0)
+            # beyond a gate the access road runs along the edge (centre 1 + r m out): the buildings
+            # face it from across the road, not from on it
+            off = rng.uniform(r + 6.0 if gaps else 4.0, 60.0)
             ux, uy = np.sign(b[0] - a[0]), np.sign(b[1] - a[1])          # along the side (axis-parallel)
             a2 = (a[0] + out[0] * off - ux * off, a[1] + out[1] * off - uy * off)
             b2 = (b[0] + out[0] * off + ux * off, b[1] + out[1] * off + uy * off)
-            _lot_edge(st, a2, b2, out, [(t + off, w) for t, w in gaps], 0.0)
+            _lot_edge(st, a2, b2, out, [], 0.0)
     density, depth = rng.uniform(*LOT_GREEN_DENSITY), rng.uniform(*LOT_GREEN_DEPTH)
     for a, b, out, _ in edges:
         _green_belt(st, a, b, out, density, depth)
