@@ -292,12 +292,14 @@ def test_serpentine_turns_exactly_into_the_next_aisle():
     # the access road: heading +y along x = x_in - r, a right turn ending at (x_in, 0) heading +x
     s_a0, q = x_in - x0, math.pi / 2 * r
     assert at(h, s_a0 - q - 1.0) == pytest.approx(math.pi / 2, abs=1e-9)
-    assert at(x, s_a0 - q - 1.0) == pytest.approx(x_in - r, abs=0.02) and at(y, s_a0 - q - 1.0) == pytest.approx(-r - 1.0, abs=0.02)
+    assert at(x, s_a0 - q - 1.0) == pytest.approx(x_in - r, abs=0.02)
+    assert at(y, s_a0 - q - 1.0) == pytest.approx(-r - 1.0, abs=0.02)
     assert at(x, s_a0) == pytest.approx(x_in, abs=1e-9) and at(y, s_a0) == pytest.approx(0.0, abs=1e-9)
     # out of the last aisle (heading +x) to x_out, then a left turn onto +y along x = x_out + r
     end = leg2 + (lx + cw - 2 * r) + (x_out - (lx + cw / 2 - r)) + q
     assert at(h, end + 1.0) == pytest.approx(math.pi / 2, abs=1e-9)
-    assert at(x, end + 1.0) == pytest.approx(x_out + r, abs=0.03) and at(y, end + 1.0) == pytest.approx(2 * pitch + r + 1.0, abs=0.03)
+    assert at(x, end + 1.0) == pytest.approx(x_out + r, abs=0.03)
+    assert at(y, end + 1.0) == pytest.approx(2 * pitch + r + 1.0, abs=0.03)
 
 
 def test_enclosed_lot_ego_winds_between_the_parked_cars():
@@ -426,19 +428,29 @@ def test_lot_edge_runs_up_to_both_sides_of_every_gate():
                 assert np.isclose(hi, c - w / 2).any() and np.isclose(lo, c + w / 2).any()
 
 
-def test_enclosed_lot_keeps_its_path_clear_and_annotates_what_it_holds():
-    from labelgen.synth.world import K_BARRIER, K_CAR, K_PED, K_TRUCK, ROAD_CLEARANCE
+def test_lots_keep_every_sensor_clear_and_annotate_what_they_hold():
+    # the sensors (writer.CALIB, ego frame) stay >= 0.3 m outside every box that reaches below 2 m,
+    # all drive long, in lots and parking aisles; every annotation points at a box of its kind
+    from labelgen.synth.world import K_BARRIER, K_CAR, K_PED, K_TRUCK, ego_state
+    from labelgen.synth.writer import CALIB
+    want = {"vehicle.car": K_CAR, "vehicle.truck": K_TRUCK, "vehicle.motorcycle": K_BARRIER,
+            "vehicle.bicycle": K_BARRIER, "human.pedestrian.adult": K_PED}
+    sensors = np.array([tr[:2] for tr, _ in CALIB.values()])
     cats = set()
-    for seed in range(6):
-        w = build_world(np.random.default_rng(seed), False, 20.0, "lot")
-        b = w.static
-        rx, ry = w.road.x[None, ::2] - b[:, :1], w.road.y[None, ::2] - b[:, 1:2]
-        ax = np.abs(b[:, 6:7] * rx + b[:, 7:8] * ry) - b[:, 4:5]
-        ay = np.abs(-b[:, 7:8] * rx + b[:, 6:7] * ry) - b[:, 5:6]
-        assert np.hypot(np.maximum(ax, 0), np.maximum(ay, 0)).min() > ROAD_CLEARANCE
-        want = {"vehicle.car": K_CAR, "vehicle.truck": K_TRUCK, "vehicle.motorcycle": K_BARRIER,
-                "vehicle.bicycle": K_BARRIER, "human.pedestrian.adult": K_PED}
-        for i, cat, att in w.static_ann:        # indices still point at the right boxes after the clearing
-            assert w.static_kind[i] == want[cat]
-            cats.add((cat, att))
-    assert {("vehicle.motorcycle", "cycle.without_rider"), ("human.pedestrian.adult", "pedestrian.standing")} <= cats
+    for kind in ("lot", "parking"):
+        for seed in range(8):
+            w = build_world(np.random.default_rng(seed), False, 20.0, kind)
+            g = w.static[w.static[:, 2] < 2.0]
+            for t in np.arange(0.0, 20.0, 0.5):
+                T = ego_state(w, t)[0]
+                p = sensors @ T[:2, :2].T + T[:2, 3]
+                dx, dy = p[:, None, 0] - g[None, :, 0], p[:, None, 1] - g[None, :, 1]
+                ax = np.abs(dx * g[:, 6] + dy * g[:, 7]) - g[:, 4]
+                ay = np.abs(-dx * g[:, 7] + dy * g[:, 6]) - g[:, 5]
+                dist = np.hypot(np.maximum(ax, 0), np.maximum(ay, 0)) + np.minimum(np.maximum(ax, ay), 0)
+                assert dist.min() > 0.3, (kind, seed, t)
+            for i, cat, att in w.static_ann:
+                assert w.static_kind[i] == want[cat]
+                cats.add((cat, att))
+    assert {("vehicle.motorcycle", "cycle.without_rider"), ("vehicle.bicycle", "cycle.without_rider"),
+            ("human.pedestrian.adult", "pedestrian.standing")} <= cats

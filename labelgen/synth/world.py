@@ -391,11 +391,12 @@ def _parked_car(st: _Street, s: float, d: float, yaw_off: float, add=None) -> No
 # cars and trucks, 4.4 parked two-wheelers and 5.6 standing or sitting people (0.18 and 0.23 per car);
 # the lots here had no two-wheelers among the stalls and 0.5-2 people standing. So a share of the stalls
 # is a bay of 2-3 motorcycles side by side, and a share has a group of 1-3 people standing at its aisle
-# end; both shares are drawn per lot (or per side of a parking aisle) from 0 to twice the share that
-# gives scene-0916's ratio to cars, so lots range from cars only to busier than scene-0916 (over 40
-# lots, two-wheelers per car: median 0.22, 90th percentile 0.44; people: 0.22 and 0.49).
-MOTO_BAY_SHARE = (0.0, 0.15)    # of filled stalls; 2.5 motorcycles a bay: 0.18 per car at 0.07
-PED_STALL_SHARE = (0.0, 0.23)   # of filled stalls; 2 people a group: 0.23 per car at 0.11
+# end; both shares are drawn per lot (or per side of a parking aisle), so lots range from cars only to
+# busier than scene-0916. Over 40 enclosed lots, per parked car: two-wheelers (with the bicycle racks)
+# median 0.14, 90th percentile 0.46; people 0.26 and 0.45 (about half the groups stand in the ego's
+# lane and go, see _clear_road); over 40 parking aisles 0.09 / 0.15 and 0.39 / 0.60.
+MOTO_BAY_SHARE = (0.0, 0.06)    # of filled stalls
+PED_STALL_SHARE = (0.0, 0.4)    # of filled stalls
 MOTO_DIMS = ((1.8, 2.1), (0.7, 0.9), (1.1, 1.4))   # m, length, width, height of a scooter / motorcycle
 
 
@@ -409,17 +410,19 @@ def _stall(st: _Street, x: float, y: float, front: float, share: tuple, add) -> 
         pitch = STALL_W[0] / n
         for j in range(n):
             ln, wd, ht = (rng.uniform(*d) for d in MOTO_DIMS)
-            i = add(x + (j - (n - 1) / 2.0) * pitch, y + rng.uniform(-0.3, 0.3), 0.0, ht, ln, wd, K_BARRIER,
-                    math.pi / 2.0 + rng.normal(0.0, 0.1))
+            i = add(x + (j - (n - 1) / 2.0) * pitch, y + rng.uniform(-0.3, 0.3), 0.0, ht, ln, min(wd, pitch - 0.1),
+                    K_BARRIER, math.pi / 2.0 + rng.normal(0.0, 0.03))
             st.ann.append((i, "vehicle.motorcycle", "cycle.without_rider"))
     else:
         yaw = (math.pi / 2.0 if rng.random() < 0.5 else -math.pi / 2.0) + rng.normal(0.0, 0.05)
         _parked_car(st, x + rng.uniform(-0.2, 0.2), y + rng.uniform(-0.4, 0.4), yaw, add=add)
     if rng.random() < share[1]:
-        y_front = y + front + math.copysign(rng.uniform(0.0, 0.8), front)   # at the row's end, up to 0.8 m into the aisle
+        # in front of the row's end, clear of a car's nose (up to 0.4 m past the line): centres 0.5-0.9 m
+        # into the aisle; the ego's lane is kept clear by _clear_road
+        y_front = y + front + math.copysign(rng.uniform(0.5, 0.9), front)
         x_p = x + rng.uniform(-1.0, 1.0)
         for j in range(int(rng.integers(1, 4))):
-            i = add(x_p + 0.8 * j, y_front + rng.uniform(-0.3, 0.3), 0.0, rng.uniform(1.5, 1.9),
+            i = add(x_p + 1.0 * j, y_front + rng.uniform(-0.1, 0.1), 0.0, rng.uniform(1.5, 1.9),
                     rng.uniform(0.5, 0.8), rng.uniform(0.5, 0.7), K_PED, rng.uniform(-math.pi, math.pi))
             st.ann.append((i, "human.pedestrian.adult", "pedestrian.standing"))
 
@@ -499,7 +502,7 @@ def _lot_movers(st: _Street, s_end: float, ped_offset=(0.3, 12.0)) -> list:
 # Enclosed lots. scene-0916's ego (lidar poses) winds through its lot at 3.5-6.1 m/s: about 150 degrees
 # of right turn in its first 10 s, a 45 m straight, then 20 and 45 degrees, 93 m in all, in a lot closed
 # by buildings and trees (beyond 30 m its labels are 75 % unobserved). Here: 2-4 aisles between double
-# rows of 90-degree stalls 30-70 m long, cross aisles at both ends, an edge 1-4 m beyond the outer rows
+# rows of 90-degree stalls 20-45 m long, cross aisles at both ends, an edge 1-4 m beyond the outer rows
 # and cross aisles with one entrance and one exit, and an ego that serpentines through the aisles: two
 # 90-degree turns from one aisle into the next, at the 5-7.5 m centreline radius of a car turning at
 # walking pace (its minimum is about 5 m).
@@ -584,7 +587,7 @@ LOT_GREEN_SHRUB_H = (0.3, 1.5)    # m
 
 
 def _green_belt(st: _Street, a: tuple, b: tuple, out: tuple, density: float, depth: float) -> None:
-    """Shrubs and trees (one in five) scattered over a belt `depth` m deep beyond the lot edge a-b
+    """Shrubs and trees (a share LOT_GREEN_TREES) scattered over a belt `depth` m deep beyond the lot edge a-b
     (lot frame), outward direction `out` (what lands on the access roads is cleared by _clear_road)."""
     rng = st.rng
     ux, uy = np.sign(b[0] - a[0]), np.sign(b[1] - a[1])
@@ -614,7 +617,7 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     xa, xb = -aw - m[0], lx + aw + m[1]
     exit_far = n % 2 == 1                             # the last aisle is driven towards +x when n is odd
     # the access roads turn 1 m outside the gates (a lot opens onto a street, not onto a straight
-    # corridor: scene-0916's labels hold no free cell at 60-86 m, behind or ahead)
+    # corridor: scene-0916's labels hold 0.5 % free cells at 60-86 m, behind the ego or ahead)
     s, x, y, h, k = _serpentine(0.0, lx, aw, pitch, n, r, s_lo - 20.0 + s_in, s_hi + 20.0 + s_in,
                                 xa - 1.0, xb + 1.0 if exit_far else xa - 1.0)
     s = s - s_in
@@ -674,27 +677,33 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
         for j in range(int(rng.integers(4, 16))):
             i = st.add_xy(a + j * 0.8, ya + 1.2, 0.0, 1.1, 1.8, 0.6, K_BARRIER, math.pi / 2.0)
             st.ann.append((i, "vehicle.bicycle", "cycle.without_rider"))
-    _clear_road(st, ROAD_CLEARANCE)
     return st
 
 
-# m from the centreline of a lot's path that no box may reach (its aisles are 6-7.3 m wide: stall rows
-# start 3-3.65 m out, people at the stall ends 2.2 m out at the nearest; what the edge buildings, the
-# green belt or the rows of another part of the lot put on the access roads goes)
-ROAD_CLEARANCE = 2.0
+# Lots and parking aisles: no box (below 2 m: canopies may overhang) reaches within ROAD_CLEARANCE m of
+# the path's centreline (the oncoming half; and what the edge buildings, the belt or another part of the
+# lot put on an access road goes) or within EGO_CLEARANCE m of the ego's lane line, 1.5-1.8 m right of it
+# (the ego is 1.8 m wide, its side radars 0.8 m out). Stall rows start 3-3.65 m from the centreline.
+ROAD_CLEARANCE, EGO_CLEARANCE = 1.3, 1.3
 
 
-def _clear_road(st: _Street, clearance: float) -> None:
-    """Drop the static boxes that reach within `clearance` m of the road centreline (and their annotations)."""
-    b = np.asarray(st.boxes, np.float64).reshape(-1, 8)
-    if not len(b):
-        return
-    px, py = st.road.x[::2], st.road.y[::2]          # every metre
+def _box_distance(b: np.ndarray, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+    """Horizontal distance (m) from each box of b (N, 8) to the nearest of the points (px, py) (global)."""
     rx, ry = px[None, :] - b[:, 0:1], py[None, :] - b[:, 1:2]
     lx = np.abs(b[:, 6:7] * rx + b[:, 7:8] * ry) - b[:, 4:5]
     ly = np.abs(-b[:, 7:8] * rx + b[:, 6:7] * ry) - b[:, 5:6]
-    dist = np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0)).min(1)   # box to nearest road point (m)
-    keep = dist > clearance
+    return np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0)).min(1)
+
+
+def _clear_road(st: _Street, ego_d: float) -> None:
+    """Drop the static boxes (and their annotations) too near the path (see ROAD_CLEARANCE, EGO_CLEARANCE)."""
+    b = np.asarray(st.boxes, np.float64).reshape(-1, 8)
+    if not len(b):
+        return
+    s = np.arange(st.road.s[0], st.road.s[-1], 0.5)
+    cx, cy, _ = st.road.at(s)
+    ex, ey, _ = st.road.at(s, ego_d)
+    keep = (b[:, 2] >= 2.0) | ((_box_distance(b, cx, cy) > ROAD_CLEARANCE) & (_box_distance(b, ex, ey) > EGO_CLEARANCE))
     new = np.cumsum(keep) - 1
     st.boxes = [row for row, k in zip(st.boxes, keep) if k]
     st.kinds = [kd for kd, k in zip(st.kinds, keep) if k]
@@ -830,6 +839,8 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float, sce
     ego_d = -(st.ego_lane + 0.5) * st.lw
     s_end = float(ego_s[-1])
     if scene_type == "lot":
+        _clear_road(st, ego_d)
+    if scene_type == "lot":
         # pedestrians at the stall fronts, scatterers over the aisle: offsets inside the turns' radius
         movers = _lot_movers(st, s_end, ped_offset=(0.2, 0.8))
     elif scene_type == "parking":
@@ -841,6 +852,7 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float, sce
             c += rng.uniform(35.0, 70.0)
         for side, edge in ((-1.0, st.edge_r), (1.0, st.edge_l)):
             _parking_side(st, side, edge)
+        _clear_road(st, ego_d)
         movers = _lot_movers(st, s_end)
     else:
         for side, edge, park in ((-1.0, st.edge_r, st.park_r), (1.0, st.edge_l, st.park_l)):
