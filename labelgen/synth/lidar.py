@@ -34,7 +34,8 @@ LIDAR_REFLECTIVITY = np.array([
     20.0,   # hedge / shrub
 ])
 GROUND_REFLECTIVITY = 8.0       # asphalt returns weakly
-# Car cabins are glass above the beltline (0.6 of the height): a share of the beams on it pass and return
+# Car cabins are glass above the beltline (0.6 of the height; every face but the roof: side windows,
+# windscreen, rear window): a share of the beams on it pass and return
 # from the interior (seats, the far pillar), at a depth uniform along the chord through the box. The share
 # from a real statistic: scene-0916's parked cars within 15 m of the ego have a median 34 % of their 0.4 m
 # footprint cells over the labels' hit threshold (lidar sees into them); in the synthetic lots (5 of a
@@ -72,7 +73,7 @@ def _kept(t, hit, u):
 
 @nb.njit(cache=True)
 def _through_glass(t, hit, face, origin, dirs, boxes, kinds, u, v, glass_kind, glass_pass, beltline):
-    """Move the returns of rays that pass a car's cabin glass (side faces above the beltline, share
+    """Move the returns of rays that pass a car's cabin glass (non-roof faces above the beltline, share
     glass_pass, drawn by u) to a depth along the box's chord drawn by v; in place on t (m)."""
     for j in range(len(t)):
         i = hit[j]

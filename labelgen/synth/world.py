@@ -587,8 +587,9 @@ LOT_GREEN_SHRUB_H = (0.3, 1.5)    # m
 
 
 def _green_belt(st: _Street, a: tuple, b: tuple, out: tuple, density: float, depth: float) -> None:
-    """Shrubs and trees (a share LOT_GREEN_TREES) scattered over a belt `depth` m deep beyond the lot edge a-b
-    (lot frame), outward direction `out` (what lands on the access roads is cleared by _clear_road)."""
+    """Shrubs and trees (a share LOT_GREEN_TREES), `density` per m^2, over a belt `depth` m deep beyond the
+    lot edge a-b (lot frame, m), outward direction `out`, reaching `depth` past both ends (so the corner
+    squares hold two belts' plants); what lands on the access roads is cleared by _clear_road."""
     rng = st.rng
     ux, uy = np.sign(b[0] - a[0]), np.sign(b[1] - a[1])
     length = abs(b[0] - a[0]) + abs(b[1] - a[1]) + 2.0 * depth
