@@ -39,7 +39,8 @@ GROUND_REFLECTIVITY = 8.0       # asphalt returns weakly
 # from the interior (seats, the far pillar), at a depth uniform along the chord through the box. The share
 # from a real statistic: scene-0916's parked cars within 15 m of the ego have a median 34 % of their 0.4 m
 # footprint cells over the labels' hit threshold (lidar sees into them); in the synthetic lots (5 of a
-# 30-scene world) opaque boxes gave 16-24 %, a pass share of 0.1 gave 25 % and 0.2 gave 34 %.
+# 30-scene world) opaque boxes gave 16-24 %, a pass share of 0.1 gave 25 % and 0.2 gave 34 % (30 % in
+# make all's world, where no box stands within 1.3 m of the ego's lane).
 GLASS_PASS = 0.2
 BELTLINE = 0.6
 

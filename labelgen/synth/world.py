@@ -577,8 +577,8 @@ def _lot_edge(st: _Street, a: tuple, b: tuple, out: tuple, gaps: list, r: float)
 # Lots are ringed by vegetation: trees and shrubs stand all round scene-0916's lot. So beyond each edge
 # lies a belt of low shrubs (lidar-opaque, radar-transparent foliage) and trees, its depth and density
 # drawn per lot from none to a closed thicket. scene-0916's keyframe lidar holds 1639 returns per sweep
-# 4-8 m above the ground at 20-40 m from the ego (tree crowns, façades) and 371 at 0.3-1.0 m; the lots
-# with this belt 710-1470 and 155-300, so it is no denser than scene-0916's surroundings (a density
+# 4-8 m above the ground at 20-40 m from the ego (tree crowns, façades) and 371 at 0.3-1.0 m; make all's
+# lots with this belt 790-1370 and 145-300, so it is no denser than scene-0916's surroundings (a density
 # bound of 0.2 moved neither count; shrubs 0.5-2.0 m instead of 0.3-1.5 m gave 148-256 at 0.3-1.0 m).
 LOT_GREEN_DENSITY = (0.0, 0.12)   # plants per m^2 of the belt
 LOT_GREEN_DEPTH = (5.0, 30.0)     # m beyond the edge
