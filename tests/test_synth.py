@@ -302,6 +302,14 @@ def test_serpentine_turns_exactly_into_the_next_aisle():
     assert at(y, end + 1.0) == pytest.approx(2 * pitch + r + 1.0, abs=0.03)
 
 
+def _signed_distance(p: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """(P, N) horizontal signed distance (m, negative inside) from points p (P, 2) to the footprints of boxes (N, 8)."""
+    dx, dy = p[:, None, 0] - boxes[None, :, 0], p[:, None, 1] - boxes[None, :, 1]
+    ax = np.abs(dx * boxes[:, 6] + dy * boxes[:, 7]) - boxes[:, 4]
+    ay = np.abs(-dx * boxes[:, 7] + dy * boxes[:, 6]) - boxes[:, 5]
+    return np.hypot(np.maximum(ax, 0), np.maximum(ay, 0)) + np.minimum(np.maximum(ax, ay), 0)
+
+
 def test_enclosed_lot_ego_winds_between_the_parked_cars():
     from labelgen.synth.world import K_CAR, ego_state
     for seed in (0, 1, 2):
@@ -313,12 +321,7 @@ def test_enclosed_lot_ego_winds_between_the_parked_cars():
         assert len(cars) > 20
         ground = w.static[w.static[:, 2] < 1.0]
         for t in np.arange(0.0, 20.0, 0.25):     # the sensors never sit inside a box: >= 0.5 m from every footprint
-            p = ego_state(w, t)[0][:2, 3]
-            dx, dy = p[0] - ground[:, 0], p[1] - ground[:, 1]
-            ax = np.abs(dx * ground[:, 6] + dy * ground[:, 7]) - ground[:, 4]
-            ay = np.abs(-dx * ground[:, 7] + dy * ground[:, 6]) - ground[:, 5]
-            dist = np.hypot(np.maximum(ax, 0), np.maximum(ay, 0)) + np.minimum(np.maximum(ax, ay), 0)  # signed, m
-            assert dist.min() > 0.5
+            assert _signed_distance(ego_state(w, t)[0][None, :2, 3], ground).min() > 0.5
         # a lot's first aisle is at most 70 + 2 x 7.3 m long: an ego that drives further has turned
         if travel > 90.0:
             assert np.ptp(yaw) > math.radians(170)
@@ -443,12 +446,7 @@ def test_lots_keep_every_sensor_clear_and_annotate_what_they_hold():
             g = w.static[w.static[:, 2] < 2.0]
             for t in np.arange(0.0, 20.0, 0.5):
                 T = ego_state(w, t)[0]
-                p = sensors @ T[:2, :2].T + T[:2, 3]
-                dx, dy = p[:, None, 0] - g[None, :, 0], p[:, None, 1] - g[None, :, 1]
-                ax = np.abs(dx * g[:, 6] + dy * g[:, 7]) - g[:, 4]
-                ay = np.abs(-dx * g[:, 7] + dy * g[:, 6]) - g[:, 5]
-                dist = np.hypot(np.maximum(ax, 0), np.maximum(ay, 0)) + np.minimum(np.maximum(ax, ay), 0)
-                assert dist.min() > 0.3, (kind, seed, t)
+                assert _signed_distance(sensors @ T[:2, :2].T + T[:2, 3], g).min() > 0.3, (kind, seed, t)
             for i, cat, att in w.static_ann:
                 assert w.static_kind[i] == want[cat]
                 cats.add((cat, att))

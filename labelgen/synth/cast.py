@@ -42,25 +42,29 @@ def _slab(o, d, lo, hi, tmin, tmax, face, axis):
 
 
 @nb.njit(cache=True, inline="always")
+def _box_interval(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
+    """The ray's distance interval [tmin, tmax] (m) inside one box and the slab it entered through
+    (0 x, 1 y, 2 z); ok False when the ray's line misses the box."""
+    rx, ry = ox - cx, oy - cy
+    tmin, tmax, face = -_INF, _INF, -1
+    ok, tmin, tmax, face = _slab(c * rx + s * ry, c * dx + s * dy, -hl, hl, tmin, tmax, face, 0)  # along the heading
+    if not ok:
+        return False, tmin, tmax, face
+    ok, tmin, tmax, face = _slab(-s * rx + c * ry, -s * dx + c * dy, -hw, hw, tmin, tmax, face, 1)  # across it
+    if not ok:
+        return False, tmin, tmax, face
+    ok, tmin, tmax, face = _slab(oz, dz, z0, z1, tmin, tmax, face, 2)     # vertical
+    return ok and tmax >= tmin, tmin, tmax, face
+
+
+@nb.njit(cache=True, inline="always")
 def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
     """Entry distance of a ray into one box and the slab (0 x, 1 y, 2 z) it entered through.
 
     Returns (inf, -1) on a miss or when the origin is inside the box (a sensor never is).
     """
-    rx, ry = ox - cx, oy - cy
-    lx = c * rx + s * ry
-    ly = -s * rx + c * ry
-    ldx = c * dx + s * dy
-    ldy = -s * dx + c * dy
-    tmin, tmax, face = -_INF, _INF, -1
-    ok, tmin, tmax, face = _slab(lx, ldx, -hl, hl, tmin, tmax, face, 0)   # along the box heading
-    if not ok:
-        return _INF, -1
-    ok, tmin, tmax, face = _slab(ly, ldy, -hw, hw, tmin, tmax, face, 1)   # across the heading
-    if not ok:
-        return _INF, -1
-    ok, tmin, tmax, face = _slab(oz, dz, z0, z1, tmin, tmax, face, 2)     # vertical
-    if not ok or tmax < tmin or tmin <= 0.0:
+    ok, tmin, _, face = _box_interval(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s)
+    if not ok or tmin <= 0.0:
         return _INF, -1
     return tmin, face
 
@@ -68,13 +72,7 @@ def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
 @nb.njit(cache=True)
 def box_exit(ox, oy, oz, dx, dy, dz, box):
     """Distance (m) at which a ray that entered box (one row of the (N, 8) array) leaves it again."""
-    cx, cy, z0, z1, hl, hw, c, s = box[0], box[1], box[2], box[3], box[4], box[5], box[6], box[7]
-    rx, ry = ox - cx, oy - cy
-    tmin, tmax, face = -_INF, _INF, -1
-    _, tmin, tmax, face = _slab(c * rx + s * ry, c * dx + s * dy, -hl, hl, tmin, tmax, face, 0)
-    _, tmin, tmax, face = _slab(-s * rx + c * ry, -s * dx + c * dy, -hw, hw, tmin, tmax, face, 1)
-    _, tmin, tmax, face = _slab(oz, dz, z0, z1, tmin, tmax, face, 2)
-    return tmax
+    return _box_interval(ox, oy, oz, dx, dy, dz, box[0], box[1], box[2], box[3], box[4], box[5], box[6], box[7])[2]
 
 
 @nb.njit(cache=True, inline="always")

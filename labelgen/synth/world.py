@@ -841,7 +841,6 @@ def build_world(rng: np.random.Generator, stationary: bool, duration: float, sce
     s_end = float(ego_s[-1])
     if scene_type == "lot":
         _clear_road(st, ego_d)
-    if scene_type == "lot":
         # pedestrians at the stall fronts, scatterers over the aisle: offsets inside the turns' radius
         movers = _lot_movers(st, s_end, ped_offset=(0.2, 0.8))
     elif scene_type == "parking":
