@@ -1,7 +1,7 @@
 """Realism check: sensor statistics of a synthetic dataroot against the real reference scene.
 
 Usage: python bench/synth_stats.py [--dataroot DIR --version v1.0-synth] [--real DIR] [--scenes N]
-                                   [--synth-store S.zarr] [--real-store R.zarr]
+                                   [--synth-store S.zarr ...] [--real-store R.zarr] [--seeds 0,1,2]
 Without --dataroot, generates N (default 2) synthetic 20 s scenes into a temporary folder.
 Statistics are over keyframes for both (the reference scene has keyframes only).
 
@@ -10,6 +10,9 @@ fractions of free / occupied / unobserved cells against the 10th-90th percentile
 scenes' (labelgen.store_stats). Both come from keyframe-only builds at stride 1 (the real scene's
 regime): the given stores (e.g. make real's data/synth-kf.zarr and data/real.zarr), else ones built
 here from the dataroots. Percentiles over 2 scenes say little: pass --dataroot data/synth or a store.
+Percentiles of 27 scenes still move by a few hundredths from world seed to world seed, so --seeds pools
+the coverage over worlds of those seeds (--scenes each, generated and built here, about 2 min per 30
+scenes on 2 cores), e.g. --scenes 30 --seeds 0,1,2: 81 moving-ego scenes.
 """
 from __future__ import annotations
 
@@ -40,19 +43,27 @@ def _flat(d: dict) -> dict:
     return out
 
 
-def print_coverage(synth_store: Path, real_store: Path) -> int:
-    gs, gr = open_store(synth_store), open_store(real_store)
-    grid = GridSpec.from_dict(gs.attrs["grid"])
-    syn, real = scene_band_fractions(gs, grid), scene_band_fractions(gr, grid)
+def print_coverage(synth_stores: list, real_store: Path) -> int:
+    gr = open_store(real_store)
+    grid = GridSpec.from_dict(gr.attrs["grid"])
+    syn = {}
+    for k, path in enumerate(synth_stores):      # several worlds: scene names repeat, so key by world too
+        gs = open_store(path)
+        if GridSpec.from_dict(gs.attrs["grid"]) != grid:
+            raise SystemExit(f"{path}: grid {gs.attrs['grid']} differs from the real store's {gr.attrs['grid']}")
+        syn.update({f"{k}/{name}": v for name, v in scene_band_fractions(gs, grid).items()})
+    real = scene_band_fractions(gr, grid)
     rows = coverage_rows(syn, real)
-    print(f"\nlabel coverage: real {', '.join(real)} vs {len(syn)} synthetic scenes (keyframe targets, stride 1)")
+    print(f"\nlabel coverage: real {', '.join(real)} vs {len(syn)} synthetic scenes of {len(synth_stores)} "
+          f"world(s) (keyframe targets, stride 1)")
     print(f"{'band (m)':<10} {'class':<11} {'real':>7} {'synth p10':>10} {'median':>8} {'p90':>7}  inside")
     for r in rows:
         print(f"{r['band']:<10} {r['class']:<11} {r['real']:>7.3f} {r['p_lo']:>10.3f} {r['synth_median']:>8.3f} "
               f"{r['p_hi']:>7.3f}  {'yes' if r['inside'] else 'NO'}")
     print(f"covered: {sum(r['inside'] for r in rows)} of {len(rows)}")
-    rs, rr = radar_stats(gs, grid), radar_stats(gr, grid)
-    print("\nradar clusters of the target keyframe in the grid against the labels (synthetic / real)")
+    rs, rr = radar_stats(open_store(synth_stores[0]), grid), radar_stats(gr, grid)
+    print(f"\nradar clusters of the target keyframe in the grid against the labels "
+          f"(synthetic: {synth_stores[0]} / real)")
     a, b = _flat(rs), _flat(rr)
     for q in a:
         if q != "frames":
@@ -68,7 +79,10 @@ def main() -> int:
     ap.add_argument("--real-version", default="v1.0-mini")
     ap.add_argument("--scenes", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--synth-store", type=Path, help="keyframe store of the synthetic scenes (default: build one)")
+    ap.add_argument("--synth-store", type=Path, nargs="+", help="keyframe store(s) of synthetic scenes, pooled "
+                    "(default: build one)")
+    ap.add_argument("--seeds", type=lambda v: [int(x) for x in v.split(",")], default=[],
+                    help="also pool the coverage over worlds of these seeds (--scenes each), e.g. 0,1,2")
     ap.add_argument("--real-store", type=Path, help="keyframe store of the real scene (default: build one)")
     args = ap.parse_args()
     if not (args.real / args.real_version).is_dir():
@@ -88,9 +102,16 @@ def main() -> int:
         print(f"{'quantity':<40} {'synth':>10} {'real':>10} {'ratio':>7}")
         for name, s, r, ratio in compare_stats(synth, real):
             print(f"{name:<40} {s:>10.3f} {r:>10.3f} {ratio:>7.2f}")
-        sstore = args.synth_store or keyframe_store(root, args.version, Path(tmp) / "synth-kf.zarr", "random")
+        sstores = args.synth_store or [keyframe_store(root, args.version, Path(tmp) / "synth-kf.zarr", "random")]
         rstore = args.real_store or keyframe_store(args.real, args.real_version, Path(tmp) / "real.zarr", "test")
-        print_coverage(sstore, rstore)
+        print_coverage(sstores, rstore)
+        if args.seeds:
+            pooled = []
+            for seed in dict.fromkeys(args.seeds):    # each seed once
+                wroot = write_synth(Path(tmp) / f"world{seed}", scenes=args.scenes, seed=seed, workers=2)
+                pooled.append(keyframe_store(wroot, "v1.0-synth", Path(tmp) / f"world{seed}-kf.zarr", "random"))
+            print(f"\npooled over the worlds of seeds {','.join(map(str, args.seeds))} ({args.scenes} scenes each):")
+            print_coverage(pooled, rstore)
     return 0
 
 

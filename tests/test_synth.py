@@ -431,6 +431,94 @@ def test_lot_edge_runs_up_to_both_sides_of_every_gate():
                 assert np.isclose(hi, c - w / 2).any() and np.isclose(lo, c + w / 2).any()
 
 
+class _Draws:
+    """A generator stand-in that returns the given uniform draws in order."""
+
+    def __init__(self, *values):
+        self.values = list(values)
+
+    def uniform(self, lo, hi):
+        v = self.values.pop(0)
+        assert lo <= v <= hi
+        return v
+
+
+def test_terrain_rises_in_treads_and_lifts_what_stands_on_it():
+    from labelgen.synth.world import K_HEDGE, K_TERRAIN, _lift, _Street, _terrain
+    th = 0.5                                             # a rotated, shifted lot frame
+    c, sn = math.cos(th), math.sin(th)
+    st = _Street(_Draws(2.0, 0.25, 3.0), None, 0.0, 0.0, 3.0, 1, 1, False, False, -3.3, 3.3, 0,
+                 frame=(c, sn, 10.0, -5.0, th))
+
+    def lot(b):                                          # global box centres -> lot frame
+        x, y = b[:, 0] - 10.0, b[:, 1] + 5.0
+        return c * x + sn * y, -sn * x + c * y
+
+    # start 2 m beyond the edge x = 0 (outward -x), grade 0.25, crest 3 m: treads 0.25 m high up to
+    # 2.5 m, then one 0.5 m step; each tread from mid-riser below to mid-riser above, the last 60 m on
+    ground = _terrain(st, (0.0, 0.0), (0.0, 60.0), (-1.0, 0.0))
+    b = np.asarray(st.boxes)
+    x, y = lot(b)
+    assert st.kinds == [K_TERRAIN] * 11
+    assert np.allclose(b[:, 3], [0.25 * k for k in range(1, 11)] + [3.0]) and np.allclose(b[:, 2], 0.0)
+    assert np.allclose(-(x + b[:, 5]), [2.5 + k for k in range(10)] + [13.0])       # each tread's start
+    assert np.allclose(2 * b[:, 5], [1.0] * 9 + [1.5, 61.0])
+    assert np.allclose(y, 30.0) and np.allclose(2 * b[:, 4], 60.0)                  # spans the side exactly
+    h = [ground(d, d, 10.0, 20.0) for d in (0.0, 2.49, 2.5, 5.0, 5.6, 12.9, 13.0, 73.9, 74.0)]
+    assert h == [0.0, 0.0, 0.25, 0.75, 1.0, 2.5, 3.0, 3.0, 0.0]
+    assert ground(5.0, 5.0, -0.1, 2.0) == 0.0 and ground(5.0, 5.0, 58.0, 60.1) == 0.0  # past the side's ends
+    # shrubs (lot frame): reaching 5-7 m out stands on the 0.75 m tread (its far end on 1.25 m, buried);
+    # one at the edge stays; one reaching past the side's end stays on the flat corner
+    for px, py, size in ((-6.0, 20.0, 2.0), (-0.5, 20.0, 1.0), (-6.0, 59.5, 2.0)):
+        st.add_xy(px, py, 0.0, 1.0, size, size, K_HEDGE, 0.3)
+    # the 0.3 rad yaw widens the 2 m shrub's extent: cos 0.3 + sin 0.3 half-widths each way
+    ext = math.cos(0.3) + math.sin(0.3)
+    _lift(st, 11, (0.0, 0.0), (0.0, 60.0), (-1.0, 0.0), ground)
+    assert ground(6.0 - ext, 6.0 + ext, 0, 1) == 0.75
+    assert np.allclose(st.boxes[11][2:4], [0.75, 1.75])
+    assert st.boxes[12][2:4] == [0.0, 1.0] and st.boxes[13][2:4] == [0.0, 1.0]
+
+
+def _terrain_sides(w):
+    """A lot world's treads grouped by side: {side: tops sorted}, a side keyed by its yaw and by which
+    way it lies from the ego's path."""
+    from labelgen.synth.world import K_TERRAIN
+    t = w.static[w.static_kind == K_TERRAIN]
+    x, y, _ = w.road.at(np.linspace(w.ego_s[0], w.ego_s[-1], 50), w.ego_d)
+    yaw = np.round(np.degrees(np.arctan2(t[:, 7], t[:, 6])) % 180.0, 3)
+    across = np.sign(-(t[:, 0] - x.mean()) * t[:, 7] + (t[:, 1] - y.mean()) * t[:, 6])
+    sides = {}
+    for k, key in enumerate(zip(yaw, across)):
+        sides.setdefault(key, []).append(t[k, 3])
+    return {k: sorted(v) for k, v in sides.items()}
+
+
+def test_every_side_of_a_lot_rises_whole_and_nothing_floats_or_blocks_the_road():
+    from labelgen.synth.world import EGO_CLEARANCE, K_CANOPY, K_TERRAIN, ROAD_CLEARANCE
+    for seed in range(6):
+        w = build_world(np.random.default_rng(seed), False, 20.0, "lot")
+        sides = _terrain_sides(w)
+        assert len(sides) == 4
+        for tops in sides.values():                        # every tread there: none cleared off a road
+            steps = np.diff([0.0] + tops)
+            assert np.allclose(steps[:min(10, len(steps) - 1)], 0.25)
+            assert (steps > 0).all() and (steps <= 1.0 + 1e-9).all()
+        terrain = w.static[w.static_kind == K_TERRAIN]
+        for box, kind in zip(w.static, w.static_kind):
+            if kind in (K_TERRAIN, K_CANOPY) or box[2] == 0.0:
+                continue
+            # a lifted box stands no higher than the ground under its centre: the tallest tread there
+            under = terrain[_signed_distance(box[None, :2], terrain)[0] < -1e-6]
+            assert len(under) and box[2] <= under[:, 3].max() + 1e-9
+        # along the whole path, access roads included: nothing but tree crowns within the clearances
+        s = np.arange(w.road.s[0], w.road.s[-1], 0.5)
+        cx, cy, _ = w.road.at(s)
+        ex, ey, _ = w.road.at(s, w.ego_d)
+        g = w.static[w.static_kind != K_CANOPY]
+        assert _signed_distance(np.stack([cx, cy], 1), g).min() > ROAD_CLEARANCE - 1e-6
+        assert _signed_distance(np.stack([ex, ey], 1), g).min() > EGO_CLEARANCE - 1e-6
+
+
 def test_lots_keep_every_sensor_clear_and_annotate_what_they_hold():
     # the sensors (writer.CALIB, ego frame) stay >= 0.3 m outside every box that reaches below 2 m,
     # all drive long, in lots and parking aisles; every annotation points at a box of its kind

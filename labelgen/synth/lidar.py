@@ -32,6 +32,7 @@ LIDAR_REFLECTIVITY = np.array([
     40.0,   # pedestrian
     60.0,   # barrier
     20.0,   # hedge / shrub
+    20.0,   # terrain (grass, soil)
 ])
 GROUND_REFLECTIVITY = 8.0       # asphalt returns weakly
 # Car cabins are glass above the beltline (0.6 of the height; every face but the roof: side windows,

@@ -50,6 +50,7 @@ RADAR_KINDS = np.array([
     [-6.0, 3.0, 0.0, 1.0],    # pedestrian
     [4.0, 3.0, 0.0, 1.0],     # barrier
     [-15.0, 3.0, 0.0, 0.0],   # hedge / shrub (radar-transparent, see RADAR_TRANSPARENT)
+    [-12.0, 3.0, 1.0, 0.0],   # terrain: an earth slope at grazing incidence, opaque but rarely over the RCS floor
 ])
 _MU, _SD, _SPACING, _CLUSTERS = range(4)
 SPECULAR_SPACING = 1.4       # kinds spaced wider than this are walls/façades: specular

@@ -18,8 +18,8 @@ from ..geometry import yaw_transform
 
 # Box kinds: world object classes (the sensor models give each kind its reflectivity and RCS).
 (K_BUILDING, K_WALL, K_FENCE, K_RAIL, K_KERB, K_POLE, K_TRUNK, K_CANOPY, K_CAR, K_TRUCK, K_PED, K_BARRIER,
- K_HEDGE) = range(13)
-N_KINDS = 13
+ K_HEDGE, K_TERRAIN) = range(14)
+N_KINDS = 14
 
 # Share of frontage left open on a side of the street, one value drawn per side and scene.
 OPEN_FRONTAGE = (0.2, 0.5, 0.8, 1.0)
@@ -56,8 +56,8 @@ class Layout:
 # is a parking lot). Dimensions are design-standard ones: 90-degree stalls 2.4-2.7 m x 5.0 m with
 # 6.0-7.3 m aisles, arterial lanes 3.3-3.7 m. Speeds: scene-0916's ego drives 3.5-6.1 m/s through
 # its lot (lidar poses). Every block of 10 consecutive scenes holds each type by SCENE_TYPES
-# (4 streets, 2 parking lots, 2 green roads, 1 wide road, 1 plaza, in a seeded order), so make all's
-# 30 scenes hold every type at least 3 times; the counts are not fitted to any score.
+# (3 streets, 1 parking aisle, 3 enclosed lots, 1 green road, 1 wide road, 1 plaza, in a seeded order),
+# so make all's 30 scenes hold every type at least 3 times; the counts are not fitted to any score.
 LAYOUTS = {
     "street": Layout(),
     "parking": Layout(lanes_f=(1, 1), lanes_o=(1, 1), lane_w=(3.0, 3.6), park_p=(0.0, 0.0), ego_speed=(2.0, 7.0),
@@ -70,11 +70,13 @@ LAYOUTS = {
                     ego_speed=(2.0, 10.0)),
     "lot": Layout(ego_speed=(2.0, 7.0)),  # _lay_lot lays its own cross-section: only the ego's speed applies
 }
-# "lot": an enclosed parking lot the ego winds through (see _lay_lot). Two in ten because the
+# "lot": an enclosed parking lot the ego winds through (see _lay_lot). Three in ten because the
 # label-coverage check (bench/synth_stats.py) asks that at least a tenth of the scenes be as enclosed
-# as scene-0916 in every range band; the open aisles of "parking" never are (free 30-60 m 0.15-0.26
-# against scene-0916's 0.06), so one would sit on the 10th percentile's edge.
-SCENE_TYPES = (("street", 3), ("parking", 1), ("lot", 2), ("green", 2), ("wide", 1), ("plaza", 1))  # per 10 scenes
+# as scene-0916 in every range band, and a lot is so in about half of its draws (scene-0916's free
+# share at 30-60 m is at the 36th percentile of 11 lots of seeds 0-1, at 60-86 m at the 18th): with two
+# in ten, one scene in ten or fewer is, and the 10th percentile sits on scene-0916's edge. The open
+# aisles of "parking" never are (free 30-60 m 0.15-0.26 against scene-0916's 0.06).
+SCENE_TYPES = (("street", 3), ("parking", 1), ("lot", 3), ("green", 1), ("wide", 1), ("plaza", 1))  # per 10 scenes
 
 
 def scene_type(seed: int, index: int) -> str:
@@ -605,6 +607,77 @@ def _green_belt(st: _Street, a: tuple, b: tuple, out: tuple, density: float, dep
                       rng.uniform(0.0, math.pi))
 
 
+# Lots lie in terrain: scene-0916's lot is flat, but beyond it the ground rises (lidar rings climb a slope
+# in the 0.3-2.5 m band). Its aggregated keyframe lidar (lowest return per 1 m cell, over the path's
+# ground): in the quadrant where the slope is, 0.2 m at 4-8 m from the path, 0.6 m at 8-12, 1.2 m at
+# 12-16 and 1.7 m at 16-20 m (a grade of about 0.13; 0.19 at the 75th percentile), then 7-10 m beyond
+# 24 m (the crest and the crowns of its trees). All round the lot, only 10.7 % of the lidar's cells
+# 24-80 m from the path show ground at the path's level; in the flat lots of the world before (17 lots,
+# seeds 0-2) the median was 50 %, with half the sides rising 34 %, with every side rising 13 % (p25-p75
+# 9-20 %; 16 %, 10-23 %, over the 25 lots of seeds 0-2 in the final mix of scene types).
+# So every side of a lot rises (beyond a gate: behind its access road, where the buildings stand): from
+# TERRAIN_START m out at a grade from TERRAIN_GRADE to a crest TERRAIN_HEIGHT m up (ranges that hold the
+# measured 0.13 and 7-10 m), then flat for TERRAIN_DEPTH m. Laid as treads (boxes of kind K_TERRAIN)
+# 0.25 m high up to the labels' 2.5 m band top, 1 m above: a riser is below the lidar's ring spacing on
+# a slope at these ranges (over 1 m).
+TERRAIN_START = (0.0, 8.0)       # m beyond the lot edge
+TERRAIN_GRADE = (0.05, 0.3)      # rise per metre
+TERRAIN_HEIGHT = (1.0, 12.0)     # m, the crest over the lot
+TERRAIN_DEPTH = 60.0             # m of flat top beyond the crest
+
+
+def _terrain(st: _Street, a: tuple, b: tuple, out: tuple, clear: float = 0.0):
+    """A slope rising beyond the lot edge a-b (lot frame, m; `out` the outward unit normal), spanning
+    exactly a..b, from `clear` + TERRAIN_START m beyond it. Each tread crosses the slope line half-way up
+    its riser. Returns ground(d, u0, u1): the lowest ground (m) under a footprint reaching from d m beyond
+    the edge outwards, u0..u1 m along it from a; 0 unless the footprint lies within the side."""
+    rng = st.rng
+    start = clear + rng.uniform(*TERRAIN_START)
+    grade, top = rng.uniform(*TERRAIN_GRADE), rng.uniform(*TERRAIN_HEIGHT)
+    length = math.hypot(b[0] - a[0], b[1] - a[1])
+    yaw = math.atan2(b[1] - a[1], b[0] - a[0])
+    mx, my = (a[0] + b[0]) / 2.0, (a[1] + b[1]) / 2.0
+    tops = [0.0]
+    while tops[-1] < top - 1e-9:
+        tops.append(min(top, tops[-1] + (0.25 if tops[-1] < 2.5 - 1e-9 else 1.0)))
+    # tread i (top tops[i]) spans bounds[i-1]..bounds[i]: from mid-riser below to mid-riser above
+    bounds = [start + (lo + hi) / 2.0 / grade for lo, hi in zip(tops[:-1], tops[1:])]
+    bounds.append(start + top / grade + TERRAIN_DEPTH)
+    for i in range(1, len(tops)):
+        d0, d1 = bounds[i - 1], bounds[i]
+        st.add_xy(mx + out[0] * (d0 + d1) / 2.0, my + out[1] * (d0 + d1) / 2.0, 0.0, tops[i], length, d1 - d0,
+                  K_TERRAIN, yaw)
+    bounds, heights = np.array(bounds), np.array(tops + [0.0])
+
+    def ground(d_near: float, d_far: float, u0: float, u1: float) -> float:
+        if u0 < 0.0 or u1 > length:
+            return 0.0                                # (partly) beyond the side's ends: flat corners
+        h = heights[np.searchsorted(bounds, [d_near, d_far], side="right")]
+        return float(h.min())                         # the treads rise, then end: the lowest is at an end
+    return ground
+
+
+def _lift(st: _Street, i0: int, a: tuple, b: tuple, out: tuple, ground) -> None:
+    """Stand the boxes i0.. on the terrain beyond edge a-b (lot frame): raise each by the lowest ground
+    under its footprint (so nothing floats; what reaches over a riser is partly buried)."""
+    c, sn, ox, oy, _ = st.frame
+    ag = (ox + c * a[0] - sn * a[1], oy + sn * a[0] + c * a[1])
+    og = (c * out[0] - sn * out[1], sn * out[0] + c * out[1])
+    length = math.hypot(b[0] - a[0], b[1] - a[1])
+    ug = ((b[0] - a[0]) / length, (b[1] - a[1]) / length)
+    ug = (c * ug[0] - sn * ug[1], sn * ug[0] + c * ug[1])
+    for i in range(i0, len(st.boxes)):
+        bx = st.boxes[i]
+        rx, ry = bx[0] - ag[0], bx[1] - ag[1]
+        d, u = rx * og[0] + ry * og[1], rx * ug[0] + ry * ug[1]
+        # the footprint's half-extent along the outward normal and along the side
+        ro = abs(bx[4] * (bx[6] * og[0] + bx[7] * og[1])) + abs(bx[5] * (-bx[7] * og[0] + bx[6] * og[1]))
+        ru = abs(bx[4] * (bx[6] * ug[0] + bx[7] * ug[1])) + abs(bx[5] * (-bx[7] * ug[0] + bx[6] * ug[1]))
+        dz = ground(d - ro, d + ro, u - ru, u + ru)
+        bx[2] += dz
+        bx[3] += dz
+
+
 def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     """An enclosed lot and the ego's serpentine path through it (the road of the scene), drawn in this order."""
     s_lo, s_hi = -130.0, float(ego_s[-1]) + 270.0
@@ -660,7 +733,10 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     # the side: scene-0916's radar returns 32 % of its points from 50-100 m and its lidar hull covers
     # 82 % of the 30-60 m band and 41 % of the 60-86 m band (bench/synth_stats.py), so the lot is low-
     # edged and its surroundings stand within both sensors' range.
+    ground = []
     for a, b, out, gaps in edges:
+        # beyond a gate the slope rises behind the access road (a cutting), where the buildings stand
+        ground.append(_terrain(st, a, b, out, r + 6.0 if gaps else 0.0))
         _lot_edge(st, a, b, out, gaps, rng.uniform(0.4, 1.0))
         if rng.random() < 0.9:
             # beyond a gate the access road runs along the edge (centre 1 + r m out): the buildings
@@ -669,10 +745,14 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
             ux, uy = np.sign(b[0] - a[0]), np.sign(b[1] - a[1])          # along the side (axis-parallel)
             a2 = (a[0] + out[0] * off - ux * off, a[1] + out[1] * off - uy * off)
             b2 = (b[0] + out[0] * off + ux * off, b[1] + out[1] * off + uy * off)
+            i0 = len(st.boxes)
             _lot_edge(st, a2, b2, out, [], 0.0)
+            _lift(st, i0, a, b, out, ground[-1])
     density, depth = rng.uniform(*LOT_GREEN_DENSITY), rng.uniform(*LOT_GREEN_DEPTH)
-    for a, b, out, _ in edges:
+    for (a, b, out, _), under in zip(edges, ground):
+        i0 = len(st.boxes)
         _green_belt(st, a, b, out, density, depth)
+        _lift(st, i0, a, b, out, under)
     if rng.random() < 0.5:                            # bicycles / scooters at a rack along an edge: 0.6 x 1.8 m
         a = rng.uniform(0.0, max(lx - 15.0, 1.0))
         for j in range(int(rng.integers(4, 16))):
@@ -681,10 +761,11 @@ def _lay_lot(rng, ego_s, layout: Layout) -> _Street:
     return st
 
 
-# Lots and parking aisles: no box (below 2 m: canopies may overhang) reaches within ROAD_CLEARANCE m of
-# the path's centreline (the oncoming half; and what the edge buildings, the belt or another part of the
-# lot put on an access road goes) or within EGO_CLEARANCE m of the ego's lane line, 1.5-1.8 m right of it
-# (the ego is 1.8 m wide, its side radars 0.8 m out). Stall rows start 3-3.65 m from the centreline.
+# Lots and parking aisles: no box but a tree crown (2.3 m up or more: it may overhang) reaches within
+# ROAD_CLEARANCE m of the path's centreline (the oncoming half; and what the edge buildings, the belt or
+# another part of the lot put on an access road goes, lifted onto the terrain or not) or within
+# EGO_CLEARANCE m of the ego's lane line, 1.5-1.8 m right of it (the ego is 1.8 m wide, its side radars
+# 0.8 m out). Stall rows start 3-3.65 m from the centreline.
 ROAD_CLEARANCE, EGO_CLEARANCE = 1.3, 1.3
 
 
@@ -704,7 +785,8 @@ def _clear_road(st: _Street, ego_d: float) -> None:
     s = np.arange(st.road.s[0], st.road.s[-1], 0.5)
     cx, cy, _ = st.road.at(s)
     ex, ey, _ = st.road.at(s, ego_d)
-    keep = (b[:, 2] >= 2.0) | ((_box_distance(b, cx, cy) > ROAD_CLEARANCE) & (_box_distance(b, ex, ey) > EGO_CLEARANCE))
+    keep = (np.asarray(st.kinds) == K_CANOPY) | ((_box_distance(b, cx, cy) > ROAD_CLEARANCE) &
+                                                 (_box_distance(b, ex, ey) > EGO_CLEARANCE))
     new = np.cumsum(keep) - 1
     st.boxes = [row for row, k in zip(st.boxes, keep) if k]
     st.kinds = [kd for kd, k in zip(st.kinds, keep) if k]
