@@ -91,6 +91,11 @@ all: setup report
 # make real within its 20 min. Never chosen on the real scene.
 REAL_KS     ?= 1,3,5,10
 REAL_EPOCHS ?= 6
+# No training augmentation: make transfer (2026-12-16, K = 3) found input dropout 0.26 best on the
+# synthetic val split (0.5040 against 0.4956; three unaugmented seeds span 0.4956-0.4979), but at K = 1
+# a seed-1 net trained with it never learned the occupied class in 6 epochs (synthetic val 0.413
+# against 0.479 without), so it is not applied across K (README, make transfer). Opt in: REAL_AUG=...
+REAL_AUG    ?=
 KF_STRIDE   ?= 2
 KF_STORE    := data/synth-kf.zarr
 KF_RUNS     := runs-kf
@@ -104,7 +109,7 @@ $(KF_STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 	$(TIMED) build-synth-keyframes $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(KF_STORE) --sweeps keyframes --frames $(REAL_KS) --stride $(KF_STRIDE) $(SPLIT) --workers 2 --overwrite
 
 $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
-	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --frames $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) --overwrite
+	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --frames $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
 
 real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --frames $(REAL_KS) --stride 1 --split test --overwrite

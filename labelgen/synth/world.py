@@ -73,9 +73,10 @@ LAYOUTS = {
 # "lot": an enclosed parking lot the ego winds through (see _lay_lot). Three in ten because the
 # label-coverage check (bench/synth_stats.py) asks that at least a tenth of the scenes be as enclosed
 # as scene-0916 in every range band, and a lot is so in about half of its draws (scene-0916's free
-# share at 30-60 m is at the 36th percentile of 11 lots of seeds 0-1, at 60-86 m at the 18th): with two
-# in ten, one scene in ten or fewer is, and the 10th percentile sits on scene-0916's edge. The open
-# aisles of "parking" never are (free 30-60 m 0.15-0.26 against scene-0916's 0.06).
+# share at 30-60 m is at the 52nd percentile of the 25 lots of seeds 0-2, at 60-86 m at the 48th): with
+# two in ten, one scene in ten or fewer is, and the 10th percentile sits on scene-0916's edge (with two,
+# and half the lots' sides rising, 5 of 9 bands covered over 54 scenes; with three, 9 of 9 over 81).
+# The open aisles of "parking" never are (free 30-60 m 0.15-0.26 against scene-0916's 0.06).
 SCENE_TYPES = (("street", 3), ("parking", 1), ("lot", 3), ("green", 1), ("wide", 1), ("plaza", 1))  # per 10 scenes
 
 
