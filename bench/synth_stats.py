@@ -46,9 +46,10 @@ def _flat(d: dict) -> dict:
 def print_coverage(synth_stores: list, real_store: Path) -> int:
     gr = open_store(real_store)
     grid = GridSpec.from_dict(gr.attrs["grid"])
-    syn = {}
+    syn, first = {}, None
     for k, path in enumerate(synth_stores):      # several worlds: scene names repeat, so key by world too
         gs = open_store(path)
+        first = first or gs
         if GridSpec.from_dict(gs.attrs["grid"]) != grid:
             raise SystemExit(f"{path}: grid {gs.attrs['grid']} differs from the real store's {gr.attrs['grid']}")
         syn.update({f"{k}/{name}": v for name, v in scene_band_fractions(gs, grid).items()})
@@ -61,7 +62,7 @@ def print_coverage(synth_stores: list, real_store: Path) -> int:
         print(f"{r['band']:<10} {r['class']:<11} {r['real']:>7.3f} {r['p_lo']:>10.3f} {r['synth_median']:>8.3f} "
               f"{r['p_hi']:>7.3f}  {'yes' if r['inside'] else 'NO'}")
     print(f"covered: {sum(r['inside'] for r in rows)} of {len(rows)}")
-    rs, rr = radar_stats(open_store(synth_stores[0]), grid), radar_stats(gr, grid)
+    rs, rr = radar_stats(first, grid), radar_stats(gr, grid)
     print(f"\nradar clusters of the target keyframe in the grid against the labels "
           f"(synthetic: {synth_stores[0]} / real)")
     a, b = _flat(rs), _flat(rr)

@@ -225,11 +225,17 @@ class _Street:
         self.kinds.append(kind)
         return len(self.boxes) - 1
 
+    def to_global(self, x, y, point: bool = True) -> tuple:
+        """A lot-frame point (or, point False, a direction) in the global frame (enclosed lots, metres)."""
+        c, sn, ox, oy, _ = self.frame
+        if not point:
+            return c * x - sn * y, sn * x + c * y
+        return ox + c * x - sn * y, oy + sn * x + c * y
+
     def add_xy(self, x, y, z0, z1, length, width, kind, yaw=0.0) -> int:
         """A box placed in the lot frame (enclosed lots: metres, x along the aisles) -> global."""
-        c, sn, ox, oy, th = self.frame
-        gx, gy = ox + c * x - sn * y, oy + sn * x + c * y
-        self.boxes.append(_box_row(float(gx), float(gy), z0, z1, length, width, th + yaw))
+        gx, gy = self.to_global(x, y)
+        self.boxes.append(_box_row(float(gx), float(gy), z0, z1, length, width, self.frame[4] + yaw))
         self.kinds.append(kind)
         return len(self.boxes) - 1
 
@@ -658,22 +664,23 @@ def _terrain(st: _Street, a: tuple, b: tuple, out: tuple, clear: float = 0.0):
     return ground
 
 
+def _half_extent(bx, v: tuple) -> float:
+    """Half-extent (m) of box row bx's footprint along the unit direction v (global frame)."""
+    return abs(bx[4] * (bx[6] * v[0] + bx[7] * v[1])) + abs(bx[5] * (-bx[7] * v[0] + bx[6] * v[1]))
+
+
 def _lift(st: _Street, i0: int, a: tuple, b: tuple, out: tuple, ground) -> None:
     """Stand the boxes i0.. on the terrain beyond edge a-b (lot frame): raise each by the lowest ground
     under its footprint (so nothing floats; what reaches over a riser is partly buried)."""
-    c, sn, ox, oy, _ = st.frame
-    ag = (ox + c * a[0] - sn * a[1], oy + sn * a[0] + c * a[1])
-    og = (c * out[0] - sn * out[1], sn * out[0] + c * out[1])
+    ag = st.to_global(*a)
+    og = st.to_global(*out, point=False)
     length = math.hypot(b[0] - a[0], b[1] - a[1])
-    ug = ((b[0] - a[0]) / length, (b[1] - a[1]) / length)
-    ug = (c * ug[0] - sn * ug[1], sn * ug[0] + c * ug[1])
+    ug = st.to_global((b[0] - a[0]) / length, (b[1] - a[1]) / length, point=False)
     for i in range(i0, len(st.boxes)):
         bx = st.boxes[i]
         rx, ry = bx[0] - ag[0], bx[1] - ag[1]
         d, u = rx * og[0] + ry * og[1], rx * ug[0] + ry * ug[1]
-        # the footprint's half-extent along the outward normal and along the side
-        ro = abs(bx[4] * (bx[6] * og[0] + bx[7] * og[1])) + abs(bx[5] * (-bx[7] * og[0] + bx[6] * og[1]))
-        ru = abs(bx[4] * (bx[6] * ug[0] + bx[7] * ug[1])) + abs(bx[5] * (-bx[7] * ug[0] + bx[6] * ug[1]))
+        ro, ru = _half_extent(bx, og), _half_extent(bx, ug)   # along the outward normal, along the side
         dz = ground(d - ro, d + ro, u - ru, u + ru)
         bx[2] += dz
         bx[3] += dz
