@@ -42,17 +42,17 @@ $(SYNTH)/v1.0-synth/scene.json: | $(STAMP)
 	$(TIMED) synth $(TIMES) -- $(OCC) synth --out $(SYNTH) --scenes $(SCENES) --seed 0 --workers 2
 
 $(STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
-	$(TIMED) build-dataset $(TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(STORE) --frames $(KS) $(SPLIT) --workers 2 --overwrite
+	$(TIMED) build-dataset $(TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(STORE) --ks $(KS) $(SPLIT) --workers 2 --overwrite
 
 runs/k%/best.pt: $(STORE)/zarr.json
-	$(TIMED) train-k$* $(TIMES) -- $(OCC) train --store $(STORE) --frames $* --out runs/k$* --epochs $(EPOCHS) $(TRAIN) --overwrite
+	$(TIMED) train-k$* $(TIMES) -- $(OCC) train --store $(STORE) --k $* --out runs/k$* --epochs $(EPOCHS) $(TRAIN) --overwrite
 
 train: $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
 
 eval: train
-	$(TIMED) eval-baselines $(TIMES) -- $(OCC) eval --store $(STORE) --baseline all --frames 20 --overwrite
+	$(TIMED) eval-baselines $(TIMES) -- $(OCC) eval --store $(STORE) --baseline all --k 20 --overwrite
 	$(TIMED) eval-net $(TIMES) -- $(OCC) eval --store $(STORE) --checkpoint runs/k20/best.pt --overwrite
-	$(TIMED) eval-frames-sweep $(TIMES) -- $(OCC) eval --store $(STORE) --frames-sweep $(KS) --overwrite
+	$(TIMED) eval-frames-sweep $(TIMES) -- $(OCC) eval --store $(STORE) --ks $(KS) --overwrite
 
 # The net as the sensor model of a mapper: predict the test scenes from radar alone, fuse global maps
 # (net, both ISMs with the parameters eval chose, ray trace) scored against the lidar reference, one video.
@@ -106,20 +106,20 @@ REAL_TIMES  := $(REAL_OUT)/timings.jsonl
 
 $(KF_STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 	@rm -f $(REAL_TIMES)
-	$(TIMED) build-synth-keyframes $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(KF_STORE) --sweeps keyframes --frames $(REAL_KS) --stride $(KF_STRIDE) $(SPLIT) --workers 2 --overwrite
+	$(TIMED) build-synth-keyframes $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(KF_STORE) --sweeps keyframes --ks $(REAL_KS) --stride $(KF_STRIDE) $(SPLIT) --workers 2 --overwrite
 
 $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
-	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --frames $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
+	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --k $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
 
 real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
-	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --frames $(REAL_KS) --stride 1 --split test --overwrite
+	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --ks $(REAL_KS) --stride 1 --split test --overwrite
 	@set -e; for k in $(subst $(comma), ,$(REAL_KS)); do \
-	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --baseline all --frames $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
-	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --baseline all --frames $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \
+	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --baseline all --k $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
+	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --baseline all --k $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \
 	done
 	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --ism all --evaluate $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
 	v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
-	$(OCC) report-real --results $(REAL_OUT) --store $(REAL_STORE) --frames $(REAL_KS) --synth-results $(KF_RESULTS)
+	$(OCC) report-real --results $(REAL_OUT) --store $(REAL_STORE) --ks $(REAL_KS) --synth-results $(KF_RESULTS)
 	@echo "report: $(REAL_OUT)/REPORT.md"
 
 # The transfer ablation (#13, after make real: it needs the real store and the ISMs' real results):
@@ -129,7 +129,7 @@ real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 # Not part of make all or make real (5 nets, about 12 min on 2 cores).
 TRANSFER_K ?= 3
 transfer: setup $(KF_STORE)/zarr.json
-	$(PY) bench/transfer.py --synth $(KF_STORE) --real $(REAL_STORE) --frames $(TRANSFER_K) --epochs $(REAL_EPOCHS) --ism-results $(REAL_OUT) --out $(REAL_OUT)/transfer
+	$(PY) bench/transfer.py --synth $(KF_STORE) --real $(REAL_STORE) --k $(TRANSFER_K) --epochs $(REAL_EPOCHS) --ism-results $(REAL_OUT) --out $(REAL_OUT)/transfer
 
 # bench/transfer.py is `make transfer` (it needs make real's stores and trains 5 nets)
 bench: setup

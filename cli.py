@@ -13,6 +13,7 @@ from pathlib import Path
 from typing import Optional
 
 import typer
+import typer.core
 from rich.console import Console
 from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -20,9 +21,43 @@ from rich.table import Table
 
 from labelgen.locks import output_lock
 
-app = typer.Typer(add_completion=False, no_args_is_help=True, rich_markup_mode=None,
+# Flags renamed to the one vocabulary (VOCABULARY below): command -> old spelling -> what to use now.
+# An old spelling fails with one line naming the new one; "" is a positional argument that became a flag.
+RENAMED: dict[str, dict[str, str]] = {
+    "build-dataset": {"--frames": "--ks (a list of K, e.g. 1,5,10,20)"},
+    "train": {"--frames": "--k"},
+    "eval": {"--frames": "--k (one K) or --ks (a list of K)", "--frames-sweep": "--ks"},
+    "show-labels": {"--frames": "--n-frames (target frames per radar; --k is K)"},
+    "report-real": {"--frames": "--ks"},
+}
+
+
+def _old_spelling(command: str, args: list[str]) -> str | None:
+    """The line for the first old spelling among a command's arguments, or None."""
+    renamed = RENAMED.get(command, {})
+    if "" in renamed and args and not args[0].startswith("-"):
+        return f"{command} {args[0]}: the path is a flag now; use {renamed['']} {args[0]}"
+    for a in args:
+        if a == "--":
+            break
+        name = a.split("=", 1)[0]
+        if name in renamed:
+            return f"{command} {name}: renamed; use {renamed[name]}"
+    return None
+
+
+class _Group(typer.core.TyperGroup):
+    def resolve_command(self, ctx, args):
+        name, cmd, rest = super().resolve_command(ctx, args)
+        line = _old_spelling(name, rest) if name else None
+        if line:
+            _fail(line)
+        return name, cmd, rest
+
+
+app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="occ: radar occupancy grids learned from lidar (Sless et al. 2019) on nuScenes-format data.\n\n"
-                       "Typical run: occ synth; occ build-dataset --frames 1,5,10,20; occ train; "
+                       "Typical run: occ synth; occ build-dataset --ks 1,5,10,20; occ train; "
                        "occ eval --baseline all; occ report. Deployment: occ predict; occ map; occ render; "
                        "occ export. Every command: --help.")
 console = Console(stderr=True, soft_wrap=True)  # a message stays one line, whatever the width
@@ -210,11 +245,12 @@ def _print_summary(s: dict):
 
 
 @app.command("build-dataset")
-@user_errors(interrupted="interrupted; finished scenes are kept in --out's .partial folder, rerun the same command to resume")
+@user_errors(interrupted="interrupted; finished scenes are kept in --out's .partial folder, rerun the same command to resume",
+             flags={"frames": "--ks"})
 def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format dataroot."),
                   version: str = typer.Option(SYNTH_VERSION, help="Version folder, e.g. v1.0-trainval, v1.0-mini."),
                   out: Path = typer.Option(DEFAULT_STORE, help="The Zarr store to write."),
-                  frames: str = typer.Option("20", help="Radar sweeps aggregated per input, one or more: 1,5,10,20."),
+                  ks: str = typer.Option("20", help="K, the radar sweeps aggregated per input, one or more: 1,5,10,20."),
                   stride: int = typer.Option(0, help="Sweeps between target frames (default: the largest K, non-overlapping)."),
                   scenes: Optional[str] = typer.Option(None, help="A count N (the first N) or comma-separated scene names."),
                   input_radars: str = typer.Option("self", help="self: the target radar's sweeps (paper); all: all five radars."),
@@ -232,7 +268,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
     """Build the chunked Zarr store: lidar ground truth + radar inputs for every target radar sweep."""
     from labelgen.build import BuildConfig, build_dataset as run
     from labelgen.radar_input import RadarParams
-    ks = _parse_ints("--frames", frames, positive=False)  # the build checks the values
+    ks = _parse_ints("--ks", ks, positive=False)  # the build checks the values
     sel = None
     if scenes:
         sel = int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
@@ -310,12 +346,12 @@ def verify(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by 
 def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typer.Option(SYNTH_VERSION),
                 scene: Optional[str] = typer.Option(None, help="Scene name (default: the first)."),
                 out: Path = typer.Option(Path("labels.png"), help="PNG to write."),
-                frames: int = typer.Option(4, help="Target frames per radar to show."),
-                k: int = typer.Option(20, help="Radar sweeps overlaid.")):
+                n_frames: int = typer.Option(4, help="Target frames per radar to show."),
+                k: int = typer.Option(20, help="K, the radar sweeps overlaid.")):
     """Render lidar ground truth of a few target frames with the radar points overlaid (paper colours)."""
     from labelgen.show import render_scene_labels
     out.parent.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after the rendering
-    path = render_scene_labels(dataroot, version, scene, out, n_frames=frames, k=k)
+    path = render_scene_labels(dataroot, version, scene, out, n_frames=n_frames, k=k)
     console.print(f"wrote {path}")
 
 
@@ -323,9 +359,9 @@ def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typ
 
 @app.command()
 @user_errors(interrupted="interrupted; last.pt in the run folder, if there, is a whole epoch: "
-                         "continue with --resume, or start over with --overwrite")
+                         "continue with --resume, or start over with --overwrite", flags={"frames": "--k"})
 def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build-dataset."),
-          frames: int = typer.Option(20, help="Which inputs/k{K} to learn from."),
+          k: int = typer.Option(20, help="K: which inputs/k{K} to learn from."),
           out: Optional[Path] = typer.Option(None, help="Run folder (default runs/k{K})."),
           epochs: int = typer.Option(12), batch_size: int = typer.Option(16), lr: float = typer.Option(0.05),
           loss: str = typer.Option("lovasz", help="lovasz | ce | wce | lovasz+ce"),
@@ -347,7 +383,7 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           init: Optional[Path] = typer.Option(None, help="Start from this checkpoint's weights (e.g. a synthetic-trained "
                                               "best.pt, to fine-tune on your store): fresh optimizer and schedule, epoch 0. "
                                               "It must have this store's grid and the same --width/--depth/--preset/--coords; "
-                                              "another --frames is allowed. With --resume: leave it out, or name the one the run started from."),
+                                              "another --k is allowed. With --resume: leave it out, or name the one the run started from."),
           aug_dropout: float = typer.Option(0.0, help="Transfer augmentation: clear each occupied input cell with this "
                                             "probability (radar detection probability varies per scene and target). 0: off."),
           aug_clutter: float = typer.Option(0.0, help="Transfer augmentation: add this many spurious clusters per frame on "
@@ -373,10 +409,10 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
         kw["depth"] = depth
     if coords is not None:
         kw["coords"] = coords
-    out = out or Path(f"runs/k{frames}")
+    out = out or Path(f"runs/k{k}")
     # under torchrun only rank 0 writes the run folder, so only it holds the lock
     with output_lock(out, "the run folder") if os.environ.get("RANK", "0") == "0" else contextlib.nullcontext():
-        summary = run(store, frames=frames, out=out, **kw)
+        summary = run(store, frames=k, out=out, **kw)
     if not ddp or os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
         out_console.print(json.dumps(summary, indent=1, default=str))
     if summary.get("interrupted"):  # train() said where it stopped; a script must not go on as if it finished
@@ -385,12 +421,12 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
 
 @app.command("eval")
 @user_errors(interrupted="interrupted; results finished before are kept, none was half-written; "
-                         "rerun (with --overwrite to redo the finished ones)")
-def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(20),
+                         "rerun (with --overwrite to redo the finished ones)", flags={"frames": "--k"})
+def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, help="K of the baselines."),
           baseline: Optional[str] = typer.Option(None, help="delta | gaussian | raytrace | all"),
           checkpoint: Optional[Path] = typer.Option(None, help="A trained runs/NAME/best.pt."),
-          frames_sweep: Optional[str] = typer.Option(None, help="e.g. 1,5,10,20: the frames-vs-mIoU curve (uses runs/k{K}/best.pt)."),
-          runs: Path = typer.Option(Path("runs"), help="Where --frames-sweep finds runs/k{K}."),
+          ks: Optional[str] = typer.Option(None, help="e.g. 1,5,10,20: the frames-vs-mIoU curve (uses runs/k{K}/best.pt)."),
+          runs: Path = typer.Option(Path("runs"), help="Where --ks finds runs/k{K}."),
           results: Path = typer.Option(Path("results")), device: str = typer.Option("auto"),
           ism_params: Optional[Path] = typer.Option(None, help="Take the ISM parameters from an earlier results folder "
                                                     "instead of searching on val (for a store without val, e.g. the real scene)."),
@@ -398,8 +434,8 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
     """Evaluate baselines and/or a trained net on the test split: IoU per class, mIoU, per channel and range."""
     from labelgen.errors import DataError
     from labelgen.store import open_store
-    if not (baseline or checkpoint or frames_sweep):
-        raise DataError("occ eval: pass --baseline, --checkpoint or --frames-sweep")
+    if not (baseline or checkpoint or ks):
+        raise DataError("occ eval: pass --baseline, --checkpoint or --ks")
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet import evaluate as E
     names = E.baseline_names(baseline) if baseline else []  # every argument checked before any work
@@ -409,14 +445,14 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), frames: int = typer.Option(
     done = []
     if baseline:
         for n in names:
-            done.append(E.evaluate_baseline(store, n, frames=frames, results_dir=results, overwrite=overwrite,
+            done.append(E.evaluate_baseline(store, n, frames=k, results_dir=results, overwrite=overwrite,
                                             ism_params=ism_params if n != "raytrace" else None))
     if checkpoint:
         done.append(E.evaluate_checkpoint(store, checkpoint, results_dir=results, device=device, overwrite=overwrite))
-    if frames_sweep:
-        ks = _parse_ints("--frames-sweep", frames_sweep)
-        cks = {k: runs / f"k{k}" / "best.pt" for k in ks if (runs / f"k{k}" / "best.pt").exists()}
-        done.append(E.frames_sweep(store, ks, cks, results_dir=results, overwrite=overwrite))
+    if ks:
+        kl = _parse_ints("--ks", ks)
+        cks = {k: runs / f"k{k}" / "best.pt" for k in kl if (runs / f"k{k}" / "best.pt").exists()}
+        done.append(E.frames_sweep(store, kl, cks, results_dir=results, overwrite=overwrite))
     t = Table("result", "occupied", "free", "unobserved", "mIoU")
     for r in done:
         if "iou" in r:
@@ -571,7 +607,7 @@ def export(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A tra
 @user_errors(interrupted="interrupted; REPORT.md was not updated")
 def report_real(results: Path = typer.Option(Path("results-real"), help="Results of `occ eval` on the real store."),
                 store: Path = typer.Option(Path("data/real.zarr"), help="The real scene's store (all frames test)."),
-                frames: str = typer.Option("1,3,5,10", help="The K values to tabulate (keyframes)."),
+                ks: str = typer.Option("1,3,5,10", help="The K values to tabulate (keyframes)."),
                 synth_results: Optional[Path] = typer.Option(None, help="Results of the same methods on the synthetic "
                                                              "keyframe store, shown for context.")):
     """Write RESULTS/REPORT.md for a real scene: per-class IoU and mIoU of every method at every K (in
@@ -579,7 +615,7 @@ def report_real(results: Path = typer.Option(Path("results-real"), help="Results
     from labelgen.nuscenes_io import DataError
     from labelgen.store import open_store
     from occnet.real_report import write_real_report
-    ks = _parse_ints("--frames", frames)
+    ks = _parse_ints("--ks", ks)
     if not results.is_dir():
         raise DataError(f"--results {results}: results folder does not exist; run `occ eval --results {results}` first")
     open_store(store)

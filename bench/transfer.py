@@ -1,6 +1,6 @@
 """Transfer ablation: which training augmentations carry a synthetic-trained net over to real radar.
 
-    python bench/transfer.py [--synth data/synth-kf.zarr] [--real data/real.zarr] [--frames 3]
+    python bench/transfer.py [--synth data/synth-kf.zarr] [--real data/real.zarr] [--k 3]
         [--epochs 6] [--ism-results results-real] [--out results-real/transfer] [--settings ...]
 
 One net per setting is trained on the synthetic keyframe store with occnet.train.train and the
@@ -142,7 +142,7 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--synth", type=Path, default=Path("data/synth-kf.zarr"), help="synthetic keyframe store (make real's)")
     ap.add_argument("--real", type=Path, default=Path("data/real.zarr"), help="real store (all frames test, make real's)")
-    ap.add_argument("--frames", type=int, default=3, help="K keyframes (default 3: 1.5 s, the paper's span)")
+    ap.add_argument("--k", dest="frames", type=int, default=3, help="K keyframes (default 3: 1.5 s, the paper's span)")
     ap.add_argument("--epochs", type=int, default=6, help="epochs per net (default 6, as make real)")
     ap.add_argument("--ism-results", type=Path, default=Path("results-real"),
                     help="occ eval results of the ISMs on the real store, shown as the bar to beat")

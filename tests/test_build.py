@@ -330,7 +330,7 @@ def make_multi_dataroot(dst: Path) -> Path:
     return dst
 
 
-MULTI_FLAGS = ["--frames", "5", "--seed", "0"]
+MULTI_FLAGS = ["--ks", "5", "--seed", "0"]
 MULTI_CFG = BuildConfig(frames=(5,), split="random", seed=0)
 
 
@@ -411,7 +411,7 @@ def test_resume_after_kill(multi, tmp_path):
     assert 1 <= len(staged) < 3 and not out.exists()
 
     # other parameters over the unfinished build: refused, staged work kept
-    bad = occ("build-dataset", "--dataroot", root, "--version", VERSION, "--out", out, "--frames", "1,5")
+    bad = occ("build-dataset", "--dataroot", root, "--version", VERSION, "--out", out, "--ks", "1,5")
     line = error_line(bad)
     assert "killed.zarr.partial" in line and "other parameters" in line
     assert {p.name: p.stat().st_mtime_ns for p in staging.iterdir() if p.suffix == ".npz"} == staged
@@ -460,13 +460,13 @@ def test_cli_bad_inputs(case, real_store, truncated_root, tmp_path):
     base = ["build-dataset", "--dataroot", REAL, "--version", VERSION, "--out", new, "--split", "test"]
     args, needle = {
         "scene": (base + ["--scenes", "scene-9999"], "scene-9999"),
-        "frames0": (base + ["--frames", "0"], "--frames"),
-        "framesabc": (base + ["--frames", "abc"], "--frames"),
+        "frames0": (base + ["--ks", "0"], "--ks"),
+        "framesabc": (base + ["--ks", "abc"], "--ks"),
         "workers": (base + ["--workers", "0"], "--workers"),
         "version": (["build-dataset", "--dataroot", REAL, "--version", "v1.0-trainval", "--out", new],
                     str(REAL / "v1.0-trainval")),
         "truncated": (["build-dataset", "--dataroot", truncated_root[0], "--version", VERSION, "--out", new,
-                       "--split", "test", "--frames", "5"], str(truncated_root[1])),
+                       "--split", "test", "--ks", "5"], str(truncated_root[1])),
     }[case]
     res = occ(*args)
     line = error_line(res)

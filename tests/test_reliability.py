@@ -75,7 +75,7 @@ def test_second_writer_into_the_same_output_exits_2(env, fake, tmp_path, cmd):
     root = tmp_path / "root"
     (root / "v1.0-synth").mkdir(parents=True)
     out = {"build-dataset": tmp_path / "s.zarr", "synth": tmp_path / "synth", "train": tmp_path / "run"}[cmd]
-    args = {"build-dataset": ["build-dataset", "--dataroot", root, "--out", out, "--frames", 1],
+    args = {"build-dataset": ["build-dataset", "--dataroot", root, "--out", out, "--ks", 1],
             "synth": ["synth", "--out", out, "--scenes", 1, "--duration", 1.0],
             "train": ["train", "--store", fake, "--out", out, "--epochs", 1, *NET]}[cmd]
     h = holder(env, out)
@@ -238,7 +238,7 @@ def test_disk_full_build_fails_cleanly_and_resumes(env, tiny_root, tmp_path, whe
     from labelgen.build import BuildConfig, _stage_scene
     from labelgen.nuscenes_io import NuScenesIndex
     ref = tmp_path / "ref.zarr"
-    args = ["build-dataset", "--dataroot", tiny_root, "--frames", 5, "--split", "test", "--out"]
+    args = ["build-dataset", "--dataroot", tiny_root, "--ks", 5, "--split", "test", "--out"]
     r = occ(env, *args, ref)
     assert r.returncode == 0, r.stderr[-2000:]
     idx = NuScenesIndex(tiny_root, "v1.0-synth")
