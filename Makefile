@@ -112,7 +112,7 @@ $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
 	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --k $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
 
 real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
-	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --ks $(REAL_KS) --stride 1 --split test --overwrite
+	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --ks $(REAL_KS) --stride 1 --split-by test --overwrite
 	@set -e; for k in $(subst $(comma), ,$(REAL_KS)); do \
 	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --baseline all --k $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
 	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --baseline all --k $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \

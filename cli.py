@@ -24,8 +24,8 @@ from labelgen.locks import output_lock
 # Flags renamed to the one vocabulary (VOCABULARY below): command -> old spelling -> what to use now.
 # An old spelling fails with one line naming the new one; "" is a positional argument that became a flag.
 RENAMED: dict[str, dict[str, str]] = {
-    "build-dataset": {"--frames": "--ks (a list of K, e.g. 1,5,10,20)"},
-    "train": {"--frames": "--k"},
+    "build-dataset": {"--frames": "--ks (a list of K, e.g. 1,5,10,20)", "--split": "--split-by (how scenes are split)"},
+    "train": {"--frames": "--k", "--workers": "--loader-workers (DataLoader workers)"},
     "eval": {"--frames": "--k (one K) or --ks (a list of K)", "--frames-sweep": "--ks"},
     "show-labels": {"--frames": "--n-frames (target frames per radar; --k is K)"},
     "report-real": {"--frames": "--ks"},
@@ -246,7 +246,7 @@ def _print_summary(s: dict):
 
 @app.command("build-dataset")
 @user_errors(interrupted="interrupted; finished scenes are kept in --out's .partial folder, rerun the same command to resume",
-             flags={"frames": "--ks"})
+             flags={"frames": "--ks", "split": "--split-by"})
 def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format dataroot."),
                   version: str = typer.Option(SYNTH_VERSION, help="Version folder, e.g. v1.0-trainval, v1.0-mini."),
                   out: Path = typer.Option(DEFAULT_STORE, help="The Zarr store to write."),
@@ -257,7 +257,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   sweeps: str = typer.Option("all", help="all: every sweep (radar ~13 Hz, lidar 20 Hz); keyframes: keyframes only (2 Hz), as a dataroot without sweeps/ — K then counts keyframes."),
                   dynamic_filter: str = typer.Option("velocity", help="velocity | dynprop | both | none."),
                   max_speed: float = typer.Option(1.0, help="m/s; clusters with faster compensated velocity are dynamic."),
-                  split: str = typer.Option("random", help="random (seeded by scene, --val-fraction / --test-fraction) | official | test (all frames test)."),
+                  split_by: str = typer.Option("random", help="How scenes are split: random (seeded by scene, --val-fraction / --test-fraction) | official | test (all frames test)."),
                   val_fraction: float = typer.Option(0.05, help="Share of scenes in val (random split; paper 0.05)."),
                   test_fraction: float = typer.Option(0.15, help="Share of scenes in test (random split; paper 0.15)."),
                   seed: int = typer.Option(0, help="Split seed."),
@@ -273,7 +273,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
     if scenes:
         sel = int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
     radar = RadarParams(dynamic_filter=dynamic_filter, max_speed=max_speed)
-    cfg = BuildConfig(frames=tuple(ks), stride=stride, input_radars=input_radars, sweeps=sweeps, split=split, seed=seed,
+    cfg = BuildConfig(frames=tuple(ks), stride=stride, input_radars=input_radars, sweeps=sweeps, split=split_by, seed=seed,
                       val_fraction=val_fraction, test_fraction=test_fraction, min_ego_travel=min_ego_travel, radar=radar)
     prog = _progress()
     task = prog.add_task("scenes", total=None, info="")
@@ -359,7 +359,8 @@ def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typ
 
 @app.command()
 @user_errors(interrupted="interrupted; last.pt in the run folder, if there, is a whole epoch: "
-                         "continue with --resume, or start over with --overwrite", flags={"frames": "--k"})
+                         "continue with --resume, or start over with --overwrite",
+             flags={"frames": "--k", "workers": "--loader-workers"})
 def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build-dataset."),
           k: int = typer.Option(20, help="K: which inputs/k{K} to learn from."),
           out: Optional[Path] = typer.Option(None, help="Run folder (default runs/k{K})."),
@@ -372,7 +373,7 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           coords: Optional[bool] = typer.Option(None, "--coords/--no-coords",
                                                 help="Add range and lateral position channels (CoordConv) to the input; off by default."),
           device: str = typer.Option("auto", help="auto | cpu | cuda"),
-          seed: int = typer.Option(0), workers: int = typer.Option(0, help="DataLoader worker processes."),
+          seed: int = typer.Option(0), loader_workers: int = typer.Option(0, help="DataLoader worker processes."),
           cache: bool = typer.Option(False, help="Hold the training split in memory."),
           resume: bool = typer.Option(False, help="Continue from last.pt in --out."),
           overwrite: bool = typer.Option(False, help="Replace an existing run in --out."),
@@ -400,7 +401,7 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet.train import train as run
     kw = dict(epochs=epochs, batch_size=batch_size, lr=lr, loss=loss, schedule=schedule, preset=preset, device=device, seed=seed,
-              workers=workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp,
+              workers=loader_workers, resume=resume, cache=cache, overwrite=overwrite, console=console, ddp=ddp,
               threads=threads, channels_last=channels_last, init=init,
               aug_dropout=aug_dropout, aug_clutter=aug_clutter, aug_rotate=aug_rotate, aug_shift=aug_shift)
     if width is not None:

@@ -457,7 +457,7 @@ def test_cli_bad_inputs(case, real_store, truncated_root, tmp_path):
     built, _, _ = real_store
     before = tree_digest(built)
     new = tmp_path / "new.zarr"
-    base = ["build-dataset", "--dataroot", REAL, "--version", VERSION, "--out", new, "--split", "test"]
+    base = ["build-dataset", "--dataroot", REAL, "--version", VERSION, "--out", new, "--split-by", "test"]
     args, needle = {
         "scene": (base + ["--scenes", "scene-9999"], "scene-9999"),
         "frames0": (base + ["--ks", "0"], "--ks"),
@@ -466,7 +466,7 @@ def test_cli_bad_inputs(case, real_store, truncated_root, tmp_path):
         "version": (["build-dataset", "--dataroot", REAL, "--version", "v1.0-trainval", "--out", new],
                     str(REAL / "v1.0-trainval")),
         "truncated": (["build-dataset", "--dataroot", truncated_root[0], "--version", VERSION, "--out", new,
-                       "--split", "test", "--ks", "5"], str(truncated_root[1])),
+                       "--split-by", "test", "--ks", "5"], str(truncated_root[1])),
     }[case]
     res = occ(*args)
     line = error_line(res)

@@ -367,7 +367,7 @@ def test_sigkill_synth(env, tmp_path):
 def test_sigkill_build_dataset(env, synth_root, tmp_path):
     out = tmp_path / "s.zarr"
     staging = tmp_path / "s.zarr.partial" / "scenes"
-    cmd = ["build-dataset", "--dataroot", synth_root, "--out", out, "--ks", 1, "--split", "test"]
+    cmd = ["build-dataset", "--dataroot", synth_root, "--out", out, "--ks", 1, "--split-by", "test"]
     proc = signal_when(env, *cmd, sig=signal.SIGKILL, timeout=30, what="a scene was staged",
                        when=lambda: staging.is_dir() and any(p.name.endswith((".npz", ".excluded.json"))
                                                             for p in staging.iterdir()))

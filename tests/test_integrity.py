@@ -108,7 +108,7 @@ def test_flipped_bit_fails_training_with_one_line(env, fake, tmp_path, workers):
     _flip_bit(f, 40)
     open_store(s)  # passes: sizes match
     run = tmp_path / "run"
-    line = user_error(occ(env, "train", "--store", s, "--out", run, "--epochs", 1, "--workers", workers, *NET), s,
+    line = user_error(occ(env, "train", "--store", s, "--out", run, "--epochs", 1, "--loader-workers", workers, *NET), s,
                       "labels", strict=False)
     assert "damaged" in line and "checksum" in line.lower()
     assert not (run / "last.pt").exists() and not (run / "best.pt").exists() and not leftovers(run)

@@ -238,7 +238,7 @@ def test_disk_full_build_fails_cleanly_and_resumes(env, tiny_root, tmp_path, whe
     from labelgen.build import BuildConfig, _stage_scene
     from labelgen.nuscenes_io import NuScenesIndex
     ref = tmp_path / "ref.zarr"
-    args = ["build-dataset", "--dataroot", tiny_root, "--ks", 5, "--split", "test", "--out"]
+    args = ["build-dataset", "--dataroot", tiny_root, "--ks", 5, "--split-by", "test", "--out"]
     r = occ(env, *args, ref)
     assert r.returncode == 0, r.stderr[-2000:]
     idx = NuScenesIndex(tiny_root, "v1.0-synth")

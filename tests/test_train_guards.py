@@ -162,6 +162,6 @@ def test_store_deleted_during_training_stops_in_one_line(tmp_path, monkeypatch, 
         return out
 
     monkeypatch.setattr(data_mod.FrameStream, "_read", read_then_delete)
-    line = one_line(cli_train("--store", store, "--out", tmp_path / "run", *ARGS, "--workers", workers), store,
+    line = one_line(cli_train("--store", store, "--out", tmp_path / "run", *ARGS, "--loader-workers", workers), store,
                     "cannot be read any more")
     assert "during the run" in line
