@@ -50,8 +50,8 @@ runs/k%/best.pt: $(STORE)/zarr.json
 train: $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
 
 eval: train
-	$(TIMED) eval-baselines $(TIMES) -- $(OCC) eval --store $(STORE) --baseline all --k 20 --overwrite
-	$(TIMED) eval-net $(TIMES) -- $(OCC) eval --store $(STORE) --checkpoint runs/k20/best.pt --overwrite
+	$(TIMED) eval-baselines $(TIMES) -- $(OCC) eval --store $(STORE) --models delta,gaussian,raytrace --k 20 --overwrite
+	$(TIMED) eval-net $(TIMES) -- $(OCC) eval --store $(STORE) --models net --checkpoint runs/k20/best.pt --overwrite
 	$(TIMED) eval-frames-sweep $(TIMES) -- $(OCC) eval --store $(STORE) --ks $(KS) --overwrite
 
 # The net as the sensor model of a mapper: predict the test scenes from radar alone, fuse global maps
@@ -66,7 +66,7 @@ $(PRED)/zarr.json: runs/k20/best.pt
 predict: $(PRED)/zarr.json
 
 maps: predict eval
-	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --ism all --evaluate $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --models all --evaluate $(STORE) --ism-params $(RESULTS) --overwrite
 
 render: predict
 	$(TIMED) render $(TIMES) -- $(OCC) render --pred $(PRED) --out $(RESULTS)/drive.mp4 --overwrite
@@ -114,10 +114,10 @@ $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
 real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --ks $(REAL_KS) --stride 1 --split-by test --overwrite
 	@set -e; for k in $(subst $(comma), ,$(REAL_KS)); do \
-	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --baseline all --k $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
-	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --baseline all --k $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \
+	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --models all --k $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
+	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --models all --k $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \
 	done
-	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --ism all --evaluate $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
+	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --models all --evaluate $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
 	v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
 	$(OCC) report-real --results $(REAL_OUT) --store $(REAL_STORE) --ks $(REAL_KS) --synth-results $(KF_RESULTS)
 	@echo "report: $(REAL_OUT)/REPORT.md"

@@ -26,7 +26,9 @@ from labelgen.locks import output_lock
 RENAMED: dict[str, dict[str, str]] = {
     "build-dataset": {"--frames": "--ks (a list of K, e.g. 1,5,10,20)", "--split": "--split-by (how scenes are split)"},
     "train": {"--frames": "--k", "--workers": "--loader-workers (DataLoader workers)"},
-    "eval": {"--frames": "--k (one K) or --ks (a list of K)", "--frames-sweep": "--ks"},
+    "eval": {"--frames": "--k (one K) or --ks (a list of K)", "--frames-sweep": "--ks",
+             "--baseline": "--models delta,gaussian,raytrace (and net), or all"},
+    "map": {"--ism": "--models net,delta,gaussian,raytrace, or all"},
     "show-labels": {"--frames": "--n-frames (target frames per radar; --k is K)"},
     "report-real": {"--frames": "--ks"},
 }
@@ -58,7 +60,7 @@ class _Group(typer.core.TyperGroup):
 app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="occ: radar occupancy grids learned from lidar (Sless et al. 2019) on nuScenes-format data.\n\n"
                        "Typical run: occ synth; occ build-dataset --ks 1,5,10,20; occ train; "
-                       "occ eval --baseline all; occ report. Deployment: occ predict; occ map; occ render; "
+                       "occ eval --models all; occ report. Deployment: occ predict; occ map; occ render; "
                        "occ export. Every command: --help.")
 console = Console(stderr=True, soft_wrap=True)  # a message stays one line, whatever the width
 out_console = Console()
@@ -424,8 +426,9 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
 @user_errors(interrupted="interrupted; results finished before are kept, none was half-written; "
                          "rerun (with --overwrite to redo the finished ones)", flags={"frames": "--k"})
 def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, help="K of the baselines."),
-          baseline: Optional[str] = typer.Option(None, help="delta | gaussian | raytrace | all"),
-          checkpoint: Optional[Path] = typer.Option(None, help="A trained runs/NAME/best.pt."),
+          models: Optional[str] = typer.Option(None, help="Comma-separated delta, gaussian, raytrace, net, or all "
+                                              "(net: --checkpoint, default runs/k{K}/best.pt)."),
+          checkpoint: Optional[Path] = typer.Option(None, help="A trained runs/NAME/best.pt (implies --models net if --models is not given)."),
           ks: Optional[str] = typer.Option(None, help="e.g. 1,5,10,20: the frames-vs-mIoU curve (uses runs/k{K}/best.pt)."),
           runs: Path = typer.Option(Path("runs"), help="Where --ks finds runs/k{K}."),
           results: Path = typer.Option(Path("results")), device: str = typer.Option("auto"),
@@ -435,20 +438,22 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, h
     """Evaluate baselines and/or a trained net on the test split: IoU per class, mIoU, per channel and range."""
     from labelgen.errors import DataError
     from labelgen.store import open_store
-    if not (baseline or checkpoint or ks):
-        raise DataError("occ eval: pass --baseline, --checkpoint or --ks")
+    if not (models or checkpoint or ks):
+        raise DataError("occ eval: pass --models, --checkpoint or --ks")
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet import evaluate as E
-    names = E.baseline_names(baseline) if baseline else []  # every argument checked before any work
-    if checkpoint:
-        E.check_checkpoint(checkpoint)
+    names = E.parse_models(models) if models else ["net"] if checkpoint else []  # every argument checked before any work
+    if checkpoint and "net" not in names:
+        raise DataError(f"--checkpoint {checkpoint}: --models {models} has no net")
+    if "net" in names:
+        checkpoint = E.check_checkpoint(checkpoint or runs / f"k{k}" / "best.pt")
     results.mkdir(parents=True, exist_ok=True)  # an unusable --results fails now, not after the evaluation
     done = []
-    if baseline:
-        for n in names:
+    for n in names:
+        if n != "net":
             done.append(E.evaluate_baseline(store, n, frames=k, results_dir=results, overwrite=overwrite,
                                             ism_params=ism_params if n != "raytrace" else None))
-    if checkpoint:
+    if "net" in names:
         done.append(E.evaluate_checkpoint(store, checkpoint, results_dir=results, device=device, overwrite=overwrite))
     if ks:
         kl = _parse_ints("--ks", ks)
@@ -535,18 +540,19 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
 
 
 @app.command("map")
-@user_errors(interrupted="interrupted; maps written so far are whole files, rerun with --overwrite")
+@user_errors(interrupted="interrupted; maps written so far are whole files, rerun with --overwrite", flags={"ism": "--models"})
 def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction store written by `occ predict`."),
          out: Path = typer.Option(Path("results/maps"), help="Folder for <scene>/<model>.npz/.png, maps.json, map_eval.json."),
-         ism: str = typer.Option("net", help="Sensor model(s): net | delta | gaussian | raytrace, comma-separated, or all."),
+         models: str = typer.Option("net", help="Sensor models: comma-separated net, delta, gaussian, raytrace, or all."),
          res: float = typer.Option(0.2, help="Map cell size, m."),
          evaluate: Optional[Path] = typer.Option(None, help="A dataset store: fuse its lidar ground truth as the reference map and score each model against it."),
          ism_params: Optional[Path] = typer.Option(None, help="Results folder with the Delta/Gaussian ISM parameters chosen by `occ eval` (default: the mapper's hit/miss)."),
          scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names (default: all of --pred)."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
     """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update)."""
+    from occnet.evaluate import parse_models
     from occnet.mapping import SENSOR_MODELS, MapParams, build_maps
-    models = list(SENSOR_MODELS) if ism == "all" else [m.strip() for m in ism.split(",") if m.strip()]
+    models = parse_models(models, SENSOR_MODELS)
     params = MapParams(res=res)
     prog = _progress()
     task = prog.add_task("map scenes", total=None, info="")

@@ -10,7 +10,7 @@ CHOSEN when its run's best synthetic val-split mIoU is above the no-augmentation
 synthetic val split is the only thing that chooses. Every net is then scored on the real store's
 test frames (occnet.evaluate.evaluate_checkpoint, the scoring of `occ eval`); that number is
 reported, for each setting including those that do not help, and never used to choose. The ISM
-results on the real store (`occ eval --baseline all --results RESULTS` of make real) are shown
+results on the real store (`occ eval --models all --out RESULTS` of make real) are shown
 beside them as the bar to beat.
 
 Each augmentation's value comes from a sensor specification or a statistic, never from a score:

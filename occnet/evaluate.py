@@ -19,7 +19,7 @@ import numpy as np
 
 from labelgen.atomic import remove_stale_temporaries, write_text
 from labelgen.verify import sha256_file
-from labelgen.errors import DataError, OccError
+from labelgen.errors import ConfigError, DataError, OccError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from occnet import baselines as B
 from occnet import metrics
@@ -28,6 +28,7 @@ from occnet.data import frame_runs, encode_codes, open_store, read_frames, split
 from occnet.figures import plot_frames_curve
 
 BASELINES = ("delta", "gaussian", "raytrace")
+MODELS = (*BASELINES, "net")  # what `models` names, in eval and map alike
 ISMS = ("delta", "gaussian")
 PANEL_CHANNELS = ("RADAR_FRONT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")  # the paper's 3 radar positions
 RANGE_EDGES = (0.0, 30.0, 60.0)  # band starts, metres; the last band ends at the grid's x_max
@@ -204,14 +205,17 @@ def fit_ism(g, val_idx: np.ndarray, grid: GridSpec, k: int, ism: str, sigma_grid
 
 
 # ----------------------------------------------------------------------------- entry points
-def baseline_names(baseline: str) -> list[str]:
-    """'all' or one baseline name -> the baselines to evaluate; DataError for another name."""
-    if baseline == "all":
-        return list(BASELINES)
-    if baseline not in BASELINES:
-        raise DataError(f"baseline {baseline!r}: unknown; expected one of {', '.join(BASELINES)} or all",
-                        param="baseline", value=baseline)
-    return [baseline]
+def parse_models(models: str, all_models=MODELS) -> list[str]:
+    """'all' (every one of `all_models`, in that order) or comma-separated names of MODELS -> the
+    models, in the order given, each once; ConfigError naming `models` for an unknown or no name."""
+    if str(models).strip() == "all":
+        return list(all_models)
+    names = list(dict.fromkeys(m.strip() for m in str(models).split(",") if m.strip()))
+    bad = [m for m in names if m not in MODELS]
+    if bad or not names:
+        raise ConfigError(f"models {models!r}: expected comma-separated {', '.join(MODELS)}, or all",
+                          param="models", value=models)
+    return names
 
 
 def check_checkpoint(checkpoint) -> Path:
@@ -247,7 +251,8 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
     result (`ism_params`: a results folder or file, see load_ism_params), then the test split
     is scored. Writes results_dir/{name}_k{K}.json and returns its content.
     """
-    baseline_names(name)
+    if name not in BASELINES:
+        raise DataError(f"baseline {name!r}: unknown; expected one of {', '.join(BASELINES)}", param="baseline", value=name)
     path = result_path(results_dir, name, frames)
     _check_free(path, overwrite)
     g, attrs, grid = open_store(store, frames)
