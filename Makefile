@@ -61,12 +61,12 @@ eval: train
 PRED    := data/pred.zarr
 PREDICT ?= --stride 4
 $(PRED)/zarr.json: runs/k20/best.pt
-	$(TIMED) predict $(TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint runs/k20/best.pt --scenes-of $(STORE) --split test --out $(PRED) $(PREDICT) --workers 2 --overwrite
+	$(TIMED) predict $(TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint runs/k20/best.pt --store $(STORE) --split test --out $(PRED) $(PREDICT) --workers 2 --overwrite
 
 predict: $(PRED)/zarr.json
 
 maps: predict eval
-	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --models all --evaluate $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --models all --store $(STORE) --ism-params $(RESULTS) --overwrite
 
 render: predict
 	$(TIMED) render $(TIMES) -- $(OCC) render --pred $(PRED) --out $(RESULTS)/drive.mp4 --overwrite
@@ -112,13 +112,13 @@ $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
 	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --k $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
 
 real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
-	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --ks $(REAL_KS) --stride 1 --split-by test --overwrite
+	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --ks $(REAL_KS) --stride 1 --split-by test --overwrite
 	@set -e; for k in $(subst $(comma), ,$(REAL_KS)); do \
 	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --models all --k $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
 	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --models all --k $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \
 	done
-	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --models all --evaluate $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
-	v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
+	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --models all --store $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
+	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
 	$(OCC) report-real --results $(REAL_OUT) --store $(REAL_STORE) --ks $(REAL_KS) --synth-results $(KF_RESULTS)
 	@echo "report: $(REAL_OUT)/REPORT.md"
 

@@ -28,7 +28,11 @@ RENAMED: dict[str, dict[str, str]] = {
     "train": {"--frames": "--k", "--workers": "--loader-workers (DataLoader workers)"},
     "eval": {"--frames": "--k (one K) or --ks (a list of K)", "--frames-sweep": "--ks",
              "--baseline": "--models delta,gaussian,raytrace (and net), or all"},
-    "map": {"--ism": "--models net,delta,gaussian,raytrace, or all"},
+    "map": {"--ism": "--models net,delta,gaussian,raytrace, or all", "--evaluate": "--store (the dataset store to score against)"},
+    "predict": {"--scenes-of": "--store (the dataset store whose --split scenes to predict)"},
+    "inspect": {"": "--store"},
+    "verify": {"": "--store"},
+    "dataroot-version": {"": "--dataroot"},
     "show-labels": {"--frames": "--n-frames (target frames per radar; --k is K)"},
     "report-real": {"--frames": "--ks"},
 }
@@ -299,15 +303,15 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
 
 @app.command("dataroot-version")
 @user_errors(interrupted="interrupted")
-def dataroot_version(dataroot: Path = typer.Argument(..., help="A nuScenes-format dataroot.")):
+def dataroot_version(dataroot: Path = typer.Option(..., help="A nuScenes-format dataroot.")):
     """Print the dataroot's version folder (v1.0-mini, v1.0-trainval, ...): the one holding the tables."""
     from labelgen.nuscenes_io import find_version
     out_console.print(find_version(dataroot))
 
 
 @app.command()
-@user_errors(interrupted="interrupted", flags={"store": ""})  # a positional argument: no flag
-def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset.")):
+@user_errors(interrupted="interrupted")
+def inspect(store: Path = typer.Option(DEFAULT_STORE, help="A store written by build-dataset.")):
     """Print the summary of an existing store: frames per split and channel, class fractions, size."""
     from labelgen.build import summarize
     _print_summary(summarize(store))
@@ -315,7 +319,7 @@ def inspect(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by
 
 @app.command()
 @user_errors(interrupted="interrupted; nothing was written")
-def verify(store: Path = typer.Argument(DEFAULT_STORE, help="A store written by build-dataset, or a prediction store written by predict.")):
+def verify(store: Path = typer.Option(DEFAULT_STORE, help="A store written by build-dataset, or a prediction store written by predict.")):
     """Read every chunk of a store and check its checksum and the manifest: exit 0 if sound, 1 naming each damaged chunk."""
     from labelgen.store import store_kind
     from labelgen.verify import verify_store
@@ -487,16 +491,16 @@ def report(results: Path = typer.Option(Path("results")),
 
 # ---------------------------------------------------------------- deployment: predict, map, render, export
 
-def _scene_list(scenes: Optional[str], scenes_of: Optional[Path], split: str):
+def _scene_list(scenes: Optional[str], store: Optional[Path], split: str):
     """--scenes (count or names) or the scenes of a split of a dataset store."""
-    if scenes_of is not None:
+    if store is not None:
         from labelgen.store import open_store
         from labelgen.errors import ConfigError
-        a = open_store(scenes_of).attrs.asdict()
+        a = open_store(store).attrs.asdict()
         if split not in a["split"]:
             raise ConfigError(f"split {split!r}: expected train, val or test", param="split", value=split)
         if not a["split"][split]:
-            raise ConfigError(f"split {split}: {scenes_of} has no {split} scenes", param="split", value=split)
+            raise ConfigError(f"split {split}: {store} has no {split} scenes", param="split", value=split)
         return a["split"][split]
     if scenes:
         return int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
@@ -511,8 +515,8 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
             onnx: Optional[Path] = typer.Option(None, help="A model written by `occ export` (onnxruntime; torch is not imported)."),
             out: Path = typer.Option(Path("data/pred.zarr"), help="The prediction store to write (occnet/PRED_SCHEMA.md)."),
             scenes: Optional[str] = typer.Option(None, help="A count N (the first N) or comma-separated scene names (default: all)."),
-            scenes_of: Optional[Path] = typer.Option(None, help="Predict the scenes of --split of this dataset store instead."),
-            split: str = typer.Option("test", help="With --scenes-of: train | val | test."),
+            store: Optional[Path] = typer.Option(None, help="Predict the scenes of --split of this dataset store instead."),
+            split: str = typer.Option("test", help="With --store, the split: train | val | test."),
             sweeps: Optional[str] = typer.Option(None, help="all | keyframes (default: as the net's training store)."),
             stride: int = typer.Option(1, help="Sweeps between target frames of one radar (1: every sweep)."),
             workers: int = typer.Option(1, help="Scenes in parallel processes."),
@@ -521,7 +525,7 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
             overwrite: bool = typer.Option(False, help="Replace an existing --out / unfinished prediction.")):
     """Run the net on every target sweep of each radar: per-frame class probabilities, pose and tokens."""
     from occnet.predict import predict as run
-    sel = _scene_list(scenes, scenes_of, split)
+    sel = _scene_list(scenes, store, split)
     prog = _progress()
     task = prog.add_task("predict scenes", total=None, info="")
 
@@ -540,12 +544,13 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
 
 
 @app.command("map")
-@user_errors(interrupted="interrupted; maps written so far are whole files, rerun with --overwrite", flags={"ism": "--models"})
+@user_errors(interrupted="interrupted; maps written so far are whole files, rerun with --overwrite",
+             flags={"ism": "--models", "evaluate": "--store"})
 def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction store written by `occ predict`."),
          out: Path = typer.Option(Path("results/maps"), help="Folder for <scene>/<model>.npz/.png, maps.json, map_eval.json."),
          models: str = typer.Option("net", help="Sensor models: comma-separated net, delta, gaussian, raytrace, or all."),
          res: float = typer.Option(0.2, help="Map cell size, m."),
-         evaluate: Optional[Path] = typer.Option(None, help="A dataset store: fuse its lidar ground truth as the reference map and score each model against it."),
+         store: Optional[Path] = typer.Option(None, help="A dataset store: fuse its lidar ground truth as the reference map and score each model against it."),
          ism_params: Optional[Path] = typer.Option(None, help="Results folder with the Delta/Gaussian ISM parameters chosen by `occ eval` (default: the mapper's hit/miss)."),
          scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names (default: all of --pred)."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
@@ -562,11 +567,11 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
             prog.start()
         prog.update(task, total=total, completed=done, info=name)
     with _bar(prog):
-        s = build_maps(pred, out, models, params, evaluate=evaluate, ism_params=ism_params,
+        s = build_maps(pred, out, models, params, evaluate=store, ism_params=ism_params,
                        scenes=[x.strip() for x in scenes.split(",")] if scenes else None, overwrite=overwrite,
                        progress=progress)
     if "evaluation" in s:
-        t = Table("sensor model", "free", "occupied", "mIoU", "cells", title=f"map IoU vs the lidar reference ({evaluate})")
+        t = Table("sensor model", "free", "occupied", "mIoU", "cells", title=f"map IoU vs the lidar reference ({store})")
         for m, r in s["evaluation"].items():
             t.add_row(m, *(f"{r['iou'][c]:.3f}" if r["iou"][c] is not None else "-" for c in ("free", "occupied")),
                       f"{r['miou']:.3f}" if r["miou"] is not None else "-", str(r["cells"]))

@@ -164,7 +164,7 @@ def test_missing_path(env, fake, tmp_path, cmd):
         "synth": ["synth", "--out", nope / "root", "--scenes", 1, "--duration", 1.0],
         "build-dataset": ["build-dataset", "--dataroot", nope, "--out", tmp_path / "s.zarr"],
         "show-labels": ["show-labels", "--dataroot", nope, "--out", tmp_path / "l.png"],
-        "inspect": ["inspect", nope],
+        "inspect": ["inspect", "--store", nope],
         "train": ["train", "--store", nope, "--out", tmp_path / "run", "--epochs", 1, *NET],
         "eval-store": ["eval", "--store", nope, "--models", "raytrace", "--results", tmp_path / "res"],
         "eval-checkpoint": ["eval", "--store", fake, "--checkpoint", nope, "--results", tmp_path / "res"],
@@ -197,7 +197,7 @@ def test_store_of_another_schema_version(env, fake, tmp_path):
     s = tmp_path / "other.zarr"
     shutil.copytree(fake, s)
     zarr.open_group(str(s), mode="r+").attrs["schema_version"] = 99
-    user_error(occ(env, "inspect", s), s, "schema_version 99")
+    user_error(occ(env, "inspect", "--store", s), s, "schema_version 99")
 
 
 # ---------------------------------------------------------------- corrupt files
@@ -254,7 +254,7 @@ def _damage(fake: Path, tmp_path: Path, how: str) -> Path:
                                      ("truncated-chunk", "eval")])
 def test_corrupt_store(env, fake, tmp_path, how, cmd):
     s = _damage(fake, tmp_path, how)
-    args = {"inspect": ["inspect", s],
+    args = {"inspect": ["inspect", "--store", s],
             "train": ["train", "--store", s, "--out", tmp_path / "run", "--epochs", 1, *NET],
             "eval": ["eval", "--store", s, "--models", "raytrace", "--k", 20, "--results", tmp_path / "res"]}[cmd]
     line = user_error(occ(env, *args), s)

@@ -58,7 +58,7 @@ def test_every_array_checksummed_every_chunk_in_the_manifest(fake):
 
 
 def test_verify_sound_store(env, fake):
-    res = occ(env, "verify", fake)
+    res = occ(env, "verify", "--store", fake)
     assert res.returncode == 0, res.stderr
     assert f"{fake}: ok, 16 arrays" in res.stdout and "checksum" in res.stdout
     r = verify_store(fake)
@@ -75,7 +75,7 @@ def test_verify_names_the_damaged_chunk(env, fake, tmp_path, how):
         f.write_bytes(f.read_bytes()[:-7])
     else:
         _flip_bit(f, len(f.read_bytes()) // 2)
-    res = occ(env, "verify", s)
+    res = occ(env, "verify", "--store", s)
     assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
     damaged = [ln for ln in res.stderr.splitlines() if ln.startswith("damaged:")]
     assert len(damaged) == 1, res.stderr
@@ -117,7 +117,7 @@ def test_flipped_bit_fails_training_with_one_line(env, fake, tmp_path, workers):
 def test_schema_1_store_says_how_to_rebuild(env, fake, tmp_path):
     s = _copy(fake, tmp_path)
     zarr.open_group(str(s), mode="r+").attrs["schema_version"] = 1
-    for args in (["inspect", s], ["verify", s], ["train", "--store", s, "--out", tmp_path / "run", *NET]):
+    for args in (["inspect", "--store", s], ["verify", "--store", s], ["train", "--store", s, "--out", tmp_path / "run", *NET]):
         line = user_error(occ(env, *args), s, "schema_version 1", "rebuild", "--overwrite")
 
 

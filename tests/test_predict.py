@@ -292,7 +292,7 @@ def test_pred_store_checksummed_with_a_manifest_and_verified(world):
         assert len(man[name]) == a.nchunks  # all-fill chunks are written too
         for c, size in zip(np.ndindex(*a.cdata_shape), man[name]):
             assert chunk_file(world["pred"], a, c).stat().st_size == size
-    res = occ("verify", world["pred"])
+    res = occ("verify", "--store", world["pred"])
     assert res.returncode == 0, res.stderr[-2000:]
     assert f"{world['pred']}: ok, {len(arrays)} arrays, {sum(map(len, man.values()))} chunks" in res.stdout
 
@@ -302,7 +302,7 @@ def test_verify_names_the_damaged_pred_chunk(world, tmp_path, how):
     s = tmp_path / "p.zarr"
     shutil.copytree(world["pred"], s)
     _damage(_pred_chunk(s, "probs", (1, 0, 0, 0)), how)  # rows 64-127
-    res = occ("verify", s)
+    res = occ("verify", "--store", s)
     assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr[-2000:]
     damaged = [ln for ln in res.stderr.splitlines() if ln.startswith("damaged:")]
     assert len(damaged) == 1, res.stderr
@@ -341,7 +341,7 @@ def test_pred_schema_1_says_how_to_rewrite(world, tmp_path):
     s = tmp_path / "old.zarr"
     shutil.copytree(world["pred"], s)
     zarr.open_group(str(s), mode="r+").attrs["pred_schema_version"] = 1
-    for args in (["map", "--pred", s, "--out", tmp_path / "maps"], ["verify", s]):
+    for args in (["map", "--pred", s, "--out", tmp_path / "maps"], ["verify", "--store", s]):
         line = error_line(occ(*args))
         assert f"{s}: pred_schema_version 1, expected {PRED_SCHEMA_VERSION}" in line
         assert "rerun `occ predict` with --overwrite" in line
