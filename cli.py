@@ -27,14 +27,15 @@ RENAMED: dict[str, dict[str, str]] = {
     "build-dataset": {"--frames": "--ks (a list of K, e.g. 1,5,10,20)", "--split": "--split-by (how scenes are split)"},
     "train": {"--frames": "--k", "--workers": "--loader-workers (DataLoader workers)"},
     "eval": {"--frames": "--k (one K) or --ks (a list of K)", "--frames-sweep": "--ks",
-             "--baseline": "--models delta,gaussian,raytrace (and net), or all"},
+             "--baseline": "--models delta,gaussian,raytrace (and net), or all", "--results": "--out"},
+    "report": {"--results": "--out (the results folder REPORT.md is written into)"},
+    "report-real": {"--frames": "--ks", "--results": "--out (the results folder REPORT.md is written into)"},
     "map": {"--ism": "--models net,delta,gaussian,raytrace, or all", "--evaluate": "--store (the dataset store to score against)"},
     "predict": {"--scenes-of": "--store (the dataset store whose --split scenes to predict)"},
     "inspect": {"": "--store"},
     "verify": {"": "--store"},
     "dataroot-version": {"": "--dataroot"},
     "show-labels": {"--frames": "--n-frames (target frames per radar; --k is K)"},
-    "report-real": {"--frames": "--ks"},
 }
 
 
@@ -428,14 +429,15 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
 
 @app.command("eval")
 @user_errors(interrupted="interrupted; results finished before are kept, none was half-written; "
-                         "rerun (with --overwrite to redo the finished ones)", flags={"frames": "--k"})
+                         "rerun (with --overwrite to redo the finished ones)", flags={"frames": "--k", "results_dir": "--out"})
 def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, help="K of the baselines."),
           models: Optional[str] = typer.Option(None, help="Comma-separated delta, gaussian, raytrace, net, or all "
                                               "(net: --checkpoint, default runs/k{K}/best.pt)."),
           checkpoint: Optional[Path] = typer.Option(None, help="A trained runs/NAME/best.pt (implies --models net if --models is not given)."),
           ks: Optional[str] = typer.Option(None, help="e.g. 1,5,10,20: the frames-vs-mIoU curve (uses runs/k{K}/best.pt)."),
           runs: Path = typer.Option(Path("runs"), help="Where --ks finds runs/k{K}."),
-          results: Path = typer.Option(Path("results")), device: str = typer.Option("auto"),
+          out: Path = typer.Option(Path("results"), help="Results folder: {model}_k{K}.json, frames_sweep.json."),
+          device: str = typer.Option("auto"),
           ism_params: Optional[Path] = typer.Option(None, help="Take the ISM parameters from an earlier results folder "
                                                     "instead of searching on val (for a store without val, e.g. the real scene)."),
           overwrite: bool = typer.Option(False, help="Replace existing result files.")):
@@ -451,18 +453,18 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, h
         raise DataError(f"--checkpoint {checkpoint}: --models {models} has no net")
     if "net" in names:
         checkpoint = E.check_checkpoint(checkpoint or runs / f"k{k}" / "best.pt")
-    results.mkdir(parents=True, exist_ok=True)  # an unusable --results fails now, not after the evaluation
+    out.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after the evaluation
     done = []
     for n in names:
         if n != "net":
-            done.append(E.evaluate_baseline(store, n, frames=k, results_dir=results, overwrite=overwrite,
+            done.append(E.evaluate_baseline(store, n, frames=k, results_dir=out, overwrite=overwrite,
                                             ism_params=ism_params if n != "raytrace" else None))
     if "net" in names:
-        done.append(E.evaluate_checkpoint(store, checkpoint, results_dir=results, device=device, overwrite=overwrite))
+        done.append(E.evaluate_checkpoint(store, checkpoint, results_dir=out, device=device, overwrite=overwrite))
     if ks:
         kl = _parse_ints("--ks", ks)
         cks = {k: runs / f"k{k}" / "best.pt" for k in kl if (runs / f"k{k}" / "best.pt").exists()}
-        done.append(E.frames_sweep(store, kl, cks, results_dir=results, overwrite=overwrite))
+        done.append(E.frames_sweep(store, kl, cks, results_dir=out, overwrite=overwrite))
     t = Table("result", "occupied", "free", "unobserved", "mIoU")
     for r in done:
         if "iou" in r:
@@ -473,19 +475,19 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, h
 
 
 @app.command()
-@user_errors(interrupted="interrupted; REPORT.md was not updated")
-def report(results: Path = typer.Option(Path("results")),
+@user_errors(interrupted="interrupted; REPORT.md was not updated", flags={"results_dir": "--out"})
+def report(out: Path = typer.Option(Path("results"), help="The results folder: reads its results, writes REPORT.md and figures into it."),
            store: Optional[Path] = typer.Option(None, help=f"The store for the dataset section (default {DEFAULT_STORE}, if it exists)."),
            runs: Path = typer.Option(Path("runs"))):
     """Collect results/*.json into results/REPORT.md (Table 1 vs the paper, frames curve, panels)."""
     from labelgen.errors import DataError
     from occnet.report import write_report
-    if not results.is_dir():
-        raise DataError(f"--results {results}: results folder does not exist; run `occ eval` first"
-                        if not results.exists() else f"--results {results}: not a folder")
+    if not out.is_dir():
+        raise DataError(f"--out {out}: results folder does not exist; run `occ eval` first"
+                        if not out.exists() else f"--out {out}: not a folder")
     if store is not None and not store.exists():
         raise DataError(f"--store {store}: store does not exist")
-    path = write_report(results, store=store or (DEFAULT_STORE if DEFAULT_STORE.exists() else None), runs_dir=runs)
+    path = write_report(out, store=store or (DEFAULT_STORE if DEFAULT_STORE.exists() else None), runs_dir=runs)
     console.print(f"wrote {path}")
     out_console.print(Path(path).read_text().split("\n## ")[1] if "\n## " in Path(path).read_text() else "")
 
@@ -616,8 +618,8 @@ def export(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A tra
 
 
 @app.command("report-real")
-@user_errors(interrupted="interrupted; REPORT.md was not updated")
-def report_real(results: Path = typer.Option(Path("results-real"), help="Results of `occ eval` on the real store."),
+@user_errors(interrupted="interrupted; REPORT.md was not updated", flags={"results_dir": "--out"})
+def report_real(out: Path = typer.Option(Path("results-real"), help="Results of `occ eval` on the real store; REPORT.md is written into it."),
                 store: Path = typer.Option(Path("data/real.zarr"), help="The real scene's store (all frames test)."),
                 ks: str = typer.Option("1,3,5,10", help="The K values to tabulate (keyframes)."),
                 synth_results: Optional[Path] = typer.Option(None, help="Results of the same methods on the synthetic "
@@ -628,10 +630,10 @@ def report_real(results: Path = typer.Option(Path("results-real"), help="Results
     from labelgen.store import open_store
     from occnet.real_report import write_real_report
     ks = _parse_ints("--ks", ks)
-    if not results.is_dir():
-        raise DataError(f"--results {results}: results folder does not exist; run `occ eval --results {results}` first")
+    if not out.is_dir():
+        raise DataError(f"--out {out}: results folder does not exist; run `occ eval --out {out}` first")
     open_store(store)
-    path = write_real_report(results, store, ks, synth_results=synth_results)
+    path = write_real_report(out, store, ks, synth_results=synth_results)
     console.print(f"wrote {path}")
 
 

@@ -166,10 +166,10 @@ def test_missing_path(env, fake, tmp_path, cmd):
         "show-labels": ["show-labels", "--dataroot", nope, "--out", tmp_path / "l.png"],
         "inspect": ["inspect", "--store", nope],
         "train": ["train", "--store", nope, "--out", tmp_path / "run", "--epochs", 1, *NET],
-        "eval-store": ["eval", "--store", nope, "--models", "raytrace", "--results", tmp_path / "res"],
-        "eval-checkpoint": ["eval", "--store", fake, "--checkpoint", nope, "--results", tmp_path / "res"],
-        "report-results": ["report", "--results", nope],
-        "report-store": ["report", "--results", tmp_path, "--store", nope],
+        "eval-store": ["eval", "--store", nope, "--models", "raytrace", "--out", tmp_path / "res"],
+        "eval-checkpoint": ["eval", "--store", fake, "--checkpoint", nope, "--out", tmp_path / "res"],
+        "report-results": ["report", "--out", nope],
+        "report-store": ["report", "--out", tmp_path, "--store", nope],
     }[cmd]
     user_error(occ(env, *args), nope)
     assert not nope.exists()
@@ -256,7 +256,7 @@ def test_corrupt_store(env, fake, tmp_path, how, cmd):
     s = _damage(fake, tmp_path, how)
     args = {"inspect": ["inspect", "--store", s],
             "train": ["train", "--store", s, "--out", tmp_path / "run", "--epochs", 1, *NET],
-            "eval": ["eval", "--store", s, "--models", "raytrace", "--k", 20, "--results", tmp_path / "res"]}[cmd]
+            "eval": ["eval", "--store", s, "--models", "raytrace", "--k", 20, "--out", tmp_path / "res"]}[cmd]
     line = user_error(occ(env, *args), s)
     assert ("damaged" in line or "not a Zarr store" in line), line
     assert not (tmp_path / "run" / "last.pt").exists() and not list(tmp_path.glob("res/*"))
@@ -274,7 +274,7 @@ def test_corrupt_chunk_while_training(env, fake, tmp_path):
 def test_corrupt_checkpoint(env, fake, tmp_path):
     bad = tmp_path / "best.pt"
     bad.write_bytes(np.random.default_rng(1).bytes(4096))
-    user_error(occ(env, "eval", "--store", fake, "--checkpoint", bad, "--results", tmp_path / "res"), bad)
+    user_error(occ(env, "eval", "--store", fake, "--checkpoint", bad, "--out", tmp_path / "res"), bad)
     assert not list(tmp_path.glob("res/*"))
     # a run whose last.pt is garbage: --resume says so in one line
     run = tmp_path / "run"
@@ -296,11 +296,11 @@ def test_unwritable_output(env, fake, blocked, cmd):
         "show-labels": (["show-labels", "--dataroot", REAL, "--version", MINI, "--n-frames", 1, "--k", 1, "--out"],
                         blocked / "l.png"),
         "train": (["train", "--store", fake, "--epochs", 1, *NET, "--out"], blocked / "run"),
-        "eval": (["eval", "--store", fake, "--models", "raytrace", "--k", 20, "--results"], blocked / "res"),
-        "report": (["report", "--store", fake, "--results"], blocked),
+        "eval": (["eval", "--store", fake, "--models", "raytrace", "--k", 20, "--out"], blocked / "res"),
+        "report": (["report", "--store", fake, "--out"], blocked),
     }[cmd]
     line = user_error(occ(env, *args, out), blocked)
-    assert ("--results" if cmd in ("eval", "report") else "--out") in line
+    assert "--out" in line
     if blocked.is_dir():
         assert not out.exists() or (cmd == "report" and not (out / "REPORT.md").exists())
         assert not [p for p in blocked.iterdir()], "something was written into the read-only folder"
@@ -386,7 +386,7 @@ def test_sigint_eval(env, tmp_path):
     store = make_fake_store(tmp_path / "fake.zarr", n_frames=40, frames=(20,))
     res_dir, err = tmp_path / "res", tmp_path / "stderr"
     with open(err, "w") as fh:
-        proc = signal_when(env, "eval", "--store", store, "--models", "delta,gaussian,raytrace", "--k", 20, "--results", res_dir,
+        proc = signal_when(env, "eval", "--store", store, "--models", "delta,gaussian,raytrace", "--k", 20, "--out", res_dir,
                            stderr=fh, when=lambda: (res_dir / "delta_k20.json").exists(), what="delta_k20.json written",
                            limit=90)
     text = err.read_text()

@@ -124,7 +124,7 @@ def test_damaged_checkpoint_refused(env, fake, trained, tmp_path, how):
                       "--overwrite", strict=False)
     assert ("damaged" if how == "flipped-weight" else "cannot load") in line
     assert ck.read_bytes() == bytes(data)  # refused, not overwritten
-    user_error(occ(env, "eval", "--store", fake, "--checkpoint", ck, "--results", tmp_path / "res"), ck)
+    user_error(occ(env, "eval", "--store", fake, "--checkpoint", ck, "--out", tmp_path / "res"), ck)
     assert not list(tmp_path.glob("res/*"))
 
 
