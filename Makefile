@@ -76,7 +76,7 @@ export: runs/k20/best.pt
 	$(TIMED) export $(TIMES) -- $(OCC) export --checkpoint runs/k20/best.pt --out runs/k20/model.onnx --store $(STORE) --overwrite
 
 report: eval maps render export
-	$(OCC) report --out $(RESULTS) --store $(STORE) --runs runs
+	$(OCC) report --out $(RESULTS) --store $(STORE) --runs runs --overwrite
 
 all: setup report
 	@echo "report: $(RESULTS)/REPORT.md"
@@ -118,8 +118,8 @@ real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --models all --k $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --out $(REAL_OUT) --overwrite; \
 	done
 	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --models all --store $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
-	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
-	$(OCC) report-real --out $(REAL_OUT) --store $(REAL_STORE) --ks $(REAL_KS) --synth-results $(KF_RESULTS)
+	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png --overwrite
+	$(OCC) report-real --out $(REAL_OUT) --store $(REAL_STORE) --ks $(REAL_KS) --synth-results $(KF_RESULTS) --overwrite
 	@echo "report: $(REAL_OUT)/REPORT.md"
 
 # The transfer ablation (#13, after make real: it needs the real store and the ISMs' real results):

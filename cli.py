@@ -354,11 +354,12 @@ def show_labels(dataroot: Path = typer.Option(DEFAULT_SYNTH), version: str = typ
                 scene: Optional[str] = typer.Option(None, help="Scene name (default: the first)."),
                 out: Path = typer.Option(Path("labels.png"), help="PNG to write."),
                 n_frames: int = typer.Option(4, help="Target frames per radar to show."),
-                k: int = typer.Option(20, help="K, the radar sweeps overlaid.")):
+                k: int = typer.Option(20, help="K, the radar sweeps overlaid."),
+                overwrite: bool = typer.Option(False, help="Replace --out.")):
     """Render lidar ground truth of a few target frames with the radar points overlaid (paper colours)."""
     from labelgen.show import render_scene_labels
     out.parent.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after the rendering
-    path = render_scene_labels(dataroot, version, scene, out, n_frames=n_frames, k=k)
+    path = render_scene_labels(dataroot, version, scene, out, n_frames=n_frames, k=k, overwrite=overwrite)
     console.print(f"wrote {path}")
 
 
@@ -478,7 +479,8 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, h
 @user_errors(interrupted="interrupted; REPORT.md was not updated", flags={"results_dir": "--out"})
 def report(out: Path = typer.Option(Path("results"), help="The results folder: reads its results, writes REPORT.md and figures into it."),
            store: Optional[Path] = typer.Option(None, help=f"The store for the dataset section (default {DEFAULT_STORE}, if it exists)."),
-           runs: Path = typer.Option(Path("runs"))):
+           runs: Path = typer.Option(Path("runs")),
+           overwrite: bool = typer.Option(False, help="Replace an existing REPORT.md.")):
     """Collect results/*.json into results/REPORT.md (Table 1 vs the paper, frames curve, panels)."""
     from labelgen.errors import DataError
     from occnet.report import write_report
@@ -487,7 +489,7 @@ def report(out: Path = typer.Option(Path("results"), help="The results folder: r
                         if not out.exists() else f"--out {out}: not a folder")
     if store is not None and not store.exists():
         raise DataError(f"--store {store}: store does not exist")
-    path = write_report(out, store=store or (DEFAULT_STORE if DEFAULT_STORE.exists() else None), runs_dir=runs)
+    path = write_report(out, store=store or (DEFAULT_STORE if DEFAULT_STORE.exists() else None), runs_dir=runs, overwrite=overwrite)
     console.print(f"wrote {path}")
     out_console.print(Path(path).read_text().split("\n## ")[1] if "\n## " in Path(path).read_text() else "")
 
@@ -623,7 +625,8 @@ def report_real(out: Path = typer.Option(Path("results-real"), help="Results of 
                 store: Path = typer.Option(Path("data/real.zarr"), help="The real scene's store (all frames test)."),
                 ks: str = typer.Option("1,3,5,10", help="The K values to tabulate (keyframes)."),
                 synth_results: Optional[Path] = typer.Option(None, help="Results of the same methods on the synthetic "
-                                                             "keyframe store, shown for context.")):
+                                                             "keyframe store, shown for context."),
+                overwrite: bool = typer.Option(False, help="Replace an existing REPORT.md.")):
     """Write RESULTS/REPORT.md for a real scene: per-class IoU and mIoU of every method at every K (in
     keyframes and seconds), whether the net beats every baseline, and each method's confusion matrix."""
     from labelgen.nuscenes_io import DataError
@@ -633,7 +636,7 @@ def report_real(out: Path = typer.Option(Path("results-real"), help="Results of 
     if not out.is_dir():
         raise DataError(f"--out {out}: results folder does not exist; run `occ eval --out {out}` first")
     open_store(store)
-    path = write_real_report(out, store, ks, synth_results=synth_results)
+    path = write_real_report(out, store, ks, synth_results=synth_results, overwrite=overwrite)
     console.print(f"wrote {path}")
 
 

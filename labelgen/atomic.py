@@ -16,6 +16,8 @@ import uuid
 from contextlib import contextmanager
 from pathlib import Path
 
+from .errors import StoreError
+
 _TMP = re.compile(r"^\.(?P<name>.+)\.tmp-(?P<pid>\d+)-[0-9a-f]{8}$")
 
 
@@ -23,6 +25,12 @@ def temp_path(path) -> Path:
     """A temporary sibling of `path`, unique to this process."""
     path = Path(path)
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def refuse_existing(path, overwrite: bool) -> None:
+    """StoreError naming `path` if it exists and `overwrite` is off: no writer replaces an output silently."""
+    if Path(path).exists() and not overwrite:
+        raise StoreError(f"{path}: already exists; pass `overwrite` to replace it", param="out", value=str(path))
 
 
 def _discard(tmp: Path) -> None:

@@ -6,7 +6,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import write_bytes
+from .atomic import refuse_existing, write_bytes
 from .errors import DataError
 from .grid import DEFAULT_GRID, LABEL_COLORS, RADAR_CHANNELS, GridSpec
 
@@ -65,8 +65,10 @@ def write_png(path: Path, img: np.ndarray) -> Path:
 
 
 def render_scene_labels(dataroot, version, scene_name, out, n_frames: int = 4, k: int = 20,
-                        grid: GridSpec = DEFAULT_GRID) -> Path:
-    """Ground truth of a few target frames per radar of one scene, radar points of the last k sweeps in red."""
+                        grid: GridSpec = DEFAULT_GRID, overwrite: bool = False) -> Path:
+    """Ground truth of a few target frames per radar of one scene, radar points of the last k sweeps in red.
+    An existing `out` is replaced only with `overwrite`."""
+    refuse_existing(out, overwrite)
     from .build import BuildConfig, _read_radar_scene, _window
     from .lidar_gt import LabelParams, aggregate_scene, label_frame
     from .nuscenes_io import DataError, NuScenesIndex

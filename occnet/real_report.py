@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import write_text
+from labelgen.atomic import refuse_existing, write_text
 from labelgen.grid import CLASS_NAMES
 from labelgen.store_stats import band_fractions
 from labelgen.store import open_store, read_array
@@ -68,9 +68,12 @@ def verdict(res: dict[str, dict[int, dict]], ks: list[int], k_paper: int = 3) ->
     return lines
 
 
-def write_real_report(results_dir, store, ks, synth_results=None, out: Path | None = None) -> Path:
-    """Write results_dir/REPORT.md (or out) for the real store; returns its path."""
+def write_real_report(results_dir, store, ks, synth_results=None, out: Path | None = None,
+                      overwrite: bool = False) -> Path:
+    """Write results_dir/REPORT.md (or out) for the real store; returns its path. An existing
+    report is replaced only with `overwrite`."""
     results_dir = Path(results_dir)
+    refuse_existing(Path(out) if out else results_dir / "REPORT.md", overwrite)
     g = open_store(store)
     attrs = g.attrs.asdict()
     from labelgen.grid import GridSpec

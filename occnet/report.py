@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import write_text
+from labelgen.atomic import refuse_existing, write_text
 from labelgen.grid import N_CLASSES
 from labelgen.store import SPLITS
 from occnet.data import class_counts, open_store, split_indices
@@ -290,9 +290,11 @@ def _dataset_or_missing(store) -> list[str]:
         return L + [f"Cannot describe the store: {type(e).__name__}: {e}", ""]
 
 
-def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path:
-    """Write results_dir/REPORT.md (and its PNGs) from what exists; returns the report path."""
+def write_report(results_dir=Path("results"), store=None, runs_dir=None, overwrite: bool = False) -> Path:
+    """Write results_dir/REPORT.md (and its PNGs) from what exists; returns the report path.
+    An existing REPORT.md is replaced only with `overwrite`."""
     results_dir = Path(results_dir)
+    refuse_existing(results_dir / "REPORT.md", overwrite)
     results_dir.mkdir(parents=True, exist_ok=True)
     allres = load_results(results_dir)
     table = {m: _pick(by_k) for m, by_k in allres.items() if m in PAPER_TABLE1}

@@ -141,7 +141,7 @@ def test_report_with_baselines_only(store, tmp_path):
         assert s in text, s
     assert (res_dir / "panels.png").stat().st_size > 0
     # the report finds the store from the result files, and renders without one too
-    assert "panels.png" in write_report(res_dir).read_text()
+    assert "panels.png" in write_report(res_dir, overwrite=True).read_text()
     bare = tmp_path / "bare"
     bare.mkdir()
     (bare / "delta_k20.json").write_text((res_dir / "delta_k20.json").read_text().replace(str(Path(store).resolve()), "/gone"))
@@ -169,7 +169,7 @@ def test_checkpoint_evaluation_and_report(store, tmp_path):
     E.evaluate_baseline(store, "delta", 20, res_dir)
     sw = E.frames_sweep(store, [20], {20: run / "best.pt"}, res_dir)
     assert sw["net"] and sw["reference"]["method"] == "net"
-    text = write_report(res_dir, store=store, runs_dir=tmp_path / "runs").read_text()
+    text = write_report(res_dir, store=store, runs_dir=tmp_path / "runs", overwrite=True).read_text()
     assert "| Occupancy net | 20 |" in text and "training.png" in text and "Missing:" not in text
     assert (res_dir / "training.png").exists()
 
@@ -218,7 +218,7 @@ def test_report_draws_panels_from_results_without_evaluating(store, tmp_path, mo
         raise AssertionError("the report evaluated")
     monkeypatch.setattr(E, "ism_predict", no_evaluation)
     monkeypatch.setattr(E.B, "ism_evidence", no_evaluation)
-    text = write_report(res_dir, store=store).read_text()
+    text = write_report(res_dir, store=store, overwrite=True).read_text()
     assert "![panels](panels.png)" in text and (res_dir / "panels.png").stat().st_size > 0
     # report and figures do not import evaluate: no circle
     code = "import sys, occnet.report; sys.exit('occnet.evaluate' in sys.modules)"
