@@ -207,9 +207,13 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
           workers: int = typer.Option(1, help="Scenes simulated in parallel processes (same bytes for any number)."),
           overwrite: bool = typer.Option(False, help="Replace an existing --out."),
           skip_existing: bool = typer.Option(False, help="Do nothing if --out already holds a dataroot of this version."),
-          stats: bool = typer.Option(False, help="Print sensor statistics vs the real scene in ../shared/nuscenes-real.")):
+          stats: bool = typer.Option(False, help="Print sensor statistics against the real dataroot --real."),
+          real: Optional[Path] = typer.Option(None, help="With --stats: the real nuScenes-format dataroot to compare with.")):
     """Write a synthetic nuScenes-format dataroot from a procedural street world (lidar 20 Hz, 5 radars ~13 Hz)."""
     from labelgen import synth as S
+    from labelgen.errors import ConfigError
+    if stats and real is None:  # checked before the simulation, not after it
+        raise ConfigError("--stats: pass --real DATAROOT, the real dataroot to compare with")
     if skip_existing and (out / version / "scene.json").exists():
         console.print(f"{out}: synthetic dataroot exists, kept (use --overwrite to regenerate)")
     else:
@@ -226,9 +230,8 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
                           progress=progress, workers=workers)
         console.print(f"wrote {out} ({scenes} scenes, version {version}) in {time.time() - t0:.1f} s")
     if stats:
-        real = Path(__file__).resolve().parent.parent / "shared" / "nuscenes-real"
-        rows = S.compare_stats(S.synth_stats(out, version), S.synth_stats(real, "v1.0-mini"))
-        t = Table("quantity", "synth", "real", "ratio", title="synthetic vs real scene-0916")
+        rows = S.compare_dataroots(out, version, real)
+        t = Table("quantity", "synth", "real", "ratio", title=f"synthetic vs {real}")
         for q, a, b, r in rows:
             t.add_row(q, f"{a:.3g}", f"{b:.3g}", f"{r:.2f}")
         out_console.print(t)

@@ -66,3 +66,10 @@ def compare_stats(synth: dict, real: dict) -> list[tuple[str, float, float, floa
     rows += [(f"radar valid share {b[k]:g}-{b[k + 1]:g} m", synth["radar_valid"][k], real["radar_valid"][k])
              for k in range(len(b) - 1)]
     return [(q, float(s), float(r), float(s / r) if r > 0 else float("inf") if s > 0 else 1.0) for q, s, r in rows]
+
+
+def compare_dataroots(dataroot, version, real, real_version: str | None = None) -> list[tuple[str, float, float, float]]:
+    """compare_stats of dataroot `dataroot` (version `version`) against the real dataroot `real`
+    (its version folder found on disk unless given)."""
+    from ..nuscenes_io import find_version
+    return compare_stats(synth_stats(dataroot, version), synth_stats(real, real_version or find_version(real)))
