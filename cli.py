@@ -21,7 +21,78 @@ from rich.table import Table
 
 from labelgen.locks import output_lock
 
-# Flags renamed to the one vocabulary (VOCABULARY below): command -> old spelling -> what to use now.
+# The flag vocabulary: every flag of every command, each with one meaning wherever it appears
+# (tests/test_vocabulary.py walks each command's --help against it). A new flag is added here first.
+VOCABULARY: dict[str, str] = {
+    # what a command reads and writes
+    "--dataroot": "a nuScenes-format dataroot (input)",
+    "--version": "the dataroot's version folder (v1.0-mini, v1.0-trainval, v1.0-synth)",
+    "--store": "a dataset store written by build-dataset (verify: also a prediction store)",
+    "--pred": "a prediction store written by predict",
+    "--checkpoint": "a trained checkpoint, runs/NAME/best.pt",
+    "--onnx": "a model written by export",
+    "--runs": "the folder of run folders runs/k{K}",
+    "--ism-params": "a results folder whose Delta / Gaussian ISM parameters are taken instead of a search on val",
+    "--synth-results": "a results folder of the synthetic keyframe store, shown for context",
+    "--real": "a real nuScenes-format dataroot to compare with",
+    "--out": "what the command writes: a file, a folder or a store",
+    "--overwrite": "replace an existing --out",
+    "--skip-existing": "do nothing if --out already holds this output",
+    # K, frames, splits, scenes
+    "--k": "one K: the radar sweeps aggregated per input",
+    "--ks": "a list of K, comma-separated: 1,5,10,20",
+    "--n-frames": "how many target frames to show",
+    "--max-frames": "at most this many frames",
+    "--stride": "sweeps between target frames of one radar",
+    "--sweeps": "all (every sweep) | keyframes (2 Hz only)",
+    "--every": "every N-th frame",
+    "--split": "a split name: train | val | test",
+    "--split-by": "how build-dataset assigns scenes to splits: random | official | test",
+    "--val-fraction": "share of scenes in val (random split)",
+    "--test-fraction": "share of scenes in test (random split)",
+    "--scenes": "the scenes: a count N (synth: how many to write; otherwise the first N) or comma-separated names",
+    "--scene": "one scene name",
+    "--seed": "the seed of the command's randomness (same seed, same output)",
+    # models
+    "--models": "comma-separated delta, gaussian, raytrace, net, or all",
+    "--device": "the torch device: auto | cpu | cuda",
+    "--batch-size": "frames per net call (train: per step)",
+    # parallelism
+    "--workers": "parallel processes (scenes at a time)",
+    "--loader-workers": "DataLoader worker processes",
+    "--scheduler": "dask (a LocalCluster of --workers) or tcp://host:8786",
+    "--threads": "torch threads",
+    "--ddp": "DistributedDataParallel under torchrun",
+    # synth
+    "--duration": "seconds per scene",
+    "--stats": "print sensor statistics against --real",
+    # build-dataset
+    "--input-radars": "self (the target radar's sweeps) | all (all five radars)",
+    "--dynamic-filter": "velocity | dynprop | both | none",
+    "--max-speed": "m/s above which a cluster is dynamic",
+    "--min-ego-travel": "m; scenes where the ego travels less are excluded",
+    # train
+    "--epochs": "training epochs",
+    "--lr": "learning rate",
+    "--loss": "lovasz | ce | wce | lovasz+ce",
+    "--schedule": "plateau | cosine",
+    "--width": "base channels of the U-Net",
+    "--depth": "down-sampling levels of the U-Net",
+    "--preset": "a named U-Net size (paper)",
+    "--coords": "add range and lateral position input channels (CoordConv)",
+    "--cache": "hold the training split in memory",
+    "--resume": "continue from last.pt in --out",
+    "--channels-last": "NHWC memory format",
+    "--init": "start from this checkpoint's weights",
+    "--aug-dropout": "training augmentation: input cell dropout probability",
+    "--aug-clutter": "training augmentation: spurious clusters per frame",
+    "--aug-rotate": "training augmentation: rotation, degrees",
+    "--aug-shift": "training augmentation: shift, metres",
+    # map
+    "--res": "map cell size, m",
+}
+
+# Flags renamed to the one vocabulary (VOCABULARY above): command -> old spelling -> what to use now.
 # An old spelling fails with one line naming the new one; "" is a positional argument that became a flag.
 RENAMED: dict[str, dict[str, str]] = {
     "build-dataset": {"--frames": "--ks (a list of K, e.g. 1,5,10,20)", "--split": "--split-by (how scenes are split)"},
