@@ -504,7 +504,7 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
 
 @app.command("eval")
 @user_errors(interrupted="interrupted; results finished before are kept, none was half-written; "
-                         "rerun (with --overwrite to redo the finished ones)", flags={"frames": "--k", "results_dir": "--out"})
+                         "rerun (with --overwrite to redo the finished ones)", flags={"frames": "--k", "results_dir": "--out", "ks": "--ks"})
 def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, help="K of the baselines."),
           models: Optional[str] = typer.Option(None, help="Comma-separated delta, gaussian, raytrace, net, or all "
                                               "(net: --checkpoint, default runs/k{K}/best.pt)."),
@@ -517,29 +517,13 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE), k: int = typer.Option(20, h
                                                     "instead of searching on val (for a store without val, e.g. the real scene)."),
           overwrite: bool = typer.Option(False, help="Replace existing result files.")):
     """Evaluate baselines and/or a trained net on the test split: IoU per class, mIoU, per channel and range."""
-    from labelgen.errors import DataError
     from labelgen.store import open_store
-    if not (models or checkpoint or ks):
-        raise DataError("occ eval: pass --models, --checkpoint or --ks")
+    kl = _parse_ints("--ks", ks) if ks else []
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet import evaluate as E
-    names = E.parse_models(models) if models else ["net"] if checkpoint else []  # every argument checked before any work
-    if checkpoint and "net" not in names:
-        raise DataError(f"--checkpoint {checkpoint}: --models {models} has no net")
-    if "net" in names:
-        checkpoint = E.check_checkpoint(checkpoint or runs / f"k{k}" / "best.pt")
-    out.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after the evaluation
-    done = []
-    for n in names:
-        if n != "net":
-            done.append(E.evaluate_baseline(store, n, frames=k, results_dir=out, overwrite=overwrite,
-                                            ism_params=ism_params if n != "raytrace" else None))
-    if "net" in names:
-        done.append(E.evaluate_checkpoint(store, checkpoint, results_dir=out, device=device, overwrite=overwrite))
-    if ks:
-        kl = _parse_ints("--ks", ks)
-        cks = {k: runs / f"k{k}" / "best.pt" for k in kl if (runs / f"k{k}" / "best.pt").exists()}
-        done.append(E.frames_sweep(store, kl, cks, results_dir=out, overwrite=overwrite))
+    names = E.parse_models(models) if models else ["net"] if checkpoint else []
+    done = E.run(store, names, k=k, ks=kl, checkpoint=checkpoint, runs=runs, results_dir=out, device=device,
+                 ism_params=ism_params, overwrite=overwrite)
     t = Table("result", "occupied", "free", "unobserved", "mIoU")
     for r in done:
         if "iou" in r:

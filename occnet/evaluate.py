@@ -425,3 +425,36 @@ def frames_sweep(store, ks: list[int], checkpoints: dict[int, Path] | None = Non
     out["figure"] = str(plot_frames_curve(out, results_dir / "frames_curve.png"))
     write_json_atomic(results_dir / "frames_sweep.json", out)
     return _clean(out)
+
+
+def run_checkpoint(runs, k: int) -> Path:
+    """The checkpoint `occ train --k K` writes by default: runs/k{K}/best.pt."""
+    return Path(runs) / f"k{int(k)}" / "best.pt"
+
+
+def run(store, models=(), k: int = 20, ks=(), checkpoint=None, runs=Path("runs"), results_dir=Path("results"),
+        device: str = "auto", ism_params=None, overwrite: bool = False) -> list[dict]:
+    """What `occ eval` does: each of `models` (MODELS names; the baselines at K = k, the net from
+    `checkpoint`, default runs/k{k}/best.pt) and, with `ks`, the frames sweep over them (nets from
+    runs/k{K}/best.pt where they exist). Every argument is checked before any work; returns the
+    result records in that order."""
+    models = list(models)
+    bad = [m for m in models if m not in MODELS]
+    if bad:
+        raise ConfigError(f"models {','.join(models)}: expected {', '.join(MODELS)}", param="models")
+    if not (models or ks):
+        raise ConfigError("nothing to evaluate: pass `models`, `checkpoint` or `ks`")
+    if checkpoint is not None and "net" not in models:
+        raise ConfigError(f"checkpoint {checkpoint}: `models` has no net", param="checkpoint")
+    if "net" in models:
+        checkpoint = check_checkpoint(checkpoint if checkpoint is not None else run_checkpoint(runs, k))
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)  # an unusable folder fails now, not after the evaluation
+    done = [evaluate_baseline(store, n, frames=k, results_dir=results_dir, overwrite=overwrite,
+                              ism_params=ism_params if n != "raytrace" else None) for n in models if n != "net"]
+    if "net" in models:
+        done.append(evaluate_checkpoint(store, checkpoint, results_dir=results_dir, device=device, overwrite=overwrite))
+    if ks:
+        found = {kk: run_checkpoint(runs, kk) for kk in ks if run_checkpoint(runs, kk).exists()}
+        done.append(frames_sweep(store, list(ks), found, results_dir=results_dir, overwrite=overwrite))
+    return done

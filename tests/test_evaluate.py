@@ -239,3 +239,27 @@ def test_results_of_a_rebuilt_store_are_not_reused(tmp_path):
     again = E.frames_sweep(path, [1], None, res_dir, overwrite=True)["raytrace"]
     rerun = E.evaluate_baseline(path, "raytrace", 1, tmp_path / "fresh")["metrics"]["miou"]
     assert again["1"] == pytest.approx(rerun) and first != again
+
+
+def test_run_checks_every_argument_before_any_work(store, tmp_path):
+    from labelgen.errors import ConfigError
+    res = tmp_path / "res"
+    with pytest.raises(ConfigError, match="nothing to evaluate"):
+        E.run(store, [], results_dir=res)
+    with pytest.raises(ConfigError, match="`models` has no net") as e:
+        E.run(store, ["raytrace"], checkpoint=tmp_path / "x.pt", results_dir=res)
+    assert e.value.param == "checkpoint"
+    with pytest.raises(DataError, match=r"runs/k5/best.pt: checkpoint not found"):
+        E.run(store, ["raytrace", "net"], k=5, runs=tmp_path / "runs", results_dir=res)  # the net is found in runs/k{K}
+    assert not res.exists()  # nothing was evaluated
+
+
+def test_run_evaluates_models_in_order_with_the_net_from_runs(store, tmp_path):
+    from occnet.train import train
+    runs = tmp_path / "runs"
+    train(store, frames=20, out=runs / "k20", epochs=1, batch_size=8, width=4, depth=2, device="cpu",
+          console=Console(file=io.StringIO()))
+    done = E.run(store, ["raytrace", "net"], k=20, runs=runs, results_dir=tmp_path / "res", device="cpu")
+    assert [r["name"] for r in done] == ["raytrace_k20", "net_k20"]
+    assert done[1]["checkpoint"]["path"] == str((runs / "k20" / "best.pt").resolve())
+    assert sorted(p.name for p in (tmp_path / "res").glob("*.json")) == ["net_k20.json", "raytrace_k20.json"]
