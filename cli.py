@@ -347,12 +347,10 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   scheduler: Optional[str] = typer.Option(None, help="dask (a LocalCluster of --workers) or tcp://host:8786 (an existing dask cluster)."),
                   overwrite: bool = typer.Option(False, help="Replace an existing store / unfinished build.")):
     """Build the chunked Zarr store: lidar ground truth + radar inputs for every target radar sweep."""
-    from labelgen.build import BuildConfig, build_dataset as run
+    from labelgen.build import BuildConfig, build_dataset as run, parse_scenes
     from labelgen.radar_input import RadarParams
     ks = _parse_ints("--ks", ks, positive=False)  # the build checks the values
-    sel = None
-    if scenes:
-        sel = int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
+    sel = parse_scenes(scenes)
     radar = RadarParams(dynamic_filter=dynamic_filter, max_speed=max_speed)
     cfg = BuildConfig(frames=tuple(ks), stride=stride, input_radars=input_radars, sweeps=sweeps, split=split_by, seed=seed,
                       val_fraction=val_fraction, test_fraction=test_fraction, min_ego_travel=min_ego_travel, radar=radar)
@@ -553,22 +551,6 @@ def report(out: Path = typer.Option(Path("results"), help="The results folder: r
 
 # ---------------------------------------------------------------- deployment: predict, map, render, export
 
-def _scene_list(scenes: Optional[str], store: Optional[Path], split: str):
-    """--scenes (count or names) or the scenes of a split of a dataset store."""
-    if store is not None:
-        from labelgen.store import open_store
-        from labelgen.errors import ConfigError
-        a = open_store(store).attrs.asdict()
-        if split not in a["split"]:
-            raise ConfigError(f"split {split!r}: expected train, val or test", param="split", value=split)
-        if not a["split"][split]:
-            raise ConfigError(f"split {split}: {store} has no {split} scenes", param="split", value=split)
-        return a["split"][split]
-    if scenes:
-        return int(scenes) if scenes.isdigit() else [s.strip() for s in scenes.split(",") if s.strip()]
-    return None
-
-
 @app.command()
 @user_errors(interrupted="interrupted; finished scenes are kept in --out's .partial folder, rerun the same command to resume")
 def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format dataroot (radar only is read; lidar may be absent)."),
@@ -586,8 +568,9 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
             device: str = typer.Option("auto", help="auto | cpu | cuda (torch backend)."),
             overwrite: bool = typer.Option(False, help="Replace an existing --out / unfinished prediction.")):
     """Run the net on every target sweep of each radar: per-frame class probabilities, pose and tokens."""
+    from labelgen.build import parse_scenes
     from occnet.predict import predict as run
-    sel = _scene_list(scenes, store, split)
+    sel = parse_scenes(scenes, store, split)
     prog = _progress()
     task = prog.add_task("predict scenes", total=None, info="")
 

@@ -265,6 +265,24 @@ def _stage_scene(args):
     return i, int(res["labels"].shape[0])
 
 
+def parse_scenes(text: str | None = None, store=None, split: str = "test"):
+    """The scenes a command line asks for, as `resolve_scenes` takes them: `text` a count N (the
+    first N) or comma-separated names, or, with a dataset `store`, the scenes of its `split`;
+    None (every scene) when neither is given."""
+    if store is not None:
+        from .store import open_store
+        a = open_store(store).attrs.asdict()
+        if split not in a["split"]:
+            raise ConfigError(f"split {split!r}: expected train, val or test", param="split", value=split)
+        if not a["split"][split]:
+            raise ConfigError(f"split {split}: {store} has no {split} scenes", param="split", value=split)
+        return a["split"][split]
+    if text:
+        text = str(text).strip()
+        return int(text) if text.isdigit() else [s.strip() for s in text.split(",") if s.strip()]
+    return None
+
+
 def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
     """scenes: None (all), an int N (the first N), or a list of names."""
     names = index.scene_names
