@@ -538,16 +538,10 @@ def report(out: Path = typer.Option(Path("results"), help="The results folder: r
            runs: Path = typer.Option(Path("runs")),
            overwrite: bool = typer.Option(False, help="Replace an existing REPORT.md.")):
     """Collect results/*.json into results/REPORT.md (Table 1 vs the paper, frames curve, panels)."""
-    from labelgen.errors import DataError
-    from occnet.report import write_report
-    if not out.is_dir():
-        raise DataError(f"--out {out}: results folder does not exist; run `occ eval` first"
-                        if not out.exists() else f"--out {out}: not a folder")
-    if store is not None and not store.exists():
-        raise DataError(f"--store {store}: store does not exist")
+    from occnet.report import summary, write_report
     path = write_report(out, store=store or (DEFAULT_STORE if DEFAULT_STORE.exists() else None), runs_dir=runs, overwrite=overwrite)
     console.print(f"wrote {path}")
-    out_console.print(Path(path).read_text().split("\n## ")[1] if "\n## " in Path(path).read_text() else "")
+    out_console.print(summary(out).removeprefix("## "))
 
 # ---------------------------------------------------------------- deployment: predict, map, render, export
 
@@ -670,13 +664,8 @@ def report_real(out: Path = typer.Option(Path("results-real"), help="Results of 
                 overwrite: bool = typer.Option(False, help="Replace an existing REPORT.md.")):
     """Write RESULTS/REPORT.md for a real scene: per-class IoU and mIoU of every method at every K (in
     keyframes and seconds), whether the net beats every baseline, and each method's confusion matrix."""
-    from labelgen.nuscenes_io import DataError
-    from labelgen.store import open_store
     from occnet.real_report import write_real_report
     ks = _parse_ints("--ks", ks)
-    if not out.is_dir():
-        raise DataError(f"--out {out}: results folder does not exist; run `occ eval --out {out}` first")
-    open_store(store)
     path = write_real_report(out, store, ks, synth_results=synth_results, overwrite=overwrite)
     console.print(f"wrote {path}")
 

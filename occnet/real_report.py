@@ -72,7 +72,8 @@ def write_real_report(results_dir, store, ks, synth_results=None, out: Path | No
                       overwrite: bool = False) -> Path:
     """Write results_dir/REPORT.md (or out) for the real store; returns its path. An existing
     report is replaced only with `overwrite`."""
-    results_dir = Path(results_dir)
+    from occnet.report import check_results_dir
+    results_dir = check_results_dir(results_dir, f"run `occ eval --out {results_dir}` first")
     refuse_existing(Path(out) if out else results_dir / "REPORT.md", overwrite)
     g = open_store(store)
     attrs = g.attrs.asdict()

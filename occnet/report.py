@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.atomic import refuse_existing, write_text
+from labelgen.errors import DataError
 from labelgen.grid import N_CLASSES
 from labelgen.store import SPLITS
 from occnet.data import class_counts, open_store, split_indices
@@ -290,12 +291,30 @@ def _dataset_or_missing(store) -> list[str]:
         return L + [f"Cannot describe the store: {type(e).__name__}: {e}", ""]
 
 
+def check_results_dir(results_dir, hint: str = "run `occ eval` first") -> Path:
+    """The results folder a report reads, if it is one; DataError naming `results_dir` otherwise."""
+    d = Path(results_dir)
+    if not d.is_dir():
+        raise DataError(f"results_dir {d}: " + (f"results folder does not exist; {hint}" if not d.exists() else "not a folder"),
+                        param="results_dir", value=str(d))
+    return d
+
+
+def summary(results_dir=Path("results")) -> str:
+    """Table 1 of the report (test-set IoU of every method against the paper), as Markdown."""
+    allres = load_results(Path(results_dir))
+    table = {m: _pick(by_k) for m, by_k in allres.items() if m in PAPER_TABLE1}
+    return "\n".join(_table1_section(table, Path(results_dir)))
+
+
 def write_report(results_dir=Path("results"), store=None, runs_dir=None, overwrite: bool = False) -> Path:
     """Write results_dir/REPORT.md (and its PNGs) from what exists; returns the report path.
     An existing REPORT.md is replaced only with `overwrite`."""
     results_dir = Path(results_dir)
+    check_results_dir(results_dir)
+    if store is not None and not Path(store).exists():
+        raise DataError(f"store {store}: store does not exist", param="store", value=str(store))
     refuse_existing(results_dir / "REPORT.md", overwrite)
-    results_dir.mkdir(parents=True, exist_ok=True)
     allres = load_results(results_dir)
     table = {m: _pick(by_k) for m, by_k in allres.items() if m in PAPER_TABLE1}
     if store is None:  # the store the results were computed on, if it is still there

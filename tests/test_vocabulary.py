@@ -104,6 +104,7 @@ def test_report_overwrites_only_with_overwrite(tmp_path):
     res = CliRunner().invoke(cli.app, ["report", "--out", str(tmp_path)])
     assert res.exit_code == 0, res.output
     before = (tmp_path / "REPORT.md").read_text()
+    assert res.stdout.startswith("Table 1: test-set IoU\n") and "## " not in res.stdout  # the report's Table 1 is printed
     res = CliRunner().invoke(cli.app, ["report", "--out", str(tmp_path)])
     assert res.exit_code == 2 and res.stderr.strip() == (f"error: {tmp_path / 'REPORT.md'}: already exists; "
                                                          "pass --overwrite to replace it"), res.stderr
