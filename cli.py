@@ -19,7 +19,7 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from labelgen.locks import output_lock
+from labelgen.common.locks import output_lock
 
 # The flag vocabulary: every flag of every command, each with one meaning wherever it appears
 # (tests/test_vocabulary.py walks each command's --help against it). A new flag is added here first.
@@ -214,7 +214,7 @@ def user_errors(fn=None, *, interrupted: str = _INTERRUPTED, flags: dict | None 
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
-        from labelgen.errors import OccError
+        from labelgen.common.errors import OccError
         try:
             return fn(*a, **kw)
         except OccError as e:
@@ -256,7 +256,7 @@ def _progress():
 
 def _parse_ints(flag: str, text: str, positive: bool = True) -> list[int]:
     """Comma-separated integers -> sorted distinct list; `positive`: also refuse < 1 (where no library checks)."""
-    from labelgen.errors import ConfigError
+    from labelgen.common.errors import ConfigError
     try:
         vals = [int(x) for x in str(text).split(",") if x.strip()]
     except ValueError:
@@ -282,7 +282,7 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
           real: Optional[Path] = typer.Option(None, help="With --stats: the real nuScenes-format dataroot to compare with.")):
     """Write a synthetic nuScenes-format dataroot from a procedural street world (lidar 20 Hz, 5 radars ~13 Hz)."""
     from labelgen import synth as S
-    from labelgen.errors import ConfigError
+    from labelgen.common.errors import ConfigError
     if stats and real is None:  # checked before the simulation, not after it
         raise ConfigError("--stats: pass --real DATAROOT, the real dataroot to compare with")
     if skip_existing and (out / version / "scene.json").exists():

@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 from rich.console import Console
 
-from labelgen.atomic import write_text
+from labelgen.common.atomic import write_text
 from labelgen.grid import IGNORE
 from labelgen.store import read_array
 from occnet.data import open_store, split_indices

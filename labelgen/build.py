@@ -22,10 +22,10 @@ from typing import Callable
 import numpy as np
 
 from . import __version__
-from .atomic import remove_stale_temporaries, remove_stale_temporaries_in, replace_dir, write_bytes, write_json
-from .errors import ConfigError
+from .common.atomic import remove_stale_temporaries, remove_stale_temporaries_in, replace_dir, write_bytes, write_json
+from .common.errors import ConfigError
 from .grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS, GridSpec
-from .locks import output_lock
+from .common.locks import output_lock
 from .lidar_gt import LabelParams, aggregate_scene, fov_mask, label_frame
 from .nuscenes_io import DataError, NuScenesIndex, Scene, read_radar
 from .radar_input import RadarParams, input_grids, target_indices, window_points

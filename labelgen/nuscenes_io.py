@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import DataError  # noqa: F401  (re-exported: callers catch it from here too)
+from .common.errors import DataError  # noqa: F401  (re-exported: callers catch it from here too)
 from .geometry import make_transform
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",

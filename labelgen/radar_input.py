@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .grid import DEFAULT_GRID, GridSpec
-from .errors import ConfigError
+from .common.errors import ConfigError
 from .geometry import invert_transform
 from .nuscenes_io import RADAR_COL, Sweep
 

@@ -6,17 +6,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .atomic import refuse_existing, write_bytes
-from .errors import DataError
-from .grid import DEFAULT_GRID, LABEL_COLORS, RADAR_CHANNELS, GridSpec
-
-PAPER_GRAY = np.zeros(256, np.uint8)   # label code -> 8-bit gray of LABEL_COLORS
-PAPER_GRAY[list(LABEL_COLORS)] = [round(255 * v) for v in LABEL_COLORS.values()]
-
-
-def class_rgb(codes: np.ndarray) -> np.ndarray:
-    """Class codes (H, W) -> RGB uint8 (H, W, 3) in the paper's grays, no flip or scaling."""
-    return np.repeat(PAPER_GRAY[np.asarray(codes, np.uint8)][..., None], 3, axis=2)
+from .common.atomic import refuse_existing, write_bytes
+from .common.errors import DataError
+from .common.colors import PAPER_GRAY
+from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
 
 
 def label_image(labels: np.ndarray, scale: int = 3) -> np.ndarray:

@@ -18,7 +18,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
-from .errors import DataError, StoreError
+from .common.errors import DataError, StoreError
 from .grid import CLASS_NAMES, LABEL_CODES, GridSpec
 
 SCHEMA_VERSION = 2  # 2: crc32c per chunk, every chunk written, attribute `manifest`

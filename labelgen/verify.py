@@ -10,14 +10,13 @@ found by the manifest (Zarr would read it back as zeros), a cut one by its size 
 """
 from __future__ import annotations
 
-import hashlib
 import warnings
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .errors import OccError
+from .common.errors import OccError
 from .store import chunk_file, chunk_label, manifest_problems, open_store
 
 
@@ -65,11 +64,3 @@ def verify_store(path, progress: Callable[[int, int], None] | None = None, opene
                 progress(done, total)
     return {"path": str(p), "arrays": len(man), "chunks": total, "bytes": nbytes, "problems": problems}
 
-
-def sha256_file(path) -> str:
-    """Hex sha256 of a file's bytes, read 1 MiB at a time (identifies checkpoints and ONNX files in results)."""
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from labelgen.errors import ConfigError
+from labelgen.common.errors import ConfigError
 from labelgen.grid import IGNORE, GridSpec
 
 # config.json `augment` keys, in the order they are written; each is present only when its augmentation is on

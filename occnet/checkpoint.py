@@ -4,7 +4,7 @@ torch.save does not checksum what it writes and torch.load reads a flipped bit i
 as a wrong weight, so each checkpoint carries `digest`, a sha256 over its model state (names,
 dtypes, shapes, bytes). `load_checkpoint` refuses a file that does not load or whose weights do
 not match it (StoreError: one line naming the file). Checkpoints from before the digest load as
-they are. Temporaries are labelgen.atomic's (`.last.pt.tmp-PID-HEX`), so a rerun removes the ones
+they are. Temporaries are labelgen.common.atomic's (`.last.pt.tmp-PID-HEX`), so a rerun removes the ones
 its killed predecessors left (`remove_stale`).
 """
 from __future__ import annotations
@@ -14,8 +14,8 @@ from pathlib import Path
 
 import torch
 
-from labelgen.atomic import atomic_file, remove_stale_temporaries
-from labelgen.errors import StoreError
+from labelgen.common.atomic import atomic_file, remove_stale_temporaries
+from labelgen.common.errors import StoreError
 
 
 def state_digest(state: dict) -> str:

@@ -24,7 +24,7 @@ import torch
 import zarr
 from torch.utils.data import IterableDataset, get_worker_info
 
-from labelgen.errors import DataError
+from labelgen.common.errors import DataError
 from labelgen.grid import CLASS_NAMES, IGNORE, GridSpec
 from labelgen.store import SPLITS
 from labelgen.store import open_store as open_complete_store

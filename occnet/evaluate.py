@@ -17,9 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import remove_stale_temporaries, write_text
-from labelgen.verify import sha256_file
-from labelgen.errors import ConfigError, DataError, OccError
+from labelgen.common.atomic import remove_stale_temporaries, write_text
+from labelgen.common.hashing import sha256_file
+from labelgen.common.errors import ConfigError, DataError, OccError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from occnet import baselines as B
 from occnet import metrics
@@ -117,7 +117,7 @@ def _check_free(path: Path, overwrite: bool):
 
 
 def write_json_atomic(path: Path, obj: dict) -> Path:
-    """obj as indented JSON (NaN -> null) at path, written atomically (labelgen.atomic); first removes
+    """obj as indented JSON (NaN -> null) at path, written atomically (labelgen.common.atomic); first removes
     what killed earlier writers of this path left."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

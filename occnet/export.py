@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import temp_path, write_bytes
-from labelgen.errors import ConfigError, StoreError
+from labelgen.common.atomic import temp_path, write_bytes
+from labelgen.common.errors import ConfigError, StoreError
 from labelgen.grid import GridSpec
 from occnet.predict import ONNX_FORMAT, OnnxBackend, TorchBackend
 

@@ -15,7 +15,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from labelgen.atomic import atomic_file  # noqa: E402
+from labelgen.common.atomic import atomic_file  # noqa: E402
 from labelgen.grid import IGNORE, LABEL_COLORS  # noqa: E402
 from occnet.data import decode_codes, open_store, read_frames  # noqa: E402
 

@@ -50,7 +50,7 @@ class MapParams:
     res: float = 0.2
 
     def __post_init__(self):
-        from labelgen.errors import ConfigError
+        from labelgen.common.errors import ConfigError
         if not (0.0 < self.p_min < self.p_miss < 0.5 < self.p_hit < self.p_max < 1.0):
             raise ConfigError(f"p_hit {self.p_hit}, p_miss {self.p_miss}, p_min {self.p_min}, p_max {self.p_max}: "
                               f"expected 0 < p_min < p_miss < 0.5 < p_hit < p_max < 1", param="p_hit", value=self.p_hit)
@@ -226,8 +226,8 @@ def render_png(cls: np.ndarray, path: Path, title: str | None = None) -> Path:
     """A map's classes -> PNG in the report's colours (occupied white, free black, unobserved light gray),
     global x to the right, y up."""
     import cv2
-    from labelgen.atomic import write_bytes
-    from labelgen.show import class_rgb
+    from labelgen.common.atomic import write_bytes
+    from labelgen.common.colors import class_rgb
     img = class_rgb(cls.T[::-1])  # rows = y descending, cols = x
     ok, buf = cv2.imencode(".png", img[..., ::-1])
     if not ok:
@@ -266,8 +266,8 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
     (log-odds float32, class uint8, the map grid) and .png; with `evaluate` (a dataset store) also the
     reference map and out/map_eval.json (per model: IoU over the cells the reference observes)."""
     import time
-    from labelgen.atomic import write_json
-    from labelgen.errors import ConfigError, StoreError
+    from labelgen.common.atomic import write_json
+    from labelgen.common.errors import ConfigError, StoreError
     from occnet.predict import open_pred, scene_slices
     out = Path(out)
     bad = [m for m in models if m not in SENSOR_MODELS]
@@ -348,7 +348,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
 
 
 def _save_map(stem: Path, m: Mapper, scene: str, model: str) -> None:
-    from labelgen.atomic import atomic_file
+    from labelgen.common.atomic import atomic_file
     cls = m.classes()
     with atomic_file(stem.with_suffix(".npz")) as f:
         np.savez_compressed(f, logodds=m.lo, classes=cls, grid=np.array(list(m.mgrid.params()[:3]), np.float64),

@@ -24,15 +24,15 @@ from typing import Callable
 import numpy as np
 
 from labelgen import __version__
-from labelgen.atomic import (atomic_file, remove_stale_temporaries, remove_stale_temporaries_in, replace_dir,
+from labelgen.common.atomic import (atomic_file, remove_stale_temporaries, remove_stale_temporaries_in, replace_dir,
                              write_json)
 from labelgen.build import BuildConfig, read_radar_scene, resolve_scenes, window_input
-from labelgen.verify import sha256_file
-from labelgen.errors import ConfigError, DataError, StoreError
+from labelgen.common.hashing import sha256_file
+from labelgen.common.errors import ConfigError, DataError, StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from labelgen.nuscenes_io import NuScenesIndex
 from labelgen.radar_input import RadarParams, target_indices
-from labelgen.locks import output_lock
+from labelgen.common.locks import output_lock
 from labelgen.store import (REBUILD_BY_KIND, check_manifest, create_array, finish_store, open_group, read_array,
                             token_bytes)
 

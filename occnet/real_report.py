@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import refuse_existing, write_text
+from labelgen.common.atomic import refuse_existing, write_text
 from labelgen.grid import CLASS_NAMES
 from labelgen.store_stats import band_fractions
 from labelgen.store import open_store, read_array

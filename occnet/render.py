@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import temp_path
+from labelgen.common.atomic import temp_path
 from labelgen.grid import RADAR_CHANNELS, GridSpec
-from labelgen.show import class_rgb
+from labelgen.common.colors import class_rgb
 from labelgen.store import read_array
 
 RADAR_RGB = ((255, 80, 80), (80, 200, 80), (80, 140, 255), (240, 200, 60), (200, 90, 230))  # one per channel
@@ -53,7 +53,7 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
                  half_m: float = 60.0, max_frames: int | None = None, overwrite: bool = False,
                  progress=None) -> dict:
     """Write the video of `scene` of the prediction store `pred` to `out` (.mp4, or .gif when no encoder)."""
-    from labelgen.errors import ConfigError, StoreError
+    from labelgen.common.errors import ConfigError, StoreError
     from occnet.mapping import Mapper, MapParams, map_grid, time_order
     from occnet.predict import open_pred, scene_slices
     from labelgen.geometry import invert_transform

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.atomic import refuse_existing, write_text
-from labelgen.errors import DataError
+from labelgen.common.atomic import refuse_existing, write_text
+from labelgen.common.errors import DataError
 from labelgen.grid import N_CLASSES
 from labelgen.store import SPLITS
 from occnet.data import class_counts, open_store, split_indices

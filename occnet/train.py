@@ -30,10 +30,10 @@ import torch.nn.functional as F
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from labelgen.atomic import remove_stale_temporaries, write_text
-from labelgen.errors import ConfigError, DataError, OccError
+from labelgen.common.atomic import remove_stale_temporaries, write_text
+from labelgen.common.errors import ConfigError, DataError, OccError
 from labelgen.grid import IGNORE, N_CLASSES, GridSpec
-from labelgen.verify import sha256_file
+from labelgen.common.hashing import sha256_file
 from occnet import distributed as D
 from occnet import metrics
 from occnet.augment import augment_config
@@ -156,7 +156,7 @@ def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
 
 
 def save_atomic(obj, path: Path):
-    """torch.save through labelgen.atomic with the digest of its weights (occnet.checkpoint), so
+    """torch.save through labelgen.common.atomic with the digest of its weights (occnet.checkpoint), so
     path is always a whole checkpoint and a damaged one is refused on load."""
     save_checkpoint(obj, path)
 
@@ -503,7 +503,7 @@ def _fit(r: _Run, loss_fn, train_ds, train_dl, val_dl) -> dict:
             _save_epoch(r, last, improved)
             done = epoch + 1
             r.console.print(_summary_line(last, r.cfg.epochs, improved))
-    except KeyboardInterrupt:  # labelgen.atomic removed any half-written checkpoint
+    except KeyboardInterrupt:  # labelgen.common.atomic removed any half-written checkpoint
         interrupted = True
         r.console.print(f"[yellow]interrupted in epoch {epoch + 1}; " + (
             f"{out / 'last.pt'} holds epoch {done}; continue with --resume[/]" if done else "no epoch completed[/]"))

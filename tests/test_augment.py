@@ -25,9 +25,9 @@ from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import SMALL  # noqa: E402
 from test_train_guards import cli_train, one_line  # noqa: E402
 
-from labelgen.errors import ConfigError  # noqa: E402
+from labelgen.common.errors import ConfigError  # noqa: E402
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, GridSpec  # noqa: E402
-from labelgen.verify import sha256_file  # noqa: E402
+from labelgen.common.hashing import sha256_file  # noqa: E402
 from occnet import augment as A  # noqa: E402
 from occnet.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
 from occnet.data import FrameStream, split_indices  # noqa: E402

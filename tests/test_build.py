@@ -23,7 +23,7 @@ import pytest
 import zarr
 
 from labelgen.build import BuildConfig, assign_split, build_dataset, validate_config
-from labelgen.errors import ConfigError
+from labelgen.common.errors import ConfigError
 from labelgen.grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS
 from labelgen.lidar_gt import LabelParams, aggregate_scene, label_frame
 from labelgen.nuscenes_io import DataError, NuScenesIndex, read_radar
@@ -559,7 +559,7 @@ def test_bad_sweeps_mode():
 
 
 def test_read_array_names_store_and_array_of_a_damaged_chunk(tmp_path):
-    from labelgen.errors import StoreError
+    from labelgen.common.errors import StoreError
     from labelgen.store import read_array
     g = zarr.open_group(str(tmp_path / "s.zarr"), mode="w", zarr_format=3)
     g.create_array("labels", shape=(8, 4), chunks=(4, 4), dtype="uint8", fill_value=0)[:] = np.arange(32).reshape(8, 4)

@@ -242,7 +242,7 @@ def test_results_of_a_rebuilt_store_are_not_reused(tmp_path):
 
 
 def test_run_checks_every_argument_before_any_work(store, tmp_path):
-    from labelgen.errors import ConfigError
+    from labelgen.common.errors import ConfigError
     res = tmp_path / "res"
     with pytest.raises(ConfigError, match="nothing to evaluate"):
         E.run(store, [], results_dir=res)

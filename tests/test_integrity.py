@@ -18,7 +18,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import NET, SMALL, env, leftovers, occ, user_error  # noqa: E402,F401
 
-from labelgen.errors import StoreError  # noqa: E402
+from labelgen.common.errors import StoreError  # noqa: E402
 from labelgen.store import SCHEMA_VERSION, chunk_file, open_store  # noqa: E402
 from labelgen.verify import verify_store  # noqa: E402
 

@@ -16,7 +16,7 @@ import pytest
 import zarr
 
 from labelgen.build import BuildConfig, build_dataset
-from labelgen.errors import StoreError
+from labelgen.common.errors import StoreError
 from labelgen.grid import FREE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
 from labelgen.raytrace import raytrace
 from labelgen.store import open_store
@@ -145,7 +145,7 @@ def test_predict_resumes_after_kill_9(world, tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert not out.exists()
-    from labelgen.locks import lock_path
+    from labelgen.common.locks import lock_path
     assert lock_path(out).read_text().startswith(f"{proc.pid} ")  # the killed run's lock, left behind
     res = subprocess.run(args, cwd=REPO, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
@@ -375,7 +375,7 @@ def test_predict_rerun_removes_its_killed_runs_temporaries(world, lock_env, tmp_
     """Temporaries of dead writers go (a half-staged scene, a half-written run record, a half-moved old
     store); a live writer's, another output's and plain files stay. A dead pid's lock file is taken over."""
     from test_reliability import _plant, dead_pid, stop
-    from labelgen.locks import lock_path
+    from labelgen.common.locks import lock_path
     out = tmp_path / "p.zarr"
     staging = tmp_path / "p.zarr.partial" / "scenes"
     live = subprocess.Popen(["sleep", "60"])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from labelgen.grid import DEFAULT_GRID, GridSpec
-from labelgen.errors import ConfigError
+from labelgen.common.errors import ConfigError
 from labelgen.geometry import invert_transform, yaw_transform as T
 from labelgen.nuscenes_io import RADAR_COL, RADAR_FIELDS, Sweep
 from labelgen.radar_input import (STATIC_DYNPROP, RadarParams, WindowPoints, input_grids, keep_mask, rasterize,

@@ -10,7 +10,7 @@ import pytest
 from fake_store import make_fake_store
 from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, UNOBSERVED
 from labelgen.store_stats import band_fractions, bands, coverage_rows
-from labelgen.errors import StoreError
+from labelgen.common.errors import StoreError
 from labelgen.store import open_store
 
 

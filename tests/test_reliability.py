@@ -1,6 +1,6 @@
 """Writer locks, stale temporaries and a full disk, with real processes.
 
-Locks: a helper process holds the lock of an output (labelgen.locks, as the commands do) and the
+Locks: a helper process holds the lock of an output (labelgen.common.locks, as the commands do) and the
 real command into that output must exit 2 naming the helper's pid; two real `occ synth` into one
 folder at once; a lock left by a SIGKILLed holder is taken over. Stale temporaries: each
 command's rerun removes the temporaries of its own killed runs (pid gone) and nothing else (a
@@ -26,7 +26,7 @@ from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import NET, SMALL, occ, user_error  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
-HOLD = ("import sys, time\nfrom labelgen.locks import output_lock\n"
+HOLD = ("import sys, time\nfrom labelgen.common.locks import output_lock\n"
         "with output_lock(sys.argv[1]):\n    print('held', flush=True)\n    time.sleep(120)\n")
 
 
@@ -90,7 +90,7 @@ def test_second_writer_into_the_same_output_exits_2(env, fake, tmp_path, cmd):
 
 
 def test_two_real_synths_at_once(env, tmp_path):
-    from labelgen.locks import lock_path
+    from labelgen.common.locks import lock_path
     out = tmp_path / "synth"
     args = [sys.executable, "-m", "cli", "synth", "--out", str(out), "--scenes", "2", "--duration", "2"]
     first = subprocess.Popen(args, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
@@ -111,7 +111,7 @@ def test_two_real_synths_at_once(env, tmp_path):
 
 
 def test_lock_of_a_killed_process_is_taken_over(env, tmp_path):
-    from labelgen.locks import lock_path, output_lock
+    from labelgen.common.locks import lock_path, output_lock
     out = tmp_path / "synth"
     h = holder(env, out)
     h.send_signal(signal.SIGKILL)
@@ -127,7 +127,7 @@ def test_lock_of_a_killed_process_is_taken_over(env, tmp_path):
 
 
 def test_lock_released_after_an_error(env, tmp_path):
-    from labelgen.locks import LockedError, lock_path, output_lock
+    from labelgen.common.locks import LockedError, lock_path, output_lock
     out = tmp_path / "x"
     with pytest.raises(RuntimeError):
         with output_lock(out):

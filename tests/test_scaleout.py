@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 from fake_store import make_fake_store  # noqa: E402
 
 from labelgen.build import BuildConfig, build_dataset  # noqa: E402
-from labelgen.errors import ConfigError, DataError  # noqa: E402
+from labelgen.common.errors import ConfigError, DataError  # noqa: E402
 from labelgen.synth import write_synth  # noqa: E402
 from occnet.data import FrameStream, make_loader  # noqa: E402
 from occnet.train import train  # noqa: E402

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from labelgen.errors import ConfigError
+from labelgen.common.errors import ConfigError
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_radar
 from labelgen.synth import (K_HEDGE, K_WALL, RADAR_MAX_POINTS, _box_row, build_world, compare_stats,

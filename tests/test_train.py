@@ -12,7 +12,7 @@ from rich.console import Console
 sys.path.insert(0, str(Path(__file__).parent))
 from fake_store import make_fake_store  # noqa: E402
 
-from labelgen.errors import ConfigError  # noqa: E402
+from labelgen.common.errors import ConfigError  # noqa: E402
 from labelgen.nuscenes_io import DataError  # noqa: E402
 from occnet import train as train_mod  # noqa: E402
 from occnet.data import FrameStream, class_counts, make_loader, split_indices  # noqa: E402

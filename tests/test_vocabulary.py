@@ -88,7 +88,7 @@ def test_old_spelling_fails_naming_the_new_flag(command, old, new):
 
 
 def test_parse_models():
-    from labelgen.errors import ConfigError
+    from labelgen.common.errors import ConfigError
     from occnet.evaluate import MODELS, parse_models
     from occnet.mapping import SENSOR_MODELS
     assert parse_models("all") == list(MODELS) == ["delta", "gaussian", "raytrace", "net"]

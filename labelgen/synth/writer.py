@@ -21,8 +21,8 @@ from typing import Callable
 
 import numpy as np
 
-from ..atomic import atomic_dir, remove_stale_temporaries
-from ..errors import ConfigError, DataError
+from ..common.atomic import atomic_dir, remove_stale_temporaries
+from ..common.errors import ConfigError, DataError
 from ..geometry import make_transform, quat_z, yaw_of_rot
 from ..grid import RADAR_CHANNELS
 from .lidar import LIDAR_AZ_STEPS, LIDAR_HZ, simulate_lidar
