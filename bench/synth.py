@@ -34,7 +34,7 @@ import numpy as np
 from labelgen.geometry import make_transform
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.synth import cast, lidar, radar, writer
-from labelgen.synth.cast import _INF, _ray_box
+from labelgen.synth.cast import INF, ray_box
 from labelgen.synth.world import build_world, dynamic_state, ego_state, is_stationary_scene, scene_type
 
 
@@ -55,7 +55,7 @@ def _bin_boxes_prev(ox, oy, boxes, rmax, nbins):
             lo[i], hi[i] = 0, nbins - 1
             continue
         a0 = math.atan2(cy - oy, cx - ox)
-        dmin, dmax = _INF, -_INF
+        dmin, dmax = INF, -INF
         for sx in (-1.0, 1.0):
             for sy in (-1.0, 1.0):
                 px = cx + sx * hl * c - sy * hw * s
@@ -110,7 +110,7 @@ def cast_rays_prev(origin, dirs, max_range, boxes, ground, nbins):
         b = int(math.floor(a / bw)) % nbins
         for q in range(start[b], start[b + 1]):
             i = idx[q]
-            t, f = _ray_box(ox, oy, oz, dx, dy, dz, boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3],
+            t, f = ray_box(ox, oy, oz, dx, dy, dz, boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3],
                             boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7])
             if t < best:
                 best, bi, bf = t, i, f

@@ -109,7 +109,8 @@ def exclusion_reason(scene: Scene, cfg: BuildConfig) -> str | None:
     return None
 
 
-def _read_radar_scene(scene: Scene) -> dict:
+def read_radar_scene(scene: Scene) -> dict:
+    """Sweep token -> (N, 18) raw clusters of every radar sweep of the scene (lidar is never read)."""
     raw = {}
     for ch in RADAR_CHANNELS:
         for sw in scene.sweeps.get(ch, []):
@@ -120,7 +121,7 @@ def _read_radar_scene(scene: Scene) -> dict:
     return raw
 
 
-def _window(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
+def window_sweeps(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
     """(age, channel, sweep, points) of target sweep t's window, oldest first."""
     own = scene.sweeps[RADAR_CHANNELS[ch_idx]]
     lo = max(0, t - cfg.k_max + 1)
@@ -146,13 +147,8 @@ def window_input(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict)
 
     raw: sweep token -> (N, 18) clusters of every radar sweep the window may take (`read_radar_scene`).
     """
-    wp = window_points(_window(scene, ch_idx, t, cfg, raw), scene.sweeps[RADAR_CHANNELS[ch_idx]][t], cfg.radar)
+    wp = window_points(window_sweeps(scene, ch_idx, t, cfg, raw), scene.sweeps[RADAR_CHANNELS[ch_idx]][t], cfg.radar)
     return wp, input_grids(wp, list(cfg.frames), cfg.grid)
-
-
-def read_radar_scene(scene: Scene) -> dict:
-    """Sweep token -> (N, 18) raw clusters of every radar sweep of the scene (lidar is never read)."""
-    return _read_radar_scene(scene)
 
 
 def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
@@ -165,7 +161,7 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     agg = aggregate_scene(scene, cfg.labels)
     if agg.n_points == 0 or agg.hull is None:
         return {"excluded": "no usable lidar returns"}
-    raw = _read_radar_scene(scene)
+    raw = read_radar_scene(scene)
     fov = fov_mask(cfg.grid, cfg.labels)
     labels, inputs, channel, tokens, stamps, poses, offsets = [], {k: [] for k in cfg.frames}, [], [], [], [], [0]
     pts = {f: [] for f in POINT_FIELDS}

@@ -62,7 +62,7 @@ def render_scene_labels(dataroot, version, scene_name, out, n_frames: int = 4, k
     """Ground truth of a few target frames per radar of one scene, radar points of the last k sweeps in red.
     An existing `out` is replaced only with `overwrite`."""
     refuse_existing(out, overwrite)
-    from .build import BuildConfig, _read_radar_scene, _window
+    from .build import BuildConfig, read_radar_scene, window_sweeps
     from .lidar_gt import LabelParams, aggregate_scene, label_frame
     from .nuscenes_io import DataError, NuScenesIndex
     from .radar_input import window_points
@@ -71,7 +71,7 @@ def render_scene_labels(dataroot, version, scene_name, out, n_frames: int = 4, k
     name = scene_name or index.scene_names[0]
     scene = index.scene(name)
     agg = aggregate_scene(scene, LabelParams())
-    raw = _read_radar_scene(scene)
+    raw = read_radar_scene(scene)
     cfg = BuildConfig(frames=(k,))
     rows = []
     for ch_idx, ch in enumerate(RADAR_CHANNELS):
@@ -82,7 +82,7 @@ def render_scene_labels(dataroot, version, scene_name, out, n_frames: int = 4, k
         panels = []
         for t in picks:
             lab = label_frame(agg, own[t].sensor_to_global, cfg.labels, grid)
-            wp = window_points(_window(scene, ch_idx, int(t), cfg, raw), own[t], cfg.radar)
+            wp = window_points(window_sweeps(scene, ch_idx, int(t), cfg, raw), own[t], cfg.radar)
             panels.append(caption(overlay_points(label_image(lab), wp.xy, grid), f"{ch} #{t}"))
         rows.append(hstack_panels(panels))
     if not rows:

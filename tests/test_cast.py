@@ -5,7 +5,7 @@ import math
 import numba as nb
 import numpy as np
 
-from labelgen.synth.cast import FACE_GROUND, GROUND, MISS, _ray_box, cast_rays
+from labelgen.synth.cast import FACE_GROUND, GROUND, MISS, ray_box, cast_rays
 
 
 @nb.njit
@@ -17,7 +17,7 @@ def _brute(origin, dirs, max_range, boxes, ground):
         if ground and dirs[j, 2] < -1e-9 and -origin[2] / dirs[j, 2] < best:
             best, bi, bf = -origin[2] / dirs[j, 2], GROUND, FACE_GROUND
         for i in range(boxes.shape[0]):  # every box, in index order: the first of equal hits stays
-            t, f = _ray_box(origin[0], origin[1], origin[2], dirs[j, 0], dirs[j, 1], dirs[j, 2], boxes[i, 0],
+            t, f = ray_box(origin[0], origin[1], origin[2], dirs[j, 0], dirs[j, 1], dirs[j, 2], boxes[i, 0],
                             boxes[i, 1], boxes[i, 2], boxes[i, 3], boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7])
             if t < best:
                 best, bi, bf = t, i, f

@@ -235,7 +235,7 @@ def test_keyframes_window_holds_only_keyframes_warped_by_their_poses():
     index east of it, so each warped tag says which sweep it came from.
     A keyframes-only K = 3 window of the last keyframe must hold exactly keyframes 36, 42, 48 (ages
     2, 1, 0), and every point must sit where the target pose puts it (computed here by hand)."""
-    from labelgen.build import BuildConfig, _window
+    from labelgen.build import BuildConfig, window_sweeps
     from labelgen.nuscenes_io import Scene
 
     sx, sy, syaw = 3.4, 0.6, math.radians(20)  # RADAR_TO_EGO
@@ -255,7 +255,7 @@ def test_keyframes_window_holds_only_keyframes_warped_by_their_poses():
     assert target_indices(len(kf.sweeps["RADAR_FRONT"]), 3, 1) == [2, 3, 4, 5, 6, 7, 8]
 
     cfg = BuildConfig(frames=(1, 3), stride=1, sweeps="keyframes")
-    window = _window(kf, 0, 8, cfg, raw)
+    window = window_sweeps(kf, 0, 8, cfg, raw)
     assert [(age, sw.token) for age, _, sw, _ in window] == [(2, "r36"), (1, "r42"), (0, "r48")]
     assert all(sw.is_key_frame for _, _, sw, _ in window)
 
@@ -277,4 +277,4 @@ def test_keyframes_window_holds_only_keyframes_warped_by_their_poses():
     assert np.array_equal(grids[3], rasterize(exp)) and np.array_equal(grids[1], rasterize(exp[4:]))
     assert len({tuple(c) for c in np.array(DEFAULT_GRID.to_cells(exp[0::2].astype(np.float64))[:2]).T}) == 1
     # the same target in the all-sweeps chain (index 48) has sweeps 46, 47, 48: not keyframes
-    assert [sw.token for _, _, sw, _ in _window(scene, 0, 48, cfg, raw)] == ["r46", "r47", "r48"]
+    assert [sw.token for _, _, sw, _ in window_sweeps(scene, 0, 48, cfg, raw)] == ["r46", "r47", "r48"]

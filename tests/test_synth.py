@@ -12,7 +12,7 @@ import pytest
 from labelgen.common.errors import ConfigError
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_radar
-from labelgen.synth import (K_HEDGE, K_WALL, RADAR_MAX_POINTS, _box_row, build_world, compare_stats,
+from labelgen.synth import (K_HEDGE, K_WALL, RADAR_MAX_POINTS, box_row, build_world, compare_stats,
                             is_stationary_scene, simulate_lidar, simulate_radar, synth_stats, write_synth)
 
 from realdata import REAL, devkit_chain  # noqa: E402
@@ -175,10 +175,10 @@ def test_stats_within_factor_two_of_real(tmp_path):
 
 def _street_wall(with_hedge: bool, at: float = 20.0):
     """A wall `at` m ahead across the radar's view (30 m wide); optionally a hedge at 10 m."""
-    rows = [_box_row(at, 0.0, 0.0, 3.0, 0.3, 30.0, 0.0)]
+    rows = [box_row(at, 0.0, 0.0, 3.0, 0.3, 30.0, 0.0)]
     kinds = [K_WALL]
     if with_hedge:
-        rows.append(_box_row(10.0, 0.0, 0.0, 1.5, 1.0, 30.0, 0.0))
+        rows.append(box_row(10.0, 0.0, 0.0, 1.5, 1.0, 30.0, 0.0))
         kinds.append(K_HEDGE)
     boxes = np.asarray(rows, np.float64)
     s2g = np.eye(4)
@@ -397,7 +397,7 @@ def test_cabin_glass_moves_only_cabin_side_returns_into_the_car():
     from labelgen.synth.cast import cast_rays
     from labelgen.synth.lidar import _through_glass
     from labelgen.synth.world import K_CAR, K_WALL as WALL
-    box = np.array([_box_row(10.0, 0.0, 0.0, 1.5, 4.5, 1.8, 0.0)])
+    box = np.array([box_row(10.0, 0.0, 0.0, 1.5, 4.5, 1.8, 0.0)])
     origin = np.array([0.0, 0.0, 1.3])
     dirs = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0], [10.0, 0.0, -0.9]])
     dirs[2] /= np.linalg.norm(dirs[2])      # hits the front face at 0.60 m: below the beltline

@@ -8,8 +8,8 @@ geometry, so occlusion is consistent. Nothing in labelgen's pipeline or occnet i
 from .lidar import simulate_lidar
 from .radar import RADAR_MAX_POINTS, RADAR_TRANSPARENT, simulate_radar
 from .stats import compare_dataroots, compare_stats, synth_stats
-from .world import K_HEDGE, K_WALL, _box_row, build_world, is_stationary_scene
+from .world import K_HEDGE, K_WALL, box_row, build_world, is_stationary_scene
 from .writer import write_pcd, write_synth
 
-__all__ = ["K_HEDGE", "K_WALL", "RADAR_MAX_POINTS", "RADAR_TRANSPARENT", "_box_row", "build_world", "compare_dataroots", "compare_stats",
+__all__ = ["K_HEDGE", "K_WALL", "RADAR_MAX_POINTS", "RADAR_TRANSPARENT", "box_row", "build_world", "compare_dataroots", "compare_stats",
            "is_stationary_scene", "simulate_lidar", "simulate_radar", "synth_stats", "write_pcd", "write_synth"]

@@ -22,7 +22,7 @@ MISS = -2     # hit code: the ray reached its maximum range
 GROUND = -1   # hit code: the ray hit the plane z = 0
 FACE_X, FACE_Y, FACE_Z, FACE_GROUND = 0, 1, 2, 3  # which surface was hit (box-local axis)
 
-_INF = 1e30
+INF = 1e30  # the distance of a miss: beyond any range
 
 
 @nb.njit(cache=True, inline="always")
@@ -46,7 +46,7 @@ def _box_interval(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
     """The ray's distance interval [tmin, tmax] (m) inside one box and the slab it entered through
     (0 x, 1 y, 2 z); ok False when the ray's line misses the box."""
     rx, ry = ox - cx, oy - cy
-    tmin, tmax, face = -_INF, _INF, -1
+    tmin, tmax, face = -INF, INF, -1
     ok, tmin, tmax, face = _slab(c * rx + s * ry, c * dx + s * dy, -hl, hl, tmin, tmax, face, 0)  # along the heading
     if not ok:
         return False, tmin, tmax, face
@@ -58,14 +58,14 @@ def _box_interval(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
 
 
 @nb.njit(cache=True, inline="always")
-def _ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
+def ray_box(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s):
     """Entry distance of a ray into one box and the slab (0 x, 1 y, 2 z) it entered through.
 
     Returns (inf, -1) on a miss or when the origin is inside the box (a sensor never is).
     """
     ok, tmin, _, face = _box_interval(ox, oy, oz, dx, dy, dz, cx, cy, z0, z1, hl, hw, c, s)
     if not ok or tmin <= 0.0:
-        return _INF, -1
+        return INF, -1
     return tmin, face
 
 
@@ -119,7 +119,7 @@ def _bin_boxes(ox, oy, boxes, rmax, nbins):
             lo[i], hi[i] = 0, nbins - 1
             continue
         a0 = math.atan2(cy - oy, cx - ox)
-        dmin, dmax = _INF, -_INF
+        dmin, dmax = INF, -INF
         for sx in (-1.0, 1.0):
             for sy in (-1.0, 1.0):
                 px = cx + sx * hl * c - sy * hw * s
@@ -181,7 +181,7 @@ def cast_rays(origin, dirs, max_range, boxes, ground, nbins):
             i = idx[q]
             if near[i] > best:  # this box and all after it in the bin are farther than the hit so far
                 break
-            t, f = _ray_box(ox, oy, oz, dx, dy, dz, boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3],
+            t, f = ray_box(ox, oy, oz, dx, dy, dz, boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3],
                             boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7])
             # the nearest hit, and of equal ones the lowest box index (the order-free rule)
             if t < best or (t == best and bi >= 0 and i < bi):

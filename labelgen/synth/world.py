@@ -173,7 +173,8 @@ class World:
     mover_arrays: dict | None = None   # movers as arrays, built on first use
 
 
-def _box_row(x, y, z0, z1, length, width, yaw) -> list[float]:
+def box_row(x, y, z0, z1, length, width, yaw) -> list[float]:
+    """One row of a box array (labelgen.synth.cast BOX_COLS): centre x, y, z range, half length and width, cos and sin of yaw."""
     return [x, y, z0, z1, length / 2.0, width / 2.0, math.cos(yaw), math.sin(yaw)]
 
 
@@ -221,7 +222,7 @@ class _Street:
 
     def add(self, s, d, z0, z1, length, width, kind, yaw_off=0.0) -> int:
         x, y, h = self.road.at(s, d)
-        self.boxes.append(_box_row(float(x), float(y), z0, z1, length, width, float(h) + yaw_off))
+        self.boxes.append(box_row(float(x), float(y), z0, z1, length, width, float(h) + yaw_off))
         self.kinds.append(kind)
         return len(self.boxes) - 1
 
@@ -235,7 +236,7 @@ class _Street:
     def add_xy(self, x, y, z0, z1, length, width, kind, yaw=0.0) -> int:
         """A box placed in the lot frame (enclosed lots: metres, x along the aisles) -> global."""
         gx, gy = self.to_global(x, y)
-        self.boxes.append(_box_row(float(gx), float(gy), z0, z1, length, width, self.frame[4] + yaw))
+        self.boxes.append(box_row(float(gx), float(gy), z0, z1, length, width, self.frame[4] + yaw))
         self.kinds.append(kind)
         return len(self.boxes) - 1
 
