@@ -132,8 +132,9 @@ transfer: setup $(KF_STORE)/zarr.json
 	$(PY) bench/transfer.py --synth $(KF_STORE) --real $(REAL_STORE) --k $(TRANSFER_K) --epochs $(REAL_EPOCHS) --ism-results $(REAL_OUT) --out $(REAL_OUT)/transfer
 
 # bench/transfer.py is `make transfer` (it needs make real's stores and trains 5 nets)
+# benches run as modules (python -m bench.NAME): those that write a fake store import tests/fake_store.py
 bench: setup
-	@for f in $(filter-out bench/transfer.py,$(wildcard bench/*.py)); do echo "== $$f"; $(PY) $$f || exit 1; done
+	@for f in $(filter-out bench/transfer.py,$(wildcard bench/*.py)); do echo "== $$f"; $(PY) -m bench.$$(basename $$f .py) || exit 1; done
 
 clean:
 	rm -rf data/synth data/*.zarr model.onnx data/*.partial runs runs-kf results results-kf results-real .numba_cache .pytest_cache

@@ -1,6 +1,6 @@
 """Frames per second of each classical baseline (Delta ISM, Gaussian ISM, ray trace), one run.
 
-Default: a fake store (occnet.fake_store) of --n-frames frames with --clutter extra returns per
+Run as `python -m bench.baselines`. Default: a fake store (tests/fake_store.py) of --n-frames frames with --clutter extra returns per
 sweep (30 gives ~40 returns a sweep, ~800 a 20-sweep window, about a dynamic-filtered nuScenes
 radar); or --store a real one. Timed over all frames of the store with fixed ISM parameters
 (prediction only, numba kernels compiled/loaded before timing); the val grid search is timed
@@ -19,7 +19,7 @@ import numpy as np
 from occnet import baselines as B
 from occnet.data import open_store, read_frames, split_indices
 from occnet.evaluate import SIGMA_GRID, fit_ism, ism_predict
-from occnet.fake_store import make_fake_store
+from tests.fake_store import make_fake_store
 
 
 def main(argv=None):

@@ -1,8 +1,8 @@
 """CPU training throughput of the default occupancy net vs the data loader alone, on one store.
 
-    python bench/train.py [--store data/store.zarr] [--k 20] [--batch-size 16] [--steps 20]
+    python -m bench.train [--store data/store.zarr] [--k 20] [--batch-size 16] [--steps 20]
 
-Without --store a fake store (occnet.fake_store, 640 frames in 64-frame chunks) is written to
+Without --store a fake store (tests/fake_store.py, 640 frames in 64-frame chunks) is written to
 a temporary folder. The loader must outrun training by >= 5x so it never bounds an epoch; the
 last line printed is `loader samples/s / train samples/s: X.XX`.
 """
@@ -17,7 +17,7 @@ import torch
 
 from occnet.config import DEFAULT_LR
 from occnet.data import FrameStream, make_loader
-from occnet.fake_store import make_fake_store
+from tests.fake_store import make_fake_store
 from occnet.model import PRESETS, UNet
 from occnet.train import make_loss, make_optimizer, make_scaler, train_step
 

@@ -1,6 +1,6 @@
 """CPU training throughput by memory layout and by how the 2 cores are used, all in one run.
 
-    .venv/bin/python bench/train_layout.py [--store data/store.zarr] [--k 20] [--steps 12] [--rounds 2]
+    .venv/bin/python -m bench.train_layout [--store data/store.zarr] [--k 20] [--steps 12] [--rounds 2]
 
 Configurations (each a train_step loop of the default net, lovasz+ce, batch 16, on the same
 preloaded batches of the store's train split; a fake store when --store is not given):
@@ -78,7 +78,7 @@ def main():
     with tempfile.TemporaryDirectory() as tmp:
         store = a.store
         if store is None:
-            from occnet.fake_store import make_fake_store
+            from tests.fake_store import make_fake_store
             store = make_fake_store(Path(tmp) / "store.zarr", n_frames=640, frames=(1, a.frames))
         print(f"store {store}  K={a.frames}  {a.steps} steps of batch 16 per process  torch threads {n_cores}  "
               f"load average {os.getloadavg()[0]:.2f}")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import io
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,6 @@ import torch
 import zarr
 from rich.console import Console
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import SMALL  # noqa: E402
 from test_train_guards import cli_train, one_line  # noqa: E402
@@ -139,8 +137,8 @@ def test_clutter_lands_in_the_field_of_view_at_the_rate():
 # ---------------------------------------------------------------- the training stream
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
-    return make_fake_store(tmp_path_factory.mktemp("aug") / "s.zarr", n_frames=40, frames=(1, 20), grid=SMALL, chunk=8)
+def store(fake_store):
+    return fake_store("s.zarr", n_frames=40, frames=(1, 20), grid=SMALL, chunk=8)
 
 
 def reference_stream(store, frames, seed, epoch, buffer_chunks=4):

@@ -573,13 +573,12 @@ def test_read_array_names_store_and_array_of_a_damaged_chunk(tmp_path):
         read_array(g, "labels", (slice(None), 9))
 
 
-def test_parse_scenes(tmp_path):
+def test_parse_scenes(fake_store):
     from labelgen.build import parse_scenes
-    from occnet.fake_store import make_fake_store
     assert parse_scenes(None) is None and parse_scenes("") is None
     assert parse_scenes("3") == 3
     assert parse_scenes(" scene-1, scene-2,") == ["scene-1", "scene-2"]
-    store = make_fake_store(tmp_path / "s.zarr", n_frames=40, frames=(20,))
+    store = fake_store(n_frames=40, frames=(20,))
     test = zarr.open_group(str(store), mode="r").attrs["split"]["test"]
     assert test and parse_scenes("3", store=store) == test  # the store's split wins over a count
     with pytest.raises(ConfigError, match="split 'dev': expected train, val or test") as e:

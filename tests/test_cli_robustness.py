@@ -26,8 +26,6 @@ import pytest
 import zarr
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from fake_store import make_fake_store  # noqa: E402
 from labelgen.grid import GridSpec  # noqa: E402
@@ -123,9 +121,9 @@ def corrupt(link: Path, data: bytes) -> None:
 # ---------------------------------------------------------------- fixtures (module scope: built once)
 
 @pytest.fixture(scope="module")
-def fake(tmp_path_factory) -> Path:
+def fake(fake_store) -> Path:
     """40 frames (24 train / 8 val / 8 test), K 1 and 20, small grid."""
-    return make_fake_store(tmp_path_factory.mktemp("fake") / "fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
+    return fake_store("fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
 
 
 @pytest.fixture(scope="module")

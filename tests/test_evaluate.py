@@ -10,7 +10,6 @@ import pytest
 import zarr
 from rich.console import Console
 
-sys.path.insert(0, str(Path(__file__).parent))
 from fake_store import make_fake_store  # noqa: E402
 
 from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec  # noqa: E402
@@ -25,9 +24,9 @@ G4 = GridSpec(x_min=0.0, x_max=86.0, y_min=-21.5, y_max=21.5, res=21.5)
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
+def store(fake_store):
     # 40 frames, scenes of 8: 3 train, 1 val, 1 test scene
-    return make_fake_store(tmp_path_factory.mktemp("s") / "store.zarr", n_frames=40, chunk=16, seed=1)
+    return fake_store("store.zarr", n_frames=40, chunk=16, seed=1)
 
 
 def test_score_matches_hand_computed_confusion():

@@ -33,7 +33,6 @@ import pytest
 import zarr
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
 
 VERSION = "v1.0-synth"
 SEED = 15

@@ -7,14 +7,12 @@ short, one flipped bit (same size: only the checksum can tell), and a schema-1 s
 from __future__ import annotations
 
 import shutil
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zarr
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import NET, SMALL, env, leftovers, occ, user_error  # noqa: E402,F401
 
@@ -24,8 +22,8 @@ from labelgen.verify import verify_store  # noqa: E402
 
 
 @pytest.fixture(scope="module")
-def fake(tmp_path_factory) -> Path:
-    return make_fake_store(tmp_path_factory.mktemp("fake") / "fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL,
+def fake(fake_store) -> Path:
+    return fake_store("fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL,
                            chunk=16)
 
 

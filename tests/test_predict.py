@@ -24,7 +24,6 @@ from occnet.mapping import MapParams, Mapper, build_maps, map_grid, map_iou
 from occnet.predict import PRED_SCHEMA_VERSION, open_pred, predict
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # test_reliability's lock and temporary helpers
 VERSION = "v1.0-synth"
 K = 3
 

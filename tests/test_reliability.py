@@ -21,7 +21,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import NET, SMALL, occ, user_error  # noqa: E402
 
@@ -46,8 +45,8 @@ def tiny_root(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def fake(tmp_path_factory) -> Path:
-    return make_fake_store(tmp_path_factory.mktemp("fake") / "fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
+def fake(fake_store) -> Path:
+    return fake_store("fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
 
 
 def holder(env, path: Path) -> subprocess.Popen:

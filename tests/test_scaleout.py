@@ -23,7 +23,6 @@ import torch
 import zarr
 from rich.console import Console
 
-sys.path.insert(0, str(Path(__file__).parent))
 from fake_store import make_fake_store  # noqa: E402
 
 from labelgen.build import BuildConfig, build_dataset  # noqa: E402
@@ -166,11 +165,11 @@ TRAIN = dict(frames=20, epochs=2, batch_size=8, lr=0.05, loss="ce", width=4, dep
 
 
 @pytest.fixture(scope="module")
-def fake(tmp_path_factory):
+def fake(fake_store):
     # 64 frames in chunks of 16; 48 train frames (6 global batches of 8), 8 val. Every frame has the
     # same ignore wedge, so CE's mean over valid cells is a mean over frames: per-rank halves average
     # to the global batch's loss exactly.
-    return make_fake_store(tmp_path_factory.mktemp("fake") / "store.zarr", n_frames=64, chunk=16)
+    return fake_store("store.zarr", n_frames=64, chunk=16)
 
 
 @pytest.mark.parametrize("world,batch,workers", [(2, 8, 0), (3, 6, 0), (5, 5, 0), (2, 4, 2)])

@@ -1,6 +1,5 @@
 import io
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -9,7 +8,6 @@ import torch
 import zarr
 from rich.console import Console
 
-sys.path.insert(0, str(Path(__file__).parent))
 from fake_store import make_fake_store  # noqa: E402
 
 from labelgen.common.errors import ConfigError  # noqa: E402
@@ -28,15 +26,15 @@ def quiet():
 
 
 @pytest.fixture(scope="module")
-def store(tmp_path_factory):
+def store(fake_store):
     # 4 chunks of 16 frames, scenes of 8: train/val/test all present
-    return make_fake_store(tmp_path_factory.mktemp("s") / "store.zarr", n_frames=64, chunk=16)
+    return fake_store("store.zarr", n_frames=64, chunk=16)
 
 
 @pytest.fixture(scope="module")
-def repeat_store(tmp_path_factory):
+def repeat_store(fake_store):
     # 3 worlds repeated: val frames are copies of train frames
-    return make_fake_store(tmp_path_factory.mktemp("r") / "store.zarr", n_frames=80, chunk=16, n_worlds=3)
+    return fake_store("store.zarr", n_frames=80, chunk=16, n_worlds=3)
 
 
 def test_fake_store_follows_schema(store):

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
 from fake_store import make_fake_store  # noqa: E402
 from test_cli_robustness import NET, SMALL, env, occ, user_error  # noqa: E402,F401
 
@@ -27,8 +26,8 @@ ARGS = ["--epochs", "2", *NET]  # 24 train frames, batch 2: 12 steps an epoch
 
 
 @pytest.fixture(scope="module")
-def fake(tmp_path_factory) -> Path:
-    return make_fake_store(tmp_path_factory.mktemp("fake") / "fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
+def fake(fake_store) -> Path:
+    return fake_store("fake.zarr", n_frames=40, frames=(1, 20), grid=SMALL)
 
 
 def cli_train(*args):
