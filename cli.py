@@ -394,13 +394,7 @@ def inspect(store: Path = typer.Option(DEFAULT_STORE, help="A store written by b
 @user_errors(interrupted="interrupted; nothing was written")
 def verify(store: Path = typer.Option(DEFAULT_STORE, help="A store written by build-dataset, or a prediction store written by predict.")):
     """Read every chunk of a store and check its checksum and the manifest: exit 0 if sound, 1 naming each damaged chunk."""
-    from labelgen.store import store_kind
-    from labelgen.verify import verify_store
-    opener, rebuild = None, "rebuild it with `occ build-dataset --overwrite`"
-    if store_kind(store) is not None:  # a store with a `kind`: a prediction store (imports no torch)
-        from occnet.predict import PRED_KIND, open_pred
-        if store_kind(store) == PRED_KIND:
-            opener, rebuild = open_pred, "rewrite it with `occ predict --overwrite`"
+    from occnet.predict import verify_any
     prog = _progress()
     task = prog.add_task("chunks", total=None, info="")
 
@@ -409,7 +403,7 @@ def verify(store: Path = typer.Option(DEFAULT_STORE, help="A store written by bu
             prog.start()
         prog.update(task, total=total, completed=done)
     with _bar(prog):
-        r = verify_store(store, progress=progress, **({"opener": opener} if opener else {}))
+        r, rebuild = verify_any(store, progress=progress)
     for line in r["problems"]:
         console.print(f"[red]damaged:[/red] {escape(line)}", highlight=False, soft_wrap=True)
     if r["problems"]:
@@ -490,7 +484,8 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
         kw["depth"] = depth
     if coords is not None:
         kw["coords"] = coords
-    out = out or Path(f"runs/k{k}")
+    from occnet.config import run_dir
+    out = out or run_dir(k)
     # under torchrun only rank 0 writes the run folder, so only it holds the lock
     with output_lock(out, "the run folder") if os.environ.get("RANK", "0") == "0" else contextlib.nullcontext():
         summary = run(store, frames=k, out=out, **kw)

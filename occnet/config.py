@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from labelgen.grid import CLASS_NAMES
 
@@ -17,6 +18,13 @@ MOMENTUM = 0.9
 DEFAULT_LR = 0.05       # SGD learning rate (paper)
 DEFAULT_BATCH = 16
 HFLIP_P = 0.5           # horizontal-flip augmentation probability (occnet.data.FrameStream)
+
+
+def run_dir(k: int, runs="runs") -> Path:
+    """The run folder training at K writes by default, and where evaluation finds that net: runs/k{K}."""
+    return Path(runs) / f"k{int(k)}"
+
+
 _OMIT_WHEN_NONE = ("init", "ddp", "class_weights", "class_weights_method", "threads", "channels_last")
 
 

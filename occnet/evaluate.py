@@ -23,6 +23,7 @@ from labelgen.common.errors import ConfigError, DataError, OccError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from occnet import baselines as B
 from occnet import metrics
+from occnet.config import run_dir
 from labelgen.store import read_array
 from occnet.data import frame_runs, encode_codes, open_store, read_frames, split_indices, store_identity
 from occnet.figures import plot_frames_curve
@@ -428,8 +429,8 @@ def frames_sweep(store, ks: list[int], checkpoints: dict[int, Path] | None = Non
 
 
 def run_checkpoint(runs, k: int) -> Path:
-    """The checkpoint `occ train --k K` writes by default: runs/k{K}/best.pt."""
-    return Path(runs) / f"k{int(k)}" / "best.pt"
+    """The best checkpoint of the run at K: runs/k{K}/best.pt (occnet.config.run_dir)."""
+    return run_dir(k, runs) / "best.pt"
 
 
 def run(store, models=(), k: int = 20, ks=(), checkpoint=None, runs=Path("runs"), results_dir=Path("results"),

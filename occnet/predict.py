@@ -424,3 +424,13 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     g = open_pred(out)
     return {"path": str(out), "frames": int(g.attrs["n_frames"]), "scenes": len(names), "K": backend.frames,
             "backend": backend.name, "seconds": time.time() - t0}
+
+
+def verify_any(path, progress=None) -> tuple[dict, str]:
+    """labelgen.verify.verify_store of a dataset store, or of a prediction store (told by its
+    `kind`), and how to rewrite it if damaged."""
+    from labelgen.store import store_kind
+    from labelgen.verify import verify_store
+    if store_kind(path) == PRED_KIND:
+        return verify_store(path, progress=progress, opener=open_pred), "rewrite it with `occ predict --overwrite`"
+    return verify_store(path, progress=progress), "rebuild it with `occ build-dataset --overwrite`"
