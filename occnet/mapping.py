@@ -363,7 +363,7 @@ def report_section(results_dir) -> list[str]:
     L = ["## Map mIoU by sensor model", ""]
     f = results_dir / "maps" / "map_eval.json"
     if not f.exists():
-        return L + ["Not run (no `maps/map_eval.json`; run `occ map --evaluate STORE`).", ""]
+        return L + ["Not run (no `maps/map_eval.json`; run `occ map --store STORE`).", ""]
     ev = json.loads(f.read_text())
     p = ev["params"]
     fmt = (lambda v: "—" if v is None else f"{v:.3f}")

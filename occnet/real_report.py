@@ -126,7 +126,7 @@ def write_real_report(results_dir, store, ks, synth_results=None, out: Path | No
                 tot = cm[i].sum()
                 L.append(f"| {c} | " + " | ".join(f"{v / tot:.3f}" if tot else "-" for v in cm[i]) + f" | {int(tot)} |")
             L.append("")
-    if (results_dir / "maps" / "map_eval.json").exists():  # `occ map --evaluate` ran on this scene (make real)
+    if (results_dir / "maps" / "map_eval.json").exists():  # `occ map --store` ran on this scene (make real)
         from occnet.mapping import report_section as map_report_section
         L += map_report_section(results_dir)
     fr = band_fractions(read_array(g, "labels"), grid)

@@ -70,7 +70,7 @@ def test_real_report_from_measured_results(tmp_path):
     assert "K=3 (0.2 s)" in text and "Not answerable" in text
     assert "**Ray trace, K=1 (0.1 s)**" in text and "| true \\ predicted | free | occupied | unobserved | cells |" in text
     assert "| Delta ISM | - | - |" in text  # a missing result is shown as missing, never filled in
-    assert "Map mIoU by sensor model" not in text  # no `occ map --evaluate` ran: no map section
+    assert "Map mIoU by sensor model" not in text  # no `occ map --store` ran: no map section
     (res / "maps").mkdir()
     (res / "maps" / "map_eval.json").write_text(json.dumps({
         "K": 3, "scenes": ["fake"], "params": {"p_hit": 0.7, "p_miss": 0.4, "p_min": 0.12, "p_max": 0.97, "res": 0.2},
