@@ -111,3 +111,11 @@ def test_report_overwrites_only_with_overwrite(tmp_path):
     assert (tmp_path / "REPORT.md").read_text() == before
     res = CliRunner().invoke(cli.app, ["report", "--out", str(tmp_path), "--overwrite"])
     assert res.exit_code == 0, res.output
+
+
+def test_help_texts_mention_only_vocabulary_flags():
+    """A help text that names a flag (its own or another command's) names one of the table."""
+    for command in [None, *COMMANDS]:
+        out = CliRunner().invoke(cli.app, [command, "--help"] if command else ["--help"]).output
+        named = {f for f in re.findall(r"--[a-z][a-z0-9-]*", out) if not f.startswith("--no-")}
+        assert named <= set(cli.VOCABULARY) | {"--help"}, (command, sorted(named - set(cli.VOCABULARY)))
