@@ -421,7 +421,7 @@ def test_resume_after_kill(multi, tmp_path):
     spy.write_text(SPY)
     log = tmp_path / "spy.json"
     res = subprocess.run([sys.executable, str(spy), *map(str, cmd)], cwd=REPO, capture_output=True, text=True,
-                         timeout=120, env={**os.environ, "SPY_OUT": str(log)})
+                         timeout=120, env={**os.environ, "SPY_OUT": str(log), "PYTHONPATH": str(REPO)})  # this checkout
     assert res.returncode == 0, res.stderr[-3000:]
     rec = json.loads(log.read_text())
     done_idx = {int(n.split(".")[0]) for n in staged}
