@@ -210,7 +210,8 @@ def _free_port() -> int:
 
 def test_ddp_two_processes_match_single_process(fake, tmp_path):
     one = train(fake, out=tmp_path / "one", console=quiet(), **TRAIN)
-    args = [f"--{k.replace('_', '-')}={v}" for k, v in TRAIN.items()]
+    flag = {"frames": "k"}  # train()'s parameter -> its CLI flag, where they differ
+    args = [f"--{flag.get(k, k).replace('_', '-')}={v}" for k, v in TRAIN.items()]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     p = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2",
                         "--master_addr", "127.0.0.1", "--master_port", str(_free_port()),
