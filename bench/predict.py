@@ -40,7 +40,7 @@ def make_checkpoint(path: Path, frames: int, width: int, depth: int) -> Path:
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, default=None, help="a trained checkpoint (default: random default U-Net)")
-    ap.add_argument("--k", dest="frames", type=int, default=20, help="K of the random net")
+    ap.add_argument("--k", dest="frames", metavar="K", type=int, default=20, help="K of the random net")
     ap.add_argument("--width", type=int, default=8)
     ap.add_argument("--depth", type=int, default=4)
     ap.add_argument("--scenes", type=int, default=1)

@@ -56,7 +56,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--scenes", type=int, default=6)
     ap.add_argument("--duration", type=float, default=8.0)
-    ap.add_argument("--ks", dest="frames", default="1,5,10,20")
+    ap.add_argument("--ks", dest="frames", metavar="KS", default="1,5,10,20")
     ap.add_argument("--json", type=Path, help="also write the numbers here")
     a = ap.parse_args()
     from distributed import Client, LocalCluster

@@ -59,19 +59,19 @@ def train_rate(store, frames, batch_size, steps, width, depth, workers) -> float
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", type=Path)
-    ap.add_argument("--k", dest="frames", type=int, default=20)
+    ap.add_argument("--k", dest="frames", metavar="K", type=int, default=20)
     ap.add_argument("--batch-size", type=int, default=16)
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--width", type=int, default=PRESETS["small"]["width"])
     ap.add_argument("--depth", type=int, default=PRESETS["small"]["depth"])
-    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--loader-workers", dest="workers", type=int, default=0, help="DataLoader worker processes")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         store = a.store
         if store is None:
             store = make_fake_store(Path(tmp) / "store.zarr", n_frames=640, frames=(1, a.frames))
         print(f"store {store}  K={a.frames}  batch {a.batch_size}  model width {a.width} depth {a.depth}  "
-              f"torch threads {torch.get_num_threads()}  workers {a.workers}")
+              f"torch threads {torch.get_num_threads()}  loader workers {a.workers}")
         tr = train_rate(store, a.frames, a.batch_size, a.steps, a.width, a.depth, a.workers)
         print(f"train samples/s: {tr:.1f}")
         ld = loader_rate(store, a.frames, a.batch_size, a.workers)

@@ -69,7 +69,7 @@ def rate(store, frames, steps, procs, threads, channels_last) -> float:
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--store", type=Path)
-    ap.add_argument("--k", dest="frames", type=int, default=20)
+    ap.add_argument("--k", dest="frames", metavar="K", type=int, default=20)
     ap.add_argument("--steps", type=int, default=12)
     ap.add_argument("--rounds", type=int, default=2)
     a = ap.parse_args()

@@ -142,7 +142,7 @@ def main(argv=None):
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--synth", type=Path, default=Path("data/synth-kf.zarr"), help="synthetic keyframe store (make real's)")
     ap.add_argument("--real", type=Path, default=Path("data/real.zarr"), help="real store (all frames test, make real's)")
-    ap.add_argument("--k", dest="frames", type=int, default=3, help="K keyframes (default 3: 1.5 s, the paper's span)")
+    ap.add_argument("--k", dest="frames", metavar="K", type=int, default=3, help="K keyframes (default 3: 1.5 s, the paper's span)")
     ap.add_argument("--epochs", type=int, default=6, help="epochs per net (default 6, as make real)")
     ap.add_argument("--ism-results", type=Path, default=Path("results-real"),
                     help="occ eval results of the ISMs on the real store, shown as the bar to beat")
@@ -151,7 +151,7 @@ def main(argv=None):
                     help="comma-separated subset of none,dropout,clutter,pose,chosen (none is always run)")
     ap.add_argument("--device", default="auto")
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--loader-workers", dest="workers", type=int, default=0, help="DataLoader worker processes")
     ap.add_argument("--overwrite", action="store_true", help="retrain runs that a previous call finished")
     ap.add_argument("--quiet", action="store_true", help="no per-epoch training output")
     a = ap.parse_args(argv)
