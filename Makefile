@@ -22,7 +22,7 @@ RESULTS := results
 TIMES   := $(RESULTS)/timings.jsonl
 REAL    := ../shared/nuscenes-real
 
-.PHONY: setup test all bench clean real transfer train eval report predict maps render export
+.PHONY: setup test all bench clean real transfer train eval report predict maps render export results
 
 setup: $(STAMP)
 
@@ -91,10 +91,9 @@ all: setup report
 # make real within its 20 min. Never chosen on the real scene.
 REAL_KS     ?= 1,3,5,10
 REAL_EPOCHS ?= 6
-# No training augmentation: make transfer (2026-12-16, K = 3) found input dropout 0.26 best on the
-# synthetic val split (0.5040 against 0.4956; three unaugmented seeds span 0.4956-0.4979), but at K = 1
-# a seed-1 net trained with it never learned the occupied class in 6 epochs (synthetic val 0.413
-# against 0.479 without), so it is not applied across K (README, make transfer). Opt in: REAL_AUG=...
+# No training augmentation: make transfer finds input dropout best on the synthetic val split at K = 3,
+# but at K = 1 a net trained with it can fail to learn the occupied class in 6 epochs (CHANGELOG.md),
+# so none is applied across K. Opt in: REAL_AUG="--aug-dropout 0.26".
 REAL_AUG    ?=
 KF_STRIDE   ?= 2
 KF_STORE    := data/synth-kf.zarr
@@ -132,8 +131,15 @@ transfer: setup $(KF_STORE)/zarr.json
 	$(PY) bench/transfer.py --synth $(KF_STORE) --real $(REAL_STORE) --frames $(TRANSFER_K) --epochs $(REAL_EPOCHS) --ism-results $(REAL_OUT) --out $(REAL_OUT)/transfer
 
 # bench/transfer.py is `make transfer` (it needs make real's stores and trains 5 nets)
+# each bench's output is also kept in results/bench/NAME.txt, for make results
 bench: setup
-	@for f in $(filter-out bench/transfer.py,$(wildcard bench/*.py)); do echo "== $$f"; $(PY) $$f || exit 1; done
+	@mkdir -p $(RESULTS)/bench; for f in $(filter-out bench/transfer.py,$(wildcard bench/*.py)); do echo "== $$f"; \
+	  $(PY) $$f > $(RESULTS)/bench/.$$(basename $$f .py).tmp || exit 1; cat $(RESULTS)/bench/.$$(basename $$f .py).tmp; \
+	  mv $(RESULTS)/bench/.$$(basename $$f .py).tmp $(RESULTS)/bench/$$(basename $$f .py).txt; done
+
+# RESULTS.md from what make all, make real, make transfer and make bench wrote (never typed by hand)
+results: setup
+	$(PY) scripts/results.py RESULTS.md
 
 clean:
 	rm -rf data/synth data/*.zarr model.onnx data/*.partial runs runs-kf results results-kf results-real .numba_cache .pytest_cache

@@ -619,9 +619,8 @@ def _green_belt(st: _Street, a: tuple, b: tuple, out: tuple, density: float, dep
 # ground): in the quadrant where the slope is, 0.2 m at 4-8 m from the path, 0.6 m at 8-12, 1.2 m at
 # 12-16 and 1.7 m at 16-20 m (a grade of about 0.13; 0.19 at the 75th percentile), then 7-10 m beyond
 # 24 m (the crest and the crowns of its trees). All round the lot, only 10.7 % of the lidar's cells
-# 24-80 m from the path show ground at the path's level; in the flat lots of the world before (17 lots,
-# seeds 0-2) the median was 50 %, with half the sides rising 34 %, with every side rising 13 % (p25-p75
-# 9-20 %; 15 %, 9-24 %, over the 25 lots of seeds 0-2 in the final mix of scene types).
+# 24-80 m from the path show ground at the path's level; flat lots give a median of 50 % (17 lots,
+# seeds 0-2), lots rising on every side 15 % (p25-p75 9-24 %, 25 lots of seeds 0-2).
 # So every side of a lot rises (beyond a gate: behind its access road, where the buildings stand): from
 # TERRAIN_START m out at a grade from TERRAIN_GRADE to a crest TERRAIN_HEIGHT m up (ranges that hold the
 # measured 0.13 and 7-10 m), then flat for TERRAIN_DEPTH m. Laid as treads (boxes of kind K_TERRAIN)
