@@ -141,7 +141,9 @@ def read_pcd_structured(path) -> np.ndarray:
 
 
 def read_radar(path) -> np.ndarray:
-    """RADAR `.pcd` -> (N, 18) float32 in RADAR_FIELDS order (sensor frame, m and m/s), unfiltered."""
+    """RADAR `.pcd` -> (N, 18) float32 in RADAR_FIELDS order (sensor frame, m and m/s), unfiltered.
+
+    An empty sweep (a NaN in the first record, as nuScenes writes it; or POINTS 0) gives (0, 18)."""
     rec = read_pcd_structured(path)
     missing = [f for f in RADAR_FIELDS if f not in (rec.dtype.names or ())]
     if missing:
@@ -151,8 +153,20 @@ def read_radar(path) -> np.ndarray:
         if rec.dtype[f].shape:  # a COUNT > 1 field: one column per field is what the devkit reads
             raise DataError(f"{os.fspath(path)}: radar PCD field {f} has COUNT {rec.dtype[f].shape[0]}, expected 1")
         out[:, i] = rec[f]
+    if is_empty_sweep(rec):
+        return out[:0]
     _check_ranges(path, "radar", out, _RADAR_RANGES)
     return out
+
+
+def is_empty_sweep(rec: np.ndarray) -> bool:
+    """True when a radar PCD's records say "no cluster in this sweep": nuScenes writes such a sweep
+    as one record whose float fields are NaN, and the devkit (RadarPointCloud.from_file) reads a NaN
+    in any field of the first record as zero points. A NaN in any later record stays damage."""
+    if rec.shape[0] == 0:
+        return False
+    first = rec[0]
+    return any(rec.dtype[f].kind == "f" and bool(np.isnan(first[f]).any()) for f in rec.dtype.names)
 
 
 def radar_quality_mask(points: np.ndarray, invalid_states=(0,), ambig_states=(3,), dynprop_states=tuple(range(7))):

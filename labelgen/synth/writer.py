@@ -96,8 +96,21 @@ def _token(seed: int, scene: int, kind: str, index: int) -> str:
     return hashlib.blake2b(f"{seed}/{scene}/{kind}/{index}".encode(), digest_size=16).hexdigest()
 
 
+def empty_sweep_record() -> np.ndarray:
+    """The one record nuScenes writes for a radar sweep without clusters: float fields NaN, integers 0
+    (the devkit reads a NaN in the first record as zero points; it refuses WIDTH 0)."""
+    rec = np.zeros(1, PCD_DTYPE)
+    for f in PCD_DTYPE.names:
+        if PCD_DTYPE[f].kind == "f":
+            rec[f] = np.nan
+    return rec
+
+
 def write_pcd(path, rec: np.ndarray) -> None:
-    """Binary PCD v0.7 with the 18 nuScenes radar fields, header and trailing padding as in the real files."""
+    """Binary PCD v0.7 with the 18 nuScenes radar fields, header and trailing padding as in the real files.
+    No records (an empty sweep) is written as nuScenes writes it: `empty_sweep_record`, WIDTH = POINTS = 1."""
+    if len(rec) == 0:
+        rec = empty_sweep_record()
     n = len(rec)
     header = ("# .PCD v0.7 - Point Cloud Data file format\nVERSION 0.7\n"
               "FIELDS " + " ".join(f for f, _ in PCD_FIELDS) + "\n"
