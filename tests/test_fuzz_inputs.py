@@ -114,8 +114,9 @@ def with_records(blob: bytes, rec: np.ndarray) -> bytes:
     return set_header(b, "WIDTH", str(len(rec))) + rec.tobytes()
 
 
-def first_nonempty_radar(root: Path, rng) -> Path:
-    files = [f for f in sensor_files(root, "radar") if int(header_value(f.read_bytes(), "POINTS")[0]) > 0]
+def first_nonempty_radar(root: Path, rng, min_points: int = 1) -> Path:
+    files = [f for f in sensor_files(root, "radar") if int(header_value(f.read_bytes(), "POINTS")[0]) >= min_points
+             and not np.isnan(radar_records(f.read_bytes())["x"][:1]).any()]
     return files[int(rng.integers(len(files)))]
 
 
@@ -220,10 +221,11 @@ def _data_kind(kind):
 
 def _radar_value(field, value):
     def m(root, rng):
-        f = first_nonempty_radar(root, rng)
+        f = first_nonempty_radar(root, rng, min_points=2)
         blob = f.read_bytes()
         rec = radar_records(blob)
-        rec[field][int(rng.integers(len(rec)))] = value
+        # not the first record: a NaN there is nuScenes' empty sweep (see _radar_empty_nan)
+        rec[field][int(rng.integers(1, len(rec)))] = value
         return replace(f, with_records(blob, rec))
     return m
 
@@ -232,6 +234,17 @@ def _radar_empty(root, rng):
     f = first_nonempty_radar(root, rng)
     blob = f.read_bytes()
     return replace(f, with_records(blob, radar_records(blob)[:0]))
+
+
+def _radar_empty_nan(root, rng):
+    """An empty sweep as nuScenes writes it: one record, its float fields NaN (the devkit reads 0 points)."""
+    f = first_nonempty_radar(root, rng)
+    blob = f.read_bytes()
+    rec = radar_records(blob)[:1].copy()
+    for name in rec.dtype.names:
+        if rec.dtype[name].kind == "f":
+            rec[name] = np.nan
+    return replace(f, with_records(blob, rec) + bytes(3726))
 
 
 def _radar_trailing(root, rng):
@@ -513,6 +526,7 @@ def make_cases() -> list[Case]:
     # a radar channel without any sweep
     for ch in RADARS:
         add("radar-channel-without-sweeps", _no_radar(ch), 1, expect=f"no_channel:{ch}", tag=f"-{ch}")
+    add("radar-empty-sweep", _radar_empty_nan, 4, expect="built", tag="-nan-record")  # last: earlier cases keep their seeds
     return c
 
 

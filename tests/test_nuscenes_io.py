@@ -61,28 +61,118 @@ def nusc():
 
 # ---------------------------------------------------------------- sensor files vs the devkit
 
+# ---------------------------------------------------------------- the differential test: occ's readers vs the devkit's
+# Every radar and lidar file of the real scene, of a one-scene synthetic world, and constructed cases:
+# occ's reader returns exactly the devkit's points (filters disabled), same order, same float32
+# values; radar_quality_mask keeps exactly what the devkit's default filters keep.
+
+def _radar_records(n: int, rng) -> np.ndarray:
+    """n ARS408 clusters with every field drawn over its documented codes (all 18 invalid states,
+    8 dyn_props, 5 ambig states), so the devkit's filters and ours are both exercised."""
+    from labelgen.synth.radar import PCD_DTYPE
+    rec = np.zeros(n, PCD_DTYPE)
+    for f in ("x", "y", "z", "rcs", "vx", "vy", "vx_comp", "vy_comp"):
+        rec[f] = rng.uniform(-60, 60, n).astype(np.float32)
+    rec["id"] = np.arange(n)
+    for f, hi in (("dyn_prop", 8), ("ambig_state", 5), ("invalid_state", 18), ("pdh0", 8), ("x_rms", 32),
+                  ("y_rms", 32), ("vx_rms", 32), ("vy_rms", 32), ("is_quality_valid", 2)):
+        rec[f] = rng.integers(0, hi, n)
+    return rec
+
+
+def _pcd(path: Path, rec, trailing: bool = True) -> Path:
+    from labelgen.synth.writer import RADAR_PCD_PADDING, write_pcd
+    write_pcd(path, rec)
+    if not trailing:
+        path.write_bytes(path.read_bytes()[:-RADAR_PCD_PADDING])
+    return path
+
+
+@pytest.fixture(scope="module")
+def constructed(tmp_path_factory):
+    """The constructed radar cases the devkit reads: name -> path."""
+    from labelgen.synth import RADAR_MAX_POINTS
+    d = tmp_path_factory.mktemp("constructed")
+    rng = np.random.default_rng(22)
+    return {"empty-sweep-nan-record": _pcd(d / "empty.pcd", _radar_records(0, rng)),
+            "one-point": _pcd(d / "one.pcd", _radar_records(1, rng)),
+            "most-clusters": _pcd(d / "most.pcd", _radar_records(RADAR_MAX_POINTS, rng)),
+            "nan-record-all-fields": _pcd(d / "nan_all.pcd", _nan_all(rng))}
+
+
+def _nan_all(rng):
+    rec = _radar_records(3, rng)
+    rec["vx"][0] = np.nan  # a NaN in any field of the first record (here one the pipeline never reads) empties it
+    return rec
+
+
+@pytest.fixture(scope="module")
+def synth61(tmp_path_factory):
+    """The one-scene synthetic world of `occ synth --scenes 1 --seed 61` (20 s; 6 of its sweeps are empty)."""
+    from labelgen.synth import write_synth
+    return write_synth(tmp_path_factory.mktemp("s61") / "root", scenes=1, seed=61)
+
+
+def _sensor_files(root: Path, kind: str) -> list[Path]:
+    pattern = "RADAR_*/*.pcd" if kind == "radar" else "LIDAR_TOP/*.pcd.bin"
+    return sorted(root.glob(f"samples/{pattern}")) + sorted(root.glob(f"sweeps/{pattern}"))
+
+
+def _radar_cases(which, synth61, constructed) -> list[Path]:
+    return {"real": RADAR_FILES, "synth": _sensor_files(synth61, "radar") if which == "synth" else [],
+            "constructed": list(constructed.values())}[which]
+
+
 def test_real_scene_has_files():
     assert len(RADAR_FILES) == 41 * 5
     assert len(LIDAR_FILES) == 41
 
 
-def test_read_radar_equals_devkit_unfiltered(devkit_unfiltered):
-    for p in RADAR_FILES:
+def test_synthetic_world_files(synth61):
+    """What the differential test covers of the synthetic world, and that its empty sweeps are nuScenes' kind."""
+    from labelgen.synth.writer import RADAR_PCD_PADDING
+    radar, lidar = _sensor_files(synth61, "radar"), _sensor_files(synth61, "lidar")
+    assert (len(radar), len(lidar)) == (1306, 401)
+    empty = [p for p in radar if len(read_radar(p)) == 0]
+    assert len(empty) == 6
+    for p in empty:
+        blob = p.read_bytes()
+        assert b"\nWIDTH 1\n" in blob and b"\nPOINTS 1\n" in blob and blob.endswith(bytes(RADAR_PCD_PADDING))
+        assert np.isnan(read_pcd_structured(p)["x"][0])
+    assert all(p.read_bytes().endswith(bytes(RADAR_PCD_PADDING)) for p in radar)
+
+
+@pytest.mark.parametrize("which", ["real", "synth", "constructed"])
+def test_read_radar_equals_devkit_unfiltered(which, devkit_unfiltered, synth61, constructed, request):
+    files = _radar_cases(which, synth61, constructed)
+    n_empty = 0
+    for p in files:
         ours = read_radar(p)
         ref = RadarPointCloud.from_file(str(p)).points.T
         assert ours.dtype == np.float32 and ours.shape == ref.shape, p
-        assert np.array_equal(ours.astype(np.float64), ref), p
+        # same order, same float32 values: the devkit's float64 holds each float32 exactly
+        assert np.array_equal(ours, ref.astype(np.float32)) and np.array_equal(ours.astype(np.float64), ref), p
+        n_empty += len(ours) == 0
+    assert n_empty == {"real": 0, "synth": 6, "constructed": 2}[which]
 
 
-def test_radar_quality_mask_equals_devkit_default_filters(devkit_default_filters):
-    n_dropped = 0
-    for p in RADAR_FILES:
+def test_constructed_cases_are_what_they_say(constructed):
+    from labelgen.synth import RADAR_MAX_POINTS
+    assert [len(read_pcd_structured(constructed[k])) for k in constructed] == [1, 1, RADAR_MAX_POINTS, 3]
+    assert [len(read_radar(constructed[k])) for k in constructed] == [0, 1, RADAR_MAX_POINTS, 0]
+
+
+@pytest.mark.parametrize("which", ["real", "synth", "constructed"])
+def test_radar_quality_mask_equals_devkit_default_filters(which, devkit_default_filters, synth61, constructed):
+    n_dropped = n_kept = 0
+    for p in _radar_cases(which, synth61, constructed):
         ours = read_radar(p)
         keep = radar_quality_mask(ours)
         ref = RadarPointCloud.from_file(str(p)).points.T
-        assert np.array_equal(ours[keep].astype(np.float64), ref), p
+        assert np.array_equal(ours[keep].astype(np.float64), ref.reshape(-1, 18)), p
         n_dropped += int((~keep).sum())
-    assert n_dropped > 0  # the filters do something on this scene, so the comparison means something
+        n_kept += int(keep.sum())
+    assert n_dropped > 0 and n_kept > 0  # the filters do something here, so the comparison means something
 
 
 def test_radar_filter_fixture_restores_devkit_defaults():
@@ -92,12 +182,91 @@ def test_radar_filter_fixture_restores_devkit_defaults():
     assert list(RadarPointCloud.ambig_states) == [3]
 
 
-def test_read_lidar_equals_devkit():
-    for p in LIDAR_FILES:
+@pytest.mark.parametrize("which", ["real", "synth"])
+def test_read_lidar_equals_devkit(which, synth61):
+    files = LIDAR_FILES if which == "real" else _sensor_files(synth61, "lidar")
+    for p in files:
         ours = read_lidar(p)
         ref = LidarPointCloud.from_file(str(p)).points.T
         assert ours.dtype == np.float32 and ours.shape == (ref.shape[0], 5), p
         assert np.array_equal(ours[:, :4], ref), p
+
+
+# Files the devkit reads and occ refuses, each with the reason (the README's list). The devkit does
+# not validate values; occ reads a value no ARS408 or HDL-32E can give as damage, and one line names it.
+def _radar_later_nan(d, rng):
+    rec = _radar_records(4, rng)
+    rec["x"][2] = np.nan
+    return _pcd(d / "later_nan.pcd", rec)
+
+
+def _radar_value(field, value):
+    def make(d, rng):
+        rec = _radar_records(4, rng)
+        rec[field][1] = value
+        return _pcd(d / f"{field}.pcd", rec)
+    return make
+
+
+def _lidar(d, blob: bytes, name="l.pcd.bin"):
+    (d / name).write_bytes(blob)
+    return d / name
+
+
+def _lidar_points(rng, n=8):
+    return np.c_[rng.uniform(-30, 30, (n, 3)), rng.uniform(0, 100, n), rng.integers(0, 32, n)].astype(np.float32)
+
+
+def _lidar_value(col, value):
+    def make(d, rng):
+        pts = _lidar_points(rng)
+        pts[3, col] = value
+        return _lidar(d, pts.tobytes())
+    return make
+
+
+REFUSED_BY_OCC = {
+    # id: (reader, make(dir, rng) -> path, what occ's one line says, why occ refuses what the devkit reads)
+    "radar-nan-in-a-later-record": ("radar", _radar_later_nan, "x nan",
+                                    "only a NaN first record means an empty sweep; a NaN elsewhere is damage"),
+    "radar-inf": ("radar", _radar_value("y", np.inf), "y inf", "not a measurement"),
+    "radar-x-beyond-1000-m": ("radar", _radar_value("x", 1e6), "x 1000000.0", "beyond any ARS408 range (250 m)"),
+    "radar-rcs-beyond-64-dBsm": ("radar", _radar_value("rcs", 500.0), "rcs 500.0", "the ARS408 reports -64..63.5 dBsm"),
+    "radar-dyn-prop-not-a-code": ("radar", _radar_value("dyn_prop", 9), "dyn_prop 9.0",
+                                  "codes are 0-7 (the devkit's disabled filters drop it silently)"),
+    "lidar-empty-file": ("lidar", lambda d, rng: _lidar(d, b""), "is empty",
+                         "nuScenes has no empty lidar sweep; a 0-byte file is a truncated download"),
+    "lidar-partial-float": ("lidar", lambda d, rng: _lidar(d, _lidar_points(rng).tobytes() + b"\0\0\0"),
+                            "multiple of 20", "a cut file; the devkit's np.fromfile drops the partial float"),
+    "lidar-nan": ("lidar", _lidar_value(0, np.nan), "x nan", "not a measurement"),
+    "lidar-ring-not-an-integer": ("lidar", _lidar_value(4, 7.5), "ring 7.5", "the HDL-32E's laser index"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(REFUSED_BY_OCC))
+def test_files_the_devkit_reads_and_occ_refuses(case, tmp_path, devkit_unfiltered):
+    kind, make, says, _why = REFUSED_BY_OCC[case]
+    p = make(tmp_path, np.random.default_rng(7))
+    cls, read = (RadarPointCloud, read_radar) if kind == "radar" else (LidarPointCloud, read_lidar)
+    assert cls.from_file(str(p)).points.shape[0] in (4, 18)  # the devkit reads it
+    assert says in _raises_naming(p, read, p)
+
+
+def test_files_occ_reads_and_the_devkit_refuses(tmp_path, devkit_unfiltered):
+    """The reverse: occ is more lenient. A file without trailing bytes (the devkit asserts that bytes
+    follow the last point) and an old synthetic empty sweep (WIDTH = POINTS = 0; the devkit asserts width > 0)."""
+    rng = np.random.default_rng(8)
+    rec = _radar_records(5, rng)
+    bare = _pcd(tmp_path / "bare.pcd", rec, trailing=False)
+    with pytest.raises(AssertionError):
+        RadarPointCloud.from_file(str(bare))
+    padded = _pcd(tmp_path / "padded.pcd", rec)
+    assert np.array_equal(read_radar(bare), RadarPointCloud.from_file(str(padded)).points.T.astype(np.float32))
+    zero = tmp_path / "zero.pcd"
+    zero.write_bytes(padded.read_bytes().replace(b"WIDTH 5\n", b"WIDTH 0\n").replace(b"POINTS 5\n", b"POINTS 0\n"))
+    with pytest.raises(AssertionError):
+        RadarPointCloud.from_file(str(zero))
+    assert read_radar(zero).shape == (0, 18)
 
 
 # ---------------------------------------------------------------- tables vs the devkit

@@ -213,29 +213,6 @@ def test_wall_clusters_come_back_at_the_same_places(monkeypatch):
     assert np.abs(ys[0] - ys[1]).max() < 1e-4
 
 
-def test_devkit_reads_every_sensor_file(tmp_path):
-    """nuscenes-devkit's own readers load every radar and lidar file of a one-scene world and see
-    exactly our points; radar files carry the real files' trailing padding (the devkit asserts bytes follow)."""
-    from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
-    from labelgen.synth.writer import RADAR_PCD_PADDING
-    root = write_synth(tmp_path / "one", scenes=1, seed=3, duration=1.0)
-    n_radar = n_lidar = 0
-    for f in sorted((root / "samples").rglob("*")) + sorted((root / "sweeps").rglob("*")):
-        if f.suffix == ".pcd":
-            ours = read_radar(f)
-            theirs = RadarPointCloud.from_file(str(f), invalid_states=list(range(32)),
-                                               dynprop_states=list(range(8)), ambig_states=list(range(5))).points
-            assert theirs.shape == (18, len(ours)) and np.array_equal(theirs, ours.T), f
-            assert f.read_bytes().endswith(bytes(RADAR_PCD_PADDING))
-            n_radar += 1
-        elif f.name.endswith(".pcd.bin"):
-            ours = read_lidar(f)
-            theirs = LidarPointCloud.from_file(str(f)).points
-            assert theirs.shape == (4, len(ours)) and np.array_equal(theirs, ours[:, :4].T), f
-            n_lidar += 1
-    assert n_lidar == 21 and n_radar >= 5 * 12   # 1 s: 21 lidar sweeps at 20 Hz, ~13 radar sweeps per radar
-
-
 # ---------------------------------------------------------------- scene types and per-scene radar models
 
 def test_every_block_of_ten_scenes_holds_each_type():
