@@ -109,6 +109,17 @@ def exclusion_reason(scene: Scene, cfg: BuildConfig) -> str | None:
     return None
 
 
+def check_sweep_files(scene: Scene, channels) -> None:
+    """DataError naming the first missing file of a non-keyframe sweep (time order, `channels` in order):
+    a dataroot with keyframe blobs only keeps every sample_data row but lacks the sweeps/ files."""
+    for ch in channels:
+        for sw in scene.sweeps.get(ch, []):
+            if not sw.is_key_frame and not sw.path.is_file():
+                raise DataError(f"{sw.path}: sweep file does not exist, though sample_data {sw.token} of scene "
+                                f"{scene.name} lists it (keyframe blobs only?); pass `sweeps` keyframes",
+                                param="sweeps")
+
+
 def _read_radar_scene(scene: Scene) -> dict:
     raw = {}
     for ch in RADAR_CHANNELS:
@@ -120,15 +131,34 @@ def _read_radar_scene(scene: Scene) -> dict:
     return raw
 
 
+# us: a K-window never reaches across a longer silence of its radar. 1.5 s is the span of the largest
+# window (K = 20) at the ARS408's 13 Hz cycle (20 x 77 ms); a radar silent that long was off, and its
+# older sweeps show a street that has moved on. Three times the 2 Hz keyframe spacing, so keyframe
+# windows (gaps <= 0.53 s in scene-0916, <= 0.58 s in the synthetic world) are never cut.
+MAX_SWEEP_GAP_US = 1_500_000
+
+
+def window_start(own: list, t: int, k_max: int) -> int:
+    """Index of the oldest sweep of target t's window: k_max sweeps back, but not across a gap between
+    consecutive sweeps longer than MAX_SWEEP_GAP_US."""
+    lo = max(0, t - k_max + 1)
+    for s in range(t, lo, -1):
+        if own[s].timestamp - own[s - 1].timestamp > MAX_SWEEP_GAP_US:
+            return s
+    return lo
+
+
 def _window(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
     """(age, channel, sweep, points) of target sweep t's window, oldest first."""
     own = scene.sweeps[RADAR_CHANNELS[ch_idx]]
-    lo = max(0, t - cfg.k_max + 1)
+    lo = window_start(own, t, cfg.k_max)
     items = [(t - s, ch_idx, own[s], raw[own[s].token]) for s in range(lo, t + 1)]
     if cfg.input_radars == "all":
         stamps = np.array([own[s].timestamp for s in range(lo, t + 1)])
-        # slot a covers (ts[t-a-1], ts[t-a]]; the earliest slot starts one own period earlier
-        start = own[lo - 1].timestamp if lo > 0 else stamps[0] - (np.diff(stamps).mean() if len(stamps) > 1 else 75_000)
+        # slot a covers (ts[t-a-1], ts[t-a]]; the earliest slot starts one own period earlier (not across a gap)
+        gap = lo > 0 and own[lo].timestamp - own[lo - 1].timestamp > MAX_SWEEP_GAP_US
+        start = (own[lo - 1].timestamp if lo > 0 and not gap else
+                 stamps[0] - (np.diff(stamps).mean() if len(stamps) > 1 else 75_000))
         for other, name in enumerate(RADAR_CHANNELS):
             if other == ch_idx:
                 continue
@@ -162,6 +192,7 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     reason = exclusion_reason(scene, cfg)
     if reason:
         return {"excluded": reason}
+    check_sweep_files(scene, ("LIDAR_TOP",) + RADAR_CHANNELS)
     agg = aggregate_scene(scene, cfg.labels)
     if agg.n_points == 0 or agg.hull is None:
         return {"excluded": "no usable lidar returns"}
@@ -191,7 +222,8 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     out = {"labels": np.array(labels, np.uint8).reshape(n, H, W),
            "channel": np.array(channel, np.uint8), "token": token_bytes(tokens),
            "timestamp": np.array(stamps, np.int64), "pose": np.array(poses, np.float64).reshape(n, 4, 4),
-           "offsets": np.array(offsets, np.int64), "n_lidar_sweeps": agg.n_sweeps, "n_lidar_points": agg.n_points}
+           "offsets": np.array(offsets, np.int64), "n_lidar_sweeps": agg.n_sweeps, "n_lidar_points": agg.n_points,
+           "n_annotations": len(scene.boxes)}
     for k in cfg.frames:
         out[f"input_k{k}"] = np.array(inputs[k], np.uint8).reshape(n, H, W)
     for f, (dt, width) in POINT_FIELDS.items():
@@ -365,15 +397,20 @@ def _assemble(out: Path, partial: Path, names: list, cfg: BuildConfig, manifest:
         raise DataError(f"{dataroot}: every selected scene was excluded: {excluded}")
     split = assign_split([n for _, n in included], cfg, official_splits() if cfg.split == "official" else None)
     split_of = {n: s for s, ns in split.items() for n in ns}
-    results = []
+    results, unannotated = [], []
     for si, (i, name) in enumerate(included):
         npz = staging / f"{i:05d}.npz"
         with np.load(npz) as z:
             nf, npt = int(z["labels"].shape[0]), int(z["offsets"][-1])
+            if "n_annotations" in z.files and int(z["n_annotations"]) == 0:
+                unannotated.append(name)
         results.append({"n_frames": nf, "n_points": npt,
                         "load": (lambda npz=npz, si=si, name=name: _load_staged(npz, si, SPLITS.index(split_of[name]), cfg))})
     attrs = {"stride": cfg.window_stride, "channels": list(RADAR_CHANNELS), "scenes": [n for _, n in included],
              "split": split, "split_mode": cfg.split, "seed": cfg.seed, "excluded": excluded,
+             # scenes without annotations (v1.0-test withholds them): no moving-object box removed
+             # their lidar points, so their labels rest on the per-cell sweep count threshold alone
+             "unannotated_scenes": unannotated,
              "labelgen": cfg.labels.to_dict(), "radar_input": {**cfg.radar.to_dict(), "input_radars": cfg.input_radars},
              "build": cfg.to_dict(), "dataroot": manifest["dataroot"], "version": version,
              "package_version": __version__}

@@ -26,7 +26,7 @@ import numpy as np
 from labelgen import __version__
 from labelgen.atomic import (atomic_file, remove_stale_temporaries, remove_stale_temporaries_in, replace_dir,
                              write_json)
-from labelgen.build import BuildConfig, read_radar_scene, resolve_scenes, window_input
+from labelgen.build import BuildConfig, check_sweep_files, read_radar_scene, resolve_scenes, window_input
 from labelgen.verify import sha256_file
 from labelgen.errors import ConfigError, DataError, StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
@@ -205,6 +205,8 @@ def scene_inputs(scene, cfg: BuildConfig, stride: int = 1) -> dict:
     if cfg.sweeps == "keyframes":
         scene = scene.keyframes_only()
     check_radars(scene)
+    if cfg.sweeps == "all":
+        check_sweep_files(scene, RADAR_CHANNELS)
     raw = read_radar_scene(scene)
     k = cfg.k_max
     grids, channel, tokens, stamps, poses, offsets = [], [], [], [], [], [0]
