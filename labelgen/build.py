@@ -114,7 +114,7 @@ def check_sweep_files(scene: Scene, channels) -> None:
     a dataroot with keyframe blobs only keeps every sample_data row but lacks the sweeps/ files."""
     for ch in channels:
         for sw in scene.sweeps.get(ch, []):
-            if not sw.is_key_frame and not sw.path.is_file():
+            if not sw.is_key_frame and not sw.path.exists():  # a folder there is the reader's error
                 raise DataError(f"{sw.path}: sweep file does not exist, though sample_data {sw.token} of scene "
                                 f"{scene.name} lists it (keyframe blobs only?); pass `sweeps` keyframes",
                                 param="sweeps")
