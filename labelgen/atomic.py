@@ -39,6 +39,7 @@ def _discard(tmp: Path) -> None:
 def atomic_file(path, mode: str = "wb"):
     """Open a temporary file for writing; on success it replaces `path`, on any error it is removed."""
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)  # a writer's --out may name folders not made yet
     tmp = temp_path(path)
     try:
         with open(tmp, mode) as f:
@@ -84,7 +85,7 @@ def atomic_dir(dest):
     """A temporary folder beside `dest`; on success it replaces `dest`, on any error it is removed."""
     dest = Path(dest)
     tmp = temp_path(dest)
-    tmp.mkdir()
+    tmp.mkdir(parents=True)  # its parents are dest's: a writer's --out may name folders not made yet
     try:
         yield tmp
         replace_dir(tmp, dest)

@@ -29,7 +29,7 @@ from .locks import output_lock
 from .lidar_gt import LabelParams, aggregate_scene, fov_mask, label_frame
 from .nuscenes_io import DataError, NuScenesIndex, Scene, read_radar
 from .radar_input import RadarParams, input_grids, target_indices, window_points
-from .store import POINT_FIELDS, SPLITS, read_array, token_bytes, write_store
+from .store import POINT_FIELDS, SPLITS, open_npz, read_array, token_bytes, write_store
 
 SPLIT_MODES = ("random", "official", "test")
 INPUT_RADARS = ("self", "all")
@@ -368,7 +368,7 @@ def _assemble(out: Path, partial: Path, names: list, cfg: BuildConfig, manifest:
     results = []
     for si, (i, name) in enumerate(included):
         npz = staging / f"{i:05d}.npz"
-        with np.load(npz) as z:
+        with open_npz(npz, "rerun the build with `overwrite`") as z:
             nf, npt = int(z["labels"].shape[0]), int(z["offsets"][-1])
         results.append({"n_frames": nf, "n_points": npt,
                         "load": (lambda npz=npz, si=si, name=name: _load_staged(npz, si, SPLITS.index(split_of[name]), cfg))})
@@ -430,7 +430,7 @@ def run_on_dask(scheduler: str, jobs: list, workers: int, on_done: Callable) -> 
 
 
 def _load_staged(npz: Path, scene_idx: int, split_code: int, cfg: BuildConfig) -> dict:
-    with np.load(npz) as z:
+    with open_npz(npz, "rerun the build with `overwrite`") as z:
         n = z["labels"].shape[0]
         r = {"labels": z["labels"], "inputs": {k: z[f"input_k{k}"] for k in cfg.frames},
              "scene": np.full(n, scene_idx, np.int32), "channel": z["channel"], "token": z["token"],

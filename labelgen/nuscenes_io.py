@@ -15,6 +15,7 @@ import numpy as np
 
 from .errors import DataError  # noqa: F401  (re-exported: callers catch it from here too)
 from .geometry import make_transform
+from .names import check_name, check_relative
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
           "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
@@ -259,8 +260,8 @@ class NuScenesIndex:
             if not t[name]:
                 raise DataError(f"{vdir / (name + '.json')}: table {name} is empty, expected records")
         self.by_token = {name: self._tokens(name) for name in TABLES if name != "map"}
-        self._sensor_channel = {c["token"]: self._field("sensor", self._ref("calibrated_sensor", c, "sensor_token",
-                                                                           "sensor"), "channel", str)
+        self._sensor_channel = {c["token"]: self._name("sensor", self._ref("calibrated_sensor", c, "sensor_token",
+                                                                          "sensor"), "channel")
                                 for c in t["calibrated_sensor"]}
         self._scene_of_sample = {s["token"]: self._ref("sample", s, "scene_token", "scene")["token"]
                                  for s in t["sample"]}
@@ -272,7 +273,7 @@ class NuScenesIndex:
         for a in t["sample_annotation"]:
             smp = self._ref("sample_annotation", a, "sample_token", "sample")
             self._ann_by_scene.setdefault(self._scene_of_sample[smp["token"]], []).append(a)
-        self.scene_by_name = {self._field("scene", s, "name", str): s for s in t["scene"]}
+        self.scene_by_name = {self._name("scene", s, "name"): s for s in t["scene"]}
 
     # ------------------------------------------------------------ record checks (one line naming table and token)
 
@@ -286,6 +287,9 @@ class NuScenesIndex:
             tok = r.get("token")
             if not isinstance(tok, str) or not tok:
                 raise DataError(f"{self._vdir / (table + '.json')}: a record has token {tok!r}, expected a string")
+            check_name(tok, f"{self._vdir / (table + '.json')}: record {len(out)} token")  # tokens name staged work and exports
+            if not tok.isascii():  # stores keep a token as 32 ASCII bytes
+                raise DataError(f"{self._vdir / (table + '.json')}: record {len(out)} token is {tok!r}, expected ASCII")
             if tok in out:
                 raise DataError(f"{self._where(table, r)} appears twice, expected unique tokens")
             out[tok] = r
@@ -303,6 +307,10 @@ class NuScenesIndex:
         if kind is not None and not isinstance(v, kind):
             raise DataError(f"{self._where(table, rec)} {key} is {v!r}, expected a {kind.__name__}")
         return v
+
+    def _name(self, table: str, rec: dict, key: str) -> str:
+        """A field that may become a file or folder name (labelgen.names.check_name)."""
+        return check_name(self._field(table, rec, key, str), f"{self._where(table, rec)} {key}")
 
     def _ref(self, table: str, rec: dict, key: str, target: str) -> dict:
         tok = self._field(table, rec, key)
@@ -362,7 +370,8 @@ class NuScenesIndex:
                 calib[cs["token"]] = self._transform("calibrated_sensor", cs)
             if ep["token"] not in poses:
                 poses[ep["token"]] = self._transform("ego_pose", ep)
-            fname = self._field("sample_data", sd, "filename", str)
+            fname = check_relative(self._field("sample_data", sd, "filename", str),
+                                   f"{self._where('sample_data', sd)} filename")
             scene.sweeps.setdefault(ch, []).append(Sweep(
                 token=sd["token"], channel=ch, timestamp=self._field("sample_data", sd, "timestamp", int),
                 path=self.dataroot / fname, is_key_frame=bool(self._field("sample_data", sd, "is_key_frame", bool)),

@@ -12,6 +12,8 @@ import hashlib
 import json
 
 import warnings
+import zipfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +22,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 
 from .errors import DataError, StoreError
 from .grid import CLASS_NAMES, LABEL_CODES, GridSpec
+from .names import check_name
 
 SCHEMA_VERSION = 2  # 2: crc32c per chunk, every chunk written, attribute `manifest`
 CHUNK_FRAMES = 64
@@ -37,6 +40,21 @@ REBUILD = "rebuild it (`overwrite`)"
 REBUILD_BY_KIND: dict[str, str] = {}
 POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "rcs": (np.float32, None),
                 "v": (np.float32, 2), "age": (np.uint8, None), "radar": (np.uint8, None)}
+
+
+@contextmanager
+def open_npz(path, hint: str):
+    """np.load of a staged .npz without pickle (an object array in it is refused, never unpickled);
+    a file that does not read as one is a StoreError naming it, ending with `hint`."""
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        raise StoreError(f"{path}: staged file does not load ({type(e).__name__}: {str(e)[:120]}); {hint}") from None
+    with z:
+        try:
+            yield z
+        except (ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:  # an object array, a missing or cut member
+            raise StoreError(f"{path}: staged file is damaged ({type(e).__name__}: {str(e)[:120]}); {hint}") from None
 
 
 def token_bytes(tokens: list[str]) -> np.ndarray:
@@ -236,6 +254,19 @@ def open_group(p: Path, missing: str, error=DataError):
         raise error(f"{p}: not a Zarr store ({type(e).__name__})") from None
 
 
+def check_names(attrs: dict, path, error=DataError, keys=("scenes", "channels")) -> None:
+    """The store's scene and channel names (attributes `keys`) are plain names: they become the
+    folder and file names of maps, videos and exports (labelgen.names.check_name)."""
+    for key in keys:
+        vals = attrs.get(key)
+        if vals is None:
+            continue
+        if not isinstance(vals, list):
+            raise error(f"{path}: attribute {key} is {type(vals).__name__}, expected a list of names")
+        for i, v in enumerate(vals):
+            check_name(v, f"{path}: attribute {key}[{i}]", error)
+
+
 def open_store(path, need_complete: bool = True, check_chunks: bool = True):
     """Open a store read-only; DataError if it is missing, not a store, or unfinished, StoreError if it
     is of schema 1 or a chunk of its manifest is missing or of the wrong size (check_chunks)."""
@@ -249,6 +280,7 @@ def open_store(path, need_complete: bool = True, check_chunks: bool = True):
         raise DataError(f"{p}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
     if need_complete and not a.get("complete"):
         raise DataError(f"{p}: store is unfinished (an interrupted build); rerun the same build to finish it")
+    check_names(a, p)
     if need_complete:
         _check_arrays(g, a, p)
         if check_chunks:

@@ -6,16 +6,46 @@ dtypes, shapes, bytes). `load_checkpoint` refuses a file that does not load or w
 not match it (StoreError: one line naming the file). Checkpoints from before the digest load as
 they are. Temporaries are labelgen.atomic's (`.last.pt.tmp-PID-HEX`), so a rerun removes the ones
 its killed predecessors left (`remove_stale`).
+
+A checkpoint is data, never code: it is read with `torch.load(weights_only=True)`, which rebuilds
+tensors and plain containers only, plus the few types `occ train` writes (`SAFE_GLOBALS`). A file
+whose pickle asks for anything else (a function to call, a class to build) is refused in one line
+before any of it runs.
 """
 from __future__ import annotations
 
 import hashlib
+import pickle
+import re
+import warnings
 from pathlib import Path
 
+import numpy as np
 import torch
+from torch.torch_version import TorchVersion
 
 from labelgen.atomic import atomic_file, remove_stale_temporaries
 from labelgen.errors import StoreError
+
+
+# beyond tensors and plain containers a checkpoint of occ train holds numpy's RNG state (a uint32
+# ndarray, for --resume) and torch's version string (TrainConfig.torch); nothing here calls code
+SAFE_GLOBALS = [np.core.multiarray._reconstruct, np.ndarray, np.dtype, type(np.dtype(np.uint32)), TorchVersion]
+_GLOBAL = re.compile(r"(?:Unsupported global: GLOBAL|unsupported GLOBAL) (\S+)")
+_CLASS = re.compile(r"but got <class '([^']+)'>")
+_OTHER = re.compile(r"WeightsUnpickler error:\s*(\S[^\n]*)")
+
+
+def _refusal(e: Exception) -> tuple[bool, str] | None:
+    """(asks for code, what) of a weights-only load's refusal: a global to call or a class to build
+    (code), or an opcode it does not read; None when the error is not such a refusal."""
+    if not isinstance(e, pickle.UnpicklingError):
+        return None
+    text = str(e)
+    if m := _GLOBAL.search(text) or _CLASS.search(text):
+        return True, m[1]
+    m = _OTHER.search(text)
+    return False, m[1].strip()[:120] if m else "not a pickle of weights and plain data"
 
 
 def state_digest(state: dict) -> str:
@@ -47,14 +77,22 @@ def load_checkpoint(path, hint: str = "") -> dict:
     path = Path(path)
     tail = f"; {hint}" if hint else ""
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=False)
+        with warnings.catch_warnings(), torch.serialization.safe_globals(SAFE_GLOBALS):
+            warnings.simplefilter("ignore")  # torch's note on the pickle protocol would follow our line
+            ck = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise StoreError(f"{path}: checkpoint not found{tail}") from None
-    except Exception as e:  # truncated, garbage, another format: one line, not a traceback
-        raise StoreError(f"{path}: cannot load checkpoint ({type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''})"
-                         f"{tail}") from None
-    if not isinstance(ck, dict) or not isinstance(ck.get("model"), dict):
-        raise StoreError(f"{path}: not an occ checkpoint (no model state){tail}")
+    except Exception as e:  # truncated, garbage, another format, code to run: one line, not a traceback
+        r = _refusal(e)
+        if r is not None and r[0]:
+            raise StoreError(f"{path}: refused: its pickle calls or builds {r[1]}, not weights or plain data; occ "
+                             f"never runs code from a checkpoint, and none of this one ran{tail}") from None
+        why = f"UnpicklingError: {r[1]}" if r else \
+            f"{type(e).__name__}: {str(e).splitlines()[0][:200] if str(e) else ''}"
+        raise StoreError(f"{path}: cannot load checkpoint ({why}){tail}") from None
+    if not isinstance(ck, dict) or not isinstance(ck.get("model"), dict) or \
+            not all(isinstance(k, str) and torch.is_tensor(v) for k, v in ck["model"].items()):
+        raise StoreError(f"{path}: not an occ checkpoint (no model state of named tensors){tail}")
     want = ck.get("digest")
     if want is not None and state_digest(ck["model"]) != want:
         raise StoreError(f"{path}: checkpoint is damaged: its weights do not match the checksum saved with them{tail}")

@@ -214,11 +214,15 @@ def baseline_names(baseline: str) -> list[str]:
     return [baseline]
 
 
-def check_checkpoint(checkpoint) -> Path:
-    """The checkpoint path, if it is a file; DataError naming it otherwise."""
+def check_checkpoint(checkpoint, load: bool = True) -> Path:
+    """The checkpoint path, if it is a file (and, with `load`, loads as a checkpoint: StoreError
+    otherwise); DataError naming it when it is not there."""
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise DataError(f"{checkpoint}: checkpoint not found (train one first: occnet.train)")
+    if load:
+        from occnet.checkpoint import load_checkpoint
+        load_checkpoint(checkpoint)  # a damaged or hostile file: refused now, before any evaluation
     return checkpoint
 
 
@@ -300,7 +304,7 @@ def evaluate_baseline(store, name: str, frames: int = 20, results_dir=Path("resu
 
 def _load_net(checkpoint, device: str):
     """(model, config, torch device) of an occnet.train checkpoint; DataError when missing or unreadable."""
-    checkpoint = check_checkpoint(checkpoint)
+    checkpoint = check_checkpoint(checkpoint, load=False)  # load_model reads it
     from occnet.model import load_model
     from occnet.train import resolve_device
     dev = resolve_device(device)
@@ -394,6 +398,7 @@ def frames_sweep(store, ks: list[int], checkpoints: dict[int, Path] | None = Non
     for k, c in checkpoints.items():
         if not c.is_file():
             raise DataError(f"{c}: checkpoint for k={k} not found")
+        check_checkpoint(c)  # refused before the ray tracing, not after
     ident = store_identity(store, g)
     ism_k = int(ism_k) if ism_k is not None else (20 if 20 in have else have[-1])
     out = {"store": ident, "ks": ks, "raytrace": {}, "net": {}, "ism": None}

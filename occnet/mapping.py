@@ -268,6 +268,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
     import time
     from labelgen.atomic import write_json
     from labelgen.errors import ConfigError, StoreError
+    from labelgen.names import check_name, inside
     from occnet.predict import open_pred, scene_slices
     out = Path(out)
     bad = [m for m in models if m not in SENSOR_MODELS]
@@ -307,7 +308,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
         poses = read_array(g, "frames/pose", rows)
         order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
         mgrid = map_grid(poses, sgrid, params.res)
-        sdir = out / name
+        sdir = inside(out, out / check_name(name, f"{pred}: scene", StoreError), StoreError)
         sdir.mkdir(exist_ok=True)
         entry = {"map_grid": mgrid.to_dict(), "frames": int(rows.stop - rows.start), "models": {}}
         ref_cls = None

@@ -94,12 +94,40 @@ def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
     config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels' and
     the rest of the training configuration.
     """
+    from labelgen.errors import StoreError
     from occnet.checkpoint import load_checkpoint
-    ck = load_checkpoint(Path(checkpoint_path))  # StoreError (one line) if damaged: weights checked by digest
-    cfg = ck["config"]
-    model = UNet(**cfg["model"])
-    model.load_state_dict(ck["model"])
+    path = Path(checkpoint_path)
+    ck = load_checkpoint(path)  # StoreError (one line) if damaged: weights checked by digest
+    cfg = ck.get("config")
+    if not isinstance(cfg, dict) or not isinstance(cfg.get("model"), dict):
+        raise StoreError(f"{path}: not an occnet.train checkpoint (its config has no model record)")
+    model = UNet(**model_kwargs(cfg["model"], path))
+    try:
+        model.load_state_dict(ck["model"])
+    except (RuntimeError, TypeError, ValueError) as e:
+        raise StoreError(f"{path}: checkpoint weights do not fit its model {cfg['model']} "
+                         f"({type(e).__name__}: {str(e).splitlines()[0][:200]})") from None
     return model.to(device).eval(), cfg
+
+
+# what a checkpoint's model record may ask for: the U-Net's arguments, within sizes a net of this
+# project has (a larger one is a hostile or damaged file asking for all the memory)
+_HPARAM_RANGE = {"in_channels": (1, 16), "n_classes": (1, 16), "width": (1, 1024), "depth": (1, 8)}
+
+
+def model_kwargs(rec, path) -> dict:
+    """A checkpoint's model record, checked -> UNet kwargs; StoreError naming the file and the field."""
+    from labelgen.errors import StoreError
+    for k, v in rec.items():
+        if k == "coords" and isinstance(v, bool):
+            continue
+        lo_hi = _HPARAM_RANGE.get(k)
+        if lo_hi is None:
+            raise StoreError(f"{path}: checkpoint model record has field {k!r}, expected only "
+                             f"{', '.join((*_HPARAM_RANGE, 'coords'))}")
+        if not (isinstance(v, int) and not isinstance(v, bool) and lo_hi[0] <= v <= lo_hi[1]):
+            raise StoreError(f"{path}: checkpoint model {k} is {v!r}, expected an integer in [{lo_hi[0]}, {lo_hi[1]}]")
+    return dict(rec)
 
 
 @torch.no_grad()

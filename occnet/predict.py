@@ -33,8 +33,8 @@ from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from labelgen.nuscenes_io import NuScenesIndex
 from labelgen.radar_input import RadarParams, target_indices
 from labelgen.locks import output_lock
-from labelgen.store import (REBUILD_BY_KIND, check_manifest, create_array, finish_store, open_group, read_array,
-                            token_bytes)
+from labelgen.store import (REBUILD_BY_KIND, check_manifest, check_names, create_array, finish_store, open_group,
+                            open_npz, read_array, token_bytes)
 
 PRED_KIND = "occ-pred"
 PRED_SCHEMA_VERSION = 2         # 2: crc32c per chunk, every chunk written, attribute `manifest` (as the dataset store)
@@ -160,9 +160,13 @@ class OnnxBackend(Backend):
         if meta.get("occ_format") != ONNX_FORMAT:
             raise StoreError(f"{path}: ONNX model without occ metadata (occ_format {meta.get('occ_format')!r}, "
                              f"expected {ONNX_FORMAT!r}); export it with `occ export`")
-        self.net_cfg = json.loads(meta["occ_config"])
-        self.frames = int(self.net_cfg["frames"])
-        self.grid = GridSpec.from_dict(self.net_cfg["grid"])
+        try:  # metadata is JSON text: data, whatever it holds
+            self.net_cfg = json.loads(meta["occ_config"])
+            self.frames = int(self.net_cfg["frames"])
+            self.grid = GridSpec.from_dict(self.net_cfg["grid"])
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise StoreError(f"{path}: ONNX metadata occ_config is not an occ net config ({type(e).__name__}: "
+                             f"{str(e)[:120]}); export it with `occ export`") from None
         self.input_name = self.session.get_inputs()[0].name
         self.identity = {"backend": "onnx", "path": str(path.resolve()), "sha256": sha256_file(path),
                          "frames": self.frames, "grid": self.grid.to_dict(), "model": self.net_cfg.get("model"),
@@ -251,7 +255,7 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
     import zarr
     sizes = []
     for p in staged:
-        with np.load(p) as z:
+        with open_npz(p, REWRITE) as z:
             sizes.append((z["channel"].shape[0], int(z["offsets"][-1])))
     n, m = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
     H, W = grid.shape
@@ -269,7 +273,7 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
     # scenes are small next to a chunk of points; one scene at a time keeps memory at one scene
     f0, p0 = 0, 0
     for si, p in enumerate(staged):
-        with np.load(p) as z:
+        with open_npz(p, REWRITE) as z:
             nf, npt = z["channel"].shape[0], int(z["offsets"][-1])
             arrs["probs"][f0:f0 + nf] = z["probs"]
             arrs["inputs"][f0:f0 + nf] = z["inputs"]
@@ -303,6 +307,7 @@ def open_pred(path, check_chunks: bool = True):
         raise StoreError(f"{p}: pred_schema_version {a.get('pred_schema_version')!r}, expected {PRED_SCHEMA_VERSION}")
     if not a.get("complete"):
         raise StoreError(f"{p}: prediction store is unfinished; rerun `occ predict` to finish it")
+    check_names(a, p, StoreError)  # map, render and exports make files of its scene names
     if check_chunks:
         check_manifest(g, p)
     return g

@@ -68,6 +68,7 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
         scene = next(iter(slices))
     if scene not in slices:
         raise ConfigError(f"scene {scene!r}: not in {pred} (it has {', '.join(list(slices)[:5])})", param="scene", value=scene)
+    out.parent.mkdir(parents=True, exist_ok=True)  # an unusable --out fails now, not after the rendering
     rows = slices[scene]
     grid = GridSpec.from_dict(g.attrs["grid"])
     cls = read_array(g, "probs", rows).argmax(1).astype(np.uint8)

@@ -31,7 +31,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from labelgen.atomic import remove_stale_temporaries, write_text
-from labelgen.errors import ConfigError, DataError, OccError
+from labelgen.errors import ConfigError, DataError, OccError, StoreError
 from labelgen.grid import IGNORE, N_CLASSES, GridSpec
 from labelgen.verify import sha256_file
 from occnet import distributed as D
@@ -287,7 +287,7 @@ def make_config(store, frames: int, *, epochs, batch_size, lr, loss, schedule, p
                       model=hparams(in_channels=1, **hp), preset=preset, epochs=int(epochs),
                       batch_size=int(batch_size), lr=float(lr), scheduler=scheduler_config(schedule, epochs, lr),
                       loss=loss, augment=aug, seed=int(seed), workers=int(workers), cache=bool(cache), device=str(dev),
-                      amp=dev.type == "cuda", torch=torch.__version__, ddp=ddp)
+                      amp=dev.type == "cuda", torch=str(torch.__version__), ddp=ddp)
     return cfg, g
 
 
@@ -383,6 +383,8 @@ def _resume(r: _Run) -> None:
     metrics.jsonl back to its epoch."""
     path = r.out / "last.pt"
     ck = load_checkpoint(path, hint="start over with `overwrite`")  # cut, garbage, a flipped weight: one line
+    if not isinstance(ck.get("config"), dict):
+        raise StoreError(f"{path}: not an occnet.train checkpoint (no config record); start over with `overwrite`")
     _check_same(ck["config"], r.cfg.to_dict(), path)
     if ck["config"].get("store_identity", {}).get("scenes") != r.cfg.store_identity["scenes"]:
         r.console.print(f"[yellow]warning: {r.cfg.store} lists other scenes than the store last.pt was trained on[/]")
@@ -392,13 +394,17 @@ def _resume(r: _Run) -> None:
                         f"not `init` {r.cfg.init['checkpoint']}; resume without `init` (last.pt holds the weights), "
                         f"or use another `out` or `overwrite`")
     r.cfg = r.cfg.replace(class_weights=ck["config"].get("class_weights"), init=old_init)
-    r.net.load_state_dict(ck["model"])
-    r.opt.load_state_dict(ck["optimizer"])
-    r.sched.load_state_dict(ck["scheduler"])
-    if r.cfg.amp and ck.get("scaler"):
-        r.scaler.load_state_dict(ck["scaler"])
-    r.start, r.best, r.best_epoch = ck["epoch"], ck["best"], ck["best_epoch"]
-    _set_rng_state(ck["rng"])
+    try:  # a hand-edited or foreign last.pt: one line, not a traceback from deep in torch
+        r.net.load_state_dict(ck["model"])
+        r.opt.load_state_dict(ck["optimizer"])
+        r.sched.load_state_dict(ck["scheduler"])
+        if r.cfg.amp and ck.get("scaler"):
+            r.scaler.load_state_dict(ck["scaler"])
+        r.start, r.best, r.best_epoch = int(ck["epoch"]), float(ck["best"]), int(ck["best_epoch"])
+        _set_rng_state(ck["rng"])
+    except (KeyError, TypeError, ValueError, RuntimeError, IndexError, AttributeError) as e:
+        raise StoreError(f"{path}: cannot resume from this checkpoint ({type(e).__name__}: "
+                         f"{str(e).splitlines()[0][:200] if str(e) else ''}); start over with `overwrite`") from None
     # drop metric lines of epochs after the checkpoint (an interrupted save)
     f = r.out / "metrics.jsonl"
     lines = f.read_text().splitlines() if f.exists() else []

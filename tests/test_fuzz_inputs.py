@@ -1,10 +1,11 @@
 """Fuzz sweep of malformed nuScenes input: >= 200 damaged copies of a tiny synthetic dataroot.
 
-Every case is one kind of damage a download, a disk or a converter can do (truncated or
-garbled sensor files, wrong PCD header counts, NaN/inf values, bad quaternions, timestamps out
-of order or repeated, tables missing/empty/garbled/with dangling tokens, a radar without sweeps,
-absurd sizes), drawn from a seeded generator. `occ build-dataset` runs on each, in-process
-through the CLI's own command function (typer's CliRunner: the same error wrapper a user meets),
+Every case is one kind of damage a download, a disk, a converter or a hostile author can do
+(truncated or garbled sensor files, wrong PCD header counts, NaN/inf values, bad quaternions,
+timestamps out of order or repeated, tables missing/empty/garbled/with dangling tokens, a radar
+without sweeps, absurd sizes, names or filenames that would lead outside --out or the dataroot),
+drawn from a seeded generator. `occ build-dataset` runs on each, in-process through the CLI's own
+command function (typer's CliRunner: the same error wrapper a user meets),
 and must end in one of two ways:
   - error: exit 2, no traceback, exactly one `error:` line naming the damaged file (or table),
     and no store at --out (nor a temporary beside it);
@@ -510,6 +511,22 @@ def make_cases() -> list[Case]:
         tag="-filename")
     add("record-field-wrong-type", _record_edit("calibrated_sensor", "translation", "here"), 1, needs="translation",
         tag="-translation")
+    # names that would become paths: refused where the dataroot is read, naming table, record and field
+    first = lambda recs, rng: 0  # noqa: E731
+    radar_sensor = lambda recs, rng: next(i for i, r in enumerate(recs) if r["channel"].startswith("RADAR"))  # noqa: E731
+    for v, tag in (("../../escaped", "parent"), ("a/b", "separator"), ("..", "dotdot"), ("x\x00y", "nul"),
+                   ("x\ny", "newline"), ("s" * 300, "long"), (".hidden", "hidden")):
+        add("name-escapes-scene", _record_edit("scene", "name", v, which=first), 1, needs="not a plain name",
+            tag=f"-{tag}")
+    for v, tag in (("../RADAR_FRONT", "parent"), ("RADAR\\FRONT", "backslash"), ("RADAR\x1bFRONT", "escape")):
+        add("name-escapes-channel", _record_edit("sensor", "channel", v, which=radar_sensor), 1,
+            needs="not a plain name", tag=f"-{tag}")
+    for name, v, tag in (("sample_data", "../../t", "sample_data"), ("scene", "a/b", "scene"),
+                         ("sample", "..", "sample"), ("ego_pose", "t\x00", "ego_pose")):
+        add("name-escapes-token", _record_edit(name, "token", v), 1, needs="not a plain name", tag=f"-{tag}")
+    for v, tag in (("../../outside.pcd", "parent"), ("/etc/hostname", "absolute"), ("samples//x.pcd", "empty-part")):
+        add("filename-escapes-dataroot", _record_edit("sample_data", "filename", v, which=_radar_sd), 1,
+            needs="relative to the dataroot", tag=f"-{tag}")
     # a radar channel without any sweep
     for ch in RADARS:
         add("radar-channel-without-sweeps", _no_radar(ch), 1, expect=f"no_channel:{ch}", tag=f"-{ch}")
@@ -610,7 +627,8 @@ def test_enough_cases_of_every_kind():
     for k in ("radar-truncated", "radar-garbled-data", "lidar-truncated", "lidar-garbled", "radar-header-counts",
               "radar-nan-inf", "lidar-nan-inf", "quaternion-zero", "quaternion-non-unit", "timestamps-out-of-order",
               "timestamps-duplicated", "table-missing", "table-empty", "dangling-token",
-              "radar-channel-without-sweeps", "radar-absurd-points", "radar-empty-sweep"):
+              "radar-channel-without-sweeps", "radar-absurd-points", "radar-empty-sweep", "name-escapes-scene",
+              "name-escapes-channel", "name-escapes-token", "filename-escapes-dataroot"):
         assert k in kinds, k
 
 
