@@ -195,7 +195,7 @@ def test_checkpoint_of_occ_train_still_loads(train_store, tmp_path):
     train(train_store, epochs=1, **kw)
     ck = load_checkpoint(tmp_path / "run" / "last.pt")
     assert ck["epoch"] == 1 and ck["rng"]["numpy"][1].dtype == np.uint32 and type(ck["config"]["torch"]) is str
-    assert train(train_store, epochs=2, resume=True, **kw)["epochs_run"] == 1
+    assert train(train_store, epochs=2, resume=True, **kw)["epochs_done"] == 2
 
 
 @pytest.mark.parametrize("bad,needs", [({"width": 10 ** 7}, "width"), ({"depth": "3"}, "depth"),
@@ -334,10 +334,10 @@ def test_dataroot_names_that_escape_are_refused(world, tmp_path, cmd, edit):
     root = _clone(world["root"], work / "root")
     named = _edit(root, table, key, value, pick or (lambda recs: 0))
     before = files_under(tmp_path)
-    out = work / "o" / "a" / "b"
+    out = work / "o" / "a" / ("l.png" if cmd == "show-labels" else "b")
     args = {"build-dataset": ["build-dataset", "--frames", K, "--out", out],
             "predict": ["predict", "--checkpoint", world["ck"], "--out", out],
-            "show-labels": ["show-labels", "--out", out / "l.png"]}[cmd]
+            "show-labels": ["show-labels", "--out", out]}[cmd]
     res = cli(*args[:1], "--dataroot", root, "--version", VERSION, *args[1:])
     one_error(res, named, "not a plain name", key)
     assert files_under(tmp_path) - before <= {Path("w/o"), Path("w/o/a")}  # at most --out's parents, nothing else
