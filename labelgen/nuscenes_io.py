@@ -287,7 +287,8 @@ class NuScenesIndex:
             tok = r.get("token")
             if not isinstance(tok, str) or not tok:
                 raise DataError(f"{self._vdir / (table + '.json')}: a record has token {tok!r}, expected a string")
-            check_name(tok, f"{self._vdir / (table + '.json')}: record {len(out)} token")  # tokens name staged work and exports
+            # stores keep tokens and an export may name files by them: a plain name
+            check_name(tok, f"{self._vdir / (table + '.json')}: record {len(out)} token")
             if not tok.isascii():  # stores keep a token as 32 ASCII bytes
                 raise DataError(f"{self._vdir / (table + '.json')}: record {len(out)} token is {tok!r}, expected ASCII")
             if tok in out:

@@ -88,7 +88,7 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
     x = verification_inputs(store, tb.frames, tb.grid, max_frames=max_frames)
 
     blob = onnx_bytes(tb)
-    out.parent.mkdir(parents=True, exist_ok=True)
+    out.parent.mkdir(parents=True, exist_ok=True)  # a writer's --out may name folders not made yet
     tmp = temp_path(out)
     try:
         tmp.write_bytes(blob)
