@@ -22,7 +22,7 @@ RESULTS := results
 TIMES   := $(RESULTS)/timings.jsonl
 REAL    := ../shared/nuscenes-real
 
-.PHONY: setup test all bench clean real transfer train eval report predict maps render export
+.PHONY: setup test all bench clean real transfer train eval report predict maps render export calibration
 
 setup: $(STAMP)
 
@@ -44,8 +44,11 @@ $(SYNTH)/v1.0-synth/scene.json: | $(STAMP)
 $(STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 	$(TIMED) build-dataset $(TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(STORE) --frames $(KS) $(SPLIT) --workers 2 --overwrite
 
+# each net is calibrated right after training: temperature scaling on the val split (a few seconds),
+# written into best.pt, config.json and runs/kK/calibration.json (occnet/calibration.py)
 runs/k%/best.pt: $(STORE)/zarr.json
 	$(TIMED) train-k$* $(TIMES) -- $(OCC) train --store $(STORE) --frames $* --out runs/k$* --epochs $(EPOCHS) $(TRAIN) --overwrite
+	$(TIMED) calibrate-k$* $(TIMES) -- $(OCC) calibrate --checkpoint runs/k$*/best.pt
 
 train: $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
 
@@ -65,8 +68,15 @@ $(PRED)/zarr.json: runs/k20/best.pt
 
 predict: $(PRED)/zarr.json
 
+# --fusion probabilistic (occnet/mapping.py) for every model, and the net's map once more with --fusion classes
+# (each frame's argmax as a hit or miss) for comparison; ROS map_server maps (.pgm + .yaml) beside the PNGs.
 maps: predict eval
-	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --ism all --evaluate $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --ism all --fusion probabilistic --export ros --evaluate $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map-classes $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-classes --ism all --fusion classes --evaluate $(STORE) --ism-params $(RESULTS) --overwrite
+
+# ECE before / after the temperature of the net that maps, on the synthetic test split (reliability diagram)
+calibration: runs/k20/best.pt
+	$(TIMED) calibration-k20 $(TIMES) -- $(OCC) calibrate --checkpoint runs/k20/best.pt --evaluate-on $(STORE) --split test --label "synthetic test" --out $(RESULTS)/calibration/k20_synthetic_test
 
 render: predict
 	$(TIMED) render $(TIMES) -- $(OCC) render --pred $(PRED) --out $(RESULTS)/drive.mp4 --overwrite
@@ -75,7 +85,7 @@ render: predict
 export: runs/k20/best.pt
 	$(TIMED) export $(TIMES) -- $(OCC) export --checkpoint runs/k20/best.pt --out runs/k20/model.onnx --store $(STORE) --overwrite
 
-report: eval maps render export
+report: eval maps render export calibration
 	$(OCC) report --results $(RESULTS) --store $(STORE) --runs runs
 
 all: setup report
@@ -110,6 +120,13 @@ $(KF_STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 
 $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
 	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --frames $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
+	$(TIMED) calibrate-keyframes-k$* $(REAL_TIMES) -- $(OCC) calibrate --checkpoint $(KF_RUNS)/k$*/best.pt
+
+# The net that maps the real scene: the keyframe-regime net whose window spans what make all's mapping net
+# (K = 20 sweeps, 1.5 s) spans: K = 3 keyframes = 1.5 s, the paper's span, fixed before any real frame is
+# read. `occ predict` refuses a net whose training windows are over 2x longer or shorter than the input's.
+REAL_MAP_K ?= 3
+REAL_PRED  := data/real-pred.zarr
 
 real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --frames $(REAL_KS) --stride 1 --split test --overwrite
@@ -117,7 +134,12 @@ real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --baseline all --frames $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(KF_RESULTS) --overwrite; \
 	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --baseline all --frames $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --results $(REAL_OUT) --overwrite; \
 	done
-	@if [ -f runs/k20/best.pt ]; then v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint runs/k20/best.pt --out data/real-pred.zarr --overwrite && $(OCC) map --pred data/real-pred.zarr --out $(REAL_OUT)/maps --ism all --evaluate $(REAL_STORE) $$( [ -f $(RESULTS)/delta_k20.json ] && echo --ism-params $(RESULTS) ) --overwrite && $(OCC) render --pred data/real-pred.zarr --out $(REAL_OUT)/drive.mp4 --overwrite; fi
+	v=$$($(OCC) dataroot-version $(REAL)) && $(TIMED) predict-real $(REAL_TIMES) -- $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --out $(REAL_PRED) --overwrite
+	$(TIMED) map-real $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps --ism all --fusion probabilistic --export ros --evaluate $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) map-real-classes $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-classes --ism all --fusion classes --evaluate $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(OCC) render --pred $(REAL_PRED) --out $(REAL_OUT)/drive.mp4 --overwrite
+	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --evaluate-on $(KF_STORE) --split test --label "synthetic keyframe test" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_synthetic_test
+	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --evaluate-on $(REAL_STORE) --split test --label "real scene (information only)" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_real
 	v=$$($(OCC) dataroot-version $(REAL)) && $(OCC) show-labels --dataroot $(REAL) --version $$v --out $(REAL_OUT)/labels.png
 	$(OCC) report-real --results $(REAL_OUT) --store $(REAL_STORE) --frames $(REAL_KS) --synth-results $(KF_RESULTS)
 	@echo "report: $(REAL_OUT)/REPORT.md"

@@ -476,6 +476,8 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
             workers: int = typer.Option(1, help="Scenes in parallel processes."),
             batch_size: int = typer.Option(32, help="Frames per net call."),
             device: str = typer.Option("auto", help="auto | cpu | cuda (torch backend)."),
+            calibration: Optional[Path] = typer.Option(None, help="A calibration.json of `occ calibrate` for --checkpoint (default: the temperature the checkpoint carries)."),
+            allow_window_mismatch: bool = typer.Option(False, help="Predict even when K sweeps here span more than 2x longer or shorter than the net's training windows."),
             overwrite: bool = typer.Option(False, help="Replace an existing --out / unfinished prediction.")):
     """Run the net on every target sweep of each radar: per-frame class probabilities, pose and tokens."""
     from occnet.predict import predict as run
@@ -492,9 +494,36 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
     with _bar(prog):
         s = run(dataroot, version, out, checkpoint=checkpoint, onnx=onnx, scenes=sel, sweeps=sweeps, stride=stride,
                 workers=workers, device=device, batch_size=batch_size, overwrite=overwrite, on_start=start,
-                on_scene=scene_done)
+                on_scene=scene_done, allow_window_mismatch=allow_window_mismatch, calibration=calibration)
     console.print(f"wrote {out}: {s['frames']} frames of {s['scenes']} scenes, K={s['K']}, {s['backend']} "
                   f"in {s['seconds']:.1f} s ({s['frames'] / max(s['seconds'], 1e-9):.1f} frames/s)")
+
+
+@app.command()
+@user_errors(interrupted="interrupted; the checkpoint is unchanged unless the last line said it was written")
+def calibrate(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A trained checkpoint (best.pt)."),
+              store: Optional[Path] = typer.Option(None, help="Fit on this store's val split (default: the training store)."),
+              evaluate_on: Optional[Path] = typer.Option(None, help="Only report ECE before/after the checkpoint's temperature on --split of this store (information; nothing is fit)."),
+              split: str = typer.Option("test", help="With --evaluate-on: train | val | test | all."),
+              out: Optional[Path] = typer.Option(None, help="With --evaluate-on: OUT.json and OUT.png (default: next to the checkpoint)."),
+              label: Optional[str] = typer.Option(None, help="With --evaluate-on: the panel's name."),
+              max_frames: int = typer.Option(256, help="Frames of each split used (evenly spread)."),
+              threads: Optional[int] = typer.Option(None, help="torch CPU threads.")):
+    """Temperature scaling on the val split: T into the checkpoint, config.json and calibration.json, ECE + reliability.png."""
+    from occnet.calibration import calibrate as fit, evaluate_calibration
+    if evaluate_on is not None:
+        dest = out or checkpoint.parent / f"calibration_{evaluate_on.stem}_{split}"
+        r = evaluate_calibration(checkpoint, evaluate_on, dest, split, max_frames, label=label)
+        e = next(iter(r["ece"].values()))
+        console.print(f"wrote {Path(dest).with_suffix('.json')}: T = {r['temperature']:.4f}, ECE {e['before']['ece']:.4f} "
+                      f"-> {e['after']['ece']:.4f} on {e['frames']} {split} frames of {evaluate_on}")
+        return
+    r = fit(checkpoint, store, max_frames, threads=threads)
+    c = r["calibration"]
+    t = r["ece"].get("test") or r["ece"]["val"]
+    console.print(f"wrote {checkpoint} + {checkpoint.parent / 'calibration.json'}: T = {c['temperature']:.4f} "
+                  f"(val NLL {c['nll_before']:.4f} -> {c['nll_after']:.4f}), {t['split']} ECE "
+                  f"{t['before']['ece']:.4f} -> {t['after']['ece']:.4f}")
 
 
 @app.command("map")
@@ -506,8 +535,10 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          evaluate: Optional[Path] = typer.Option(None, help="A dataset store: fuse its lidar ground truth as the reference map and score each model against it."),
          ism_params: Optional[Path] = typer.Option(None, help="Results folder with the Delta/Gaussian ISM parameters chosen by `occ eval` (default: the mapper's hit/miss)."),
          scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names (default: all of --pred)."),
+         fusion: str = typer.Option("probabilistic", help="probabilistic: each frame's log-odds from the model's own evidence (the net's calibrated probabilities, the ISMs' log-odds) | classes: each frame's argmax class as a hit or miss."),
+         export: Optional[str] = typer.Option(None, help="ros: also write <scene>/<model>.pgm + .yaml (map_server / nav2 map)."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
-    """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update)."""
+    """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update, occnet/mapping.py)."""
     from occnet.mapping import SENSOR_MODELS, MapParams, build_maps
     models = list(SENSOR_MODELS) if ism == "all" else [m.strip() for m in ism.split(",") if m.strip()]
     params = MapParams(res=res)
@@ -521,12 +552,15 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
     with _bar(prog):
         s = build_maps(pred, out, models, params, evaluate=evaluate, ism_params=ism_params,
                        scenes=[x.strip() for x in scenes.split(",")] if scenes else None, overwrite=overwrite,
-                       progress=progress)
+                       progress=progress, fusion=fusion,
+                       export=tuple(x.strip() for x in export.split(",") if x.strip()) if export else ())
     if "evaluation" in s:
-        t = Table("sensor model", "free", "occupied", "mIoU", "cells", title=f"map IoU vs the lidar reference ({evaluate})")
+        f3 = (lambda v: "-" if v is None else f"{v:.3f}")
+        t = Table("sensor model", "free", "occupied", "mIoU", "false free", "occ. recall", "3-class mIoU", "cells",
+                  title=f"map vs the lidar reference ({evaluate}, fusion {fusion})")
         for m, r in s["evaluation"].items():
-            t.add_row(m, *(f"{r['iou'][c]:.3f}" if r["iou"][c] is not None else "-" for c in ("free", "occupied")),
-                      f"{r['miou']:.3f}" if r["miou"] is not None else "-", str(r["cells"]))
+            t.add_row(m, f3(r["iou"]["free"]), f3(r["iou"]["occupied"]), f3(r["miou"]), f3(r["false_free_share"]),
+                      f3(r["occupied_recall"]), f3(r["miou3"]), str(r["cells"]))
         out_console.print(t)
     console.print(f"wrote {len(s['scenes'])} scenes x {len(models)} maps to {out} in {s['total_seconds']:.1f} s")
 

@@ -229,7 +229,12 @@ def load_ism_params(params_from, name: str, frames: int) -> B.ISMParams:
     if f.is_dir():
         f = result_path(f, name, frames)
     try:
-        p = json.loads(f.read_text())["params"]
+        res = json.loads(f.read_text())
+        p = res["params"]
+        if "K" in res and int(res["K"]) != int(frames):
+            raise DataError(f"ism_params {f}: {name} ISM parameters chosen for K={res['K']}, not the K={frames} "
+                            f"of the frames they would be applied to; pass the result of K={frames}",
+                            param="ism_params", value=str(f))
         return B.ISMParams(**{k: p[k] for k in ("ism", "l_occ", "l_free", "tau_occ", "tau_free", "sigma_r", "sigma_theta_deg")})
     except FileNotFoundError:
         raise DataError(f"ism_params {f}: no such result file (evaluate the {name} ISM on a store with a val split "

@@ -2,8 +2,10 @@
 
 The exported graph takes the binary input grid as float32 (B, 1, H, W) and returns the class
 probabilities (B, 3, H, W) (softmax inside the graph), so a deployment needs no post-processing
-beyond argmax. The net's configuration (K, grid, the training store's input build record) rides
-in the model's metadata_props, which is all `occ predict --onnx` reads.
+beyond argmax. The net's configuration (K, grid, the training store's input build record, the
+calibration) rides in the model's metadata_props, which is all `occ predict --onnx` reads; a
+calibrated checkpoint's temperature T (`occ calibrate`) is inside the graph (softmax(logits / T))
+and in metadata `occ_temperature`.
 
 Verification: torch eager vs onnxruntime on the test split of a store (the training store by
 default), max abs probability difference; a model over the tolerance is not written.
@@ -57,7 +59,10 @@ def onnx_bytes(tb: TorchBackend) -> bytes:
             self.net = net
 
         def forward(self, x):
-            return torch.softmax(self.net(x), 1)
+            z = self.net(x)
+            if tb.temperature != 1.0:  # occ calibrate's temperature scaling, inside the graph
+                z = z / tb.temperature
+            return torch.softmax(z, 1)
 
     buf = io.BytesIO()
     with warnings.catch_warnings():
@@ -67,9 +72,10 @@ def onnx_bytes(tb: TorchBackend) -> bytes:
                           dynamic_axes={"input": {0: "batch"}, "probs": {0: "batch"}})
     m = onnx.load_from_string(buf.getvalue())
     cfg = {k: tb.net_cfg.get(k) for k in ("frames", "grid", "model", "in_channels", "class_names", "store",
-                                          "store_identity", "build")}
-    for k, v in {"occ_format": ONNX_FORMAT, "occ_config": json.dumps(cfg, default=str),
-                 "occ_checkpoint_sha256": tb.identity["sha256"]}.items():
+                                          "store_identity", "build", "calibration")}
+    meta = {"occ_format": ONNX_FORMAT, "occ_config": json.dumps(cfg, default=str),
+            "occ_checkpoint_sha256": tb.identity["sha256"], "occ_temperature": repr(float(tb.temperature))}
+    for k, v in meta.items():
         p = m.metadata_props.add()
         p.key, p.value = k, v
     return m.SerializeToString()

@@ -1,24 +1,53 @@
 """`occ map`: occupancy-grid mapping with a sensor model: one global map per scene, all five radars fused.
 
-Each sensor model turns a target frame into a per-frame class grid in its sensor frame
-(labelgen GridSpec): `net` the net's argmax of its stored probabilities, `delta` / `gaussian`
-the classic ISMs of occnet.baselines (per-frame Bayesian grids over the frame's K sweeps,
-classified by their thresholds), `raytrace` labelgen.raytrace on the K-sweep input grid, and the
-reference, the store's lidar ground truth. The mapper treats every model alike (OctoMap, Hornung
-et al. 2013): a cell a frame calls OCCUPIED is a hit, FREE a miss, anything else no measurement;
+Sensor models (per target frame, in its sensor frame, labelgen GridSpec): `net` the net's stored class
+probabilities (p_free, p_occ, p_unobs, temperature-calibrated by `occ calibrate` when the checkpoint
+carries a temperature), `delta` / `gaussian` the classic ISMs of occnet.baselines (per-frame evidence
+over the frame's K sweeps), `raytrace` labelgen.raytrace on the K-sweep input grid, and the
+reference, the store's lidar ground truth. Every model feeds one log-odds map per scene (OctoMap,
+Hornung et al. 2013), l0 = 0, clamped after every update:
 
-    l <- clamp(l + logit(p_hit) [hit] or logit(p_miss) [miss], logit(p_min), logit(p_max)), l0 = 0.
+    l <- clamp(l + d, logit(p_min), logit(p_max)),   p_min 0.12, p_max 0.97 (OctoMap's clamping thresholds)
 
-We take OctoMap's defaults, p_hit 0.7, p_miss 0.4, clamp 0.12-0.97: they are the published values
-of a mapper built for noisy range sensors; a miss weighs less than a hit (|logit 0.4| = 0.41 <
-logit 0.7 = 0.85) so a thin obstacle seen now and then survives the free rays of other frames,
-and the clamp bounds how many contrary frames it takes to turn a cell from one bound to the other
-((logit .97 - logit .12) / 0.41 = 14 misses, / 0.85 = 7 hits), so the map follows a changing world. A cell
-is OCCUPIED if l > 0, FREE if l < 0, UNOBSERVED if it never got a measurement (or l is exactly 0).
+`--fusion probabilistic` (the default) takes each frame's update d from the model's own evidence:
+
+- net: d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)). Reason: "unobserved" says the frame
+  carries no evidence about the cell, so the frame's posterior is the mixture
+  p_unobs * prior + (1 - p_unobs) * P(occ | observed) with prior 1/2 and P(occ | observed) =
+  p_occ / (p_occ + p_free); its log-odds against the prior is d (p_free + p_occ + p_unobs = 1).
+  A frame with p_unobs = 1 is exactly d = 0: absence of evidence, not a vote for free.
+- delta / gaussian: d = l_occ * OCC + l_free * FREE, the ISM's own Bayesian log-odds of the frame
+  (occnet.baselines; l_occ, l_free from `occ eval` on the val split or the mapper's hit/miss).
+- raytrace (classes only): d = logit(p_hit) on OCCUPIED, logit(p_miss) on FREE, 0 elsewhere.
+
+and every d is clipped to [logit(p_miss), logit(p_hit)] = [-0.41, +0.85] (OctoMap's miss / hit
+0.4 / 0.7): consecutive windows share K - stride sweeps and the five radars overlap, so frames are
+far from independent; no frame may weigh more than one OctoMap measurement, and a miss weighs less
+than a hit so a thin obstacle seen now and then survives the free rays of other frames. A
+probabilistic map cell is OCCUPIED if P(occ) = sigmoid(l) > occupied_thresh 0.65, FREE if
+P(occ) < free_thresh 0.196, else UNOBSERVED: ROS map_saver's thresholds, the ones `--export ros`
+writes, so a robot loading the map applies the same rule; a cell needs the evidence of about four
+full free-voting frames (logit 0.196 = -1.41, a miss is -0.41) before it is called free, one
+strong occupied frame (logit 0.65 = 0.62 < 0.85) to be called occupied.
+
+`--fusion classes` is the earlier behaviour, kept for comparison: each frame's argmax class
+(the ISMs classified by their thresholds) is a hit (OCCUPIED) or a miss (FREE), anything else
+no measurement; a cell is OCCUPIED if l > 0, FREE if l < 0, UNOBSERVED if it never got a
+measurement. The clamp bounds how many contrary frames turn a cell from one bound to the other
+((logit .97 - logit .12) / 0.41 = 14 misses, / 0.85 = 7 hits). The reference map is always fused
+this way (lidar ground-truth classes), so it is the same under either fusion.
 
 Frames: the global map is a GridSpec over global (x, y), metres, at its own resolution (`map_grid`);
-a frame is fused by inverse mapping: every map cell whose centre falls into the frame's sensor
-grid gets that sensor cell's measurement (one update per map cell per frame).
+a frame is fused by inverse mapping, streaming: each frame touches only the map cells in the
+bounding box of its footprint, and every map cell whose centre falls into the frame's sensor grid
+gets that sensor cell's update (one update per map cell per frame); no pass over the whole map.
+
+Scores (`map_eval.json`, per model, summed over scenes): `miou` free/occupied IoU over the cells the
+reference observes (a map UNOBSERVED there is a miss); `false_free_share` of the map's FREE cells,
+the share the reference does not call FREE (occupied or never observed by lidar);
+`occupied_recall` of the reference's OCCUPIED cells, the share the map calls OCCUPIED;
+`miou3` three-class (free, occupied, unobserved) mIoU over every cell that any model of the run or
+the reference maps (FREE or OCCUPIED), the reference's unobserved counting as a class.
 """
 from __future__ import annotations
 
@@ -33,6 +62,7 @@ from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
 from labelgen.store import read_array
 
 SENSOR_MODELS = ("net", "delta", "gaussian", "raytrace")
+FUSIONS = ("probabilistic", "classes")
 
 
 def logit(p: float) -> float:
@@ -41,24 +71,35 @@ def logit(p: float) -> float:
 
 @dataclass(frozen=True)
 class MapParams:
-    """OctoMap's log-odds update (probabilities) and the map's cell size (metres)."""
+    """OctoMap's log-odds update (probabilities), the probabilistic map's class thresholds
+    (probabilities, map_saver's) and the map's cell size (metres)."""
 
     p_hit: float = 0.7
     p_miss: float = 0.4
     p_min: float = 0.12
     p_max: float = 0.97
     res: float = 0.2
+    occupied_thresh: float = 0.65
+    free_thresh: float = 0.196
 
     def __post_init__(self):
         from labelgen.errors import ConfigError
         if not (0.0 < self.p_min < self.p_miss < 0.5 < self.p_hit < self.p_max < 1.0):
             raise ConfigError(f"p_hit {self.p_hit}, p_miss {self.p_miss}, p_min {self.p_min}, p_max {self.p_max}: "
                               f"expected 0 < p_min < p_miss < 0.5 < p_hit < p_max < 1", param="p_hit", value=self.p_hit)
+        if not (0.0 < self.free_thresh <= 0.5 <= self.occupied_thresh < 1.0):
+            raise ConfigError(f"free_thresh {self.free_thresh}, occupied_thresh {self.occupied_thresh}: expected "
+                              f"0 < free_thresh <= 0.5 <= occupied_thresh < 1", param="free_thresh",
+                              value=self.free_thresh)
         if not self.res > 0:
             raise ConfigError(f"res {self.res}: expected a positive cell size in metres", param="res", value=self.res)
 
     def logodds(self) -> tuple[float, float, float, float]:
         return logit(self.p_hit), logit(self.p_miss), logit(self.p_min), logit(self.p_max)
+
+    def thresholds(self) -> tuple[float, float]:
+        """(free, occupied) class thresholds of a probabilistic map as log-odds."""
+        return logit(self.free_thresh), logit(self.occupied_thresh)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -82,21 +123,29 @@ def map_grid(poses: np.ndarray, grid: GridSpec, res: float, margin: float = 2.0)
 
 
 @nb.njit(cache=True)
+def _sensor_cell(i, j, rot, trans, sparams, mparams):
+    """Sensor-grid (row, col) under map cell (i, j)'s centre, or (-1, -1) outside the sensor grid."""
+    sx0, sy0, sres, srows, scols = sparams
+    gx = mparams[0] + (i + 0.5) * mparams[2] - trans[0]
+    gy = mparams[1] + (j + 0.5) * mparams[2] - trans[1]
+    # global -> sensor: R^T (g - t)
+    sx = rot[0, 0] * gx + rot[1, 0] * gy
+    sy = rot[0, 1] * gx + rot[1, 1] * gy
+    r = int(math.floor((sx - sx0) / sres))
+    c = int(math.floor((sy - sy0) / sres))
+    if r < 0 or r >= srows or c < 0 or c >= scols:
+        return -1, -1
+    return r, c
+
+
+@nb.njit(cache=True)
 def _fuse(lo, seen, cls, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_miss, l_min, l_max):
     """Fuse one frame's class grid `cls` (sensor frame) into the log-odds map `lo` over map cells
     rows i0..i1, cols j0..j1. rot (2x2) and trans (2,): sensor -> global; params: GridSpec.params()."""
-    sx0, sy0, sres, srows, scols = sparams
-    mx0, my0, mres = mparams[0], mparams[1], mparams[2]
     for i in range(i0, i1):
-        gx = mx0 + (i + 0.5) * mres - trans[0]
         for j in range(j0, j1):
-            gy = my0 + (j + 0.5) * mres - trans[1]
-            # global -> sensor: R^T (g - t)
-            sx = rot[0, 0] * gx + rot[1, 0] * gy
-            sy = rot[0, 1] * gx + rot[1, 1] * gy
-            r = int(math.floor((sx - sx0) / sres))
-            c = int(math.floor((sy - sy0) / sres))
-            if r < 0 or r >= srows or c < 0 or c >= scols:
+            r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
+            if r < 0:
                 continue
             v = cls[r, c]
             if v == 1:  # OCCUPIED
@@ -109,39 +158,103 @@ def _fuse(lo, seen, cls, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_
             seen[i, j] = 1
 
 
-class Mapper:
-    """A global log-odds map that fuses per-frame class grids (see the module doc)."""
+@nb.njit(cache=True)
+def _fuse_logodds(lo, seen, d, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_miss, l_min, l_max):
+    """As _fuse with a per-cell log-odds update d (sensor frame, float32), clipped to [l_miss, l_hit]."""
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
+            if r < 0:
+                continue
+            x = min(max(d[r, c], l_miss), l_hit)
+            if x == 0.0:  # no evidence: the cell stays as it is
+                continue
+            lo[i, j] = min(max(lo[i, j] + x, l_min), l_max)
+            seen[i, j] = 1
 
-    def __init__(self, mgrid: GridSpec, sensor_grid: GridSpec, params: MapParams = MapParams()):
-        self.mgrid, self.sgrid, self.params = mgrid, sensor_grid, params
+
+@nb.njit(cache=True)
+def _fuse_probs(lo, seen, q, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_miss, l_min, l_max):
+    """The net's frame: q (3, rows, cols) uint8 probabilities (free, occupied, unobserved) * 255;
+    d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)) (module doc), clipped to [l_miss, l_hit]."""
+    for i in range(i0, i1):
+        for j in range(j0, j1):
+            r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
+            if r < 0:
+                continue
+            u = 0.5 * q[2, r, c]
+            a = q[1, r, c] + u
+            b = q[0, r, c] + u
+            if a == b:  # includes p_unobs = 1: no evidence
+                continue
+            if b == 0.0:
+                x = l_hit
+            elif a == 0.0:
+                x = l_miss
+            else:
+                x = min(max(math.log(a / b), l_miss), l_hit)
+            lo[i, j] = min(max(lo[i, j] + x, l_min), l_max)
+            seen[i, j] = 1
+
+
+class Mapper:
+    """A global log-odds map that fuses frames one at a time (see the module doc): `add` a class grid
+    (`--fusion classes`), `add_logodds` an ISM's log-odds grid, `add_probs` the net's probabilities.
+    Each touches only the map cells of the frame's footprint."""
+
+    def __init__(self, mgrid: GridSpec, sensor_grid: GridSpec, params: MapParams = MapParams(),
+                 fusion: str = "classes"):
+        if fusion not in FUSIONS:
+            from labelgen.errors import ConfigError
+            raise ConfigError(f"fusion {fusion!r}: expected {' or '.join(FUSIONS)}", param="fusion", value=fusion)
+        self.mgrid, self.sgrid, self.params, self.fusion = mgrid, sensor_grid, params, fusion
         self.lo = np.zeros(mgrid.shape, np.float32)
         self.seen = np.zeros(mgrid.shape, np.uint8)
         self._l = params.logodds()
         self.n_frames = 0
 
-    def add(self, cls: np.ndarray, pose: np.ndarray) -> None:
-        """One frame: class grid (rows, cols) in its sensor frame, pose sensor -> global (4x4)."""
-        assert FREE == 0 and OCCUPIED == 1  # the kernel's codes
+    def _window(self, pose: np.ndarray):
+        """Map rows i0..i1, cols j0..j1 of the bounding box of a frame's footprint, or None off the map."""
         corners = footprint(pose, self.sgrid)
         r, c, _ = self.mgrid.to_cells(np.array([corners.min(0), corners.max(0)]))
         i0, j0 = max(int(r[0]), 0), max(int(c[0]), 0)
         i1, j1 = min(int(r[1]) + 1, self.mgrid.rows), min(int(c[1]) + 1, self.mgrid.cols)
-        if i0 >= i1 or j0 >= j1:
-            return
-        _fuse(self.lo, self.seen, np.ascontiguousarray(cls, np.uint8), np.ascontiguousarray(pose[:2, :2], np.float64),
-              np.ascontiguousarray(pose[:2, 3], np.float64), self.sgrid.params(), self.mgrid.params(),
-              i0, i1, j0, j1, *self._l)
+        return None if i0 >= i1 or j0 >= j1 else (i0, i1, j0, j1)
+
+    def _run(self, kernel, grid: np.ndarray, pose: np.ndarray) -> None:
+        w = self._window(pose)
         self.n_frames += 1
+        if w is None:
+            return
+        kernel(self.lo, self.seen, grid, np.ascontiguousarray(pose[:2, :2], np.float64),
+               np.ascontiguousarray(pose[:2, 3], np.float64), self.sgrid.params(), self.mgrid.params(), *w, *self._l)
+
+    def add(self, cls: np.ndarray, pose: np.ndarray) -> None:
+        """One frame: class grid (rows, cols) in its sensor frame, pose sensor -> global (4x4)."""
+        assert FREE == 0 and OCCUPIED == 1  # the kernel's codes
+        self._run(_fuse, np.ascontiguousarray(cls, np.uint8), pose)
+
+    def add_logodds(self, d: np.ndarray, pose: np.ndarray) -> None:
+        """One frame's log-odds update (rows, cols) float32 in its sensor frame (clipped to one hit / miss)."""
+        self._run(_fuse_logodds, np.ascontiguousarray(d, np.float32), pose)
+
+    def add_probs(self, q: np.ndarray, pose: np.ndarray) -> None:
+        """One frame of the net: (3, rows, cols) uint8 probabilities * 255 (free, occupied, unobserved)."""
+        self._run(_fuse_probs, np.ascontiguousarray(q, np.uint8), pose)
 
     def classes(self) -> np.ndarray:
-        """uint8 class per map cell: OCCUPIED l > 0, FREE l < 0, else UNOBSERVED."""
-        return map_classes(self.lo, self.seen)
+        """uint8 class per map cell. classes fusion: OCCUPIED l > 0, FREE l < 0, else UNOBSERVED;
+        probabilistic: OCCUPIED above occupied_thresh, FREE below free_thresh, else UNOBSERVED."""
+        if self.fusion == "classes":
+            return map_classes(self.lo, self.seen)
+        return map_classes(self.lo, self.seen, *self.params.thresholds())
 
 
-def map_classes(lo: np.ndarray, seen: np.ndarray | None = None) -> np.ndarray:
+def map_classes(lo: np.ndarray, seen: np.ndarray | None = None, l_free: float = 0.0, l_occ: float = 0.0) -> np.ndarray:
+    """Log-odds -> classes: OCCUPIED l > l_occ, FREE l < l_free, else (and never seen) UNOBSERVED."""
     out = np.full(lo.shape, UNOBSERVED, np.uint8)
-    out[lo > 0] = OCCUPIED
-    out[lo < 0] = FREE
+    out[lo > l_occ] = OCCUPIED
+    out[lo < l_free] = FREE
     if seen is not None:
         out[seen == 0] = UNOBSERVED
     return out
@@ -177,6 +290,44 @@ def confusion_iou(cm: np.ndarray) -> dict:
             "cells": int(cm.sum())}
 
 
+def map_counts(pred: np.ndarray, ref: np.ndarray, mapped: np.ndarray) -> dict:
+    """Integer counts behind the map scores of one scene (they add over scenes; `map_scores`):
+    confusion (2, 3) over the reference-observed cells (as map_iou), confusion3 (3, 3) ref x map
+    (free, occupied, unobserved) over `mapped` (bool: cells any model or the reference maps),
+    the map's FREE cells and those the reference calls FREE, the reference's OCCUPIED cells and
+    those the map calls OCCUPIED."""
+    p, r = np.minimum(pred, 2).astype(np.int64), np.minimum(ref, 2).astype(np.int64)
+    obs = r < 2
+    cm = np.bincount(r[obs] * 3 + p[obs], minlength=9).reshape(3, 3)[:2]
+    cm3 = np.bincount(r[mapped] * 3 + p[mapped], minlength=9).reshape(3, 3)
+    free = p == FREE
+    occ = r == OCCUPIED
+    return {"confusion": cm, "confusion3": cm3, "map_free": int(free.sum()), "map_free_ref_free": int((free & (r == FREE)).sum()),
+            "ref_occupied": int(occ.sum()), "ref_occupied_map_occupied": int((occ & (p == OCCUPIED)).sum())}
+
+
+def add_counts(a: dict | None, b: dict) -> dict:
+    return dict(b) if a is None else {k: a[k] + b[k] for k in b}
+
+
+def map_scores(c: dict) -> dict:
+    """map_counts (summed) -> the scores of map_eval.json (module doc): confusion_iou's miou, iou,
+    confusion, cells, plus false_free_share, occupied_recall, miou3 (with iou3, confusion3, cells3).
+    A score with an empty denominator is None."""
+    out = confusion_iou(c["confusion"])
+    cm3 = np.asarray(c["confusion3"], np.int64)
+    iou3 = {}
+    for k, name in enumerate(("free", "occupied", "unobserved")):
+        den = cm3[k].sum() + cm3[:, k].sum() - cm3[k, k]
+        iou3[name] = float(cm3[k, k] / den) if den else None
+    vals = [v for v in iou3.values() if v is not None]
+    out.update(false_free_share=float(1 - c["map_free_ref_free"] / c["map_free"]) if c["map_free"] else None,
+               occupied_recall=float(c["ref_occupied_map_occupied"] / c["ref_occupied"]) if c["ref_occupied"] else None,
+               miou3=float(np.mean(vals)) if vals else None, iou3=iou3, confusion3=cm3.tolist(), cells3=int(cm3.sum()),
+               map_free_cells=int(c["map_free"]), ref_occupied_cells=int(c["ref_occupied"]))
+    return out
+
+
 # ---------------------------------------------------------------- sensor models on a prediction store
 
 def default_ism_params(ism: str, params: MapParams = MapParams()):
@@ -189,32 +340,96 @@ def default_ism_params(ism: str, params: MapParams = MapParams()):
     return ISMParams(ism, l_hit, l_miss, 1e-9, -1e-9, 0.5 if g else None, 1.5 if g else None)
 
 
+def check_pred_grid(g, where) -> GridSpec:
+    """The sensor grid of a prediction store; StoreError (one line) when its probs / inputs are of another grid."""
+    from labelgen.errors import StoreError
+    grid = GridSpec.from_dict(g.attrs["grid"])
+    for name in ("probs", "inputs"):
+        if name in g and tuple(g[name].shape[-2:]) != grid.shape:
+            raise StoreError(f"{where}: {name} is {tuple(g[name].shape[-2:])} cells per frame but the store's grid "
+                             f"{grid.to_dict()} has {grid.shape}; a prediction store from another grid, rerun `occ predict`")
+    return grid
+
+
 def scene_classes(g, rows: slice, model: str, ism_params=None, chunk: int = 256) -> np.ndarray:
     """Class grids (n, H, W) uint8 of pred-store frames `rows` under a sensor model, in store order."""
+    return scene_measurements(g, rows, model, "classes", ism_params, chunk=chunk)[1]
+
+
+def scene_measurements(g, rows: slice, model: str, fusion: str = "classes", ism_params=None,
+                       params: MapParams = MapParams(), chunk: int = 256) -> tuple[str, np.ndarray]:
+    """What a sensor model gives the mapper for pred-store frames `rows`, in store order:
+    ("classes", (n, H, W) uint8) under --fusion classes and for raytrace; under probabilistic
+    ("probs", (n, 3, H, W) uint8 * 255) for the net and ("logodds", (n, H, W) float32, the ISM's
+    l_occ * OCC + l_free * FREE of the frame's K sweeps) for delta / gaussian."""
     grid = GridSpec.from_dict(g.attrs["grid"])
     k = int(g.attrs["frames"])
     if model not in SENSOR_MODELS:
         raise ValueError(f"sensor model {model!r}: expected one of {', '.join(SENSOR_MODELS)}")
+    kind = "classes" if fusion == "classes" or model == "raytrace" else ("probs" if model == "net" else "logodds")
     off_all = read_array(g, "points/offsets", slice(rows.start, rows.stop + 1)) if model in ("delta", "gaussian") else None
     parts = []
     for s in range(rows.start, rows.stop, chunk):
         e = min(s + chunk, rows.stop)
         if model == "net":
-            cls = read_array(g, "probs", slice(s, e)).argmax(1).astype(np.uint8)
+            q = read_array(g, "probs", slice(s, e))
+            out = q if kind == "probs" else q.argmax(1).astype(np.uint8)
         elif model == "raytrace":
             from occnet.baselines import raytrace_baseline
-            cls = raytrace_baseline(read_array(g, "inputs", slice(s, e)), grid)
+            out = raytrace_baseline(read_array(g, "inputs", slice(s, e)), grid)
         else:
             from occnet.baselines import classify_evidence, ism_evidence
             off = off_all[s - rows.start:e - rows.start + 1]
             a, b = int(off[0]), int(off[-1])
-            p = ism_params or default_ism_params(model)
+            p = ism_params or default_ism_params(model, params)
             kw = {"sigma_r": p.sigma_r, "sigma_theta_deg": p.sigma_theta_deg} if model == "gaussian" else {}
             xy, sxy, age = (read_array(g, f"points/{f}", slice(a, b)) for f in ("xy", "sensor_xy", "age"))
             occ, free = ism_evidence(off - a, xy, sxy, age, k, grid, model, **kw)
-            cls = classify_evidence(occ, free, p.l_occ, p.l_free, p.tau_occ, p.tau_free)
-        parts.append(cls)
-    return np.concatenate(parts) if parts else np.zeros((0,) + grid.shape, np.uint8)
+            if kind == "logodds":
+                out = (np.float32(p.l_occ) * occ + np.float32(p.l_free) * free.astype(np.float32)).astype(np.float32)
+            else:
+                out = classify_evidence(occ, free, p.l_occ, p.l_free, p.tau_occ, p.tau_free)
+        parts.append(out)
+    if parts:
+        return kind, np.concatenate(parts)
+    shape = (0, 3) + grid.shape if kind == "probs" else (0,) + grid.shape
+    return kind, np.zeros(shape, np.float32 if kind == "logodds" else np.uint8)
+
+
+def fuse_stream(kind: str, frames: np.ndarray, poses: np.ndarray, order: np.ndarray, mgrid: GridSpec,
+                sensor_grid: GridSpec, params: MapParams = MapParams(), fusion: str = "classes") -> Mapper:
+    """Fuse scene_measurements' frames one by one in `order` (time order): each frame's update touches
+    only its footprint, as a car would fuse each frame when it arrives."""
+    m = Mapper(mgrid, sensor_grid, params, fusion)
+    add = {"classes": m.add, "logodds": m.add_logodds, "probs": m.add_probs}[kind]
+    for i in order:
+        add(frames[i], poses[i])
+    return m
+
+
+def fusion_benchmark(pred, model: str = "net", fusion: str = "probabilistic", scene: str | None = None,
+                     params: MapParams = MapParams(), repeat: int = 1) -> dict:
+    """Time streaming map fusion alone (the frames of one scene already read and evaluated by the
+    sensor model): {"frames", "seconds", "frames_per_s", ...}, for bench/predict.py. The first call
+    of each kernel (numba compile or cache load) is run once before timing."""
+    import time
+    from occnet.predict import open_pred, scene_slices
+    g = open_pred(pred)
+    sgrid = check_pred_grid(g, pred)
+    slices = scene_slices(g)
+    name = scene or next(iter(slices))
+    rows = slices[name]
+    poses = read_array(g, "frames/pose", rows)
+    order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
+    kind, frames = scene_measurements(g, rows, model, fusion, params=params)
+    mgrid = map_grid(poses, sgrid, params.res)
+    fuse_stream(kind, frames[:1], poses[:1], np.zeros(1, np.int64), mgrid, sgrid, params, fusion)  # warm-up
+    t = time.perf_counter()
+    for _ in range(repeat):
+        fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, fusion)
+    sec = (time.perf_counter() - t) / repeat
+    return {"scene": name, "model": model, "fusion": fusion, "frames": int(len(order)), "seconds": sec,
+            "frames_per_s": len(order) / sec if sec > 0 else float("inf"), "map_cells": int(mgrid.rows * mgrid.cols)}
 
 
 def time_order(timestamps: np.ndarray, channel: np.ndarray) -> np.ndarray:
@@ -222,18 +437,95 @@ def time_order(timestamps: np.ndarray, channel: np.ndarray) -> np.ndarray:
     return np.lexsort((channel, timestamps))
 
 
+# map_server's trinary convention (ROS map_saver): white free, black occupied, grey unknown
+ROS_SHADE = {FREE: 254, OCCUPIED: 0, UNOBSERVED: 205}
+ROS_OCCUPIED_THRESH, ROS_FREE_THRESH = 0.65, 0.196
+
+
+def map_image(cls: np.ndarray) -> np.ndarray:
+    """A map's classes (x rows, y cols) -> 8-bit gray image in the ROS convention, rows = y descending
+    (north up), cols = x ascending: the PGM's and the PNG's pixel layout."""
+    lut = np.full(256, ROS_SHADE[UNOBSERVED], np.uint8)
+    for c, v in ROS_SHADE.items():
+        lut[c] = v
+    return lut[np.asarray(cls, np.uint8).T[::-1]]
+
+
 def render_png(cls: np.ndarray, path: Path, title: str | None = None) -> Path:
-    """A map's classes -> PNG in the report's colours (occupied white, free black, unobserved light gray),
-    global x to the right, y up."""
+    """A map's classes -> PNG in the ROS map convention (white free, black occupied, grey unknown),
+    global x to the right, y up, with a legend strip (and `title`) below the map."""
     import cv2
     from labelgen.atomic import write_bytes
-    from labelgen.show import class_rgb
-    img = class_rgb(cls.T[::-1])  # rows = y descending, cols = x
-    ok, buf = cv2.imencode(".png", img[..., ::-1])
+    img = map_image(cls)
+    w = max(img.shape[1], 330)
+    strip = np.full((26 + (20 if title else 0), w), 128, np.uint8)
+    x = 6
+    for c, name in ((FREE, "free"), (OCCUPIED, "occupied"), (UNOBSERVED, "unknown")):
+        cv2.rectangle(strip, (x, 6), (x + 14, 20), int(ROS_SHADE[c]), -1)
+        cv2.rectangle(strip, (x, 6), (x + 14, 20), 64, 1)
+        cv2.putText(strip, name, (x + 19, 19), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 255, 1, cv2.LINE_AA)
+        x += 19 + 9 * len(name) + 16
+    if title:
+        cv2.putText(strip, title[:w // 8], (6, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.45, 255, 1, cv2.LINE_AA)
+    canvas = np.full((img.shape[0], w), 128, np.uint8)
+    canvas[:, :img.shape[1]] = img
+    ok, buf = cv2.imencode(".png", np.vstack([canvas, strip]))
     if not ok:
         raise OSError(f"{path}: PNG encoding failed")
     write_bytes(path, buf.tobytes())
     return Path(path)
+
+
+def write_ros_map(cls: np.ndarray, mgrid: GridSpec, stem: Path) -> tuple[Path, Path]:
+    """A map_server / nav2 map: stem.pgm (binary P5, trinary shades ROS_SHADE) and stem.yaml (image,
+    resolution m/cell, origin [x, y, yaw] of the lower-left pixel in the global frame (m, rad),
+    occupied_thresh, free_thresh, negate 0, mode trinary). Decoded as map_server does:
+    p = (255 - shade) / 255, occupied if p > occupied_thresh, free if p < free_thresh, else unknown."""
+    from labelgen.atomic import write_bytes
+    stem = Path(stem)
+    img = map_image(cls)
+    write_bytes(stem.with_suffix(".pgm"), b"P5\n%d %d\n255\n" % (img.shape[1], img.shape[0]) + img.tobytes())
+    y = (f"image: {stem.with_suffix('.pgm').name}\nmode: trinary\nresolution: {mgrid.res!r}\n"
+         f"origin: [{mgrid.x_min!r}, {mgrid.y_min!r}, 0.0]\nnegate: 0\noccupied_thresh: {ROS_OCCUPIED_THRESH}\n"
+         f"free_thresh: {ROS_FREE_THRESH}\n")
+    write_bytes(stem.with_suffix(".yaml"), y.encode())
+    return stem.with_suffix(".pgm"), stem.with_suffix(".yaml")
+
+
+def _flat_yaml(text: str) -> dict:
+    """The flat `key: value` YAML of a map_server map (scalars and one [a, b, c] list), without a YAML library."""
+    out = {}
+    for line in text.splitlines():
+        key, sep, val = line.partition(":")
+        if not sep or line.lstrip().startswith("#"):
+            continue
+        val = val.split("#")[0].strip()
+        if val.startswith("["):
+            out[key.strip()] = [float(v) for v in val.strip("[]").split(",")]
+            continue
+        try:
+            out[key.strip()] = int(val) if val.lstrip("-").isdigit() else float(val)
+        except ValueError:
+            out[key.strip()] = val.strip("'\"")
+    return out
+
+
+def read_ros_map(yaml_path) -> tuple[np.ndarray, dict]:
+    """A map written by write_ros_map (any P5 map_server map) -> (classes (x rows, y cols), yaml dict),
+    decoded by map_server's trinary rule."""
+    yaml_path = Path(yaml_path)
+    meta = _flat_yaml(yaml_path.read_text())
+    raw = (yaml_path.parent / meta["image"]).read_bytes()
+    parts = raw.split(maxsplit=4)
+    if parts[0] != b"P5":
+        raise ValueError(f"{yaml_path}: {meta['image']} is not a binary PGM")
+    w, h = int(parts[1]), int(parts[2])
+    img = np.frombuffer(parts[4][:w * h], np.uint8).reshape(h, w)
+    p = (255 - img.astype(np.float64)) / 255 if not meta.get("negate") else img.astype(np.float64) / 255
+    out = np.full(img.shape, UNOBSERVED, np.uint8)
+    out[p > meta["occupied_thresh"]] = OCCUPIED
+    out[p < meta["free_thresh"]] = FREE
+    return out[::-1].T.copy(), meta
 
 
 def ignore_to_unobserved(labels: np.ndarray) -> np.ndarray:
@@ -261,10 +553,12 @@ def reference_scene(store_g, scene: str):
 
 
 def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), evaluate=None, ism_params=None,
-               scenes=None, overwrite: bool = False, progress=None) -> dict:
+               scenes=None, overwrite: bool = False, progress=None, fusion: str = "probabilistic",
+               export: tuple = ()) -> dict:
     """Fuse every scene of the prediction store `pred` under each sensor model into out/<scene>/<model>.npz
-    (log-odds float32, class uint8, the map grid) and .png; with `evaluate` (a dataset store) also the
-    reference map and out/map_eval.json (per model: IoU over the cells the reference observes)."""
+    (log-odds float32, class uint8, the map grid) and .png; fusion: probabilistic | classes (module doc);
+    export ("ros",): also <model>.pgm + <model>.yaml (map_server). With `evaluate` (a dataset store)
+    also the reference map and out/map_eval.json (per model: the scores of map_scores)."""
     import time
     from labelgen.atomic import write_json
     from labelgen.errors import ConfigError, StoreError
@@ -272,13 +566,18 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
     out = Path(out)
     bad = [m for m in models if m not in SENSOR_MODELS]
     if bad or not models:
-        raise ConfigError(f"ism {','.join(models)}: expected net, delta, gaussian, raytrace or all", param="ism",
+        raise ConfigError(f"models {','.join(models)}: expected net, delta, gaussian, raytrace or all", param="models",
                           value=",".join(models))
+    if fusion not in FUSIONS:
+        raise ConfigError(f"fusion {fusion!r}: expected {' or '.join(FUSIONS)}", param="fusion", value=fusion)
+    bad = [e for e in export if e != "ros"]
+    if bad:
+        raise ConfigError(f"export {bad[0]!r}: expected ros", param="export", value=bad[0])
     summary_path = out / "maps.json"
     if summary_path.exists() and not overwrite:
         raise StoreError(f"{out}: already holds maps (maps.json); pass --overwrite to replace them")
     g = open_pred(pred)
-    sgrid = GridSpec.from_dict(g.attrs["grid"])
+    sgrid = check_pred_grid(g, pred)
     slices = scene_slices(g)
     names = list(slices) if not scenes else list(scenes)
     unknown = [s for s in names if s not in slices]
@@ -291,6 +590,9 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
         ref_g = open_store(evaluate)
         if not set(names) & set(ref_g.attrs["scenes"]):
             raise StoreError(f"{evaluate}: has none of the prediction store's scenes ({', '.join(names[:3])}, ...)")
+        if GridSpec.from_dict(ref_g.attrs["grid"]) != sgrid:
+            raise StoreError(f"{pred}: a prediction store from another grid ({sgrid.to_dict()}) than the reference "
+                             f"store {evaluate} ({ref_g.attrs['grid']}); predict with a net trained on that grid")
     ism_p = {}
     for m in models:
         if m in ("delta", "gaussian"):
@@ -301,7 +603,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
                 ism_p[m] = default_ism_params(m, params)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    per_scene, totals, seconds = {}, {m: np.zeros((2, 3), np.int64) for m in models}, {m: 0.0 for m in models}
+    per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
     for si, name in enumerate(names):
         rows = slices[name]
         poses = read_array(g, "frames/pose", rows)
@@ -316,29 +618,44 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
             if ref is not None:
                 rm = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params)
                 ref_cls = rm.classes()
-                _save_map(sdir / "reference", rm, name, "reference (lidar ground truth)")
+                _save_map(sdir / "reference", rm, name, "reference (lidar ground truth)", export)
                 entry["reference_frames"] = int(len(ref[1]))
+        maps = {}
         for m in models:
             t = time.time()
-            cls = scene_classes(g, rows, m, ism_p.get(m))
-            mp = fuse(cls[order], poses[order], mgrid, sgrid, params)
+            kind, frames = scene_measurements(g, rows, m, fusion, ism_p.get(m), params)
+            mp = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, fusion)
+            del frames
             seconds[m] += time.time() - t
-            _save_map(sdir / m, mp, name, m)
-            if ref_cls is not None:
-                s = map_iou(mp.classes(), ref_cls)
-                totals[m] += np.array(s["confusion"])
-                entry["models"][m] = s
+            maps[m] = _save_map(sdir / m, mp, name, f"{m} ({fusion})", export)
+        if ref_cls is not None:
+            # every cell any model or the reference maps: the three-class score's domain
+            mapped = ref_cls != UNOBSERVED
+            for c in maps.values():
+                mapped |= c != UNOBSERVED
+            for m, c in maps.items():
+                cnt = map_counts(c, ref_cls, mapped)
+                totals[m] = add_counts(totals[m], cnt)
+                entry["models"][m] = map_scores(cnt)
         per_scene[name] = entry
         if progress:
             progress(si + 1, len(names), name)
     summary = {"pred": str(pred), "net": g.attrs.get("net"), "params": params.to_dict(), "models": list(models),
+               "fusion": fusion, "export": list(export),
                "ism_params": {m: p.to_dict() for m, p in ism_p.items()}, "scenes": per_scene,
                "seconds": {m: round(v, 2) for m, v in seconds.items()}, "total_seconds": round(time.time() - t0, 2)}
     if ref_g is not None:
-        ev = {"store": str(evaluate), "pred": str(pred), "K": int(g.attrs["frames"]),
-              "definition": "per-class IoU of the map vs the reference map (the store's lidar ground truth fused "
-                            "by the same mapper) over the cells the reference observes; mIoU = mean of free, occupied",
-              "models": {m: confusion_iou(totals[m]) for m in models},
+        net = g.attrs.get("net") or {}
+        ev = {"store": str(evaluate), "pred": str(pred), "K": int(g.attrs["frames"]), "fusion": fusion,
+              "window": g.attrs.get("window"),
+              "net": {k: net.get(k) for k in ("backend", "path", "sha256", "frames", "calibration")},
+              "definition": "maps vs the reference map (the store's lidar ground truth fused by the classes mapper): "
+                            "miou = mean of free and occupied IoU over the cells the reference observes; "
+                            "false_free_share = share of the map's free cells the reference does not call free; "
+                            "occupied_recall = share of the reference's occupied cells the map calls occupied; "
+                            "miou3 = mean IoU of free, occupied, unobserved over every cell any model of this run "
+                            "or the reference maps",
+              "models": {m: map_scores(totals[m]) for m in models if totals[m] is not None},
               "scenes": {n: e["models"] for n, e in per_scene.items()}, "params": params.to_dict(),
               "ism_params": summary["ism_params"]}
         write_json(out / "map_eval.json", ev, indent=1)
@@ -347,17 +664,28 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), eval
     return summary
 
 
-def _save_map(stem: Path, m: Mapper, scene: str, model: str) -> None:
+def _save_map(stem: Path, m: Mapper, scene: str, model: str, export=()) -> np.ndarray:
     from labelgen.atomic import atomic_file
     cls = m.classes()
     with atomic_file(stem.with_suffix(".npz")) as f:
         np.savez_compressed(f, logodds=m.lo, classes=cls, grid=np.array(list(m.mgrid.params()[:3]), np.float64),
                             shape=np.array(m.mgrid.shape))
-    render_png(cls, stem.with_suffix(".png"))
+    render_png(cls, stem.with_suffix(".png"), f"{scene}: {model}")
+    if "ros" in export:
+        write_ros_map(cls, m.mgrid, stem)
+    return cls
+
+
+def _score_rows(ev: dict, suffix: str = "") -> list[str]:
+    fmt = (lambda v: "—" if v is None else f"{v:.3f}")
+    return [f"| {m}{suffix} | {fmt(r['iou']['free'])} | {fmt(r['iou']['occupied'])} | **{fmt(r['miou'])}** | "
+            f"{fmt(r.get('false_free_share'))} | {fmt(r.get('occupied_recall'))} | {fmt(r.get('miou3'))} | "
+            f"{r['cells']} |" for m, r in ev["models"].items()]
 
 
 def report_section(results_dir) -> list[str]:
-    """REPORT.md lines: 'map mIoU by sensor model' from results_dir/maps/map_eval.json, and the drive video."""
+    """REPORT.md lines: 'map mIoU by sensor model' from results_dir/maps/map_eval.json (and, when there,
+    maps-classes/map_eval.json: the same maps with --fusion classes), and the drive video."""
     import json
     results_dir = Path(results_dir)
     L = ["## Map mIoU by sensor model", ""]
@@ -365,17 +693,38 @@ def report_section(results_dir) -> list[str]:
     if not f.exists():
         return L + ["Not run (no `maps/map_eval.json`; run `occ map --evaluate STORE`).", ""]
     ev = json.loads(f.read_text())
+    fc = results_dir / "maps-classes" / "map_eval.json"
+    ev_c = json.loads(fc.read_text()) if fc.exists() else None
     p = ev["params"]
+    fusion = ev.get("fusion", "classes")
     fmt = (lambda v: "—" if v is None else f"{v:.3f}")
-    L += [f"One global map per scene from all five radars (`occ map`, K={ev['K']}): log-odds accumulation with "
-          f"clamping (hit {p['p_hit']}, miss {p['p_miss']}, clamp {p['p_min']}–{p['p_max']}, {p['res']} m cells), "
-          f"each sensor model's per-frame grid as the measurement. Scored against the reference map, the store's "
-          f"lidar ground-truth grids fused by the same mapper, over the cells the reference observes "
-          f"({len(ev['scenes'])} scenes).", "",
-          "| sensor model | free IoU | occupied IoU | mIoU | cells |", "|---|---|---|---|---|"]
-    for m, r in ev["models"].items():
-        L.append(f"| {m} | {fmt(r['iou']['free'])} | {fmt(r['iou']['occupied'])} | **{fmt(r['miou'])}** | {r['cells']} |")
+    net = ev.get("net") or {}
+    cal = net.get("calibration") or {}
+    how = (f"probabilistic fusion: each frame's log-odds from the model's own evidence (the net: "
+           f"ln((p_occ + p_unobs/2) / (p_free + p_unobs/2)) of its temperature-calibrated probabilities"
+           + (f", T = {cal['temperature']:.3f} fit on the synthetic val split" if cal.get("temperature") else
+              ", uncalibrated: the checkpoint carries no temperature")
+           + f"; the ISMs: their own per-frame log-odds), each frame clipped to one hit / miss; a map cell is "
+             f"occupied above P = {p.get('occupied_thresh', 0.65)}, free below {p.get('free_thresh', 0.196)}"
+           if fusion == "probabilistic" else "classes fusion: each frame's argmax class a hit or a miss")
+    L += [f"One global map per scene from all five radars (`occ map --fusion {fusion}`, K={ev['K']}"
+          + (f", net {net.get('path')}" if net.get("path") else "") + f"): log-odds accumulation with clamping "
+          f"(hit {p['p_hit']}, miss {p['p_miss']}, clamp {p['p_min']}–{p['p_max']}, {p['res']} m cells), {how}. "
+          f"Scored against the reference map, the store's lidar ground-truth grids fused by the classes mapper "
+          f"({len(ev['scenes'])} scenes). mIoU: free/occupied over the cells the reference observes; false-free "
+          f"share: of the map's free cells, the share the reference does not call free (lower is better); "
+          f"occupied recall: of the reference's occupied cells, the share the map calls occupied; 3-class mIoU: "
+          f"free/occupied/unobserved over every cell any model or the reference maps.", "",
+          "| sensor model | free IoU | occupied IoU | mIoU | false-free share | occupied recall | 3-class mIoU | cells |",
+          "|---|---|---|---|---|---|---|---|"]
+    L += _score_rows(ev, f" ({fusion})" if ev_c is not None else "")
+    if ev_c is not None and ev_c.get("fusion", "classes") != fusion:
+        L += _score_rows(ev_c, f" ({ev_c.get('fusion', 'classes')})")
     L.append("")
+    w = ev.get("window") or {}
+    if w.get("train_window_s") is not None:
+        L += [f"The net's window: K={w['frames']}, {w['input_window_s']:.2f} s of radar here, trained on "
+              f"{w['train_window_s']:.2f} s windows (`occ predict` refuses more than {w['factor']:g}x apart).", ""]
     for m, q in (ev.get("ism_params") or {}).items():
         L.append(f"- {m} ISM per frame: p_occ {q['p_occ']:.3f}, p_free {q['p_free']:.3f}, thresholds t_occ "
                  f"{q['t_occ']:.4g} / t_free {q['t_free']:.4g}" + (f", sigma_r {q['sigma_r']} m, sigma_theta "
@@ -385,8 +734,8 @@ def report_section(results_dir) -> list[str]:
     if pngs:
         rel = pngs[0].relative_to(results_dir)
         L += [f"![net map of {pngs[0].parent.name}]({rel}) ![reference map]({rel.parent / 'reference.png'})", "",
-              "Left: the net's map, right: the lidar reference (white occupied, black free, light gray unobserved; "
-              "global x to the right).", ""]
+              "Left: the net's map, right: the lidar reference (ROS map convention: white free, black occupied, "
+              "grey unknown; global x to the right, y up).", ""]
     vids = sorted(results_dir.glob("drive.*"))
     if vids:
         L += [f"Video of a drive: [{vids[0].name}]({vids[0].name}) (radar clusters, the net's grid of each radar, "

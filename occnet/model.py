@@ -91,12 +91,16 @@ def hparams(in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, d
 def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
     """A checkpoint written by occnet.train (best.pt or last.pt) -> (model in eval mode on device, config).
 
-    config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels' and
-    the rest of the training configuration.
+    config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels',
+    the rest of the training configuration and, once `occ calibrate` ran, 'calibration' (its temperature).
     """
     from occnet.checkpoint import load_checkpoint
     ck = load_checkpoint(Path(checkpoint_path))  # StoreError (one line) if damaged: weights checked by digest
     cfg = ck["config"]
+    if ck.get("calibration") is not None:  # occ calibrate's temperature, checked against these weights
+        from occnet.calibration import check_calibration
+        check_calibration(ck["calibration"], ck.get("digest"), checkpoint_path)
+        cfg = {**cfg, "calibration": ck["calibration"]}
     model = UNet(**cfg["model"])
     model.load_state_dict(ck["model"])
     return model.to(device).eval(), cfg

@@ -100,7 +100,7 @@ class TorchBackend(Backend):
 
     name = "torch"
 
-    def __init__(self, checkpoint, device: str = "auto", threads: int | None = None):
+    def __init__(self, checkpoint, device: str = "auto", threads: int | None = None, calibration=None):
         import torch  # only here: the onnx path must not import torch
         from occnet.model import load_model
         path = Path(checkpoint)
@@ -119,6 +119,12 @@ class TorchBackend(Backend):
                              f"expected 1 / {len(CLASS_NAMES)}")
         if not (cfg.get("store_identity") or {}).get("build") and cfg.get("build") is None:
             cfg = dict(cfg, build=_training_store_build(cfg.get("store")))
+        if calibration is not None:  # an explicit calibration.json, fit for exactly these weights
+            from occnet.calibration import load_calibration_file
+            from occnet.checkpoint import load_checkpoint
+            cfg = dict(cfg, calibration=load_calibration_file(calibration, load_checkpoint(path).get("digest")))
+        # softmax(logits / T): occ calibrate's temperature (1: an uncalibrated net)
+        self.temperature = float((cfg.get("calibration") or {}).get("temperature", 1.0))
         self.torch = torch
         self.device = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
                                    ("cpu" if device == "auto" else device))
@@ -128,13 +134,16 @@ class TorchBackend(Backend):
         self.grid = GridSpec.from_dict(cfg["grid"])
         self.identity = {"backend": "torch", "path": str(path.resolve()), "sha256": sha256_file(path),
                          "frames": self.frames, "grid": self.grid.to_dict(), "model": cfg["model"],
-                         "store_identity": cfg.get("store_identity")}
+                         "store_identity": cfg.get("store_identity"), "calibration": calibration_identity(cfg)}
 
     def probs(self, x: np.ndarray) -> np.ndarray:
         t = self.torch
         with t.no_grad():
             xb = t.from_numpy(np.ascontiguousarray(x, np.uint8)).to(self.device).float().unsqueeze(1)
-            return t.softmax(self.model(xb), 1).cpu().numpy().astype(np.float32, copy=False)
+            z = self.model(xb)
+            if self.temperature != 1.0:
+                z = z / self.temperature
+            return t.softmax(z, 1).cpu().numpy().astype(np.float32, copy=False)
 
 
 class OnnxBackend(Backend):
@@ -167,17 +176,88 @@ class OnnxBackend(Backend):
         self.identity = {"backend": "onnx", "path": str(path.resolve()), "sha256": sha256_file(path),
                          "frames": self.frames, "grid": self.grid.to_dict(), "model": self.net_cfg.get("model"),
                          "checkpoint_sha256": meta.get("occ_checkpoint_sha256"),
-                         "store_identity": self.net_cfg.get("store_identity")}
+                         "store_identity": self.net_cfg.get("store_identity"),
+                         "calibration": calibration_identity(self.net_cfg)}
+        # the temperature is inside the graph (occ export); the metadata must say the same one
+        t_meta = meta.get("occ_temperature")
+        self.temperature = float(t_meta) if t_meta is not None else 1.0
+        t_cfg = float((self.net_cfg.get("calibration") or {}).get("temperature", 1.0))
+        if abs(t_cfg - self.temperature) > 1e-9:
+            raise StoreError(f"{path}: calibration does not match its model (metadata occ_temperature "
+                             f"{self.temperature} but occ_config's {t_cfg}); export it again with `occ export`")
 
     def probs(self, x: np.ndarray) -> np.ndarray:
         xb = np.ascontiguousarray(x, np.uint8).astype(np.float32)[:, None]
         return self.session.run(None, {self.input_name: xb})[0]
 
 
-def load_backend(checkpoint=None, onnx=None, device: str = "auto", threads: int | None = None) -> Backend:
+def calibration_identity(cfg: dict) -> dict | None:
+    """What a prediction store records of the net's calibration: its temperature and where it was fit."""
+    c = cfg.get("calibration")
+    return None if not c else {k: c[k] for k in ("temperature", "fit_split", "store", "checkpoint_digest") if k in c}
+
+
+def load_backend(checkpoint=None, onnx=None, device: str = "auto", threads: int | None = None,
+                 calibration=None) -> Backend:
     if (checkpoint is None) == (onnx is None):
         raise ConfigError("`checkpoint` or `onnx`: expected exactly one of a checkpoint or an ONNX model", param="checkpoint")
-    return OnnxBackend(onnx, threads) if onnx is not None else TorchBackend(checkpoint, device, threads)
+    if calibration is not None and onnx is not None:
+        raise ConfigError("`calibration`: an ONNX model carries its own temperature (occ export); pass a checkpoint",
+                          param="calibration", value=str(calibration))
+    return OnnxBackend(onnx, threads) if onnx is not None else TorchBackend(checkpoint, device, threads, calibration)
+
+
+# A window whose duration (K x the sweep period) differs from the training windows' by more than this
+# factor is a regime the net never saw (make real's keyframes: 20 keyframes = 10 s vs 20 sweeps = 1.5 s).
+WINDOW_FACTOR = 2.0
+NOMINAL_PERIOD_S = {"all": 1 / 13, "keyframes": 0.5}  # ARS408 sweeps at ~13 Hz; nuScenes keyframes at 2 Hz
+
+
+def median_period_s(timestamps_by_track) -> float | None:
+    """Median interval (s) between consecutive timestamps (microseconds) of each track."""
+    d = [np.diff(np.asarray(t, np.int64)) for t in timestamps_by_track if len(t) > 1]
+    d = np.concatenate(d) if d else np.zeros(0, np.int64)
+    d = d[d > 0]
+    return float(np.median(d)) / 1e6 if d.size else None
+
+
+def training_period_s(net_cfg: dict) -> float:
+    """Sweep period (s) of the net's training windows: measured on its training store when it is there
+    (median target interval / the store's stride), else the nominal period of its sweeps mode."""
+    b = net_cfg.get("build") or (net_cfg.get("store_identity") or {}).get("build") or {}
+    try:
+        from labelgen.store import open_store
+        g = open_store(net_cfg["store"])
+        ts = read_array(g, "frames/timestamp").astype(np.int64)
+        key = read_array(g, "frames/scene").astype(np.int64) * 256 + read_array(g, "frames/channel").astype(np.int64)
+        p = median_period_s([ts[key == k] for k in np.unique(key)])
+        if p:
+            return p / int(g.attrs.asdict().get("stride") or 1)
+    except Exception:  # the training store moved or is gone: the nominal period of its mode
+        pass
+    return NOMINAL_PERIOD_S[b.get("sweeps", "all")]
+
+
+def check_window(backend: Backend, index, names, where: str) -> dict:
+    """The window durations (s) of the net's training and of this input: K x the median sweep period of
+    the selected scenes (in the input's sweeps mode). ConfigError (one line) when they differ by more
+    than WINDOW_FACTOR."""
+    cfg = backend.input_cfg
+    tracks = []
+    for name in names:
+        sc = index.scene(name)
+        sc = sc.keyframes_only() if cfg.sweeps == "keyframes" else sc
+        tracks += [[s.timestamp for s in sc.sweeps.get(ch, [])] for ch in RADAR_CHANNELS]
+    p_in, p_tr = median_period_s(tracks), training_period_s(backend.net_cfg)
+    k = backend.frames
+    out = {"frames": k, "train_window_s": k * p_tr, "input_window_s": k * p_in if p_in else None,
+           "factor": WINDOW_FACTOR}
+    if p_in and max(p_in / p_tr, p_tr / p_in) > WINDOW_FACTOR:
+        raise ConfigError(f"window: K={k} {cfg.sweeps} sweeps of {where} span {k * p_in:.2f} s but the net was "
+                          f"trained on {k * p_tr:.2f} s windows (more than {WINDOW_FACTOR:g}x apart); use a net "
+                          f"trained in this regime or pass --allow-window-mismatch", param="window", value=k)
+    return out
+
 
 
 def quantize(p: np.ndarray) -> np.ndarray:
@@ -326,8 +406,8 @@ _WORKER: dict = {}
 
 
 def _worker_init(spec):
-    checkpoint, onnx, device, sweeps = spec
-    _WORKER["backend"] = with_sweeps(load_backend(checkpoint, onnx, device, threads=1), sweeps)
+    checkpoint, onnx, device, sweeps, calibration = spec
+    _WORKER["backend"] = with_sweeps(load_backend(checkpoint, onnx, device, threads=1, calibration=calibration), sweeps)
 
 
 def with_sweeps(backend: Backend, sweeps: str | None) -> Backend:
@@ -353,11 +433,14 @@ def _stage(args):
 
 def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None, sweeps: str | None = None,
             stride: int = 1, workers: int = 1, device: str = "auto", batch_size: int = 32, overwrite: bool = False,
-            on_start: Callable | None = None, on_scene: Callable | None = None, threads: int | None = None) -> dict:
+            on_start: Callable | None = None, on_scene: Callable | None = None, threads: int | None = None,
+            allow_window_mismatch: bool = False, calibration=None) -> dict:
     """Predict every target sweep of the selected scenes into the prediction store `out`; resumable.
 
     sweeps: None keeps the training store's mode (all | keyframes). stride: sweeps between target
-    frames of one radar (1: every sweep from the K-th on). Returns a summary dict.
+    frames of one radar (1: every sweep from the K-th on). A window whose duration differs from the
+    net's training windows by more than WINDOW_FACTOR is refused unless allow_window_mismatch.
+    calibration: a calibration.json for the checkpoint (default: the one it carries). Returns a summary dict.
     """
     out = Path(out)
     if stride < 1:
@@ -366,20 +449,21 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
         raise ConfigError(f"workers {workers}: expected at least 1", param="workers", value=workers)
     with output_lock(out, "the prediction store"):  # one predict at a time into `out` (and its .partial)
         return _predict(dataroot, version, out, checkpoint, onnx, scenes, sweeps, stride, workers, device, batch_size,
-                        overwrite, on_start, on_scene, threads)
+                        overwrite, on_start, on_scene, threads, allow_window_mismatch, calibration)
 
 
 def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, stride, workers, device, batch_size,
-             overwrite, on_start, on_scene, threads) -> dict:
+             overwrite, on_start, on_scene, threads, allow_window_mismatch=False, calibration=None) -> dict:
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: prediction store already exists; pass --overwrite to replace it")
-    backend = with_sweeps(load_backend(checkpoint, onnx, device, threads), sweeps)
+    backend = with_sweeps(load_backend(checkpoint, onnx, device, threads, calibration), sweeps)
     cfg = backend.input_cfg
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
     for name in names:  # every scene checked before anything is written
         sc = index.scene(name)
         check_radars(sc.keyframes_only() if cfg.sweeps == "keyframes" else sc, f"{index.dataroot / version}")
+    window = None if allow_window_mismatch else check_window(backend, index, names, f"{index.dataroot / version}")
     partial = out.with_name(out.name + ".partial")
     staging = partial / "scenes"
     manifest = {"net": backend.identity, "input": cfg.to_dict(), "stride": int(stride), "scenes": names,
@@ -403,7 +487,7 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
         on_start(len(names), len(done))
     t0 = time.time()
     if workers > 1 and len(todo) > 1:
-        spec = (checkpoint, onnx, device, sweeps)
+        spec = (checkpoint, onnx, device, sweeps, calibration)
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(spec,)) as pool:
             jobs = ((i, index.scene(names[i]), staging, stride, batch_size, None) for i in todo)
             for i, n in pool.map(_stage, jobs):
@@ -414,7 +498,7 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
             on_scene and on_scene(names[i], n)
     attrs = {"scenes": names, "net": backend.identity, "input": cfg.to_dict(), "frames": backend.frames,
              "stride": int(stride), "dataroot": manifest["dataroot"], "version": version,
-             "package_version": __version__}
+             "package_version": __version__, "window": window}
     tmp = partial / "store.zarr"
     if tmp.exists():
         shutil.rmtree(tmp)

@@ -125,6 +125,9 @@ def write_real_report(results_dir, store, ks, synth_results=None, out: Path | No
     if (results_dir / "maps" / "map_eval.json").exists():  # `occ map --evaluate` ran on this scene (make real)
         from occnet.mapping import report_section as map_report_section
         L += map_report_section(results_dir)
+    if (results_dir / "calibration").is_dir():  # `occ calibrate --evaluate-on` ran (make real)
+        from occnet.calibration import report_section as calibration_section
+        L += calibration_section(results_dir)
     fr = band_fractions(read_array(g, "labels"), grid)
     L += ["## Label fractions of the real scene, per range band", "", "| band (m) | free | occupied | unobserved | ignore |",
           "|---|---|---|---|---|"]

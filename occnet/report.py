@@ -311,6 +311,8 @@ def write_report(results_dir=Path("results"), store=None, runs_dir=None) -> Path
     L += _table1_section(table, results_dir)
     L += _ordering_section(allres, synthetic=bool(versions) and all(v.startswith("v1.0-synth") for v in versions))
     L += _ism_section(table) + (_breakdown_sections(table) if table else [])
-    L += _frames_section(results_dir) + map_report_section(results_dir) + _panels_section(store, table, results_dir)
+    from occnet.calibration import report_section as calibration_section
+    L += _frames_section(results_dir) + map_report_section(results_dir) + calibration_section(results_dir)
+    L += _panels_section(store, table, results_dir)
     L += _training_section(runs_dir, results_dir) + _dataset_or_missing(store) + _times_section(table, results_dir)
     return write_text(results_dir / "REPORT.md", "\n".join(L) + "\n")

@@ -75,7 +75,7 @@ def test_real_report_from_measured_results(tmp_path):
         "K": 3, "scenes": ["fake"], "params": {"p_hit": 0.7, "p_miss": 0.4, "p_min": 0.12, "p_max": 0.97, "res": 0.2},
         "models": {"net": {"iou": {"free": 0.5, "occupied": 0.25}, "miou": 0.375, "cells": 123}}}))
     text = write_real_report(res, store, [1, 3]).read_text()
-    assert "## Map mIoU by sensor model" in text and "| net | 0.500 | 0.250 | **0.375** | 123 |" in text
+    assert "## Map mIoU by sensor model" in text and "| net | 0.500 | 0.250 | **0.375** | — | — | — | 123 |" in text
     g = open_store(store)
     assert g["labels"].shape[0] == 40
 

@@ -1,0 +1,172 @@
+"""occnet/mapping.py and occnet/calibration.py on hand-made frames: exact, analytic checks.
+
+Fusion: a frame with p_unobs = 1 leaves the map untouched; N identical frames saturate at the clamp
+after exactly ceil(bound / per-frame update) frames; one frame's update is
+ln((p_occ + p_unobs/2) / (p_free + p_unobs/2)); a frame touches only its footprint. Scores: the
+four map scores on a 2 x 3 map counted by hand. ROS export: PGM + YAML read back by map_server's
+rule give the classes and the origin. Calibration: a known temperature is recovered from logits
+drawn from it; ECE of hand-made probabilities; a calibration fit for other weights is refused.
+"""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from labelgen.errors import StoreError
+from labelgen.grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
+from occnet.mapping import (MapParams, Mapper, add_counts, map_counts, map_scores, read_ros_map, render_png,
+                            write_ros_map)
+
+SG = GridSpec(x_min=0.0, x_max=4.0, y_min=-2.0, y_max=2.0, res=1.0)   # 4 x 4 sensor cells
+MG = GridSpec(x_min=-10.0, x_max=10.0, y_min=-10.0, y_max=10.0, res=1.0)
+POSE = np.eye(4)
+P = MapParams(res=1.0)
+L_HIT, L_MISS, L_MIN, L_MAX = P.logodds()
+
+
+def probs(p_free, p_occ, p_unobs):
+    """(3, 4, 4) uint8 * 255 frame, the same probabilities in every cell."""
+    q = np.zeros((3,) + SG.shape, np.uint8)
+    q[0], q[1], q[2] = round(p_free * 255), round(p_occ * 255), round(p_unobs * 255)
+    return q
+
+
+def footprint_cells(m: Mapper) -> np.ndarray:
+    """The map cells under the sensor grid at POSE: x 0..4, y -2..2 -> rows 10..14, cols 8..12."""
+    return m.lo[10:14, 8:12]
+
+
+def test_unobserved_frame_leaves_the_map_untouched():
+    m = Mapper(MG, SG, P, "probabilistic")
+    m.add_probs(probs(0.2, 0.3, 0.5), POSE)
+    before = m.lo.copy(), m.seen.copy()
+    m.add_probs(probs(0.0, 0.0, 1.0), POSE)
+    assert np.array_equal(m.lo, before[0]) and np.array_equal(m.seen, before[1])
+    fresh = Mapper(MG, SG, P, "probabilistic")
+    fresh.add_probs(probs(0.0, 0.0, 1.0), POSE)
+    assert not fresh.lo.any() and not fresh.seen.any() and (fresh.classes() == UNOBSERVED).all()
+
+
+def test_one_frame_update_is_the_mixture_log_odds():
+    m = Mapper(MG, SG, P, "probabilistic")
+    q = probs(0.2, 0.5, 0.3)
+    m.add_probs(q, POSE)
+    a, b, u = (float(q[i, 0, 0]) for i in (1, 0, 2))
+    want = math.log((a + u / 2) / (b + u / 2))  # 255ths cancel
+    assert L_MISS < want < L_HIT
+    assert np.allclose(footprint_cells(m), want, atol=1e-6)
+    assert np.count_nonzero(m.lo) == 16  # the footprint, nothing else
+    m2 = Mapper(MG, SG, P, "probabilistic")
+    m2.add_probs(probs(0.05, 0.95, 0.0), POSE)  # ln 19 = 2.9 > one hit: clipped to one OctoMap hit
+    assert np.allclose(footprint_cells(m2), L_HIT, atol=1e-6)
+
+
+@pytest.mark.parametrize("frame,bound,step", [((0.0, 1.0, 0.0), "max", "hit"), ((1.0, 0.0, 0.0), "min", "miss")])
+def test_identical_frames_saturate_at_the_clamp(frame, bound, step):
+    b = L_MAX if bound == "max" else L_MIN
+    d = L_HIT if step == "hit" else L_MISS
+    n_sat = math.ceil(b / d)  # 0.97: 3.48 / 0.85 -> 5 frames; 0.12: -1.99 / -0.41 -> 5 frames
+    m = Mapper(MG, SG, P, "probabilistic")
+    for i in range(n_sat + 3):
+        m.add_probs(probs(*frame), POSE)
+        want = b if i + 1 >= n_sat else (i + 1) * d
+        assert np.allclose(footprint_cells(m), want, atol=1e-5), i
+    cls = m.classes()[10:14, 8:12]
+    assert (cls == (OCCUPIED if bound == "max" else FREE)).all()
+
+
+def test_probabilistic_map_classes_use_the_ros_thresholds():
+    m = Mapper(MG, SG, P, "probabilistic")
+    m.add_probs(probs(1.0, 0.0, 0.0), POSE)  # one full miss: P(occ) = 0.4 > free_thresh 0.196: not yet free
+    assert (m.classes()[10:14, 8:12] == UNOBSERVED).all()
+    for _ in range(3):  # four misses: logit -1.62 < logit 0.196 = -1.41
+        m.add_probs(probs(1.0, 0.0, 0.0), POSE)
+    assert (m.classes()[10:14, 8:12] == FREE).all()
+    m = Mapper(MG, SG, P, "probabilistic")
+    m.add_probs(probs(0.0, 1.0, 0.0), POSE)  # one hit 0.85 > logit 0.65 = 0.62
+    assert (m.classes()[10:14, 8:12] == OCCUPIED).all()
+    # classes fusion keeps the sign rule: one miss is free
+    c = Mapper(MG, SG, P, "classes")
+    c.add(np.zeros(SG.shape, np.uint8), POSE)
+    assert (c.classes()[10:14, 8:12] == FREE).all() and np.allclose(footprint_cells(c), L_MISS)
+
+
+def test_ism_logodds_frame_clipped_and_zero_untouched():
+    m = Mapper(MG, SG, P, "probabilistic")
+    d = np.zeros(SG.shape, np.float32)
+    d[0, 0], d[1, 1], d[2, 2] = 5.0, -5.0, 0.3
+    m.add_logodds(d, POSE)
+    assert m.lo[10, 8] == pytest.approx(L_HIT) and m.lo[11, 9] == pytest.approx(L_MISS)
+    assert m.lo[12, 10] == pytest.approx(0.3) and np.count_nonzero(m.lo) == 3 and m.seen.sum() == 3
+
+
+def test_map_scores_by_hand():
+    # ref:  F F O / U U O ; map: F O O / F U U
+    ref = np.array([[FREE, FREE, OCCUPIED], [UNOBSERVED, UNOBSERVED, OCCUPIED]], np.uint8)
+    pred = np.array([[FREE, OCCUPIED, OCCUPIED], [FREE, UNOBSERVED, UNOBSERVED]], np.uint8)
+    mapped = (ref != UNOBSERVED) | (pred != UNOBSERVED)   # all but cell (1, 1)
+    s = map_scores(map_counts(pred, ref, mapped))
+    assert s["false_free_share"] == pytest.approx(1 / 2)   # map free: (0,0) ref free, (1,0) ref unobserved
+    assert s["occupied_recall"] == pytest.approx(1 / 2)    # ref occupied (0,2) hit, (1,2) missed
+    # two-class over ref-observed cells: free IoU 1/2 ((0,0) of {(0,0),(0,1)}), occupied IoU 1/3
+    assert s["iou"]["free"] == pytest.approx(1 / 2) and s["iou"]["occupied"] == pytest.approx(1 / 3)
+    assert s["miou"] == pytest.approx((1 / 2 + 1 / 3) / 2)
+    # three-class over 5 mapped cells: free 1/3, occupied 1/3, unobserved 0 / 2 -> mean 2/9
+    assert s["iou3"]["free"] == pytest.approx(1 / 3) and s["iou3"]["occupied"] == pytest.approx(1 / 3)
+    assert s["iou3"]["unobserved"] == 0.0 and s["miou3"] == pytest.approx(2 / 9) and s["cells3"] == 5
+    c = map_counts(pred, ref, mapped)
+    assert map_scores(add_counts(c, c))["miou3"] == pytest.approx(2 / 9)  # counts add over scenes
+
+
+def test_ros_export_round_trip_and_png(tmp_path):
+    mg = GridSpec(x_min=-3.2, x_max=1.6, y_min=10.0, y_max=12.4, res=0.4)
+    rng = np.random.default_rng(0)
+    cls = rng.choice([FREE, OCCUPIED, UNOBSERVED], size=mg.shape).astype(np.uint8)
+    pgm, yml = write_ros_map(cls, mg, tmp_path / "net")
+    back, meta = read_ros_map(yml)
+    assert np.array_equal(back, cls)
+    assert meta["origin"] == [-3.2, 10.0, 0.0] and meta["resolution"] == 0.4 and meta["negate"] == 0
+    assert meta["image"] == "net.pgm" and meta["occupied_thresh"] == 0.65 and meta["free_thresh"] == 0.196
+    raw = pgm.read_bytes()
+    assert raw.startswith(b"P5\n%d %d\n255\n" % (mg.rows, mg.cols))  # width = x cells, height = y cells
+    img = np.frombuffer(raw[-mg.rows * mg.cols:], np.uint8).reshape(mg.cols, mg.rows)
+    # top-left pixel = the cell of highest y at lowest x; white free, black occupied, grey unknown
+    assert img[0, 0] == {FREE: 254, OCCUPIED: 0, UNOBSERVED: 205}[int(cls[0, -1])]
+    assert set(np.unique(img)) <= {0, 205, 254}
+    import cv2
+    png = cv2.imread(str(render_png(cls, tmp_path / "net.png", "scene: net")), cv2.IMREAD_GRAYSCALE)
+    assert np.array_equal(png[:mg.cols, :mg.rows], img)  # the same pixels, a legend strip below
+
+
+# ---------------------------------------------------------------- calibration
+
+def test_temperature_recovered_and_ece():
+    from occnet.calibration import ece, fit_temperature, nll, softmax_t
+    rng = np.random.default_rng(1)
+    z = rng.normal(0, 3, size=(200_000, 3))
+    t_true = 2.5
+    p = softmax_t(z, t_true)
+    y = (rng.random(len(z))[:, None] > np.cumsum(p, 1)).sum(1)  # labels drawn from softmax(z / 2.5)
+    t = fit_temperature(z, y)
+    assert t == pytest.approx(t_true, rel=0.03)
+    assert nll(z, y, t) < nll(z, y, 1.0)
+    assert ece(softmax_t(z, t), y)["ece"] < 0.01 < ece(softmax_t(z, 1.0), y)["ece"]
+    # hand-made: two cells at confidence 0.9 (one right), two at 0.6 (both right): ECE = (2*0.4 + 2*0.4) / 4
+    pr = np.array([[0.9, 0.05, 0.05], [0.9, 0.05, 0.05], [0.6, 0.3, 0.1], [0.6, 0.3, 0.1]])
+    e = ece(pr, np.array([0, 1, 0, 0]))
+    assert e["ece"] == pytest.approx(0.4) and sum(e["bins"]["count"]) == 4
+
+
+def test_calibration_of_other_weights_is_refused(tmp_path):
+    from occnet.calibration import check_calibration, load_calibration_file
+    f = tmp_path / "calibration.json"
+    f.write_text(json.dumps({"calibration": {"temperature": 1.7, "checkpoint_digest": "ab" * 32}}))
+    assert load_calibration_file(f, "ab" * 32)["temperature"] == 1.7
+    with pytest.raises(StoreError, match=r"calibration\.json: calibration does not match its checkpoint") as e:
+        load_calibration_file(f, "cd" * 32)
+    assert "\n" not in str(e.value)
+    with pytest.raises(StoreError, match="not an occ calibration"):
+        check_calibration({"temperature": -1}, None, "x")
