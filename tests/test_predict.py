@@ -49,7 +49,7 @@ def save_checkpoint(path: Path, store: Path, frames: int = K, seed: int = 0) -> 
     net = UNet(1, 3, width=2, depth=2)
     a = open_store(store).attrs.asdict()
     cfg = {"frames": frames, "grid": a["grid"], "model": net.hparams(), "in_channels": 1, "store": str(store),
-           "store_identity": {"scenes": a["scenes"], "frames": a["frames"], "grid": a["grid"], "build": a["build"]}}
+           "store_identity": {"scenes": a["scenes"], "frames": a["frames"], "grid": a["grid"], "build": a.get("build")}}
     from occnet.checkpoint import save_checkpoint as save
     return save({"model": net.state_dict(), "config": cfg}, path)
 
@@ -86,7 +86,9 @@ def test_predict_keyframes_with_two_workers_equals_a_keyframe_build(world, tmp_p
     store = tmp_path / "kf.zarr"
     build_dataset(world["root"], VERSION, store, BuildConfig(frames=(K,), stride=1, split="test", sweeps="keyframes"))
     out = tmp_path / "pred.zarr"
-    predict(world["root"], VERSION, out, checkpoint=world["ck"], sweeps="keyframes", workers=2)
+    # K=3 keyframes (1.5 s) is not the net's 3-sweep window: refused unless allowed (test_window_mismatch)
+    predict(world["root"], VERSION, out, checkpoint=world["ck"], sweeps="keyframes", workers=2,
+            allow_window_mismatch=True)
     s, p = open_store(store), open_pred(out)
     assert p.attrs["input"]["sweeps"] == "keyframes" and p["inputs"].shape[0] == s["labels"].shape[0] > 0
     assert np.array_equal(p["frames/token"][:], s["frames/token"][:])
@@ -462,3 +464,118 @@ def test_reference_map_of_an_analytic_scene():
     for name, region, want in (("wall", wall, OCCUPIED), ("road", road, FREE), ("shadow", shadow, UNOBSERVED)):
         assert region.sum() >= 50, name
         assert (cls[region] == want).mean() >= 0.95, (name, (cls[region] == want).mean())
+
+
+# ---------------------------------------------------------------- #23: fusion, calibration, ROS maps, windows
+
+def test_streaming_fusion_equals_batch_classes_fusion(world, tmp_path):
+    """build_maps fuses frame by frame as they come (fuse_stream); with --fusion classes its maps are
+    exactly the batch fusion of every frame's class grid in time order."""
+    from occnet.mapping import fuse, scene_classes, time_order
+    from occnet.predict import scene_slices
+    out = tmp_path / "maps"
+    models = ("net", "delta", "gaussian", "raytrace")
+    build_maps(world["pred"], out, models, MapParams(res=0.4), fusion="classes")
+    g = open_pred(world["pred"])
+    sgrid = GridSpec.from_dict(g.attrs["grid"])
+    for name, rows in scene_slices(g).items():
+        poses = g["frames/pose"][rows]
+        order = time_order(g["frames/timestamp"][rows], g["frames/channel"][rows])
+        mg = map_grid(poses, sgrid, 0.4)
+        for m in models:
+            batch = fuse(scene_classes(g, rows, m)[order], poses[order], mg, sgrid, MapParams(res=0.4))
+            z = np.load(out / name / f"{m}.npz")
+            assert np.array_equal(z["logodds"], batch.lo) and np.array_equal(z["classes"], batch.classes()), (name, m)
+
+
+def test_probabilistic_maps_scores_and_ros_export(world, tmp_path):
+    from occnet.mapping import fusion_benchmark, read_ros_map
+    out = tmp_path / "maps"
+    s = build_maps(world["pred"], out, ("net", "gaussian", "raytrace"), MapParams(res=0.4), evaluate=world["store"],
+                   export=("ros",))
+    assert s["fusion"] == "probabilistic"
+    ev = json.loads((out / "map_eval.json").read_text())
+    for m, r in ev["models"].items():
+        for key in ("miou", "false_free_share", "occupied_recall", "miou3"):
+            assert key in r and (r[key] is None or 0.0 <= r[key] <= 1.0), (m, key)
+        assert r["cells3"] >= r["cells"] or r["cells3"] > 0
+    name = next(iter(s["scenes"]))
+    for m in ("net", "gaussian", "raytrace", "reference"):
+        z = np.load(out / name / f"{m}.npz")
+        cls, meta = read_ros_map(out / name / f"{m}.yaml")
+        assert np.array_equal(cls, z["classes"]), m
+        x0, y0, res = z["grid"]
+        assert meta["origin"] == [x0, y0, 0.0] and meta["resolution"] == res
+    b = fusion_benchmark(world["pred"], "net", "probabilistic")
+    assert b["frames"] > 0 and b["frames_per_s"] > 0
+
+
+def test_map_bad_inputs_one_line(world, tmp_path):
+    from labelgen.errors import DataError
+    # a prediction store of another grid than the reference store
+    other = tmp_path / "other.zarr"
+    shutil.copytree(world["pred"], other)
+    gr = dict(open_pred(other).attrs["grid"])
+    gr["x_max"] = gr["x_max"] + 2 * gr["res"]
+    zarr.open_group(str(other), mode="r+").attrs["grid"] = gr
+    with pytest.raises(StoreError, match=r"probs is \(\d+, \d+\) cells per frame but the store's grid") as e:
+        build_maps(other, tmp_path / "m1")
+    assert "\n" not in str(e.value) and not (tmp_path / "m1").exists()
+    # ISM parameters chosen for another K
+    f = tmp_path / "delta_k7.json"
+    f.write_text(json.dumps({"K": 7, "params": {"ism": "delta", "l_occ": 1.0, "l_free": -0.5, "tau_occ": 0.1,
+                                                "tau_free": -0.1, "sigma_r": None, "sigma_theta_deg": None}}))
+    with pytest.raises(DataError, match=r"chosen for K=7, not the K=3") as e:
+        build_maps(world["pred"], tmp_path / "m2", ("delta",), ism_params=f)
+    assert "\n" not in str(e.value)
+    line = error_line(occ("map", "--pred", world["pred"], "--out", tmp_path / "m3", "--ism", "delta", "--ism-params", f))
+    assert "K=7" in line and not (tmp_path / "m3" / "maps.json").exists()
+
+
+def test_window_mismatch_refused_in_one_line(world, tmp_path):
+    out = tmp_path / "p.zarr"
+    line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", world["ck"],
+                          "--sweeps", "keyframes", "--out", out))
+    assert "window: K=3 keyframes sweeps" in line and "--allow-window-mismatch" in line and "2x" in line
+    assert not out.exists()
+
+
+def test_calibrate_checkpoint_onnx_and_mismatch(world, tmp_path):
+    import torch
+    from occnet.calibration import calibrate
+    from occnet.checkpoint import save_checkpoint as save_ck
+    from occnet.export import export_onnx
+    from occnet.fake_store import make_fake_store
+    from occnet.predict import OnnxBackend, TorchBackend
+    store = make_fake_store(tmp_path / "f.zarr", n_frames=60, frames=(K,), grid=GridSpec.from_dict(
+        open_store(world["store"]).attrs["grid"]))
+    (tmp_path / "run").mkdir()
+    ck = save_checkpoint(tmp_path / "run" / "best.pt", store)
+    (tmp_path / "run" / "config.json").write_text(json.dumps({"frames": K}))
+    r = calibrate(ck, max_frames=8, max_cells=50_000)
+    t = r["calibration"]["temperature"]
+    assert t > 0 and r["calibration"]["fit_split"] == "val" and r["calibration"]["nll_after"] <= r["calibration"]["nll_before"]
+    assert "test" in r["ece"] and (tmp_path / "run" / "reliability.png").stat().st_size > 0
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["calibration"]["temperature"] == t
+    raw = torch.load(ck, map_location="cpu", weights_only=True)  # a plain dict: loads without pickled code
+    assert raw["calibration"]["temperature"] == t
+    tb = TorchBackend(ck, device="cpu")
+    x = open_store(store)[f"inputs/k{K}"][:4]
+    with torch.no_grad():
+        z = tb.model(torch.from_numpy(x).float().unsqueeze(1))
+    assert np.allclose(tb.probs(x), torch.softmax(z / t, 1).numpy(), atol=1e-6)
+    onnx_path = tmp_path / "m.onnx"
+    export_onnx(ck, onnx_path, store=store, max_frames=8)
+    ob = OnnxBackend(onnx_path)
+    assert ob.temperature == pytest.approx(t) and np.abs(ob.probs(x) - tb.probs(x)).max() < 1e-4
+    # a calibration.json of other weights, and a checkpoint whose calibration is not its own
+    ck2 = save_checkpoint(tmp_path / "other.pt", store, seed=1)
+    line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", ck2,
+                          "--calibration", tmp_path / "run" / "calibration.json", "--out", tmp_path / "p.zarr"))
+    assert "calibration does not match its checkpoint" in line and "calibration.json" in line
+    bad = torch.load(ck, map_location="cpu", weights_only=True)
+    bad["calibration"]["checkpoint_digest"] = "0" * 64
+    save_ck({k: v for k, v in bad.items() if k != "digest"}, tmp_path / "bad.pt")
+    line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint",
+                          tmp_path / "bad.pt", "--out", tmp_path / "p.zarr"))
+    assert "calibration does not match its checkpoint" in line and not (tmp_path / "p.zarr").exists()
