@@ -238,6 +238,7 @@ def evaluate_calibration(checkpoint, store, out, split: str = "test", max_frames
     rep = {"checkpoint": str(path), "store": str(store), "temperature": t, "ece": {name: r},
            "note": "information only: the temperature was fit on the synthetic val split"}
     out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
     write_json(out.with_suffix(".json"), rep, indent=1)
     reliability_png({name: r}, out.with_suffix(".png"), f"{path.parent.name}: T = {t:.3f} (fit on synthetic val)")
     return rep

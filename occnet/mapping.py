@@ -11,20 +11,32 @@ Hornung et al. 2013), l0 = 0, clamped after every update:
 
 `--fusion probabilistic` (the default) takes each frame's update d from the model's own evidence:
 
-- net: d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)). Reason: "unobserved" says the frame
-  carries no evidence about the cell, so the frame's posterior is the mixture
-  p_unobs * prior + (1 - p_unobs) * P(occ | observed) with prior 1/2 and P(occ | observed) =
-  p_occ / (p_occ + p_free); its log-odds against the prior is d (p_free + p_occ + p_unobs = 1).
-  A frame with p_unobs = 1 is exactly d = 0: absence of evidence, not a vote for free.
+- net (MapParams.net_update "expected", the default): the net predicts, per cell, what the lidar
+  reference would make of it: free (an OctoMap miss), occupied (a hit) or unobserved (no
+  measurement). Not knowing which, the mapper adds the expected OctoMap update under the net's
+  calibrated distribution:
+
+      d = p_occ * logit(p_hit) + p_free * logit(p_miss) + p_unobs * 0
+        = (1 - p_unobs) * (q * logit(p_hit) + (1 - q) * logit(p_miss)),   q = p_occ / (p_occ + p_free)
+
+  so "unobserved" is absence of evidence: it scales the update down and p_unobs = 1 is exactly
+  d = 0, never a vote for free. One-hot probabilities give exactly the classes fusion's update, and
+  d stays within [logit(p_miss), logit(p_hit)], OctoMap's asymmetric miss / hit. That bound and
+  that asymmetry are the point: consecutive windows share K - stride sweeps and the five radars
+  overlap, so frames are far from independent and no frame may weigh more than one OctoMap
+  measurement; a miss weighs less than a hit so a thin obstacle seen now and then survives the
+  free votes of other frames.
+  The variant "mixture" reads the frame's posterior as p_unobs * prior + (1 - p_unobs) * q with
+  prior 1/2: d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)), clipped to the same bounds.
+  It is kept for comparison: a cell the net calls unobserved with p_free >> p_occ still gets a
+  full miss (p_unobs 0.6, p_free 0.35: ln(0.35 / 0.65) = -0.62, clipped to -0.41), so it
+  accumulates false free much as argmax fusion does (README, map table).
 - delta / gaussian: d = l_occ * OCC + l_free * FREE, the ISM's own Bayesian log-odds of the frame
-  (occnet.baselines; l_occ, l_free from `occ eval` on the val split or the mapper's hit/miss).
+  (occnet.baselines; l_occ, l_free from `occ eval` on the val split or the mapper's hit/miss),
+  clipped to [logit(p_miss), logit(p_hit)] for the same reason.
 - raytrace (classes only): d = logit(p_hit) on OCCUPIED, logit(p_miss) on FREE, 0 elsewhere.
 
-and every d is clipped to [logit(p_miss), logit(p_hit)] = [-0.41, +0.85] (OctoMap's miss / hit
-0.4 / 0.7): consecutive windows share K - stride sweeps and the five radars overlap, so frames are
-far from independent; no frame may weigh more than one OctoMap measurement, and a miss weighs less
-than a hit so a thin obstacle seen now and then survives the free rays of other frames. A
-probabilistic map cell is OCCUPIED if P(occ) = sigmoid(l) > occupied_thresh 0.65, FREE if
+A probabilistic map cell is OCCUPIED if P(occ) = sigmoid(l) > occupied_thresh 0.65, FREE if
 P(occ) < free_thresh 0.196, else UNOBSERVED: ROS map_saver's thresholds, the ones `--export ros`
 writes, so a robot loading the map applies the same rule; a cell needs the evidence of about four
 full free-voting frames (logit 0.196 = -1.41, a miss is -0.41) before it is called free, one
@@ -81,6 +93,7 @@ class MapParams:
     res: float = 0.2
     occupied_thresh: float = 0.65
     free_thresh: float = 0.196
+    net_update: str = "expected"
 
     def __post_init__(self):
         from labelgen.errors import ConfigError
@@ -91,6 +104,9 @@ class MapParams:
             raise ConfigError(f"free_thresh {self.free_thresh}, occupied_thresh {self.occupied_thresh}: expected "
                               f"0 < free_thresh <= 0.5 <= occupied_thresh < 1", param="free_thresh",
                               value=self.free_thresh)
+        if self.net_update not in NET_UPDATES:
+            raise ConfigError(f"net_update {self.net_update!r}: expected {' or '.join(NET_UPDATES)}",
+                              param="net_update", value=self.net_update)
         if not self.res > 0:
             raise ConfigError(f"res {self.res}: expected a positive cell size in metres", param="res", value=self.res)
 
@@ -174,27 +190,33 @@ def _fuse_logodds(lo, seen, d, rot, trans, sparams, mparams, i0, i1, j0, j1, l_h
 
 
 @nb.njit(cache=True)
-def _fuse_probs(lo, seen, q, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_miss, l_min, l_max):
-    """The net's frame: q (3, rows, cols) uint8 probabilities (free, occupied, unobserved) * 255;
-    d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)) (module doc), clipped to [l_miss, l_hit]."""
+def _fuse_probs(lo, seen, q, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_miss, l_min, l_max, mode):
+    """The net's frame: q (3, rows, cols) uint8 probabilities (free, occupied, unobserved) * 255.
+    mode 0 (expected): d = p_occ * l_hit + p_free * l_miss; mode 1 (mixture):
+    d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)) clipped to [l_miss, l_hit] (module doc)."""
     for i in range(i0, i1):
         for j in range(j0, j1):
             r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
             if r < 0:
                 continue
-            u = 0.5 * q[2, r, c]
-            a = q[1, r, c] + u
-            b = q[0, r, c] + u
-            if a == b:  # includes p_unobs = 1: no evidence
+            pf, po, pu = float(q[0, r, c]), float(q[1, r, c]), float(q[2, r, c])
+            s = pf + po + pu
+            if s == 0.0 or pu == s:  # p_unobs = 1: no evidence
                 continue
-            if b == 0.0:
-                x = l_hit
-            elif a == 0.0:
-                x = l_miss
+            if mode == 0:
+                x = (po * l_hit + pf * l_miss) / s
             else:
-                x = min(max(math.log(a / b), l_miss), l_hit)
+                a, b = po + 0.5 * pu, pf + 0.5 * pu
+                if a == b:
+                    continue
+                x = l_hit if b == 0.0 else (l_miss if a == 0.0 else min(max(math.log(a / b), l_miss), l_hit))
+            if x == 0.0:
+                continue
             lo[i, j] = min(max(lo[i, j] + x, l_min), l_max)
             seen[i, j] = 1
+
+
+NET_UPDATES = ("expected", "mixture")
 
 
 class Mapper:
@@ -240,7 +262,13 @@ class Mapper:
 
     def add_probs(self, q: np.ndarray, pose: np.ndarray) -> None:
         """One frame of the net: (3, rows, cols) uint8 probabilities * 255 (free, occupied, unobserved)."""
-        self._run(_fuse_probs, np.ascontiguousarray(q, np.uint8), pose)
+        w = self._window(pose)
+        self.n_frames += 1
+        if w is None:
+            return
+        _fuse_probs(self.lo, self.seen, np.ascontiguousarray(q, np.uint8), np.ascontiguousarray(pose[:2, :2], np.float64),
+                    np.ascontiguousarray(pose[:2, 3], np.float64), self.sgrid.params(), self.mgrid.params(), *w,
+                    *self._l, NET_UPDATES.index(self.params.net_update))
 
     def classes(self) -> np.ndarray:
         """uint8 class per map cell. classes fusion: OCCUPIED l > 0, FREE l < 0, else UNOBSERVED;

@@ -235,7 +235,7 @@ def training_period_s(net_cfg: dict) -> float:
             return p / int(g.attrs.asdict().get("stride") or 1)
     except Exception:  # the training store moved or is gone: the nominal period of its mode
         pass
-    return NOMINAL_PERIOD_S[b.get("sweeps", "all")]
+    return NOMINAL_PERIOD_S[net_cfg.get("trained_sweeps") or b.get("sweeps", "all")]
 
 
 def check_window(backend: Backend, index, names, where: str) -> dict:
@@ -253,7 +253,7 @@ def check_window(backend: Backend, index, names, where: str) -> dict:
     out = {"frames": k, "train_window_s": k * p_tr, "input_window_s": k * p_in if p_in else None,
            "factor": WINDOW_FACTOR}
     if p_in and max(p_in / p_tr, p_tr / p_in) > WINDOW_FACTOR:
-        raise ConfigError(f"window: K={k} {cfg.sweeps} sweeps of {where} span {k * p_in:.2f} s but the net was "
+        raise ConfigError(f"window: K={k} sweeps ({cfg.sweeps}) of {where} span {k * p_in:.2f} s but the net was "
                           f"trained on {k * p_tr:.2f} s windows (more than {WINDOW_FACTOR:g}x apart); use a net "
                           f"trained in this regime or pass --allow-window-mismatch", param="window", value=k)
     return out
@@ -416,9 +416,10 @@ def with_sweeps(backend: Backend, sweeps: str | None) -> Backend:
         return backend
     if sweeps not in ("all", "keyframes"):
         raise ConfigError(f"sweeps {sweeps!r}: expected all or keyframes", param="sweeps", value=sweeps)
-    backend.net_cfg = {**backend.net_cfg, "build": {**(backend.net_cfg.get("build") or
-                                                       (backend.net_cfg.get("store_identity") or {}).get("build") or {}),
-                                                    "sweeps": sweeps}}
+    b = backend.net_cfg.get("build") or (backend.net_cfg.get("store_identity") or {}).get("build") or {}
+    # the sweeps mode the net was trained on stays known: check_window compares against it
+    backend.net_cfg = {**backend.net_cfg, "build": {**b, "sweeps": sweeps},
+                       "trained_sweeps": backend.net_cfg.get("trained_sweeps", b.get("sweeps", "all"))}
     return backend
 
 

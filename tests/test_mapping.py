@@ -50,18 +50,50 @@ def test_unobserved_frame_leaves_the_map_untouched():
     assert not fresh.lo.any() and not fresh.seen.any() and (fresh.classes() == UNOBSERVED).all()
 
 
-def test_one_frame_update_is_the_mixture_log_odds():
+def test_one_frame_update_is_the_expected_octomap_update():
     m = Mapper(MG, SG, P, "probabilistic")
+    q = probs(0.2, 0.5, 0.3)
+    m.add_probs(q, POSE)
+    pf, po, pu = (float(q[i, 0, 0]) for i in (0, 1, 2))
+    want = (po * L_HIT + pf * L_MISS) / (pf + po + pu)
+    assert np.allclose(footprint_cells(m), want, atol=1e-6)
+    assert np.count_nonzero(m.lo) == 16  # the footprint, nothing else
+
+
+def test_one_hot_probabilities_fuse_exactly_as_classes():
+    rng = np.random.default_rng(2)
+    poses = []
+    for k in range(6):
+        a = rng.uniform(-np.pi, np.pi)
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        T[:2, 3] = rng.uniform(-4, 4, 2)
+        poses.append(T)
+    cls = rng.integers(0, 3, size=(6,) + SG.shape).astype(np.uint8)
+    q = np.zeros((6, 3) + SG.shape, np.uint8)
+    for c in range(3):
+        q[:, c][cls == c] = 255
+    a, b = Mapper(MG, SG, P, "probabilistic"), Mapper(MG, SG, P, "classes")
+    for i in range(6):
+        a.add_probs(q[i], poses[i])
+        b.add(cls[i], poses[i])
+    assert np.allclose(a.lo, b.lo, atol=1e-6) and np.array_equal(a.seen, b.seen)
+
+
+def test_mixture_update_variant():
+    pm = MapParams(res=1.0, net_update="mixture")
+    m = Mapper(MG, SG, pm, "probabilistic")
     q = probs(0.2, 0.5, 0.3)
     m.add_probs(q, POSE)
     a, b, u = (float(q[i, 0, 0]) for i in (1, 0, 2))
     want = math.log((a + u / 2) / (b + u / 2))  # 255ths cancel
-    assert L_MISS < want < L_HIT
-    assert np.allclose(footprint_cells(m), want, atol=1e-6)
-    assert np.count_nonzero(m.lo) == 16  # the footprint, nothing else
-    m2 = Mapper(MG, SG, P, "probabilistic")
+    assert L_MISS < want < L_HIT and np.allclose(footprint_cells(m), want, atol=1e-6)
+    m2 = Mapper(MG, SG, pm, "probabilistic")
     m2.add_probs(probs(0.05, 0.95, 0.0), POSE)  # ln 19 = 2.9 > one hit: clipped to one OctoMap hit
     assert np.allclose(footprint_cells(m2), L_HIT, atol=1e-6)
+    m3 = Mapper(MG, SG, pm, "probabilistic")
+    m3.add_probs(probs(0.0, 0.0, 1.0), POSE)
+    assert not m3.lo.any() and not m3.seen.any()
 
 
 @pytest.mark.parametrize("frame,bound,step", [((0.0, 1.0, 0.0), "max", "hit"), ((1.0, 0.0, 0.0), "min", "miss")])

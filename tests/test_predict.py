@@ -536,7 +536,7 @@ def test_window_mismatch_refused_in_one_line(world, tmp_path):
     out = tmp_path / "p.zarr"
     line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", world["ck"],
                           "--sweeps", "keyframes", "--out", out))
-    assert "window: K=3 keyframes sweeps" in line and "--allow-window-mismatch" in line and "2x" in line
+    assert "window: K=3 sweeps (keyframes)" in line and "--allow-window-mismatch" in line and "2x" in line
     assert not out.exists()
 
 
