@@ -507,7 +507,7 @@ def calibrate(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A 
               split: str = typer.Option("test", help="With --evaluate-on: train | val | test | all."),
               out: Optional[Path] = typer.Option(None, help="With --evaluate-on: OUT.json and OUT.png (default: next to the checkpoint)."),
               label: Optional[str] = typer.Option(None, help="With --evaluate-on: the panel's name."),
-              max_frames: int = typer.Option(256, help="Frames of each split used (evenly spread)."),
+              max_frames: int = typer.Option(128, help="Frames of each split used (evenly spread over its scenes and radars)."),
               threads: Optional[int] = typer.Option(None, help="torch CPU threads.")):
     """Temperature scaling on the val split: T into the checkpoint, config.json and calibration.json, ECE + reliability.png."""
     from occnet.calibration import calibrate as fit, evaluate_calibration

@@ -165,7 +165,7 @@ def ece_before_after(model, g, frames: int, temperature: float, split: str, max_
             "after": ece(softmax_t(z, temperature), y)}
 
 
-def calibrate(checkpoint, store=None, max_frames: int = 256, max_cells: int = 1_000_000, threads: int | None = None) -> dict:
+def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_000_000, threads: int | None = None) -> dict:
     """Fit T on the val split of the checkpoint's training store (or `store`), write it into the
     checkpoint, config.json and calibration.json (with ECE before / after on the test split and
     reliability.png) next to it. Returns calibration.json's content."""
@@ -215,7 +215,7 @@ def calibrate(checkpoint, store=None, max_frames: int = 256, max_cells: int = 1_
     return report
 
 
-def evaluate_calibration(checkpoint, store, out, split: str = "test", max_frames: int = 256,
+def evaluate_calibration(checkpoint, store, out, split: str = "test", max_frames: int = 128,
                          max_cells: int = 1_000_000, label: str | None = None) -> dict:
     """ECE before / after the checkpoint's stored temperature on a store's split (information only:
     nothing is chosen), written to out.json and out.png."""

@@ -155,11 +155,39 @@ def _sensor_cell(i, j, rot, trans, sparams, mparams):
 
 
 @nb.njit(cache=True)
+def _row_span(i, rot, trans, sparams, mparams, j0, j1):
+    """Columns [ja, jb) of map row i (within [j0, j1)) whose centres can fall into the sensor grid: the
+    rotated rectangle's chord through the row, one cell of margin (each cell is still checked exactly
+    by _sensor_cell), so a frame costs its footprint, not its bounding box."""
+    sx0, sy0, sres, srows, scols = sparams
+    mres = mparams[2]
+    gx = mparams[0] + (i + 0.5) * mres - trans[0]
+    lo_g, hi_g = -1e300, 1e300  # gy interval (global y - trans y, m)
+    for axis in range(2):
+        coef = rot[1, axis]  # sensor coordinate `axis` = rot[0, axis] * gx + rot[1, axis] * gy
+        const = rot[0, axis] * gx
+        lower = sx0 if axis == 0 else sy0
+        upper = lower + (srows if axis == 0 else scols) * sres
+        if abs(coef) < 1e-12:
+            if const < lower or const >= upper:
+                return j0, j0
+            continue
+        t1, t2 = (lower - const) / coef, (upper - const) / coef
+        lo_g, hi_g = max(lo_g, min(t1, t2)), min(hi_g, max(t1, t2))
+    if lo_g > hi_g:
+        return j0, j0
+    ja = int(math.floor((lo_g + trans[1] - mparams[1]) / mres - 0.5)) - 1
+    jb = int(math.ceil((hi_g + trans[1] - mparams[1]) / mres - 0.5)) + 2
+    return max(ja, j0), min(jb, j1)
+
+
+@nb.njit(cache=True)
 def _fuse(lo, seen, cls, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_miss, l_min, l_max):
     """Fuse one frame's class grid `cls` (sensor frame) into the log-odds map `lo` over map cells
     rows i0..i1, cols j0..j1. rot (2x2) and trans (2,): sensor -> global; params: GridSpec.params()."""
     for i in range(i0, i1):
-        for j in range(j0, j1):
+        ja, jb = _row_span(i, rot, trans, sparams, mparams, j0, j1)
+        for j in range(ja, jb):
             r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
             if r < 0:
                 continue
@@ -178,7 +206,8 @@ def _fuse(lo, seen, cls, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_
 def _fuse_logodds(lo, seen, d, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit, l_miss, l_min, l_max):
     """As _fuse with a per-cell log-odds update d (sensor frame, float32), clipped to [l_miss, l_hit]."""
     for i in range(i0, i1):
-        for j in range(j0, j1):
+        ja, jb = _row_span(i, rot, trans, sparams, mparams, j0, j1)
+        for j in range(ja, jb):
             r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
             if r < 0:
                 continue
@@ -195,7 +224,8 @@ def _fuse_probs(lo, seen, q, rot, trans, sparams, mparams, i0, i1, j0, j1, l_hit
     mode 0 (expected): d = p_occ * l_hit + p_free * l_miss; mode 1 (mixture):
     d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)) clipped to [l_miss, l_hit] (module doc)."""
     for i in range(i0, i1):
-        for j in range(j0, j1):
+        ja, jb = _row_span(i, rot, trans, sparams, mparams, j0, j1)
+        for j in range(ja, jb):
             r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
             if r < 0:
                 continue
@@ -728,8 +758,10 @@ def report_section(results_dir) -> list[str]:
     fmt = (lambda v: "—" if v is None else f"{v:.3f}")
     net = ev.get("net") or {}
     cal = net.get("calibration") or {}
+    upd = ("ln((p_occ + p_unobs/2) / (p_free + p_unobs/2))" if p.get("net_update") == "mixture" else
+           "the expected OctoMap update p_occ·logit(p_hit) + p_free·logit(p_miss)")
     how = (f"probabilistic fusion: each frame's log-odds from the model's own evidence (the net: "
-           f"ln((p_occ + p_unobs/2) / (p_free + p_unobs/2)) of its temperature-calibrated probabilities"
+           f"{upd} of its temperature-calibrated probabilities"
            + (f", T = {cal['temperature']:.3f} fit on the synthetic val split" if cal.get("temperature") else
               ", uncalibrated: the checkpoint carries no temperature")
            + f"; the ISMs: their own per-frame log-odds), each frame clipped to one hit / miss; a map cell is "

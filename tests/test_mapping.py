@@ -202,3 +202,23 @@ def test_calibration_of_other_weights_is_refused(tmp_path):
     assert "\n" not in str(e.value)
     with pytest.raises(StoreError, match="not an occ calibration"):
         check_calibration({"temperature": -1}, None, "x")
+
+
+def test_footprint_kernel_equals_brute_force_inverse_mapping():
+    """Each frame updates exactly the map cells whose centre falls into its sensor grid (the row-span
+    shortcut drops no cell and adds none), for rotated and shifted poses."""
+    rng = np.random.default_rng(3)
+    sg = GridSpec(x_min=0.0, x_max=6.0, y_min=-1.5, y_max=1.5, res=0.5)
+    mg = GridSpec(x_min=-8.0, x_max=8.0, y_min=-8.0, y_max=8.0, res=0.25)
+    for a in list(rng.uniform(-np.pi, np.pi, 20)) + [0.0, np.pi / 2, -np.pi / 2, np.pi]:
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        T[:2, 3] = rng.uniform(-3, 3, 2)
+        m = Mapper(mg, sg, MapParams(res=0.25))
+        m.add(np.zeros(sg.shape, np.uint8), T)  # every sensor cell FREE: one miss wherever it lands
+        ii, jj = np.meshgrid(np.arange(mg.rows), np.arange(mg.cols), indexing="ij")
+        g = np.stack([mg.x_min + (ii + 0.5) * mg.res, mg.y_min + (jj + 0.5) * mg.res], -1) - T[:2, 3]
+        s = g @ T[:2, :2]  # R^T (g - t)
+        r, c = np.floor((s[..., 0] - sg.x_min) / sg.res), np.floor((s[..., 1] - sg.y_min) / sg.res)
+        inside = (r >= 0) & (r < sg.rows) & (c >= 0) & (c < sg.cols)
+        assert np.array_equal(m.seen.astype(bool), inside), a
