@@ -755,7 +755,6 @@ def report_section(results_dir) -> list[str]:
     ev_c = json.loads(fc.read_text()) if fc.exists() else None
     p = ev["params"]
     fusion = ev.get("fusion", "classes")
-    fmt = (lambda v: "—" if v is None else f"{v:.3f}")
     net = ev.get("net") or {}
     cal = net.get("calibration") or {}
     upd = ("ln((p_occ + p_unobs/2) / (p_free + p_unobs/2))" if p.get("net_update") == "mixture" else

@@ -259,7 +259,6 @@ def check_window(backend: Backend, index, names, where: str) -> dict:
     return out
 
 
-
 def quantize(p: np.ndarray) -> np.ndarray:
     """Probabilities in [0, 1] -> uint8 round(p * 255)."""
     return np.rint(np.clip(p, 0.0, 1.0) * QUANT).astype(np.uint8)
