@@ -91,8 +91,8 @@ def hparams(in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, d
 def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
     """A checkpoint written by occnet.train (best.pt or last.pt) -> (model in eval mode on device, config).
 
-    config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels' and
-    the rest of the training configuration.
+    config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels',
+    the rest of the training configuration and, once `occ calibrate` ran, 'calibration' (its temperature).
     """
     from labelgen.errors import StoreError
     from occnet.checkpoint import load_checkpoint
@@ -101,6 +101,10 @@ def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
     cfg = ck.get("config")
     if not isinstance(cfg, dict) or not isinstance(cfg.get("model"), dict):
         raise StoreError(f"{path}: not an occnet.train checkpoint (its config has no model record)")
+    if ck.get("calibration") is not None:  # occ calibrate's temperature, checked against these weights
+        from occnet.calibration import check_calibration
+        check_calibration(ck["calibration"], ck.get("digest"), checkpoint_path)
+        cfg = {**cfg, "calibration": ck["calibration"]}
     model = UNet(**model_kwargs(cfg["model"], path))
     try:
         model.load_state_dict(ck["model"])
