@@ -10,7 +10,7 @@ million cells. No test or real frame chooses anything; the test split and any ot
 real scene) only report ECE before / after.
 
 Where T lives: `calibration` in the checkpoint (a plain dict of floats and strings, so it loads
-with torch.load(weights_only=True)), `calibration` in the run's config.json, `calibration.json`
+by the weights-only loader of occnet.checkpoint), `calibration` in the run's config.json, `calibration.json`
 next to the checkpoint (with the ECE and the reliability diagram reliability.png), and in the ONNX
 file (`occ export`: metadata `occ_temperature` and the division inside the graph). Each records the
 sha256 digest of the weights it was fit for; a calibration whose digest differs from its
