@@ -68,6 +68,31 @@ def verdict(res: dict[str, dict[int, dict]], ks: list[int], k_paper: int = 3) ->
     return lines
 
 
+def band_table(res: dict[str, dict[int, dict]], ks: list[int]) -> list[str]:
+    """Markdown rows: every method's mIoU per range band (the result files' per_range) at every K, the
+    best of each band and K in bold; per band and K whether the net is at or above every baseline."""
+    bands = list(dict.fromkeys(b for m, _ in METHODS for k in ks for b in (res.get(m, {}).get(k) or {}).get("per_range", {})))
+    if not bands:
+        return ["No result file holds per-range scores."]
+    def v(m, k, b):
+        return ((res.get(m, {}).get(k) or {}).get("per_range", {}).get(b) or {}).get("miou")
+    L = ["| band (m) | method | " + " | ".join(f"K={k}" for k in ks) + " |", "|---|---|" + "---|" * len(ks)]
+    for b in bands:
+        best = {k: max((x for m, _ in METHODS if (x := v(m, k, b)) is not None), default=None) for k in ks}
+        for m, title in METHODS:
+            cells = []
+            for k in ks:
+                x = v(m, k, b)
+                cells.append("-" if x is None else f"**{x:.3f}**" if x == best[k] else f"{x:.3f}")
+            L.append(f"| {b} | {title} | " + " | ".join(cells) + " |")
+        row = []
+        for k in ks:
+            n, bs = v("net", k, b), [x for m in BASELINES if (x := v(m, k, b)) is not None]
+            row.append("-" if n is None or not bs else f"{'yes' if n >= max(bs) else 'no'} ({n - max(bs):+.3f})")
+        L.append(f"| {b} | net >= every baseline | " + " | ".join(row) + " |")
+    return L
+
+
 def write_real_report(results_dir, store, ks, synth_results=None, out: Path | None = None) -> Path:
     """Write results_dir/REPORT.md (or out) for the real store; returns its path."""
     results_dir = Path(results_dir)
@@ -92,6 +117,9 @@ def write_real_report(results_dir, store, ks, synth_results=None, out: Path | No
     for m, title in METHODS:
         L.append(f"| {title} | " + " | ".join(_f(res[m][k]["miou"]) if k in res[m] else "-" for k in ks) + " |")
     L += ["", "## Does the synthetic-trained net beat every baseline?", ""] + verdict(res, ks) + [""]
+    L += ["## mIoU per range band on the real scene", "",
+          "Range bands by the cell-centre x of each grid row (sensor frame), as `occ eval` scores them; the best "
+          "method of each band and K in bold.", ""] + band_table(res, ks) + [""]
     L += ["## Per-class IoU on the real scene", "", "| method | K (keyframes) | seconds | occupied | free | unobserved | mIoU |",
           "|---|---|---|---|---|---|---|"]
     for k in ks:

@@ -103,3 +103,35 @@ def test_radar_stats_exact_on_a_hand_made_frame(tmp_path):
     assert s["occ_hit"] == pytest.approx(2 / 100)
     assert s["persist"] == pytest.approx(1 / 3) and s["nn_median_m"] == pytest.approx(0.3, abs=1e-5)
     assert s["rcs_mean"] == pytest.approx(5 / 3)  # the age-0 clusters inside the grid
+
+
+def test_band_table_every_method_every_k_exact():
+    from occnet.real_report import band_table
+
+    def r(*bands):
+        return {"miou": 0.0, "per_range": {b: {"miou": v} for b, v in zip(("0-30", "30-60", "60-86"), bands)}}
+    res = {"delta": {1: r(0.30, 0.30, 0.29), 3: r(0.35, 0.31, 0.289)},
+           "gaussian": {1: r(0.39, 0.32, 0.27), 3: r(0.388, 0.317, 0.269)},
+           "raytrace": {1: r(0.10, 0.10, 0.10)},
+           "net": {1: r(0.49, 0.39, 0.29), 3: r(0.491, 0.386, 0.239)}}
+    t = band_table(res, [1, 3])
+    assert t[0] == "| band (m) | method | K=1 | K=3 |"
+    assert "| 0-30 | Ray trace | 0.100 | - |" in t            # a missing result stays missing
+    assert "| 60-86 | Occupancy net | **0.290** | 0.239 |" in t  # best of the band and K in bold
+    assert "| 60-86 | Delta ISM | **0.290** | **0.289** |" in t  # a tie is bold for each holder
+    assert "| 60-86 | net >= every baseline | yes (+0.000) | no (-0.050) |" in t
+    assert "| 0-30 | net >= every baseline | yes (+0.100) | yes (+0.103) |" in t
+    assert len(t) == 2 + 3 * 5
+    assert band_table({"net": {1: {"miou": 0.1}}}, [1]) == ["No result file holds per-range scores."]
+
+
+def test_real_report_shows_per_band_results(tmp_path):
+    from occnet.evaluate import evaluate_baseline
+    from occnet.real_report import write_real_report
+    store = make_fake_store(tmp_path / "s.zarr", n_frames=40, frames=(1, 3))
+    res = tmp_path / "res"
+    got = {k: evaluate_baseline(store, "raytrace", k, res) for k in (1, 3)}
+    text = write_real_report(res, store, [1, 3]).read_text()
+    assert "## mIoU per range band on the real scene" in text
+    for band, v in got[1]["per_range"].items():
+        assert f"| {band} | Ray trace | **{v['miou']:.3f}** | **{got[3]['per_range'][band]['miou']:.3f}** |" in text
