@@ -27,6 +27,7 @@ from labelgen.grid import GridSpec
 from labelgen.store import open_store
 from labelgen.store_stats import coverage_rows, radar_stats, scene_band_fractions
 from labelgen.synth import compare_stats, synth_stats, write_synth
+from labelgen.synth.stats import compare_radar_detail, radar_detail
 
 
 def keyframe_store(root: Path, version: str, out: Path, split: str) -> Path:
@@ -72,6 +73,21 @@ def print_coverage(synth_stores: list, real_store: Path) -> int:
     return 0
 
 
+def print_radar_detail(root: Path, version: str, real: Path, real_version: str) -> None:
+    """Per radar (and all five pooled): cluster counts, the 125 cap, range histogram, RCS against range
+    and cluster states, synthetic against real (keyframes, unfiltered clusters)."""
+    rows = compare_radar_detail(radar_detail(root, version), radar_detail(real, real_version))
+    chans = list(rows)
+    print("\nradar per channel (keyframes, unfiltered): synth / real / ratio")
+    print(f"{'quantity':<34} " + " ".join(f"{c.replace('RADAR_', ''):>22}" for c in chans))
+    for i, (q, *_) in enumerate(rows[chans[0]]):
+        cells = []
+        for c in chans:
+            _, s, r, ratio = rows[c][i]
+            cells.append(f"{s:>7.3g} {r:>7.3g} {ratio:>6.2f}" if ratio != float("inf") else f"{s:>7.3g} {r:>7.3g}    inf")
+        print(f"{q:<34} " + " ".join(f"{x:>22}" for x in cells))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataroot", type=Path, help="synthetic dataroot (default: generate one)")
@@ -103,6 +119,7 @@ def main() -> int:
         print(f"{'quantity':<40} {'synth':>10} {'real':>10} {'ratio':>7}")
         for name, s, r, ratio in compare_stats(synth, real):
             print(f"{name:<40} {s:>10.3f} {r:>10.3f} {ratio:>7.2f}")
+        print_radar_detail(root, args.version, args.real, args.real_version)
         sstores = args.synth_store or [keyframe_store(root, args.version, Path(tmp) / "synth-kf.zarr", "random")]
         rstore = args.real_store or keyframe_store(args.real, args.real_version, Path(tmp) / "real.zarr", "test")
         print_coverage(sstores, rstore)

@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .cast import FACE_X, cast_rays, surface_normals
-from .world import K_CAR, K_HEDGE
+from .world import K_CANOPY, K_CAR, K_HEDGE
 
 RADAR_HZ = 13.0
 RADAR_MAX_POINTS = 125          # the ARS408 reports at most 125 clusters per sweep
@@ -32,7 +32,8 @@ GHOSTS_PER_SWEEP = 18.0       # mean returns per sweep from behind a detected su
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
 RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
                  "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
-RADAR_TRANSPARENT = (K_HEDGE,)
+# foliage, canopies as hedges (the elevated layers of RADAR_ELEV_DEG reach canopies, level rays did not)
+RADAR_TRANSPARENT = (K_HEDGE, K_CANOPY)
 # Per world kind (labelgen.synth.world K_*): RCS mean and sd (dBsm), cluster spacing along the
 # visible surface (m; 0 = compact target) and expected clusters of a compact target.
 RADAR_KINDS = np.array([
@@ -117,7 +118,19 @@ def draw_radar_model(rng: np.random.Generator) -> RadarModel:
     return RadarModel(**kw)
 
 _FAN = np.radians(RADAR_FAN_DEG)
-_FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
+# The ARS408's beam is 20 deg (near scan) / 14 deg (far scan) wide in elevation (datasheet), so from its
+# 0.5-0.8 m mounting it sees façades over cars, walls and the crest of a lot's terrain, not only what a level
+# ray meets first: the fan is cast level and at these elevations, each layer's first surfaces all candidates.
+RADAR_ELEV_DEG = (0.0, 3.0, 6.0, 9.0)
+ELEV_HALF_BEAM_DEG = (10.0, 7.0)     # near / far scan: half the datasheet's elevation field of view
+
+
+def elevation_loss_db(elev, far):
+    """Two-way antenna loss (dB) at elevation elev (rad) off the boresight: a Gaussian beam that is 3 dB
+    down one way at the edge of the datasheet field of view (6 dB two-way), narrower for the far scan."""
+    half = np.radians(np.where(far, ELEV_HALF_BEAM_DEG[1], ELEV_HALF_BEAM_DEG[0]))
+    return 6.0 * (np.asarray(elev) / half) ** 2
+
 # ARS408 coverage: far scan +-9 deg to 250 m; near scan +-40 deg to 100 m (nuScenes radars
 # report near-scan clusters that far) narrowing to 50 m at +-60 deg.
 _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
@@ -188,27 +201,39 @@ def _pick(rng, values_probs, n):
 
 
 def _first_surfaces(boxes, kinds, sensor_to_global):
-    """Cast the fan: per ray range t (m) and box hit; for the rays that hit, ray index, box, range,
-    cosine of incidence and face, plus the global ray directions."""
+    """Cast the fan at every RADAR_ELEV_DEG layer: per ray of the level layer range t (m); for the
+    rays that hit (all layers), fan ray index, box, range, cosine of incidence, face and elevation
+    (rad), plus the global directions of the hits' rays and the origin."""
     origin = sensor_to_global[:3, 3].copy()
-    dirs_g = np.ascontiguousarray(_FAN_DIRS @ sensor_to_global[:3, :3].T)
     seen = np.flatnonzero(~np.isin(kinds, RADAR_TRANSPARENT))   # foliage: the radar looks through it
-    t, hit, face = cast_rays(origin, dirs_g, _FAN_RANGE, np.ascontiguousarray(boxes[seen]), False, 720)
-    hit = np.where(hit >= 0, seen[np.maximum(hit, 0)], hit)
-    ray = np.nonzero(hit >= 0)[0]
-    b = hit[ray]
-    nrm = surface_normals(dirs_g[ray], b, face[ray], boxes)
-    cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_g[ray])), 0.0, 1.0)
-    return t, ray, b, t[ray], cos_inc, face[ray], dirs_g, origin
+    sub = np.ascontiguousarray(boxes[seen])
+    t0, rays, hits, ts, faces, elevs, dirs = None, [], [], [], [], [], []
+    for e in np.radians(RADAR_ELEV_DEG):
+        d = np.stack([np.cos(_FAN) * math.cos(e), np.sin(_FAN) * math.cos(e), np.full_like(_FAN, math.sin(e))], -1)
+        dirs_g = np.ascontiguousarray(d @ sensor_to_global[:3, :3].T)
+        t, hit, face = cast_rays(origin, dirs_g, _FAN_RANGE, sub, False, 720)
+        if t0 is None:
+            t0 = t
+        ray = np.flatnonzero(hit >= 0)
+        rays.append(ray)
+        hits.append(seen[hit[ray]])
+        ts.append(t[ray])
+        faces.append(face[ray])
+        elevs.append(np.full(len(ray), e))
+        dirs.append(dirs_g[ray])
+    ray, b, r, face, elev, dirs_h = (np.concatenate(a) for a in (rays, hits, ts, faces, elevs, dirs))
+    nrm = surface_normals(dirs_h, b, face, boxes)
+    cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_h)), 0.0, 1.0)
+    return t0, ray, b, r, cos_inc, face, elev, dirs_h, origin
 
 
-def _scattering_centres(boxes, vel, origin, dirs_g, ray, b, r, face, spacing_kind):
+def _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, spacing_kind):
     """Extended surfaces: one scattering centre per `spacing` m of each face (box-local coordinate
     along the face), seen by the ray nearest it, none finer than the azimuth resolution.
     Returns the selection mask over the hit rays and each ray's centre key."""
     bx = boxes[b]
-    dx = origin[0] + r * dirs_g[ray, 0] - bx[:, 0]
-    dy = origin[1] + r * dirs_g[ray, 1] - bx[:, 1]
+    dx = origin[0] + r * dirs_h[:, 0] - bx[:, 0]
+    dy = origin[1] + r * dirs_h[:, 1] - bx[:, 1]
     lx, ly = dx * bx[:, 6] + dy * bx[:, 7], -dx * bx[:, 7] + dy * bx[:, 6]
     fx = face == FACE_X
     u = np.where(fx, ly, lx)                                    # m along the face
@@ -237,16 +262,17 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     """Target detections: scattering centres and compact targets that pass the radar equation.
 
     Returns ray range t of every fan ray, and per detection: box, range (m), RCS (dBsm), SNR (dB),
-    azimuth (rad, sensor frame) and centre key."""
-    t, ray, b, r, cos_inc, face, dirs_g, origin = _first_surfaces(boxes, kinds, sensor_to_global)
+    azimuth (rad, sensor frame), centre key and whether the far scan detected it."""
+    t, ray, b, r, cos_inc, face, elev, dirs_h, origin = _first_surfaces(boxes, kinds, sensor_to_global)
     kt = RADAR_KINDS[kinds[b]]
     ext = kt[:, _SPACING] > 0
-    sel_ext, key = _scattering_centres(boxes, vel, origin, dirs_g, ray, b, r, face, kt[:, _SPACING])
+    sel_ext, key = _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, kt[:, _SPACING])
     # compact targets: `clusters` detections expected from all rays that hit the object
     nhits = np.bincount(b, minlength=len(boxes))[b]
     sel_pt = (~ext) & (rng.random(len(b)) < kt[:, _CLUSTERS] / np.maximum(nhits, 1))
     sel = sel_ext | sel_pt
-    ray, b, r, kt, cos_inc, key = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], np.where(ext[sel], key[sel], b[sel])
+    key = np.where(ext[sel], key[sel], b[sel])
+    ray, b, r, kt, cos_inc, elev = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], elev[sel]
     z_fixed = _hash_normal(key, 11)
     z = model.rcs_persist * z_fixed + math.sqrt(1.0 - model.rcs_persist ** 2) * rng.standard_normal(len(b))
     rcs = kt[:, _MU] + kt[:, _SD] * model.rcs_sd_scale * z
@@ -255,10 +281,11 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     az = _FAN[ray]
     far = (np.abs(az) <= np.radians(9.0)) & (r > 80.0)
     # radar equation: SNR falls 40 dB per decade of range; far scan has higher antenna gain
-    snr = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
+    snr = (rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
+           - elevation_loss_db(elev, far))
     pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / model.pd_width_db))
     det = rng.random(len(b)) < pd
-    return t, b[det], r[det], rcs[det], snr[det], az[det], key[det]
+    return t, b[det], r[det], rcs[det], snr[det], az[det], key[det], far[det]
 
 
 def _ghosts(r, rcs, key, rng, model: RadarModel = DEFAULT_RADAR):
@@ -367,6 +394,23 @@ def _records(rng, all_r, all_az, all_rcs, all_b, kinds, vel, sensor_to_global, s
     return rec, all_b[order]
 
 
+# Which clusters the ARS408 reports when more than RADAR_MAX_POINTS are found: a real cluster list is the near
+# scan's clusters by range, then the far scan's by range. In scene-0916's 16 keyframe sweeps at the cap the far
+# list is whole (22.3 clusters against 20.5 in sweeps of 100-124), and the near list is neither the strongest
+# nor the nearest clusters (RCS p10 -2.9 dBsm, median range 43.0 m, 30 % beyond 60 m, against -2.9 dBsm,
+# 41.5 m and 26 % in sweeps of 100-124). So the far scan's clusters are kept and the near scan's are a
+# uniform random subset of the rest.
+def cap_selection(far, rng, cap: int = RADAR_MAX_POINTS) -> np.ndarray:
+    """Sorted indices of the clusters reported out of len(far) > cap candidates: every far-scan one
+    (far True; a random `cap` of them should they alone exceed it), then a uniform random subset of the
+    others up to `cap` in all (one rng.permutation each of the far and the other candidates)."""
+    far = np.asarray(far, bool)
+    fi, ni = np.flatnonzero(far), np.flatnonzero(~far)
+    fi = fi[rng.permutation(len(fi))[:cap]]
+    ni = ni[rng.permutation(len(ni))[:cap - len(fi)]]
+    return np.sort(np.concatenate([fi, ni]))
+
+
 def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng, scatter=None,
                    model: RadarModel = DEFAULT_RADAR):
     """One radar sweep (ARS408-like cluster list).
@@ -379,22 +423,20 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     model: the scene's RadarModel (its gain_db adds to the channel's gain_db).
     """
     gain_db = gain_db + model.gain_db
-    t, b, r, rcs, snr, az, key = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
+    t, b, r, rcs, _, az, key, far = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
     gi, g_r, g_rcs = _ghosts(r, rcs, key, rng, model)
     c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter, model)
     ng, nc = len(gi), len(c_r)
     all_r = np.concatenate([r, g_r, c_r])
     all_az = np.concatenate([az, az[gi], c_az])
     all_rcs = np.concatenate([rcs, g_rcs, c_rcs])
-    all_snr = np.concatenate([snr, g_rcs - 40.0 * np.log10(np.maximum(g_r, 1.0) / R_REF) + gain_db,
-                              c_rcs - 40.0 * np.log10(np.maximum(c_r, 1.0) / R_REF)])
     all_b = np.concatenate([b, -np.ones(ng + nc, np.int64)])
+    all_far = np.concatenate([far, np.zeros(ng + nc, bool)])
     rep = all_rcs >= RCS_FLOOR                  # the ARS408 reports no cluster weaker than RCS_FLOOR
     rep &= rng.random(len(all_r)) < near_field_share(all_r)
-    all_r, all_az, all_rcs, all_snr, all_b = (a[rep] for a in (all_r, all_az, all_rcs, all_snr, all_b))
+    all_r, all_az, all_rcs, all_b, all_far = (a[rep] for a in (all_r, all_az, all_rcs, all_b, all_far))
     if len(all_r) > RADAR_MAX_POINTS:
-        # the ARS408 reports at most 125 clusters: the strongest survive
-        keep = np.sort(np.argsort(-all_snr, kind="stable")[:RADAR_MAX_POINTS])
+        keep = cap_selection(all_far, rng)
         all_r, all_az, all_rcs, all_b = all_r[keep], all_az[keep], all_rcs[keep], all_b[keep]
     return _records(rng, all_r, all_az, all_rcs, all_b, kinds, vel, sensor_to_global, sensor_vel,
                     first_dynamic, model)

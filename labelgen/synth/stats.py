@@ -66,3 +66,87 @@ def compare_stats(synth: dict, real: dict) -> list[tuple[str, float, float, floa
     rows += [(f"radar valid share {b[k]:g}-{b[k + 1]:g} m", synth["radar_valid"][k], real["radar_valid"][k])
              for k in range(len(b) - 1)]
     return [(q, float(s), float(r), float(s / r) if r > 0 else float("inf") if s > 0 else 1.0) for q, s, r in rows]
+
+
+DETAIL_BIN_M = 10.0                 # range histogram bin (m) of radar_detail
+DETAIL_MAX_M = 250.0                # the ARS408's far-scan reach (datasheet)
+RCS_BANDS_M = (0.0, 30.0, 60.0, 100.0, 250.0)   # range bands of the RCS-against-range rows
+CAP = 125                           # clusters per sweep the ARS408 reports at most
+
+
+def radar_detail(dataroot, version, keyframes_only: bool = True) -> dict:
+    """Per radar channel, over keyframes (or all sweeps), unfiltered clusters:
+
+    n: clusters per sweep (mean, p10, p90) and cap: the share of sweeps at the 125 cap; median_m and
+    beyond_60: the median range (m) and the share of clusters beyond 60 m; hist: the share of clusters
+    per DETAIL_BIN_M bin to DETAIL_MAX_M (the last bin holds everything beyond); rcs: per RCS_BANDS_M band
+    the median and 10th percentile RCS (dBsm); invalid / ambig: the share of clusters per invalid_state
+    (0-17) and ambig_state (0-4). "ALL" pools the five channels."""
+    idx = NuScenesIndex(dataroot, version)
+    cols = [RADAR_COL[c] for c in ("x", "y", "rcs", "invalid_state", "ambig_state")]
+    per = {ch: ([], []) for ch in RADAR_CHANNELS}
+    for name in idx.scene_names:
+        for ch, sweeps in idx.scene(name).sweeps.items():
+            if ch in per:
+                for sw in sweeps:
+                    if keyframes_only and not sw.is_key_frame:
+                        continue
+                    p = read_radar(sw.path)
+                    per[ch][0].append(len(p))
+                    per[ch][1].append(p[:, cols])
+    out = {}
+    pooled_n, pooled_p = [], []
+    for ch, (n, p) in list(per.items()) + [("ALL", (None, None))]:
+        if ch == "ALL":
+            n, p = pooled_n, pooled_p
+        else:
+            pooled_n, pooled_p = pooled_n + n, pooled_p + p
+        out[ch] = _detail(np.array(n, np.float64), np.concatenate(p) if p else np.zeros((0, 5), np.float32))
+    return out
+
+
+def _detail(n: np.ndarray, p: np.ndarray) -> dict:
+    r = np.hypot(p[:, 0], p[:, 1]).astype(np.float64)
+    edges = np.arange(0.0, DETAIL_MAX_M + DETAIL_BIN_M / 2, DETAIL_BIN_M)
+    hist = np.histogram(np.minimum(r, DETAIL_MAX_M - 1e-6), bins=edges)[0] / max(len(r), 1)
+    rcs = {}
+    for lo, hi in zip(RCS_BANDS_M[:-1], RCS_BANDS_M[1:]):
+        q = p[(r >= lo) & (r < hi), 2]
+        rcs[f"{lo:g}-{hi:g}"] = (float(np.median(q)), float(np.percentile(q, 10)), int(len(q))) if len(q) else \
+            (float("nan"), float("nan"), 0)
+    tot = max(len(p), 1)
+    return {"sweeps": int(len(n)),
+            "n": (float(n.mean()), float(np.percentile(n, 10)), float(np.percentile(n, 90))) if len(n) else (0.0,) * 3,
+            "cap": float((n >= CAP).mean()) if len(n) else 0.0,
+            "median_m": float(np.median(r)) if len(r) else float("nan"),
+            "beyond_60": float((r > 60.0).mean()) if len(r) else 0.0,
+            "hist": [float(v) for v in hist], "hist_edges": [float(e) for e in edges],
+            "rcs": rcs,
+            "invalid": [float(v) for v in np.bincount(p[:, 3].astype(np.int64).clip(0, 17), minlength=18)[:18] / tot],
+            "ambig": [float(v) for v in np.bincount(p[:, 4].astype(np.int64).clip(0, 4), minlength=5)[:5] / tot]}
+
+
+def compare_radar_detail(synth: dict, real: dict) -> dict[str, list[tuple[str, float, float, float]]]:
+    """Per channel (and ALL), rows (quantity, synth, real, synth / real; synth - real dB for the RCS rows,
+    named '... diff') of radar_detail, the same rows for
+    every channel; state rows only for states either side holds at >= 0.5 % of all clusters."""
+    def ratio(s, r):
+        return float(s / r) if r > 0 else float("inf") if s > 0 else 1.0
+    inv = [k for k in range(18) if max(synth["ALL"]["invalid"][k], real["ALL"]["invalid"][k]) >= 0.005]
+    amb = [k for k in range(5) if max(synth["ALL"]["ambig"][k], real["ALL"]["ambig"][k]) >= 0.005]
+    out = {}
+    for ch in real:
+        s, r = synth[ch], real[ch]
+        rows = [("clusters/sweep mean", s["n"][0], r["n"][0]), ("clusters/sweep p10", s["n"][1], r["n"][1]),
+                ("clusters/sweep p90", s["n"][2], r["n"][2]), ("share of sweeps at the 125 cap", s["cap"], r["cap"]),
+                ("median range (m)", s["median_m"], r["median_m"]), ("share beyond 60 m", s["beyond_60"], r["beyond_60"])]
+        e = r["hist_edges"]
+        rows += [(f"range {e[k]:g}-{e[k + 1]:g} m share", s["hist"][k], r["hist"][k]) for k in range(len(e) - 1)]
+        for band in r["rcs"]:
+            rows += [(f"RCS median {band} m dBsm, diff", s["rcs"][band][0], r["rcs"][band][0]),
+                     (f"RCS p10 {band} m dBsm, diff", s["rcs"][band][1], r["rcs"][band][1])]
+        rows += [(f"invalid_state {k} share", s["invalid"][k], r["invalid"][k]) for k in inv]
+        rows += [(f"ambig_state {k} share", s["ambig"][k], r["ambig"][k]) for k in amb]
+        # RCS in dBsm: the last column is the difference synth - real (dB), not a ratio
+        out[ch] = [(q, float(a), float(b), float(a - b) if q.endswith("diff") else ratio(a, b)) for q, a, b in rows]
+    return out

@@ -1,0 +1,92 @@
+"""The synthetic ARS408 at range: far and near scan coverage, the elevation beam, the 125-cluster cap."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from labelgen.synth import simulate_radar
+from labelgen.synth.radar import (ELEV_HALF_BEAM_DEG, RADAR_GAIN_DB, RADAR_MAX_POINTS, RadarModel, cap_selection,
+                                  elevation_loss_db)
+from labelgen.synth.world import K_BUILDING, K_TERRAIN, _box_row
+
+# no false alarms and no returns from behind surfaces: every cluster is a scattering centre of a box
+CLEAN = RadarModel(clutter_scale=0.0, ghost_scale=0.0)
+
+
+def _sensor(z: float = 0.5) -> np.ndarray:
+    s2g = np.eye(4)
+    s2g[2, 3] = z            # the FRONT radar's mounting height
+    return s2g
+
+
+def _facade(r: float, bearing_deg: float, width: float = 40.0, height: float = 10.0) -> list[float]:
+    """A 1 m deep façade `r` m away on `bearing_deg`, square to the line of sight."""
+    a = math.radians(bearing_deg)
+    return _box_row(r * math.cos(a), r * math.sin(a), 0.0, height, 1.0, width, a)
+
+
+def _run(rows, kinds, seed, model=CLEAN):
+    boxes = np.asarray(rows, np.float64)
+    return simulate_radar(boxes, np.asarray(kinds, np.int64), np.zeros((len(rows), 2)), _sensor(), np.zeros(2),
+                          RADAR_GAIN_DB["RADAR_FRONT"], len(rows), np.random.default_rng(seed), model=model)
+
+
+def test_facade_at_120_m_on_the_boresight_returns_clusters_in_the_far_beam():
+    # 40 m wide at 120 m: it spans +-9.5 deg, and only the far scan (+-9 deg, 250 m) reaches past 100 m
+    for seed in range(5):
+        rec, box = _run([_facade(120.0, 0.0)], [K_BUILDING], seed)
+        assert (box == 0).sum() >= 5 and np.all(box == 0)
+        r, az = np.hypot(rec["x"], rec["y"]), np.degrees(np.arctan2(rec["y"], rec["x"]))
+        # the face at 119.5 m; a 2-D radar reports the slant range, so up to 119.5 / cos(9 deg) from the top layer
+        assert np.all((r > 119.5 - 1.5) & (r < 119.5 / math.cos(math.radians(9.0)) + 1.5))
+        assert np.all(np.abs(az) <= 9.0 + 4 * 0.4)        # the far beam, widened by 4 sd of azimuth noise
+
+
+def test_facade_at_120_m_and_30_deg_off_axis_returns_nothing():
+    # the near scan reaches 100 m out to +-40 deg: at 120 m and 30 deg nothing returns; at 90 m it does
+    for seed in range(5):
+        rec, _ = _run([_facade(120.0, 30.0)], [K_BUILDING], seed)
+        assert len(rec) == 0
+    near = [(_run([_facade(90.0, 30.0)], [K_BUILDING], seed)[1] == 0).sum() for seed in range(5)]
+    assert min(near) >= 5
+
+
+def test_elevation_beam_sees_a_tall_facade_over_a_crest():
+    # a 3 m crest 40 m out (the lots' terrain) and a façade 100 m out, both across the whole fan. From 0.5 m
+    # the level and 3 deg layers meet the crest (2.6 m up at 40 m); the 6 deg layer passes over it, 11.0 m
+    # up at 100 m, and the 9 deg layer 16.3 m up: a 15 m façade returns, an 8 m one is passed over
+    crest = _box_row(45.0, 0.0, 0.0, 3.0, 10.0, 400.0, 0.0)
+    counts = {}
+    for h in (15.0, 8.0):
+        counts[h] = [int((_run([crest, _facade(100.0, 0.0, 400.0, h)], [K_TERRAIN, K_BUILDING], s)[1] == 1).sum())
+                     for s in range(5)]
+    assert min(counts[15.0]) >= 5 and max(counts[8.0]) == 0
+
+
+def test_elevation_loss_is_6_db_two_way_at_the_datasheet_field_of_view_edge():
+    near, far = ELEV_HALF_BEAM_DEG
+    assert np.allclose(elevation_loss_db(np.radians([0.0, near, near / 2]), False), [0.0, 6.0, 1.5])
+    assert np.allclose(elevation_loss_db(np.radians([far]), True), [6.0])
+
+
+def test_cap_keeps_every_far_scan_cluster_and_a_uniform_subset_of_the_rest():
+    far = np.zeros(300, bool)
+    far[np.random.default_rng(1).choice(300, 40, replace=False)] = True
+    keep = cap_selection(far, np.random.default_rng(7))
+    rng = np.random.default_rng(7)                    # the rule, step by step, on the same draws
+    fi, ni = np.flatnonzero(far), np.flatnonzero(~far)
+    fi = fi[rng.permutation(40)[:125]]
+    ni = ni[rng.permutation(260)[:85]]
+    assert np.array_equal(keep, np.sort(np.concatenate([fi, ni])))
+    assert len(keep) == RADAR_MAX_POINTS == 125 and np.all(np.diff(keep) > 0) and far[keep].sum() == 40
+    # uniform: over many draws every near cluster is kept with probability 85 / 260
+    kept = np.zeros(300)
+    for s in range(2000):
+        kept[cap_selection(far, np.random.default_rng(s))] += 1
+    assert np.all(kept[far] == 2000)
+    assert abs(kept[~far].mean() / 2000 - 85 / 260) < 1e-9 and np.abs(kept[~far] / 2000 - 85 / 260).max() < 0.05
+    # more far-scan clusters than the cap: a random 125 of them, no near one
+    many = np.r_[np.ones(130, bool), np.zeros(20, bool)]
+    k = cap_selection(many, np.random.default_rng(3))
+    assert len(k) == 125 and many[k].all()
