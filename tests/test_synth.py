@@ -167,10 +167,17 @@ def test_stats_within_factor_two_of_real(tmp_path):
     root = write_synth(tmp_path / "stats", scenes=3, seed=0, duration=4.0)
     real = synth_stats(REAL, "v1.0-mini")
     ours = synth_stats(root, VERSION, keyframes_only=False)
+    side = ("RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT")
     for name, s, r, ratio in compare_stats(ours, real):
         if "fraction" in name and r < 0.05:
             continue          # bins without meaningful mass in the reference
+        if name.endswith(side):
+            continue          # pooled below
         assert 0.5 <= ratio <= 2.0, f"{name}: synth {s:.3f} real {r:.3f}"
+    # the two side-looking radars pooled: which of them looks across the road and which at the near kerb is the
+    # driving side's (scene-0916 keeps left, the synthetic world keeps right), not the sensor's
+    s, r = (sum(st["radar_points"][ch] for ch in side) for st in (ours, real))
+    assert 0.5 <= s / r <= 2.0, f"side radars: synth {s:.3f} real {r:.3f}"
 
 
 def _street_wall(with_hedge: bool, at: float = 20.0):

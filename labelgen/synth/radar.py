@@ -12,7 +12,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .cast import FACE_X, cast_rays, surface_normals
-from .world import K_CANOPY, K_CAR, K_HEDGE
+from .world import K_CAR, K_HEDGE
 
 RADAR_HZ = 13.0
 RADAR_MAX_POINTS = 125          # the ARS408 reports at most 125 clusters per sweep
@@ -32,8 +32,8 @@ GHOSTS_PER_SWEEP = 18.0       # mean returns per sweep from behind a detected su
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
 RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
                  "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
-# foliage, canopies as hedges (the elevated layers of RADAR_ELEV_DEG reach canopies, level rays did not)
-RADAR_TRANSPARENT = (K_HEDGE, K_CANOPY)
+# hedges and shrubs: foliage at most a few metres deep (tree crowns, 3-6 m deep, stay opaque)
+RADAR_TRANSPARENT = (K_HEDGE,)
 # Per world kind (labelgen.synth.world K_*): RCS mean and sd (dBsm), cluster spacing along the
 # visible surface (m; 0 = compact target) and expected clusters of a compact target.
 RADAR_KINDS = np.array([
