@@ -138,6 +138,11 @@ _FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
 # dyn_prop of static targets and of clutter (a static return too): shares measured on scene-0916.
 # The ARS408 calls many static clusters moving (0), oncoming (2) or crossing (6): the static shares
 # are those of its 13338 clusters with compensated speed < 1 m/s.
+# the fan of every elevation layer, layer by layer (level first): sensor-frame directions, elevations, ranges
+_LAYER_ELEV = np.repeat(np.radians(RADAR_ELEV_DEG), len(_FAN))
+_LAYER_DIRS = np.stack([np.cos(np.tile(_FAN, len(RADAR_ELEV_DEG))) * np.cos(_LAYER_ELEV),
+                        np.sin(np.tile(_FAN, len(RADAR_ELEV_DEG))) * np.cos(_LAYER_ELEV), np.sin(_LAYER_ELEV)], -1)
+_LAYER_RANGE = np.tile(_FAN_RANGE, len(RADAR_ELEV_DEG))
 _DYN_STATIC = (np.array([1, 3, 0, 2, 6, 4, 5, 7]), np.array([0.527, 0.272, 0.078, 0.063, 0.032, 0.015, 0.010, 0.003]))
 # Reported RCS and cluster states, measured on scene-0916's 15,691 keyframe clusters (bench/synth_stats.py
 # prints the resulting share passing the state filter per range band against the real lists). The
@@ -207,24 +212,13 @@ def _first_surfaces(boxes, kinds, sensor_to_global):
     origin = sensor_to_global[:3, 3].copy()
     seen = np.flatnonzero(~np.isin(kinds, RADAR_TRANSPARENT))   # foliage: the radar looks through it
     sub = np.ascontiguousarray(boxes[seen])
-    t0, rays, hits, ts, faces, elevs, dirs = None, [], [], [], [], [], []
-    for e in np.radians(RADAR_ELEV_DEG):
-        d = np.stack([np.cos(_FAN) * math.cos(e), np.sin(_FAN) * math.cos(e), np.full_like(_FAN, math.sin(e))], -1)
-        dirs_g = np.ascontiguousarray(d @ sensor_to_global[:3, :3].T)
-        t, hit, face = cast_rays(origin, dirs_g, _FAN_RANGE, sub, False, 720)
-        if t0 is None:
-            t0 = t
-        ray = np.flatnonzero(hit >= 0)
-        rays.append(ray)
-        hits.append(seen[hit[ray]])
-        ts.append(t[ray])
-        faces.append(face[ray])
-        elevs.append(np.full(len(ray), e))
-        dirs.append(dirs_g[ray])
-    ray, b, r, face, elev, dirs_h = (np.concatenate(a) for a in (rays, hits, ts, faces, elevs, dirs))
+    dirs_g = np.ascontiguousarray(_LAYER_DIRS @ sensor_to_global[:3, :3].T)
+    t, hit, face = cast_rays(origin, dirs_g, _LAYER_RANGE, sub, False, 720)   # all layers in one call: one binning
+    hits = np.flatnonzero(hit >= 0)
+    ray, b, r, face, elev, dirs_h = hits % len(_FAN), seen[hit[hits]], t[hits], face[hits], _LAYER_ELEV[hits], dirs_g[hits]
     nrm = surface_normals(dirs_h, b, face, boxes)
     cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_h)), 0.0, 1.0)
-    return t0, ray, b, r, cos_inc, face, elev, dirs_h, origin
+    return t[:len(_FAN)], ray, b, r, cos_inc, face, elev, dirs_h, origin
 
 
 def _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, spacing_kind):
