@@ -132,8 +132,10 @@ def elevation_loss_db(elev, far):
     return 6.0 * (np.asarray(elev) / half) ** 2
 
 # ARS408 coverage: far scan +-9 deg to 250 m; near scan +-40 deg to 100 m (nuScenes radars
-# report near-scan clusters that far) narrowing to 50 m at +-60 deg.
-_FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
+# report near-scan clusters that far: scene-0916's reach a 99th percentile of 113 m within +-30 deg)
+# narrowing to 50 m at +-60 deg.
+FAR_SCAN_DEG, NEAR_SCAN_M, FAR_SCAN_GAIN_DB = 9.0, 100.0, 16.0
+_FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= FAR_SCAN_DEG, 250.0,
                       np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
 # dyn_prop of static targets and of clutter (a static return too): shares measured on scene-0916.
 # The ARS408 calls many static clusters moving (0), oncoming (2) or crossing (6): the static shares
@@ -273,13 +275,19 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     specular = kt[:, _SPACING] > SPECULAR_SPACING
     rcs = np.where(specular, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
     az = _FAN[ray]
-    far = (np.abs(az) <= np.radians(9.0)) & (r > 80.0)
-    # radar equation: SNR falls 40 dB per decade of range; far scan has higher antenna gain
-    snr = (rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
-           - elevation_loss_db(elev, far))
-    pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / model.pd_width_db))
-    det = rng.random(len(b)) < pd
-    return t, b[det], r[det], rcs[det], snr[det], az[det], key[det], far[det]
+    # radar equation: SNR falls 40 dB per decade of range. The two scans detect independently and report
+    # their own clusters: of scene-0916's far-scan clusters within 30 m, 58 % have a near-scan one within 1 m
+    # (26 % at 30-70 m, 5 % beyond 100 m, where the near scan ends). The near scan reaches NEAR_SCAN_M; the
+    # far scan, +-FAR_SCAN_DEG to 250 m, has FAR_SCAN_GAIN_DB more antenna gain and a narrower elevation beam.
+    n = len(b)
+    base = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + gain_db
+    snr_n = base - elevation_loss_db(elev, np.zeros(n, bool))
+    snr_f = base + FAR_SCAN_GAIN_DB - elevation_loss_db(elev, np.ones(n, bool))
+    det_n = (r <= NEAR_SCAN_M) & (rng.random(n) < 1.0 / (1.0 + np.exp(-snr_n / model.pd_width_db)))
+    det_f = (np.abs(az) <= np.radians(FAR_SCAN_DEG)) & (rng.random(n) < 1.0 / (1.0 + np.exp(-snr_f / model.pd_width_db)))
+    i = np.concatenate([np.flatnonzero(det_n), np.flatnonzero(det_f)])
+    far = np.r_[np.zeros(int(det_n.sum()), bool), np.ones(int(det_f.sum()), bool)]
+    return t, b[i], r[i], rcs[i], np.r_[snr_n[det_n], snr_f[det_f]], az[i], key[i], far
 
 
 def _ghosts(r, rcs, key, rng, model: RadarModel = DEFAULT_RADAR):
