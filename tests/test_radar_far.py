@@ -90,3 +90,18 @@ def test_cap_keeps_every_far_scan_cluster_and_a_uniform_subset_of_the_rest():
     many = np.r_[np.ones(130, bool), np.zeros(20, bool)]
     k = cap_selection(many, np.random.default_rng(3))
     assert len(k) == 125 and many[k].all()
+
+
+def test_near_and_far_scans_detect_the_same_centres_independently():
+    # a strong façade on the boresight (detection certain in both scans): at 50 m each scattering centre is
+    # reported by both scans; at 120 m, beyond the near scan's 100 m, by the far scan alone
+    from labelgen.synth.radar import NEAR_SCAN_M, _detections
+    for at, both in ((50.0, True), (120.0, False)):
+        boxes = np.asarray([_facade(at, 0.0, 14.0)], np.float64)   # within +-8 deg at 50 m
+        _, b, r, _, _, _, key, far = _detections(boxes, np.asarray([K_BUILDING]), np.zeros((1, 2)), _sensor(), 40.0,
+                                                 np.random.default_rng(0))
+        assert far.sum() >= 3 and np.all(b == 0)
+        if both:
+            assert sorted(key[far]) == sorted(key[~far])
+        else:
+            assert not (~far).any() and np.all(r > NEAR_SCAN_M)
