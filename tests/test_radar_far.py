@@ -6,8 +6,14 @@ import math
 import numpy as np
 
 from labelgen.synth import simulate_radar
-from labelgen.synth.radar import (ELEV_HALF_BEAM_DEG, RADAR_GAIN_DB, RADAR_MAX_POINTS, RadarModel, cap_selection,
-                                  elevation_loss_db)
+from labelgen.synth.radar import (
+    ELEV_HALF_BEAM_DEG,
+    RADAR_GAIN_DB,
+    RADAR_MAX_POINTS,
+    RadarModel,
+    cap_selection,
+    elevation_loss_db,
+)
 from labelgen.synth.world import K_BUILDING, K_TERRAIN, _box_row
 
 # no false alarms and no returns from behind surfaces: every cluster is a scattering centre of a box
@@ -105,3 +111,21 @@ def test_near_and_far_scans_detect_the_same_centres_independently():
             assert sorted(key[far]) == sorted(key[~far])
         else:
             assert not (~far).any() and np.all(r > NEAR_SCAN_M)
+
+
+def test_radar_detail_of_the_real_scene_exact():
+    # scene-0916's keyframes: 9 of 41 FRONT sweeps and 16 of all 205 at the 125 cap; the rows are the same for
+    # every channel and the ratios of a dataroot against itself are 1 (differences 0 for the RCS rows)
+    from realdata import REAL
+
+    from labelgen.synth.stats import compare_radar_detail, radar_detail
+    d = radar_detail(REAL, "v1.0-mini")
+    assert d["RADAR_FRONT"]["sweeps"] == 41 and d["ALL"]["sweeps"] == 205
+    assert d["RADAR_FRONT"]["cap"] == 9 / 41 and d["ALL"]["cap"] == 16 / 205
+    assert abs(d["ALL"]["median_m"] - 39.35) < 0.01 and abs(d["ALL"]["beyond_60"] - 0.2598) < 1e-4
+    assert len(d["ALL"]["hist"]) == 25 and abs(sum(d["ALL"]["hist"]) - 1.0) < 1e-9
+    rows = compare_radar_detail(d, d)
+    assert len({tuple(q for q, *_ in v) for v in rows.values()}) == 1
+    for v in rows.values():
+        for q, s, r, x in v:
+            assert x == (0.0 if q.endswith("diff") else 1.0) or (math.isnan(s) and math.isnan(r)), q

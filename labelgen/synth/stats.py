@@ -1,6 +1,8 @@
 """Sensor statistics of a dataroot, to hold the synthetic world against the real scene."""
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from ..grid import RADAR_CHANNELS
@@ -110,12 +112,12 @@ def _detail(n: np.ndarray, p: np.ndarray) -> dict:
     edges = np.arange(0.0, DETAIL_MAX_M + DETAIL_BIN_M / 2, DETAIL_BIN_M)
     hist = np.histogram(np.minimum(r, DETAIL_MAX_M - 1e-6), bins=edges)[0] / max(len(r), 1)
     rcs = {}
-    for lo, hi in zip(RCS_BANDS_M[:-1], RCS_BANDS_M[1:]):
+    for lo, hi in itertools.pairwise(RCS_BANDS_M):
         q = p[(r >= lo) & (r < hi), 2]
-        rcs[f"{lo:g}-{hi:g}"] = (float(np.median(q)), float(np.percentile(q, 10)), int(len(q))) if len(q) else \
+        rcs[f"{lo:g}-{hi:g}"] = (float(np.median(q)), float(np.percentile(q, 10)), len(q)) if len(q) else \
             (float("nan"), float("nan"), 0)
     tot = max(len(p), 1)
-    return {"sweeps": int(len(n)),
+    return {"sweeps": len(n),
             "n": (float(n.mean()), float(np.percentile(n, 10)), float(np.percentile(n, 90))) if len(n) else (0.0,) * 3,
             "cap": float((n >= CAP).mean()) if len(n) else 0.0,
             "median_m": float(np.median(r)) if len(r) else float("nan"),
@@ -135,8 +137,8 @@ def compare_radar_detail(synth: dict, real: dict) -> dict[str, list[tuple[str, f
     inv = [k for k in range(18) if max(synth["ALL"]["invalid"][k], real["ALL"]["invalid"][k]) >= 0.005]
     amb = [k for k in range(5) if max(synth["ALL"]["ambig"][k], real["ALL"]["ambig"][k]) >= 0.005]
     out = {}
-    for ch in real:
-        s, r = synth[ch], real[ch]
+    for ch, r in real.items():
+        s = synth[ch]
         rows = [("clusters/sweep mean", s["n"][0], r["n"][0]), ("clusters/sweep p10", s["n"][1], r["n"][1]),
                 ("clusters/sweep p90", s["n"][2], r["n"][2]), ("share of sweeps at the 125 cap", s["cap"], r["cap"]),
                 ("median range (m)", s["median_m"], r["median_m"]), ("share beyond 60 m", s["beyond_60"], r["beyond_60"])]
