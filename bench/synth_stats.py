@@ -3,7 +3,10 @@
 Usage: python bench/synth_stats.py [--dataroot DIR --version v1.0-synth] [--real DIR] [--scenes N]
                                    [--synth-store S.zarr ...] [--real-store R.zarr] [--seeds 0,1,2]
 Without --dataroot, generates N (default 2) synthetic 20 s scenes into a temporary folder.
-Statistics are over keyframes for both (the reference scene has keyframes only).
+Statistics are over keyframes for both (the reference scene has keyframes only). Then, per radar and
+for all five pooled (labelgen.synth.stats.radar_detail): clusters per sweep (mean, p10, p90), the share
+of sweeps at the 125 cap, median range and share beyond 60 m, the range histogram in 10 m bins to 250 m,
+RCS against range and the share of each cluster state, synthetic / real / ratio.
 
 Then the label-statistics coverage table: per range band (0-30, 30-60, 60-86 m) the real scene's
 fractions of free / occupied / unobserved cells against the 10th-90th percentiles of the synthetic
