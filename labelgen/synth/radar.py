@@ -32,6 +32,7 @@ GHOSTS_PER_SWEEP = 18.0       # mean returns per sweep from behind a detected su
 # Per-channel sensitivity (dB) tuned so points/sweep per channel match the reference scene.
 RADAR_GAIN_DB = {"RADAR_FRONT": 4.0, "RADAR_FRONT_LEFT": -4.0, "RADAR_FRONT_RIGHT": 12.0,
                  "RADAR_BACK_LEFT": 1.0, "RADAR_BACK_RIGHT": 1.0}
+# hedges and shrubs: foliage at most a few metres deep (tree crowns, 3-6 m deep, stay opaque)
 RADAR_TRANSPARENT = (K_HEDGE,)
 # Per world kind (labelgen.synth.world K_*): RCS mean and sd (dBsm), cluster spacing along the
 # visible surface (m; 0 = compact target) and expected clusters of a compact target.
@@ -117,14 +118,33 @@ def draw_radar_model(rng: np.random.Generator) -> RadarModel:
     return RadarModel(**kw)
 
 _FAN = np.radians(RADAR_FAN_DEG)
-_FAN_DIRS = np.stack([np.cos(_FAN), np.sin(_FAN), np.zeros_like(_FAN)], -1)
+# The ARS408's beam is 20 deg (near scan) / 14 deg (far scan) wide in elevation (datasheet), so from its
+# 0.5-0.8 m mounting it sees façades over cars, walls and the crest of a lot's terrain, not only what a level
+# ray meets first: the fan is cast level and at these elevations, each layer's first surfaces all candidates.
+RADAR_ELEV_DEG = (0.0, 3.0, 6.0, 9.0)
+ELEV_HALF_BEAM_DEG = (10.0, 7.0)     # near / far scan: half the datasheet's elevation field of view
+
+
+def elevation_loss_db(elev, far):
+    """Two-way antenna loss (dB) at elevation elev (rad) off the boresight: a Gaussian beam that is 3 dB
+    down one way at the edge of the datasheet field of view (6 dB two-way), narrower for the far scan."""
+    half = np.radians(np.where(far, ELEV_HALF_BEAM_DEG[1], ELEV_HALF_BEAM_DEG[0]))
+    return 6.0 * (np.asarray(elev) / half) ** 2
+
 # ARS408 coverage: far scan +-9 deg to 250 m; near scan +-40 deg to 100 m (nuScenes radars
-# report near-scan clusters that far) narrowing to 50 m at +-60 deg.
-_FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= 9.0, 250.0,
+# report near-scan clusters that far: scene-0916's reach a 99th percentile of 113 m within +-30 deg)
+# narrowing to 50 m at +-60 deg.
+FAR_SCAN_DEG, NEAR_SCAN_M, FAR_SCAN_GAIN_DB = 9.0, 100.0, 16.0
+_FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= FAR_SCAN_DEG, 250.0,
                       np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
 # dyn_prop of static targets and of clutter (a static return too): shares measured on scene-0916.
 # The ARS408 calls many static clusters moving (0), oncoming (2) or crossing (6): the static shares
 # are those of its 13338 clusters with compensated speed < 1 m/s.
+# the fan of every elevation layer, layer by layer (level first): sensor-frame directions, elevations, ranges
+_LAYER_ELEV = np.repeat(np.radians(RADAR_ELEV_DEG), len(_FAN))
+_LAYER_DIRS = np.stack([np.cos(np.tile(_FAN, len(RADAR_ELEV_DEG))) * np.cos(_LAYER_ELEV),
+                        np.sin(np.tile(_FAN, len(RADAR_ELEV_DEG))) * np.cos(_LAYER_ELEV), np.sin(_LAYER_ELEV)], -1)
+_LAYER_RANGE = np.tile(_FAN_RANGE, len(RADAR_ELEV_DEG))
 _DYN_STATIC = (np.array([1, 3, 0, 2, 6, 4, 5, 7]), np.array([0.527, 0.272, 0.078, 0.063, 0.032, 0.015, 0.010, 0.003]))
 # Reported RCS and cluster states, measured on scene-0916's 15,691 keyframe clusters (bench/synth_stats.py
 # prints the resulting share passing the state filter per range band against the real lists). The
@@ -188,27 +208,28 @@ def _pick(rng, values_probs, n):
 
 
 def _first_surfaces(boxes, kinds, sensor_to_global):
-    """Cast the fan: per ray range t (m) and box hit; for the rays that hit, ray index, box, range,
-    cosine of incidence and face, plus the global ray directions."""
+    """Cast the fan at every RADAR_ELEV_DEG layer: per ray of the level layer range t (m); for the
+    rays that hit (all layers), fan ray index, box, range, cosine of incidence, face and elevation
+    (rad), plus the global directions of the hits' rays and the origin."""
     origin = sensor_to_global[:3, 3].copy()
-    dirs_g = np.ascontiguousarray(_FAN_DIRS @ sensor_to_global[:3, :3].T)
     seen = np.flatnonzero(~np.isin(kinds, RADAR_TRANSPARENT))   # foliage: the radar looks through it
-    t, hit, face = cast_rays(origin, dirs_g, _FAN_RANGE, np.ascontiguousarray(boxes[seen]), False, 720)
-    hit = np.where(hit >= 0, seen[np.maximum(hit, 0)], hit)
-    ray = np.nonzero(hit >= 0)[0]
-    b = hit[ray]
-    nrm = surface_normals(dirs_g[ray], b, face[ray], boxes)
-    cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_g[ray])), 0.0, 1.0)
-    return t, ray, b, t[ray], cos_inc, face[ray], dirs_g, origin
+    sub = np.ascontiguousarray(boxes[seen])
+    dirs_g = np.ascontiguousarray(_LAYER_DIRS @ sensor_to_global[:3, :3].T)
+    t, hit, face = cast_rays(origin, dirs_g, _LAYER_RANGE, sub, False, 720)   # all layers in one call: one binning
+    hits = np.flatnonzero(hit >= 0)
+    ray, b, r, face, elev, dirs_h = hits % len(_FAN), seen[hit[hits]], t[hits], face[hits], _LAYER_ELEV[hits], dirs_g[hits]
+    nrm = surface_normals(dirs_h, b, face, boxes)
+    cos_inc = np.clip(np.abs(np.einsum("ij,ij->i", nrm, dirs_h)), 0.0, 1.0)
+    return t[:len(_FAN)], ray, b, r, cos_inc, face, elev, dirs_h, origin
 
 
-def _scattering_centres(boxes, vel, origin, dirs_g, ray, b, r, face, spacing_kind):
+def _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, spacing_kind):
     """Extended surfaces: one scattering centre per `spacing` m of each face (box-local coordinate
     along the face), seen by the ray nearest it, none finer than the azimuth resolution.
     Returns the selection mask over the hit rays and each ray's centre key."""
     bx = boxes[b]
-    dx = origin[0] + r * dirs_g[ray, 0] - bx[:, 0]
-    dy = origin[1] + r * dirs_g[ray, 1] - bx[:, 1]
+    dx = origin[0] + r * dirs_h[:, 0] - bx[:, 0]
+    dy = origin[1] + r * dirs_h[:, 1] - bx[:, 1]
     lx, ly = dx * bx[:, 6] + dy * bx[:, 7], -dx * bx[:, 7] + dy * bx[:, 6]
     fx = face == FACE_X
     u = np.where(fx, ly, lx)                                    # m along the face
@@ -237,28 +258,36 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     """Target detections: scattering centres and compact targets that pass the radar equation.
 
     Returns ray range t of every fan ray, and per detection: box, range (m), RCS (dBsm), SNR (dB),
-    azimuth (rad, sensor frame) and centre key."""
-    t, ray, b, r, cos_inc, face, dirs_g, origin = _first_surfaces(boxes, kinds, sensor_to_global)
+    azimuth (rad, sensor frame), centre key and whether the far scan detected it."""
+    t, ray, b, r, cos_inc, face, elev, dirs_h, origin = _first_surfaces(boxes, kinds, sensor_to_global)
     kt = RADAR_KINDS[kinds[b]]
     ext = kt[:, _SPACING] > 0
-    sel_ext, key = _scattering_centres(boxes, vel, origin, dirs_g, ray, b, r, face, kt[:, _SPACING])
+    sel_ext, key = _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, kt[:, _SPACING])
     # compact targets: `clusters` detections expected from all rays that hit the object
     nhits = np.bincount(b, minlength=len(boxes))[b]
     sel_pt = (~ext) & (rng.random(len(b)) < kt[:, _CLUSTERS] / np.maximum(nhits, 1))
     sel = sel_ext | sel_pt
-    ray, b, r, kt, cos_inc, key = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], np.where(ext[sel], key[sel], b[sel])
+    key = np.where(ext[sel], key[sel], b[sel])
+    ray, b, r, kt, cos_inc, elev = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], elev[sel]
     z_fixed = _hash_normal(key, 11)
     z = model.rcs_persist * z_fixed + math.sqrt(1.0 - model.rcs_persist ** 2) * rng.standard_normal(len(b))
     rcs = kt[:, _MU] + kt[:, _SD] * model.rcs_sd_scale * z
     specular = kt[:, _SPACING] > SPECULAR_SPACING
     rcs = np.where(specular, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
     az = _FAN[ray]
-    far = (np.abs(az) <= np.radians(9.0)) & (r > 80.0)
-    # radar equation: SNR falls 40 dB per decade of range; far scan has higher antenna gain
-    snr = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + np.where(far, 16.0, 0.0) + gain_db
-    pd = 1.0 / (1.0 + np.exp(-(snr - 0.0) / model.pd_width_db))
-    det = rng.random(len(b)) < pd
-    return t, b[det], r[det], rcs[det], snr[det], az[det], key[det]
+    # radar equation: SNR falls 40 dB per decade of range. The two scans detect independently and report
+    # their own clusters: of scene-0916's far-scan clusters within 30 m, 58 % have a near-scan one within 1 m
+    # (26 % at 30-70 m, 5 % beyond 100 m, where the near scan ends). The near scan reaches NEAR_SCAN_M; the
+    # far scan, +-FAR_SCAN_DEG to 250 m, has FAR_SCAN_GAIN_DB more antenna gain and a narrower elevation beam.
+    n = len(b)
+    base = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + gain_db
+    snr_n = base - elevation_loss_db(elev, np.zeros(n, bool))
+    snr_f = base + FAR_SCAN_GAIN_DB - elevation_loss_db(elev, np.ones(n, bool))
+    det_n = (r <= NEAR_SCAN_M) & (rng.random(n) < 1.0 / (1.0 + np.exp(-snr_n / model.pd_width_db)))
+    det_f = (np.abs(az) <= np.radians(FAR_SCAN_DEG)) & (rng.random(n) < 1.0 / (1.0 + np.exp(-snr_f / model.pd_width_db)))
+    i = np.concatenate([np.flatnonzero(det_n), np.flatnonzero(det_f)])
+    far = np.r_[np.zeros(int(det_n.sum()), bool), np.ones(int(det_f.sum()), bool)]
+    return t, b[i], r[i], rcs[i], np.r_[snr_n[det_n], snr_f[det_f]], az[i], key[i], far
 
 
 def _ghosts(r, rcs, key, rng, model: RadarModel = DEFAULT_RADAR):
@@ -367,6 +396,23 @@ def _records(rng, all_r, all_az, all_rcs, all_b, kinds, vel, sensor_to_global, s
     return rec, all_b[order]
 
 
+# Which clusters the ARS408 reports when more than RADAR_MAX_POINTS are found: a real cluster list is the near
+# scan's clusters by range, then the far scan's by range. In scene-0916's 16 keyframe sweeps at the cap the far
+# list is whole (22.3 clusters against 20.5 in sweeps of 100-124), and the near list is neither the strongest
+# nor the nearest clusters (RCS p10 -2.9 dBsm, median range 43.0 m, 30 % beyond 60 m, against -2.9 dBsm,
+# 41.5 m and 26 % in sweeps of 100-124). So the far scan's clusters are kept and the near scan's are a
+# uniform random subset of the rest.
+def cap_selection(far, rng, cap: int = RADAR_MAX_POINTS) -> np.ndarray:
+    """Sorted indices of the clusters reported out of len(far) > cap candidates: every far-scan one
+    (far True; a random `cap` of them should they alone exceed it), then a uniform random subset of the
+    others up to `cap` in all (one rng.permutation each of the far and the other candidates)."""
+    far = np.asarray(far, bool)
+    fi, ni = np.flatnonzero(far), np.flatnonzero(~far)
+    fi = fi[rng.permutation(len(fi))[:cap]]
+    ni = ni[rng.permutation(len(ni))[:cap - len(fi)]]
+    return np.sort(np.concatenate([fi, ni]))
+
+
 def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng, scatter=None,
                    model: RadarModel = DEFAULT_RADAR):
     """One radar sweep (ARS408-like cluster list).
@@ -379,22 +425,20 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     model: the scene's RadarModel (its gain_db adds to the channel's gain_db).
     """
     gain_db = gain_db + model.gain_db
-    t, b, r, rcs, snr, az, key = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
+    t, b, r, rcs, _, az, key, far = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
     gi, g_r, g_rcs = _ghosts(r, rcs, key, rng, model)
     c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter, model)
     ng, nc = len(gi), len(c_r)
     all_r = np.concatenate([r, g_r, c_r])
     all_az = np.concatenate([az, az[gi], c_az])
     all_rcs = np.concatenate([rcs, g_rcs, c_rcs])
-    all_snr = np.concatenate([snr, g_rcs - 40.0 * np.log10(np.maximum(g_r, 1.0) / R_REF) + gain_db,
-                              c_rcs - 40.0 * np.log10(np.maximum(c_r, 1.0) / R_REF)])
     all_b = np.concatenate([b, -np.ones(ng + nc, np.int64)])
+    all_far = np.concatenate([far, np.zeros(ng + nc, bool)])
     rep = all_rcs >= RCS_FLOOR                  # the ARS408 reports no cluster weaker than RCS_FLOOR
     rep &= rng.random(len(all_r)) < near_field_share(all_r)
-    all_r, all_az, all_rcs, all_snr, all_b = (a[rep] for a in (all_r, all_az, all_rcs, all_snr, all_b))
+    all_r, all_az, all_rcs, all_b, all_far = (a[rep] for a in (all_r, all_az, all_rcs, all_b, all_far))
     if len(all_r) > RADAR_MAX_POINTS:
-        # the ARS408 reports at most 125 clusters: the strongest survive
-        keep = np.sort(np.argsort(-all_snr, kind="stable")[:RADAR_MAX_POINTS])
+        keep = cap_selection(all_far, rng)
         all_r, all_az, all_rcs, all_b = all_r[keep], all_az[keep], all_rcs[keep], all_b[keep]
     return _records(rng, all_r, all_az, all_rcs, all_b, kinds, vel, sensor_to_global, sensor_vel,
                     first_dynamic, model)
