@@ -88,8 +88,15 @@ VOCABULARY: dict[str, str] = {
     "--aug-clutter": "training augmentation: spurious clusters per frame",
     "--aug-rotate": "training augmentation: rotation, degrees",
     "--aug-shift": "training augmentation: shift, metres",
+    # predict
+    "--calibration": "a calibration.json written by calibrate",
+    "--allow-window-mismatch": "predict even when K sweeps span other durations than the net's training windows",
+    # calibrate
+    "--label": "the name of a report panel",
     # map
     "--res": "map cell size, m",
+    "--fusion": "probabilistic | classes: how each frame enters the map",
+    "--export": "extra map formats: ros (map_server .pgm + .yaml)",
 }
 
 # Flags renamed to the one vocabulary (VOCABULARY above): command -> old spelling -> what to use now.
@@ -107,6 +114,7 @@ RENAMED: dict[str, dict[str, str]] = {
     "verify": {"": "--store"},
     "dataroot-version": {"": "--dataroot"},
     "show-labels": {"--frames": "--n-frames (target frames per radar; --k is K)"},
+    "calibrate": {"--evaluate-on": "--store STORE --split SPLIT (report ECE on that split; nothing is fit)"},
 }
 
 
@@ -555,6 +563,8 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
             workers: int = typer.Option(1, help="Scenes in parallel processes."),
             batch_size: int = typer.Option(32, help="Frames per net call."),
             device: str = typer.Option("auto", help="auto | cpu | cuda (torch backend)."),
+            calibration: Optional[Path] = typer.Option(None, help="A calibration.json of `occ calibrate` for --checkpoint (default: the temperature the checkpoint carries)."),
+            allow_window_mismatch: bool = typer.Option(False, help="Predict even when K sweeps here span more than 2x longer or shorter than the net's training windows."),
             overwrite: bool = typer.Option(False, help="Replace an existing --out / unfinished prediction.")):
     """Run the net on every target sweep of each radar: per-frame class probabilities, pose and tokens."""
     from labelgen.build import parse_scenes
@@ -572,9 +582,42 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
     with _bar(prog):
         s = run(dataroot, version, out, checkpoint=checkpoint, onnx=onnx, scenes=sel, sweeps=sweeps, stride=stride,
                 workers=workers, device=device, batch_size=batch_size, overwrite=overwrite, on_start=start,
-                on_scene=scene_done)
+                on_scene=scene_done, allow_window_mismatch=allow_window_mismatch, calibration=calibration)
     console.print(f"wrote {out}: {s['frames']} frames of {s['scenes']} scenes, K={s['K']}, {s['backend']} "
                   f"in {s['seconds']:.1f} s ({s['frames'] / max(s['seconds'], 1e-9):.1f} frames/s)")
+
+
+@app.command()
+@user_errors(interrupted="interrupted; the checkpoint is unchanged unless the last line said it was written")
+def calibrate(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A trained checkpoint (best.pt)."),
+              store: Optional[Path] = typer.Option(None, help="The dataset store: fit on its val split (default: the training store); with --split, the store to report on."),
+              split: Optional[str] = typer.Option(None, help="Only report ECE before/after the checkpoint's temperature on this split of --store (train | val | test | all; information, nothing is fit)."),
+              out: Optional[Path] = typer.Option(None, help="With --split: OUT.json and OUT.png (default: next to the checkpoint)."),
+              label: Optional[str] = typer.Option(None, help="With --split: the panel's name."),
+              max_frames: int = typer.Option(128, help="Frames of each split used (evenly spread over its scenes and radars)."),
+              threads: Optional[int] = typer.Option(None, help="torch CPU threads."),
+              overwrite: bool = typer.Option(False, help="With --split: replace an existing OUT.json / OUT.png.")):
+    """Temperature scaling on the val split: T into the checkpoint, config.json and calibration.json, ECE + reliability.png."""
+    from labelgen.common.errors import ConfigError
+    from occnet.calibration import calibrate as fit, evaluate_calibration
+    if split is not None:
+        if store is None:
+            raise ConfigError("--split: reports ECE on a split of --store; pass --store STORE")
+        dest = out or checkpoint.parent / f"calibration_{store.stem}_{split}"
+        r = evaluate_calibration(checkpoint, store, dest, split, max_frames, label=label, overwrite=overwrite)
+        e = next(iter(r["ece"].values()))
+        console.print(f"wrote {Path(dest).with_suffix('.json')}: T = {r['temperature']:.4f}, ECE {e['before']['ece']:.4f} "
+                      f"-> {e['after']['ece']:.4f} on {e['frames']} {split} frames of {store}")
+        return
+    if out is not None or label is not None:
+        raise ConfigError(f"{'--out' if out is not None else '--label'}: only with --split (fitting writes next to "
+                          f"the checkpoint)")
+    r = fit(checkpoint, store, max_frames, threads=threads)
+    c = r["calibration"]
+    t = r["ece"].get("test") or r["ece"]["val"]
+    console.print(f"wrote {checkpoint} + {checkpoint.parent / 'calibration.json'}: T = {c['temperature']:.4f} "
+                  f"(val NLL {c['nll_before']:.4f} -> {c['nll_after']:.4f}), {t['split']} ECE "
+                  f"{t['before']['ece']:.4f} -> {t['after']['ece']:.4f}")
 
 
 @app.command("map")
@@ -587,8 +630,10 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          store: Optional[Path] = typer.Option(None, help="A dataset store: fuse its lidar ground truth as the reference map and score each model against it."),
          ism_params: Optional[Path] = typer.Option(None, help="Results folder with the Delta/Gaussian ISM parameters chosen by `occ eval` (default: the mapper's hit/miss)."),
          scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names (default: all of --pred)."),
+         fusion: str = typer.Option("probabilistic", help="probabilistic: each frame's log-odds from the model's own evidence (the net's calibrated probabilities, the ISMs' log-odds) | classes: each frame's argmax class as a hit or miss."),
+         export: Optional[str] = typer.Option(None, help="ros: also write <scene>/<model>.pgm + .yaml (map_server / nav2 map)."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
-    """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update)."""
+    """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update, occnet/mapping.py)."""
     from occnet.evaluate import parse_models
     from occnet.mapping import SENSOR_MODELS, MapParams, build_maps
     models = parse_models(models, SENSOR_MODELS)
@@ -603,12 +648,15 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
     with _bar(prog):
         s = build_maps(pred, out, models, params, evaluate=store, ism_params=ism_params,
                        scenes=[x.strip() for x in scenes.split(",")] if scenes else None, overwrite=overwrite,
-                       progress=progress)
+                       progress=progress, fusion=fusion,
+                       export=tuple(x.strip() for x in export.split(",") if x.strip()) if export else ())
     if "evaluation" in s:
-        t = Table("sensor model", "free", "occupied", "mIoU", "cells", title=f"map IoU vs the lidar reference ({store})")
+        f3 = (lambda v: "-" if v is None else f"{v:.3f}")
+        t = Table("sensor model", "free", "occupied", "mIoU", "false free", "occ. recall", "3-class mIoU", "cells",
+                  title=f"map vs the lidar reference ({store}, fusion {fusion})")
         for m, r in s["evaluation"].items():
-            t.add_row(m, *(f"{r['iou'][c]:.3f}" if r["iou"][c] is not None else "-" for c in ("free", "occupied")),
-                      f"{r['miou']:.3f}" if r["miou"] is not None else "-", str(r["cells"]))
+            t.add_row(m, f3(r["iou"]["free"]), f3(r["iou"]["occupied"]), f3(r["miou"]), f3(r["false_free_share"]),
+                      f3(r["occupied_recall"]), f3(r["miou3"]), str(r["cells"]))
         out_console.print(t)
     console.print(f"wrote {len(s['scenes'])} scenes x {len(models)} maps to {out} in {s['total_seconds']:.1f} s")
 

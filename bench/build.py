@@ -1,7 +1,7 @@
 """Whole-build throughput (target frames/s) and the store's read throughput against training's rate.
 
-    .venv/bin/python bench/build.py                      (4 synthetic 20 s scenes, generated into a tempdir)
-    .venv/bin/python bench/build.py --dataroot DIR --version V [--scenes N]
+    .venv/bin/python -m bench.build                      (4 synthetic 20 s scenes, generated into a tempdir)
+    .venv/bin/python -m bench.build --dataroot DIR --version V [--scenes N]
 
   build : labelgen.build.build_dataset(frames 1,5,10,20) with workers=1 (one core: NUMBA/OMP/MKL/OPENBLAS
           threads and cv2 threads = 1) and workers=2; frames/s = target frames in the store / wall time of

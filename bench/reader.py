@@ -1,6 +1,6 @@
 """Sensor-file readers: labelgen.nuscenes_io vs the nuScenes devkit, on the real scene.
 
-    python bench/reader.py [DATAROOT]      (default ../shared/nuscenes-real beside the repository, or $OCC_NUSCENES_REAL)
+    python -m bench.reader [DATAROOT]      (default ../shared/nuscenes-real beside the repository, or $OCC_NUSCENES_REAL)
 
 Per file, the best of REPEAT runs of each reader; the outputs are checked equal first. Radar is
 compared unfiltered on both sides (devkit filters disabled, restored afterwards), since

@@ -1,7 +1,7 @@
 """Dataset build throughput (scenes/s): the local process pool vs a dask.distributed cluster.
 
-    .venv/bin/python bench/scaleout.py                 (6 synthetic 8 s scenes, generated into a tempdir)
-    .venv/bin/python bench/scaleout.py --scenes 8 --duration 20 [--ks 1,5,10,20]
+    .venv/bin/python -m bench.scaleout                 (6 synthetic 8 s scenes, generated into a tempdir)
+    .venv/bin/python -m bench.scaleout --scenes 8 --duration 20 [--ks 1,5,10,20]
 
   local  : build_dataset(workers=1) and (workers=2): the default process pool (fork).
   dask   : a LocalCluster of 1 and of 2 worker processes (1 thread each) started first, warmed

@@ -1,7 +1,7 @@
 """Ray casting of `occ synth`: the kernel (labelgen.synth.cast.cast_rays) against the previous way,
 and one whole scene simulated both ways (previous kernel and lidar model vs current).
 
-    .venv/bin/python bench/synth.py [--scenes 0,2] [--sweeps 40] [--repeat 3]
+    .venv/bin/python -m bench.synth [--scenes 0,2] [--sweeps 40] [--repeat 3]
 
 previous : azimuth bins listing boxes in index order, every box of the bin tested per ray (the
            kernel before the nearest-first bins; copied here, numba-compiled the same way).

@@ -1,6 +1,6 @@
 """Transfer ablation: which training augmentations carry a synthetic-trained net over to real radar.
 
-    python bench/transfer.py [--synth data/synth-kf.zarr] [--real data/real.zarr] [--k 3]
+    python -m bench.transfer [--synth data/synth-kf.zarr] [--real data/real.zarr] [--k 3]
         [--epochs 6] [--ism-results results-real] [--out results-real/transfer] [--settings ...]
 
 One net per setting is trained on the synthetic keyframe store with occnet.train.train and the

@@ -1,10 +1,11 @@
 """Fuzz sweep of malformed nuScenes input: >= 200 damaged copies of a tiny synthetic dataroot.
 
-Every case is one kind of damage a download, a disk or a converter can do (truncated or
-garbled sensor files, wrong PCD header counts, NaN/inf values, bad quaternions, timestamps out
-of order or repeated, tables missing/empty/garbled/with dangling tokens, a radar without sweeps,
-absurd sizes), drawn from a seeded generator. `occ build-dataset` runs on each, in-process
-through the CLI's own command function (typer's CliRunner: the same error wrapper a user meets),
+Every case is one kind of damage a download, a disk, a converter or a hostile author can do
+(truncated or garbled sensor files, wrong PCD header counts, NaN/inf values, bad quaternions,
+timestamps out of order or repeated, tables missing/empty/garbled/with dangling tokens, a radar
+without sweeps, absurd sizes, names or filenames that would lead outside --out or the dataroot),
+drawn from a seeded generator. `occ build-dataset` runs on each, in-process through the CLI's own
+command function (typer's CliRunner: the same error wrapper a user meets),
 and must end in one of two ways:
   - error: exit 2, no traceback, exactly one `error:` line naming the damaged file (or table),
     and no store at --out (nor a temporary beside it);
@@ -113,8 +114,9 @@ def with_records(blob: bytes, rec: np.ndarray) -> bytes:
     return set_header(b, "WIDTH", str(len(rec))) + rec.tobytes()
 
 
-def first_nonempty_radar(root: Path, rng) -> Path:
-    files = [f for f in sensor_files(root, "radar") if int(header_value(f.read_bytes(), "POINTS")[0]) > 0]
+def first_nonempty_radar(root: Path, rng, min_points: int = 1) -> Path:
+    files = [f for f in sensor_files(root, "radar") if int(header_value(f.read_bytes(), "POINTS")[0]) >= min_points
+             and not np.isnan(radar_records(f.read_bytes())["x"][:1]).any()]
     return files[int(rng.integers(len(files)))]
 
 
@@ -219,10 +221,11 @@ def _data_kind(kind):
 
 def _radar_value(field, value):
     def m(root, rng):
-        f = first_nonempty_radar(root, rng)
+        f = first_nonempty_radar(root, rng, min_points=2)
         blob = f.read_bytes()
         rec = radar_records(blob)
-        rec[field][int(rng.integers(len(rec)))] = value
+        # not the first record: a NaN there is nuScenes' empty sweep (see _radar_empty_nan)
+        rec[field][int(rng.integers(1, len(rec)))] = value
         return replace(f, with_records(blob, rec))
     return m
 
@@ -231,6 +234,17 @@ def _radar_empty(root, rng):
     f = first_nonempty_radar(root, rng)
     blob = f.read_bytes()
     return replace(f, with_records(blob, radar_records(blob)[:0]))
+
+
+def _radar_empty_nan(root, rng):
+    """An empty sweep as nuScenes writes it: one record, its float fields NaN (the devkit reads 0 points)."""
+    f = first_nonempty_radar(root, rng)
+    blob = f.read_bytes()
+    rec = radar_records(blob)[:1].copy()
+    for name in rec.dtype.names:
+        if rec.dtype[name].kind == "f":
+            rec[name] = np.nan
+    return replace(f, with_records(blob, rec) + bytes(3726))
 
 
 def _radar_trailing(root, rng):
@@ -509,9 +523,26 @@ def make_cases() -> list[Case]:
         tag="-filename")
     add("record-field-wrong-type", _record_edit("calibrated_sensor", "translation", "here"), 1, needs="translation",
         tag="-translation")
+    # names that would become paths: refused where the dataroot is read, naming table, record and field
+    first = lambda recs, rng: 0  # noqa: E731
+    radar_sensor = lambda recs, rng: next(i for i, r in enumerate(recs) if r["channel"].startswith("RADAR"))  # noqa: E731
+    for v, tag in (("../../escaped", "parent"), ("a/b", "separator"), ("..", "dotdot"), ("x\x00y", "nul"),
+                   ("x\ny", "newline"), ("s" * 300, "long"), (".hidden", "hidden")):
+        add("name-escapes-scene", _record_edit("scene", "name", v, which=first), 1, needs="not a plain name",
+            tag=f"-{tag}")
+    for v, tag in (("../RADAR_FRONT", "parent"), ("RADAR\\FRONT", "backslash"), ("RADAR\x1bFRONT", "escape")):
+        add("name-escapes-channel", _record_edit("sensor", "channel", v, which=radar_sensor), 1,
+            needs="not a plain name", tag=f"-{tag}")
+    for name, v, tag in (("sample_data", "../../t", "sample_data"), ("scene", "a/b", "scene"),
+                         ("sample", "..", "sample"), ("ego_pose", "t\x00", "ego_pose")):
+        add("name-escapes-token", _record_edit(name, "token", v), 1, needs="not a plain name", tag=f"-{tag}")
+    for v, tag in (("../../outside.pcd", "parent"), ("/etc/hostname", "absolute"), ("samples//x.pcd", "empty-part")):
+        add("filename-escapes-dataroot", _record_edit("sample_data", "filename", v, which=_radar_sd), 1,
+            needs="relative to the dataroot", tag=f"-{tag}")
     # a radar channel without any sweep
     for ch in RADARS:
         add("radar-channel-without-sweeps", _no_radar(ch), 1, expect=f"no_channel:{ch}", tag=f"-{ch}")
+    add("radar-empty-sweep", _radar_empty_nan, 4, expect="built", tag="-nan-record")  # last: earlier cases keep their seeds
     return c
 
 
@@ -609,7 +640,8 @@ def test_enough_cases_of_every_kind():
     for k in ("radar-truncated", "radar-garbled-data", "lidar-truncated", "lidar-garbled", "radar-header-counts",
               "radar-nan-inf", "lidar-nan-inf", "quaternion-zero", "quaternion-non-unit", "timestamps-out-of-order",
               "timestamps-duplicated", "table-missing", "table-empty", "dangling-token",
-              "radar-channel-without-sweeps", "radar-absurd-points", "radar-empty-sweep"):
+              "radar-channel-without-sweeps", "radar-absurd-points", "radar-empty-sweep", "name-escapes-scene",
+              "name-escapes-channel", "name-escapes-token", "filename-escapes-dataroot"):
         assert k in kinds, k
 
 
