@@ -306,7 +306,8 @@ def test_sweeps_keyframes_on_keyframe_blobs_builds_and_predicts(keyframe_blobs, 
     assert s["frames"] == 5 * 3   # 1 s at 2 Hz: 3 keyframes per radar
     ck = save_checkpoint(tmp_path / "k1.pt", tmp_path / "kf.zarr", frames=1)
     with pytest.raises(DataError, match="sweeps/RADAR_.*pass `sweeps` keyframes"):
-        predict(root, "v1.0-synth", tmp_path / "all.zarr", checkpoint=ck, sweeps="all")
+        # a keyframe net on every sweep is also a window mismatch; allowed here to reach the missing files
+        predict(root, "v1.0-synth", tmp_path / "all.zarr", checkpoint=ck, sweeps="all", allow_window_mismatch=True)
     predict(root, "v1.0-synth", tmp_path / "p.zarr", checkpoint=ck)
 
 
