@@ -28,7 +28,8 @@ from .grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS, GridSpec
 from .locks import output_lock
 from .lidar_gt import LabelParams, aggregate_scene, fov_mask, label_frame
 from .nuscenes_io import DataError, NuScenesIndex, Scene, read_radar
-from .radar_input import RadarParams, input_grids, target_indices, window_points
+from .radar_input import (RadarParams, SweepBuffer, input_grids, rasterize_window, stream_window_points,
+                          target_indices, window_points)
 from .store import POINT_FIELDS, SPLITS, read_array, token_bytes, write_store
 
 SPLIT_MODES = ("random", "official", "test")
@@ -142,12 +143,37 @@ def _window(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
 
 def window_input(scene: Scene, ch_idx: int, t: int, cfg: BuildConfig, raw: dict):
     """Target sweep t of radar RADAR_CHANNELS[ch_idx] -> (WindowPoints in its sensor frame, {K: binary
-    grid}): the network input, as build-dataset and occ predict both make it (one implementation).
+    grid}), filtering and warping every sweep of the window again: the per-window reference that
+    `scene_windows` (what build-dataset and occ predict run) is tested byte-equal against.
 
     raw: sweep token -> (N, 18) clusters of every radar sweep the window may take (`read_radar_scene`).
     """
     wp = window_points(_window(scene, ch_idx, t, cfg, raw), scene.sweeps[RADAR_CHANNELS[ch_idx]][t], cfg.radar)
     return wp, input_grids(wp, list(cfg.frames), cfg.grid)
+
+
+def scene_windows(scene: Scene, cfg: BuildConfig, stride: int, raw: dict, buffer: SweepBuffer | None = None):
+    """Every target sweep of every radar (windows every `stride` sweeps) -> (channel index, target
+    index, WindowPoints, {K: grid}), channel by channel: the network input as build-dataset and
+    occ predict both make it, byte-equal to `window_input`, from the streaming window.
+
+    Targets are processed in time order (every radar's sweeps arrive as on the vehicle, so each
+    sweep is filtered once into its radar's ring buffer), then returned in channel order.
+    raw: sweep token -> (N, 18) clusters (`read_radar_scene`). buffer: a SweepBuffer to reuse/inspect.
+    """
+    targets = [(ch_idx, t) for ch_idx, name in enumerate(RADAR_CHANNELS)
+               for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, stride)]
+    # 'all' windows hold ~K sweeps of each other radar besides the own K: twice K covers rate differences
+    buffer = buffer or SweepBuffer(cfg.radar, 2 * cfg.k_max + 2)
+    ks = list(cfg.frames)
+    stamp = [scene.sweeps[RADAR_CHANNELS[ch]][t].timestamp for ch, t in targets]
+    out = [None] * len(targets)
+    for i in sorted(range(len(targets)), key=lambda i: (stamp[i], targets[i][0])):
+        ch_idx, t = targets[i]
+        items = [(age, ch, buffer.get(ch, sw, pts)) for age, ch, sw, pts in _window(scene, ch_idx, t, cfg, raw)]
+        wp = stream_window_points(items, scene.sweeps[RADAR_CHANNELS[ch_idx]][t])
+        out[i] = (ch_idx, t, wp, rasterize_window(wp, ks, cfg.grid))
+    return out
 
 
 def read_radar_scene(scene: Scene) -> dict:
@@ -169,21 +195,18 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     fov = fov_mask(cfg.grid, cfg.labels)
     labels, inputs, channel, tokens, stamps, poses, offsets = [], {k: [] for k in cfg.frames}, [], [], [], [], [0]
     pts = {f: [] for f in POINT_FIELDS}
-    for ch_idx, name in enumerate(RADAR_CHANNELS):
-        own = scene.sweeps.get(name, [])
-        for t in target_indices(len(own), cfg.k_max, cfg.window_stride):
-            target = own[t]
-            wp, grids = window_input(scene, ch_idx, t, cfg, raw)
-            labels.append(label_frame(agg, target.sensor_to_global, cfg.labels, cfg.grid, fov))
-            for k, g in grids.items():
-                inputs[k].append(g)
-            channel.append(ch_idx)
-            tokens.append(target.token)
-            stamps.append(target.timestamp)
-            poses.append(target.sensor_to_global)
-            for f in POINT_FIELDS:
-                pts[f].append(getattr(wp, f))
-            offsets.append(offsets[-1] + wp.xy.shape[0])
+    for ch_idx, t, wp, grids in scene_windows(scene, cfg, cfg.window_stride, raw):
+        target = scene.sweeps[RADAR_CHANNELS[ch_idx]][t]
+        labels.append(label_frame(agg, target.sensor_to_global, cfg.labels, cfg.grid, fov))
+        for k, g in grids.items():
+            inputs[k].append(g)
+        channel.append(ch_idx)
+        tokens.append(target.token)
+        stamps.append(target.timestamp)
+        poses.append(target.sensor_to_global)
+        for f in POINT_FIELDS:
+            pts[f].append(getattr(wp, f))
+        offsets.append(offsets[-1] + wp.xy.shape[0])
     n = len(labels)
     if n == 0:
         return {"excluded": f"no radar channel has {cfg.k_max} sweeps (the largest K)"}

@@ -4,11 +4,24 @@ frame by ego motion, and rasterise them to binary grids.
 Warp of a point seen by sweep s into target sweep t (all 4x4, metres):
 sensor_s -> ego_s -> global -> ego_t -> sensor_t, i.e. inv(sensor_to_global_t) @ sensor_to_global_s.
 Velocities are rotated by the rotation part only (the devkit's multisweep helper does not).
+
+Two implementations of one window, byte-equal (tests/test_radar_input.py):
+- `window_points` + `input_grids`: the per-window reference; each window filters and warps all its
+  sweeps again, so a sweep in 20 windows is filtered 20 times.
+- the streaming window (`SweepBuffer` + `stream_window_points` + `rasterize_window`): per radar a ring
+  buffer of its last sweeps, each filtered once (float64 points and its pose cached); a window is one
+  composed 4x4 per buffered sweep applied to its cached points, then one numba pass for all K.
+  The points are not stored in the global frame: float32(inv(T_t) @ T_s @ p) through a global
+  intermediate rounds differently from today's composed matrix, so the same float64 4x4 product
+  inv(sensor_to_global_t) @ sensor_to_global_s is formed per (target, sweep) pair, as today.
 """
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+from collections import OrderedDict
+
+import numba as nb
 import numpy as np
 
 from .grid import DEFAULT_GRID, GridSpec
@@ -123,3 +136,96 @@ def input_grids(wp: WindowPoints, ks: list[int], grid: GridSpec = DEFAULT_GRID) 
 def target_indices(n_sweeps: int, k_max: int, stride: int) -> list[int]:
     """Indices of target sweeps: the last sweep of each window of k_max, windows every `stride`."""
     return list(range(k_max - 1, n_sweeps, stride))
+
+
+# ---------------------------------------------------------------- streaming window
+
+@dataclass(frozen=True)
+class FilteredSweep:
+    """One sweep's clusters that pass `keep_mask`, as the warp reads them (made once per sweep)."""
+
+    sweep: Sweep
+    sensor_to_global: np.ndarray  # (4, 4) float64
+    xyz: np.ndarray               # (n, 3) float64, m, source sensor frame
+    vel: np.ndarray               # (n, 3) float64, m/s, compensated, z = 0, source sensor frame
+    rcs: np.ndarray               # (n,) float32, dBsm
+
+
+def filter_sweep(sweep: Sweep, points: np.ndarray, params: RadarParams) -> FilteredSweep:
+    """Raw (N, 18) clusters of `sweep` -> FilteredSweep (the filter and float64 copies of `warp_sweep`)."""
+    p = points[keep_mask(points, params)]
+    vel = np.zeros((p.shape[0], 3))
+    vel[:, 0] = p[:, RADAR_COL["vx_comp"]]
+    vel[:, 1] = p[:, RADAR_COL["vy_comp"]]
+    return FilteredSweep(sweep, sweep.sensor_to_global, p[:, :3].astype(np.float64), vel, p[:, RADAR_COL["rcs"]])
+
+
+class SweepBuffer:
+    """Per radar channel a ring buffer of its last `capacity` filtered sweeps, keyed by sweep token.
+
+    `get` filters a sweep on its first request and keeps it until `capacity` newer sweeps of the same
+    channel arrived; a request for an evicted sweep filters it again (same bytes), so the capacity
+    only sets the speed. `n_filtered` counts the sweeps filtered.
+    """
+
+    def __init__(self, params: RadarParams, capacity: int):
+        self.params = params
+        self.capacity = max(1, int(capacity))
+        self.rings: dict[int, OrderedDict] = {}
+        self.n_filtered = 0
+
+    def get(self, ch: int, sweep: Sweep, points: np.ndarray) -> FilteredSweep:
+        ring = self.rings.setdefault(ch, OrderedDict())
+        f = ring.get(sweep.token)
+        if f is None:
+            f = filter_sweep(sweep, points, self.params)
+            self.n_filtered += 1
+            ring[sweep.token] = f
+            while len(ring) > self.capacity:
+                ring.popitem(last=False)
+        return f
+
+
+def stream_window_points(window: list[tuple[int, int, FilteredSweep]], target: Sweep) -> WindowPoints:
+    """window: (age, channel index, FilteredSweep) oldest first -> WindowPoints in the target sensor frame.
+    The float64 arithmetic of `window_points`/`warp_sweep`, operation for operation (byte-equal)."""
+    if not window:
+        z2 = np.zeros((0, 2), np.float32)
+        return WindowPoints(z2, z2, np.zeros(0, np.float32), z2, np.zeros(0, np.uint8), np.zeros(0, np.uint8))
+    g2s = invert_transform(target.sensor_to_global)
+    xy, v, sensor, rcs, age, radar = [], [], [], [], [], []
+    for a, ch, f in window:
+        m = g2s @ f.sensor_to_global
+        r = m[:3, :3].T
+        xy.append((f.xyz @ r + m[:3, 3])[:, :2])
+        v.append((f.vel @ r)[:, :2])
+        n = f.xyz.shape[0]
+        sensor.append(np.broadcast_to(m[:2, 3], (n, 2)))
+        rcs.append(f.rcs)
+        age.append(np.full(n, a, np.uint8))
+        radar.append(np.full(n, ch, np.uint8))
+    return WindowPoints(np.concatenate(xy).astype(np.float32), np.concatenate(sensor).astype(np.float32),
+                        np.concatenate(rcs).astype(np.float32), np.concatenate(v).astype(np.float32),
+                        np.concatenate(age), np.concatenate(radar))
+
+
+@nb.njit(cache=True)
+def _rasterize_ks(xy, age, ks, x_min, y_min, res, rows, cols):
+    out = np.zeros((ks.shape[0], rows, cols), np.uint8)
+    for i in range(xy.shape[0]):
+        # float32 arithmetic, as GridSpec.to_cells on float32 points (numpy keeps float32 with a float scalar)
+        fr = np.floor((xy[i, 0] - x_min) / res)
+        fc = np.floor((xy[i, 1] - y_min) / res)
+        if fr >= 0 and fr < rows and fc >= 0 and fc < cols:  # NaN fails every comparison: outside
+            for j in range(ks.shape[0]):
+                if age[i] < ks[j]:
+                    out[j, int(fr), int(fc)] = 1
+    return out
+
+
+def rasterize_window(wp: WindowPoints, ks: list[int], grid: GridSpec = DEFAULT_GRID) -> dict[int, np.ndarray]:
+    """`input_grids` in one numba pass over the points for all K: {K: (rows, cols) uint8}."""
+    x_min, y_min, res, rows, cols = grid.params()
+    g = _rasterize_ks(np.ascontiguousarray(wp.xy, np.float32), wp.age, np.asarray(ks, np.int64),
+                      np.float32(x_min), np.float32(y_min), np.float32(res), rows, cols)
+    return {k: g[j] for j, k in enumerate(ks)}

@@ -1,8 +1,8 @@
 """`occ predict`: the trained net applied to radar-only logs -> a prediction store (occnet/PRED_SCHEMA.md).
 
-For every target sweep of each radar the K-sweep input is built by labelgen.build.window_input,
-the very function build-dataset uses (same window, dynamic filter and grid), so the inputs are
-byte-equal to the store's for the same frames. Lidar is never read.
+For every target sweep of each radar the K-sweep input is built by labelgen.build.scene_windows
+(the streaming window), the very function build-dataset uses (same window, dynamic filter and
+grid), so the inputs are byte-equal to the store's for the same frames. Lidar is never read.
 
 Two backends share one interface (`Backend.probs`): the torch checkpoint and an ONNX model run by
 onnxruntime. torch is imported only inside TorchBackend, so `predict --onnx` runs without torch.
@@ -26,12 +26,12 @@ import numpy as np
 from labelgen import __version__
 from labelgen.atomic import (atomic_file, remove_stale_temporaries, remove_stale_temporaries_in, replace_dir,
                              write_json)
-from labelgen.build import BuildConfig, read_radar_scene, resolve_scenes, window_input
+from labelgen.build import BuildConfig, read_radar_scene, resolve_scenes, scene_windows
 from labelgen.verify import sha256_file
 from labelgen.errors import ConfigError, DataError, StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from labelgen.nuscenes_io import NuScenesIndex
-from labelgen.radar_input import RadarParams, target_indices
+from labelgen.radar_input import RadarParams
 from labelgen.locks import output_lock
 from labelgen.store import (REBUILD_BY_KIND, check_manifest, create_array, finish_store, open_group, read_array,
                             token_bytes)
@@ -209,18 +209,16 @@ def scene_inputs(scene, cfg: BuildConfig, stride: int = 1) -> dict:
     k = cfg.k_max
     grids, channel, tokens, stamps, poses, offsets = [], [], [], [], [], [0]
     pts = {f: [] for f in PRED_POINT_FIELDS}
-    for ch_idx, name in enumerate(RADAR_CHANNELS):
-        own = scene.sweeps[name]
-        for t in target_indices(len(own), k, stride):
-            wp, g = window_input(scene, ch_idx, t, cfg, raw)
-            grids.append(g[k])
-            channel.append(ch_idx)
-            tokens.append(own[t].token)
-            stamps.append(own[t].timestamp)
-            poses.append(own[t].sensor_to_global)
-            for f in PRED_POINT_FIELDS:
-                pts[f].append(getattr(wp, f))
-            offsets.append(offsets[-1] + wp.xy.shape[0])
+    for ch_idx, t, wp, g in scene_windows(scene, cfg, stride, raw):
+        own = scene.sweeps[RADAR_CHANNELS[ch_idx]]
+        grids.append(g[k])
+        channel.append(ch_idx)
+        tokens.append(own[t].token)
+        stamps.append(own[t].timestamp)
+        poses.append(own[t].sensor_to_global)
+        for f in PRED_POINT_FIELDS:
+            pts[f].append(getattr(wp, f))
+        offsets.append(offsets[-1] + wp.xy.shape[0])
     n = len(grids)
     H, W = cfg.grid.shape
     out = {"inputs": np.array(grids, np.uint8).reshape(n, H, W), "channel": np.array(channel, np.uint8),
