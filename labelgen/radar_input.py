@@ -193,20 +193,19 @@ def stream_window_points(window: list[tuple[int, int, FilteredSweep]], target: S
         z2 = np.zeros((0, 2), np.float32)
         return WindowPoints(z2, z2, np.zeros(0, np.float32), z2, np.zeros(0, np.uint8), np.zeros(0, np.uint8))
     g2s = invert_transform(target.sensor_to_global)
-    xy, v, sensor, rcs, age, radar = [], [], [], [], [], []
+    xy, v, sensor, n = [], [], [], []
     for a, ch, f in window:
         m = g2s @ f.sensor_to_global
         r = m[:3, :3].T
         xy.append((f.xyz @ r + m[:3, 3])[:, :2])
         v.append((f.vel @ r)[:, :2])
-        n = f.xyz.shape[0]
-        sensor.append(np.broadcast_to(m[:2, 3], (n, 2)))
-        rcs.append(f.rcs)
-        age.append(np.full(n, a, np.uint8))
-        radar.append(np.full(n, ch, np.uint8))
-    return WindowPoints(np.concatenate(xy).astype(np.float32), np.concatenate(sensor).astype(np.float32),
-                        np.concatenate(rcs).astype(np.float32), np.concatenate(v).astype(np.float32),
-                        np.concatenate(age), np.concatenate(radar))
+        sensor.append(m[:2, 3])
+        n.append(f.xyz.shape[0])
+    # per-sweep constants repeated once per window rather than one small array per sweep
+    return WindowPoints(np.concatenate(xy).astype(np.float32), np.repeat(np.array(sensor), n, axis=0).astype(np.float32),
+                        np.concatenate([f.rcs for _, _, f in window]).astype(np.float32),
+                        np.concatenate(v).astype(np.float32), np.repeat(np.array([a for a, _, _ in window], np.uint8), n),
+                        np.repeat(np.array([ch for _, ch, _ in window], np.uint8), n))
 
 
 @nb.njit(cache=True)
