@@ -559,10 +559,18 @@ def export(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A tra
            out: Path = typer.Option(Path("model.onnx"), help="ONNX file to write."),
            store: Optional[Path] = typer.Option(None, help="Store whose test split verifies the export (default: the training store)."),
            max_frames: int = typer.Option(512, help="At most this many test frames for the check."),
+           quantize: str = typer.Option("none", help="none | int8 (static int8, calibrated on the store's train split; "
+                                        "reports the test-split mIoU change)."),
            overwrite: bool = typer.Option(False, help="Replace --out.")):
     """Export the net to ONNX (opset 17, dynamic batch), verified with onnxruntime against torch."""
     from occnet.export import export_onnx
-    r = export_onnx(checkpoint, out, store=store, overwrite=overwrite, max_frames=max_frames)
+    r = export_onnx(checkpoint, out, store=store, overwrite=overwrite, max_frames=max_frames, quantize=quantize)
+    if r["quantize"] == "int8":
+        console.print(f"wrote {r['path']} (opset {r['opset']}, int8, calibrated on {r['calibration_frames']} train "
+                      f"frames); int8 vs torch on {r['n_frames']} frames: max abs probability difference "
+                      f"{r['max_abs_diff']:.2e}; test mIoU on {r['miou_frames']} frames of {r['store']}: float32 "
+                      f"{r['miou_float32']:.4f}, int8 {r['miou_int8']:.4f}, change {r['miou_change']:+.4f}")
+        return
     console.print(f"wrote {r['path']} (opset {r['opset']}); onnxruntime vs torch on {r['n_frames']} frames of "
                   f"{r['store']}: max abs probability difference {r['max_abs_diff']:.2e} (tolerance {r['tolerance']:g})")
 

@@ -1,20 +1,35 @@
-"""Frames per second of the net on one CPU core, torch eager vs onnxruntime, net alone and end to end
-(read radar, window, net, write the prediction store), each as a ratio to real time: five radars at
-13 Hz are 65 frames/s. One run, one core (torch.set_num_threads(1), onnxruntime intra-op 1 thread,
-numba 1 thread).
+"""Radar-only inference on one CPU core, each stage as frames/s and as a ratio to real time (five
+radars at 13 Hz are 65 frames/s), all measured in one run:
 
-Default: a synthetic dataroot (`occ synth`, --scenes x --duration s) and the default U-Net
-('small': width 8, depth 4) with random weights at K=--frames (speed does not depend on the
-weights); or --checkpoint a trained one.
+  raw read   : the radar .pcd files of the scenes read from disk (bytes only), and parsed + checked
+               (labelgen.nuscenes_io.read_radar): the floor under any window.
+  window     : today's per-window path (labelgen.build.window_input: every window filters and warps
+               its sweeps again) vs the streaming window (labelgen.build.scene_windows), K = --frames.
+  net only   : torch eager, onnxruntime float32 and int8 (static QDQ, calibrated on the scene's own
+               inputs: speed only, the mIoU change comes from `occ export --quantize int8`).
+  end to end : occnet.predict.predict: radar files on disk -> streaming window -> net -> the
+               prediction store (Zarr, staged and assembled), per backend.
+  map        : occnet.mapping fusion of the prediction store just written (every frame of every scene,
+               time order, sensor model 'net'): read + argmax + fuse, and the fuse alone.
+  build      : labelgen.build.process_scene (lidar labels + radar inputs of one synthetic scene, K
+               --build-frames) with the streaming window vs with today's per-window path.
+
+--options adds the onnxruntime session sweep that chose occnet.predict.session_options / ORT_BATCH:
+graph optimisation level x frames per session.run, float32 and int8, net alone.
+
+One core: torch.set_num_threads(1), onnxruntime intra-op 1 thread, numba / OpenMP / MKL 1 thread;
+pin the process too (taskset -c 0). Default net: the default U-Net ('small': width 8, depth 4) with
+random weights at K = --frames (speed does not depend on the weights), or --checkpoint.
 """
 from __future__ import annotations
 
 import os
 
-os.environ.setdefault("NUMBA_NUM_THREADS", "1")  # before numba is imported: one core for everything
-os.environ.setdefault("OMP_NUM_THREADS", "1")
+for _v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # before numba / numpy are imported: one core for everything
 
 import argparse  # noqa: E402
+import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -37,6 +52,47 @@ def make_checkpoint(path: Path, frames: int, width: int, depth: int) -> Path:
     return save_checkpoint({"model": net.state_dict(), "config": cfg}, path)
 
 
+def reference_scene_windows(scene, cfg, stride, raw, buffer=None):
+    """scene_windows through today's per-window path (window_input), same frames in the same order."""
+    from labelgen.build import window_input
+    from labelgen.grid import RADAR_CHANNELS
+    from labelgen.radar_input import target_indices
+    return [(ch, t) + window_input(scene, ch, t, cfg, raw) for ch, name in enumerate(RADAR_CHANNELS)
+            for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, stride)]
+
+
+def rate(fn, n: int, repeat: int = 1) -> float:
+    """n items / best wall time of `repeat` calls of fn (s)."""
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return n / best
+
+
+def net_rate(be, x: np.ndarray, batch: int) -> float:
+    be.probs(x[:batch])  # warm-up: onnxruntime allocates its arena on the first run
+    return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x))
+
+
+def options_sweep(paths: dict, x: np.ndarray) -> None:
+    import onnxruntime as ort
+    from occnet.predict import session_options
+    print("\nonnxruntime session options, net alone, frames/s (1 intra-op thread, 1 inter-op, sequential)")
+    batches = (1, 4, 8, 16, 32, 64)
+    print(f"{'model':<8} {'graph level':<12}" + "".join(f"{'batch ' + str(b):>10}" for b in batches))
+    for name, path in paths.items():
+        for level in ("basic", "extended", "all"):
+            s = ort.InferenceSession(str(path), session_options(1, level), providers=["CPUExecutionProvider"])
+            xb = x.astype(np.float32)[:, None]
+            row = []
+            for b in batches:
+                s.run(None, {"input": xb[:b]})
+                row.append(rate(lambda: [s.run(None, {"input": xb[i:i + b]}) for i in range(0, len(xb), b)], len(xb)))
+            print(f"{name:<8} {level:<12}" + "".join(f"{r:10.1f}" for r in row))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, default=None, help="a trained checkpoint (default: random default U-Net)")
@@ -45,51 +101,101 @@ def main(argv=None):
     ap.add_argument("--depth", type=int, default=4)
     ap.add_argument("--scenes", type=int, default=1)
     ap.add_argument("--duration", type=float, default=8.0, help="s per synthetic scene")
-    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--batch-size", type=int, default=32, help="frames per Backend.probs call (predict's --batch-size)")
+    ap.add_argument("--build-frames", default="1,5,10,20", help="K of the build row (make all's)")
+    ap.add_argument("--options", action="store_true", help="also the onnxruntime session options sweep")
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(1)
+    import labelgen.build as LB
+    from labelgen.build import BuildConfig, process_scene, read_radar_scene, scene_windows
+    from labelgen.grid import RADAR_CHANNELS
+    from labelgen.nuscenes_io import NuScenesIndex, read_radar
     from labelgen.synth import write_synth
-    from occnet.export import onnx_bytes
-    from occnet.predict import OnnxBackend, TorchBackend, predict, scene_inputs
-    from labelgen.nuscenes_io import NuScenesIndex
+    from occnet import mapping as M
+    from occnet.export import onnx_bytes, quantize_int8
+    from occnet.predict import ORT_BATCH, OnnxBackend, TorchBackend, open_pred, predict, scene_slices
     tmp = Path(tempfile.mkdtemp(prefix="occ-bench-predict-"))
-    root = write_synth(tmp / "root", scenes=a.scenes, seed=0, duration=a.duration)
-    ck = a.checkpoint or make_checkpoint(tmp / "net.pt", a.frames, a.width, a.depth)
-    # a store to verify the export on: the synthetic inputs themselves (no lidar needed for the check)
-    tb = TorchBackend(ck, device="cpu", threads=1)
-    index = NuScenesIndex(root, "v1.0-synth")
-    x = scene_inputs(index.scene(index.scene_names[0]), tb.input_cfg)["inputs"]
-    onnx_path = tmp / "net.onnx"
-    onnx_path.write_bytes(onnx_bytes(tb))
-    ob = OnnxBackend(onnx_path, threads=1)
-    diff = max(float(np.abs(ob.probs(x[s:s + 32]) - tb.probs(x[s:s + 32])).max()) for s in range(0, len(x), 32))
-    print(f"net {tb.net_cfg['model']}, K={tb.frames}, grid {tb.grid.shape}; {len(x)} frames of a {a.duration:.0f} s "
-          f"synthetic scene; 1 thread; onnxruntime vs torch max abs prob diff {diff:.2e}")
-    rows = []
-    for name, be in (("torch eager", tb), ("onnxruntime", ob)):
-        be.probs(x[:a.batch_size])  # warm-up
-        t = time.perf_counter()
-        for s in range(0, len(x), a.batch_size):
-            be.probs(x[s:s + a.batch_size])
-        rows.append((f"net only, {name}", len(x) / (time.perf_counter() - t)))
-    # end to end: read radar, window, net, write; numba kernels are warmed up by the first run
-    for name, kw in (("torch eager", {"checkpoint": ck}), ("onnxruntime", {"onnx": onnx_path})):
-        predict(root, "v1.0-synth", tmp / "warm.zarr", overwrite=True, threads=1, device="cpu", **kw)
-        t = time.perf_counter()
-        s = predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1, device="cpu",
-                    batch_size=a.batch_size, **kw)
-        rows.append((f"end to end, {name}", s["frames"] / (time.perf_counter() - t)))
-    t = time.perf_counter()
-    n = 0
-    for nm in index.scene_names:
-        n += len(scene_inputs(index.scene(nm), tb.input_cfg)["inputs"])
-    rows.append(("read radar + window only", n / (time.perf_counter() - t)))
-    print(f"{'stage':<34} {'frames/s':>9} {'x real time (65 frames/s)':>26}")
-    for name, fps in rows:
-        print(f"{name:<34} {fps:9.1f} {fps / REAL_TIME:26.2f}")
-    import shutil
-    shutil.rmtree(tmp, ignore_errors=True)
+    try:
+        root = write_synth(tmp / "root", scenes=a.scenes, seed=0, duration=a.duration)
+        ck = a.checkpoint or make_checkpoint(tmp / "net.pt", a.frames, a.width, a.depth)
+        tb = TorchBackend(ck, device="cpu", threads=1)
+        cfg = tb.input_cfg
+        index = NuScenesIndex(root, "v1.0-synth")
+        scenes = [index.scene(n) for n in index.scene_names]
+        # numba kernels compiled / loaded before any timing
+        raw0 = read_radar_scene(scenes[0])
+        win = scene_windows(scenes[0], cfg, 1, raw0)
+        x = np.array([g[cfg.k_max] for *_, g in win], np.uint8)
+        onnx_path = tmp / "net.onnx"
+        onnx_path.write_bytes(onnx_bytes(tb))
+        int8_path = tmp / "net-int8.onnx"
+        int8_path.write_bytes(quantize_int8(onnx_path.read_bytes(), x[:256]))
+        ob, qb = OnnxBackend(onnx_path, threads=1), OnnxBackend(int8_path, threads=1)
+        diff = max(float(np.abs(ob.probs(x[s:s + 32]) - tb.probs(x[s:s + 32])).max()) for s in range(0, len(x), 32))
+        n_frames = sum(len(scene_windows(sc, cfg, 1, read_radar_scene(sc))) for sc in scenes)
+        print(f"net {tb.net_cfg['model']}, K={tb.frames}, grid {tb.grid.shape}, input radars {cfg.input_radars}; "
+              f"{n_frames} target frames of {a.scenes} x {a.duration:.0f} s synthetic scenes; 1 thread; "
+              f"onnxruntime vs torch max abs prob diff {diff:.2e}; onnxruntime {ORT_BATCH} frames per run")
+        rows = []
+        paths = [sw.path for sc in scenes for ch in RADAR_CHANNELS for sw in sc.sweeps.get(ch, [])]
+        rows.append(("raw read: radar file bytes", rate(lambda: [Path(p).read_bytes() for p in paths], n_frames, 3)))
+        rows.append(("raw read: parse + check (read_radar)", rate(lambda: [read_radar(p) for p in paths], n_frames, 3)))
+        raws = [read_radar_scene(sc) for sc in scenes]
+        ref = rate(lambda: [reference_scene_windows(sc, cfg, 1, r) for sc, r in zip(scenes, raws)], n_frames)
+        stream = rate(lambda: [scene_windows(sc, cfg, 1, r) for sc, r in zip(scenes, raws)], n_frames, 3)
+        rows += [("window: today's per-window path", ref), ("window: streaming", stream)]
+        nets = {}
+        for name, be in (("torch eager", tb), ("onnxruntime float32", ob), ("onnxruntime int8", qb)):
+            nets[name] = net_rate(be, x, a.batch_size)
+            rows.append((f"net only, {name}", nets[name]))
+        e2e = {}
+        for name, kw in (("torch eager", {"checkpoint": ck}), ("onnxruntime float32", {"onnx": onnx_path}),
+                         ("onnxruntime int8", {"onnx": int8_path})):
+            out = tmp / "pred.zarr"
+            t = time.perf_counter()
+            s = predict(root, "v1.0-synth", out, overwrite=True, threads=1, device="cpu", batch_size=a.batch_size, **kw)
+            e2e[name] = s["frames"] / (time.perf_counter() - t)
+            rows.append((f"end to end, {name}", e2e[name]))
+        g = open_pred(tmp / "pred.zarr")
+        sgrid = tb.grid
+
+        def fuse_all(cls_of):
+            for name, sl in scene_slices(g).items():
+                poses = g["frames/pose"][sl]
+                order = M.time_order(g["frames/timestamp"][sl], g["frames/channel"][sl])
+                cls = cls_of(sl)
+                m = M.Mapper(M.map_grid(poses, sgrid, M.MapParams().res), sgrid, M.MapParams())
+                for i in order:
+                    m.add(cls[i], poses[i])
+        cls_cache = {sl.start: M.scene_classes(g, sl, "net") for sl in scene_slices(g).values()}
+        fuse_all(lambda sl: cls_cache[sl.start])  # numba warm-up
+        rows.append(("map: read + argmax + fuse", rate(lambda: fuse_all(lambda sl: M.scene_classes(g, sl, "net")),
+                                                      int(g.attrs["n_frames"]))))
+        rows.append(("map: fuse alone", rate(lambda: fuse_all(lambda sl: cls_cache[sl.start]), int(g.attrs["n_frames"]), 3)))
+        bcfg = BuildConfig(frames=tuple(int(k) for k in a.build_frames.split(",")))
+        nb_frames = int(process_scene(scenes[0], bcfg)["labels"].shape[0])
+        b_stream = rate(lambda: process_scene(scenes[0], bcfg), nb_frames)
+        LB.scene_windows = reference_scene_windows
+        try:
+            b_ref = rate(lambda: process_scene(scenes[0], bcfg), nb_frames)
+        finally:
+            LB.scene_windows = scene_windows
+        rows += [(f"build scene (K {a.build_frames}): per-window", b_ref), (f"build scene (K {a.build_frames}): streaming", b_stream)]
+        print(f"\n{'stage':<44} {'frames/s':>9} {'x real time (65 frames/s)':>26}")
+        for name, fps in rows:
+            print(f"{name:<44} {fps:9.1f} {fps / REAL_TIME:26.2f}")
+        print("\nratios (same run)")
+        print(f"  streaming window / today's per-window path   {stream / ref:6.2f}")
+        for name in e2e:
+            print(f"  end to end {name:<20} / real time   {e2e[name] / REAL_TIME:6.2f}   net alone / end to end "
+                  f"{nets[name] / e2e[name]:5.2f}")
+        print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
+        print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")
+        if a.options:
+            options_sweep({"float32": onnx_path, "int8": int8_path}, x[:128] if len(x) >= 128 else x)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 if __name__ == "__main__":

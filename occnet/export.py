@@ -7,6 +7,12 @@ in the model's metadata_props, which is all `occ predict --onnx` reads.
 
 Verification: torch eager vs onnxruntime on the test split of a store (the training store by
 default), max abs probability difference; a model over the tolerance is not written.
+
+`quantize="int8"`: static int8 quantisation by onnxruntime.quantization (QDQ, per-channel int8
+weights, uint8 activations, MinMax ranges calibrated on up to CALIB_FRAMES frames of the store's
+train split, never its test split). An int8 model is not torch-exact, so instead of the tolerance
+the export reports the test-split mIoU of the float32 and the int8 model (`onnx_miou`) and their
+difference; the model is written either way and carries metadata occ_quantize = int8.
 """
 from __future__ import annotations
 
@@ -20,14 +26,18 @@ import numpy as np
 from labelgen.atomic import temp_path, write_bytes
 from labelgen.errors import ConfigError, StoreError
 from labelgen.grid import GridSpec
-from occnet.predict import ONNX_FORMAT, OnnxBackend, TorchBackend
+from occnet.predict import ONNX_FORMAT, ORT_BATCH, OnnxBackend, TorchBackend
 
 OPSET = 17
 TOLERANCE = 1e-4  # max abs probability difference torch vs onnxruntime
+QUANTIZE = ("none", "int8")
+CALIB_FRAMES = 256  # train frames for the int8 activation ranges
 
 
-def verification_inputs(store, frames: int, grid: GridSpec, split: str = "test", max_frames: int = 512) -> np.ndarray:
-    """Up to max_frames input grids inputs/k{frames} of a store's split (all frames if it has no such split)."""
+def verification_inputs(store, frames: int, grid: GridSpec, split: str = "test", max_frames: int | None = 512,
+                        labels: bool = False, fallback: bool = True):
+    """Up to max_frames (None: all) input grids inputs/k{frames} of a store's split (all frames if it has no
+    such split and `fallback`, else none); with labels, (inputs, labels)."""
     from labelgen.store import open_store
     g = open_store(store)
     a = g.attrs.asdict()
@@ -37,13 +47,15 @@ def verification_inputs(store, frames: int, grid: GridSpec, split: str = "test",
     if frames not in a.get("frames", []):
         raise ConfigError(f"store {store}: no inputs/k{frames} for the checkpoint's K={frames} "
                           f"(the store has K in {a.get('frames')})", param="store", value=str(store))
+    from labelgen.store import SPLITS
     sp = g["frames/split"][:]
-    idx = np.flatnonzero(sp == 2)
-    if idx.size == 0:
+    idx = np.flatnonzero(sp == SPLITS.index(split))
+    if idx.size == 0 and fallback:
         idx = np.arange(len(sp))
     idx = idx[:max_frames]
     from occnet.data import read_frames
-    return read_frames(g, f"inputs/k{frames}", idx)
+    x = read_frames(g, f"inputs/k{frames}", idx)
+    return (x, read_frames(g, "labels", idx)) if labels else x
 
 
 def onnx_bytes(tb: TorchBackend) -> bytes:
@@ -75,8 +87,56 @@ def onnx_bytes(tb: TorchBackend) -> bytes:
     return m.SerializeToString()
 
 
-def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames: int = 512, batch_size: int = 32) -> dict:
-    """Export `checkpoint` to `out` and verify it; returns {path, max_abs_diff, n_frames, opset}."""
+def quantize_int8(blob: bytes, calibration: np.ndarray, batch_size: int = 8) -> bytes:
+    """A float32 occ ONNX model -> its static int8 (QDQ) model, activation ranges from `calibration`
+    (B, H, W) uint8 input grids; the occ metadata is kept, occ_quantize = int8 added."""
+    import tempfile
+    import onnx
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.shape_inference import quant_pre_process
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            x = calibration.astype(np.float32)[:, None]
+            self.it = iter({"input": x[s:s + batch_size]} for s in range(0, len(x), batch_size))
+
+        def get_next(self):
+            return next(self.it, None)
+
+    with tempfile.TemporaryDirectory(prefix="occ-quant-") as d:
+        src, pre, dst = Path(d) / "f32.onnx", Path(d) / "pre.onnx", Path(d) / "int8.onnx"
+        src.write_bytes(blob)
+        # symbolic shape inference cannot follow the U-Net's pad/crop; ONNX shape inference suffices
+        quant_pre_process(str(src), str(pre), skip_symbolic_shape=True)
+        quantize_static(str(pre), str(dst), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8)
+        m = onnx.load(str(dst))
+    meta = {p.key: p.value for p in onnx.load_from_string(blob).metadata_props}
+    del m.metadata_props[:]
+    for k, v in {**meta, "occ_quantize": "int8"}.items():
+        p = m.metadata_props.add()
+        p.key, p.value = k, v
+    return m.SerializeToString()
+
+
+def onnx_miou(model, x: np.ndarray, labels: np.ndarray, batch_size: int = ORT_BATCH) -> float:
+    """Test mIoU (occnet.metrics, IGNORE never counted) of an OnnxBackend (or its path) on input grids
+    x (B, H, W) against labels (B, H, W): argmax of the probabilities, summed confusion."""
+    from occnet import metrics
+    ob = model if isinstance(model, OnnxBackend) else OnnxBackend(model)
+    cm = np.zeros((3, 3), np.int64)
+    for s in range(0, len(x), batch_size):
+        cm += metrics.confusion(ob.probs(x[s:s + batch_size]).argmax(1).astype(np.uint8), labels[s:s + batch_size])
+    return metrics.miou(cm)
+
+
+def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames: int = 512, batch_size: int = 32,
+                quantize: str = "none") -> dict:
+    """Export `checkpoint` to `out` and verify it; returns {path, max_abs_diff, n_frames, opset}, and with
+    quantize int8 also {miou_float32, miou_int8, miou_change, miou_frames} on the store's whole test split."""
+    if quantize not in QUANTIZE:
+        raise ConfigError(f"quantize {quantize!r}: expected one of {', '.join(QUANTIZE)}", param="quantize",
+                          value=quantize)
     out = Path(out)
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: already exists; pass --overwrite to replace it")
@@ -89,6 +149,7 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
 
     blob = onnx_bytes(tb)
     tmp = temp_path(out)
+    extra = {}
     try:
         tmp.write_bytes(blob)
         ob = OnnxBackend(tmp)
@@ -98,8 +159,23 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
         if diff > TOLERANCE:
             raise StoreError(f"{out}: onnxruntime differs from torch by {diff:.3g} in probability on {len(x)} frames "
                              f"of {store}, over the tolerance {TOLERANCE}; not written")
+        if quantize == "int8":
+            calib = verification_inputs(store, tb.frames, tb.grid, split="train", max_frames=CALIB_FRAMES, fallback=False)
+            if len(calib) == 0:  # never the test split: the mIoU it reports would be calibrated on itself
+                calib = verification_inputs(store, tb.frames, tb.grid, split="val", max_frames=CALIB_FRAMES, fallback=False)
+            if len(calib) == 0:
+                raise ConfigError(f"store {store}: no train or val frames to calibrate int8 on (pass the training store)",
+                                  param="store", value=str(store))
+            tmp.write_bytes(quantize_int8(blob, calib))
+            qb = OnnxBackend(tmp)
+            diff = max(float(np.abs(qb.probs(x[s:s + batch_size]) - tb.probs(x[s:s + batch_size])).max())
+                       for s in range(0, len(x), batch_size))
+            xt, lt = verification_inputs(store, tb.frames, tb.grid, max_frames=None, labels=True)
+            m32, m8 = onnx_miou(ob, xt, lt), onnx_miou(qb, xt, lt)
+            extra = {"quantize": "int8", "calibration_frames": int(len(calib)), "miou_float32": m32, "miou_int8": m8,
+                     "miou_change": m8 - m32, "miou_frames": int(len(xt))}
         write_bytes(out, tmp.read_bytes())
     finally:
         tmp.unlink(missing_ok=True)
     return {"path": str(out), "max_abs_diff": diff, "n_frames": int(len(x)), "store": str(store), "opset": OPSET,
-            "tolerance": TOLERANCE}
+            "tolerance": TOLERANCE, "quantize": quantize, **extra}

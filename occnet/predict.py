@@ -137,21 +137,40 @@ class TorchBackend(Backend):
             return t.softmax(self.model(xb), 1).cpu().numpy().astype(np.float32, copy=False)
 
 
+# Chosen by measurement on one core (bench/predict.py --options; README): ORT_ENABLE_ALL over BASIC /
+# EXTENDED, and 8 frames per session.run over 1, 4, 16, 32, 64.
+ORT_BATCH = 8
+
+
+def session_options(threads: int | None = None, level: str = "all"):
+    """onnxruntime SessionOptions of occ's CPU inference: graph optimisation `level` (basic | extended |
+    all), `threads` intra-op threads (None: onnxruntime's default, one per core), one inter-op thread
+    and sequential execution (a U-Net is a chain: parallel branches gain nothing)."""
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.graph_optimization_level = {"basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+                                   "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+                                   "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}[level]
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.inter_op_num_threads = 1
+    if threads:
+        so.intra_op_num_threads = int(threads)
+    so.log_severity_level = 3
+    return so
+
+
 class OnnxBackend(Backend):
     """A model written by `occ export`, run by onnxruntime (CPU)."""
 
     name = "onnx"
 
-    def __init__(self, path, threads: int | None = None):
+    def __init__(self, path, threads: int | None = None, batch: int | None = None):
         import onnxruntime as ort
         path = Path(path)
         if not path.is_file():
             raise StoreError(f"{path}: ONNX model not found (write one with `occ export`)")
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = int(threads)
-            so.inter_op_num_threads = 1
-        so.log_severity_level = 3
+        so = session_options(threads)
+        self.batch = int(batch or ORT_BATCH)
         try:
             self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own types for a file that is not a model
@@ -167,11 +186,16 @@ class OnnxBackend(Backend):
         self.identity = {"backend": "onnx", "path": str(path.resolve()), "sha256": sha256_file(path),
                          "frames": self.frames, "grid": self.grid.to_dict(), "model": self.net_cfg.get("model"),
                          "checkpoint_sha256": meta.get("occ_checkpoint_sha256"),
+                         "quantize": meta.get("occ_quantize", "none"),
                          "store_identity": self.net_cfg.get("store_identity")}
 
     def probs(self, x: np.ndarray) -> np.ndarray:
         xb = np.ascontiguousarray(x, np.uint8).astype(np.float32)[:, None]
-        return self.session.run(None, {self.input_name: xb})[0]
+        if len(xb) <= self.batch:
+            return self.session.run(None, {self.input_name: xb})[0]
+        # the session's own batch, whatever the caller's: small batches keep activations in cache
+        return np.concatenate([self.session.run(None, {self.input_name: xb[s:s + self.batch]})[0]
+                               for s in range(0, len(xb), self.batch)])
 
 
 def load_backend(checkpoint=None, onnx=None, device: str = "auto", threads: int | None = None) -> Backend:

@@ -16,7 +16,7 @@ import pytest
 import zarr
 
 from labelgen.build import BuildConfig, build_dataset
-from labelgen.errors import StoreError
+from labelgen.errors import ConfigError, StoreError
 from labelgen.grid import FREE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
 from labelgen.raytrace import raytrace
 from labelgen.store import open_store
@@ -462,3 +462,25 @@ def test_reference_map_of_an_analytic_scene():
     for name, region, want in (("wall", wall, OCCUPIED), ("road", road, FREE), ("shadow", shadow, UNOBSERVED)):
         assert region.sum() >= 50, name
         assert (cls[region] == want).mean() >= 0.95, (name, (cls[region] == want).mean())
+
+
+def test_onnx_int8_export_reports_test_miou_and_predicts(world, tmp_path):
+    from occnet.export import export_onnx
+    from occnet.predict import OnnxBackend
+    store = tmp_path / "split.zarr"  # one train scene to calibrate on, one test scene to score
+    build_dataset(world["root"], VERSION, store, BuildConfig(frames=(K,), stride=1, val_fraction=0.0, test_fraction=0.5))
+    model = tmp_path / "int8.onnx"
+    r = export_onnx(world["ck"], model, store=store, quantize="int8")
+    assert r["quantize"] == "int8" and r["calibration_frames"] > 0 and r["miou_frames"] > 0
+    assert 0.0 <= r["miou_int8"] <= 1.0 and r["miou_change"] == r["miou_int8"] - r["miou_float32"]
+    ob = OnnxBackend(model, threads=1)
+    assert ob.identity["quantize"] == "int8"
+    assert any(n.op_type == "QuantizeLinear" for n in __import__("onnx").load(str(model)).graph.node)
+    out = tmp_path / "pred.zarr"
+    predict(world["root"], VERSION, out, onnx=model)
+    assert np.array_equal(open_pred(out)["inputs"][:], open_pred(world["pred"])["inputs"][:])
+    # the test store of the fixture has no train split: calibrating there is refused, not done on the test frames
+    with pytest.raises(ConfigError, match="no train or val frames to calibrate int8"):
+        export_onnx(world["ck"], tmp_path / "x.onnx", store=world["store"], quantize="int8")
+    with pytest.raises(ConfigError, match="^quantize 'int4'"):
+        export_onnx(world["ck"], tmp_path / "y.onnx", quantize="int4")
