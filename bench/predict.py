@@ -14,6 +14,7 @@ radars at 13 Hz are 65 frames/s), all measured in one run:
   build      : labelgen.build.process_scene (lidar labels + radar inputs of one synthetic scene, K
                --build-frames) with the streaming window vs with today's per-window path.
 
+--profile adds a cProfile of end to end with int8 (top functions by own time).
 --options adds the onnxruntime session sweep that chose occnet.predict.session_options / ORT_BATCH:
 graph optimisation level x frames per session.run, float32 and int8, net alone.
 
@@ -73,7 +74,7 @@ def rate(fn, n: int, repeat: int = 1) -> float:
 
 def net_rate(be, x: np.ndarray, batch: int) -> float:
     be.probs(x[:batch])  # warm-up: onnxruntime allocates its arena on the first run
-    return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x))
+    return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x), 2)
 
 
 def options_sweep(paths: dict, x: np.ndarray) -> None:
@@ -89,7 +90,7 @@ def options_sweep(paths: dict, x: np.ndarray) -> None:
             row = []
             for b in batches:
                 s.run(None, {"input": xb[:b]})
-                row.append(rate(lambda: [s.run(None, {"input": xb[i:i + b]}) for i in range(0, len(xb), b)], len(xb)))
+                row.append(rate(lambda: [s.run(None, {"input": xb[i:i + b]}) for i in range(0, len(xb), b)], len(xb), 2))
             print(f"{name:<8} {level:<12}" + "".join(f"{r:10.1f}" for r in row))
 
 
@@ -104,6 +105,7 @@ def main(argv=None):
     ap.add_argument("--batch-size", type=int, default=32, help="frames per Backend.probs call (predict's --batch-size)")
     ap.add_argument("--build-frames", default="1,5,10,20", help="K of the build row (make all's)")
     ap.add_argument("--options", action="store_true", help="also the onnxruntime session options sweep")
+    ap.add_argument("--profile", action="store_true", help="also cProfile of end to end with onnxruntime int8 (top by own time)")
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(1)
@@ -192,6 +194,19 @@ def main(argv=None):
                   f"{nets[name] / e2e[name]:5.2f}")
         print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
         print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")
+        if a.profile:
+            import cProfile
+            import pstats
+            pr = cProfile.Profile()
+            pr.enable()
+            predict(root, "v1.0-synth", tmp / "prof.zarr", overwrite=True, threads=1, device="cpu",
+                    batch_size=a.batch_size, onnx=int8_path)
+            pr.disable()
+            st = pstats.Stats(pr)
+            total = sum(v[2] for v in st.stats.values())
+            print(f"\nprofile, end to end onnxruntime int8 ({total:.2f} s own time in all functions), top 10 by own time")
+            for (f, line, fn), v in sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:10]:
+                print(f"  {v[2]:7.3f} s {100 * v[2] / total:5.1f} %  {Path(f).name}:{line}({fn})")
         if a.options:
             options_sweep({"float32": onnx_path, "int8": int8_path}, x[:128] if len(x) >= 128 else x)
     finally:
