@@ -77,21 +77,27 @@ def net_rate(be, x: np.ndarray, batch: int) -> float:
     return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x), 2)
 
 
-def options_sweep(paths: dict, x: np.ndarray) -> None:
+def options_sweep(paths: dict, x: np.ndarray, rounds: int = 3) -> None:
+    """Net alone, frames/s per (model, graph level, frames per run): the best of `rounds` interleaved rounds
+    (every setting once per round, so a change of machine load hits all settings alike)."""
     import onnxruntime as ort
     from occnet.predict import session_options
-    print("\nonnxruntime session options, net alone, frames/s (1 intra-op thread, 1 inter-op, sequential)")
     batches = (1, 4, 8, 16, 32, 64)
-    print(f"{'model':<8} {'graph level':<12}" + "".join(f"{'batch ' + str(b):>10}" for b in batches))
-    for name, path in paths.items():
-        for level in ("basic", "extended", "all"):
-            s = ort.InferenceSession(str(path), session_options(1, level), providers=["CPUExecutionProvider"])
-            xb = x.astype(np.float32)[:, None]
-            row = []
+    xb = x.astype(np.float32)[:, None]
+    sessions = {(name, level): ort.InferenceSession(str(path), session_options(1, level), providers=["CPUExecutionProvider"])
+                for name, path in paths.items() for level in ("basic", "extended", "all")}
+    best = {}
+    for _ in range(rounds):
+        for key, s in sessions.items():
             for b in batches:
                 s.run(None, {"input": xb[:b]})
-                row.append(rate(lambda: [s.run(None, {"input": xb[i:i + b]}) for i in range(0, len(xb), b)], len(xb), 2))
-            print(f"{name:<8} {level:<12}" + "".join(f"{r:10.1f}" for r in row))
+                r = rate(lambda: [s.run(None, {"input": xb[i:i + b]}) for i in range(0, len(xb), b)], len(xb))
+                best[key + (b,)] = max(best.get(key + (b,), 0.0), r)
+    print(f"\nonnxruntime session options, net alone, frames/s, best of {rounds} interleaved rounds "
+          f"(1 intra-op thread, 1 inter-op, sequential)")
+    print(f"{'model':<8} {'graph level':<12}" + "".join(f"{'batch ' + str(b):>10}" for b in batches))
+    for name, level in sessions:
+        print(f"{name:<8} {level:<12}" + "".join(f"{best[(name, level, b)]:10.1f}" for b in batches))
 
 
 def main(argv=None):
@@ -208,7 +214,7 @@ def main(argv=None):
             for (f, line, fn), v in sorted(st.stats.items(), key=lambda kv: -kv[1][2])[:10]:
                 print(f"  {v[2]:7.3f} s {100 * v[2] / total:5.1f} %  {Path(f).name}:{line}({fn})")
         if a.options:
-            options_sweep({"float32": onnx_path, "int8": int8_path}, x[:128] if len(x) >= 128 else x)
+            options_sweep({"float32": onnx_path, "int8": int8_path}, x[:128])
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 

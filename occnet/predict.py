@@ -137,9 +137,9 @@ class TorchBackend(Backend):
             return t.softmax(self.model(xb), 1).cpu().numpy().astype(np.float32, copy=False)
 
 
-# Chosen by measurement on one core (bench/predict.py --options; README): ORT_ENABLE_ALL over BASIC /
-# EXTENDED, and 8 frames per session.run over 1, 4, 16, 32, 64.
-ORT_BATCH = 8
+# Chosen by measurement on one core (bench/predict.py --options, best of 3 interleaved rounds): ORT_ENABLE_ALL
+# ~2-3x BASIC / EXTENDED for float32; 4 frames per session.run the fastest for float32 and int8 (1..64 within 15 %).
+ORT_BATCH = 4
 
 
 def session_options(threads: int | None = None, level: str = "all"):
