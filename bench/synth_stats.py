@@ -3,7 +3,10 @@
 Usage: python bench/synth_stats.py [--dataroot DIR --version v1.0-synth] [--real DIR] [--scenes N]
                                    [--synth-store S.zarr ...] [--real-store R.zarr] [--seeds 0,1,2]
 Without --dataroot, generates N (default 2) synthetic 20 s scenes into a temporary folder.
-Statistics are over keyframes for both (the reference scene has keyframes only).
+Statistics are over keyframes for both (the reference scene has keyframes only). Then, per radar and
+for all five pooled (labelgen.synth.stats.radar_detail): clusters per sweep (mean, p10, p90), the share
+of sweeps at the 125 cap, median range and share beyond 60 m, the range histogram in 10 m bins to 250 m,
+RCS against range and the share of each cluster state, synthetic / real / ratio.
 
 Then the label-statistics coverage table: per range band (0-30, 30-60, 60-86 m) the real scene's
 fractions of free / occupied / unobserved cells against the 10th-90th percentiles of the synthetic
@@ -27,6 +30,7 @@ from labelgen.grid import GridSpec
 from labelgen.store import open_store
 from labelgen.store_stats import coverage_rows, radar_stats, scene_band_fractions
 from labelgen.synth import compare_stats, synth_stats, write_synth
+from labelgen.synth.stats import compare_radar_detail, radar_detail
 
 
 def keyframe_store(root: Path, version: str, out: Path, split: str) -> Path:
@@ -72,6 +76,21 @@ def print_coverage(synth_stores: list, real_store: Path) -> int:
     return 0
 
 
+def print_radar_detail(root: Path, version: str, real: Path, real_version: str) -> None:
+    """Per radar (and all five pooled): cluster counts, the 125 cap, range histogram, RCS against range
+    and cluster states, synthetic against real (keyframes, unfiltered clusters)."""
+    rows = compare_radar_detail(radar_detail(root, version), radar_detail(real, real_version))
+    chans = list(rows)
+    print("\nradar per channel (keyframes, unfiltered): synth / real / ratio")
+    print(f"{'quantity':<34} " + " ".join(f"{c.replace('RADAR_', ''):>22}" for c in chans))
+    for i, (q, *_) in enumerate(rows[chans[0]]):
+        cells = []
+        for c in chans:
+            _, s, r, ratio = rows[c][i]
+            cells.append(f"{s:>7.3g} {r:>7.3g} {ratio:>6.2f}" if ratio != float("inf") else f"{s:>7.3g} {r:>7.3g}    inf")
+        print(f"{q:<34} " + " ".join(f"{x:>22}" for x in cells))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--dataroot", type=Path, help="synthetic dataroot (default: generate one)")
@@ -103,6 +122,7 @@ def main() -> int:
         print(f"{'quantity':<40} {'synth':>10} {'real':>10} {'ratio':>7}")
         for name, s, r, ratio in compare_stats(synth, real):
             print(f"{name:<40} {s:>10.3f} {r:>10.3f} {ratio:>7.2f}")
+        print_radar_detail(root, args.version, args.real, args.real_version)
         sstores = args.synth_store or [keyframe_store(root, args.version, Path(tmp) / "synth-kf.zarr", "random")]
         rstore = args.real_store or keyframe_store(args.real, args.real_version, Path(tmp) / "real.zarr", "test")
         print_coverage(sstores, rstore)

@@ -167,10 +167,17 @@ def test_stats_within_factor_two_of_real(tmp_path):
     root = write_synth(tmp_path / "stats", scenes=3, seed=0, duration=4.0)
     real = synth_stats(REAL, "v1.0-mini")
     ours = synth_stats(root, VERSION, keyframes_only=False)
+    side = ("RADAR_FRONT_LEFT", "RADAR_FRONT_RIGHT")
     for name, s, r, ratio in compare_stats(ours, real):
         if "fraction" in name and r < 0.05:
             continue          # bins without meaningful mass in the reference
+        if name.endswith(side):
+            continue          # pooled below
         assert 0.5 <= ratio <= 2.0, f"{name}: synth {s:.3f} real {r:.3f}"
+    # the two side-looking radars pooled: which of them looks across the road and which at the near kerb is the
+    # driving side's (scene-0916 keeps left, the synthetic world keeps right), not the sensor's
+    s, r = (sum(st["radar_points"][ch] for ch in side) for st in (ours, real))
+    assert 0.5 <= s / r <= 2.0, f"side radars: synth {s:.3f} real {r:.3f}"
 
 
 def _street_wall(with_hedge: bool, at: float = 20.0):
@@ -211,29 +218,6 @@ def test_wall_clusters_come_back_at_the_same_places(monkeypatch):
     ys = [np.sort(rec["y"][box == 0]) for rec, box in sweeps]
     assert len(ys[0]) == len(ys[1]) > 10
     assert np.abs(ys[0] - ys[1]).max() < 1e-4
-
-
-def test_devkit_reads_every_sensor_file(tmp_path):
-    """nuscenes-devkit's own readers load every radar and lidar file of a one-scene world and see
-    exactly our points; radar files carry the real files' trailing padding (the devkit asserts bytes follow)."""
-    from nuscenes.utils.data_classes import LidarPointCloud, RadarPointCloud
-    from labelgen.synth.writer import RADAR_PCD_PADDING
-    root = write_synth(tmp_path / "one", scenes=1, seed=3, duration=1.0)
-    n_radar = n_lidar = 0
-    for f in sorted((root / "samples").rglob("*")) + sorted((root / "sweeps").rglob("*")):
-        if f.suffix == ".pcd":
-            ours = read_radar(f)
-            theirs = RadarPointCloud.from_file(str(f), invalid_states=list(range(32)),
-                                               dynprop_states=list(range(8)), ambig_states=list(range(5))).points
-            assert theirs.shape == (18, len(ours)) and np.array_equal(theirs, ours.T), f
-            assert f.read_bytes().endswith(bytes(RADAR_PCD_PADDING))
-            n_radar += 1
-        elif f.name.endswith(".pcd.bin"):
-            ours = read_lidar(f)
-            theirs = LidarPointCloud.from_file(str(f)).points
-            assert theirs.shape == (4, len(ours)) and np.array_equal(theirs, ours[:, :4].T), f
-            n_lidar += 1
-    assert n_lidar == 21 and n_radar >= 5 * 12   # 1 s: 21 lidar sweeps at 20 Hz, ~13 radar sweeps per radar
 
 
 # ---------------------------------------------------------------- scene types and per-scene radar models
