@@ -10,7 +10,8 @@ radars at 13 Hz are 65 frames/s), all measured in one run:
   end to end : occnet.predict.predict: radar files on disk -> streaming window -> net -> the
                prediction store (Zarr, staged and assembled), per backend.
   map        : occnet.mapping fusion of the prediction store just written (every frame of every scene,
-               time order, sensor model 'net'): read + argmax + fuse, and the fuse alone.
+               time order, sensor model 'net'): read + argmax + fuse, the classes fuse alone, and
+               occnet.mapping.fusion_benchmark (the probabilistic update, first scene).
   build      : labelgen.build.process_scene (lidar labels + radar inputs of one synthetic scene, K
                --build-frames) with the streaming window vs with today's per-window path.
 
@@ -181,6 +182,8 @@ def main(argv=None):
         rows.append(("map: read + argmax + fuse", rate(lambda: fuse_all(lambda sl: M.scene_classes(g, sl, "net")),
                                                       int(g.attrs["n_frames"]))))
         rows.append(("map: fuse alone", rate(lambda: fuse_all(lambda sl: cls_cache[sl.start]), int(g.attrs["n_frames"]), 3)))
+        fb = M.fusion_benchmark(tmp / "pred.zarr", "net", "probabilistic", repeat=3)  # the net's default map update
+        rows.append(("map: fuse alone, probabilistic (1st scene)", fb["frames_per_s"]))
         bcfg = BuildConfig(frames=tuple(int(k) for k in a.build_frames.split(",")))
         nb_frames = int(process_scene(scenes[0], bcfg)["labels"].shape[0])
         b_stream = rate(lambda: process_scene(scenes[0], bcfg), nb_frames)
