@@ -1,8 +1,8 @@
 """`occ predict`: the trained net applied to radar-only logs -> a prediction store (occnet/PRED_SCHEMA.md).
 
-For every target sweep of each radar the K-sweep input is built by labelgen.build.window_input,
-the very function build-dataset uses (same window, dynamic filter and grid), so the inputs are
-byte-equal to the store's for the same frames. Lidar is never read.
+For every target sweep of each radar the K-sweep input is built by labelgen.build.scene_windows
+(the streaming window), the very function build-dataset uses (same window, dynamic filter and
+grid), so the inputs are byte-equal to the store's for the same frames. Lidar is never read.
 
 Two backends share one interface (`Backend.probs`): the torch checkpoint and an ONNX model run by
 onnxruntime. torch is imported only inside TorchBackend, so `predict --onnx` runs without torch.
@@ -26,12 +26,12 @@ import numpy as np
 from labelgen import __version__
 from labelgen.atomic import (atomic_file, remove_stale_temporaries, remove_stale_temporaries_in, replace_dir,
                              write_json)
-from labelgen.build import BuildConfig, check_sweep_files, read_radar_scene, resolve_scenes, window_input
+from labelgen.build import BuildConfig, check_sweep_files, read_radar_scene, resolve_scenes, scene_windows
 from labelgen.verify import sha256_file
 from labelgen.errors import ConfigError, DataError, StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
 from labelgen.nuscenes_io import NuScenesIndex
-from labelgen.radar_input import RadarParams, target_indices
+from labelgen.radar_input import RadarParams
 from labelgen.locks import output_lock
 from labelgen.store import (REBUILD_BY_KIND, check_manifest, check_names, create_array, finish_store, open_group,
                             open_npz, read_array, token_bytes)
@@ -146,21 +146,40 @@ class TorchBackend(Backend):
             return t.softmax(z, 1).cpu().numpy().astype(np.float32, copy=False)
 
 
+# Chosen by measurement on one core (bench/predict.py --options, best of 3 interleaved rounds): ORT_ENABLE_ALL
+# ~2-3x BASIC / EXTENDED for float32; 4 frames per session.run the fastest for float32 and int8 (1..64 within 15 %).
+ORT_BATCH = 4
+
+
+def session_options(threads: int | None = None, level: str = "all"):
+    """onnxruntime SessionOptions of occ's CPU inference: graph optimisation `level` (basic | extended |
+    all), `threads` intra-op threads (None: onnxruntime's default, one per core), one inter-op thread
+    and sequential execution (a U-Net is a chain: parallel branches gain nothing)."""
+    import onnxruntime as ort
+    so = ort.SessionOptions()
+    so.graph_optimization_level = {"basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+                                   "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+                                   "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL}[level]
+    so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    so.inter_op_num_threads = 1
+    if threads:
+        so.intra_op_num_threads = int(threads)
+    so.log_severity_level = 3
+    return so
+
+
 class OnnxBackend(Backend):
     """A model written by `occ export`, run by onnxruntime (CPU)."""
 
     name = "onnx"
 
-    def __init__(self, path, threads: int | None = None):
+    def __init__(self, path, threads: int | None = None, batch: int | None = None):
         import onnxruntime as ort
         path = Path(path)
         if not path.is_file():
             raise StoreError(f"{path}: ONNX model not found (write one with `occ export`)")
-        so = ort.SessionOptions()
-        if threads:
-            so.intra_op_num_threads = int(threads)
-            so.inter_op_num_threads = 1
-        so.log_severity_level = 3
+        so = session_options(threads)
+        self.batch = int(batch or ORT_BATCH)
         try:
             self.session = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
         except Exception as e:  # onnxruntime raises its own types for a file that is not a model
@@ -180,6 +199,7 @@ class OnnxBackend(Backend):
         self.identity = {"backend": "onnx", "path": str(path.resolve()), "sha256": sha256_file(path),
                          "frames": self.frames, "grid": self.grid.to_dict(), "model": self.net_cfg.get("model"),
                          "checkpoint_sha256": meta.get("occ_checkpoint_sha256"),
+                         "quantize": meta.get("occ_quantize", "none"),
                          "store_identity": self.net_cfg.get("store_identity"),
                          "calibration": calibration_identity(self.net_cfg)}
         # the temperature is inside the graph (occ export); the metadata must say the same one
@@ -192,7 +212,11 @@ class OnnxBackend(Backend):
 
     def probs(self, x: np.ndarray) -> np.ndarray:
         xb = np.ascontiguousarray(x, np.uint8).astype(np.float32)[:, None]
-        return self.session.run(None, {self.input_name: xb})[0]
+        if len(xb) <= self.batch:
+            return self.session.run(None, {self.input_name: xb})[0]
+        # the session's own batch, whatever the caller's: small batches keep activations in cache
+        return np.concatenate([self.session.run(None, {self.input_name: xb[s:s + self.batch]})[0]
+                               for s in range(0, len(xb), self.batch)])
 
 
 def calibration_identity(cfg: dict) -> dict | None:
@@ -294,18 +318,16 @@ def scene_inputs(scene, cfg: BuildConfig, stride: int = 1) -> dict:
     k = cfg.k_max
     grids, channel, tokens, stamps, poses, offsets = [], [], [], [], [], [0]
     pts = {f: [] for f in PRED_POINT_FIELDS}
-    for ch_idx, name in enumerate(RADAR_CHANNELS):
-        own = scene.sweeps[name]
-        for t in target_indices(len(own), k, stride):
-            wp, g = window_input(scene, ch_idx, t, cfg, raw)
-            grids.append(g[k])
-            channel.append(ch_idx)
-            tokens.append(own[t].token)
-            stamps.append(own[t].timestamp)
-            poses.append(own[t].sensor_to_global)
-            for f in PRED_POINT_FIELDS:
-                pts[f].append(getattr(wp, f))
-            offsets.append(offsets[-1] + wp.xy.shape[0])
+    for ch_idx, t, wp, g in scene_windows(scene, cfg, stride, raw):
+        own = scene.sweeps[RADAR_CHANNELS[ch_idx]]
+        grids.append(g[k])
+        channel.append(ch_idx)
+        tokens.append(own[t].token)
+        stamps.append(own[t].timestamp)
+        poses.append(own[t].sensor_to_global)
+        for f in PRED_POINT_FIELDS:
+            pts[f].append(getattr(wp, f))
+        offsets.append(offsets[-1] + wp.xy.shape[0])
     n = len(grids)
     H, W = cfg.grid.shape
     out = {"inputs": np.array(grids, np.uint8).reshape(n, H, W), "channel": np.array(channel, np.uint8),
