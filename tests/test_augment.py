@@ -34,7 +34,6 @@ from occnet.data import FrameStream, split_indices  # noqa: E402
 from occnet.model import UNet, hparams  # noqa: E402
 from occnet.train import train  # noqa: E402
 
-torch.set_num_threads(1)
 TINY = dict(width=4, depth=2, batch_size=4, device="cpu")
 SQUARE = GridSpec(x_min=-2.0, x_max=2.0, y_min=-2.0, y_max=2.0, res=0.4)  # 10 x 10, sensor at the centre
 

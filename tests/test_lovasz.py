@@ -4,8 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)  # small tensors; keeps the timing test stable on a busy machine
-
 from occnet import metrics
 from occnet.lovasz import lovasz_softmax
 
@@ -76,7 +74,7 @@ def test_soft_matches_reference_and_grad_finite(seed):
 
 
 def test_all_ignored_gives_zero_with_gradient():
-    logits = torch.randn(2, 3, 5, 4, requires_grad=True)
+    logits = torch.randn(2, 3, 5, 4, generator=torch.Generator().manual_seed(0), requires_grad=True)
     labels = torch.full((2, 5, 4), IGN)
     loss = lovasz_softmax(logits.softmax(1), labels)
     assert loss.item() == 0.0
@@ -85,7 +83,7 @@ def test_all_ignored_gives_zero_with_gradient():
 
 
 def test_single_valid_pixel():
-    logits = torch.randn(1, 3, 4, 4, requires_grad=True)
+    logits = torch.randn(1, 3, 4, 4, generator=torch.Generator().manual_seed(0), requires_grad=True)
     labels = torch.full((1, 4, 4), IGN)
     labels[0, 2, 3] = 1
     probs = logits.softmax(1)

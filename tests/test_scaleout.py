@@ -33,7 +33,6 @@ from occnet.data import FrameStream, make_loader  # noqa: E402
 from occnet.train import train  # noqa: E402
 
 import distributed  # noqa: E402
-torch.set_num_threads(1)
 
 ROOT = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-synth"

@@ -20,7 +20,6 @@ from occnet.model import PRESETS, UNet, coord_channels, load_model, predict  # n
 from occnet.train import class_weights, train  # noqa: E402
 
 TINY = dict(width=4, depth=2, batch_size=8)
-torch.set_num_threads(1)  # tiny models gain nothing from threads, and spinning threads suffer on a busy machine
 
 
 def quiet():

@@ -1,0 +1,38 @@
+"""Process-global state the tests share, pinned so that no test's result depends on what ran before it.
+
+- torch's intra-op thread count is 1 for the whole session (module fixtures included) and put
+  back after every test that changes it: float rounding follows the thread count, and tiny nets
+  gain nothing from threads on a busy machine.
+- numba's omp threading layer, when it starts (the first parallel call in the process), sets the
+  calling thread's OpenMP thread count, which is torch's, to NUMBA_NUM_THREADS. It is started here,
+  before any test, so that no test's first numba call can change torch's thread count after it.
+- The global RNGs (torch, numpy, random), which occnet.train seeds, are put back after every test.
+"""
+import random
+
+import numba
+import numpy as np
+import pytest
+import torch
+
+numba.get_num_threads()  # starts numba's threading layer now, before torch's thread count is set
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def global_state_kept():
+    threads = torch.get_num_threads()
+    rng = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    yield
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    torch.set_rng_state(rng[0])
+    np.random.set_state(rng[1])
+    random.setstate(rng[2])
