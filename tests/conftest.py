@@ -7,7 +7,11 @@
   calling thread's OpenMP thread count, which is torch's, to NUMBA_NUM_THREADS. It is started here,
   before any test, so that no test's first numba call can change torch's thread count after it.
 - The global RNGs (torch, numpy, random), which occnet.train seeds, are put back after every test.
+- os.environ is put back after every test: a dask LocalCluster sets OMP_NUM_THREADS, MKL_NUM_THREADS,
+  OPENBLAS_NUM_THREADS, MALLOC_TRIM_THRESHOLD_ and PYTHONHASHSEED in the parent process
+  (distributed.nanny.pre-spawn-environ) and leaves them, so every later subprocess would inherit them.
 """
+import os
 import random
 
 import numba
@@ -30,7 +34,11 @@ def one_torch_thread():
 def global_state_kept():
     threads = torch.get_num_threads()
     rng = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    env = dict(os.environ)
     yield
+    if dict(os.environ) != env:
+        os.environ.clear()
+        os.environ.update(env)
     if torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     torch.set_rng_state(rng[0])

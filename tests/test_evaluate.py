@@ -87,7 +87,8 @@ def test_evaluate_baselines_end_to_end(store, tmp_path):
     assert p["t_free"] <= 0.5 <= p["t_occ"] and d["search"]["val_frames"] == 8 and d["search"]["table"]
     g = json.loads((res_dir / "gaussian_k20.json").read_text())
     assert g["params"]["sigma_r"] == 0.5 and g["params"]["sigma_theta_deg"] == 1.5
-    # the ISMs must beat trivially predicting one class on this easy store
+    # the ISMs must beat trivially predicting one class on this easy store: delta 0.68, gaussian 0.58 here,
+    # the same on 1 and 2 numba threads (no torch, no float reduction across threads); 0.4 leaves room
     assert d["metrics"]["miou"] > 0.4 and g["metrics"]["miou"] > 0.4
     # overwrite guard, then overwrite
     with pytest.raises(DataError, match="delta_k20.json.*overwrite"):

@@ -100,7 +100,8 @@ def test_full_batch_backward_is_fast():
     labels[:, :, :5] = IGN
     logits = torch.randn(16, 3, 215, 50, generator=gen, requires_grad=True)
     lovasz_softmax(logits.softmax(1), labels).backward()  # warm-up
-    t = time.perf_counter()
+    t = time.process_time()  # CPU seconds: wall time on a busy machine measures the other processes
     for _ in range(3):
         lovasz_softmax(logits.softmax(1), labels).backward()
-    assert (time.perf_counter() - t) / 3 < 1.0  # ~0.1 s on 2 cores; a per-pixel-indexing version is far slower
+    # 0.07 s here on 1 thread, 0.34 s on 2 (spinning included); a per-pixel-indexing version is far slower
+    assert (time.process_time() - t) / 3 < 1.0

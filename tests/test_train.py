@@ -183,15 +183,17 @@ def test_a_few_steps_lower_the_loss(store):
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert losses[-1] < 0.8 * losses[0]
+    assert losses[-1] < 0.8 * losses[0]  # 0.66 x here on 1 and 2 threads (0.66-0.69 x over seeds 0-2)
 
 
 def test_overfits_repeated_frames(repeat_store, tmp_path):
     # depth 4: the free/unobserved call needs context far along range (depth 3 learns it slowly)
-    r = train(repeat_store, 20, tmp_path / "run", epochs=6, width=4, depth=4, batch_size=4, console=quiet())
+    r = train(repeat_store, 20, tmp_path / "run", epochs=10, width=4, depth=4, batch_size=4, console=quiet())
+    # best of 10 epochs: 1.00 here on 1 thread, 0.97 on 2 (past 0.8 from epoch 6 on 2 threads, where another
+    # CPU's 6-epoch run had reached only 0.72); 0.8 leaves epochs of room for other CPUs and thread counts
     assert r["best_val_miou"] > 0.8, r
     lines = [json.loads(l) for l in (tmp_path / "run/metrics.jsonl").read_text().splitlines()]
-    assert [l["epoch"] for l in lines] == list(range(1, 7))
+    assert [l["epoch"] for l in lines] == list(range(1, 11))
     assert set(lines[0]) >= {"epoch", "train_loss", "val_iou", "val_miou", "lr", "samples_per_s", "seconds"}
     assert set(lines[0]["val_iou"]) == {"free", "occupied", "unobserved"}
     cfg = json.loads((tmp_path / "run/config.json").read_text())
