@@ -372,6 +372,7 @@ def test_workers_determinism(multi):
 SPY = textwrap.dedent("""
     import json, os, sys
     from pathlib import Path
+    sys.path.insert(0, os.getcwd())  # the checkout under test (cwd), as `python -m cli` has it, not an installed copy
     import labelgen.build as B
     orig_write, orig_stage = B.write_store, B._stage_scene
     log = {"staged_before_write": None, "processed": []}
