@@ -183,7 +183,7 @@ def test_a_few_steps_lower_the_loss(store):
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert losses[-1] < 0.8 * losses[0]  # 0.66 x here on 1 and 2 threads (0.66-0.69 x over seeds 0-2)
+    assert losses[-1] < 0.8 * losses[0]  # 0.66 x here on 1 and 2 threads (0.66-0.69 x over seeds 0-2 on 1 thread)
 
 
 def test_overfits_repeated_frames(repeat_store, tmp_path):
