@@ -4,8 +4,6 @@ import numpy as np
 import pytest
 import torch
 
-torch.set_num_threads(1)  # small tensors; keeps the timing test stable on a busy machine
-
 from occnet import metrics
 from occnet.lovasz import lovasz_softmax
 
@@ -76,7 +74,7 @@ def test_soft_matches_reference_and_grad_finite(seed):
 
 
 def test_all_ignored_gives_zero_with_gradient():
-    logits = torch.randn(2, 3, 5, 4, requires_grad=True)
+    logits = torch.randn(2, 3, 5, 4, generator=torch.Generator().manual_seed(0), requires_grad=True)
     labels = torch.full((2, 5, 4), IGN)
     loss = lovasz_softmax(logits.softmax(1), labels)
     assert loss.item() == 0.0
@@ -85,7 +83,7 @@ def test_all_ignored_gives_zero_with_gradient():
 
 
 def test_single_valid_pixel():
-    logits = torch.randn(1, 3, 4, 4, requires_grad=True)
+    logits = torch.randn(1, 3, 4, 4, generator=torch.Generator().manual_seed(0), requires_grad=True)
     labels = torch.full((1, 4, 4), IGN)
     labels[0, 2, 3] = 1
     probs = logits.softmax(1)
@@ -102,7 +100,8 @@ def test_full_batch_backward_is_fast():
     labels[:, :, :5] = IGN
     logits = torch.randn(16, 3, 215, 50, generator=gen, requires_grad=True)
     lovasz_softmax(logits.softmax(1), labels).backward()  # warm-up
-    t = time.perf_counter()
+    t = time.process_time()  # CPU seconds: wall time on a busy machine measures the other processes
     for _ in range(3):
         lovasz_softmax(logits.softmax(1), labels).backward()
-    assert (time.perf_counter() - t) / 3 < 1.0  # ~0.1 s on 2 cores; a per-pixel-indexing version is far slower
+    # 0.07 s here on 1 thread, 0.34 s on 2 (spinning included); a per-pixel-indexing version is far slower
+    assert (time.process_time() - t) / 3 < 1.0
