@@ -97,13 +97,13 @@ def world(tmp_path_factory):
     from occnet.checkpoint import save_checkpoint
     from occnet.model import UNet
     from occnet.predict import predict
-    torch.set_num_threads(1)
     d = tmp_path_factory.mktemp("untrusted")
     root = write_synth(d / "root", scenes=1, duration=1.0, seed=1)
     store = d / "store.zarr"
     build_dataset(root, VERSION, store, BuildConfig(frames=(K,), stride=2, split="test"))
-    torch.manual_seed(0)
-    net = UNet(1, 3, width=2, depth=1)
+    with torch.random.fork_rng():  # a module fixture runs outside conftest's per-test RNG restore
+        torch.manual_seed(0)
+        net = UNet(1, 3, width=2, depth=1)
     a = open_store(store).attrs.asdict()
     cfg = {"frames": K, "grid": a["grid"], "model": net.hparams(), "in_channels": 1, "store": str(store),
            "store_identity": {"scenes": a["scenes"], "frames": a["frames"], "grid": a["grid"], "build": a["build"]}}
