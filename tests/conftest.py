@@ -1,10 +1,56 @@
 """Fixtures shared by the test files. pytest puts this folder on sys.path (rootdir-relative
-imports, no package), so test files also import fake_store, realdata and each other by name."""
+imports, no package), so test files also import fake_store, realdata and each other by name.
+
+Process-global state the tests share is pinned, so that no test's result depends on what ran before it:
+
+- torch's intra-op thread count is 1 for the whole session (module fixtures included) and put
+  back after every test that changes it: float rounding follows the thread count, and tiny nets
+  gain nothing from threads on a busy machine.
+- numba's omp threading layer, when it starts (the first parallel call in the process), sets the
+  calling thread's OpenMP thread count, which is torch's, to NUMBA_NUM_THREADS. It is started here,
+  before any test, so that no test's first numba call can change torch's thread count after it.
+- The global RNGs (torch, numpy, random), which occnet.train seeds, are put back after every test.
+- os.environ is put back after every test: a dask LocalCluster sets OMP_NUM_THREADS, MKL_NUM_THREADS,
+  OPENBLAS_NUM_THREADS, MALLOC_TRIM_THRESHOLD_ and PYTHONHASHSEED in the parent process
+  (distributed.nanny.pre-spawn-environ) and leaves them, so every later subprocess would inherit them.
+"""
 from __future__ import annotations
 
+import os
+import random
+
+import numba
+import numpy as np
 import pytest
+import torch
 
 from fake_store import make_fake_store
+
+numba.get_num_threads()  # starts numba's threading layer now, before torch's thread count is set
+
+
+@pytest.fixture(scope="session", autouse=True)
+def one_torch_thread():
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(autouse=True)
+def global_state_kept():
+    threads = torch.get_num_threads()
+    rng = torch.get_rng_state(), np.random.get_state(), random.getstate()
+    env = dict(os.environ)
+    yield
+    if dict(os.environ) != env:
+        os.environ.clear()
+        os.environ.update(env)
+    if torch.get_num_threads() != threads:
+        torch.set_num_threads(threads)
+    torch.set_rng_state(rng[0])
+    np.random.set_state(rng[1])
+    random.setstate(rng[2])
 
 
 @pytest.fixture(scope="session")
