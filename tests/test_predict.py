@@ -561,6 +561,29 @@ def test_window_mismatch_refused_in_one_line(world, tmp_path):
     assert not out.exists()
 
 
+def test_calibrate_split_reports_only_and_refuses_an_existing_out(world, tmp_path):
+    """occ calibrate --store S --split test (was --evaluate-on S): ECE of the checkpoint's temperature,
+    nothing fit; its --out is replaced only with --overwrite; --split needs --store."""
+    from occnet.calibration import calibrate
+    from fake_store import make_fake_store
+    store = make_fake_store(tmp_path / "f.zarr", n_frames=60, frames=(K,), grid=GridSpec.from_dict(
+        open_store(world["store"]).attrs["grid"]))
+    (tmp_path / "run").mkdir()
+    ck = save_checkpoint(tmp_path / "run" / "best.pt", store)
+    calibrate(ck, max_frames=8, max_cells=50_000)
+    before = ck.read_bytes()
+    out = tmp_path / "cal" / "k_test"
+    args = ("calibrate", "--checkpoint", ck, "--store", store, "--split", "test", "--out", out, "--max-frames", 8)
+    res = occ(*args)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert out.with_suffix(".json").exists() and out.with_suffix(".png").stat().st_size > 0 and ck.read_bytes() == before
+    line = error_line(occ(*args))
+    assert str(out.with_suffix(".json")) in line and "--overwrite" in line
+    assert occ(*args, "--overwrite").returncode == 0
+    assert "pass --store" in error_line(occ("calibrate", "--checkpoint", ck, "--split", "test"))
+    assert "--store STORE --split SPLIT" in error_line(occ("calibrate", "--checkpoint", ck, "--evaluate-on", store))
+
+
 def test_calibrate_checkpoint_onnx_and_mismatch(world, tmp_path):
     import torch
     from occnet.calibration import calibrate
