@@ -34,8 +34,10 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# lint, then the suite; prints how long it took (pytest's exit 5, nothing collected, fails too)
 test: setup
-	$(PY) -m pytest tests
+	@start=$$(date +%s); $(PY) -m ruff check . && $(PY) -m pytest tests; rc=$$?; \
+	  echo "make test: $$(( $$(date +%s) - start )) s, exit $$rc"; exit $$rc
 
 $(SYNTH)/v1.0-synth/scene.json: | $(STAMP)
 	@rm -f $(TIMES)

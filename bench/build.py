@@ -23,16 +23,16 @@ for _v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_
     os.environ[_v] = "1"
 os.environ.setdefault("NUMBA_CACHE_DIR", "/tmp/nbc_f")
 
-import argparse  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import tempfile
+import time
+from pathlib import Path
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+import cv2
+import numpy as np
 
-from labelgen.build import BuildConfig, build_dataset, process_scene, resolve_scenes  # noqa: E402
-from labelgen.nuscenes_io import NuScenesIndex  # noqa: E402
+from labelgen.build import BuildConfig, build_dataset, process_scene, resolve_scenes
+from labelgen.nuscenes_io import NuScenesIndex
 
 cv2.setNumThreads(1)
 FRAMES = (1, 5, 10, 20)

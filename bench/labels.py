@@ -26,28 +26,28 @@ for _v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_
     os.environ[_v] = "1"
 os.environ.setdefault("NUMBA_CACHE_DIR", "/tmp/nbc_f")
 
-import argparse  # noqa: E402
-import math  # noqa: E402
-import resource  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import math
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED  # noqa: E402
-from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fov_mask, label_frame,  # noqa: E402
+from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED
+from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fov_mask, label_frame,
                                moving_boxes_at, moving_instances)
-from labelgen.geometry import invert_transform  # noqa: E402
-from labelgen.nuscenes_io import NuScenesIndex  # noqa: E402
-from labelgen.radar_input import target_indices  # noqa: E402
+from labelgen.geometry import invert_transform
+from labelgen.nuscenes_io import NuScenesIndex
+from labelgen.radar_input import target_indices
 
-import cv2  # noqa: E402
+import cv2
 
 cv2.setNumThreads(1)
-from labelgen.raytrace import raytrace  # noqa: E402
+from labelgen.raytrace import raytrace
 
 K, STRIDE = 20, 20  # the builder's defaults: frames 20, stride = largest K
 

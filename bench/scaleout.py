@@ -21,16 +21,16 @@ for _v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_
     os.environ[_v] = "1"
 os.environ.setdefault("NUMBA_CACHE_DIR", "/tmp/nbc_f")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import logging  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
+import argparse
+import json
+import logging
+import tempfile
+import time
+from pathlib import Path
 
-from labelgen.build import BuildConfig, build_dataset, process_scene  # noqa: E402
-from labelgen.nuscenes_io import NuScenesIndex  # noqa: E402
-from labelgen.synth import write_synth  # noqa: E402
+from labelgen.build import BuildConfig, build_dataset, process_scene
+from labelgen.nuscenes_io import NuScenesIndex
+from labelgen.synth import write_synth
 
 VERSION = "v1.0-synth"
 

@@ -36,7 +36,6 @@ import json
 import time
 from pathlib import Path
 
-import numpy as np
 from rich.console import Console
 
 from labelgen.common.atomic import write_text

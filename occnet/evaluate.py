@@ -96,9 +96,9 @@ def score(pred: np.ndarray, labels: np.ndarray, channel: np.ndarray, channel_nam
     cms = np.zeros((len(chans), len(bands), 3, 3), np.int64)
     for a, c in enumerate(chans):
         sel = channel == c
-        p, l = pred[sel], labels[sel]
+        p, lab = pred[sel], labels[sel]
         for b, (_, r0, r1) in enumerate(bands):
-            cms[a, b] = metrics.confusion(p[:, r0:r1], l[:, r0:r1])
+            cms[a, b] = metrics.confusion(p[:, r0:r1], lab[:, r0:r1])
     name = (lambda c: channel_names[c] if c < len(channel_names) else f"channel{c}")
     return {"metrics": metrics.summary(cms.sum((0, 1))),
             "per_channel": {name(int(c)): {**metrics.summary(cms[a].sum(0)), "frames": int((channel == c).sum())}

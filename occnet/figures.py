@@ -12,12 +12,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from labelgen.common.atomic import atomic_file  # noqa: E402
-from labelgen.grid import IGNORE, LABEL_COLORS  # noqa: E402
-from occnet.data import decode_codes, open_store, read_frames  # noqa: E402
+from labelgen.common.atomic import atomic_file
+from labelgen.grid import IGNORE, LABEL_COLORS
+from occnet.data import decode_codes, open_store, read_frames
 
 
 def save(fig, path, dpi: int) -> Path:
@@ -86,7 +86,7 @@ def _panel_rows(store, ism: dict, net: dict | None):
     net_pred, net_note = None, "no net result with this K"
     if net is not None and int(net["K"]) == k and net.get("panels", {}).get("frames") == rec["frames"]:
         net_pred, net_note = decode_codes(net["panels"]["pred"]), f"net {net['checkpoint']['path']}"
-    masked = (lambda pred: [label_image(np.where(l == IGNORE, IGNORE, x)) for x, l in zip(pred, lab)])
+    masked = (lambda pred: [label_image(np.where(y == IGNORE, IGNORE, x)) for x, y in zip(pred, lab)])
     rows = [("ground truth", [label_image(x) for x in lab]), (f"radar input K={k}", [input_image(x) for x in inp]),
             (f"classic ISM ({ism['method']})", masked(ism_pred)),
             ("occupancy net", masked(net_pred) if net_pred is not None else None)]
@@ -151,4 +151,4 @@ def plot_training(runs_dir: Path, path: Path) -> tuple[Path | None, list[str]]:
     a1.legend(fontsize=8)
     fig.tight_layout()
     save(fig, path, 110)
-    return path, [f"{n}: {len(l)} epochs, best val mIoU {max((m.get('val_miou') or 0) for m in l):.4f}" for n, l in runs]
+    return path, [f"{n}: {len(log)} epochs, best val mIoU {max((m.get('val_miou') or 0) for m in log):.4f}" for n, log in runs]

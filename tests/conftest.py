@@ -10,14 +10,19 @@ Process-global state the tests share is pinned, so that no test's result depends
   calling thread's OpenMP thread count, which is torch's, to NUMBA_NUM_THREADS. It is started here,
   before any test, so that no test's first numba call can change torch's thread count after it.
 - The global RNGs (torch, numpy, random), which occnet.train seeds, are put back after every test.
+- A test that uses the real scene (it, a fixture it requests, or a helper of its module names
+  realdata.REAL) is marked `real` at collection, and skipped, saying where the scene was looked
+  for, when ../shared/nuscenes-real is not there.
 - os.environ is put back after every test: a dask LocalCluster sets OMP_NUM_THREADS, MKL_NUM_THREADS,
   OPENBLAS_NUM_THREADS, MALLOC_TRIM_THRESHOLD_ and PYTHONHASHSEED in the parent process
   (distributed.nanny.pre-spawn-environ) and leaves them, so every later subprocess would inherit them.
 """
 from __future__ import annotations
 
+import inspect
 import os
 import random
+import re
 
 import numba
 import numpy as np
@@ -25,6 +30,7 @@ import pytest
 import torch
 
 from fake_store import make_fake_store
+from realdata import REAL
 
 numba.get_num_threads()  # starts numba's threading layer now, before torch's thread count is set
 
@@ -60,3 +66,47 @@ def fake_store(tmp_path_factory):
     def make(name: str = "fake.zarr", **kw):
         return make_fake_store(tmp_path_factory.mktemp("fake") / name, **kw)
     return make
+
+
+@pytest.fixture(scope="module")
+def env(tmp_path_factory):
+    """The environment of a CLI subprocess: one OpenMP thread, unbuffered output, a numba cache."""
+    return {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR") or str(tmp_path_factory.mktemp("numba")),
+            "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+
+
+def _source(obj) -> str:
+    try:
+        return inspect.getsource(obj)
+    except (OSError, TypeError):
+        return ""
+
+
+def _real_names(module) -> set[str]:
+    """REAL, and the module's own functions that reach it (helpers calling helpers included)."""
+    names, funcs = {"REAL"}, {n: _source(f) for n, f in vars(module).items()
+                              if inspect.isfunction(f) and f.__module__ == module.__name__}
+    while True:
+        pattern = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\b")
+        more = {n for n, src in funcs.items() if n not in names and pattern.search(src)}
+        if not more:
+            return names
+        names |= more
+
+
+def pytest_collection_modifyitems(config, items):
+    missing = not REAL.is_dir()
+    skip = pytest.mark.skip(reason=f"the real nuScenes scene is not at {REAL} (set OCC_NUSCENES_REAL)")
+    patterns = {}
+    for item in items:
+        module = getattr(item, "module", None)
+        if module is None:
+            continue
+        if module not in patterns:
+            patterns[module] = re.compile(r"\b(" + "|".join(map(re.escape, _real_names(module))) + r")\b")
+        info = getattr(item, "_fixtureinfo", None)
+        funcs = [item.function] + ([fd.func for defs in info.name2fixturedefs.values() for fd in defs] if info else [])
+        if item.get_closest_marker("real") or any(patterns[module].search(_source(f)) for f in funcs):
+            item.add_marker(pytest.mark.real)
+            if missing:
+                item.add_marker(skip)

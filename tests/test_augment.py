@@ -19,18 +19,18 @@ import torch
 import zarr
 from rich.console import Console
 
-from fake_store import make_fake_store  # noqa: E402
-from test_cli_robustness import SMALL  # noqa: E402
-from test_train_guards import cli_train, one_line  # noqa: E402
+from fake_store import make_fake_store
+from test_cli_robustness import SMALL
+from test_train_guards import cli_train, one_line
 
-from labelgen.common.errors import ConfigError  # noqa: E402
-from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, GridSpec  # noqa: E402
-from labelgen.common.hashing import sha256_file  # noqa: E402
-from occnet import augment as A  # noqa: E402
-from occnet.checkpoint import load_checkpoint, save_checkpoint  # noqa: E402
-from occnet.data import FrameStream, split_indices  # noqa: E402
-from occnet.model import UNet, hparams  # noqa: E402
-from occnet.train import train  # noqa: E402
+from labelgen.common.errors import ConfigError
+from labelgen.grid import DEFAULT_GRID, FREE, IGNORE, OCCUPIED, GridSpec
+from labelgen.common.hashing import sha256_file
+from occnet import augment as A
+from occnet.checkpoint import load_checkpoint, save_checkpoint
+from occnet.data import FrameStream, split_indices
+from occnet.model import UNet, hparams
+from occnet.train import train
 
 TINY = dict(width=4, depth=2, batch_size=4, device="cpu")
 SQUARE = GridSpec(x_min=-2.0, x_max=2.0, y_min=-2.0, y_max=2.0, res=0.4)  # 10 x 10, sensor at the centre

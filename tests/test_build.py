@@ -26,12 +26,12 @@ from labelgen.build import BuildConfig, assign_split, build_dataset, validate_co
 from labelgen.common.errors import ConfigError
 from labelgen.grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS
 from labelgen.lidar_gt import LabelParams, aggregate_scene, label_frame
-from labelgen.nuscenes_io import DataError, NuScenesIndex, read_radar
+from labelgen.nuscenes_io import NuScenesIndex, read_radar
 from labelgen.radar_input import RadarParams, keep_mask, rasterize
 from labelgen.store import SCHEMA_VERSION, open_store, token_str
+from realdata import REAL
 
 REPO = Path(__file__).resolve().parent.parent
-from realdata import REAL  # noqa: E402
 VERSION = "v1.0-mini"
 SCENE = "scene-0916"
 H, W = DEFAULT_GRID.shape

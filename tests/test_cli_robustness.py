@@ -24,13 +24,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from fake_store import make_fake_store
+from realdata import REAL
+
+from labelgen.grid import GridSpec
 
 REPO = Path(__file__).resolve().parent.parent
-
-from fake_store import make_fake_store  # noqa: E402
-from labelgen.grid import GridSpec  # noqa: E402
-
-from realdata import REAL  # noqa: E402
 MINI = "v1.0-mini"
 SMALL = GridSpec(x_max=25.6, y_min=-3.2, y_max=3.2, res=0.4)  # 64 x 16 cells: an epoch in about a second
 NET = ["--k", "20", "--width", "4", "--depth", "2", "--device", "cpu", "--batch-size", "2"]
@@ -41,12 +40,6 @@ need_real = pytest.mark.real  # the real scene in ../shared is part of the test 
 
 def _sigint_default():  # a shell's background job ignores SIGINT; the CLI must see it as a user would
     signal.signal(signal.SIGINT, signal.SIG_DFL)
-
-
-@pytest.fixture(scope="module")
-def env(tmp_path_factory):
-    return {**os.environ, "NUMBA_CACHE_DIR": os.environ.get("NUMBA_CACHE_DIR") or str(tmp_path_factory.mktemp("numba")),
-            "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
 
 
 def occ(env, *args, timeout=120) -> subprocess.CompletedProcess:

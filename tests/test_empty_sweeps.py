@@ -22,7 +22,7 @@ from labelgen.grid import DEFAULT_GRID, FREE, RADAR_CHANNELS, UNOBSERVED
 from labelgen.nuscenes_io import NuScenesIndex, Sweep, read_radar
 from labelgen.store import open_store, read_array, token_str
 
-from realdata import REAL  # noqa: E402
+from realdata import REAL
 
 REPO = Path(__file__).resolve().parent.parent
 VERSION = "v1.0-mini"

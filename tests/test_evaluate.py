@@ -10,13 +10,13 @@ import pytest
 import zarr
 from rich.console import Console
 
-from fake_store import make_fake_store  # noqa: E402
+from fake_store import make_fake_store
 
-from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec  # noqa: E402
-from labelgen.nuscenes_io import DataError  # noqa: E402
-from occnet import evaluate as E  # noqa: E402
-from occnet import metrics  # noqa: E402
-from occnet.report import write_report  # noqa: E402
+from labelgen.grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
+from labelgen.nuscenes_io import DataError
+from occnet import evaluate as E
+from occnet import metrics
+from occnet.report import write_report
 
 F, O, U, X = FREE, OCCUPIED, UNOBSERVED, IGNORE
 # 4 rows of 21.5 m (cell centres x = 10.75, 32.25, 53.75, 75.25 m) x 2 columns

@@ -437,7 +437,7 @@ EMPTY_OK = {"map": "same_store", "visibility": "same_store", "sample_annotation"
 
 def make_cases() -> list[Case]:
     c: list[Case] = []
-    add = lambda kind, mut, n=1, expect="error", needs=None, tag="": c.extend(  # noqa: E731
+    add = lambda kind, mut, n=1, expect="error", needs=None, tag="": c.extend(
         Case(f"{kind}{tag}-{i}", kind, mut, expect, needs) for i in range(n))
     # sensor files: radar PCD
     add("radar-truncated", _truncate_radar, 16, needs="truncated")
@@ -513,7 +513,7 @@ def make_cases() -> list[Case]:
     add("dangling-token", _record_edit("sample_annotation", "attribute_tokens", ["e" * 32],
                                        which=lambda recs, rng: 0), 1, needs="dangling", tag="-attribute")
     # a category no instance uses is never read (the table lists every category, as nuScenes' does)
-    car = lambda recs, rng: next(i for i, r in enumerate(recs) if r.get("name") == "vehicle.car")  # noqa: E731
+    car = lambda recs, rng: next(i for i, r in enumerate(recs) if r.get("name") == "vehicle.car")
     for name, key in FIELDS:
         add("record-field-missing", _record_edit(name, key, KeyError, which=car if name == "category" else None), 1,
             needs=key, tag=f"-{name}-{key}")
@@ -524,8 +524,8 @@ def make_cases() -> list[Case]:
     add("record-field-wrong-type", _record_edit("calibrated_sensor", "translation", "here"), 1, needs="translation",
         tag="-translation")
     # names that would become paths: refused where the dataroot is read, naming table, record and field
-    first = lambda recs, rng: 0  # noqa: E731
-    radar_sensor = lambda recs, rng: next(i for i, r in enumerate(recs) if r["channel"].startswith("RADAR"))  # noqa: E731
+    first = lambda recs, rng: 0
+    radar_sensor = lambda recs, rng: next(i for i, r in enumerate(recs) if r["channel"].startswith("RADAR"))
     for v, tag in (("../../escaped", "parent"), ("a/b", "separator"), ("..", "dotdot"), ("x\x00y", "nul"),
                    ("x\ny", "newline"), ("s" * 300, "long"), (".hidden", "hidden")):
         add("name-escapes-scene", _record_edit("scene", "name", v, which=first), 1, needs="not a plain name",

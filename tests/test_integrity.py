@@ -13,12 +13,11 @@ import numpy as np
 import pytest
 import zarr
 
-from fake_store import make_fake_store  # noqa: E402
-from test_cli_robustness import NET, SMALL, env, leftovers, occ, user_error  # noqa: E402,F401
+from test_cli_robustness import NET, SMALL, leftovers, occ, user_error
 
-from labelgen.common.errors import StoreError  # noqa: E402
-from labelgen.store import SCHEMA_VERSION, chunk_file, open_store  # noqa: E402
-from labelgen.verify import verify_store  # noqa: E402
+from labelgen.common.errors import StoreError
+from labelgen.store import SCHEMA_VERSION, chunk_file, open_store
+from labelgen.verify import verify_store
 
 
 @pytest.fixture(scope="module")
@@ -116,7 +115,7 @@ def test_schema_1_store_says_how_to_rebuild(env, fake, tmp_path):
     s = _copy(fake, tmp_path)
     zarr.open_group(str(s), mode="r+").attrs["schema_version"] = 1
     for args in (["inspect", "--store", s], ["verify", "--store", s], ["train", "--store", s, "--out", tmp_path / "run", *NET]):
-        line = user_error(occ(env, *args), s, "schema_version 1", "rebuild", "--overwrite")
+        user_error(occ(env, *args), s, "schema_version 1", "rebuild", "--overwrite")
 
 
 def test_no_manifest_is_damage(fake, tmp_path):

@@ -20,6 +20,7 @@ from labelgen.lidar_gt import (LabelParams, aggregate_scene, clean_obstacles, fi
                                moving_boxes_at, moving_instances, rasterize_polygon)
 from labelgen.geometry import invert_transform, yaw_transform as T
 from labelgen.nuscenes_io import Box, DataError, NuScenesIndex, Scene, Sweep
+from realdata import REAL
 
 G = DEFAULT_GRID
 LIDAR_H = 1.8
@@ -382,7 +383,6 @@ def test_clean_obstacles_closing():
 
 # ---------------------------------------------------------------- (f) the real scene
 
-from realdata import REAL  # noqa: E402
 real_only = pytest.mark.real  # the real scene in ../shared is part of the test data
 
 

@@ -1,22 +1,21 @@
 """labelgen.nuscenes_io against the nuScenes devkit on one real scene, and its errors on bad input."""
 from __future__ import annotations
 
-import os
 import shutil
 from pathlib import Path
 
+import nuscenes.utils.data_classes as data_classes
 import numpy as np
 import pytest
+
+from realdata import REAL, devkit_chain
 
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.nuscenes_io import DataError, NuScenesIndex, radar_quality_mask, read_lidar, read_pcd_structured, read_radar
 
-from realdata import REAL, devkit_chain  # noqa: E402
 VERSION = "v1.0-mini"
 SCENE = "scene-0916"
 
-
-import nuscenes.utils.data_classes as data_classes  # noqa: E402
 RadarPointCloud, LidarPointCloud = data_classes.RadarPointCloud, data_classes.LidarPointCloud
 
 

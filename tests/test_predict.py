@@ -17,7 +17,7 @@ import zarr
 
 from labelgen.build import BuildConfig, build_dataset
 from labelgen.common.errors import ConfigError, StoreError
-from labelgen.grid import FREE, OCCUPIED, RADAR_CHANNELS, UNOBSERVED, GridSpec
+from labelgen.grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
 from labelgen.raytrace import raytrace
 from labelgen.store import open_store
 from occnet.mapping import MapParams, Mapper, build_maps, map_grid, map_iou

@@ -18,11 +18,9 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
-from fake_store import make_fake_store  # noqa: E402
-from test_cli_robustness import NET, SMALL, occ, user_error  # noqa: E402
+from test_cli_robustness import NET, SMALL, occ, user_error
 
 REPO = Path(__file__).resolve().parent.parent
 HOLD = ("import sys, time\nfrom labelgen.common.locks import output_lock\n"

@@ -23,15 +23,14 @@ import torch
 import zarr
 from rich.console import Console
 
-from fake_store import make_fake_store  # noqa: E402
 
-from labelgen.build import BuildConfig, build_dataset  # noqa: E402
-from labelgen.common.errors import ConfigError, DataError  # noqa: E402
-from labelgen.synth import write_synth  # noqa: E402
-from occnet.data import FrameStream, make_loader  # noqa: E402
-from occnet.train import train  # noqa: E402
+from labelgen.build import BuildConfig, build_dataset
+from labelgen.common.errors import ConfigError, DataError
+from labelgen.synth import write_synth
+from occnet.data import FrameStream, make_loader
+from occnet.train import train
 
-import distributed  # noqa: E402
+import distributed
 
 ROOT = Path(__file__).resolve().parents[1]
 VERSION = "v1.0-synth"

@@ -15,7 +15,7 @@ from labelgen.nuscenes_io import DataError, NuScenesIndex, read_lidar, read_rada
 from labelgen.synth import (K_HEDGE, K_WALL, RADAR_MAX_POINTS, box_row, build_world, compare_stats,
                             is_stationary_scene, simulate_lidar, simulate_radar, synth_stats, write_synth)
 
-from realdata import REAL, devkit_chain  # noqa: E402
+from realdata import REAL, devkit_chain
 VERSION = "v1.0-synth"
 
 
@@ -73,7 +73,7 @@ def test_devkit_and_index_agree(synth):
 def test_rates_and_files(synth):
     idx = NuScenesIndex(synth, VERSION)
     sc = idx.scene(idx.scene_names[0])
-    t = lambda ch: np.array([s.timestamp for s in sc.sweeps[ch]]) * 1e-6  # noqa: E731
+    t = lambda ch: np.array([s.timestamp for s in sc.sweeps[ch]]) * 1e-6
     assert 1 / np.median(np.diff(t("LIDAR_TOP"))) == pytest.approx(20.0, rel=0.02)
     keys = np.array([s.timestamp for s in sc.sweeps["LIDAR_TOP"] if s.is_key_frame]) * 1e-6
     assert 1 / np.median(np.diff(keys)) == pytest.approx(2.0, rel=0.02)

@@ -1,6 +1,5 @@
 import io
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,14 +7,14 @@ import torch
 import zarr
 from rich.console import Console
 
-from fake_store import make_fake_store  # noqa: E402
+from fake_store import make_fake_store
 
-from labelgen.common.errors import ConfigError  # noqa: E402
-from labelgen.nuscenes_io import DataError  # noqa: E402
-from occnet import train as train_mod  # noqa: E402
-from occnet.data import FrameStream, class_counts, make_loader, split_indices  # noqa: E402
-from occnet.model import PRESETS, UNet, coord_channels, load_model, predict  # noqa: E402
-from occnet.train import class_weights, train  # noqa: E402
+from labelgen.common.errors import ConfigError
+from labelgen.nuscenes_io import DataError
+from occnet import train as train_mod
+from occnet.data import FrameStream, class_counts, make_loader, split_indices
+from occnet.model import PRESETS, UNet, coord_channels, load_model, predict
+from occnet.train import class_weights, train
 
 TINY = dict(width=4, depth=2, batch_size=8)
 

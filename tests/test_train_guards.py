@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import torch
 
-from fake_store import make_fake_store  # noqa: E402
-from test_cli_robustness import NET, SMALL, env, occ, user_error  # noqa: E402,F401
+from fake_store import make_fake_store
+from test_cli_robustness import NET, SMALL, occ, user_error
 
-import occnet.train as train_mod  # noqa: E402
-from labelgen.common.errors import StoreError  # noqa: E402
-from occnet.checkpoint import load_checkpoint  # noqa: E402
+import occnet.train as train_mod
+from labelgen.common.errors import StoreError
+from occnet.checkpoint import load_checkpoint
 
 ARGS = ["--epochs", "2", *NET]  # 24 train frames, batch 2: 12 steps an epoch
 
