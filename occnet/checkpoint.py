@@ -17,7 +17,10 @@ from __future__ import annotations
 import hashlib
 import pickle
 import re
+import signal
+import threading
 import warnings
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -63,10 +66,30 @@ def state_digest(state: dict) -> str:
     return h.hexdigest()
 
 
+@contextmanager
+def sigint_deferred():
+    """SIGINT held back until the block ends: torch's zip writer turns an interrupt mid-write into a
+    RuntimeError (a traceback instead of Ctrl-C's one line), so the interrupt lands once the file is whole.
+    A Python handler, not a signal mask: any thread may receive the signal, the handler runs in the main one."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught = []
+    before = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, before)
+    if caught and callable(before):
+        before(signal.SIGINT, None)  # signal.default_int_handler raises KeyboardInterrupt
+    elif caught and before == signal.SIG_DFL:
+        raise KeyboardInterrupt
+
+
 def save_checkpoint(ck: dict, path) -> Path:
     """torch.save `ck` plus the digest of ck['model'] to a temporary file, then rename onto path."""
     path = Path(path)
-    with atomic_file(path) as f:
+    with sigint_deferred(), atomic_file(path) as f:
         torch.save({**ck, "digest": state_digest(ck["model"])}, f)
     return path
 

@@ -164,3 +164,23 @@ def test_store_deleted_during_training_stops_in_one_line(tmp_path, monkeypatch, 
     line = one_line(cli_train("--store", store, "--out", tmp_path / "run", *ARGS, "--loader-workers", workers), store,
                     "cannot be read any more")
     assert "during the run" in line
+
+
+def test_ctrl_c_during_a_checkpoint_write_lands_after_it(tmp_path, monkeypatch):
+    """SIGINT half-way through torch.save: the file is still written whole, then KeyboardInterrupt
+    arrives (torch's zip writer would otherwise turn it into a RuntimeError traceback)."""
+    import os
+    import signal
+
+    from occnet import checkpoint as C
+    real_save = C.torch.save
+
+    def save_interrupted(obj, f):
+        os.kill(os.getpid(), signal.SIGINT)  # pending while the write runs
+        real_save(obj, f)
+
+    monkeypatch.setattr(C.torch, "save", save_interrupted)
+    ck = {"model": {"w": torch.arange(4.0)}, "config": {"frames": 1}}
+    with pytest.raises(KeyboardInterrupt):
+        C.save_checkpoint(ck, tmp_path / "last.pt")
+    assert torch.equal(load_checkpoint(tmp_path / "last.pt")["model"]["w"], torch.arange(4.0))
