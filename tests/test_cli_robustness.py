@@ -262,6 +262,7 @@ def test_corrupt_chunk_while_training(env, fake, tmp_path):
     assert not (run / "last.pt").exists() and not (run / "best.pt").exists() and not leftovers(run)
 
 
+@pytest.mark.slow
 def test_corrupt_checkpoint(env, fake, tmp_path):
     bad = tmp_path / "best.pt"
     bad.write_bytes(np.random.default_rng(1).bytes(4096))
@@ -340,6 +341,7 @@ def _has_files(folder: Path) -> bool:
         return False
 
 
+@pytest.mark.slow
 def test_sigkill_synth(env, tmp_path):
     out = tmp_path / "root"
     cmd = ["synth", "--out", out, "--scenes", 3, "--duration", 2.0]
@@ -355,6 +357,7 @@ def test_sigkill_synth(env, tmp_path):
     assert len(scenes) == 3
 
 
+@pytest.mark.slow
 def test_sigkill_build_dataset(env, synth_root, tmp_path):
     out = tmp_path / "s.zarr"
     staging = tmp_path / "s.zarr.partial" / "scenes"
@@ -372,6 +375,7 @@ def test_sigkill_build_dataset(env, synth_root, tmp_path):
     user_error(occ(env, *cmd), out, "--overwrite")  # a finished store is not rebuilt silently
 
 
+@pytest.mark.slow
 def test_sigint_eval(env, tmp_path):
     # default grid: the Gaussian ISM's grid search takes long enough to be interrupted in
     store = make_fake_store(tmp_path / "fake.zarr", n_frames=40, frames=(20,))

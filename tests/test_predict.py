@@ -126,6 +126,7 @@ def test_predict_resumes_after_an_interrupt(world, tmp_path):
         predict(world["root"], VERSION, out, checkpoint=world["ck"])
 
 
+@pytest.mark.slow
 def test_predict_resumes_after_kill_9(world, tmp_path):
     import os
     import signal
@@ -156,6 +157,7 @@ def test_predict_resumes_after_kill_9(world, tmp_path):
         assert np.array_equal(a[name][:], b[name][:]), name
 
 
+@pytest.mark.slow
 def test_onnx_export_parity_and_predict_without_torch(world, tmp_path):
     from occnet.export import export_onnx
     model = tmp_path / "model.onnx"
@@ -211,6 +213,7 @@ def test_render_writes_a_video(world, tmp_path):
 
 # ---------------------------------------------------------------- bad input: one line, exit 2, nothing written
 
+@pytest.mark.slow
 def test_bad_inputs(world, tmp_path):
     bad_ck = tmp_path / "bad.pt"
     bad_ck.write_bytes(b"not a checkpoint")
@@ -465,6 +468,7 @@ def test_reference_map_of_an_analytic_scene():
         assert (cls[region] == want).mean() >= 0.95, (name, (cls[region] == want).mean())
 
 
+@pytest.mark.slow
 def test_onnx_int8_export_reports_test_miou_and_predicts(world, tmp_path):
     from occnet.export import export_onnx
     from occnet.predict import OnnxBackend
@@ -561,6 +565,7 @@ def test_window_mismatch_refused_in_one_line(world, tmp_path):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_calibrate_split_reports_only_and_refuses_an_existing_out(world, tmp_path):
     """occ calibrate --store S --split test (was --evaluate-on S): ECE of the checkpoint's temperature,
     nothing fit; its --out is replaced only with --overwrite; --split needs --store."""
@@ -584,6 +589,7 @@ def test_calibrate_split_reports_only_and_refuses_an_existing_out(world, tmp_pat
     assert "--store STORE --split SPLIT" in error_line(occ("calibrate", "--checkpoint", ck, "--evaluate-on", store))
 
 
+@pytest.mark.slow
 def test_calibrate_checkpoint_onnx_and_mismatch(world, tmp_path):
     import torch
     from occnet.calibration import calibrate

@@ -86,6 +86,7 @@ def test_second_writer_into_the_same_output_exits_2(env, fake, tmp_path, cmd):
         stop(h)
 
 
+@pytest.mark.slow
 def test_two_real_synths_at_once(env, tmp_path):
     from labelgen.common.locks import lock_path
     out = tmp_path / "synth"
@@ -107,6 +108,7 @@ def test_two_real_synths_at_once(env, tmp_path):
     assert not lock_path(out).exists()  # released
 
 
+@pytest.mark.slow
 def test_lock_of_a_killed_process_is_taken_over(env, tmp_path):
     from labelgen.common.locks import lock_path, output_lock
     out = tmp_path / "synth"
@@ -230,6 +232,7 @@ def _pages(folder: Path) -> int:
 
 
 @pytest.mark.parametrize("when", ["staging", "store"])
+@pytest.mark.slow
 def test_disk_full_build_fails_cleanly_and_resumes(env, tiny_root, tmp_path, when):
     """when: the disk fills while a scene is staged, or while the store is written from the staging."""
     from labelgen.build import BuildConfig, _stage_scene

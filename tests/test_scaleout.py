@@ -101,6 +101,7 @@ class SlowScenes(distributed.WorkerPlugin):
         B.process_scene, B._slowed = slow, True
 
 
+@pytest.mark.slow
 def test_dask_worker_killed_mid_scene_build_completes(dataroot, reference, tmp_path):
     """Join a cluster by its tcp:// address; SIGKILL a worker process in the middle of a scene."""
     out = tmp_path / "killed.zarr"
@@ -206,6 +207,7 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.slow
 def test_ddp_two_processes_match_single_process(fake, tmp_path):
     one = train(fake, out=tmp_path / "one", console=quiet(), **TRAIN)
     flag = {"frames": "k"}  # train()'s parameter -> its CLI flag, where they differ

@@ -183,6 +183,7 @@ def test_a_few_steps_lower_the_loss(store):
     assert losses[-1] < 0.8 * losses[0]  # 0.66 x here on 1 and 2 threads (0.66-0.69 x over seeds 0-2 on 1 thread)
 
 
+@pytest.mark.slow
 def test_overfits_repeated_frames(repeat_store, tmp_path):
     # depth 4: the free/unobserved call needs context far along range (depth 3 learns it slowly)
     r = train(repeat_store, 20, tmp_path / "run", epochs=10, width=4, depth=4, batch_size=4, console=quiet())

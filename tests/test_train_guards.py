@@ -104,6 +104,7 @@ def trained(fake, tmp_path_factory) -> Path:
 
 
 @pytest.mark.parametrize("how", ["cut", "garbage", "flipped-weight"])
+@pytest.mark.slow
 def test_damaged_checkpoint_refused(env, fake, trained, tmp_path, how):
     run = tmp_path / "run"
     shutil.copytree(trained, run)
