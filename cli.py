@@ -19,8 +19,6 @@ from rich.markup import escape
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 from rich.table import Table
 
-from labelgen.common.locks import output_lock
-
 # The flag vocabulary: every flag of every command, each with one meaning wherever it appears
 # (tests/test_vocabulary.py walks each command's --help against it). A new flag is added here first.
 VOCABULARY: dict[str, str] = {
@@ -306,7 +304,7 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
             if not prog.live.is_started:
                 prog.start()
             prog.update(task, completed=done, info="")
-        with output_lock(out, "the dataroot"), _bar(prog):
+        with _bar(prog):
             S.write_synth(out, scenes=scenes, seed=seed, version=version, duration=duration, overwrite=overwrite,
                           progress=progress, workers=workers)
         console.print(f"wrote {out} ({scenes} scenes, version {version}) in {time.time() - t0:.1f} s")
@@ -496,9 +494,7 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
         kw["coords"] = coords
     from occnet.config import run_dir
     out = out or run_dir(k)
-    # under torchrun only rank 0 writes the run folder, so only it holds the lock
-    with output_lock(out, "the run folder") if os.environ.get("RANK", "0") == "0" else contextlib.nullcontext():
-        summary = run(store, frames=k, out=out, **kw)
+    summary = run(store, frames=k, out=out, **kw)
     if not ddp or os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
         out_console.print(json.dumps(summary, indent=1, default=str))
     if summary.get("interrupted"):  # train() said where it stopped; a script must not go on as if it finished

@@ -17,8 +17,10 @@ mean of the ranks' Lovasz losses, not the Lovasz loss of the global batch.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import math
+import os
 import random
 import time
 from dataclasses import dataclass
@@ -34,6 +36,7 @@ from labelgen.common.atomic import remove_stale_temporaries, write_text
 from labelgen.common.errors import ConfigError, DataError, OccError, StoreError
 from labelgen.grid import IGNORE, N_CLASSES, GridSpec
 from labelgen.common.hashing import sha256_file
+from labelgen.common.locks import output_lock
 from occnet import distributed as D
 from occnet import metrics
 from occnet.augment import augment_config
@@ -230,6 +233,16 @@ def train(store: Path, frames: int = 20, out: Path = Path("runs/k20"), epochs: i
     on a 2-core CPU two runs of one thread each side by side beat one run of two threads
     (bench/train_layout.py), and channels_last speeds up the small net's convolutions.
     """
+    args = dict(locals())
+    # under torchrun only rank 0 writes the run folder, so only it holds the lock
+    with output_lock(Path(out), "the run folder") if os.environ.get("RANK", "0") == "0" else contextlib.nullcontext():
+        return _train_locked(**args)
+
+
+def _train_locked(store, frames, out, epochs, batch_size, lr, loss, width, depth, preset, device, seed, workers, resume,
+                  cache, overwrite, console, ddp, coords, schedule, threads, channels_last, init, aug_dropout, aug_clutter,
+                  aug_rotate, aug_shift) -> dict:
+    """train() under its run folder's lock."""
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise ConfigError(f"threads {threads!r}: expected an integer >= 1", param="threads", value=threads)
     threads_before = torch.get_num_threads()

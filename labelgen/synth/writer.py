@@ -23,6 +23,7 @@ import numpy as np
 
 from ..common.atomic import atomic_dir, remove_stale_temporaries
 from ..common.errors import ConfigError, DataError
+from ..common.locks import output_lock
 from ..geometry import make_transform, quat_z, yaw_of_rot
 from ..grid import RADAR_CHANNELS
 from .lidar import LIDAR_AZ_STEPS, LIDAR_HZ, simulate_lidar
@@ -361,7 +362,11 @@ def write_synth(out: Path, scenes: int = 24, seed: int = 0, version: str = "v1.0
     """
     out = Path(out)
     _check_args(out, scenes, seed, version, duration, workers, overwrite)
-    scenes, seed, duration = int(scenes), int(seed), float(duration)
+    with output_lock(out, "the dataroot"):  # one synth at a time into `out`
+        return _write_synth(out, int(scenes), int(seed), version, float(duration), progress, workers)
+
+
+def _write_synth(out: Path, scenes: int, seed: int, version: str, duration: float, progress, workers: int) -> Path:
     remove_stale_temporaries(out)  # what killed earlier runs into `out` left (their pids are gone)
     with atomic_dir(out) as tmp:
         if progress is not None:
