@@ -23,9 +23,7 @@ def synth_scene(tmp_path_factory):
     return index.scene(index.scene_names[0])
 
 
-def real_scene():
-    if not (REAL / "v1.0-mini").is_dir():
-        pytest.skip(f"{REAL}: the real scene is not here")
+def real_scene():  # conftest marks its callers `real` and skips them where the scene is missing
     index = NuScenesIndex(REAL, "v1.0-mini")
     return index.scene(index.scene_names[0])
 

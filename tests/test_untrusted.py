@@ -20,6 +20,7 @@ import zarr
 
 from labelgen.common.errors import DataError, OccError, StoreError
 from labelgen.names import MAX_NAME, check_name, check_relative, inside
+from test_fuzz_inputs import clone
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -92,20 +93,15 @@ def world(tmp_path_factory):
     from labelgen.build import BuildConfig, build_dataset
     from labelgen.store import open_store
     from labelgen.synth import write_synth
-    from occnet.checkpoint import save_checkpoint
-    from occnet.model import UNet
     from occnet.predict import predict
+    from test_predict import save_checkpoint
     d = tmp_path_factory.mktemp("untrusted")
     root = write_synth(d / "root", scenes=1, duration=1.0, seed=1)
     store = d / "store.zarr"
     build_dataset(root, VERSION, store, BuildConfig(frames=(K,), stride=2, split="test"))
     with torch.random.fork_rng():  # a module fixture runs outside conftest's per-test RNG restore
-        torch.manual_seed(0)
-        net = UNet(1, 3, width=2, depth=1)
+        ck = save_checkpoint(d / "net.pt", store, frames=K)
     a = open_store(store).attrs.asdict()
-    cfg = {"frames": K, "grid": a["grid"], "model": net.hparams(), "in_channels": 1, "store": str(store),
-           "store_identity": {"scenes": a["scenes"], "frames": a["frames"], "grid": a["grid"], "build": a["build"]}}
-    ck = save_checkpoint({"model": net.state_dict(), "config": cfg}, d / "net.pt")
     pred = d / "pred.zarr"
     predict(root, VERSION, pred, checkpoint=ck, stride=4)
     return {"dir": d, "root": root, "store": store, "ck": ck, "pred": pred, "scene": a["scenes"][0]}
@@ -304,15 +300,6 @@ def _edit(root: Path, table: str, key: str, value, pick=lambda recs: 0) -> Path:
     return p
 
 
-def _clone(src: Path, dst: Path) -> Path:
-    for d, _, files in os.walk(src):
-        rel = Path(d).relative_to(src)
-        (dst / rel).mkdir(parents=True, exist_ok=True)
-        for f in files:
-            os.link(Path(d) / f, dst / rel / f)
-    return dst
-
-
 def _radar_sensor(recs):
     return next(i for i, r in enumerate(recs) if r["channel"].startswith("RADAR"))
 
@@ -329,7 +316,7 @@ NAME_EDITS = {"scene-name": ("scene", "name", "../../escaped", None),
 def test_dataroot_names_that_escape_are_refused(world, tmp_path, cmd, edit):
     table, key, value, pick = NAME_EDITS[edit]
     work = tmp_path / "w"
-    root = _clone(world["root"], work / "root")
+    root = clone(world["root"], work / "root")
     named = _edit(root, table, key, value, pick or (lambda recs: 0))
     before = files_under(tmp_path)
     out = work / "o" / "a" / ("l.png" if cmd == "show-labels" else "b")
