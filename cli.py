@@ -305,6 +305,8 @@ def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic
     from labelgen.common.errors import ConfigError
     if stats and real is None:  # checked before the simulation, not after it
         raise ConfigError("--stats: pass --real DATAROOT, the real dataroot to compare with")
+    if stats and not Path(real).is_dir():
+        raise ConfigError(f"--real {real}: no such folder (expected a nuScenes-format dataroot to compare with)")
     t0 = time.time()
     prog = _progress()
     task = prog.add_task("synth scenes", total=scenes, info="")
@@ -485,9 +487,9 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
           aug_clutter: float = typer.Option(0.0, help="Transfer augmentation: add this many spurious clusters per frame on "
                                             "average (Poisson), at random cells inside the field of view (label not ignore). 0: off."),
           aug_rotate: float = typer.Option(0.0, help="Transfer augmentation: rotate input and label about the radar by a "
-                                           "uniform angle in [-DEG, DEG] degrees (pose / calibration error). 0: off."),
+                                           "uniform angle in [-DEG, DEG] degrees, both alike (street layouts at other headings). 0: off."),
           aug_shift: float = typer.Option(0.0, help="Transfer augmentation: shift input and label by uniform [-M, M] metres "
-                                          "in x and y (pose / calibration error). 0: off."),
+                                          "in x and y, both alike (street layouts at other offsets). 0: off."),
           teacher: Optional[Path] = typer.Option(None, help="Knowledge distillation: a calibrated checkpoint (occ calibrate) "
                                                  "of this grid and --frames whose probabilities are soft targets beside the labels."),
           distill_temperature: float = typer.Option(1.0, help="With --teacher: the temperature T of teacher and student "
@@ -518,9 +520,10 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
 @user_errors(interrupted="interrupted; results finished before are kept, none was half-written; "
                          "rerun (with --overwrite to redo the finished ones)")
 def eval_(store: Path = typer.Option(DEFAULT_STORE, help="The dataset store whose test split is scored."),
-          frames: str = typer.Option("20", help="K, the radar sweeps aggregated per input: one, or a list such as "
+          frames: Optional[str] = typer.Option(None, help="K, the radar sweeps aggregated per input: one, or a list such as "
                                      "1,5,10,20 (each named model at each K; with no model named, the frames-vs-mIoU "
-                                     "curve: ray trace and the nets of --runs at each K, the best ISM as a line)."),
+                                     "curve: ray trace and the nets of --runs at each K, the best ISM as a line). "
+                                     "Default: the K of --checkpoint, else 20."),
           baseline: Optional[str] = typer.Option(None, help="Classic baselines, comma-separated: delta, gaussian, "
                                                  "raytrace, or all."),
           models: Optional[str] = typer.Option(None, help="Comma-separated delta, gaussian, raytrace, net, or all "
@@ -537,7 +540,7 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE, help="The dataset store whos
     occ eval --baseline delta (Delta ISM, K = 20); --checkpoint runs/k20/best.pt (the net);
     --frames 1,5,10,20 (the frames curve); --models all (every baseline and the net)."""
     from labelgen.store import open_store
-    frames = _parse_ints("--frames", frames)
+    frames = _parse_ints("--frames", frames) if frames is not None else None
     open_store(store)  # a missing or damaged store: one line now, before torch is even imported
     from occnet.eval import evaluate
     names = evaluate.model_names(baseline=baseline, models=models, checkpoint=checkpoint)
@@ -684,7 +687,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
 @user_errors(interrupted="interrupted; --out was not written")
 def render(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction store written by `occ predict`."),
            scene: Optional[str] = typer.Option(None, help="Scene name (default: the first)."),
-           out: Path = typer.Option(Path("results/drive.mp4"), help="Video to write (.mp4; a .gif where no encoder is present)."),
+           out: Path = typer.Option(Path("results/drive.mp4"), help="Video to write: .mp4 (H.264, imageio-ffmpeg) or .gif."),
            every: int = typer.Option(1, help="Render every N-th RADAR_FRONT frame."),
            max_frames: Optional[int] = typer.Option(None, help="At most this many video frames."),
            overwrite: bool = typer.Option(False, help="Replace --out.")):

@@ -105,6 +105,11 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
             raise ConfigError("split_by official: the devkit's official split lists are not available", param="split_by")
         train_pool = [n for n in names if n in official["train"]]
         test = [n for n in names if n in official["val"]]
+        neither = [n for n in names if n not in official["train"] and n not in official["val"]]
+        if neither and train_pool and test:
+            raise ConfigError(f"split_by official: {len(neither)} scene(s) in neither official list ("
+                              f"{', '.join(neither[:5])}{', ...' if len(neither) > 5 else ''}); leave them out with "
+                              "--scenes, or use --split-by random", param="split_by")
         if not train_pool or not test:
             raise ConfigError("split_by official: none of the dataroot's scenes are in the official "
                               "train and val lists; use --split-by random", param="split_by")
@@ -170,6 +175,8 @@ def _build(dataroot, version, out: Path, cfg: BuildConfig, scenes, workers, over
         raise DataError(f"{out}: store already exists; pass --overwrite to rebuild it", param="overwrite")
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
+    if cfg.split_by == "official":  # refused now, not after every scene is processed
+        assign_split(names, cfg, official_splits())
     manifest = {"config": cfg.to_dict(), "scenes": names, "dataroot": str(Path(dataroot).resolve()),
                 "version": version, "package_version": __version__}
     st = Staging(out, manifest, "build.json")

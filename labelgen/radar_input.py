@@ -12,11 +12,12 @@ Two implementations of one window, byte-equal (tests/test_radar_input.py):
   per radar a ring buffer of its last sweeps, each filtered once (float64 points and its pose cached); a window is one
   composed 4x4 per buffered sweep applied to its cached points, then one numba pass for all K.
   The points are not stored in the global frame: float32(inv(T_t) @ T_s @ p) through a global
-  intermediate rounds differently from today's composed matrix, so the same float64 4x4 product
-  inv(sensor_to_global_t) @ sensor_to_global_s is formed per (target, sweep) pair, as today.
+  intermediate would round differently from the composed matrix, so the float64 4x4 product
+  inv(sensor_to_global_t) @ sensor_to_global_s is formed per (target, sweep) pair.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING
 
@@ -52,6 +53,10 @@ class RadarParams:
         if self.dynamic_filter not in DYNAMIC_FILTERS:
             raise ConfigError(f"dynamic_filter {self.dynamic_filter!r}: expected one of {', '.join(DYNAMIC_FILTERS)}",
                               param="dynamic_filter", value=self.dynamic_filter)
+        if isinstance(self.max_speed, bool) or not isinstance(self.max_speed, (int, float)) or \
+                not math.isfinite(self.max_speed) or self.max_speed < 0:
+            raise ConfigError(f"max_speed {self.max_speed!r}: expected a speed >= 0 in m/s", param="max_speed",
+                              value=self.max_speed)
 
     def to_dict(self) -> dict:
         d = asdict(self)

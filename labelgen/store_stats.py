@@ -10,20 +10,21 @@ from __future__ import annotations
 
 import numpy as np
 
-from .grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec
+from .grid import FREE, IGNORE, OCCUPIED, UNOBSERVED, GridSpec, range_bands
 from .store import read_array
 
-BAND_EDGES_M = (0.0, 30.0, 60.0)  # band starts (m); the last band ends at the grid's far edge
 CLASSES = (("free", FREE), ("occupied", OCCUPIED), ("unobserved", UNOBSERVED), ("ignore", IGNORE))
 COVERED = ("free", "occupied", "unobserved")  # the classes the coverage check is about
 
 
 def bands(grid: GridSpec) -> list[tuple[str, np.ndarray]]:
-    """(name, boolean row mask) per range band, rows chosen by cell-centre x (m)."""
-    x = grid.cell_centers()[0][:, 0]
-    edges = [e for e in BAND_EDGES_M if e < grid.x_max] + [grid.x_max]
-    return [(f"{lo:g}-{hi:g}", (x >= lo) & ((x < hi) | (hi == grid.x_max)))
-            for lo, hi in zip(edges[:-1], edges[1:])]
+    """(name, boolean row mask) per range band (labelgen.grid.range_bands)."""
+    out = []
+    for name, a, b in range_bands(grid):
+        rows = np.zeros(grid.rows, bool)
+        rows[a:b] = True
+        out.append((name, rows))
+    return out
 
 
 def band_fractions(labels: np.ndarray, grid: GridSpec) -> dict[str, dict[str, float]]:

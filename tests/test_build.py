@@ -271,6 +271,8 @@ def test_assign_split_test_and_official():
     assert s["test"] == ["d"] and len(s["val"]) == 1 and sorted(s["train"] + s["val"]) == ["a", "b", "c"]
     with pytest.raises(ConfigError, match="^split_by official"):
         assign_split(names, BuildConfig(split_by="official"), {"train": {"x"}, "val": {"y"}})
+    with pytest.raises(ConfigError, match="^split_by official: 1 scene.s. in neither official list .c."):
+        assign_split(names, BuildConfig(split_by="official"), {"train": {"a", "b"}, "val": {"d"}})
 
 
 # ---------------------------------------------------------------- a 3-scene dataroot

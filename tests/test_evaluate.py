@@ -266,6 +266,12 @@ def test_run_evaluates_models_in_order_with_the_net_from_runs(store, tmp_path):
     assert [r["name"] for r in done] == ["raytrace_k20", "net_k20"]
     assert done[1]["checkpoint"]["path"] == str((runs / "k20" / "best.pt").resolve())
     assert sorted(p.name for p in (tmp_path / "res").glob("*.json")) == ["net_k20.json", "raytrace_k20.json"]
+    # a checkpoint brings its K; another --frames is refused rather than ignored
+    ck = runs / "k20" / "best.pt"
+    assert [r["name"] for r in evaluate.run(store, ["net"], checkpoint=ck, out=tmp_path / "r2", device="cpu")] == ["net_k20"]
+    from labelgen.common.errors import ConfigError
+    with pytest.raises(ConfigError, match="trained with K=20, not --frames 1"):
+        evaluate.run(store, ["net"], frames=[1], checkpoint=ck, out=tmp_path / "r3")
 
 
 def test_model_names_take_the_baseline_and_models_flags():

@@ -203,6 +203,14 @@ def test_render_writes_a_video(world, tmp_path):
     import imageio.v2 as iio
     rd = iio.get_reader(r["path"])
     assert r["format"] == "mp4" and rd.count_frames() == 4 and rd.get_data(0).shape[0] % 16 == 0
+    # the suffix picks the format; a .gif beside an .mp4 leaves the .mp4 as it was
+    before = (tmp_path / "drive.mp4").read_bytes()
+    r = render_scene(world["pred"], None, tmp_path / "drive.gif", max_frames=2)
+    assert r == {**r, "path": str(tmp_path / "drive.gif"), "format": "gif", "frames": 2}
+    assert iio.get_reader(r["path"]).get_length() == 2 and (tmp_path / "drive.mp4").read_bytes() == before
+    for bad, name in (("drive.avi", "^out "), ("x.gif", "^max_frames 0")):
+        with pytest.raises(ConfigError, match=name):
+            render_scene(world["pred"], None, tmp_path / bad, max_frames=0 if bad == "x.gif" else 1)
 
 
 # ---------------------------------------------------------------- bad input: one line, exit 2, nothing written

@@ -264,6 +264,17 @@ def test_bad_inputs(store, tmp_path):
         run_training(store, 20, tmp_path / "o", epochs=2, resume=True, console=quiet(), width=8, depth=2)
     with pytest.raises(DataError, match="frames"):
         run_training(store, 1, tmp_path / "o", epochs=2, resume=True, **q)
+    # another objective or stream than the epochs before is another run, not this one resumed
+    for kw, flag in (({"loss": "ce"}, "--loss"), ({"seed": 7}, "--seed"), ({"lr": 0.01}, "--lr")):
+        with pytest.raises(DataError, match=f"checkpoint {next(iter(kw))} .* same {flag}"):
+            run_training(store, 20, tmp_path / "o", epochs=2, resume=True, **kw, **q)
+    # a bad option is refused before --overwrite removes the run it would replace
+    kept = {f: (tmp_path / "o" / f).read_bytes() for f in ("best.pt", "last.pt", "metrics.jsonl")}
+    for kw, name in (({"epochs": 0}, "epochs"), ({"batch_size": 0}, "batch_size"), ({"lr": -1.0}, "lr"),
+                     ({"width": 0}, "width"), ({"loader_workers": -1}, "loader_workers"), ({"device": "gpu"}, "device")):
+        with pytest.raises(ConfigError, match=f"^{name} "):
+            run_training(store, 20, tmp_path / "o", overwrite=True, **{**q, **kw})
+    assert kept == {f: (tmp_path / "o" / f).read_bytes() for f in kept}
     assert run_training(store, 20, tmp_path / "o", epochs=1, overwrite=True, **q)["epochs_done"] == 1
 
 

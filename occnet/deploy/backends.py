@@ -74,6 +74,8 @@ class TorchBackend(Backend):
     def __init__(self, checkpoint, device: str = "auto", threads: int | None = None, calibration=None):
         import torch  # only here: the onnx path must not import torch
         from occnet.learn.model import load_model
+        from occnet.learn.objective import resolve_device
+        device = resolve_device(device)  # a bad --device in one line, before anything is read
         path = Path(checkpoint)
         if not path.is_file():
             raise StoreError(f"{path}: checkpoint not found (train one with occ train)")
@@ -97,8 +99,7 @@ class TorchBackend(Backend):
         # softmax(logits / T): occ calibrate's temperature (1: an uncalibrated net)
         self.temperature = float((cfg.get("calibration") or {}).get("temperature", 1.0))
         self.torch = torch
-        self.device = torch.device("cuda" if device == "auto" and torch.cuda.is_available() else
-                                   ("cpu" if device == "auto" else device))
+        self.device = device
         self.model = model.to(self.device).eval()
         self.net_cfg = cfg
         self.frames = int(cfg["frames"])

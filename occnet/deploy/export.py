@@ -49,11 +49,10 @@ def verification_inputs(store, frames: int, grid: GridSpec, split: str = "test",
     if frames not in a.get("frames", []):
         raise ConfigError(f"store {store}: no inputs/k{frames} for the checkpoint's K={frames} "
                           f"(the store has K in {a.get('frames')})", param="store", value=str(store))
-    from labelgen.store import SPLITS
-    sp = g["frames/split"][:]
-    idx = np.flatnonzero(sp == SPLITS.index(split))
+    from occnet.learn.data import split_indices
+    idx = split_indices(g, split)
     if idx.size == 0 and fallback:
-        idx = np.arange(len(sp))
+        idx = np.arange(g["frames/split"].shape[0])
     idx = idx[:max_frames]
     from occnet.learn.data import read_frames
     x = read_frames(g, f"inputs/k{frames}", idx)
@@ -161,6 +160,9 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
     if quantize not in QUANTIZE:
         raise ConfigError(f"quantize {quantize!r}: expected one of {', '.join(QUANTIZE)}", param="quantize",
                           value=quantize)
+    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
+        raise ConfigError(f"max_frames {max_frames!r}: expected an integer >= 1 (the frames the export is verified on)",
+                          param="max_frames", value=max_frames)
     out = Path(out)
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: already exists; pass --overwrite to replace it")
@@ -195,7 +197,10 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
             qb = OnnxBackend(tmp)
             diff = max(float(np.abs(qb.probs(x[s:s + batch_size]) - tb.probs(x[s:s + batch_size])).max())
                        for s in range(0, len(x), batch_size))
-            xt, lt = verification_inputs(store, tb.frames, tb.grid, max_frames=None, labels=True)
+            xt, lt = verification_inputs(store, tb.frames, tb.grid, max_frames=None, labels=True, fallback=False)
+            if len(xt) == 0:  # the mIoU change is a test-split score, never one of the frames it calibrated on
+                raise ConfigError(f"store {store}: no test frames to score the int8 net on", param="store",
+                                  value=str(store))
             m32, m8 = onnx_miou(ob, xt, lt), onnx_miou(qb, xt, lt)
             extra = {"quantize": "int8", "calibration_frames": int(len(calib)), "miou_float32": m32, "miou_int8": m8,
                      "miou_change": m8 - m32, "miou_frames": int(len(xt))}

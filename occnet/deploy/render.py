@@ -6,8 +6,8 @@
           unobserved light gray; x (range) up, y (left) to the left, as the report's panels);
   right   the global map fused so far from the net's grids (occnet.deploy.mapping), the ego as a red dot.
 
-One video frame per RADAR_FRONT target frame (every `every`-th). MP4 (H.264) through imageio's
-ffmpeg plugin (imageio-ffmpeg ships its own binary); a GIF when no encoder is available.
+One video frame per RADAR_FRONT target frame (every `every`-th). The suffix of `out` picks the format:
+.mp4 (H.264 through imageio's ffmpeg plugin; imageio-ffmpeg ships its own binary) or .gif.
 """
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ from labelgen.common.colors import class_rgb
 from labelgen.store import read_array
 
 RADAR_RGB = ((255, 80, 80), (80, 200, 80), (80, 140, 255), (240, 200, 60), (200, 90, 230))  # one per channel
+VIDEO_FORMATS = {".mp4": "mp4", ".gif": "gif"}  # the suffix of --out picks the container
 
 
 def _fit(img: np.ndarray, h: int) -> np.ndarray:
@@ -52,16 +53,24 @@ def cluster_panel(xy_ego: np.ndarray, radar: np.ndarray, size: int, half_m: floa
 def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None, height: int = 432,
                  half_m: float = 60.0, max_frames: int | None = None, overwrite: bool = False,
                  progress=None) -> dict:
-    """Write the video of `scene` of the prediction store `pred` to `out` (.mp4, or .gif when no encoder)."""
+    """Write the video of `scene` of the prediction store `pred` to `out`: H.264 for a .mp4 (the encoder of
+    imageio-ffmpeg), an animated GIF for a .gif; the suffix says which, and nothing else is written."""
     from labelgen.common.errors import ConfigError, StoreError
     from occnet.deploy.fusion import Mapper, MapParams, map_grid, time_order
     from occnet.deploy.pred_store import open_pred, scene_slices
     from labelgen.geometry import invert_transform
     out = Path(out)
+    if out.suffix.lower() not in VIDEO_FORMATS:
+        raise ConfigError(f"out {out}: expected a .mp4 or .gif file", param="out", value=str(out))
+    if out.suffix.lower() == ".mp4" and not _has_encoder():
+        raise ConfigError(f"out {out}: no H.264 encoder here (pip install imageio-ffmpeg, the [deploy] extra); "
+                          f"or write a .gif", param="out", value=str(out))
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: already exists; pass --overwrite to replace it")
     if every < 1:
         raise ConfigError(f"every {every}: expected a positive number of frames", param="every", value=every)
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
+        raise ConfigError(f"max_frames {max_frames!r}: expected an integer >= 1", param="max_frames", value=max_frames)
     g = open_pred(pred)
     slices = scene_slices(g)
     if scene is None:
@@ -83,7 +92,7 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
     mapper = Mapper(mgrid, grid, MapParams(res=0.4))
     latest: dict[int, int] = {}
     front = [i for i in order if ch[i] == 0][::every]
-    if max_frames:
+    if max_frames is not None:
         front = front[:max_frames]
     stops = set(front)
     if not front:
@@ -129,29 +138,33 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
     return _write_video(images, out, fps) | {"frames": len(images), "scene": scene, "fps": fps}
 
 
+def _has_encoder() -> bool:
+    try:
+        import imageio_ffmpeg  # noqa: F401  (the bundled H.264 encoder)
+        return True
+    except ImportError:
+        return False
+
+
 def _write_video(images: list, out: Path, fps: float) -> dict:
-    """Encode into a temporary folder beside `out` (imageio picks the container by the file's suffix),
+    """Encode into a temporary folder beside `out` in the format of its suffix (render_scene checked it),
     then rename into place: a reader never sees half a video."""
     import shutil
     import imageio.v2 as iio
     tmpdir = temp_path(out)
     tmpdir.mkdir()
-    fmt = "mp4"
+    fmt = VIDEO_FORMATS[out.suffix.lower()]
     try:
-        tmp = tmpdir / out.with_suffix(".mp4").name
-        try:
-            import imageio_ffmpeg  # noqa: F401  (the bundled encoder)
+        tmp = tmpdir / out.name
+        if fmt == "mp4":
             w = iio.get_writer(str(tmp), format="FFMPEG", fps=fps, codec="libx264", quality=7, macro_block_size=16,
                                ffmpeg_log_level="error")
             for im in images:
                 w.append_data(im)
             w.close()
-        except (ImportError, RuntimeError, OSError):  # no encoder here: a GIF needs none
-            fmt = "gif"
-            tmp = tmpdir / out.with_suffix(".gif").name
+        else:
             iio.mimsave(str(tmp), images, format="GIF", duration=1000.0 / fps, loop=0)
-        dest = out if out.suffix == f".{fmt}" else out.with_suffix(f".{fmt}")
-        tmp.replace(dest)
+        tmp.replace(out)
     finally:
         shutil.rmtree(tmpdir, ignore_errors=True)
-    return {"path": str(dest), "format": fmt}
+    return {"path": str(out), "format": fmt}

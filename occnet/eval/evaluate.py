@@ -20,7 +20,7 @@ import numpy as np
 from labelgen.common.atomic import remove_stale_temporaries, write_text
 from labelgen.common.hashing import sha256_file
 from labelgen.common.errors import ConfigError, DataError, OccError
-from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
+from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec, range_bands
 from occnet.eval import baselines
 from occnet.learn import metrics
 from occnet.learn.config import run_dir
@@ -33,22 +33,9 @@ BASELINES = ("delta", "gaussian", "raytrace")
 MODELS = (*BASELINES, "net")  # what `models` names, in eval and map alike
 ISMS = ("delta", "gaussian")
 PANEL_CHANNELS = ("RADAR_FRONT", "RADAR_BACK_LEFT", "RADAR_BACK_RIGHT")  # the paper's 3 radar positions
-RANGE_EDGES = (0.0, 30.0, 60.0)  # band starts, metres; the last band ends at the grid's x_max
 
 
 # ----------------------------------------------------------------------------- scoring
-def range_bands(grid: GridSpec) -> list[tuple[str, int, int]]:
-    """(name, row_start, row_stop) per range band, rows chosen by cell-centre x (m)."""
-    x = grid.cell_centers()[0][:, 0]
-    edges = [e for e in RANGE_EDGES if e < grid.x_max] + [grid.x_max]
-    out = []
-    for lo, hi in zip(edges[:-1], edges[1:]):
-        rows = np.flatnonzero((x >= lo) & ((x < hi) | (hi == grid.x_max)))
-        if rows.size:
-            out.append((f"{lo:g}-{hi:g}", int(rows[0]), int(rows[-1]) + 1))
-    return out
-
-
 def _clean(o):
     """JSON-safe: NaN/inf -> None, numpy -> python."""
     if isinstance(o, dict):
@@ -165,6 +152,15 @@ def check_checkpoint(checkpoint, load: bool = True) -> Path:
         from occnet.learn.checkpoint import load_checkpoint
         load_checkpoint(checkpoint)  # a damaged or hostile file: refused now, before any evaluation
     return checkpoint
+
+
+def checkpoint_frames(checkpoint) -> int:
+    """K, the sweeps per input a checkpoint was trained with (check_checkpoint's errors where it is no checkpoint)."""
+    from occnet.learn.checkpoint import load_checkpoint
+    cfg = load_checkpoint(check_checkpoint(checkpoint, load=False)).get("config")
+    if not isinstance(cfg, dict) or isinstance(cfg.get("frames"), bool) or not isinstance(cfg.get("frames"), int):
+        raise DataError(f"{checkpoint}: checkpoint config lacks 'frames'; not an occnet.learn.train checkpoint")
+    return int(cfg["frames"])
 
 
 def load_ism_params(params_from, name: str, frames: int) -> baselines.ISMParams:
@@ -396,14 +392,16 @@ def model_names(baseline: str | None = None, models: str | None = None, checkpoi
     return [m for m in MODELS if m in names]
 
 
-def run(store, models=(), frames=(20,), checkpoint=None, runs=Path("runs"), out=Path("results"),
+def run(store, models=(), frames=None, checkpoint=None, runs=Path("runs"), out=Path("results"),
         device: str = "auto", ism_params=None, overwrite: bool = False) -> list[dict]:
     """What `occ eval` does. Each of `models` (MODELS names) at each K of `frames`: the baselines,
     and the net from `checkpoint` (one K only) or else runs/k{K}/best.pt. With no model and more
     than one K, the frames sweep (frames_sweep; nets from runs/k{K}/best.pt where they exist).
+    frames None: the checkpoint's K with a checkpoint, else 20; a checkpoint of another K is refused.
     Every argument is checked before any work; returns the result records in that order."""
     models = list(models)
-    frames = sorted({int(k) for k in frames})
+    given = frames is not None
+    frames = sorted({int(k) for k in (frames if given else (20,))})
     bad = [m for m in models if m not in MODELS]
     if bad:
         raise ConfigError(f"models {','.join(models)}: expected {', '.join(MODELS)}", param="models")
@@ -417,6 +415,11 @@ def run(store, models=(), frames=(20,), checkpoint=None, runs=Path("runs"), out=
     if checkpoint is not None and len(frames) > 1:
         raise ConfigError(f"checkpoint {checkpoint}: one net has one K; pass one --frames, or leave --checkpoint out "
                           f"to take runs/k{{K}}/best.pt at each K", param="checkpoint")
+    net_k = checkpoint_frames(checkpoint) if checkpoint is not None else None
+    frames = frames if given or net_k is None else [net_k]
+    if net_k is not None and frames != [net_k]:
+        raise ConfigError(f"checkpoint {checkpoint}: trained with K={net_k}, not --frames {frames[0]}; pass "
+                          f"--frames {net_k} or leave --frames out", param="checkpoint")
     nets = {}
     if "net" in models:
         nets = {k: check_checkpoint(checkpoint if checkpoint is not None else run_checkpoint(runs, k)) for k in frames}

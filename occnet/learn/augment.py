@@ -10,8 +10,9 @@ seeded from (seed, epoch, worker, tag), so turning one on changes no other draw.
   returns the synthetic radar model would have made.
 - clutter: real scans carry spurious clusters (multipath, ground and sidelobe returns) at rates
   that differ from the synthetic model's.
-- pose jitter: the lidar labels and the radar disagree by the ego-pose / calibration error (a
-  few tenths of a degree, tens of cm) and the K-sweep window adds its warp error.
+- pose jitter: a rigid rotation and shift of the whole frame, input and label together: street
+  layouts at headings and offsets the synthetic drives rarely take. It does not model a radar-label
+  disagreement (both move alike), and a shift moves the scene, not the sensor, off the grid origin.
 """
 from __future__ import annotations
 

@@ -111,8 +111,17 @@ def cell_logits(model, g, idx: np.ndarray, frames: int, max_cells: int, seed: in
     return z, y
 
 
+def _check_frames_args(split: str, max_frames: int) -> None:
+    from labelgen.store import SPLITS
+    if split not in SPLITS + ("all",):
+        raise ConfigError(f"split {split!r}: expected one of {', '.join(SPLITS)}, or all", param="split", value=split)
+    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
+        raise ConfigError(f"max_frames {max_frames!r}: expected an integer >= 1", param="max_frames", value=max_frames)
+
+
 def _frames_of(g, split: str, max_frames: int) -> np.ndarray:
     from occnet.learn.data import split_indices
+    _check_frames_args(split, max_frames)
     idx = split_indices(g, split) if split != "all" else np.arange(g["labels"].shape[0])
     if len(idx) > max_frames:  # evenly spread over the split (all its scenes and radars), not the first ones
         idx = idx[np.unique(np.linspace(0, len(idx) - 1, max_frames).round().astype(np.int64))]
@@ -150,6 +159,7 @@ def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_
     from occnet.learn.model import UNet
     if threads:
         torch.set_num_threads(int(threads))
+    _check_frames_args("val", max_frames)
     path = Path(checkpoint)
     ck = load_checkpoint(path, "train one with occ train")
     cfg = ck.get("config") or {}
@@ -175,7 +185,8 @@ def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_
     report = {"checkpoint": str(path), "calibration": rec,
               "ece": {"val": {"split": "val", "frames": int(len(val)), "before": ece(softmax_t(z, 1.0), y),
                               "after": ece(softmax_t(z, t), y)}}}
-    if (g["frames/split"][:] == 2).any():
+    from occnet.learn.data import split_indices
+    if split_indices(g, "test").size:
         report["ece"]["test"] = ece_before_after(model, g, k, t, "test", max_frames, max_cells)
     save_checkpoint({**ck, "calibration": rec}, path)
     cj = path.parent / "config.json"
@@ -198,6 +209,7 @@ def evaluate_calibration(checkpoint, store, out, split: str = "test", max_frames
     from labelgen.common.atomic import refuse_existing, write_json
     from occnet.learn.checkpoint import check_calibration, load_checkpoint, state_digest
     from occnet.learn.model import UNet
+    _check_frames_args(split, max_frames)
     path = Path(checkpoint)
     refuse_existing(Path(out).with_suffix(".json"), overwrite)
     ck = load_checkpoint(path, "train one with occ train")

@@ -32,6 +32,7 @@ from labelgen.store import read_array
 from labelgen.store import store_identity as labelgen_store_identity
 from occnet.learn.augment import AUG_KEYS, RNG_TAGS
 from occnet.learn.augment import apply as apply_augmentations
+from occnet.learn.config import HFLIP_P
 
 
 def open_store(store, frames: int):
@@ -125,6 +126,7 @@ class FrameStream(IterableDataset):
         self.rank, self.world_size = rank, world_size
         g, _, self.grid = open_store(store, frames)
         self.aug = {k: float(v) for k, v in (augment or {}).items() if k in AUG_KEYS and v}
+        self.hflip_p = float((augment or {}).get("hflip_p", HFLIP_P))
         self.store, self.key = str(store), f"inputs/k{frames}"
         self.idx = split_indices(g, split)
         self.chunk = g[self.key].chunks[0]
@@ -187,7 +189,7 @@ class FrameStream(IterableDataset):
             if self.train:
                 perm = rng.permutation(len(x))
                 x, y = x[perm], y[perm]
-                flip = rng.random(len(x)) < 0.5
+                flip = rng.random(len(x)) < self.hflip_p
                 x[flip], y[flip] = x[flip, :, ::-1], y[flip, :, ::-1]  # columns = y; mirror y -> -y
                 if self.aug:
                     x, y = apply_augmentations(x, y, self.aug, self.grid, aug_rngs)

@@ -67,7 +67,8 @@ class UNet(nn.Module):
     first conv. decoder_convs: 3x3 convs per decoder level. separable_from: levels from this one
     down (0 = full resolution) use depthwise-separable convs; depth + 1 (the default) = none."""
 
-    def __init__(self, in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, depth: int = 3,
+    def __init__(self, in_channels: int = 1, n_classes: int = N_CLASSES, width: int = PRESETS["small"]["width"],
+                 depth: int = PRESETS["small"]["depth"],
                  coords: bool = False, skip: str = "concat", decoder_convs: int = 2, separable_from: int | None = None):
         super().__init__()
         if depth < 1 or width < 1:
@@ -114,7 +115,8 @@ class UNet(nn.Module):
                        self.decoder_convs, None if self.separable_from > self.depth else self.separable_from)
 
 
-def hparams(in_channels: int = 1, n_classes: int = N_CLASSES, width: int = 16, depth: int = 3, coords: bool = False,
+def hparams(in_channels: int = 1, n_classes: int = N_CLASSES, width: int = PRESETS["small"]["width"],
+            depth: int = PRESETS["small"]["depth"], coords: bool = False,
             skip: str = "concat", decoder_convs: int = 2, separable_from: int | None = None) -> dict:
     """The UNet kwargs a checkpoint records (UNet(**hparams(...)) rebuilds the net). The options
     after depth are recorded only when not the U-Net's own, so checkpoints from before them load

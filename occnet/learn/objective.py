@@ -50,9 +50,15 @@ def make_scaler(dev: torch.device):
 def resolve_device(device: str) -> torch.device:
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError, ValueError):
+        raise ConfigError(f"device {device!r}: expected auto, cpu, cuda or cuda:N", param="device", value=device) from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
         raise ConfigError(f"device {device}: CUDA is not available here (use cpu or auto)", param="device", value=device)
-    return torch.device(device)
+    if dev.type not in ("cpu", "cuda"):
+        raise ConfigError(f"device {device!r}: expected auto, cpu, cuda or cuda:N", param="device", value=device)
+    return dev
 
 
 def class_weights(counts: np.ndarray) -> list[float]:

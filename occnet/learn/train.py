@@ -50,7 +50,7 @@ class NonFiniteLoss(OccError):
     """The loss became NaN or infinite: the run stops before the step, keeping the last good checkpoint."""
 
 
-RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt")
+RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt", "calibration.json", "reliability.png")
 
 
 def train_step(model, batch, loss, optimizer, scaler, dist_: distributed.Dist | None = None, teacher=None) -> float:
@@ -121,6 +121,12 @@ def _check_same(ck_cfg: dict, cfg: dict, path: Path):
         if ck_cfg.get(key) != cfg[key]:
             raise DataError(f"{path}: checkpoint {key} {ck_cfg.get(key)} differs from this run's {cfg[key]}; "
                             f"use another --out or --overwrite")
+    # the stream and the objective of the epochs before: another value would continue another run
+    for key in ("loss", "batch_size", "lr", "seed", "loader_workers"):
+        if key in ck_cfg and ck_cfg[key] != cfg[key]:
+            flag = "--" + key.replace("_", "-")
+            raise DataError(f"{path}: checkpoint {key} {ck_cfg[key]!r} differs from this run's {cfg[key]!r}; resume "
+                            f"with the same {flag}, or use another --out or --overwrite")
     same = ("sha256", "temperature", "weight")  # another teacher is another objective: not the run it continues
     old_d, new_d = ck_cfg.get("distill") or {}, cfg.get("distill") or {}
     if {k: old_d.get(k) for k in same} != {k: new_d.get(k) for k in same}:

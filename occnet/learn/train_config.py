@@ -51,6 +51,12 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
     """
     if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
         raise ConfigError(f"threads {threads!r}: expected an integer >= 1", param="threads", value=threads)
+    for name, v, lo in (("epochs", epochs, 1), ("batch_size", batch_size, 1), ("width", width, 1),
+                        ("depth", depth, 1), ("loader_workers", loader_workers, 0)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
+            raise ConfigError(f"{name} {v!r}: expected an integer >= {lo}", param=name, value=v)
+    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr <= 0:
+        raise ConfigError(f"lr {lr!r}: expected a number > 0", param="lr", value=lr)
     dev = resolve_device(device)
     store = Path(store)
     aug = {"hflip_p": HFLIP_P, **augment_config(aug_dropout, aug_clutter, aug_rotate, aug_shift)}
