@@ -99,6 +99,8 @@ VOCABULARY: dict[str, str] = {
     "--res": "map cell size, m",
     "--fusion": "probabilistic | classes: how each frame enters the map",
     "--visibility": "gated | none: the net's free evidence only where a ray of the frame's radar reaches",
+    "--gate-params": "a gate.json (or its folder) of occ map --choose-gate: the visibility gate chosen on val",
+    "--choose-gate": "choose the visibility gate's operating point on --pred's val scenes, into --out/gate.json",
     "--export": "extra map formats: ros (map_server .pgm + .yaml)",
 }
 
@@ -650,6 +652,8 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          fusion: str = typer.Option("probabilistic", help="probabilistic: each frame's log-odds from the model's own evidence (the net's calibrated probabilities, the ISMs' log-odds) | classes: each frame's argmax class as a hit or miss."),
          export: Optional[str] = typer.Option(None, help="ros: also write <scene>/<model>.pgm + .yaml (map_server / nav2 map)."),
          visibility: str = typer.Option("none", help="none: the net's p_free counts everywhere | gated: under --fusion probabilistic only where a ray of the frame's radar reaches before a return (labelgen/visibility.py; README: measured below the baselines on make all's net)."),
+         gate_params: Optional[Path] = typer.Option(None, help="With --visibility gated: the gate.json (or its folder) of `occ map --choose-gate` on the val split, whose blocker and free threshold the net's map takes."),
+         choose_gate: bool = typer.Option(False, help="--pred holds --store's val scenes: choose the visibility gate's operating point on them (occnet/deploy/gate.py) into --out/gate.json and gate the net's maps at it."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
     """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update, occnet/deploy/mapping.py)."""
     from occnet.eval.evaluate import parse_models
@@ -667,7 +671,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
     with _bar(prog):
         s = build_maps(pred, out, models, params, store=store, ism_params=ism_params,
                        scenes=[x.strip() for x in scenes.split(",")] if scenes else None, overwrite=overwrite,
-                       progress=progress, fusion=fusion,
+                       progress=progress, fusion=fusion, gate_params=gate_params, choose_gate=choose_gate,
                        export=tuple(x.strip() for x in export.split(",") if x.strip()) if export else ())
     if "evaluation" in s:
         f3 = (lambda v: "-" if v is None else f"{v:.3f}")

@@ -648,3 +648,52 @@ def test_calibrate_checkpoint_onnx_and_mismatch(world, tmp_path):
     line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint",
                           tmp_path / "bad.pt", "--out", tmp_path / "p.zarr"))
     assert "calibration does not match its checkpoint" in line and not (tmp_path / "p.zarr").exists()
+
+
+def test_map_reads_the_val_chosen_gate_and_refuses_a_bad_one(world, tmp_path):
+    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_free_thresh": 0.3}
+    f = tmp_path / "gate.json"
+    f.write_text(json.dumps({"gate": gate}))
+    out = tmp_path / "maps"
+    r = occ("map", "--pred", world["pred"], "--out", out, "--res", 0.4, "--visibility", "gated", "--gate-params", f)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "maps.json").read_text())
+    assert {k: s["params"][k] for k in gate} == gate and s["gate_params"] == str(f)
+    lib = tmp_path / "lib"
+    build_maps(world["pred"], lib, ("net",), MapParams(res=0.4, **gate))
+    for name in s["scenes"]:
+        a, b = (np.load(d / name / "net.npz") for d in (out, lib))
+        assert np.array_equal(a["logodds"], b["logodds"]) and np.array_equal(a["classes"], b["classes"]), name
+    f.write_text('{"gate": {"visibility": "gated", "blocker": "hard"')
+    line = error_line(occ("map", "--pred", world["pred"], "--out", tmp_path / "m2", "--visibility", "gated",
+                          "--gate-params", f))
+    assert "gate.json" in line and str(f) in line and not (tmp_path / "m2" / "maps.json").exists()
+    with pytest.raises(ConfigError, match="only with visibility gated"):
+        build_maps(world["pred"], tmp_path / "m3", ("net",), MapParams(res=0.4), gate_params=tmp_path / "lib")
+
+
+def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):
+    """--choose-gate refuses test scenes; on a val split its gate.json holds the row the criterion picks and
+    the maps it writes are those of that gate (gate.json read back by --gate-params gives the same maps)."""
+    from occnet.deploy.gate import GATE_FIELDS, select_operating_point
+    with pytest.raises(StoreError, match="not in the val split"):
+        build_maps(world["pred"], tmp_path / "m0", ("net",), MapParams(res=0.4), store=world["store"], choose_gate=True)
+    store = tmp_path / "split.zarr"
+    build_dataset(world["root"], VERSION, store, BuildConfig(frames=(K,), stride=1, val_fraction=0.45, test_fraction=0.45))
+    pred = tmp_path / "val.zarr"
+    predict(world["root"], VERSION, pred, checkpoint=world["ck"], scenes=open_store(store).attrs["split"]["val"])
+    out = tmp_path / "val-maps"
+    s = build_maps(pred, out, ("net", "gaussian"), MapParams(res=0.4), store=store, choose_gate=True)
+    gj = json.loads((out / "gate.json").read_text())
+    i = select_operating_point(gj["rows"], gj["gaussian"])
+    assert gj["chosen"] == gj["rows"][i] and len(gj["rows"]) > 1
+    assert {k: gj["gate"][k] for k in GATE_FIELDS[1:]} == {k: gj["rows"][i][k] for k in GATE_FIELDS[1:]}
+    assert gj["meets_gaussian"] == (gj["rows"][i]["shortfall"] == 0.0)
+    assert {k: s["params"][k] for k in GATE_FIELDS} == gj["gate"]
+    ev = json.loads((out / "map_eval.json").read_text())["models"]["net"]
+    assert ev["miou"] == pytest.approx(gj["chosen"]["miou"]) and ev["false_free_share"] == pytest.approx(gj["chosen"]["false_free_share"])
+    again = tmp_path / "again"
+    build_maps(pred, again, ("net",), MapParams(res=0.4, visibility="gated"), gate_params=out)
+    for name in s["scenes"]:
+        a, b = (np.load(d / name / "net.npz") for d in (out, again))
+        assert np.array_equal(a["logodds"], b["logodds"]), name

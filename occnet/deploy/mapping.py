@@ -167,12 +167,16 @@ def reference_scene(store_g, scene: str):
 
 def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), store=None, ism_params=None,
                scenes=None, overwrite: bool = False, progress=None, fusion: str = "probabilistic",
-               export: tuple = ()) -> dict:
+               export: tuple = (), gate_params=None, choose_gate: bool = False) -> dict:
     """Fuse every scene of the prediction store `pred` under each sensor model into out/<scene>/<model>.npz
     (log-odds float32, class uint8, the map grid) and .png; fusion: probabilistic | classes (module doc);
     export ("ros",): also <model>.pgm + <model>.yaml (map_server). With `store` (a dataset store)
-    also the reference map and out/map_eval.json (per model: the scores of map_scores)."""
+    also the reference map and out/map_eval.json (per model: the scores of map_scores).
+    choose_gate: `pred` holds the store's val scenes; the visibility gate's operating point is chosen
+    on them (occnet.deploy.gate) into out/gate.json and the maps are gated at it. gate_params: a
+    gate.json (or its folder) whose blocker and free threshold the gated net map takes."""
     import time
+    from dataclasses import replace
     from labelgen.common.atomic import write_json
     from labelgen.common.errors import ConfigError, StoreError
     from labelgen.names import check_name, inside
@@ -190,6 +194,16 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     summary_path = out / "maps.json"
     if summary_path.exists() and not overwrite:
         raise StoreError(f"{out}: already holds maps (maps.json); pass --overwrite to replace them")
+    if gate_params is not None:
+        from occnet.deploy.gate import load_gate_params
+        if choose_gate or params.visibility != "gated" or fusion != "probabilistic":
+            raise ConfigError(f"gate_params {gate_params}: only with visibility gated under fusion probabilistic and "
+                              f"without choose_gate", param="gate_params", value=str(gate_params))
+        params = replace(params, **load_gate_params(gate_params))
+    if choose_gate:
+        if store is None or fusion != "probabilistic" or "net" not in models:
+            raise ConfigError("choose_gate: needs a dataset store (its val split's lidar reference), fusion "
+                              "probabilistic and the net among the models", param="choose_gate", value=True)
     g = open_pred(pred)
     sgrid = check_pred_grid(g, pred)
     slices = scene_slices(g)
@@ -217,6 +231,16 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
                 ism_p[m] = default_ism_params(m, params)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
+    gate = None
+    if choose_gate:
+        from occnet.deploy.gate import GATE_FILE, gate_record, sweep_gate
+        gp = ism_p.get("gaussian")
+        if gp is None and ism_params is not None:
+            from occnet.eval.evaluate import load_ism_params
+            gp = load_ism_params(ism_params, "gaussian", int(g.attrs["frames"]))
+        gate = gate_record(sweep_gate(pred, store, gp, params), pred, store)
+        write_json(out / GATE_FILE, gate, indent=1)
+        params = replace(params, **gate["gate"])
     per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
     claims, thresholds = {m: None for m in models}, pr_thresholds(params)
     for si, name in enumerate(names):
@@ -261,6 +285,8 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     summary = {"pred": str(pred), "net": g.attrs.get("net"), "params": params.to_dict(), "models": list(models),
                "fusion": fusion, "export": list(export),
                "ism_params": {m: p.to_dict() for m, p in ism_p.items()}, "scenes": per_scene,
+               "gate_params": None if gate_params is None else str(gate_params),
+               "gate": None if gate is None else {k: gate[k] for k in ("gate", "meets_gaussian", "chosen", "gaussian")},
                "seconds": {m: round(v, 2) for m, v in seconds.items()}, "total_seconds": round(time.time() - t0, 2)}
     if ref_g is not None:
         net = g.attrs.get("net") or {}

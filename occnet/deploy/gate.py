@@ -1,0 +1,160 @@
+"""The visibility gate's operating point, chosen on the synthetic val split of the net that maps.
+
+`occ map --choose-gate` on a prediction store of a dataset store's val scenes (`occ predict --split
+val`) fuses each scene's net map once per gate candidate (blocker soft | hard, the hard blocker's p_occ
+threshold; GATE_CANDIDATES) and scores it at every free threshold of FREE_THRESH_GRID against the
+store's lidar reference map, beside the Gaussian ISM's map of the same scenes and the ungated net's.
+The chosen point goes to gate.json, which `occ map --visibility gated --gate-params` reads on the test
+split (and on a real scene, which chooses nothing), as `--ism-params` carries the ISMs' val choice.
+
+The criterion is issue #32's done-when, with the Gaussian ISM's val map as the bar:
+  shortfall = max(0, false_free - false_free_gaussian) + max(0, occupied_recall_gaussian - occupied_recall)
+the candidate with the least shortfall wins (0: a false-free share at or below the Gaussian's and an
+occupied recall at or above it), ties by the highest map mIoU. So among the points that meet the bar
+the best mIoU wins, and when none meets it the one nearest to it (`meets_gaussian` false in gate.json).
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from labelgen.grid import UNOBSERVED, GridSpec
+from labelgen.store import read_array
+from occnet.deploy.fusion import MapParams, fuse, logit, map_classes, map_grid, time_order
+from occnet.deploy.map_scores import add_counts, map_counts, map_scores
+
+# (blocker, blocker_p_occ): the frame's clusters always block; "hard" also stops at p_occ > threshold
+# (1.0: the clusters alone, OctoMap's first return), "soft" weighs by the transmittance prod (1 - p_occ)
+GATE_CANDIDATES = (("soft", 0.7), ("hard", 0.3), ("hard", 0.5), ("hard", 0.7), ("hard", 0.9), ("hard", 1.0))
+# P(occ) below which a gated map cell is free (its frames carry less free evidence than map_saver's
+# 0.196 was made for); 0.5 calls free every cell with net free evidence
+FREE_THRESH_GRID = (0.1, 0.15, 0.196, 0.25, 0.3, 0.35, 0.4, 0.45, 0.48, 0.5)
+GATE_FIELDS = ("visibility", "blocker", "blocker_p_occ", "gated_free_thresh")
+GATE_FILE = "gate.json"
+CRITERION = ("least shortfall against the Gaussian ISM's val map, shortfall = max(0, false_free_share - "
+             "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) (0: both met), then the "
+             "highest map mIoU")
+
+
+def shortfall(row: dict, gaussian: dict) -> float:
+    """How far a scored map misses the bar of the Gaussian ISM's map (module doc); 0 when it meets it.
+    A map without free cells claims no false free space; a reference without occupied cells asks no recall."""
+    ff, rec = row["false_free_share"] or 0.0, row["occupied_recall"]
+    g_ff, g_rec = gaussian["false_free_share"] or 0.0, gaussian["occupied_recall"]
+    return max(0.0, ff - g_ff) + (0.0 if rec is None or g_rec is None else max(0.0, g_rec - rec))
+
+
+def select_operating_point(rows: list[dict], gaussian: dict) -> int:
+    """Index of the row chosen by the criterion (module doc): least shortfall, then highest miou.
+    rows: dicts with false_free_share, occupied_recall, miou (shortfall's None; a None miou counts as the worst)."""
+    if not rows:
+        raise ValueError("no gate candidates to choose from")
+
+    def key(i):
+        r = rows[i]
+        return (round(shortfall(r, gaussian), 12), -(r["miou"] if r["miou"] is not None else -1.0))
+    return min(range(len(rows)), key=key)
+
+
+def _scores(counts: dict) -> dict:
+    s = map_scores(counts)
+    return {k: s[k] for k in ("miou", "false_free_share", "occupied_recall")} | {
+        "free_iou": s["iou"]["free"], "occupied_iou": s["iou"]["occupied"],
+        "free_recall": float(counts["confusion"][0][0] / max(1, int(np.sum(counts["confusion"][0]))))}
+
+
+def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), candidates=GATE_CANDIDATES,
+               free_grid=FREE_THRESH_GRID, progress=None) -> dict:
+    """Score every gate candidate x free threshold on the scenes of the prediction store `pred` against
+    the dataset store's reference maps (module doc). Returns {"rows": [{blocker, blocker_p_occ,
+    gated_free_thresh, miou, false_free_share, occupied_recall, free_recall, ...}], "gaussian": scores,
+    "ungated": scores, "scenes": [...], "chosen": index}; ism_params: the Gaussian ISM's (ISMParams)."""
+    from labelgen.common.errors import StoreError
+    from labelgen.store import open_store
+    from occnet.deploy.mapping import (check_pred_grid, default_ism_params, fuse_stream, reference_scene,
+                                       scene_measurements)
+    from occnet.deploy.pred_store import open_pred, scene_slices
+    g = open_pred(pred)
+    sgrid = check_pred_grid(g, pred)
+    ref_g = open_store(store)
+    names = list(scene_slices(g))
+    val = set((ref_g.attrs.get("split") or {}).get("val", []))
+    not_val = [n for n in names if n not in val]
+    if not_val:
+        raise StoreError(f"{pred}: scene {not_val[0]!r} is not in the val split of {store}; the gate is chosen on "
+                         f"the val split only (occ predict --store {store} --split val)")
+    if GridSpec.from_dict(ref_g.attrs["grid"]) != sgrid:
+        raise StoreError(f"{pred}: a prediction store from another grid than the reference store {store}")
+    gp = ism_params or default_ism_params("gaussian", params)
+    slices = scene_slices(g)
+    _, l_occ = params.thresholds()
+    counts = {"gaussian": None, "ungated": None}
+    cand = [(b, p) for b, p in candidates]
+    grid_counts = {(b, p, t): None for b, p in cand for t in free_grid}
+    for si, name in enumerate(names):
+        rows = slices[name]
+        ref = reference_scene(ref_g, name)
+        poses = read_array(g, "frames/pose", rows)
+        order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
+        mgrid = map_grid(poses, sgrid, params.res)
+        ref_cls = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params).classes()
+
+        def count(cls):
+            return map_counts(cls, ref_cls, (ref_cls != UNOBSERVED) | (cls != UNOBSERVED))
+        kind, frames = scene_measurements(g, rows, "gaussian", "probabilistic", gp, params)
+        counts["gaussian"] = add_counts(counts["gaussian"], count(
+            fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic").classes()))
+        kind, frames = scene_measurements(g, rows, "net", "probabilistic", None, params)
+        ung = replace(params, visibility="none")
+        counts["ungated"] = add_counts(counts["ungated"], count(
+            fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung, "probabilistic").classes()))
+        clusters = read_array(g, "inputs", rows)
+        for b, p in cand:
+            gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p)
+            m = fuse_stream(kind, frames, poses, order, mgrid, sgrid, gp_, "probabilistic", clusters)
+            for t in free_grid:
+                cls = map_classes(m.lo, m.seen, logit(t), l_occ)
+                grid_counts[(b, p, t)] = add_counts(grid_counts[(b, p, t)], count(cls))
+        if progress:
+            progress(si + 1, len(names), name)
+    gauss = _scores(counts["gaussian"])
+    table = [{"blocker": b, "blocker_p_occ": p, "gated_free_thresh": t} | _scores(c)
+             for (b, p, t), c in grid_counts.items()]
+    for r in table:
+        r["shortfall"] = shortfall(r, gauss)
+    i = select_operating_point(table, gauss)
+    return {"rows": table, "gaussian": gauss, "ungated": _scores(counts["ungated"]), "scenes": names, "chosen": i}
+
+
+def gate_record(sweep: dict, pred, store) -> dict:
+    """gate.json's content: the chosen parameters (GATE_FIELDS), the criterion, the bar and the whole table."""
+    r = sweep["rows"][sweep["chosen"]]
+    return {"gate": {"visibility": "gated", "blocker": r["blocker"], "blocker_p_occ": r["blocker_p_occ"],
+                     "gated_free_thresh": r["gated_free_thresh"]},
+            "meets_gaussian": r["shortfall"] == 0.0, "criterion": CRITERION, "chosen": r,
+            "gaussian": sweep["gaussian"], "ungated": sweep["ungated"], "pred": str(pred), "store": str(store),
+            "scenes": sweep["scenes"], "rows": sweep["rows"]}
+
+
+def load_gate_params(path) -> dict:
+    """The gate parameters (GATE_FIELDS -> value) of a gate.json written by `occ map --choose-gate`
+    (path: the file or the folder holding it); DataError (one line) when missing or not such a file."""
+    from labelgen.common.errors import DataError, OccError
+    f = Path(path)
+    if f.is_dir():
+        f = f / GATE_FILE
+    try:
+        gate = json.loads(f.read_text())["gate"]
+        out = {k: gate[k] for k in GATE_FIELDS}
+        MapParams(**out)  # its own range checks
+        return out
+    except FileNotFoundError:
+        raise DataError(f"gate_params {f}: no such file (choose the gate first: occ map --choose-gate on a "
+                        f"val-split prediction store)", param="gate_params", value=str(f)) from None
+    except (KeyError, TypeError, ValueError, OccError) as e:  # JSONDecodeError is a ValueError
+        msg = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise DataError(f"gate_params {f}: not a gate.json of occ map --choose-gate ({type(e).__name__}: {msg})",
+                        param="gate_params", value=str(f)) from None

@@ -1,0 +1,51 @@
+"""The visibility gate's operating point (occnet/deploy/gate.py): the choice rule by hand, gate.json read back."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from labelgen.common.errors import DataError
+from occnet.deploy.gate import load_gate_params, select_operating_point, shortfall
+
+GAUSS = {"false_free_share": 0.20, "occupied_recall": 0.40, "miou": 0.30}
+
+
+def row(ff, rec, miou):
+    return {"false_free_share": ff, "occupied_recall": rec, "miou": miou}
+
+
+def test_the_best_miou_among_the_points_that_meet_the_gaussian_bar():
+    rows = [row(0.10, 0.50, 0.40), row(0.15, 0.45, 0.45), row(0.30, 0.90, 0.60), row(0.20, 0.40, 0.44)]
+    # rows 0, 1, 3 meet it (row 3 exactly: "at or below", "at or above"); row 2 has the best mIoU but too much false free
+    assert [shortfall(r, GAUSS) for r in rows] == [0.0, 0.0, pytest.approx(0.10), 0.0]
+    assert select_operating_point(rows, GAUSS) == 1
+
+
+def test_none_meets_the_bar_the_nearest_wins_then_the_miou():
+    rows = [row(0.30, 0.90, 0.60), row(0.25, 0.38, 0.30), row(0.21, 0.35, 0.50), row(0.5, 0.5, None)]
+    # shortfalls 0.10, 0.05 + 0.02, 0.01 + 0.05, 0.30: rows 1 and 2 tie at 0.07, row 2 has the better mIoU
+    assert select_operating_point(rows, GAUSS) == 2
+    assert select_operating_point(rows[:2], GAUSS) == 1
+    # a map with no free cell claims no false free space: it meets the bar (and a None miou is the worst)
+    assert shortfall(row(None, 0.5, 0.1), GAUSS) == 0.0
+    assert select_operating_point([row(0.5, 0.5, 0.2), row(None, 0.5, 0.1), row(None, 0.5, None)], GAUSS) == 1
+    with pytest.raises(ValueError):
+        select_operating_point([], GAUSS)
+
+
+def test_gate_json_read_back_and_bad_files_in_one_line(tmp_path):
+    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_free_thresh": 0.3}
+    (tmp_path / "gate.json").write_text(json.dumps({"gate": gate, "rows": []}))
+    assert load_gate_params(tmp_path) == gate == load_gate_params(tmp_path / "gate.json")
+    bad = {"garbled": "{not json", "no gate": json.dumps({"rows": []}),
+           "a blocker": json.dumps({"gate": gate | {"blocker": "fuzzy"}}),
+           "a threshold": json.dumps({"gate": gate | {"gated_free_thresh": 0.9}})}
+    for what, text in bad.items():
+        f = tmp_path / f"{what}.json"
+        f.write_text(text)
+        with pytest.raises(DataError, match="not a gate.json") as e:
+            load_gate_params(f)
+        assert "\n" not in str(e.value) and str(f) in str(e.value), what
+    with pytest.raises(DataError, match="no such file"):
+        load_gate_params(tmp_path / "missing.json")
