@@ -70,13 +70,21 @@ $(PRED)/zarr.json: runs/k20/best.pt
 
 predict: $(PRED)/zarr.json
 
+# the val scenes too, for the visibility gate's operating point (chosen on them in `maps`, never on test)
+PRED_VAL := data/pred-val.zarr
+$(PRED_VAL)/zarr.json: runs/k20/best.pt
+	$(TIMED) predict-val $(TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint runs/k20/best.pt --store $(STORE) --split val --out $(PRED_VAL) $(PREDICT) --workers 2 --overwrite
+
 # --fusion probabilistic (occnet/deploy/mapping.py) for every model, and the net's map once more with --fusion classes
 # (each frame's argmax as a hit or miss) and once gated (--visibility gated: free evidence only up to the first return)
-# for comparison; ROS map_server maps (.pgm + .yaml) beside the PNGs.
-maps: predict eval
+# for comparison; ROS map_server maps (.pgm + .yaml) beside the PNGs. The gate's operating point (blocker, free
+# threshold) is chosen first on the val scenes (--choose-gate: against the Gaussian ISM's val map, occnet/deploy/gate.py)
+# into $(RESULTS)/maps-val/gate.json, which the gated test map reads.
+maps: predict $(PRED_VAL)/zarr.json eval
 	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --models all --fusion probabilistic --export ros --store $(STORE) --ism-params $(RESULTS) --overwrite
 	$(TIMED) map-classes $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-classes --models all --fusion classes --store $(STORE) --ism-params $(RESULTS) --overwrite
-	$(TIMED) map-gated $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-gated --models net,gaussian --fusion probabilistic --visibility gated --store $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) choose-gate $(TIMES) -- $(OCC) map --pred $(PRED_VAL) --out $(RESULTS)/maps-val --models net,gaussian --choose-gate --store $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map-gated $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-gated --models net,gaussian --fusion probabilistic --visibility gated --gate-params $(RESULTS)/maps-val --store $(STORE) --ism-params $(RESULTS) --overwrite
 
 # ECE before / after the temperature of the net that maps, on the synthetic test split (reliability diagram)
 calibration: runs/k20/best.pt
@@ -113,6 +121,7 @@ KF_STRIDE   ?= 2
 KF_STORE    := data/synth-kf.zarr
 KF_RUNS     := runs-kf
 KF_RESULTS  := results-kf
+KF_PRED_VAL := data/synth-kf-pred-val.zarr
 REAL_STORE  := data/real.zarr
 REAL_OUT    := results-real
 REAL_TIMES  := $(REAL_OUT)/timings.jsonl
@@ -140,7 +149,9 @@ real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(TIMED) predict-real $(REAL_TIMES) -- $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --out $(REAL_PRED) --overwrite
 	$(TIMED) map-real $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps --models all --fusion probabilistic --export ros --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
 	$(TIMED) map-real-classes $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-classes --models all --fusion classes --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
-	$(TIMED) map-real-gated $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-gated --models all --fusion probabilistic --visibility gated --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) predict-synth-keyframes-val $(REAL_TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(KF_STORE) --split val --out $(KF_PRED_VAL) --workers 2 --overwrite
+	$(TIMED) choose-gate-keyframes $(REAL_TIMES) -- $(OCC) map --pred $(KF_PRED_VAL) --out $(KF_RESULTS)/maps-val --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) map-real-gated $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-gated --models all --fusion probabilistic --visibility gated --gate-params $(KF_RESULTS)/maps-val --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
 	$(OCC) render --pred $(REAL_PRED) --out $(REAL_OUT)/drive.mp4 --overwrite
 	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(KF_STORE) --split test --label "synthetic keyframe test" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_synthetic_test --overwrite
 	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(REAL_STORE) --split test --label "real scene (information only)" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_real --overwrite

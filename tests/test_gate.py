@@ -35,7 +35,8 @@ def test_none_meets_the_bar_the_nearest_wins_then_the_miou():
 
 
 def test_gate_json_read_back_and_bad_files_in_one_line(tmp_path):
-    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_free_thresh": 0.3}
+    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_evidence": "all",
+            "gated_free_thresh": 0.3}
     (tmp_path / "gate.json").write_text(json.dumps({"gate": gate, "rows": []}))
     assert load_gate_params(tmp_path) == gate == load_gate_params(tmp_path / "gate.json")
     bad = {"garbled": "{not json", "no gate": json.dumps({"rows": []}),

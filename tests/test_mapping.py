@@ -245,6 +245,21 @@ def test_gated_update_behind_a_return_keeps_only_the_occupied_part():
     assert np.allclose(lo[1:], po * L_HIT / s, atol=1e-6)  # the returns and behind them: no free evidence
 
 
+def test_gating_all_evidence_keeps_the_returns_and_nothing_behind_them():
+    # the wall of test_gated_update_behind_a_return...: gated_evidence "all" also drops the occupied share
+    # behind the returns (no ray reaches there), keeps it on the returns themselves, and in front the full update
+    clusters = np.zeros(SG.shape, np.uint8)
+    clusters[1] = 1
+    q = probs(0.6, 0.2, 0.2)
+    m = Mapper(MG, SG, gated(blocker="hard", blocker_p_occ=0.5, gated_evidence="all"), "probabilistic")
+    m.add_probs(q, POSE, clusters)
+    pf, po, pu = (float(q[i, 0, 0]) for i in (0, 1, 2))
+    s = pf + po + pu
+    lo = footprint_cells(m)
+    assert np.allclose(lo[0], (po * L_HIT + pf * L_MISS) / s, atol=1e-6)
+    assert np.allclose(lo[1], po * L_HIT / s, atol=1e-6) and np.all(lo[2:] == 0.0) and np.all(m.seen[12:14, 8:12] == 0)
+
+
 def test_gated_soft_update_straight_ahead_by_hand():
     q = probs(0.6, 0.2, 0.2)  # p_occ 51 / 255 = 0.2 in every cell: transmittance 0.8 per cell in front
     m = Mapper(MG, SG, gated(blocker="soft"), "probabilistic")
@@ -283,7 +298,8 @@ def test_a_gated_map_is_free_below_its_own_threshold():
 
 def test_bad_visibility_parameters():
     from labelgen.common.errors import ConfigError
-    for kw in ({"visibility": "maybe"}, {"blocker": "fuzzy"}, {"blocker_p_occ": 1.5}, {"gated_free_thresh": 0.6}):
+    for kw in ({"visibility": "maybe"}, {"blocker": "fuzzy"}, {"blocker_p_occ": 1.5}, {"gated_free_thresh": 0.6},
+               {"gated_evidence": "some"}):
         with pytest.raises(ConfigError):
             MapParams(**kw)
 

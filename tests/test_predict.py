@@ -193,7 +193,7 @@ def test_map_all_models_and_evaluate(world, tmp_path):
     from occnet.eval.map_report import report_section
     text = "\n".join(report_section(tmp_path))
     assert "## Map mIoU by sensor model" in text and all(f"| {m} |" in text for m in ev["models"])
-    assert "| 40+ m |" in text and "maps/free_pr.png" in text and "visibility gated, blocker soft, the net's map free below P = 0.48" in text
+    assert "| 40+ m |" in text and "maps/free_pr.png" in text and "visibility gated, blocker soft, gated evidence free, the net's map free below P = 0.48" in text
     assert all(f"| {m} | " in text.split("free precision at the Gaussian's recall")[1] for m in ev["models"])
 
 
@@ -651,7 +651,7 @@ def test_calibrate_checkpoint_onnx_and_mismatch(world, tmp_path):
 
 
 def test_map_reads_the_val_chosen_gate_and_refuses_a_bad_one(world, tmp_path):
-    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_free_thresh": 0.3}
+    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_evidence": "all", "gated_free_thresh": 0.3}
     f = tmp_path / "gate.json"
     f.write_text(json.dumps({"gate": gate}))
     out = tmp_path / "maps"

@@ -36,16 +36,20 @@ Hornung et al. 2013), l0 = 0, clamped after every update:
   cell's visibility w in [0, 1] in that frame (labelgen.visibility: a ray of the frame's radar must
   reach the cell before one of the frame's own radar clusters; blocker "hard" stops at
   p_occ > blocker_p_occ, "soft" weighs it by the transmittance prod (1 - p_occ) of the cells in
-  front), and the share (1 - w) p_free becomes p_unobs, no evidence. Occupied evidence is never
-  gated. This is OctoMap's (`computeUpdate`) and costmap_2d's (`raytraceFreespace`) rule, free only
+  front), and the share (1 - w) p_free becomes p_unobs, no evidence. Occupied evidence is not
+  gated (gated_evidence "free", the issue's rule) or gated alike but on the frame's own clusters
+  ("all": behind a return the net's residual p_occ, 0.1 in a free cell, would otherwise be a
+  weak vote for occupied that hundreds of frames sum, now that no free vote balances it). This is OctoMap's (`computeUpdate`) and costmap_2d's (`raytraceFreespace`) rule, free only
   up to the first return: the net's own update has no line of sight, so hundreds of mildly free
   frames agree on free space behind facades and beyond the lidar's reach. The ray-trace baseline
   is line-of-sight by construction (its free cells are exactly the cells the clusters' hard
   visibility reaches, tests/test_visibility.py) and the ISMs put free evidence only on the line of
   sight to a detection: neither is gated again.
   A gated frame carries less free evidence (T p_free) than map_saver's free threshold was made
-  for, so a map of gated net frames is free below P = gated_free_thresh 0.48 (chosen with the
-  blocker on the synthetic val split, CHANGELOG.md), not 0.196.
+  for, so a map of gated net frames is free below P = gated_free_thresh, not 0.196. The blocker,
+  its p_occ, gated_evidence and gated_free_thresh are chosen on the synthetic val split of the net
+  that maps (`occ map --choose-gate`, occnet.deploy.gate, into gate.json; `--gate-params` reads it);
+  MapParams' own values are only the defaults of a gated map without a gate.json.
 - delta / gaussian: d = l_occ * OCC + l_free * FREE, the ISM's own Bayesian log-odds of the frame
   (occnet.eval.baselines; l_occ, l_free from `occ eval` on the val split or the mapper's hit/miss),
   clipped to [logit(p_miss), logit(p_hit)] for the same reason.
@@ -87,6 +91,7 @@ from labelgen.grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
 FUSIONS = ("probabilistic", "classes")
 NET_UPDATES = ("expected", "mixture")
 VISIBILITIES = ("gated", "none")
+GATED_EVIDENCE = ("free", "all")
 
 
 def logit(p: float) -> float:
@@ -107,12 +112,14 @@ class MapParams:
     free_thresh: float = 0.196
     net_update: str = "expected"
     # "gated": free evidence of the net only where a ray of the frame's radar reaches (labelgen.visibility);
-    # its blocker and free threshold were chosen on a development world's val split (CHANGELOG.md), but on
-    # make all's K = 20 net the gated map falls below every baseline's mIoU, so "none" is the default
+    # the gate's fields below are chosen on the val split of the net that maps (occnet.deploy.gate, gate.json)
     visibility: str = "none"
     blocker: str = "soft"
     blocker_p_occ: float = 0.7
     gated_free_thresh: float = 0.48
+    # "free": only the net's free evidence is gated (the issue's rule); "all": its occupied evidence too,
+    # but on the frame's own clusters (without it p_occ's residue behind a return is a vote for occupied)
+    gated_evidence: str = "free"
 
     def __post_init__(self):
         from labelgen.common.errors import ConfigError
@@ -133,6 +140,9 @@ class MapParams:
         if self.blocker not in BLOCKERS or not 0.0 <= self.blocker_p_occ <= 1.0:
             raise ConfigError(f"blocker {self.blocker!r}, blocker_p_occ {self.blocker_p_occ}: expected "
                               f"{' or '.join(BLOCKERS)} and a probability", param="blocker", value=self.blocker)
+        if self.gated_evidence not in GATED_EVIDENCE:
+            raise ConfigError(f"gated_evidence {self.gated_evidence!r}: expected {' or '.join(GATED_EVIDENCE)}",
+                              param="gated_evidence", value=self.gated_evidence)
         if not 0.0 < self.gated_free_thresh <= 0.5:
             raise ConfigError(f"gated_free_thresh {self.gated_free_thresh}: expected 0 < gated_free_thresh <= 0.5",
                               param="gated_free_thresh", value=self.gated_free_thresh)
@@ -256,10 +266,11 @@ def logodds_update(lg, l_hit, l_miss):
 
 
 @nb.njit(cache=True)
-def probs_update(q, vis, l_hit, l_miss, mode):
+def probs_update(q, vis, vis_occ, l_hit, l_miss, mode):
     """The net's frame: q (3, rows, cols) uint8 probabilities (free, occupied, unobserved) * 255 -> d;
-    vis (rows, cols) float32 the visibility weight of p_free (ones: ungated), the share (1 - vis) p_free
-    moved to p_unobs. mode 0 (expected): d = p_occ * l_hit + p_free * l_miss; mode 1 (mixture):
+    vis (rows, cols) float32 the visibility weight of p_free (ones: ungated), vis_occ that of p_occ
+    (ones: occupied evidence not gated), the shares (1 - vis) p_free and (1 - vis_occ) p_occ moved to
+    p_unobs. mode 0 (expected): d = p_occ * l_hit + p_free * l_miss; mode 1 (mixture):
     d = ln((p_occ + p_unobs / 2) / (p_free + p_unobs / 2)) clipped to [l_miss, l_hit] (module doc);
     p_unobs = 1 (or no probability mass) is d = 0."""
     d = np.zeros(q.shape[1:], np.float64)
@@ -267,9 +278,10 @@ def probs_update(q, vis, l_hit, l_miss, mode):
         for c in range(q.shape[2]):
             pf, po, pu = float(q[0, r, c]), float(q[1, r, c]), float(q[2, r, c])
             s = pf + po + pu
-            w = float(vis[r, c])
-            pu += (1.0 - w) * pf  # the free share no ray reaches is no evidence (w = 1: exactly ungated)
+            w, wo = float(vis[r, c]), float(vis_occ[r, c])
+            pu += (1.0 - w) * pf + (1.0 - wo) * po  # what no ray reaches is no evidence (w = wo = 1: ungated)
             pf *= w
+            po *= wo
             if s == 0.0 or pu == s:  # p_unobs = 1: no evidence
                 continue
             if mode == 0:
@@ -337,23 +349,28 @@ class Mapper:
         clusters (rows, cols): the frame's radar input grid, needed when params.visibility is "gated"."""
         l_hit, l_miss, _, _ = self._l
         q = np.ascontiguousarray(q, np.uint8)
-        self.add_update(probs_update(q, self._visibility(q, clusters), l_hit, l_miss,
-                                     NET_UPDATES.index(self.params.net_update)), pose)
+        if self._ones is None:
+            self._ones = np.ones(self.sgrid.shape, np.float32)
+        vis, vis_occ = self._visibility(q, clusters)
+        self.add_update(probs_update(q, vis, vis_occ, l_hit, l_miss, NET_UPDATES.index(self.params.net_update)), pose)
 
-    def _visibility(self, q: np.ndarray, clusters: np.ndarray | None) -> np.ndarray:
-        """The weight of the frame's p_free per sensor cell: ones ungated, else labelgen.visibility of
-        the frame's clusters and the net's p_occ."""
+    def _visibility(self, q: np.ndarray, clusters: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """The weights of the frame's p_free and p_occ per sensor cell: ones ungated, else labelgen.visibility
+        of the frame's clusters and the net's p_occ for p_free, and for p_occ ones (gated_evidence "free")
+        or that visibility with 1 on the cluster cells (gated_evidence "all": a return is a measurement
+        wherever it lies, the net's occupied claim behind it is not)."""
         if self.params.visibility == "none":
-            if self._ones is None:
-                self._ones = np.ones(self.sgrid.shape, np.float32)
-            return self._ones
+            return self._ones, self._ones
         if clusters is None:
             raise ValueError("visibility 'gated': add_probs needs the frame's radar input grid (clusters)")
         from labelgen.visibility import visibility
         self.gated = True
         s = q.sum(0, dtype=np.float32)
         p_occ = np.divide(q[1], s, out=np.zeros(s.shape, np.float32), where=s > 0)
-        return visibility(clusters, p_occ, self.sgrid, self.params.blocker, self.params.blocker_p_occ)
+        vis = visibility(clusters, p_occ, self.sgrid, self.params.blocker, self.params.blocker_p_occ)
+        if self.params.gated_evidence == "free":
+            return vis, self._ones
+        return vis, np.where(clusters != 0, np.float32(1.0), vis)
 
     def classes(self) -> np.ndarray:
         """uint8 class per map cell. classes fusion: OCCUPIED l > 0, FREE l < 0, else UNOBSERVED;

@@ -2,7 +2,7 @@
 
 `occ map --choose-gate` on a prediction store of a dataset store's val scenes (`occ predict --split
 val`) fuses each scene's net map once per gate candidate (blocker soft | hard, the hard blocker's p_occ
-threshold; GATE_CANDIDATES) and scores it at every free threshold of FREE_THRESH_GRID against the
+threshold, the evidence gated: free only or free and occupied; GATE_CANDIDATES) and scores it at every free threshold of FREE_THRESH_GRID against the
 store's lidar reference map, beside the Gaussian ISM's map of the same scenes and the ungated net's.
 The chosen point goes to gate.json, which `occ map --visibility gated --gate-params` reads on the test
 split (and on a real scene, which chooses nothing), as `--ism-params` carries the ISMs' val choice.
@@ -26,13 +26,15 @@ from labelgen.store import read_array
 from occnet.deploy.fusion import MapParams, fuse, logit, map_classes, map_grid, time_order
 from occnet.deploy.map_scores import add_counts, map_counts, map_scores
 
-# (blocker, blocker_p_occ): the frame's clusters always block; "hard" also stops at p_occ > threshold
-# (1.0: the clusters alone, OctoMap's first return), "soft" weighs by the transmittance prod (1 - p_occ)
-GATE_CANDIDATES = (("soft", 0.7), ("hard", 0.3), ("hard", 0.5), ("hard", 0.7), ("hard", 0.9), ("hard", 1.0))
+# (blocker, blocker_p_occ, gated_evidence): the frame's clusters always block; "hard" also stops at
+# p_occ > threshold (1.0: the clusters alone, OctoMap's first return), "soft" weighs by the transmittance
+# prod (1 - p_occ); gated_evidence "free" gates the net's free evidence only, "all" its occupied too
+GATE_CANDIDATES = tuple((b, p, e) for e in ("free", "all")
+                        for b, p in (("soft", 0.7), ("hard", 0.5), ("hard", 0.7), ("hard", 0.9), ("hard", 1.0)))
 # P(occ) below which a gated map cell is free (its frames carry less free evidence than map_saver's
 # 0.196 was made for); 0.5 calls free every cell with net free evidence
 FREE_THRESH_GRID = (0.1, 0.15, 0.196, 0.25, 0.3, 0.35, 0.4, 0.45, 0.48, 0.5)
-GATE_FIELDS = ("visibility", "blocker", "blocker_p_occ", "gated_free_thresh")
+GATE_FIELDS = ("visibility", "blocker", "blocker_p_occ", "gated_evidence", "gated_free_thresh")
 GATE_FILE = "gate.json"
 CRITERION = ("least shortfall against the Gaussian ISM's val map, shortfall = max(0, false_free_share - "
              "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) (0: both met), then the "
@@ -92,8 +94,8 @@ def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), ca
     slices = scene_slices(g)
     _, l_occ = params.thresholds()
     counts = {"gaussian": None, "ungated": None}
-    cand = [(b, p) for b, p in candidates]
-    grid_counts = {(b, p, t): None for b, p in cand for t in free_grid}
+    cand = [tuple(c) for c in candidates]
+    grid_counts = {(b, p, e, t): None for b, p, e in cand for t in free_grid}
     for si, name in enumerate(names):
         rows = slices[name]
         ref = reference_scene(ref_g, name)
@@ -112,17 +114,17 @@ def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), ca
         counts["ungated"] = add_counts(counts["ungated"], count(
             fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung, "probabilistic").classes()))
         clusters = read_array(g, "inputs", rows)
-        for b, p in cand:
-            gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p)
+        for b, p, e in cand:
+            gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p, gated_evidence=e)
             m = fuse_stream(kind, frames, poses, order, mgrid, sgrid, gp_, "probabilistic", clusters)
             for t in free_grid:
                 cls = map_classes(m.lo, m.seen, logit(t), l_occ)
-                grid_counts[(b, p, t)] = add_counts(grid_counts[(b, p, t)], count(cls))
+                grid_counts[(b, p, e, t)] = add_counts(grid_counts[(b, p, e, t)], count(cls))
         if progress:
             progress(si + 1, len(names), name)
     gauss = _scores(counts["gaussian"])
-    table = [{"blocker": b, "blocker_p_occ": p, "gated_free_thresh": t} | _scores(c)
-             for (b, p, t), c in grid_counts.items()]
+    table = [{"blocker": b, "blocker_p_occ": p, "gated_evidence": e, "gated_free_thresh": t} | _scores(c)
+             for (b, p, e, t), c in grid_counts.items()]
     for r in table:
         r["shortfall"] = shortfall(r, gauss)
     i = select_operating_point(table, gauss)
@@ -132,8 +134,7 @@ def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), ca
 def gate_record(sweep: dict, pred, store) -> dict:
     """gate.json's content: the chosen parameters (GATE_FIELDS), the criterion, the bar and the whole table."""
     r = sweep["rows"][sweep["chosen"]]
-    return {"gate": {"visibility": "gated", "blocker": r["blocker"], "blocker_p_occ": r["blocker_p_occ"],
-                     "gated_free_thresh": r["gated_free_thresh"]},
+    return {"gate": {"visibility": "gated"} | {k: r[k] for k in GATE_FIELDS[1:]},
             "meets_gaussian": r["shortfall"] == 0.0, "criterion": CRITERION, "chosen": r,
             "gaussian": sweep["gaussian"], "ungated": sweep["ungated"], "pred": str(pred), "store": str(store),
             "scenes": sweep["scenes"], "rows": sweep["rows"]}

@@ -25,7 +25,8 @@ def claims_section(ev: dict, maps_dir: Path) -> list[str]:
     vis = p.get("visibility", "none")
     L = [f"Where the free space is claimed (the net's free evidence: visibility {vis}"
          + (f", blocker {p.get('blocker')}" + (f" p_occ > {p.get('blocker_p_occ')}" if p.get("blocker") == "hard" else "")
-            + f", the net's map free below P = {p.get('gated_free_thresh')}" if vis == "gated" else "") + "; labelgen/visibility.py). Map cells by distance from the radar track "
+            + f", gated evidence {p.get('gated_evidence', 'free')}, the net's map free below P = {p.get('gated_free_thresh')}"
+            if vis == "gated" else "") + "; labelgen/visibility.py). Map cells by distance from the radar track "
          "(the nearest position of any radar over the drive); per band the reference's free / unobserved cells and "
          "each map's free cells, false-free share and free recall:", ""]
     first = next(iter(ms.values()))["bands"]
