@@ -22,7 +22,10 @@ cell's transmittance is what the cells strictly in front of it let through:
     frame's own radar clusters (the K-sweep input grid) and the cells whose p_occ exceeds
     `threshold`;
   - blocker "soft": T_m = prod_{m' < m} (1 - p_occ[m']) over the cells in front of cell m on the
-    ray, the clusters still hard (0 behind the first cluster cell).
+    ray, the clusters still hard (0 behind the first cluster cell);
+  - blocker "return": OctoMap's end-point rule itself: 1 on the cells of a ray in front of its first
+    cluster cell, 0 on a ray that meets no cluster (p_occ ignored). A radar ray without a return
+    says nothing here, where "hard" lets it see to the grid's edge.
 
 A cell's visibility is the largest transmittance of the rays that cross it (OctoMap's free keys are
 the union over the rays of a scan), and 0 on a cluster cell (OctoMap's occupied end point).
@@ -46,7 +49,7 @@ import numpy as np
 from .grid import GridSpec
 from .raytrace import ray_set, segment_cells
 
-BLOCKERS = ("soft", "hard")
+BLOCKERS = ("soft", "hard", "return")
 
 
 @nb.njit(cache=True)
@@ -122,23 +125,39 @@ def ray_tree(rows: int, cols: int, r0: float, c0: float) -> tuple[np.ndarray, np
 
 
 @nb.njit(cache=True)
-def _visibility(clusters, p_occ, node_cell, node_parent, hard, threshold, out):
-    """Fill out (flat, float32) with each cell's visibility: module doc. clusters, p_occ flat."""
+def _visibility(clusters, p_occ, node_cell, node_parent, mode, threshold, out):
+    """Fill out (flat, float32) with each cell's visibility: module doc. clusters, p_occ flat;
+    mode 0 soft, 1 hard, 2 return."""
     out[:] = 0.0
     thr = np.float32(threshold)  # compared in p_occ's precision: a p_occ of 0.6 does not exceed 0.6
-    through = np.empty(node_cell.shape[0], np.float64)  # what a node lets through to the cells behind it
-    for k in range(node_cell.shape[0]):
+    n = node_cell.shape[0]
+    through = np.empty(n, np.float64)  # what a node lets through to the cells behind it
+    for k in range(n):
         c = node_cell[k]
         t = 1.0 if node_parent[k] < 0 else through[node_parent[k]]
-        if t > out[c]:
-            out[c] = t
         p = p_occ[c]
         if clusters[c] != 0 or t <= 0.0:
             through[k] = 0.0  # a return: nothing behind it on this ray
-        elif hard:
+        elif mode == 1:
             through[k] = 0.0 if p > thr else t
-        else:
+        elif mode == 0:
             through[k] = t * (1.0 - p)
+        else:
+            through[k] = t
+        if mode != 2 and t > out[c]:
+            out[c] = t
+    if mode == 2:  # only the cells in front of a return on their ray: children after parents, so walk back
+        ends = np.zeros(n, np.uint8)
+        for k in range(n - 1, -1, -1):
+            c = node_cell[k]
+            reached = 1.0 if node_parent[k] < 0 else through[node_parent[k]]
+            if reached > 0.0 and clusters[c] != 0:
+                ends[k] = 1  # the ray's first return
+            if ends[k] != 0:
+                if reached > out[c]:
+                    out[c] = reached
+                if node_parent[k] >= 0:
+                    ends[node_parent[k]] = 1
     for c in range(out.shape[0]):
         if clusters[c] != 0:
             out[c] = 0.0  # the return's own cell: occupied evidence only
@@ -148,8 +167,8 @@ def visibility(clusters: np.ndarray, p_occ: np.ndarray, grid: GridSpec, blocker:
                threshold: float = 0.5) -> np.ndarray:
     """One frame's visibility (rows, cols) float32 in [0, 1] (module doc). clusters: the frame's
     radar input grid (rows, cols), nonzero = a cluster cell; p_occ: the occupancy probability per
-    cell (rows, cols; zeros: clusters alone block); blocker "soft" (transmittance) or "hard"
-    (p_occ > threshold blocks)."""
+    cell (rows, cols; zeros: clusters alone block); blocker "soft" (transmittance), "hard"
+    (p_occ > threshold blocks) or "return" (only in front of a ray's first cluster)."""
     if blocker not in BLOCKERS:
         raise ValueError(f"blocker {blocker!r}: expected {' or '.join(BLOCKERS)}")
     if clusters.shape != grid.shape or p_occ.shape != grid.shape:
@@ -158,5 +177,5 @@ def visibility(clusters: np.ndarray, p_occ: np.ndarray, grid: GridSpec, blocker:
     node_cell, node_parent = ray_tree(grid.rows, grid.cols, float(r0), float(c0))
     out = np.empty(grid.rows * grid.cols, np.float32)
     _visibility(np.ascontiguousarray(clusters, np.uint8).ravel(), np.ascontiguousarray(p_occ, np.float32).ravel(),
-                node_cell, node_parent, blocker == "hard", float(threshold), out)
+                node_cell, node_parent, BLOCKERS.index(blocker), float(threshold), out)
     return out.reshape(grid.shape)

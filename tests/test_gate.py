@@ -6,7 +6,7 @@ import json
 import pytest
 
 from labelgen.common.errors import DataError
-from occnet.deploy.gate import load_gate_params, select_operating_point, shortfall
+from occnet.deploy.gate import load_gate_params, select_operating_point, shortfall, worst_shortfall
 
 GAUSS = {"false_free_share": 0.20, "occupied_recall": 0.40, "miou": 0.30}
 
@@ -32,6 +32,16 @@ def test_none_meets_the_bar_the_nearest_wins_then_the_miou():
     assert select_operating_point([row(0.5, 0.5, 0.2), row(None, 0.5, 0.1), row(None, 0.5, None)], GAUSS) == 1
     with pytest.raises(ValueError):
         select_operating_point([], GAUSS)
+
+
+def test_the_bar_holds_in_every_val_scene_not_only_pooled():
+    g = GAUSS | {"scenes": [row(0.10, 0.40, 0.3), row(0.30, 0.40, 0.3)]}
+    # pooled both rows meet the bar; row 0 misses it in the first scene by 0.05 of false free, row 1 nowhere
+    rows = [row(0.15, 0.5, 0.50) | {"scenes": [row(0.15, 0.5, 0.5), row(0.15, 0.5, 0.5)]},
+            row(0.18, 0.5, 0.45) | {"scenes": [row(0.08, 0.5, 0.4), row(0.28, 0.5, 0.5)]}]
+    assert worst_shortfall(rows[0], g) == pytest.approx(0.05) and worst_shortfall(rows[1], g) == 0.0
+    assert select_operating_point(rows, g) == 1
+    assert select_operating_point(rows, GAUSS) == 0  # without per-scene scores: the pooled bar alone
 
 
 def test_gate_json_read_back_and_bad_files_in_one_line(tmp_path):

@@ -14,6 +14,8 @@ def test_an_empty_grid_is_visible_everywhere():
     for blocker in ("soft", "hard"):
         v = visibility(np.zeros(G.shape, np.uint8), ZERO, G, blocker)
         assert v.dtype == np.float32 and (v == 1.0).all()
+    # but no ray of it ends at a return: nothing is in front of one
+    assert (visibility(np.zeros(G.shape, np.uint8), ZERO, G, "return") == 0.0).all()
 
 
 def test_every_cell_is_on_a_ray_once_per_ray():
@@ -24,7 +26,7 @@ def test_every_cell_is_on_a_ray_once_per_ray():
         assert len(np.unique(ray)) == len(ray)
 
 
-@pytest.mark.parametrize("blocker", ["soft", "hard"])
+@pytest.mark.parametrize("blocker", ["soft", "hard", "return"])
 def test_the_ray_tree_walks_each_ray_as_the_ray_table_lists_it(blocker):
     """The tree's visibility equals the module doc's rule walked ray by ray over ray_table (plain Python)."""
     g = GridSpec(x_min=0.0, x_max=12.0, y_min=-4.0, y_max=4.0, res=0.4)  # 30 x 20 cells
@@ -37,7 +39,12 @@ def test_the_ray_tree_walks_each_ray_as_the_ray_table_lists_it(blocker):
     want = np.zeros(g.rows * g.cols)
     for k in range(len(starts) - 1):
         t = 1.0
-        for c in cells[starts[k]:starts[k + 1]]:
+        ray = cells[starts[k]:starts[k + 1]]
+        first = next((m for m, c in enumerate(ray) if clusters.flat[c]), None)
+        if blocker == "return":  # OctoMap's end point: the cells in front of the ray's first return, if any
+            want[ray[:0 if first is None else first]] = 1.0
+            continue
+        for c in ray:
             want[c] = max(want[c], t)
             p = float(p_occ.flat[c])
             if clusters.flat[c] or (blocker == "hard" and p > 0.5):

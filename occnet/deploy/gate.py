@@ -9,9 +9,11 @@ split (and on a real scene, which chooses nothing), as `--ism-params` carries th
 
 The criterion is issue #32's done-when, with the Gaussian ISM's val map as the bar:
   shortfall = max(0, false_free - false_free_gaussian) + max(0, occupied_recall_gaussian - occupied_recall)
-the candidate with the least shortfall wins (0: a false-free share at or below the Gaussian's and an
-occupied recall at or above it), ties by the highest map mIoU. So among the points that meet the bar
-the best mIoU wins, and when none meets it the one nearest to it (`meets_gaussian` false in gate.json).
+taken on the val scenes pooled and on each val scene alone (the done-when asks it of every real
+scene), the worst of them counting; the candidate with the least worst shortfall wins (0: a
+false-free share at or below the Gaussian's and an occupied recall at or above it, pooled and in
+every val scene), ties by the highest pooled map mIoU. So among the points that meet the bar the
+best mIoU wins, and when none meets it the one nearest to it (`meets_gaussian` false in gate.json).
 """
 from __future__ import annotations
 
@@ -27,18 +29,20 @@ from occnet.deploy.fusion import MapParams, fuse, logit, map_classes, map_grid, 
 from occnet.deploy.map_scores import add_counts, map_counts, map_scores
 
 # (blocker, blocker_p_occ, gated_evidence): the frame's clusters always block; "hard" also stops at
-# p_occ > threshold (1.0: the clusters alone, OctoMap's first return), "soft" weighs by the transmittance
-# prod (1 - p_occ); gated_evidence "free" gates the net's free evidence only, "all" its occupied too
-GATE_CANDIDATES = tuple((b, p, e) for e in ("free", "all")
-                        for b, p in (("soft", 0.7), ("hard", 0.5), ("hard", 0.7), ("hard", 0.9), ("hard", 1.0)))
+# p_occ > threshold (1.0: the clusters alone), "soft" weighs by the transmittance prod (1 - p_occ),
+# "return" sees only the cells in front of a ray's first cluster (OctoMap's end points; p_occ unused);
+# gated_evidence "free" gates the net's free evidence only, "all" its occupied too
+GATE_CANDIDATES = (tuple(("hard", p, "free") for p in (0.2, 0.3, 0.5, 0.7, 1.0))
+                   + (("soft", 0.7, "free"), ("soft", 0.7, "all"), ("hard", 0.3, "all"), ("hard", 0.5, "all"),
+                      ("return", 1.0, "free"), ("return", 1.0, "all")))
 # P(occ) below which a gated map cell is free (its frames carry less free evidence than map_saver's
 # 0.196 was made for); 0.5 calls free every cell with net free evidence
 FREE_THRESH_GRID = (0.1, 0.15, 0.196, 0.25, 0.3, 0.35, 0.4, 0.45, 0.48, 0.5)
 GATE_FIELDS = ("visibility", "blocker", "blocker_p_occ", "gated_evidence", "gated_free_thresh")
 GATE_FILE = "gate.json"
 CRITERION = ("least shortfall against the Gaussian ISM's val map, shortfall = max(0, false_free_share - "
-             "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) (0: both met), then the "
-             "highest map mIoU")
+             "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) (0: both met), the worst of "
+             "the pooled val scenes and each val scene alone, then the highest pooled map mIoU")
 
 
 def shortfall(row: dict, gaussian: dict) -> float:
@@ -49,6 +53,14 @@ def shortfall(row: dict, gaussian: dict) -> float:
     return max(0.0, ff - g_ff) + (0.0 if rec is None or g_rec is None else max(0.0, g_rec - rec))
 
 
+def worst_shortfall(row: dict, gaussian: dict) -> float:
+    """The largest shortfall of the pooled scores and of each scene's (row["scenes"][k] against
+    gaussian["scenes"][k], when both carry them): the bar is met on every val scene, as the done-when
+    asks it of every real scene, not only on their sum."""
+    pairs = zip(row.get("scenes") or [], gaussian.get("scenes") or [])
+    return max([shortfall(row, gaussian)] + [shortfall(r, g) for r, g in pairs])
+
+
 def select_operating_point(rows: list[dict], gaussian: dict) -> int:
     """Index of the row chosen by the criterion (module doc): least shortfall, then highest miou.
     rows: dicts with false_free_share, occupied_recall, miou (shortfall's None; a None miou counts as the worst)."""
@@ -57,7 +69,7 @@ def select_operating_point(rows: list[dict], gaussian: dict) -> int:
 
     def key(i):
         r = rows[i]
-        return (round(shortfall(r, gaussian), 12), -(r["miou"] if r["miou"] is not None else -1.0))
+        return (round(worst_shortfall(r, gaussian), 12), -(r["miou"] if r["miou"] is not None else -1.0))
     return min(range(len(rows)), key=key)
 
 
@@ -76,8 +88,7 @@ def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), ca
     "ungated": scores, "scenes": [...], "chosen": index}; ism_params: the Gaussian ISM's (ISMParams)."""
     from labelgen.common.errors import StoreError
     from labelgen.store import open_store
-    from occnet.deploy.mapping import (check_pred_grid, default_ism_params, fuse_stream, reference_scene,
-                                       scene_measurements)
+    from occnet.deploy.mapping import check_pred_grid, default_ism_params
     from occnet.deploy.pred_store import open_pred, scene_slices
     g = open_pred(pred)
     sgrid = check_pred_grid(g, pred)
@@ -90,12 +101,22 @@ def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), ca
                          f"the val split only (occ predict --store {store} --split val)")
     if GridSpec.from_dict(ref_g.attrs["grid"]) != sgrid:
         raise StoreError(f"{pred}: a prediction store from another grid than the reference store {store}")
-    gp = ism_params or default_ism_params("gaussian", params)
+    return score_candidates(g, ref_g, names, ism_params or default_ism_params("gaussian", params), params, candidates,
+                            free_grid, progress)
+
+
+def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID,
+                     progress=None) -> dict:
+    """sweep_gate's table for scenes `names` of the open prediction store g against the open dataset
+    store ref_g, whatever their split (sweep_gate checks it; a test or real split only reports)."""
+    from occnet.deploy.mapping import fuse_stream, reference_scene, scene_measurements
+    from occnet.deploy.pred_store import scene_slices
+    sgrid = GridSpec.from_dict(g.attrs["grid"])
     slices = scene_slices(g)
     _, l_occ = params.thresholds()
-    counts = {"gaussian": None, "ungated": None}
+    counts = {"gaussian": [], "ungated": []}  # per scene
     cand = [tuple(c) for c in candidates]
-    grid_counts = {(b, p, e, t): None for b, p, e in cand for t in free_grid}
+    grid_counts = {(b, p, e, t): [] for b, p, e in cand for t in free_grid}
     for si, name in enumerate(names):
         rows = slices[name]
         ref = reference_scene(ref_g, name)
@@ -107,28 +128,36 @@ def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), ca
         def count(cls):
             return map_counts(cls, ref_cls, (ref_cls != UNOBSERVED) | (cls != UNOBSERVED))
         kind, frames = scene_measurements(g, rows, "gaussian", "probabilistic", gp, params)
-        counts["gaussian"] = add_counts(counts["gaussian"], count(
-            fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic").classes()))
+        counts["gaussian"].append(count(fuse_stream(kind, frames, poses, order, mgrid, sgrid, params,
+                                                    "probabilistic").classes()))
         kind, frames = scene_measurements(g, rows, "net", "probabilistic", None, params)
         ung = replace(params, visibility="none")
-        counts["ungated"] = add_counts(counts["ungated"], count(
-            fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung, "probabilistic").classes()))
+        counts["ungated"].append(count(fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung,
+                                                   "probabilistic").classes()))
         clusters = read_array(g, "inputs", rows)
         for b, p, e in cand:
             gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p, gated_evidence=e)
             m = fuse_stream(kind, frames, poses, order, mgrid, sgrid, gp_, "probabilistic", clusters)
             for t in free_grid:
                 cls = map_classes(m.lo, m.seen, logit(t), l_occ)
-                grid_counts[(b, p, e, t)] = add_counts(grid_counts[(b, p, e, t)], count(cls))
+                grid_counts[(b, p, e, t)].append(count(cls))
         if progress:
             progress(si + 1, len(names), name)
-    gauss = _scores(counts["gaussian"])
-    table = [{"blocker": b, "blocker_p_occ": p, "gated_evidence": e, "gated_free_thresh": t} | _scores(c)
+    gauss = _pooled(counts["gaussian"])
+    table = [{"blocker": b, "blocker_p_occ": p, "gated_evidence": e, "gated_free_thresh": t} | _pooled(c)
              for (b, p, e, t), c in grid_counts.items()]
     for r in table:
-        r["shortfall"] = shortfall(r, gauss)
+        r["shortfall"] = worst_shortfall(r, gauss)
     i = select_operating_point(table, gauss)
-    return {"rows": table, "gaussian": gauss, "ungated": _scores(counts["ungated"]), "scenes": names, "chosen": i}
+    return {"rows": table, "gaussian": gauss, "ungated": _pooled(counts["ungated"]), "scenes": names, "chosen": i}
+
+
+def _pooled(per_scene: list) -> dict:
+    """Scores of the scenes' summed counts, with each scene's own scores under "scenes"."""
+    total = None
+    for c in per_scene:
+        total = add_counts(total, c)
+    return _scores(total) | {"scenes": [_scores(c) for c in per_scene]}
 
 
 def gate_record(sweep: dict, pred, store) -> dict:
