@@ -44,6 +44,16 @@ def test_the_bar_holds_in_every_val_scene_not_only_pooled():
     assert select_operating_point(rows, GAUSS) == 0  # without per-scene scores: the pooled bar alone
 
 
+def test_free_precision_below_the_gaussians_at_its_recall_is_a_shortfall_too():
+    g = GAUSS | {"free_precision_at_gaussian_recall": 0.70}
+    p = "free_precision_at_gaussian_recall"
+    rows = [row(0.10, 0.50, 0.60) | {p: 0.65}, row(0.10, 0.50, 0.40) | {p: 0.72}, row(0.10, 0.50, 0.70) | {p: None}]
+    # row 0 falls 0.05 short of the precision, row 1 meets it, row 2's curve never reaches the Gaussian's recall
+    assert [shortfall(r, g) for r in rows] == [pytest.approx(0.05), 0.0, pytest.approx(0.70)]
+    assert select_operating_point(rows, g) == 1
+    assert select_operating_point(rows, GAUSS) == 2  # a bar without the precision: the best mIoU
+
+
 def test_gate_json_read_back_and_bad_files_in_one_line(tmp_path):
     gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_evidence": "all",
             "gated_free_thresh": 0.3}

@@ -11,7 +11,10 @@ split (and on a real scene, which chooses nothing), as `--ism-params` carries th
 
 The criterion is issue #32's done-when, with the Gaussian ISM's val map as the bar:
   shortfall = max(0, false_free - false_free_gaussian) + max(0, occupied_recall_gaussian - occupied_recall)
-taken on the val scenes pooled and on each val scene alone (the done-when asks it of every real
+              + max(0, free_precision_gaussian - free_precision)
+(the free precisions at the Gaussian's free recall, of each map's free PR curve over its log-odds
+thresholds, map_scores.precision_at_recall; 0 where the curve never reaches that recall), taken on
+the val scenes pooled and, but for the precision term, on each val scene alone (the done-when asks it of every real
 scene), the worst of them counting; the candidate with the least worst shortfall wins (0: a
 false-free share at or below the Gaussian's and an occupied recall at or above it, pooled and in
 every val scene), ties by the highest pooled map mIoU. So among the points that meet the bar the
@@ -25,10 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.grid import UNOBSERVED, GridSpec
+from labelgen.grid import FREE, UNOBSERVED, GridSpec
 from labelgen.store import read_array
 from occnet.deploy.fusion import MapParams, fuse, logit, map_classes, map_grid, time_order
-from occnet.deploy.map_scores import add_counts, map_counts, map_scores
+from occnet.deploy.map_scores import add_counts, map_counts, map_scores, pr_thresholds, precision_at_recall
 
 # (blocker, blocker_p_occ, gated_evidence): the frame's clusters always block; "hard" also stops at
 # p_occ > threshold (1.0: the clusters alone), "soft" weighs by the transmittance prod (1 - p_occ),
@@ -42,9 +45,11 @@ GATE_CANDIDATES = (tuple(("hard", p, "free") for p in (0.2, 0.3, 0.5, 0.7, 1.0))
 FREE_THRESH_GRID = (0.1, 0.15, 0.196, 0.25, 0.3, 0.35, 0.4, 0.45, 0.48, 0.5)
 GATE_FIELDS = ("visibility", "blocker", "blocker_p_occ", "gated_evidence", "gated_free_thresh")
 GATE_FILE = "gate.json"
+PRECISION = "free_precision_at_gaussian_recall"
 CRITERION = ("least shortfall against the Gaussian ISM's val map, shortfall = max(0, false_free_share - "
-             "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) (0: both met), the worst of "
-             "the pooled val scenes and each val scene alone, then the highest pooled map mIoU")
+             "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) + max(0, gaussian's "
+             "free_precision_at_gaussian_recall - the map's, pooled only) (0: all met), the worst of the "
+             "pooled val scenes and each val scene alone, then the highest pooled map mIoU")
 
 
 def shortfall(row: dict, gaussian: dict) -> float:
@@ -52,7 +57,11 @@ def shortfall(row: dict, gaussian: dict) -> float:
     A map without free cells claims no false free space; a reference without occupied cells asks no recall."""
     ff, rec = row["false_free_share"] or 0.0, row["occupied_recall"]
     g_ff, g_rec = gaussian["false_free_share"] or 0.0, gaussian["occupied_recall"]
-    return max(0.0, ff - g_ff) + (0.0 if rec is None or g_rec is None else max(0.0, g_rec - rec))
+    out = max(0.0, ff - g_ff) + (0.0 if rec is None or g_rec is None else max(0.0, g_rec - rec))
+    g_p = gaussian.get(PRECISION)
+    if g_p is not None and PRECISION in row:  # a curve that never reaches the Gaussian's recall: precision 0
+        out += max(0.0, g_p - (row[PRECISION] or 0.0))
+    return out
 
 
 def worst_shortfall(row: dict, gaussian: dict) -> float:
@@ -119,6 +128,9 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
     counts = {"gaussian": [], "ungated": []}  # per scene
     cand = [tuple(c) for c in candidates]
     grid_counts = {(b, p, e, t): [] for b, p, e in cand for t in free_grid}
+    thresholds = pr_thresholds(params)
+    pr = {k: np.zeros((2, len(thresholds)), np.int64) for k in cand + ["gaussian"]}  # map free, of them ref free
+    ref_free = 0
     for si, name in enumerate(names):
         rows = slices[name]
         ref = reference_scene(ref_g, name)
@@ -129,9 +141,16 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
 
         def count(cls):
             return map_counts(cls, ref_cls, (ref_cls != UNOBSERVED) | (cls != UNOBSERVED))
+
+        def add_pr(key, m):  # the free PR curve over the map's log-odds thresholds (map_scores.claim_counts)
+            v, vf = m.lo[m.seen != 0], m.lo[(m.seen != 0) & (ref_cls == FREE)]
+            pr[key] += np.stack([np.searchsorted(np.sort(v), thresholds, "left"),
+                                 np.searchsorted(np.sort(vf), thresholds, "left")])
+        ref_free += int((ref_cls == FREE).sum())
         kind, frames = scene_measurements(g, rows, "gaussian", "probabilistic", gp, params)
-        counts["gaussian"].append(count(fuse_stream(kind, frames, poses, order, mgrid, sgrid, params,
-                                                    "probabilistic").classes()))
+        mg = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic")
+        counts["gaussian"].append(count(mg.classes()))
+        add_pr("gaussian", mg)
         kind, frames = scene_measurements(g, rows, "net", "probabilistic", None, params)
         ung = replace(params, visibility="none")
         counts["ungated"].append(count(fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung,
@@ -140,14 +159,21 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
         for b, p, e in cand:
             gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p, gated_evidence=e)
             m = fuse_stream(kind, frames, poses, order, mgrid, sgrid, gp_, "probabilistic", clusters)
+            add_pr((b, p, e), m)
             for t in free_grid:
                 cls = map_classes(m.lo, m.seen, logit(t), l_occ)
                 grid_counts[(b, p, e, t)].append(count(cls))
         if progress:
             progress(si + 1, len(names), name)
     gauss = _pooled(counts["gaussian"])
+
+    def at_gauss_recall(key):
+        curve = {"precision": [a and b / a for a, b in pr[key].T.tolist()],
+                 "recall": [b / ref_free if ref_free else None for _, b in pr[key].T.tolist()]}
+        return precision_at_recall(curve, gauss["free_recall"])
+    gauss[PRECISION] = at_gauss_recall("gaussian")
     table = [{"blocker": b, "blocker_p_occ": p, "gated_evidence": e, "gated_free_thresh": t} | _pooled(c)
-             for (b, p, e, t), c in grid_counts.items()]
+             | {PRECISION: at_gauss_recall((b, p, e))} for (b, p, e, t), c in grid_counts.items()]
     for r in table:
         r["shortfall"] = worst_shortfall(r, gauss)
     i = select_operating_point(table, gauss)
