@@ -1,0 +1,72 @@
+"""The visibility gate's operating point (occnet/deploy/gate.py): the choice rule by hand, gate.json read back."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from labelgen.common.errors import DataError
+from occnet.deploy.gate import load_gate_params, select_operating_point, shortfall, worst_shortfall
+
+GAUSS = {"false_free_share": 0.20, "occupied_recall": 0.40, "miou": 0.30}
+
+
+def row(ff, rec, miou):
+    return {"false_free_share": ff, "occupied_recall": rec, "miou": miou}
+
+
+def test_the_best_miou_among_the_points_that_meet_the_gaussian_bar():
+    rows = [row(0.10, 0.50, 0.40), row(0.15, 0.45, 0.45), row(0.30, 0.90, 0.60), row(0.20, 0.40, 0.44)]
+    # rows 0, 1, 3 meet it (row 3 exactly: "at or below", "at or above"); row 2 has the best mIoU but too much false free
+    assert [shortfall(r, GAUSS) for r in rows] == [0.0, 0.0, pytest.approx(0.10), 0.0]
+    assert select_operating_point(rows, GAUSS) == 1
+
+
+def test_none_meets_the_bar_the_nearest_wins_then_the_miou():
+    rows = [row(0.30, 0.90, 0.60), row(0.25, 0.38, 0.30), row(0.21, 0.35, 0.50), row(0.5, 0.5, None)]
+    # shortfalls 0.10, 0.05 + 0.02, 0.01 + 0.05, 0.30: rows 1 and 2 tie at 0.07, row 2 has the better mIoU
+    assert select_operating_point(rows, GAUSS) == 2
+    assert select_operating_point(rows[:2], GAUSS) == 1
+    # a map with no free cell claims no false free space: it meets the bar (and a None miou is the worst)
+    assert shortfall(row(None, 0.5, 0.1), GAUSS) == 0.0
+    assert select_operating_point([row(0.5, 0.5, 0.2), row(None, 0.5, 0.1), row(None, 0.5, None)], GAUSS) == 1
+    with pytest.raises(ValueError):
+        select_operating_point([], GAUSS)
+
+
+def test_the_bar_holds_in_every_val_scene_not_only_pooled():
+    g = GAUSS | {"scenes": [row(0.10, 0.40, 0.3), row(0.30, 0.40, 0.3)]}
+    # pooled both rows meet the bar; row 0 misses it in the first scene by 0.05 of false free, row 1 nowhere
+    rows = [row(0.15, 0.5, 0.50) | {"scenes": [row(0.15, 0.5, 0.5), row(0.15, 0.5, 0.5)]},
+            row(0.18, 0.5, 0.45) | {"scenes": [row(0.08, 0.5, 0.4), row(0.28, 0.5, 0.5)]}]
+    assert worst_shortfall(rows[0], g) == pytest.approx(0.05) and worst_shortfall(rows[1], g) == 0.0
+    assert select_operating_point(rows, g) == 1
+    assert select_operating_point(rows, GAUSS) == 0  # without per-scene scores: the pooled bar alone
+
+
+def test_free_precision_below_the_gaussians_at_its_recall_is_a_shortfall_too():
+    g = GAUSS | {"free_precision_at_gaussian_recall": 0.70}
+    p = "free_precision_at_gaussian_recall"
+    rows = [row(0.10, 0.50, 0.60) | {p: 0.65}, row(0.10, 0.50, 0.40) | {p: 0.72}, row(0.10, 0.50, 0.70) | {p: None}]
+    # row 0 falls 0.05 short of the precision, row 1 meets it, row 2's curve never reaches the Gaussian's recall
+    assert [shortfall(r, g) for r in rows] == [pytest.approx(0.05), 0.0, pytest.approx(0.70)]
+    assert select_operating_point(rows, g) == 1
+    assert select_operating_point(rows, GAUSS) == 2  # a bar without the precision: the best mIoU
+
+
+def test_gate_json_read_back_and_bad_files_in_one_line(tmp_path):
+    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.9, "gated_evidence": "all",
+            "gated_free_thresh": 0.3}
+    (tmp_path / "gate.json").write_text(json.dumps({"gate": gate, "rows": []}))
+    assert load_gate_params(tmp_path) == gate == load_gate_params(tmp_path / "gate.json")
+    bad = {"garbled": "{not json", "no gate": json.dumps({"rows": []}),
+           "a blocker": json.dumps({"gate": gate | {"blocker": "fuzzy"}}),
+           "a threshold": json.dumps({"gate": gate | {"gated_free_thresh": 0.9}})}
+    for what, text in bad.items():
+        f = tmp_path / f"{what}.json"
+        f.write_text(text)
+        with pytest.raises(DataError, match="not a gate.json") as e:
+            load_gate_params(f)
+        assert "\n" not in str(e.value) and str(f) in str(e.value), what
+    with pytest.raises(DataError, match="no such file"):
+        load_gate_params(tmp_path / "missing.json")
