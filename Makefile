@@ -34,9 +34,11 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-# lint, then the suite; prints how long it took (pytest's exit 5, nothing collected, fails too)
+# lint, then the suite on TEST_WORKERS processes (pytest-xdist; a test file stays on one worker, so its module
+# fixtures are built once); prints how long it took (pytest's exit 5, nothing collected, fails too)
+TEST_WORKERS ?= 2
 test: setup
-	@start=$$(date +%s); $(PY) -m ruff check . && $(PY) -m pytest tests; rc=$$?; \
+	@start=$$(date +%s); $(PY) -m ruff check . && $(PY) -m pytest tests -n $(TEST_WORKERS) --dist loadfile; rc=$$?; \
 	  echo "make test: $$(( $$(date +%s) - start )) s, exit $$rc"; exit $$rc
 
 $(SYNTH)/v1.0-synth/scene.json: | $(STAMP)
