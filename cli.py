@@ -651,7 +651,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          res: float = typer.Option(0.2, help="Map cell size, m."),
          store: Optional[Path] = typer.Option(None, help="A dataset store: fuse its lidar ground truth as the reference map and score each model against it."),
          ism_params: Optional[Path] = typer.Option(None, help="Results folder with the Delta/Gaussian ISM parameters chosen by `occ eval` (default: the mapper's hit/miss)."),
-         scenes: Optional[str] = typer.Option(None, help="Comma-separated scene names (default: all of --pred)."),
+         scenes: Optional[str] = typer.Option(None, help="A count N (the first N of --pred) or comma-separated scene names (default: all of --pred)."),
          fusion: str = typer.Option("probabilistic", help="probabilistic: each frame's log-odds from the model's own evidence (the net's calibrated probabilities, the ISMs' log-odds) | classes: each frame's argmax class as a hit or miss."),
          export: Optional[str] = typer.Option(None, help="ros: also write <scene>/<model>.pgm + .yaml (map_server / nav2 map)."),
          visibility: str = typer.Option("none", help="none: the net's p_free counts everywhere | gated: under --fusion probabilistic only where a ray of the frame's radar reaches before a return (labelgen/visibility.py; README: measured below the baselines on make all's net)."),
@@ -659,6 +659,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          choose_gate: bool = typer.Option(False, help="--pred holds --store's val scenes: choose the visibility gate's operating point on them (occnet/deploy/gate.py) into --out/gate.json and gate the net's maps at it."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
     """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update, occnet/deploy/mapping.py)."""
+    from labelgen.scenes import parse_scenes
     from occnet.eval.evaluate import parse_models
     from occnet.deploy.mapping import SENSOR_MODELS, build_maps
     from occnet.deploy.fusion import MapParams
@@ -673,7 +674,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
         prog.update(task, total=total, completed=done, info=name)
     with _bar(prog):
         s = build_maps(pred, out, models, params, store=store, ism_params=ism_params,
-                       scenes=[x.strip() for x in scenes.split(",")] if scenes else None, overwrite=overwrite,
+                       scenes=parse_scenes(scenes), overwrite=overwrite,
                        progress=progress, fusion=fusion, gate_params=gate_params, choose_gate=choose_gate,
                        export=tuple(x.strip() for x in export.split(",") if x.strip()) if export else ())
     if "evaluation" in s:

@@ -8,7 +8,10 @@ from .nuscenes_io import DataError, NuScenesIndex
 def parse_scenes(text: str | None = None, store=None, split: str = "test"):
     """The scenes a command line asks for, as `resolve_scenes` takes them: `text` a count N (the
     first N) or comma-separated names, or, with a dataset `store`, the scenes of its `split`;
-    None (every scene) when neither is given."""
+    None (every scene) when neither is given; both given is refused (one would be ignored)."""
+    if store is not None and text:
+        raise ConfigError(f"scenes {text}: pass either --scenes or --store with --split, not both", param="scenes",
+                          value=text)
     if store is not None:
         from .store import open_store
         a = open_store(store).attrs.asdict()

@@ -582,7 +582,9 @@ def test_parse_scenes(fake_store):
     assert parse_scenes(" scene-1, scene-2,") == ["scene-1", "scene-2"]
     store = fake_store(n_frames=40, frames=(20,))
     test = zarr.open_group(str(store), mode="r").attrs["split"]["test"]
-    assert test and parse_scenes("3", store=store) == test  # the store's split wins over a count
+    assert test and parse_scenes(None, store=store) == test
+    with pytest.raises(ConfigError, match="^scenes 3: pass either --scenes or --store"):  # one would be ignored
+        parse_scenes("3", store=store)
     with pytest.raises(ConfigError, match="split 'dev': expected train, val or test") as e:
         parse_scenes(store=store, split="dev")
     assert e.value.param == "split"

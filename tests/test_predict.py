@@ -512,6 +512,11 @@ def test_streaming_fusion_equals_batch_classes_fusion(world, tmp_path):
             batch = fuse(scene_classes(g, rows, m)[order], poses[order], mg, sgrid, MapParams(res=0.4))
             z = np.load(out / name / f"{m}.npz")
             assert np.array_equal(z["logodds"], batch.lo) and np.array_equal(z["classes"], batch.classes()), (name, m)
+    # --scenes N: the first N scenes of the prediction store, the same maps
+    first = next(iter(scene_slices(g)))
+    build_maps(world["pred"], tmp_path / "one", ("net",), MapParams(res=0.4), fusion="classes", scenes=1)
+    assert sorted(p.name for p in (tmp_path / "one").iterdir() if p.is_dir()) == [first]
+    assert np.array_equal(np.load(tmp_path / "one" / first / "net.npz")["logodds"], np.load(out / first / "net.npz")["logodds"])
 
 
 def test_probabilistic_maps_scores_and_ros_export(world, tmp_path):

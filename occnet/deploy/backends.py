@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.config import BuildConfig
+from labelgen.config import SWEEP_MODES, BuildConfig
 from labelgen.common.hashing import sha256_file
 from labelgen.common.errors import ConfigError, StoreError
 from labelgen.grid import CLASS_NAMES, GridSpec
@@ -215,8 +215,8 @@ def with_sweeps(backend: Backend, sweeps: str | None) -> Backend:
     """The backend with its input made from all sweeps or keyframes only (None: as its training store)."""
     if sweeps is None:
         return backend
-    if sweeps not in ("all", "keyframes"):
-        raise ConfigError(f"sweeps {sweeps!r}: expected all or keyframes", param="sweeps", value=sweeps)
+    if sweeps not in SWEEP_MODES:
+        raise ConfigError(f"sweeps {sweeps!r}: expected {' or '.join(SWEEP_MODES)}", param="sweeps", value=sweeps)
     b = backend.net_cfg.get("build") or (backend.net_cfg.get("store_identity") or {}).get("build") or {}
     # the sweeps mode the net was trained on stays known: check_window compares against it
     backend.net_cfg = {**backend.net_cfg, "build": {**b, "sweeps": sweeps},

@@ -61,7 +61,7 @@ writes, so a robot loading the map applies the same rule; a cell needs the evide
 full free-voting frames (logit 0.196 = -1.41, a miss is -0.41) before it is called free, one
 strong occupied frame (logit 0.65 = 0.62 < 0.85) to be called occupied.
 
-`--fusion classes` is the earlier behaviour, kept for comparison: each frame's argmax class
+`--fusion classes`, for comparison: each frame's argmax class
 (the ISMs classified by their thresholds) is a hit (OCCUPIED) or a miss (FREE), anything else
 no measurement; a cell is OCCUPIED if l > 0, FREE if l < 0, UNOBSERVED if it never got a
 measurement. The clamp bounds how many contrary frames turn a cell from one bound to the other

@@ -28,9 +28,10 @@ def default_ism_params(ism: str, params: MapParams = MapParams()):
     log-odds per sweep, a frame's class by the sign of its log-odds (p > 0.5 occupied, < 0.5 free),
     sigma_r 0.5 m and sigma_theta 1.5 deg (ARS408 range and azimuth accuracy, about)."""
     from occnet.eval.baselines import ISMParams
+    from occnet.eval.ism_fit import SIGMA_GRID
     l_hit, l_miss, _, _ = params.logodds()
-    g = ism == "gaussian"
-    return ISMParams(ism, l_hit, l_miss, 1e-9, -1e-9, 0.5 if g else None, 1.5 if g else None)
+    sr, st = SIGMA_GRID[0] if ism == "gaussian" else (None, None)
+    return ISMParams(ism, l_hit, l_miss, 1e-9, -1e-9, sr, st)
 
 
 def check_pred_grid(g, where) -> GridSpec:
@@ -148,8 +149,6 @@ def ignore_to_unobserved(labels: np.ndarray) -> np.ndarray:
     return out
 
 
-# ---------------------------------------------------------------- the driver
-
 def reference_scene(store_g, scene: str):
     """(class grids, poses) of a dataset store's frames of `scene` in time order: lidar ground truth,
     IGNORE as no measurement. None if the store lacks the scene."""
@@ -207,6 +206,10 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     g = open_pred(pred)
     sgrid = check_pred_grid(g, pred)
     slices = scene_slices(g)
+    if isinstance(scenes, int) and not isinstance(scenes, bool):  # a count N: the first N of the store
+        if scenes < 1:
+            raise ConfigError(f"scenes {scenes}: expected a positive count or scene names", param="scenes", value=scenes)
+        scenes = list(slices)[:scenes]
     names = list(slices) if not scenes else list(scenes)
     unknown = [s for s in names if s not in slices]
     if unknown:

@@ -42,7 +42,7 @@ def ism_predict(g, idx: np.ndarray, grid: GridSpec, k: int, p: baselines.ISMPara
     for s in range(0, len(idx), chunk):
         part = idx[s:s + chunk]
         o, xy, sxy, age = read_points(g, part, off)
-        occ, free = baselines.ism_evidence(o, xy, sxy, age, k, grid, p.ism, p.sigma_r or 0.5, p.sigma_theta_deg or 1.5)
+        occ, free = baselines.ism_evidence(o, xy, sxy, age, k, grid, p.ism, p.sigma_r or SIGMA_GRID[0][0], p.sigma_theta_deg or SIGMA_GRID[0][1])
         out[s:s + len(part)] = baselines.classify_evidence(occ, free, p.l_occ, p.l_free, p.tau_occ, p.tau_free)
     return out
 
@@ -59,7 +59,7 @@ def fit_ism(g, val_idx: np.ndarray, grid: GridSpec, k: int, ism: str, sigma_grid
     sigmas = [(None, None)] if ism == "delta" else [tuple(map(float, s)) for s in sigma_grid]
     table, best, best_ev = [], None, None
     for sr, st in sigmas:
-        occ, free = baselines.ism_evidence(o, xy, sxy, age, k, grid, ism, sr or 0.5, st or 1.5)
+        occ, free = baselines.ism_evidence(o, xy, sxy, age, k, grid, ism, sr or SIGMA_GRID[0][0], st or SIGMA_GRID[0][1])
         for row in baselines.grid_search_l(occ, free, labels, p_occ_grid, p_free_grid):
             row = {"sigma_r": sr, "sigma_theta_deg": st, **{k_: v for k_, v in row.items() if k_ != "confusion"}}
             table.append(row)

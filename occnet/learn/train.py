@@ -94,12 +94,6 @@ def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
     return cm
 
 
-def save_atomic(obj, path: Path):
-    """torch.save through labelgen.common.atomic with the digest of its weights (occnet.learn.checkpoint), so
-    path is always a whole checkpoint and a damaged one is refused on load."""
-    save_checkpoint(obj, path)
-
-
 def _rng_state() -> dict:
     st = {"torch": torch.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
     if torch.cuda.is_available():
@@ -368,8 +362,8 @@ def _save_epoch(r: _Run, last: dict, improved: bool) -> None:
     f = r.out / "metrics.jsonl"
     write_text(f, (f.read_text() if f.exists() else "") + json.dumps(last) + "\n")
     if improved:
-        save_atomic(ck, r.out / "best.pt")
-    save_atomic(ck, r.out / "last.pt")
+        save_checkpoint(ck, r.out / "best.pt")  # atomic, with the digest of its weights (occnet.learn.checkpoint)
+    save_checkpoint(ck, r.out / "last.pt")
 
 
 def _fit(r: _Run, loss_fn, train_ds, train_dl, val_dl) -> dict:
