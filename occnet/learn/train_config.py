@@ -55,8 +55,8 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
                         ("depth", depth, 1), ("loader_workers", loader_workers, 0)):
         if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
             raise ConfigError(f"{name} {v!r}: expected an integer >= {lo}", param=name, value=v)
-    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr <= 0:
-        raise ConfigError(f"lr {lr!r}: expected a number > 0", param="lr", value=lr)
+    if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr < 0:
+        raise ConfigError(f"lr {lr!r}: expected a number >= 0 (0: the weights stay as they start)", param="lr", value=lr)
     dev = resolve_device(device)
     store = Path(store)
     aug = {"hflip_p": HFLIP_P, **augment_config(aug_dropout, aug_clutter, aug_rotate, aug_shift)}
