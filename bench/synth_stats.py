@@ -7,7 +7,8 @@ Statistics are over keyframes for both (the reference scene has keyframes only).
 for all five pooled (labelgen.synth.stats.radar_detail): clusters per sweep (mean, p10, p90), the share
 of sweeps at the 125 cap, median range and share beyond 60 m, the range histogram in 10 m bins to 250 m,
 RCS against range and the share of each cluster state, synthetic / real / ratio; the same for the synthetic
-scenes that keep left (as scene-0916 does); the share of clusters in the shadow of annotated vehicles.
+scenes that keep left (as scene-0916 does); the share of clusters in the shadow of annotated vehicles; the share
+of clusters with a neighbour of their sweep closer than a resolution cell (labelgen.synth.stats.cluster_neighbours).
 
 Then the label-statistics coverage table: per range band (0-30, 30-60, 60-86 m) the real scene's
 fractions of free / occupied / unobserved cells against the 10th-90th percentiles of the synthetic
@@ -35,7 +36,7 @@ from labelgen.grid import GridSpec
 from labelgen.store import open_store
 from labelgen.store_stats import SHARE_CLASSES, coverage_rows, radar_label_shares, radar_stats, scene_band_fractions
 from labelgen.synth import compare_stats, synth_stats, write_synth
-from labelgen.synth.stats import compare_radar_detail, radar_detail, vehicle_shadow_share
+from labelgen.synth.stats import cluster_neighbours, compare_radar_detail, radar_detail, vehicle_shadow_share
 
 
 def keyframe_store(root: Path, version: str, out: Path, split: str) -> Path:
@@ -91,8 +92,9 @@ def print_label_shares(synth_store: Path, real_store: Path, scenes=None, title: 
     gs, gr = open_store(synth_store), open_store(real_store)
     grid = GridSpec.from_dict(gr.attrs["grid"])
     syn, real = radar_label_shares(gs, grid, scenes), radar_label_shares(gr, grid)
-    qs = SHARE_CLASSES + ("occ_hit",)
-    print(f"\ntarget-keyframe clusters against the labels per radar and band{title}: synth / real / ratio")
+    qs = SHARE_CLASSES + ("occ_hit", "occ_cells", "hit_cells")
+    print(f"\ntarget-keyframe clusters against the labels per radar and band{title}: synth / real / ratio "
+          "(occ_cells: lidar-occupied cells per frame; hit_cells: those holding a cluster)")
     print(f"{'radar':<12} {'band (m)':<8} {'n synth':>8} {'n real':>7} " + " ".join(f"{q:>22}" for q in qs))
     for ch in real:
         for band, r in real[ch].items():
@@ -198,6 +200,12 @@ def main() -> int:
         print("\nshare of keyframe clusters within 70 m in the shadow of an annotated vehicle: synth / real / ratio")
         for ch in rs:
             print(f"{ch.replace('RADAR_', ''):<12} {ss[ch][0]:>7.3f} {rs[ch][0]:>7.3f} {_ratio(ss[ch][0], rs[ch][0]):>6.2f}")
+        sn, rn = cluster_neighbours(root, args.version), cluster_neighbours(args.real, args.real_version)
+        print("\nshare of keyframe clusters with another of their sweep within 0.4 m in range and 1 / 3.2 deg in azimuth"
+              " (all radars; one cluster per resolution cell leaves few): synth / real")
+        for band, (a1, a3, n) in rn.items():
+            b1, b3, m = sn[band]
+            print(f"{band:<22} {b1:>7.3f} {a1:>7.3f}   {b3:>7.3f} {a3:>7.3f}   n {m:>6} {n:>5}")
         sstores = args.synth_store or [keyframe_store(root, args.version, Path(tmp) / "synth-kf.zarr", "random")]
         rstore = args.real_store or keyframe_store(args.real, args.real_version, Path(tmp) / "real.zarr", "test")
         print_coverage(sstores, rstore)

@@ -134,8 +134,10 @@ def radar_label_shares(g, grid: GridSpec, scenes=None) -> dict[str, dict[str, di
     """Per target radar (frames/channel; "ALL" pools them) and range band (bands(); "all" the whole grid):
     the target sweep's clusters (age 0, static-filtered, in the grid) against the labels, as radar_stats
     counts them: the share of them in unobserved / occupied / free cells, occ_hit (the frames' mean share
-    of the band's occupied cells that hold a cluster; frames without one in the band skipped) and n (the
-    clusters counted). scenes: only the frames of these scene names (default all)."""
+    of the band's occupied cells that hold a cluster; frames without one in the band skipped), n (the
+    clusters counted), occ_cells (the band's lidar-occupied cells per frame) and hit_cells (of those, the
+    ones holding a cluster, per frame): occ_hit is about hit_cells / occ_cells, so it falls with the occupied
+    area the lidar labels as well as with the radar. scenes: only the frames of these scene names (default all)."""
     off = read_array(g, "points/offsets")
     n = len(off) - 1
     xy, age = read_array(g, "points/xy"), read_array(g, "points/age")
@@ -147,7 +149,8 @@ def radar_label_shares(g, grid: GridSpec, scenes=None) -> dict[str, dict[str, di
     scene_names = list(g.attrs["scenes"])
     scene = read_array(g, "frames/scene")
     take = np.ones(n, bool) if scenes is None else np.isin([scene_names[i] for i in scene], list(scenes))
-    cnt = {k: {b: dict.fromkeys(SHARE_CLASSES, 0) | {"n": 0} for b, _ in band_rows} for k in keys}
+    cnt = {k: {b: dict.fromkeys(SHARE_CLASSES, 0) | {"n": 0, "frames": 0, "occ_cells": 0, "hit_cells": 0}
+               for b, _ in band_rows} for k in keys}
     hits = {k: {b: [] for b, _ in band_rows} for k in keys}
     for f in np.flatnonzero(take):
         s = slice(int(off[f]), int(off[f + 1]))
@@ -165,6 +168,9 @@ def radar_label_shares(g, grid: GridSpec, scenes=None) -> dict[str, dict[str, di
             for k in (names[int(chan[f])], "ALL"):
                 d = cnt[k][b]
                 d["n"] += int(in_b.sum())
+                d["frames"] += 1
+                d["occ_cells"] += int(occ_b.sum())
+                d["hit_cells"] += int((hit & occ_b).sum())
                 for name in SHARE_CLASSES:
                     d[name] += int((cls[in_b] == codes[name]).sum())
                 if occ_b.any():
@@ -178,4 +184,6 @@ def radar_label_shares(g, grid: GridSpec, scenes=None) -> dict[str, dict[str, di
             out[k][b] = {name: d[name] / tot if tot else float("nan") for name in SHARE_CLASSES}
             out[k][b]["occ_hit"] = float(np.mean(hits[k][b])) if hits[k][b] else float("nan")
             out[k][b]["n"] = float(tot)
+            for name in ("occ_cells", "hit_cells"):
+                out[k][b][name] = d[name] / d["frames"] if d["frames"] else float("nan")
     return out

@@ -98,19 +98,44 @@ def test_cap_keeps_every_far_scan_cluster_and_a_uniform_subset_of_the_rest():
     assert len(k) == 125 and many[k].all()
 
 
-def test_near_and_far_scans_detect_the_same_centres_independently():
-    # a strong façade on the boresight (detection certain in both scans): at 50 m each scattering centre is
-    # reported by both scans; at 120 m, beyond the near scan's 100 m, by the far scan alone
-    from labelgen.synth.radar import NEAR_SCAN_M, _detections
+def test_near_and_far_scans_detect_centres_independently_one_per_resolution_cell():
+    # a strong façade on the boresight (detection certain in both scans): at 50 m both scans report its
+    # centres, each scan no two within one of its resolution cells; at 120 m, beyond the near scan's 100 m, the
+    # far scan alone
+    from labelgen.synth.radar import NEAR_SCAN_M, RANGE_RES_M, _detections, azimuth_resolution_deg
     for at, both in ((50.0, True), (120.0, False)):
         boxes = np.asarray([_facade(at, 0.0, 14.0)], np.float64)   # within +-8 deg at 50 m
-        _, b, r, _, _, _, key, far = _detections(boxes, np.asarray([K_BUILDING]), np.zeros((1, 2)), _sensor(), 40.0,
-                                                 np.random.default_rng(0))
+        _, b, r, _, _, az, key, far = _detections(boxes, np.asarray([K_BUILDING]), np.zeros((1, 2)), _sensor(), 40.0,
+                                                  np.random.default_rng(0))
         assert far.sum() >= 3 and np.all(b == 0)
         if both:
-            assert sorted(key[far]) == sorted(key[~far])
+            assert (~far).sum() >= 3
+            for scan in (False, True):
+                m = far == scan
+                dr = np.abs(r[m][:, None] - r[m][None, :])
+                da = np.degrees(np.abs(az[m][:, None] - az[m][None, :]))
+                same = (dr < RANGE_RES_M[int(scan)]) & (da < azimuth_resolution_deg(az[m], scan)[:, None])
+                assert same.sum() == m.sum()                        # each only with itself
         else:
             assert not (~far).any() and np.all(r > NEAR_SCAN_M)
+
+
+def test_one_cluster_per_resolution_cell_the_strongest():
+    # resolve_cells: of two detections of one scan within 0.39 m (near) and the azimuth resolution with the same
+    # radial velocity, the stronger alone; apart in range, in scan, in radial velocity or in azimuth, both
+    from labelgen.synth.radar import azimuth_resolution_deg, resolve_cells
+
+    def pair(dr=0.2, daz=1.0, at=10.0, dvr=0.0, far=(False, False)):
+        az = np.radians([at, at + daz])
+        return resolve_cells(np.array([30.0, 30.0 + dr]), az, np.array([0.0, dvr]), np.array([5.0, 9.0]),
+                             np.array(far)).tolist()
+    assert pair() == [False, True]
+    assert pair(dr=0.5) == pair(dvr=0.5) == pair(far=(False, True)) == pair(daz=4.0) == [True, True]
+    assert pair(dr=1.0, far=(True, True)) == [False, True]               # the far scan's range cell is 1.79 m
+    assert pair(daz=2.0, far=(True, True)) == [True, True]               # and its azimuth cell 1.6 deg
+    # the near scan's azimuth cell widens off the boresight: 3.2 deg at 0, 4.5 at 45, 12.3 at 60 deg (datasheet)
+    assert np.allclose(azimuth_resolution_deg(np.radians([0.0, 45.0, 60.0, -52.5]), False), [3.2, 4.5, 12.3, 8.4])
+    assert pair(daz=6.0, at=20.0) == [True, True] and pair(daz=6.0, at=50.0) == [False, True]
 
 
 def test_radar_detail_of_the_real_scene_exact():
@@ -129,3 +154,14 @@ def test_radar_detail_of_the_real_scene_exact():
     for v in rows.values():
         for q, s, r, x in v:
             assert x == (0.0 if q.endswith("diff") else 1.0) or (math.isnan(s) and math.isnan(r)), q
+
+
+def test_cluster_neighbours_of_the_real_scene_exact():
+    # scene-0916's keyframes, 0-30 m and 10-30 deg off the boresight: 173 of 2056 clusters have another of their
+    # sweep within 0.4 m in range and 1 deg in azimuth, 399 within 3.2 deg; beyond 60 m at 45-61 deg none of 100
+    from realdata import REAL
+
+    from labelgen.synth.stats import cluster_neighbours
+    d = cluster_neighbours(REAL, "v1.0-mini")
+    assert d["0-30 m, 10-30 deg"] == (173 / 2056, 399 / 2056, 2056)
+    assert d["60-300 m, 45-61 deg"] == (0.0, 0.0, 100) and len(d) == 9

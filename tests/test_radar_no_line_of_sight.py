@@ -66,11 +66,13 @@ def test_foliage_returns_volume_clusters_from_inside_at_the_penetration_profile(
     assert np.allclose(dr[vol], median, atol=1e-9) and np.all((dr[vol] > 0) & (dr[vol] < chord))
 
 
-def test_the_wall_behind_a_hedge_is_detected_at_the_attenuated_rate():
-    # detections before the report steps (RCS floor, near field, cap): a strong wall (every centre far above
-    # threshold) keeps every centre behind 1.2 m of hedge (7.2 dB two-way at most here); a weak one loses
-    # detections, about as the logistic detection curve says for 4-7 dB less SNR
+def test_the_wall_behind_a_hedge_is_detected_at_the_attenuated_rate(monkeypatch):
+    # detections before the report steps (resolution cells, RCS floor, near field, cap): a strong wall (every
+    # centre far above threshold) keeps every centre behind 1.2 m of hedge (7.2 dB two-way at most here); a weak
+    # one loses detections, about as the logistic detection curve says for 4-7 dB less SNR
+    from labelgen.synth import radar
     from labelgen.synth.radar import _detections
+    monkeypatch.setattr(radar, "resolve_cells", lambda r, *_: np.ones(len(r), bool))
     got = {}
     for name, between in (("bare", None), ("hedge", K_HEDGE)):
         boxes, kinds = _scene(between)
@@ -170,6 +172,15 @@ def test_label_shares_per_radar_and_band_pool_to_radar_stats(fake_store):
     assert math.isclose(shares["ALL"]["all"]["occ_hit"], pooled["occ_hit"], abs_tol=1e-12)
     n_band = sum(shares["ALL"][b]["n"] for b in shares["ALL"] if b != "all")
     assert n_band == shares["ALL"]["all"]["n"] > 0
+    # the occupied cells per frame and those holding a cluster: occ_hit's numerator and denominator, pooled
+    from labelgen.grid import OCCUPIED
+    from labelgen.store import read_array
+    labels = read_array(g, "labels")
+    a = shares["ALL"]["all"]
+    assert math.isclose(a["occ_cells"], float((labels == OCCUPIED).sum()) / len(labels), rel_tol=1e-12)
+    assert 0 < a["hit_cells"] <= a["occ_cells"]
+    assert math.isclose(sum(shares["ALL"][b]["occ_cells"] for b in shares["ALL"] if b != "all"), a["occ_cells"],
+                        rel_tol=1e-12)
 
 
 def test_a_cluster_carries_its_kinds_rcs_less_the_cluster_share():

@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 
+import numba as nb
 import numpy as np
 
 from .cast import FACE_X, cast_rays, path_through, surface_normals
@@ -331,6 +332,62 @@ def _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, spacing_kin
     return sel_ext, key
 
 
+# The ARS408 reports one cluster per resolution cell of its range x azimuth x Doppler map (datasheet: range
+# resolution 0.39 m near scan, 1.79 m far scan; azimuth resolution 1.6 deg far scan, 3.2 deg near scan at
+# boresight, 4.5 deg at +-45 deg and 12.3 deg at +-60 deg; velocity resolution 0.43 km/h near, 0.37 far). Of two
+# detections of one scan closer than a cell in range and azimuth with about the same radial velocity, the
+# weaker is not reported. Measured on scene-0916's near-scan clusters of a keyframe: 3-4 % have another within
+# 0.4 m in range and 1 deg in azimuth (0-30, 30-60, 60+ m: 0.043 / 0.035 / 0.030 within +-30 deg), against
+# 15 / 24 / 28 % in the world before this rule, whose façade and car centres (0.5-2 m apart) each made a
+# cluster (labelgen.synth.stats.cluster_neighbours).
+RANGE_RES_M = (0.39, 1.79)                           # near, far scan
+AZ_RES_NEAR = (np.array([0.0, 45.0, 60.0]), np.array([3.2, 4.5, 12.3]))   # |azimuth| deg -> resolution deg
+AZ_RES_FAR_DEG = 1.6
+VEL_RES_MS = (0.43 / 3.6, 0.37 / 3.6)
+
+
+def azimuth_resolution_deg(az, far):
+    """ARS408 azimuth resolution (deg) at azimuth az (rad, sensor frame) of the near (far False) or far scan."""
+    near = np.interp(np.degrees(np.abs(np.asarray(az, np.float64))), *AZ_RES_NEAR)
+    return np.where(far, AZ_RES_FAR_DEG, near)
+
+
+@nb.njit(cache=True)
+def _resolve(r, az, vr, snr, far, az_res, rres_near, rres_far, vres_near, vres_far):
+    n = r.shape[0]
+    order = np.argsort(-snr)
+    keep = np.zeros(n, np.bool_)
+    kept = np.empty(n, np.int64)
+    m = 0
+    for q in range(n):
+        i = order[q]
+        rres = rres_far if far[i] else rres_near
+        vres = vres_far if far[i] else vres_near
+        free = True
+        for p in range(m):
+            j = kept[p]
+            if far[j] == far[i] and abs(r[j] - r[i]) < rres and abs(vr[j] - vr[i]) < vres \
+                    and abs(az[j] - az[i]) < max(az_res[i], az_res[j]):
+                free = False
+                break
+        if free:
+            keep[i] = True
+            kept[m] = i
+            m += 1
+    return keep
+
+
+def resolve_cells(r, az, vr, snr, far):
+    """Mask of the detections reported, one per resolution cell: strongest (snr, dB) first, each detection
+    not within a cell (RANGE_RES_M in range r, m; azimuth_resolution_deg in azimuth az, rad; VEL_RES_MS in
+    compensated radial velocity vr, m/s) of a stronger one of its scan (far) already reported."""
+    far = np.asarray(far, np.bool_)
+    res = np.radians(azimuth_resolution_deg(az, far))
+    return _resolve(np.asarray(r, np.float64), np.asarray(az, np.float64), np.asarray(vr, np.float64),
+                    np.asarray(snr, np.float64), far, res, RANGE_RES_M[0], RANGE_RES_M[1], VEL_RES_MS[0],
+                    VEL_RES_MS[1])
+
+
 def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarModel = DEFAULT_RADAR):
     """Target detections: scattering centres and compact targets that pass the radar equation.
 
@@ -353,10 +410,11 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     ray, b, r, kt, cos_inc, elev = ray[sel], b[sel], r[sel], kt[sel], cos_inc[sel], elev[sel]
     loss, foliage = loss[sel], foliage[sel]
     z_fixed = _hash_normal(key, 11)
-    z = model.rcs_persist * z_fixed + math.sqrt(1.0 - model.rcs_persist ** 2) * rng.standard_normal(len(b))
+    fluct = kt[:, _SD] * model.rcs_sd_scale * math.sqrt(1.0 - model.rcs_persist ** 2) * rng.standard_normal(len(b))
+    z = model.rcs_persist * z_fixed
     mu = np.where(foliage, FOLIAGE_SIGMA0_DB + 10.0 * np.log10(FOLIAGE_CELL_M2_PER_M * np.maximum(r, 1.0)),
                   kt[:, _MU] + CLUSTER_RCS_DB)
-    rcs = mu + kt[:, _SD] * model.rcs_sd_scale * z
+    rcs = mu + kt[:, _SD] * model.rcs_sd_scale * z + fluct
     specular = kt[:, _SPACING] > SPECULAR_SPACING
     rcs = np.where(specular, rcs + 10.0 * np.log10(np.maximum(cos_inc, 0.1)), rcs)  # specular walls
     az = _FAN[ray]
@@ -372,7 +430,14 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     det_f = (np.abs(az) <= np.radians(FAR_SCAN_DEG)) & (rng.random(n) < 1.0 / (1.0 + np.exp(-snr_f / model.pd_width_db)))
     i = np.concatenate([np.flatnonzero(det_n), np.flatnonzero(det_f)])
     far = np.r_[np.zeros(int(det_n.sum()), bool), np.ones(int(det_f.sum()), bool)]
-    return t, b[i], r[i], rcs[i], np.r_[snr_n[det_n], snr_f[det_f]], az[i], key[i], far
+    snr = np.r_[snr_n[det_n], snr_f[det_f]]
+    # one cluster per resolution cell of each scan, the cell's dominant centre: the strongest without the RCS's
+    # per-sweep part, so the same centre wins sweep after sweep; the compensated radial velocity separates movers
+    u = dirs_h[sel][i, :2]
+    vr = np.einsum("ij,ij->i", vel[b[i]], u / np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-9))
+    k = resolve_cells(r[i], az[i], vr, snr - fluct[i], far)
+    i, far = i[k], far[k]
+    return t, b[i], r[i], rcs[i], snr[k], az[i], key[i], far
 
 
 def _ghosts(r, rcs, key, rng, model: RadarModel = DEFAULT_RADAR):
@@ -498,6 +563,33 @@ def cap_selection(far, rng, cap: int = RADAR_MAX_POINTS) -> np.ndarray:
     return np.sort(np.concatenate([fi, ni]))
 
 
+SOURCE_TARGET, SOURCE_GHOST, SOURCE_CLUTTER = 0, 1, 2   # what a reported cluster came from (reported_clusters)
+
+
+def reported_clusters(boxes, kinds, vel, sensor_to_global, gain_db, rng, scatter=None,
+                      model: RadarModel = DEFAULT_RADAR):
+    """The clusters one sweep reports, before measurement noise: range (m), azimuth (rad, sensor frame),
+    RCS (dBsm), box id (-1 for ghosts and clutter), whether the far scan reported it and its SOURCE_*.
+    Arguments as simulate_radar's (gain_db the channel's plus the model's)."""
+    t, b, r, rcs, _, az, key, far = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
+    gi, g_r, g_rcs = _ghosts(r, rcs, key, rng, model)
+    c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter, model)
+    ng, nc = len(gi), len(c_r)
+    all_r = np.concatenate([r, g_r, c_r])
+    all_az = np.concatenate([az, az[gi], c_az])
+    all_rcs = np.concatenate([rcs, g_rcs, c_rcs])
+    all_b = np.concatenate([b, -np.ones(ng + nc, np.int64)])
+    all_far = np.concatenate([far, np.zeros(ng + nc, bool)])
+    src = np.repeat(np.array([SOURCE_TARGET, SOURCE_GHOST, SOURCE_CLUTTER]), [len(r), ng, nc])
+    rep = all_rcs >= RCS_FLOOR                  # the ARS408 reports no cluster weaker than RCS_FLOOR
+    rep &= rng.random(len(all_r)) < near_field_share(all_r)
+    out = tuple(a[rep] for a in (all_r, all_az, all_rcs, all_b, all_far, src))
+    if len(out[0]) > RADAR_MAX_POINTS:
+        keep = cap_selection(out[4], rng)
+        out = tuple(a[keep] for a in out)
+    return out
+
+
 def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, first_dynamic, rng, scatter=None,
                    model: RadarModel = DEFAULT_RADAR):
     """One radar sweep (ARS408-like cluster list).
@@ -509,21 +601,7 @@ def simulate_radar(boxes, kinds, vel, sensor_to_global, sensor_vel, gain_db, fir
     (-1 for clutter and ghosts). scatter: (M, 3) road-surface scatterers, global x, y, rcs.
     model: the scene's RadarModel (its gain_db adds to the channel's gain_db).
     """
-    gain_db = gain_db + model.gain_db
-    t, b, r, rcs, _, az, key, far = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
-    gi, g_r, g_rcs = _ghosts(r, rcs, key, rng, model)
-    c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter, model)
-    ng, nc = len(gi), len(c_r)
-    all_r = np.concatenate([r, g_r, c_r])
-    all_az = np.concatenate([az, az[gi], c_az])
-    all_rcs = np.concatenate([rcs, g_rcs, c_rcs])
-    all_b = np.concatenate([b, -np.ones(ng + nc, np.int64)])
-    all_far = np.concatenate([far, np.zeros(ng + nc, bool)])
-    rep = all_rcs >= RCS_FLOOR                  # the ARS408 reports no cluster weaker than RCS_FLOOR
-    rep &= rng.random(len(all_r)) < near_field_share(all_r)
-    all_r, all_az, all_rcs, all_b, all_far = (a[rep] for a in (all_r, all_az, all_rcs, all_b, all_far))
-    if len(all_r) > RADAR_MAX_POINTS:
-        keep = cap_selection(all_far, rng)
-        all_r, all_az, all_rcs, all_b = all_r[keep], all_az[keep], all_rcs[keep], all_b[keep]
+    all_r, all_az, all_rcs, all_b, _, _ = reported_clusters(boxes, kinds, vel, sensor_to_global,
+                                                            gain_db + model.gain_db, rng, scatter, model)
     return _records(rng, all_r, all_az, all_rcs, all_b, kinds, vel, sensor_to_global, sensor_vel,
                     first_dynamic, model)
