@@ -156,6 +156,36 @@ def test_radar_detail_of_the_real_scene_exact():
             assert x == (0.0 if q.endswith("diff") else 1.0) or (math.isnan(s) and math.isnan(r)), q
 
 
+def test_the_near_scan_loses_the_datasheets_gain_beyond_45_degrees():
+    # two-way loss 0 within +-45 deg, 40 log10(70 / 20) = 21.8 dB at +-60 deg (the datasheet's near range 70 m
+    # there, 20 m at 60 deg), linear in between; a pole (no RCS spread) 20 m away at 30 and at 55 deg: every
+    # near-scan detection's SNR is the radar equation's less the elevation loss of its layer and the pattern loss
+    # at its azimuth, exactly, and its reported RCS is the same at both bearings (the loss is not in the RCS)
+    from labelgen.synth.radar import R_REF, RADAR_ELEV_DEG, _detections, near_pattern_loss_db
+    from labelgen.synth.world import K_POLE
+    loss = near_pattern_loss_db(np.radians([0.0, 45.0, 52.5, -60.0]))
+    assert np.allclose(loss, [0.0, 0.0, 20.0 * math.log10(3.5), 40.0 * math.log10(3.5)], atol=1e-12)
+    quiet = RadarModel(rcs_sd_scale=0.0, clutter_scale=0.0, ghost_scale=0.0)
+    layers = 60.0 - elevation_loss_db(np.radians(RADAR_ELEV_DEG), False)
+    rcs = {}
+    for bearing in (30.0, 55.0):
+        a = math.radians(bearing)
+        boxes = np.asarray([box_row(20.0 * math.cos(a), 20.0 * math.sin(a), 0.0, 6.0, 0.22, 0.22, 0.0)], np.float64)
+        n, q = 0, []
+        for s in range(30):
+            _, _, r, rc, snr, az, _, far = _detections(boxes, np.asarray([K_POLE]), np.zeros((1, 2)), _sensor(), 60.0,
+                                                       np.random.default_rng(s), quiet)
+            left = snr[~far] + near_pattern_loss_db(az[~far]) + 40.0 * np.log10(r[~far] / R_REF) - rc[~far]
+            assert np.all(np.abs(left[:, None] - layers[None, :]).min(1) < 1e-9)
+            if bearing == 55.0:
+                assert np.all(near_pattern_loss_db(az[~far]) > 12.0)
+            n += int((~far).sum())
+            q += rc[~far].tolist()
+        assert n >= 10
+        rcs[bearing] = set(np.round(q, 9))
+    assert rcs[55.0] == rcs[30.0] and len(rcs[30.0]) == 1
+
+
 def test_cluster_neighbours_of_the_real_scene_exact():
     # scene-0916's keyframes, 0-30 m and 10-30 deg off the boresight: 173 of 2056 clusters have another of their
     # sweep within 0.4 m in range and 1 deg in azimuth, 399 within 3.2 deg; beyond 60 m at 45-61 deg none of 100

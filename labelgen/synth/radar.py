@@ -171,12 +171,29 @@ def elevation_loss_db(elev, far):
     half = np.radians(np.where(far, ELEV_HALF_BEAM_DEG[1], ELEV_HALF_BEAM_DEG[0]))
     return 6.0 * (np.asarray(elev) / half) ** 2
 
-# ARS408 coverage: far scan +-9 deg to 250 m; near scan +-40 deg to 100 m (nuScenes radars
-# report near-scan clusters that far: scene-0916's reach a 99th percentile of 113 m within +-30 deg)
-# narrowing to 50 m at +-60 deg.
+# ARS408 coverage: far scan +-9 deg to 250 m; near scan to 100 m (nuScenes radars report near-scan clusters
+# that far: scene-0916's reach a 99th percentile of 113 m within +-30 deg and 102 m at 30-45 deg) over its
+# whole +-60 deg, where the antenna pattern (near_pattern_loss_db) rather than a hard range sets how far it sees.
 FAR_SCAN_DEG, NEAR_SCAN_M, FAR_SCAN_GAIN_DB = 9.0, 100.0, 16.0
-_FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= FAR_SCAN_DEG, 250.0,
-                      np.where(np.abs(RADAR_FAN_DEG) <= 40.0, 100.0, 100.0 - 2.5 * (np.abs(RADAR_FAN_DEG) - 40.0)))
+_FAN_RANGE = np.where(np.abs(RADAR_FAN_DEG) <= FAR_SCAN_DEG, 250.0, NEAR_SCAN_M)
+# The near scan's antenna gain falls beyond +-45 deg: the ARS408-21 datasheet gives its near range as 70 m over
+# 0...+-45 deg and 20 m at +-60 deg, i.e. 40 log10(70 / 20) = 21.8 dB less two-way gain at 60 deg (range goes
+# as gain^(1/2) two-way), taken linear in dB from 45 to 60 deg. The loss enters the SNR, not the reported RCS
+# (the radar knows its pattern): on scene-0916 the median RCS of clusters at 10-40 m rises off the boresight,
+# 1.0 / 0.0 / 3.5 dBsm (FRONT / side / BACK radars) at 30-40 deg, 9.5 / 3.0 / 10.5 at 55-60 deg: only strong
+# targets clear the threshold there (labelgen.synth.stats.near_scan_azimuth). Per 5 deg at 55-60 deg it reports
+# 1.15 / 0.90 / 1.39 clusters a sweep; the world gave 3.1 / 4.4 / 3.3 under the hard narrowing to 50 m it had
+# (100 m at 40 deg to 50 m at 60) and 2.3 / 3.7 / 2.6 with this loss (seed 0, 20 scenes): this model's detection
+# margin near the sensor is larger than the real one's, so the pattern removes fewer clusters than it does there.
+NEAR_PATTERN_DEG, NEAR_PATTERN_LOSS_DB = (45.0, 60.0), 40.0 * math.log10(70.0 / 20.0)
+
+
+def near_pattern_loss_db(az):
+    """Two-way near-scan antenna loss (dB) at azimuth az (rad, sensor frame): 0 within NEAR_PATTERN_DEG[0],
+    rising linearly to NEAR_PATTERN_LOSS_DB at NEAR_PATTERN_DEG[1] (and on at that slope beyond)."""
+    lo, hi = NEAR_PATTERN_DEG
+    return NEAR_PATTERN_LOSS_DB * np.maximum(np.degrees(np.abs(np.asarray(az))) - lo, 0.0) / (hi - lo)
+
 # dyn_prop of static targets and of clutter (a static return too): shares measured on scene-0916.
 # The ARS408 calls many static clusters moving (0), oncoming (2) or crossing (6): the static shares
 # are those of its 13338 clusters with compensated speed < 1 m/s.
@@ -424,7 +441,7 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     # far scan, +-FAR_SCAN_DEG to 250 m, has FAR_SCAN_GAIN_DB more antenna gain and a narrower elevation beam.
     n = len(b)
     base = rcs - 40.0 * np.log10(np.maximum(r, 1.0) / R_REF) + gain_db - loss
-    snr_n = base - elevation_loss_db(elev, np.zeros(n, bool))
+    snr_n = base - elevation_loss_db(elev, np.zeros(n, bool)) - near_pattern_loss_db(az)
     snr_f = base + FAR_SCAN_GAIN_DB - elevation_loss_db(elev, np.ones(n, bool))
     det_n = (r <= NEAR_SCAN_M) & (rng.random(n) < 1.0 / (1.0 + np.exp(-snr_n / model.pd_width_db)))
     det_f = (np.abs(az) <= np.radians(FAR_SCAN_DEG)) & (rng.random(n) < 1.0 / (1.0 + np.exp(-snr_f / model.pd_width_db)))
