@@ -186,7 +186,7 @@ def test_the_near_scan_loses_the_datasheets_gain_beyond_45_degrees():
     assert rcs[55.0] == rcs[30.0] and len(rcs[30.0]) == 1
 
 
-def test_cluster_neighbours_of_the_real_scene_exact():
+def test_cluster_neighbours_and_near_scan_azimuth_of_the_real_scene_exact():
     # scene-0916's keyframes, 0-30 m and 10-30 deg off the boresight: 173 of 2056 clusters have another of their
     # sweep within 0.4 m in range and 1 deg in azimuth, 399 within 3.2 deg; beyond 60 m at 45-61 deg none of 100
     from realdata import REAL
@@ -195,3 +195,8 @@ def test_cluster_neighbours_of_the_real_scene_exact():
     d = cluster_neighbours(REAL, "v1.0-mini")
     assert d["0-30 m, 10-30 deg"] == (173 / 2056, 399 / 2056, 2056)
     assert d["60-300 m, 45-61 deg"] == (0.0, 0.0, 100) and len(d) == 9
+    # the near scan off the boresight: the back radars' 82 keyframe sweeps hold 114 clusters at 55-60 deg, of
+    # median RCS 10.5 dBsm at 10-40 m
+    from labelgen.synth.stats import near_scan_azimuth
+    back = near_scan_azimuth(REAL, "v1.0-mini")["BACK"]["55-60"]
+    assert math.isclose(back[0], 114 / 82, rel_tol=1e-12) and back[2] == 10.5

@@ -1,7 +1,7 @@
 """Radar model: an ARS408-like cluster list per sweep (~13 Hz), ray cast against the world.
 
-Clusters come from fixed scattering centres on each surface, so they recur from sweep to sweep
-as real ones do; foliage (RADAR_TRANSPARENT) stops the lidar but only attenuates the radar, which
+Clusters come from fixed scattering centres on each surface, one per resolution cell, so they recur from
+sweep to sweep as real ones do; foliage (RADAR_TRANSPARENT) stops the lidar but only attenuates the radar, which
 returns from inside it and from what stands behind it; under vehicle bodies the radar sees what stands
 behind them. Output records
 are in the radar's sensor frame (x forward, y left, m; velocities m/s; z = 0), as nuScenes stores them.
@@ -406,7 +406,8 @@ def resolve_cells(r, az, vr, snr, far):
 
 
 def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarModel = DEFAULT_RADAR):
-    """Target detections: scattering centres and compact targets that pass the radar equation.
+    """Target detections: scattering centres and compact targets that pass the radar equation, one per
+    resolution cell of each scan (resolve_cells).
 
     Returns ray range t of every fan ray, and per detection: box, range (m), RCS (dBsm), SNR (dB),
     azimuth (rad, sensor frame), centre key and whether the far scan detected it."""

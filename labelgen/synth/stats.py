@@ -226,6 +226,17 @@ def vehicle_shadow_share(dataroot, version, scenes=None) -> dict[str, tuple[floa
     return {k: (v[0] / v[1] if v[1] else float("nan"), v[1]) for k, v in count.items()}
 
 
+def _keyframe_radar(dataroot, version, scenes=None):
+    """(channel, points) of every keyframe radar sweep of the dataroot (of these scene names, default all)."""
+    idx = NuScenesIndex(dataroot, version)
+    for name in idx.scene_names if scenes is None else [n for n in idx.scene_names if n in set(scenes)]:
+        for ch, sweeps in idx.scene(name).sweeps.items():
+            if ch in RADAR_CHANNELS:
+                for sw in sweeps:
+                    if sw.is_key_frame:
+                        yield ch, read_radar(sw.path)
+
+
 NEIGHBOUR_RANGE_M = 0.4                               # about the ARS408's near-scan range resolution (0.39 m)
 NEIGHBOUR_AZ_DEG = (1.0, 3.2)                         # deg; 3.2: its near-scan azimuth resolution at boresight
 NEIGHBOUR_RANGE_BANDS = (0.0, 30.0, 60.0, 300.0)      # m
@@ -238,24 +249,16 @@ def cluster_neighbours(dataroot, version, scenes=None) -> dict[str, tuple]:
     NEIGHBOUR_RANGE_M in range and each NEIGHBOUR_AZ_DEG in azimuth, and the clusters counted:
     (share within 1 deg, share within 3.2 deg, n). Only the near scan sees beyond 10 deg, so a pair is of one scan;
     a radar that reports one cluster per resolution cell has few. scenes: only these scene names (default all)."""
-    idx = NuScenesIndex(dataroot, version)
     rows = []
-    for name in idx.scene_names if scenes is None else [n for n in idx.scene_names if n in set(scenes)]:
-        for ch, sweeps in idx.scene(name).sweeps.items():
-            if ch not in RADAR_CHANNELS:
-                continue
-            for sw in sweeps:
-                if not sw.is_key_frame:
-                    continue
-                p = read_radar(sw.path)
-                r = np.hypot(p[:, RADAR_COL["x"]], p[:, RADAR_COL["y"]]).astype(np.float64)
-                az = np.degrees(np.arctan2(p[:, RADAR_COL["y"]], p[:, RADAR_COL["x"]])).astype(np.float64)
-                if len(r) < 2:
-                    continue
-                dr, da = np.abs(r[:, None] - r[None, :]), np.abs(az[:, None] - az[None, :])
-                np.fill_diagonal(dr, np.inf)
-                near_r = dr < NEIGHBOUR_RANGE_M
-                rows.append(np.column_stack([r, np.abs(az)] + [(near_r & (da < a)).any(1) for a in NEIGHBOUR_AZ_DEG]))
+    for _, p in _keyframe_radar(dataroot, version, scenes):
+        r = np.hypot(p[:, RADAR_COL["x"]], p[:, RADAR_COL["y"]]).astype(np.float64)
+        az = np.degrees(np.arctan2(p[:, RADAR_COL["y"]], p[:, RADAR_COL["x"]])).astype(np.float64)
+        if len(r) < 2:
+            continue
+        dr, da = np.abs(r[:, None] - r[None, :]), np.abs(az[:, None] - az[None, :])
+        np.fill_diagonal(dr, np.inf)
+        near_r = dr < NEIGHBOUR_RANGE_M
+        rows.append(np.column_stack([r, np.abs(az)] + [(near_r & (da < a)).any(1) for a in NEIGHBOUR_AZ_DEG]))
     a = np.concatenate(rows) if rows else np.zeros((0, 4))
     out = {}
     for r0, r1 in itertools.pairwise(NEIGHBOUR_RANGE_BANDS):
@@ -276,22 +279,13 @@ def near_scan_azimuth(dataroot, version, scenes=None) -> dict[str, dict[str, tup
     |azimuth| bin of AZIMUTH_BINS_DEG ("45-50", ...), the clusters per sweep and per 5 deg of azimuth, their
     median range (m) and median RCS (dBsm) at 10-40 m. The antenna pattern shows as the fall of the count and the
     rise of the RCS (only strong targets clear the threshold) off the boresight. scenes: only these (default all)."""
-    idx = NuScenesIndex(dataroot, version)
     rows = {g: [] for g in AZIMUTH_GROUPS}
     sweeps_n = dict.fromkeys(AZIMUTH_GROUPS, 0)
     group_of = {ch: g for g, chs in AZIMUTH_GROUPS.items() for ch in chs}
-    for name in idx.scene_names if scenes is None else [n for n in idx.scene_names if n in set(scenes)]:
-        for ch, sweeps in idx.scene(name).sweeps.items():
-            if ch not in group_of:
-                continue
-            for sw in sweeps:
-                if not sw.is_key_frame:
-                    continue
-                p = read_radar(sw.path)
-                x, y = p[:, RADAR_COL["x"]].astype(np.float64), p[:, RADAR_COL["y"]].astype(np.float64)
-                rows[group_of[ch]].append(np.c_[np.hypot(x, y), np.degrees(np.abs(np.arctan2(y, x))),
-                                                p[:, RADAR_COL["rcs"]]])
-                sweeps_n[group_of[ch]] += 1
+    for ch, p in _keyframe_radar(dataroot, version, scenes):
+        x, y = p[:, RADAR_COL["x"]].astype(np.float64), p[:, RADAR_COL["y"]].astype(np.float64)
+        rows[group_of[ch]].append(np.c_[np.hypot(x, y), np.degrees(np.abs(np.arctan2(y, x))), p[:, RADAR_COL["rcs"]]])
+        sweeps_n[group_of[ch]] += 1
     out = {}
     for g, rs in rows.items():
         a = np.concatenate(rs) if rs else np.zeros((0, 3))
