@@ -200,3 +200,23 @@ def test_cluster_neighbours_and_near_scan_azimuth_of_the_real_scene_exact():
     from labelgen.synth.stats import near_scan_azimuth
     back = near_scan_azimuth(REAL, "v1.0-mini")["BACK"]["55-60"]
     assert math.isclose(back[0], 114 / 82, rel_tol=1e-12) and back[2] == 10.5
+
+
+def test_a_ghost_in_a_targets_resolution_cell_is_not_reported(monkeypatch):
+    # a pole 20 m ahead and one ghost of it on its bearing, 1 dB weaker: 0.2 m behind it (inside its 0.39 m range
+    # cell) the ghost is no cluster of its own; 5 m behind it, it is
+    from labelgen.synth import radar
+    from labelgen.synth.world import K_POLE
+    boxes = np.asarray([box_row(20.0, 0.0, 0.0, 6.0, 0.22, 0.22, 0.0)], np.float64)
+    quiet = RadarModel(rcs_sd_scale=0.0, clutter_scale=0.0)
+    for behind, ghost_reported in ((0.2, False), (5.0, True)):
+        monkeypatch.setattr(radar, "_ghosts", lambda r, rcs, key, rng, model, d=behind: (
+            np.zeros(min(1, len(r)), np.int64), r[:1] + d, rcs[:1] - 1.0))
+        seen = 0
+        for s in range(10):
+            r, _, _, b, _, src = radar.reported_clusters(boxes, np.asarray([K_POLE]), np.zeros((1, 2)), _sensor(),
+                                                         60.0, np.random.default_rng(s), None, quiet)
+            if (b == 0).any():
+                seen += 1
+                assert ((src == radar.SOURCE_GHOST).sum() == 1) == ghost_reported
+        assert seen >= 3

@@ -217,12 +217,13 @@ def test_radar_sees_through_hedges_lidar_does_not():
 
 def test_wall_clusters_come_back_at_the_same_places(monkeypatch):
     # same pose, independent per-sweep draws, measurement noise and what drops clusters at random per
-    # sweep (the near-field loss; the RCS floor under the RCS's per-sweep part) switched off: a strong
-    # wall's scattering centres are fixed, to the float
+    # sweep (the near-field loss; the RCS floor under the RCS's per-sweep part; false alarms and ghosts, which
+    # take a centre's resolution cell when stronger) switched off: a strong wall's scattering centres are
+    # fixed, to the float
     from labelgen.synth import radar
     monkeypatch.setattr(radar, "near_field_share", lambda r: np.ones(len(r)))
     monkeypatch.setattr(radar, "RCS_FLOOR", -100.0)
-    quiet = radar.RadarModel(range_noise_scale=0.0, az_noise_scale=0.0)
+    quiet = radar.RadarModel(range_noise_scale=0.0, az_noise_scale=0.0, clutter_scale=0.0, ghost_scale=0.0)
     boxes, kinds, vel, s2g = _street_wall(with_hedge=False, at=8.0)
     sweeps = [simulate_radar(boxes, kinds, vel, s2g, np.zeros(2), 10.0, 1, np.random.default_rng(s), model=quiet)
               for s in (1, 2)]

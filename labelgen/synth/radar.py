@@ -589,7 +589,7 @@ def reported_clusters(boxes, kinds, vel, sensor_to_global, gain_db, rng, scatter
     """The clusters one sweep reports, before measurement noise: range (m), azimuth (rad, sensor frame),
     RCS (dBsm), box id (-1 for ghosts and clutter), whether the far scan reported it and its SOURCE_*.
     Arguments as simulate_radar's (gain_db the channel's plus the model's)."""
-    t, b, r, rcs, _, az, key, far = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
+    t, b, r, rcs, snr, az, key, far = _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model)
     gi, g_r, g_rcs = _ghosts(r, rcs, key, rng, model)
     c_r, c_az, c_rcs = _clutter(t, sensor_to_global, gain_db, rng, scatter, model)
     ng, nc = len(gi), len(c_r)
@@ -599,6 +599,15 @@ def reported_clusters(boxes, kinds, vel, sensor_to_global, gain_db, rng, scatter
     all_b = np.concatenate([b, -np.ones(ng + nc, np.int64)])
     all_far = np.concatenate([far, np.zeros(ng + nc, bool)])
     src = np.repeat(np.array([SOURCE_TARGET, SOURCE_GHOST, SOURCE_CLUTTER]), [len(r), ng, nc])
+    # ghosts and false alarms are peaks of the same range x azimuth map as the targets': one per resolution
+    # cell with them, the strongest (a ghost's SNR is its source's less the RCS and range it loses; the targets
+    # are one per cell already). A ghost moves as its source; false alarms and scatterers stand still.
+    u = np.stack([np.cos(az), np.sin(az)], -1) @ sensor_to_global[:2, :2].T
+    vr = np.einsum("ij,ij->i", vel[b], u)
+    all_snr = np.concatenate([snr, snr[gi] + g_rcs - rcs[gi] - 40.0 * np.log10(g_r / np.maximum(r[gi], 1.0)),
+                              c_rcs - 40.0 * np.log10(np.maximum(c_r, 1.0) / R_REF) + gain_db])
+    k = resolve_cells(all_r, all_az, np.concatenate([vr, vr[gi], np.zeros(nc)]), all_snr, all_far)
+    all_r, all_az, all_rcs, all_b, all_far, src = (a[k] for a in (all_r, all_az, all_rcs, all_b, all_far, src))
     rep = all_rcs >= RCS_FLOOR                  # the ARS408 reports no cluster weaker than RCS_FLOOR
     rep &= rng.random(len(all_r)) < near_field_share(all_r)
     out = tuple(a[rep] for a in (all_r, all_az, all_rcs, all_b, all_far, src))
