@@ -98,19 +98,44 @@ def test_cap_keeps_every_far_scan_cluster_and_a_uniform_subset_of_the_rest():
     assert len(k) == 125 and many[k].all()
 
 
-def test_near_and_far_scans_detect_the_same_centres_independently():
-    # a strong façade on the boresight (detection certain in both scans): at 50 m each scattering centre is
-    # reported by both scans; at 120 m, beyond the near scan's 100 m, by the far scan alone
-    from labelgen.synth.radar import NEAR_SCAN_M, _detections
+def test_near_and_far_scans_detect_centres_independently_one_per_resolution_cell():
+    # a strong façade on the boresight (detection certain in both scans): at 50 m both scans report its
+    # centres, each scan no two within one of its resolution cells; at 120 m, beyond the near scan's 100 m, the
+    # far scan alone
+    from labelgen.synth.radar import NEAR_SCAN_M, RANGE_RES_M, _detections, azimuth_resolution_deg
     for at, both in ((50.0, True), (120.0, False)):
         boxes = np.asarray([_facade(at, 0.0, 14.0)], np.float64)   # within +-8 deg at 50 m
-        _, b, r, _, _, _, key, far = _detections(boxes, np.asarray([K_BUILDING]), np.zeros((1, 2)), _sensor(), 40.0,
-                                                 np.random.default_rng(0))
+        _, b, r, _, _, az, key, far = _detections(boxes, np.asarray([K_BUILDING]), np.zeros((1, 2)), _sensor(), 40.0,
+                                                  np.random.default_rng(0))
         assert far.sum() >= 3 and np.all(b == 0)
         if both:
-            assert sorted(key[far]) == sorted(key[~far])
+            assert (~far).sum() >= 3
+            for scan in (False, True):
+                m = far == scan
+                dr = np.abs(r[m][:, None] - r[m][None, :])
+                da = np.degrees(np.abs(az[m][:, None] - az[m][None, :]))
+                same = (dr < RANGE_RES_M[int(scan)]) & (da < azimuth_resolution_deg(az[m], scan)[:, None])
+                assert same.sum() == m.sum()                        # each only with itself
         else:
             assert not (~far).any() and np.all(r > NEAR_SCAN_M)
+
+
+def test_one_cluster_per_resolution_cell_the_strongest():
+    # resolve_cells: of two detections of one scan within 0.39 m (near) and the azimuth resolution with the same
+    # radial velocity, the stronger alone; apart in range, in scan, in radial velocity or in azimuth, both
+    from labelgen.synth.radar import azimuth_resolution_deg, resolve_cells
+
+    def pair(dr=0.2, daz=1.0, at=10.0, dvr=0.0, far=(False, False)):
+        az = np.radians([at, at + daz])
+        return resolve_cells(np.array([30.0, 30.0 + dr]), az, np.array([0.0, dvr]), np.array([5.0, 9.0]),
+                             np.array(far)).tolist()
+    assert pair() == [False, True]
+    assert pair(dr=0.5) == pair(dvr=0.5) == pair(far=(False, True)) == pair(daz=4.0) == [True, True]
+    assert pair(dr=1.0, far=(True, True)) == [False, True]               # the far scan's range cell is 1.79 m
+    assert pair(daz=2.0, far=(True, True)) == [True, True]               # and its azimuth cell 1.6 deg
+    # the near scan's azimuth cell widens off the boresight: 3.2 deg at 0, 4.5 at 45, 12.3 at 60 deg (datasheet)
+    assert np.allclose(azimuth_resolution_deg(np.radians([0.0, 45.0, 60.0, -52.5]), False), [3.2, 4.5, 12.3, 8.4])
+    assert pair(daz=6.0, at=20.0) == [True, True] and pair(daz=6.0, at=50.0) == [False, True]
 
 
 def test_radar_detail_of_the_real_scene_exact():
@@ -129,3 +154,69 @@ def test_radar_detail_of_the_real_scene_exact():
     for v in rows.values():
         for q, s, r, x in v:
             assert x == (0.0 if q.endswith("diff") else 1.0) or (math.isnan(s) and math.isnan(r)), q
+
+
+def test_the_near_scan_loses_the_datasheets_gain_beyond_45_degrees():
+    # two-way loss 0 within +-45 deg, 40 log10(70 / 20) = 21.8 dB at +-60 deg (the datasheet's near range 70 m
+    # there, 20 m at 60 deg), linear in between; a pole (no RCS spread) 20 m away at 30 and at 55 deg: every
+    # near-scan detection's SNR is the radar equation's less the elevation loss of its layer and the pattern loss
+    # at its azimuth, exactly, and its reported RCS is the same at both bearings (the loss is not in the RCS)
+    from labelgen.synth.radar import R_REF, RADAR_ELEV_DEG, _detections, near_pattern_loss_db
+    from labelgen.synth.world import K_POLE
+    loss = near_pattern_loss_db(np.radians([0.0, 45.0, 52.5, -60.0]))
+    assert np.allclose(loss, [0.0, 0.0, 20.0 * math.log10(3.5), 40.0 * math.log10(3.5)], atol=1e-12)
+    quiet = RadarModel(rcs_sd_scale=0.0, clutter_scale=0.0, ghost_scale=0.0)
+    layers = 60.0 - elevation_loss_db(np.radians(RADAR_ELEV_DEG), False)
+    rcs = {}
+    for bearing in (30.0, 55.0):
+        a = math.radians(bearing)
+        boxes = np.asarray([box_row(20.0 * math.cos(a), 20.0 * math.sin(a), 0.0, 6.0, 0.22, 0.22, 0.0)], np.float64)
+        n, q = 0, []
+        for s in range(30):
+            _, _, r, rc, snr, az, _, far = _detections(boxes, np.asarray([K_POLE]), np.zeros((1, 2)), _sensor(), 60.0,
+                                                       np.random.default_rng(s), quiet)
+            left = snr[~far] + near_pattern_loss_db(az[~far]) + 40.0 * np.log10(r[~far] / R_REF) - rc[~far]
+            assert np.all(np.abs(left[:, None] - layers[None, :]).min(1) < 1e-9)
+            if bearing == 55.0:
+                assert np.all(near_pattern_loss_db(az[~far]) > 12.0)
+            n += int((~far).sum())
+            q += rc[~far].tolist()
+        assert n >= 10
+        rcs[bearing] = set(np.round(q, 9))
+    assert rcs[55.0] == rcs[30.0] and len(rcs[30.0]) == 1
+
+
+def test_cluster_neighbours_and_near_scan_azimuth_of_the_real_scene_exact():
+    # scene-0916's keyframes, 0-30 m and 10-30 deg off the boresight: 173 of 2056 clusters have another of their
+    # sweep within 0.4 m in range and 1 deg in azimuth, 399 within 3.2 deg; beyond 60 m at 45-61 deg none of 100
+    from realdata import REAL
+
+    from labelgen.synth.stats import cluster_neighbours
+    d = cluster_neighbours(REAL, "v1.0-mini")
+    assert d["0-30 m, 10-30 deg"] == (173 / 2056, 399 / 2056, 2056)
+    assert d["60-300 m, 45-61 deg"] == (0.0, 0.0, 100) and len(d) == 9
+    # the near scan off the boresight: the back radars' 82 keyframe sweeps hold 114 clusters at 55-60 deg, of
+    # median RCS 10.5 dBsm at 10-40 m
+    from labelgen.synth.stats import near_scan_azimuth
+    back = near_scan_azimuth(REAL, "v1.0-mini")["BACK"]["55-60"]
+    assert math.isclose(back[0], 114 / 82, rel_tol=1e-12) and back[2] == 10.5
+
+
+def test_a_ghost_in_a_targets_resolution_cell_is_not_reported(monkeypatch):
+    # a pole 20 m ahead and one ghost of it on its bearing, 1 dB weaker: 0.2 m behind it (inside its 0.39 m range
+    # cell) the ghost is no cluster of its own; 5 m behind it, it is
+    from labelgen.synth import radar
+    from labelgen.synth.world import K_POLE
+    boxes = np.asarray([box_row(20.0, 0.0, 0.0, 6.0, 0.22, 0.22, 0.0)], np.float64)
+    quiet = RadarModel(rcs_sd_scale=0.0, clutter_scale=0.0)
+    for behind, ghost_reported in ((0.2, False), (5.0, True)):
+        monkeypatch.setattr(radar, "_ghosts", lambda r, rcs, key, rng, model, d=behind: (
+            np.zeros(min(1, len(r)), np.int64), r[:1] + d, rcs[:1] - 1.0))
+        seen = 0
+        for s in range(10):
+            r, _, _, b, _, src = radar.reported_clusters(boxes, np.asarray([K_POLE]), np.zeros((1, 2)), _sensor(),
+                                                         60.0, np.random.default_rng(s), None, quiet)
+            if (b == 0).any():
+                seen += 1
+                assert ((src == radar.SOURCE_GHOST).sum() == 1) == ghost_reported
+        assert seen >= 3
