@@ -8,7 +8,10 @@ radars at 13 Hz are 65 frames/s), all measured in one run:
   net only   : torch eager, onnxruntime float32 and int8 (static QDQ, calibrated on the scene's own
                inputs: speed only, the mIoU change comes from `occ export --quantize int8`).
   end to end : occnet.deploy.predict.predict: radar files on disk -> streaming window -> net -> the
-               prediction store (Zarr, staged and assembled), per backend.
+               prediction store (Zarr: each scene's own chunks encoded by its worker, linked in at assembly),
+               per backend; beside it, for onnxruntime, the two-pass writer it replaced (each scene staged as
+               an .npz, read back and encoded into the store: `two_pass_predict`, the naive reference), and
+               the time a frame spends outside the net (1 / end to end - 1 / net alone, ms).
   map        : occnet.deploy.mapping fusion of the prediction store just written (every frame of every scene,
                time order, sensor model 'net'): read + argmax + fuse, the classes fuse alone, and
                occnet.deploy.mapping.fusion_benchmark (the probabilistic update, first scene), visibility-gated
@@ -66,6 +69,72 @@ def reference_scene_windows(scene, cfg, raw, buffer=None):
     from labelgen.radar_input import target_indices
     return [(ch, t) + window_input(scene, ch, t, cfg, raw) for ch, name in enumerate(RADAR_CHANNELS)
             for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, cfg.stride)]
+
+
+def reference_write_pred_store(path: Path, staged: list, attrs: dict, grid) -> None:
+    """occ predict's assembly before each frame was written once: every staged scene .npz read back and
+    written into the store's chunks (the same arrays, chunks and codecs)."""
+    import zarr
+    from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS
+    from labelgen.store import create_array, finish_store, open_npz
+    from occnet.deploy.pred_store import CHUNK_FRAMES, PRED_KIND, PRED_POINT_FIELDS, PRED_SCHEMA_VERSION, QUANT, REWRITE
+    sizes = []
+    for p in staged:
+        with open_npz(p, REWRITE) as z:
+            sizes.append((z["channel"].shape[0], int(z["offsets"][-1])))
+    n, m = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
+    H, W = grid.shape
+    g = zarr.open_group(str(path), mode="w-", zarr_format=3)
+    arrs = {"probs": create_array(g, "probs", (n, len(CLASS_NAMES), H, W), "uint8", CHUNK_FRAMES),
+            "inputs": create_array(g, "inputs", (n, H, W), "uint8", CHUNK_FRAMES),
+            "frames/scene": create_array(g, "frames/scene", (n,), "int32", 4096),
+            "frames/channel": create_array(g, "frames/channel", (n,), "uint8", 4096),
+            "frames/token": create_array(g, "frames/token", (n, 32), "uint8", 4096),
+            "frames/timestamp": create_array(g, "frames/timestamp", (n,), "int64", 4096),
+            "frames/pose": create_array(g, "frames/pose", (n, 4, 4), "float64", 4096),
+            "points/offsets": create_array(g, "points/offsets", (n + 1,), "int64", 4096)}
+    for f, (dt, width) in PRED_POINT_FIELDS.items():
+        arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18)
+    f0, p0 = 0, 0
+    for si, p in enumerate(staged):
+        with open_npz(p, REWRITE) as z:
+            nf, npt = z["channel"].shape[0], int(z["offsets"][-1])
+            arrs["probs"][f0:f0 + nf] = z["probs"]
+            arrs["inputs"][f0:f0 + nf] = z["inputs"]
+            arrs["frames/scene"][f0:f0 + nf] = np.full(nf, si, np.int32)
+            for f in ("channel", "token", "timestamp", "pose"):
+                arrs[f"frames/{f}"][f0:f0 + nf] = z[f]
+            arrs["points/offsets"][f0 + 1:f0 + nf + 1] = z["offsets"][1:] + p0
+            for f in PRED_POINT_FIELDS:
+                arrs[f"points/{f}"][p0:p0 + npt] = z[f"pt_{f}"]
+        f0, p0 = f0 + nf, p0 + npt
+    attrs = dict(attrs, kind=PRED_KIND, pred_schema_version=PRED_SCHEMA_VERSION, grid=grid.to_dict(),
+                 class_names=list(CLASS_NAMES), channels=list(RADAR_CHANNELS), n_frames=n, n_points=m,
+                 quantization=f"uint8 round(p * {QUANT})")
+    finish_store(g, path, arrs, attrs)
+
+
+def two_pass_predict(root, version: str, out: Path, onnx: Path, batch_size: int) -> int:
+    """The naive reference of end to end: predict's scene loop (same window, net, quantisation) with the
+    two-pass store writer it replaced (each scene staged as an .npz, then reference_write_pred_store);
+    returns the frames written. The window check, lock and resume bookkeeping of predict are left out."""
+    from labelgen.common.staged import stage_npz
+    from labelgen.nuscenes_io import NuScenesIndex
+    from occnet.deploy.backends import load_backend
+    from occnet.deploy.predict import predict_scene
+    be = load_backend(None, onnx, "cpu", threads=1)
+    index = NuScenesIndex(root, version)
+    staging = out.with_name(out.name + ".staged")
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.rmtree(staging, ignore_errors=True)
+    staged = []
+    for i, name in enumerate(index.scene_names):
+        staged.append(staging / f"{i:05d}.npz")
+        stage_npz(staged[-1], predict_scene(index.scene(name), be, 1, batch_size))
+    reference_write_pred_store(out, staged, {"scenes": list(index.scene_names)}, be.grid)
+    shutil.rmtree(staging)
+    import zarr
+    return int(zarr.open_group(str(out), mode="r").attrs["n_frames"])
 
 
 def core_peak_gflops(fma_units: int = 2) -> tuple[float | None, str]:
@@ -194,6 +263,14 @@ def main(argv=None):
             s = predict(root, "v1.0-synth", out, overwrite=True, threads=1, device="cpu", batch_size=a.batch_size, **kw)
             e2e[name] = s["frames"] / (time.perf_counter() - t)
             rows.append((f"end to end, {name}", e2e[name]))
+        for name, path in (("onnxruntime float32", onnx_path), ("onnxruntime int8", int8_path)):
+            t = time.perf_counter()
+            nf = two_pass_predict(root, "v1.0-synth", tmp / "two-pass.zarr", path, a.batch_size)
+            e2e[f"{name}, two-pass"] = nf / (time.perf_counter() - t)
+            rows.append((f"end to end, {name}, two-pass writer", e2e[f"{name}, two-pass"]))
+        import zarr
+        ref, new = zarr.open_group(str(tmp / "two-pass.zarr"), mode="r"), open_pred(tmp / "pred.zarr")
+        same = all(np.array_equal(ref[k][:], new[k][:]) for k in ("probs", "inputs", "frames/pose", "points/xy"))
         g = open_pred(tmp / "pred.zarr")
         sgrid = tb.grid
 
@@ -230,8 +307,12 @@ def main(argv=None):
         print("\nratios (same run)")
         print(f"  streaming window / today's per-window path   {stream / ref:6.2f}")
         for name in e2e:
-            print(f"  end to end {name:<20} / real time   {e2e[name] / REAL_TIME:6.2f}   net alone / end to end "
-                  f"{nets[name] / e2e[name]:5.2f}")
+            net = nets[name.split(",")[0]]
+            print(f"  end to end {name:<30} / real time   {e2e[name] / REAL_TIME:6.2f}   net alone / end to end "
+                  f"{net / e2e[name]:5.2f}   outside the net {1e3 / e2e[name] - 1e3 / net:6.3f} ms a frame")
+        for name in ("onnxruntime float32", "onnxruntime int8"):
+            print(f"  end to end {name}, written once / two-pass writer   {e2e[name] / e2e[name + ', two-pass']:6.2f}")
+        print(f"  the two writers' stores hold equal probs, inputs, poses, points: {same}")
         print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
         print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")
         print(f"  map fusion, visibility gated / none          {fb['frames_per_s'] / fbn['frames_per_s']:6.2f}")

@@ -70,11 +70,11 @@ def token_str(row: np.ndarray) -> str:
     return bytes(np.asarray(row, np.uint8)).rstrip(b"\0").decode("ascii")
 
 
-def create_array(g, name, shape, dtype, chunk0):
-    """An array of a store (dataset or prediction): chunks of `chunk0` rows, Blosc then crc32c, every
-    chunk written. Every array of a checked store is made here, so every one is checksummed."""
+def create_array(g, name, shape, dtype, chunk0, compressors=COMPRESSORS):
+    """An array of a store (dataset or prediction): chunks of `chunk0` rows, `compressors` (a Blosc codec
+    then crc32c), every chunk written. Every array of a checked store is made here, so every one is checksummed."""
     chunks = (chunk0,) + tuple(shape[1:])
-    return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=COMPRESSORS,
+    return g.create_array(name, shape=shape, dtype=dtype, chunks=chunks, compressors=compressors,
                           fill_value=0, config=ARRAY_CONFIG)
 
 

@@ -111,6 +111,13 @@ def window_input(scene: Scene, ch_idx: int, t: int, cfg: WindowConfig, raw: dict
     return wp, input_grids(wp, list(cfg.frames), cfg.grid)
 
 
+def scene_targets(scene: Scene, cfg: WindowConfig) -> list[tuple[int, int]]:
+    """(channel index, target sweep index) of every window scene_windows makes, in its order; from the
+    scene's index alone (no file read), so a writer knows each scene's frame count before it predicts."""
+    return [(ch_idx, t) for ch_idx, name in enumerate(RADAR_CHANNELS)
+            for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, cfg.stride)]
+
+
 def scene_windows(scene: Scene, cfg: WindowConfig, raw: dict, buffer: SweepBuffer | None = None):
     """Every target sweep of every radar (windows every cfg.stride sweeps) -> (channel index, target
     index, WindowPoints, {K: grid}), channel by channel: the network input as build-dataset and
@@ -120,8 +127,7 @@ def scene_windows(scene: Scene, cfg: WindowConfig, raw: dict, buffer: SweepBuffe
     sweep is filtered once into its radar's ring buffer), then returned in channel order.
     raw: sweep token -> (N, 18) clusters (`read_radar_scene`). buffer: a SweepBuffer to reuse/inspect.
     """
-    targets = [(ch_idx, t) for ch_idx, name in enumerate(RADAR_CHANNELS)
-               for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, cfg.stride)]
+    targets = scene_targets(scene, cfg)
     stamp = [scene.sweeps[RADAR_CHANNELS[ch]][t].timestamp for ch, t in targets]
     order = sorted(range(len(targets)), key=lambda i: (stamp[i], targets[i][0]))
     # which sweeps each window takes (indices and raw arrays, nothing copied), then the stream over them

@@ -107,7 +107,7 @@ def test_predict_resumes_after_an_interrupt(world, tmp_path):
         raise KeyboardInterrupt
     with pytest.raises(KeyboardInterrupt):
         predict(world["root"], VERSION, out, checkpoint=world["ck"], on_scene=stop)
-    assert not out.exists() and len(list((tmp_path / "pred.zarr.partial" / "scenes").glob("*.npz"))) == 1
+    assert not out.exists() and len(list((tmp_path / "pred.zarr.partial" / "scenes").glob("*.chunks"))) == 1
     seen = []
     predict(world["root"], VERSION, out, checkpoint=world["ck"], on_start=lambda total, done: seen.append(done))
     assert seen == [1] and not (tmp_path / "pred.zarr.partial").exists()
@@ -130,7 +130,7 @@ def test_predict_resumes_after_kill_9(world, tmp_path):
     proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         t0 = time.time()
-        while not (staging.is_dir() and any(staging.glob("*.npz"))):
+        while not (staging.is_dir() and any(staging.glob("*.chunks"))):
             assert proc.poll() is None and time.time() - t0 < 120, "predict ended before staging a scene"
             time.sleep(0.01)
         os.kill(proc.pid, signal.SIGKILL)
@@ -377,7 +377,7 @@ def test_predict_rerun_removes_its_killed_runs_temporaries(world, lock_env, tmp_
     live = subprocess.Popen(["sleep", "60"])
     try:
         dead = dead_pid()
-        in_staging = plant_temporaries(staging, "00000.npz", live.pid, dead)
+        in_staging = plant_temporaries(staging, "00000.chunks", live.pid, dead)
         record = plant_temporaries(staging.parent, "predict.json", live.pid, dead)
         beside = plant_temporaries(tmp_path, "p.zarr", live.pid, dead)
         lock_path(out).parent.mkdir(parents=True, exist_ok=True)

@@ -1,18 +1,29 @@
-"""The prediction store (occnet/deploy/PRED_SCHEMA.md): its constants, the writer that assembles staged
-scenes into it, the reader (`open_pred`, `scene_slices`) that map, render and export use, and
-`verify_any`. Importing it changes nothing elsewhere: labelgen.store already knows the kind's
-rewrite hint (REBUILD_BY_KIND).
+"""The prediction store (occnet/deploy/PRED_SCHEMA.md): its constants, the writer (each scene staged by
+`stage_scene`, the store assembled by `write_pred_store`), the reader (`open_pred`, `scene_slices`) that
+map, render and export use, and `verify_any`. Importing it changes nothing elsewhere: labelgen.store
+already knows the kind's rewrite hint (REBUILD_BY_KIND).
+
+Each frame's grids are written once. A scene's frame rows in the store are known before it is predicted
+(labelgen.window.scene_targets), so its worker encodes every chunk of `probs` and `inputs` that lies wholly
+in its rows straight into the chunk bytes of the final store (`chunks/<array>/<chunk index>`, in the
+staged scene folder); the assembly checks each one's crc32c and hard-links it into the store (no copy).
+Only the rows of the chunks a scene shares with its neighbours (< CHUNK_FRAMES at each end) and the small
+per-frame arrays (frames/*, points/*) go through the scene's `rest.npz` and are encoded at assembly.
 """
 from __future__ import annotations
 
+import errno
+import os
+import shutil
 from pathlib import Path
 
 import numpy as np
 
+from labelgen.common.atomic import atomic_dir
 from labelgen.common.errors import StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
-from labelgen.store import (REBUILD_BY_KIND, check_manifest, check_names, create_array, finish_store, open_group,
-                            open_npz, read_array)
+from labelgen.store import (COMPRESSORS, REBUILD_BY_KIND, _ChunkBuffer, check_manifest, check_names, chunk_file, create_array,
+                            finish_store, open_group, open_npz, read_array)
 
 PRED_KIND = "occ-pred"
 PRED_SCHEMA_VERSION = 2         # 2: crc32c per chunk, every chunk written, attribute `manifest` (as the dataset store)
@@ -21,6 +32,9 @@ QUANT = 255                     # probabilities stored as round(p * 255) uint8 (
 CHUNK_FRAMES = 64
 PRED_POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "age": (np.uint8, None),
                      "radar": (np.uint8, None)}
+PRED_COMPRESSORS = COMPRESSORS  # the grids' codecs (Blosc, crc32c)
+GRID_ARRAYS = ("probs", "inputs")  # written chunk by chunk by the scenes' workers
+FRAME_ARRAYS = ("channel", "token", "timestamp", "pose")  # frames/<name>, from the staged rest.npz
 
 
 def quantize(p: np.ndarray) -> np.ndarray:
@@ -28,19 +42,101 @@ def quantize(p: np.ndarray) -> np.ndarray:
     return np.rint(np.clip(p, 0.0, 1.0) * QUANT).astype(np.uint8)
 
 
+def grid_shapes(n: int, grid: GridSpec) -> dict:
+    """Shape of each grid array of a store of n frames."""
+    H, W = grid.shape
+    return {"probs": (n, len(CLASS_NAMES), H, W), "inputs": (n, H, W)}
+
+
+def owned_chunks(a: int, b: int, n: int, chunk: int = CHUNK_FRAMES) -> range:
+    """Indices of the chunks (of `chunk` rows, in an array of n rows) that lie wholly in rows [a, b): the
+    array's last, short chunk counts when b == n. The chunks a scene of rows [a, b) writes alone."""
+    lo = -(-a // chunk)
+    hi = -(-n // chunk) if b >= n else b // chunk
+    return range(lo, max(lo, hi))
+
+
+class ChunkEncoder:
+    """A chunk of rows -> the bytes zarr stores for it under `compressors` (a Blosc codec then crc32c;
+    default PRED_COMPRESSORS), from C-order bytes
+padded to the chunk shape with the fill value 0, without zarr's per-chunk
+    machinery. tests/test_predict.py checks the bytes equal zarr's own."""
+
+    def __init__(self, chunk_shape: tuple, dtype, compressors=None):
+        import numcodecs
+        blosc = (compressors or PRED_COMPRESSORS)[0]
+        self.chunk_shape, self.dtype = tuple(chunk_shape), np.dtype(dtype)
+        shuffle = {"noshuffle": 0, "shuffle": 1, "bitshuffle": 2}[blosc.shuffle.value]
+        self.blosc = numcodecs.Blosc(cname=blosc.cname.value, clevel=blosc.clevel, shuffle=shuffle,
+                                     blocksize=blosc.blocksize, typesize=self.dtype.itemsize)
+
+    def encode(self, rows: np.ndarray) -> bytes:
+        import google_crc32c
+        if rows.shape != self.chunk_shape:
+            full = np.zeros(self.chunk_shape, self.dtype)
+            full[:len(rows)] = rows
+            rows = full
+        data = self.blosc.encode(np.ascontiguousarray(rows, self.dtype))
+        return bytes(data) + np.uint32(google_crc32c.value(data)).tobytes()
+
+
+def checked_chunk(path: Path) -> None:
+    """StoreError (one line) if the staged chunk file `path` is missing or fails its crc32c."""
+    import google_crc32c
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise StoreError(f"{path}: staged chunk is missing; {REWRITE}") from None
+    if len(data) < 4 or np.uint32(google_crc32c.value(data[:-4])).tobytes() != data[-4:]:
+        raise StoreError(f"{path}: staged chunk is damaged (crc32c mismatch); {REWRITE}")
+
+
+def stage_scene(dest: Path, res: dict, a: int, n: int) -> None:
+    """Stage one scene's prediction (predict_scene's dict) as the folder `dest`, atomically: the chunks of
+    probs / inputs it owns (rows [a, a + its frames) of a store of n frames) encoded as the store's, the
+    other rows of those arrays and the per-frame arrays in `rest.npz`."""
+    from labelgen.common.staged import stage_npz
+    nf = int(res["channel"].shape[0])
+    own = owned_chunks(a, a + nf, n)
+    head = own.start * CHUNK_FRAMES - a if own else nf  # scene rows before its first own chunk
+    tail = min(own.stop * CHUNK_FRAMES, n) - a if own else nf  # scene rows from the end of its last own chunk
+    rest = {k: v for k, v in res.items() if k not in GRID_ARRAYS}
+    rest["rows"] = np.array([a, a + nf, n], np.int64)  # the layout its chunks were cut for, checked at assembly
+    with atomic_dir(dest) as tmp:
+        for name in GRID_ARRAYS:
+            x = res[name]
+            enc = ChunkEncoder((CHUNK_FRAMES,) + x.shape[1:], x.dtype)
+            (tmp / "chunks" / name).mkdir(parents=True)
+            for c in own:
+                s = c * CHUNK_FRAMES - a
+                (tmp / "chunks" / name / str(c)).write_bytes(enc.encode(x[s:s + CHUNK_FRAMES]))
+            rest[f"{name}_head"], rest[f"{name}_tail"] = x[:head], x[tail:]
+        stage_npz(tmp / "rest.npz", rest)
+
+
+def _link(src: Path, dst: Path) -> None:
+    """dst becomes src's file: a hard link (metadata only), a copy where the file system has none."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError as e:
+        if e.errno not in (errno.EXDEV, errno.EPERM, errno.EMLINK, errno.ENOTSUP, errno.EOPNOTSUPP):
+            raise
+        shutil.copyfile(src, dst)
+
+
 def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec) -> None:
-    """Assemble the staged scenes (in order) into a new Zarr store at `path`; `complete` last."""
+    """Assemble the staged scene folders (stage_scene, in order) into a new Zarr store at `path`; the
+    scenes' own chunks are checked (crc32c) and linked in, the shared ones written; `complete` last."""
     import zarr
     sizes = []
     for p in staged:
-        with open_npz(p, REWRITE) as z:
+        with open_npz(p / "rest.npz", REWRITE) as z:
             sizes.append((z["channel"].shape[0], int(z["offsets"][-1])))
     n, m = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
-    H, W = grid.shape
     g = zarr.open_group(str(path), mode="w-", zarr_format=3)
-    arrs = {"probs": create_array(g, "probs", (n, len(CLASS_NAMES), H, W), "uint8", CHUNK_FRAMES),
-            "inputs": create_array(g, "inputs", (n, H, W), "uint8", CHUNK_FRAMES),
-            "frames/scene": create_array(g, "frames/scene", (n,), "int32", 4096),
+    grids = {name: create_array(g, name, shape, "uint8", CHUNK_FRAMES, PRED_COMPRESSORS) for name, shape in grid_shapes(n, grid).items()}
+    arrs = {"frames/scene": create_array(g, "frames/scene", (n,), "int32", 4096),
             "frames/channel": create_array(g, "frames/channel", (n,), "uint8", 4096),
             "frames/token": create_array(g, "frames/token", (n, 32), "uint8", 4096),
             "frames/timestamp": create_array(g, "frames/timestamp", (n,), "int64", 4096),
@@ -48,24 +144,68 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
             "points/offsets": create_array(g, "points/offsets", (n + 1,), "int64", 4096)}
     for f, (dt, width) in PRED_POINT_FIELDS.items():
         arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18)
-    # scenes are small next to a chunk of points; one scene at a time keeps memory at one scene
+    # whole chunks only, each written once; the shared grid chunks are built from the scenes' head/tail rows
+    small, shared = _ChunkBuffer(arrs), {name: _RowRuns(a) for name, a in grids.items()}
+    small.add("points/offsets", np.zeros(1, np.int64))
     f0, p0 = 0, 0
     for si, p in enumerate(staged):
-        with open_npz(p, REWRITE) as z:
-            nf, npt = z["channel"].shape[0], int(z["offsets"][-1])
-            arrs["probs"][f0:f0 + nf] = z["probs"]
-            arrs["inputs"][f0:f0 + nf] = z["inputs"]
-            arrs["frames/scene"][f0:f0 + nf] = np.full(nf, si, np.int32)
-            for f in ("channel", "token", "timestamp", "pose"):
-                arrs[f"frames/{f}"][f0:f0 + nf] = z[f]
-            arrs["points/offsets"][f0 + 1:f0 + nf + 1] = z["offsets"][1:] + p0
+        nf, npt = sizes[si]
+        own = owned_chunks(f0, f0 + nf, n)
+        with open_npz(p / "rest.npz", REWRITE) as z:
+            if z["rows"].tolist() != [f0, f0 + nf, n]:  # staged for another scene list or dataroot
+                raise StoreError(f"{p}: staged for frame rows {z['rows'].tolist()[:2]} of {z['rows'][2]}, the store "
+                                 f"puts them at [{f0}, {f0 + nf}] of {n}; {REWRITE}")
+            for name, a in grids.items():
+                shared[name].add(f0, z[f"{name}_head"])
+                for c in own:
+                    src = p / "chunks" / name / str(c)
+                    checked_chunk(src)
+                    _link(src, chunk_file(path, a, (c,) + (0,) * (a.ndim - 1)))
+                shared[name].add(f0 + nf - z[f"{name}_tail"].shape[0], z[f"{name}_tail"])
+            small.add("frames/scene", np.full(nf, si, np.int32))
+            for f in FRAME_ARRAYS:
+                small.add(f"frames/{f}", z[f])
+            small.add("points/offsets", z["offsets"][1:] + p0)
             for f in PRED_POINT_FIELDS:
-                arrs[f"points/{f}"][p0:p0 + npt] = z[f"pt_{f}"]
+                small.add(f"points/{f}", z[f"pt_{f}"])
+        small.flush()
         f0, p0 = f0 + nf, p0 + npt
+    small.flush(final=True)
+    for r in shared.values():
+        r.flush()
     attrs = dict(attrs, kind=PRED_KIND, pred_schema_version=PRED_SCHEMA_VERSION, grid=grid.to_dict(),
                  class_names=list(CLASS_NAMES), channels=list(RADAR_CHANNELS), n_frames=n, n_points=m,
                  quantization=f"uint8 round(p * {QUANT})")
-    finish_store(g, path, arrs, attrs)  # the chunk manifest, then `complete` last
+    finish_store(g, path, dict(arrs, **grids), attrs)  # the chunk manifest, then `complete` last
+
+
+class _RowRuns:
+    """Rows of an array that arrive in runs (at given start rows, in order, each run starting where a whole
+    chunk or the last run ends): written as whole chunks, each once, when the chunk is complete."""
+
+    def __init__(self, arr):
+        self.arr, self.start, self.rows = arr, 0, []
+
+    def add(self, start: int, rows: np.ndarray) -> None:
+        if not len(rows):
+            return
+        if start != self.start + sum(len(r) for r in self.rows):
+            self.flush()
+            self.start = start
+        self.rows.append(rows)
+        have = sum(len(r) for r in self.rows)
+        c = self.arr.chunks[0]
+        whole = (self.start + have) // c * c - self.start
+        if whole > 0 and self.start % c == 0:
+            data = np.concatenate(self.rows)
+            self.arr[self.start:self.start + whole] = data[:whole]
+            self.start, self.rows = self.start + whole, [data[whole:]] if whole < have else []
+
+    def flush(self) -> None:
+        if self.rows:
+            data = np.concatenate(self.rows)
+            self.arr[self.start:self.start + len(data)] = data
+            self.start, self.rows = self.start + len(data), []
 
 
 def open_pred(path, check_chunks: bool = True):

@@ -6,10 +6,12 @@ grid), so the inputs are byte-equal to the store's for the same frames. Lidar is
 
 The backends (torch, onnxruntime) are occnet.deploy.backends; the store's schema is occnet.deploy.pred_store.
 
-Scenes stream one at a time: each is staged atomically as `<out>.partial/scenes/NNNNN.npz`; a
-killed run keeps its staged scenes and the same command resumes. When every scene is staged one
-writer assembles the Zarr store and moves it into place (`complete` set last). The partial folder,
-its manifest, resume, lock and assembly are labelgen.common.staged, as build-dataset's.
+Scenes stream one at a time: each is staged atomically as the folder `<out>.partial/scenes/NNNNN.chunks`
+(occnet.deploy.pred_store.stage_scene: its frames' grids already encoded as the store's chunks, so each
+frame is written once); a killed run keeps its staged scenes and the same command resumes. When every
+scene is staged one writer assembles the Zarr store (the scenes' chunks linked in, the rest written) and
+moves it into place (`complete` set last). The partial folder, its manifest, resume, lock and assembly
+are labelgen.common.staged, as build-dataset's.
 """
 from __future__ import annotations
 
@@ -25,14 +27,14 @@ import numpy as np
 from labelgen import __version__
 from labelgen.config import BuildConfig
 from labelgen.scenes import resolve_scenes
-from labelgen.window import check_sweep_files, read_radar_scene, scene_windows
+from labelgen.window import check_sweep_files, read_radar_scene, scene_targets, scene_windows
 from labelgen.common.errors import ConfigError, DataError, StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS
 from labelgen.nuscenes_io import NuScenesIndex
-from labelgen.common.staged import Staging, lock, stage_npz
+from labelgen.common.staged import Staging, lock
 from labelgen.store import (read_array, token_bytes)
 from occnet.deploy.backends import Backend, load_backend, with_sweeps
-from occnet.deploy.pred_store import PRED_POINT_FIELDS, open_pred, quantize, write_pred_store
+from occnet.deploy.pred_store import PRED_POINT_FIELDS, open_pred, quantize, stage_scene, write_pred_store
 
 
 WINDOW_FACTOR = 2.0
@@ -95,6 +97,13 @@ def check_radars(scene, where: str = "") -> None:
                         f"expected all of {', '.join(RADAR_CHANNELS)}")
 
 
+def scene_frames(scene, cfg: BuildConfig, stride: int = 1) -> int:
+    """How many frames scene_inputs makes of a scene: from its index alone (no file read)."""
+    if cfg.sweeps == "keyframes":
+        scene = scene.keyframes_only()
+    return len(scene_targets(scene, dataclasses.replace(cfg.window, stride=stride)))
+
+
 def scene_inputs(scene, cfg: BuildConfig, stride: int = 1) -> dict:
     """Every target sweep (windows every `stride` sweeps) of every radar of a scene -> input grids,
     window points, channel, token, timestamp, pose (target sensor -> global). Reads radar files only."""
@@ -151,11 +160,14 @@ def _worker_init(spec):
 
 
 def _stage(args):
-    i, scene, staging, stride, batch_size, backend = args
+    """Predict scene i, rows [a, b) of a store of n frames, and stage it as `dest`."""
+    i, scene, dest, (a, b, n), stride, batch_size, backend = args
     backend = backend or _WORKER["backend"]
     res = predict_scene(scene, backend, stride, batch_size)
-    stage_npz(staging / f"{i:05d}.npz", res)
-    return i, int(res["channel"].shape[0])
+    if res["channel"].shape[0] != b - a:  # the rows were laid out from the index: a window lost is a bug
+        raise RuntimeError(f"scene {scene.name}: {res['channel'].shape[0]} frames, its index gives {b - a}")
+    stage_scene(dest, res, a, n)
+    return i, b - a
 
 
 def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None, sweeps: str | None = None,
@@ -197,25 +209,28 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     st.open(overwrite, lambda partial: StoreError(
         f"{partial}: an unfinished prediction with another net or other parameters is here; "
         "rerun it with the same flags, or pass --overwrite to start over"))
-    staging = st.scenes
-    todo = st.todo(len(names))
+    todo = st.todo(len(names), ("chunks",))
+    # every scene's rows in the store, from the index: each scene's worker writes its own chunks of the store
+    counts = [scene_frames(index.scene(name), cfg, stride) for name in names]
+    rows = np.concatenate([[0], np.cumsum(counts)]).astype(int)
+    span = {i: (int(rows[i]), int(rows[i + 1]), int(rows[-1])) for i in range(len(names))}
     if on_start:
         on_start(len(names), len(names) - len(todo))
     t0 = time.time()
     if workers > 1 and len(todo) > 1:
         spec = (checkpoint, onnx, device, sweeps, calibration)
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(spec,)) as pool:
-            jobs = ((i, index.scene(names[i]), staging, stride, batch_size, None) for i in todo)
+            jobs = ((i, index.scene(names[i]), st.item(i, "chunks"), span[i], stride, batch_size, None) for i in todo)
             for i, n in pool.map(_stage, jobs):
                 on_scene and on_scene(names[i], n)
     else:
         for i in todo:
-            _, n = _stage((i, index.scene(names[i]), staging, stride, batch_size, backend))
+            _, n = _stage((i, index.scene(names[i]), st.item(i, "chunks"), span[i], stride, batch_size, backend))
             on_scene and on_scene(names[i], n)
     attrs = {"scenes": names, "net": backend.identity, "input": cfg.to_dict(), "frames": backend.frames,
              "stride": int(stride), "dataroot": manifest["dataroot"], "version": version,
              "package_version": __version__, "window": window}
-    st.assemble(lambda tmp: write_pred_store(tmp, [st.item(i) for i in range(len(names))], attrs, backend.grid))
+    st.assemble(lambda tmp: write_pred_store(tmp, [st.item(i, "chunks") for i in range(len(names))], attrs, backend.grid))
     g = open_pred(out)
     return {"path": str(out), "frames": int(g.attrs["n_frames"]), "scenes": len(names), "K": backend.frames,
             "backend": backend.name, "seconds": time.time() - t0}
