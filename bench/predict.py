@@ -202,6 +202,7 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=8.0, help="s per synthetic scene")
     ap.add_argument("--batch-size", type=int, default=32, help="frames per Backend.probs call (predict's --batch-size)")
     ap.add_argument("--build-ks", dest="build_frames", metavar="KS", default="1,5,10,20", help="K of the build row (make all's)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of end to end (best of)")
     ap.add_argument("--options", action="store_true", help="also the onnxruntime session options sweep")
     ap.add_argument("--profile", action="store_true", help="also cProfile of end to end with onnxruntime int8 (top by own time)")
     a = ap.parse_args(argv)
@@ -255,22 +256,39 @@ def main(argv=None):
         for name, be in (("torch eager", tb), ("onnxruntime float32", ob), ("onnxruntime int8", qb)):
             nets[name] = net_rate(be, x, a.batch_size)
             rows.append((f"net only, {name}", nets[name]))
-        e2e = {}
-        for name, kw in (("torch eager", {"checkpoint": ck}), ("onnxruntime float32", {"onnx": onnx_path}),
-                         ("onnxruntime int8", {"onnx": int8_path})):
-            out = tmp / "pred.zarr"
-            t = time.perf_counter()
-            s = predict(root, "v1.0-synth", out, overwrite=True, threads=1, device="cpu", batch_size=a.batch_size, **kw)
-            e2e[name] = s["frames"] / (time.perf_counter() - t)
-            rows.append((f"end to end, {name}", e2e[name]))
+        # end to end: each variant once per round, interleaved, best of --rounds (a change of machine load hits all alike)
+        runs = {"torch eager": lambda: predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1, device="cpu",
+                                               batch_size=a.batch_size, checkpoint=ck)["frames"]}
         for name, path in (("onnxruntime float32", onnx_path), ("onnxruntime int8", int8_path)):
-            t = time.perf_counter()
-            nf = two_pass_predict(root, "v1.0-synth", tmp / "two-pass.zarr", path, a.batch_size)
-            e2e[f"{name}, two-pass"] = nf / (time.perf_counter() - t)
-            rows.append((f"end to end, {name}, two-pass writer", e2e[f"{name}, two-pass"]))
+            runs[name] = lambda path=path: predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1,
+                                                   device="cpu", batch_size=a.batch_size, onnx=path)["frames"]
+            runs[f"{name}, two-pass"] = lambda path=path: two_pass_predict(root, "v1.0-synth", tmp / "two-pass.zarr",
+                                                                           path, a.batch_size)
+        from labelgen.store import COMPRESSORS
+        from occnet.deploy import pred_store
+
+        def with_codecs(fn, codecs):  # the grids under other codecs: the store's codec choice, measured in this run
+            def run():
+                keep, pred_store.PRED_COMPRESSORS = pred_store.PRED_COMPRESSORS, codecs
+                try:
+                    return fn()
+                finally:
+                    pred_store.PRED_COMPRESSORS = keep
+            return run
+        runs["onnxruntime int8, once, zstd 5 bitshuffle"] = with_codecs(lambda: predict(
+            root, "v1.0-synth", tmp / "pred-zstd5.zarr", overwrite=True, threads=1, device="cpu", batch_size=a.batch_size,
+            onnx=int8_path)["frames"], COMPRESSORS)
+        e2e = {}
+        for _ in range(a.rounds):
+            for name, fn in runs.items():
+                t = time.perf_counter()
+                nf = fn()
+                e2e[name] = max(e2e.get(name, 0.0), nf / (time.perf_counter() - t))
+        rows += [(f"end to end, {name}" + (" writer" if name.endswith("two-pass") else ""), fps) for name, fps in e2e.items()]
+        size = {k: sum(f.stat().st_size for f in (tmp / k).rglob("*") if f.is_file()) for k in ("pred.zarr", "pred-zstd5.zarr", "two-pass.zarr")}
         import zarr
-        ref, new = zarr.open_group(str(tmp / "two-pass.zarr"), mode="r"), open_pred(tmp / "pred.zarr")
-        same = all(np.array_equal(ref[k][:], new[k][:]) for k in ("probs", "inputs", "frames/pose", "points/xy"))
+        two, once = zarr.open_group(str(tmp / "two-pass.zarr"), mode="r"), open_pred(tmp / "pred.zarr")
+        same = all(np.array_equal(two[k][:], once[k][:]) for k in ("probs", "inputs", "frames/pose", "points/xy"))
         g = open_pred(tmp / "pred.zarr")
         sgrid = tb.grid
 
@@ -312,7 +330,11 @@ def main(argv=None):
                   f"{net / e2e[name]:5.2f}   outside the net {1e3 / e2e[name] - 1e3 / net:6.3f} ms a frame")
         for name in ("onnxruntime float32", "onnxruntime int8"):
             print(f"  end to end {name}, written once / two-pass writer   {e2e[name] / e2e[name + ', two-pass']:6.2f}")
-        print(f"  the two writers' stores hold equal probs, inputs, poses, points: {same}")
+        print(f"  end to end onnxruntime int8, written once, grids zstd 1 / zstd 5 bitshuffle (the two-pass writer's) "
+              f"{e2e['onnxruntime int8'] / e2e['onnxruntime int8, once, zstd 5 bitshuffle']:6.2f}")
+        print(f"  the two writers' stores hold equal probs, inputs, poses, points: {same}; store bytes a frame, "
+              f"written once {size['pred.zarr'] / int(once.attrs['n_frames']):.0f} (grids zstd 5 bitshuffle "
+              f"{size['pred-zstd5.zarr'] / int(once.attrs['n_frames']):.0f}), two-pass {size['two-pass.zarr'] / int(once.attrs['n_frames']):.0f}")
         print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
         print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")
         print(f"  map fusion, visibility gated / none          {fb['frames_per_s'] / fbn['frames_per_s']:6.2f}")

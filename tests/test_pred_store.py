@@ -9,8 +9,9 @@ import pytest
 import zarr
 
 from labelgen.common.errors import StoreError
+from labelgen.common.staged import Staging
 from labelgen.grid import GridSpec
-from labelgen.store import chunk_file, create_array
+from labelgen.store import COMPRESSORS, chunk_file, create_array
 from occnet.deploy.pred_store import (CHUNK_FRAMES, PRED_COMPRESSORS, PRED_POINT_FIELDS, ChunkEncoder, open_pred,
                                       owned_chunks, stage_scene, write_pred_store)
 
@@ -34,15 +35,18 @@ def test_every_chunk_is_owned_by_at_most_one_scene_and_the_rest_is_shared():
             assert np.searchsorted(rows, lo, "right") != np.searchsorted(rows, hi, "left")
 
 
+@pytest.mark.parametrize("codecs", ["pred", "dataset"])
 @pytest.mark.parametrize("rows", [C, 3, 2 * C + 7])
-def test_chunk_encoder_writes_zarrs_own_bytes(tmp_path, rows):
-    """The full chunks and the array's last, short one (zarr pads it with the fill value)."""
+def test_chunk_encoder_writes_zarrs_own_bytes(tmp_path, rows, codecs):
+    """The full chunks and the array's last, short one (zarr pads it with the fill value); the pred store's
+    codecs and the dataset store's (level 5, bit shuffle: bench/predict.py's comparison)."""
+    codecs = {"pred": PRED_COMPRESSORS, "dataset": COMPRESSORS}[codecs]
     x = np.random.default_rng(1).integers(0, 256, (rows, 3) + GRID.shape, dtype=np.uint8)
     x[:, 0] = 0  # a compressible part, as the probabilities have
     g = zarr.open_group(str(tmp_path / "z"), mode="w-", zarr_format=3)
-    a = create_array(g, "probs", x.shape, "uint8", C, PRED_COMPRESSORS)
+    a = create_array(g, "probs", x.shape, "uint8", C, codecs)
     a[:] = x
-    enc = ChunkEncoder((C,) + x.shape[1:], x.dtype)
+    enc = ChunkEncoder((C,) + x.shape[1:], x.dtype, codecs)
     for c in range(-(-rows // C)):
         assert enc.encode(x[c * C:(c + 1) * C]) == chunk_file(tmp_path / "z", a, (c, 0, 0, 0)).read_bytes()
 
@@ -111,7 +115,7 @@ def test_assembled_store_equals_a_reference(tmp_path):
     assert own.stat().st_nlink == 2 and own.stat().st_ino == chunk_file(out, g["probs"], (2, 0, 0, 0)).stat().st_ino
 
 
-@pytest.mark.parametrize("damage", ["flip", "cut", "remove"])
+@pytest.mark.parametrize("damage", ["flip", "cut", "remove", "symlink"])
 def test_a_damaged_staged_chunk_is_refused_in_one_line(tmp_path, damage):
     _, dirs = staged_world(tmp_path)
     chunk = dirs[3] / "chunks" / "inputs" / "2"
@@ -121,13 +125,20 @@ def test_a_damaged_staged_chunk_is_refused_in_one_line(tmp_path, damage):
         chunk.write_bytes(bytes(data))
     elif damage == "cut":
         chunk.write_bytes(bytes(data[:-7]))
-    else:
+    elif damage == "remove":
         chunk.unlink()
+    else:  # a link to a file elsewhere, even one with a valid checksum, is not taken into the store
+        (tmp_path / "elsewhere").write_bytes(bytes(data))
+        chunk.unlink()
+        chunk.symlink_to(tmp_path / "elsewhere")
     out = tmp_path / "pred.zarr"
+    st = Staging(out, {}, "predict.json")
     with pytest.raises(StoreError) as e:
-        write_pred_store(out, dirs, {"scenes": [f"scene-{i}" for i in range(len(dirs))]}, GRID)
-    what = "missing" if damage == "remove" else "damaged (crc32c mismatch)"
+        st.assemble(lambda tmp: write_pred_store(tmp, dirs, {"scenes": [f"scene-{i}" for i in range(len(dirs))]}, GRID))
+    what = {"remove": "missing", "symlink": "not a plain file"}.get(damage, "damaged (crc32c mismatch)")
     assert str(e.value) == f"{chunk}: staged chunk is {what}; rerun `occ predict` with --overwrite"
+    assert not out.exists() and not (st.partial / "store.zarr").exists()  # no half-written store
+    assert all((d / "rest.npz").is_file() for d in dirs)  # the staged scenes stay
 
 
 def test_a_scene_staged_for_other_rows_is_refused(tmp_path):

@@ -18,11 +18,12 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+from zarr.codecs import BloscCodec, Crc32cCodec
 
 from labelgen.common.atomic import atomic_dir
 from labelgen.common.errors import StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
-from labelgen.store import (COMPRESSORS, REBUILD_BY_KIND, _ChunkBuffer, check_manifest, check_names, chunk_file, create_array,
+from labelgen.store import (REBUILD_BY_KIND, _ChunkBuffer, check_manifest, check_names, chunk_file, create_array,
                             finish_store, open_group, open_npz, read_array)
 
 PRED_KIND = "occ-pred"
@@ -32,7 +33,9 @@ QUANT = 255                     # probabilities stored as round(p * 255) uint8 (
 CHUNK_FRAMES = 64
 PRED_POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "age": (np.uint8, None),
                      "radar": (np.uint8, None)}
-PRED_COMPRESSORS = COMPRESSORS  # the grids' codecs (Blosc, crc32c)
+# the grids' codecs: zstd level 1 without shuffle (a trained K = 20 net's probs + inputs: 3306 B a frame at 0.53 ms,
+# against the dataset store's level 5 with bit shuffle 3633 B at 1.76 ms; one busy core, bench/predict.py), crc32c last
+PRED_COMPRESSORS = (BloscCodec(cname="zstd", clevel=1, shuffle="noshuffle"), Crc32cCodec())
 GRID_ARRAYS = ("probs", "inputs")  # written chunk by chunk by the scenes' workers
 FRAME_ARRAYS = ("channel", "token", "timestamp", "pose")  # frames/<name>, from the staged rest.npz
 
@@ -81,9 +84,13 @@ padded to the chunk shape with the fill value 0, without zarr's per-chunk
 
 
 def checked_chunk(path: Path) -> None:
-    """StoreError (one line) if the staged chunk file `path` is missing or fails its crc32c."""
+    """StoreError (one line) if the staged chunk file `path` is missing, not a plain file (a link would
+    bring another file into the store) or fails its crc32c."""
     import google_crc32c
+    import stat
     try:
+        if not stat.S_ISREG(path.lstat().st_mode):
+            raise StoreError(f"{path}: staged chunk is not a plain file; {REWRITE}")
         data = path.read_bytes()
     except FileNotFoundError:
         raise StoreError(f"{path}: staged chunk is missing; {REWRITE}") from None
