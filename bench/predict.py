@@ -154,19 +154,54 @@ def core_peak_gflops(fma_units: int = 2) -> tuple[float | None, str]:
     return fma_units * lanes * 2 * mhz / 1e3, f"{fma_units} FMA units x {lanes} fp32 lanes ({isa}{vnni}) x 2 x {mhz / 1e3:.2f} GHz"
 
 
-def rate(fn, n: int, repeat: int = 1) -> float:
-    """n items / best wall time of `repeat` calls of fn (s)."""
+def rate(fn, n: int, repeat: int = 1, clock=time.perf_counter) -> float:
+    """n items / best time of `repeat` calls of fn (s): wall time, or with clock=time.process_time the
+    process's CPU time (all its threads), which a busy machine's other processes do not inflate."""
     best = float("inf")
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = clock()
         fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, clock() - t)
     return n / best
 
 
-def net_rate(be, x: np.ndarray, batch: int) -> float:
+def net_rate(be, x: np.ndarray, batch: int, clock=time.perf_counter) -> float:
     be.probs(x[:batch])  # warm-up: onnxruntime allocates its arena on the first run
-    return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x), 2)
+    return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x), 2, clock)
+
+
+def writer_rates(res: dict, grid, tmp: Path, repeat: int = 3) -> dict:
+    """The store writers alone on one scene's prediction (predict_scene's dict), frames per CPU second:
+    written once (stage_scene + write_pred_store) under the pred store's codecs and under the dataset
+    store's (zstd 5, bit shuffle), and the two-pass writer (stage_npz + reference_write_pred_store)."""
+    from labelgen.common.staged import stage_npz
+    from labelgen.store import COMPRESSORS
+    from occnet.deploy import pred_store
+    n, attrs = int(res["channel"].shape[0]), {"scenes": ["scene-0000"]}
+
+    def once():
+        pred_store.stage_scene(tmp / "w" / "00000.chunks", res, 0, n)
+        pred_store.write_pred_store(tmp / "w" / "store.zarr", [tmp / "w" / "00000.chunks"], attrs, grid)
+
+    def two_pass():
+        stage_npz(tmp / "w" / "00000.npz", res)
+        reference_write_pred_store(tmp / "w" / "store.zarr", [tmp / "w" / "00000.npz"], attrs, grid)
+    out = {}
+    for name, fn, codecs in (("written once", once, pred_store.PRED_COMPRESSORS),
+                             ("written once, grids zstd 5 bitshuffle", once, COMPRESSORS), ("two-pass", two_pass, None)):
+        keep, pred_store.PRED_COMPRESSORS = pred_store.PRED_COMPRESSORS, codecs or pred_store.PRED_COMPRESSORS
+        try:
+            best = float("inf")
+            for _ in range(repeat):
+                shutil.rmtree(tmp / "w", ignore_errors=True)
+                t = time.process_time()
+                fn()
+                best = min(best, time.process_time() - t)
+            out[name] = n / best
+        finally:
+            pred_store.PRED_COMPRESSORS = keep
+    shutil.rmtree(tmp / "w", ignore_errors=True)
+    return out
 
 
 def options_sweep(paths: dict, x: np.ndarray, rounds: int = 3) -> None:
@@ -252,9 +287,10 @@ def main(argv=None):
         ref = rate(lambda: [reference_scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)], n_frames)
         stream = rate(lambda: [scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)], n_frames, 3)
         rows += [("window: today's per-window path", ref), ("window: streaming", stream)]
-        nets = {}
+        nets, nets_cpu = {}, {}
         for name, be in (("torch eager", tb), ("onnxruntime float32", ob), ("onnxruntime int8", qb)):
             nets[name] = net_rate(be, x, a.batch_size)
+            nets_cpu[name] = net_rate(be, x, a.batch_size, time.process_time)
             rows.append((f"net only, {name}", nets[name]))
         # end to end: each variant once per round, interleaved, best of --rounds (a change of machine load hits all alike)
         runs = {"torch eager": lambda: predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1, device="cpu",
@@ -279,11 +315,17 @@ def main(argv=None):
             root, "v1.0-synth", tmp / "pred-zstd5.zarr", overwrite=True, threads=1, device="cpu", batch_size=a.batch_size,
             onnx=int8_path)["frames"], COMPRESSORS)
         e2e = {}
+        e2e_cpu = {}
         for _ in range(a.rounds):
             for name, fn in runs.items():
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 nf = fn()
                 e2e[name] = max(e2e.get(name, 0.0), nf / (time.perf_counter() - t))
+                e2e_cpu[name] = max(e2e_cpu.get(name, 0.0), nf / (time.process_time() - c))
+        from occnet.deploy.predict import predict_scene
+        res0 = predict_scene(scenes[0], qb, 1, a.batch_size)
+        g0n = res0["channel"].shape[0]
+        writers = writer_rates(res0, tb.grid, tmp)
         rows += [(f"end to end, {name}" + (" writer" if name.endswith("two-pass") else ""), fps) for name, fps in e2e.items()]
         size = {k: sum(f.stat().st_size for f in (tmp / k).rglob("*") if f.is_file()) for k in ("pred.zarr", "pred-zstd5.zarr", "two-pass.zarr")}
         import zarr
@@ -328,6 +370,14 @@ def main(argv=None):
             net = nets[name.split(",")[0]]
             print(f"  end to end {name:<30} / real time   {e2e[name] / REAL_TIME:6.2f}   net alone / end to end "
                   f"{net / e2e[name]:5.2f}   outside the net {1e3 / e2e[name] - 1e3 / net:6.3f} ms a frame")
+        print("\nCPU time (the process's, all threads; what a core of its own would take), ms a frame")
+        print(f"  {'end to end':<52} {'end to end':>10} {'net alone':>10} {'outside the net':>16}")
+        for name in e2e_cpu:
+            net = nets_cpu[name.split(",")[0]]
+            print(f"  {name:<52} {1e3 / e2e_cpu[name]:10.3f} {1e3 / net:10.3f} {1e3 / e2e_cpu[name] - 1e3 / net:16.3f}")
+        for name, fps in writers.items():
+            print(f"  store writer alone (1st scene, {int(g0n)} frames), {name:<38} {1e3 / fps:8.3f}")
+        print(f"  store writer alone, two-pass / written once   {writers['written once'] / writers['two-pass']:6.2f}")
         for name in ("onnxruntime float32", "onnxruntime int8"):
             print(f"  end to end {name}, written once / two-pass writer   {e2e[name] / e2e[name + ', two-pass']:6.2f}")
         print(f"  end to end onnxruntime int8, written once, grids zstd 1 / zstd 5 bitshuffle (the two-pass writer's) "

@@ -66,16 +66,16 @@ def training_period_s(net_cfg: dict) -> float:
     return NOMINAL_PERIOD_S[net_cfg.get("trained_sweeps") or b.get("sweeps", "all")]
 
 
-def check_window(backend: Backend, index, names, where: str) -> dict:
+def radar_tracks(scene) -> list:
+    """Each radar's sweep timestamps (µs) of a scene (already in the input's sweeps mode), for check_window."""
+    return [[s.timestamp for s in scene.sweeps.get(ch, [])] for ch in RADAR_CHANNELS]
+
+
+def check_window(backend: Backend, tracks: list, where: str) -> dict:
     """The window durations (s) of the net's training and of this input: K x the median sweep period of
-    the selected scenes (in the input's sweeps mode). ConfigError (one line) when they differ by more
-    than WINDOW_FACTOR."""
+    the selected scenes' radar_tracks (in the input's sweeps mode). ConfigError (one line) when they
+    differ by more than WINDOW_FACTOR."""
     cfg = backend.input_cfg
-    tracks = []
-    for name in names:
-        sc = index.scene(name)
-        sc = sc.keyframes_only() if cfg.sweeps == "keyframes" else sc
-        tracks += [[s.timestamp for s in sc.sweeps.get(ch, [])] for ch in RADAR_CHANNELS]
     p_in, p_tr = median_period_s(tracks), training_period_s(backend.net_cfg)
     k = backend.frames
     out = {"frames": k, "train_window_s": k * p_tr, "input_window_s": k * p_in if p_in else None,
@@ -199,10 +199,14 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     cfg = backend.input_cfg
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
-    for name in names:  # every scene checked before anything is written
+    counts, tracks = [], []  # every scene's frames (its rows in the store, whose chunks its worker writes)
+    for name in names:  # every scene checked before anything is written; the index read once here
         sc = index.scene(name)
-        check_radars(sc.keyframes_only() if cfg.sweeps == "keyframes" else sc, f"{index.dataroot / version}")
-    window = None if allow_window_mismatch else check_window(backend, index, names, f"{index.dataroot / version}")
+        sc_in = sc.keyframes_only() if cfg.sweeps == "keyframes" else sc
+        check_radars(sc_in, f"{index.dataroot / version}")
+        counts.append(scene_frames(sc, cfg, stride))
+        tracks += radar_tracks(sc_in)
+    window = None if allow_window_mismatch else check_window(backend, tracks, f"{index.dataroot / version}")
     manifest = {"net": backend.identity, "input": cfg.to_dict(), "stride": int(stride), "scenes": names,
                 "dataroot": str(Path(dataroot).resolve()), "version": version, "package_version": __version__}
     st = Staging(out, manifest, "predict.json")
@@ -210,8 +214,6 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
         f"{partial}: an unfinished prediction with another net or other parameters is here; "
         "rerun it with the same flags, or pass --overwrite to start over"))
     todo = st.todo(len(names), ("chunks",))
-    # every scene's rows in the store, from the index: each scene's worker writes its own chunks of the store
-    counts = [scene_frames(index.scene(name), cfg, stride) for name in names]
     rows = np.concatenate([[0], np.cumsum(counts)]).astype(int)
     span = {i: (int(rows[i]), int(rows[i + 1]), int(rows[-1])) for i in range(len(names))}
     if on_start:
