@@ -173,7 +173,7 @@ def net_rate(be, x: np.ndarray, batch: int, clock=time.perf_counter) -> float:
 def writer_rates(res: dict, grid, tmp: Path, repeat: int = 3) -> dict:
     """The store writers alone on one scene's prediction (predict_scene's dict), frames per CPU second:
     written once (stage_scene + write_pred_store) under the pred store's codecs and under the dataset
-    store's (zstd 5, bit shuffle), and the two-pass writer (stage_npz + reference_write_pred_store)."""
+    store's (zstd 5, bit shuffle: the two-pass writer's), and the two-pass writer (stage_npz + reference_write_pred_store)."""
     from labelgen.common.staged import stage_npz
     from labelgen.store import COMPRESSORS
     from occnet.deploy import pred_store
@@ -187,9 +187,11 @@ def writer_rates(res: dict, grid, tmp: Path, repeat: int = 3) -> dict:
         stage_npz(tmp / "w" / "00000.npz", res)
         reference_write_pred_store(tmp / "w" / "store.zarr", [tmp / "w" / "00000.npz"], attrs, grid)
     out = {}
-    for name, fn, codecs in (("written once", once, pred_store.PRED_COMPRESSORS),
-                             ("written once, grids zstd 5 bitshuffle", once, COMPRESSORS), ("two-pass", two_pass, None)):
-        keep, pred_store.PRED_COMPRESSORS = pred_store.PRED_COMPRESSORS, codecs or pred_store.PRED_COMPRESSORS
+    for name, fn, codecs in (("written once", once, None), ("written once, zstd 5 bitshuffle", once, COMPRESSORS),
+                             ("two-pass", two_pass, None)):
+        keep = pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS
+        if codecs:
+            pred_store.PRED_COMPRESSORS = pred_store.PRED_ROW_COMPRESSORS = codecs
         try:
             best = float("inf")
             for _ in range(repeat):
@@ -199,7 +201,7 @@ def writer_rates(res: dict, grid, tmp: Path, repeat: int = 3) -> dict:
                 best = min(best, time.process_time() - t)
             out[name] = n / best
         finally:
-            pred_store.PRED_COMPRESSORS = keep
+            pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS = keep
     shutil.rmtree(tmp / "w", ignore_errors=True)
     return out
 
@@ -305,11 +307,12 @@ def main(argv=None):
 
         def with_codecs(fn, codecs):  # the grids under other codecs: the store's codec choice, measured in this run
             def run():
-                keep, pred_store.PRED_COMPRESSORS = pred_store.PRED_COMPRESSORS, codecs
+                keep = pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS
+                pred_store.PRED_COMPRESSORS = pred_store.PRED_ROW_COMPRESSORS = codecs
                 try:
                     return fn()
                 finally:
-                    pred_store.PRED_COMPRESSORS = keep
+                    pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS = keep
             return run
         runs["onnxruntime int8, once, zstd 5 bitshuffle"] = with_codecs(lambda: predict(
             root, "v1.0-synth", tmp / "pred-zstd5.zarr", overwrite=True, threads=1, device="cpu", batch_size=a.batch_size,
@@ -380,10 +383,10 @@ def main(argv=None):
         print(f"  store writer alone, two-pass / written once   {writers['written once'] / writers['two-pass']:6.2f}")
         for name in ("onnxruntime float32", "onnxruntime int8"):
             print(f"  end to end {name}, written once / two-pass writer   {e2e[name] / e2e[name + ', two-pass']:6.2f}")
-        print(f"  end to end onnxruntime int8, written once, grids zstd 1 / zstd 5 bitshuffle (the two-pass writer's) "
+        print(f"  end to end onnxruntime int8, written once, zstd 1 / zstd 5 bitshuffle (the two-pass writer's) "
               f"{e2e['onnxruntime int8'] / e2e['onnxruntime int8, once, zstd 5 bitshuffle']:6.2f}")
         print(f"  the two writers' stores hold equal probs, inputs, poses, points: {same}; store bytes a frame, "
-              f"written once {size['pred.zarr'] / int(once.attrs['n_frames']):.0f} (grids zstd 5 bitshuffle "
+              f"written once {size['pred.zarr'] / int(once.attrs['n_frames']):.0f} (zstd 5 bitshuffle "
               f"{size['pred-zstd5.zarr'] / int(once.attrs['n_frames']):.0f}), two-pass {size['two-pass.zarr'] / int(once.attrs['n_frames']):.0f}")
         print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
         print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")

@@ -36,6 +36,9 @@ PRED_POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "age":
 # the grids' codecs: zstd level 1 without shuffle (a trained K = 20 net's probs + inputs: 3306 B a frame at 0.53 ms,
 # against the dataset store's level 5 with bit shuffle 3633 B at 1.76 ms; one busy core, bench/predict.py), crc32c last
 PRED_COMPRESSORS = (BloscCodec(cname="zstd", clevel=1, shuffle="noshuffle"), Crc32cCodec())
+# the frame and point arrays' (encoded at assembly): zstd level 1 with byte shuffle (that net's points, 738 a frame:
+# 4331 B a frame at 0.016 ms, against level 5 with bit shuffle 4664 B at 0.147 ms; one busy core)
+PRED_ROW_COMPRESSORS = (BloscCodec(cname="zstd", clevel=1, shuffle="shuffle"), Crc32cCodec())
 GRID_ARRAYS = ("probs", "inputs")  # written chunk by chunk by the scenes' workers
 FRAME_ARRAYS = ("channel", "token", "timestamp", "pose")  # frames/<name>, from the staged rest.npz
 
@@ -143,14 +146,15 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
     n, m = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
     g = zarr.open_group(str(path), mode="w-", zarr_format=3)
     grids = {name: create_array(g, name, shape, "uint8", CHUNK_FRAMES, PRED_COMPRESSORS) for name, shape in grid_shapes(n, grid).items()}
-    arrs = {"frames/scene": create_array(g, "frames/scene", (n,), "int32", 4096),
-            "frames/channel": create_array(g, "frames/channel", (n,), "uint8", 4096),
-            "frames/token": create_array(g, "frames/token", (n, 32), "uint8", 4096),
-            "frames/timestamp": create_array(g, "frames/timestamp", (n,), "int64", 4096),
-            "frames/pose": create_array(g, "frames/pose", (n, 4, 4), "float64", 4096),
-            "points/offsets": create_array(g, "points/offsets", (n + 1,), "int64", 4096)}
+    arrs = {"frames/scene": create_array(g, "frames/scene", (n,), "int32", 4096, PRED_ROW_COMPRESSORS),
+            "frames/channel": create_array(g, "frames/channel", (n,), "uint8", 4096, PRED_ROW_COMPRESSORS),
+            "frames/token": create_array(g, "frames/token", (n, 32), "uint8", 4096, PRED_ROW_COMPRESSORS),
+            "frames/timestamp": create_array(g, "frames/timestamp", (n,), "int64", 4096, PRED_ROW_COMPRESSORS),
+            "frames/pose": create_array(g, "frames/pose", (n, 4, 4), "float64", 4096, PRED_ROW_COMPRESSORS),
+            "points/offsets": create_array(g, "points/offsets", (n + 1,), "int64", 4096, PRED_ROW_COMPRESSORS)}
     for f, (dt, width) in PRED_POINT_FIELDS.items():
-        arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18)
+        arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18,
+                                             PRED_ROW_COMPRESSORS)
     # whole chunks only, each written once; the shared grid chunks are built from the scenes' head/tail rows
     small, shared = _ChunkBuffer(arrs), {name: _RowRuns(a) for name, a in grids.items()}
     small.add("points/offsets", np.zeros(1, np.int64))
