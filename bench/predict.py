@@ -8,7 +8,10 @@ radars at 13 Hz are 65 frames/s), all measured in one run:
   net only   : torch eager, onnxruntime float32 and int8 (static QDQ, calibrated on the scene's own
                inputs: speed only, the mIoU change comes from `occ export --quantize int8`).
   end to end : occnet.deploy.predict.predict: radar files on disk -> streaming window -> net -> the
-               prediction store (Zarr, staged and assembled), per backend.
+               prediction store (Zarr: each scene's own chunks encoded by its worker, linked in at assembly),
+               per backend; beside it, for onnxruntime, the two-pass writer it replaced (each scene staged as
+               an .npz, read back and encoded into the store: `two_pass_predict`, the naive reference), and
+               the time a frame spends outside the net (1 / end to end - 1 / net alone, ms).
   map        : occnet.deploy.mapping fusion of the prediction store just written (every frame of every scene,
                time order, sensor model 'net'): read + argmax + fuse, the classes fuse alone, and
                occnet.deploy.mapping.fusion_benchmark (the probabilistic update, first scene), visibility-gated
@@ -68,6 +71,72 @@ def reference_scene_windows(scene, cfg, raw, buffer=None):
             for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, cfg.stride)]
 
 
+def reference_write_pred_store(path: Path, staged: list, attrs: dict, grid) -> None:
+    """occ predict's assembly before each frame was written once: every staged scene .npz read back and
+    written into the store's chunks (the same arrays, chunks and codecs)."""
+    import zarr
+    from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS
+    from labelgen.store import create_array, finish_store, open_npz
+    from occnet.deploy.pred_store import CHUNK_FRAMES, PRED_KIND, PRED_POINT_FIELDS, PRED_SCHEMA_VERSION, QUANT, REWRITE
+    sizes = []
+    for p in staged:
+        with open_npz(p, REWRITE) as z:
+            sizes.append((z["channel"].shape[0], int(z["offsets"][-1])))
+    n, m = sum(s[0] for s in sizes), sum(s[1] for s in sizes)
+    H, W = grid.shape
+    g = zarr.open_group(str(path), mode="w-", zarr_format=3)
+    arrs = {"probs": create_array(g, "probs", (n, len(CLASS_NAMES), H, W), "uint8", CHUNK_FRAMES),
+            "inputs": create_array(g, "inputs", (n, H, W), "uint8", CHUNK_FRAMES),
+            "frames/scene": create_array(g, "frames/scene", (n,), "int32", 4096),
+            "frames/channel": create_array(g, "frames/channel", (n,), "uint8", 4096),
+            "frames/token": create_array(g, "frames/token", (n, 32), "uint8", 4096),
+            "frames/timestamp": create_array(g, "frames/timestamp", (n,), "int64", 4096),
+            "frames/pose": create_array(g, "frames/pose", (n, 4, 4), "float64", 4096),
+            "points/offsets": create_array(g, "points/offsets", (n + 1,), "int64", 4096)}
+    for f, (dt, width) in PRED_POINT_FIELDS.items():
+        arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18)
+    f0, p0 = 0, 0
+    for si, p in enumerate(staged):
+        with open_npz(p, REWRITE) as z:
+            nf, npt = z["channel"].shape[0], int(z["offsets"][-1])
+            arrs["probs"][f0:f0 + nf] = z["probs"]
+            arrs["inputs"][f0:f0 + nf] = z["inputs"]
+            arrs["frames/scene"][f0:f0 + nf] = np.full(nf, si, np.int32)
+            for f in ("channel", "token", "timestamp", "pose"):
+                arrs[f"frames/{f}"][f0:f0 + nf] = z[f]
+            arrs["points/offsets"][f0 + 1:f0 + nf + 1] = z["offsets"][1:] + p0
+            for f in PRED_POINT_FIELDS:
+                arrs[f"points/{f}"][p0:p0 + npt] = z[f"pt_{f}"]
+        f0, p0 = f0 + nf, p0 + npt
+    attrs = dict(attrs, kind=PRED_KIND, pred_schema_version=PRED_SCHEMA_VERSION, grid=grid.to_dict(),
+                 class_names=list(CLASS_NAMES), channels=list(RADAR_CHANNELS), n_frames=n, n_points=m,
+                 quantization=f"uint8 round(p * {QUANT})")
+    finish_store(g, path, arrs, attrs)
+
+
+def two_pass_predict(root, version: str, out: Path, onnx: Path, batch_size: int) -> int:
+    """The naive reference of end to end: predict's scene loop (same window, net, quantisation) with the
+    two-pass store writer it replaced (each scene staged as an .npz, then reference_write_pred_store);
+    returns the frames written. The window check, lock and resume bookkeeping of predict are left out."""
+    from labelgen.common.staged import stage_npz
+    from labelgen.nuscenes_io import NuScenesIndex
+    from occnet.deploy.backends import load_backend
+    from occnet.deploy.predict import predict_scene
+    be = load_backend(None, onnx, "cpu", threads=1)
+    index = NuScenesIndex(root, version)
+    staging = out.with_name(out.name + ".staged")
+    shutil.rmtree(out, ignore_errors=True)
+    shutil.rmtree(staging, ignore_errors=True)
+    staged = []
+    for i, name in enumerate(index.scene_names):
+        staged.append(staging / f"{i:05d}.npz")
+        stage_npz(staged[-1], predict_scene(index.scene(name), be, 1, batch_size))
+    reference_write_pred_store(out, staged, {"scenes": list(index.scene_names)}, be.grid)
+    shutil.rmtree(staging)
+    import zarr
+    return int(zarr.open_group(str(out), mode="r").attrs["n_frames"])
+
+
 def core_peak_gflops(fma_units: int = 2) -> tuple[float | None, str]:
     """One core's float32 FMA peak, GFLOP/s = FMA units x SIMD lanes (AVX-512: 16, AVX2 / FMA: 8, SSE: 4)
     x 2 (a multiply and an add) x clock (GHz, /proc/cpuinfo's 'cpu MHz'), and how it was derived.
@@ -85,19 +154,56 @@ def core_peak_gflops(fma_units: int = 2) -> tuple[float | None, str]:
     return fma_units * lanes * 2 * mhz / 1e3, f"{fma_units} FMA units x {lanes} fp32 lanes ({isa}{vnni}) x 2 x {mhz / 1e3:.2f} GHz"
 
 
-def rate(fn, n: int, repeat: int = 1) -> float:
-    """n items / best wall time of `repeat` calls of fn (s)."""
+def rate(fn, n: int, repeat: int = 1, clock=time.perf_counter) -> float:
+    """n items / best time of `repeat` calls of fn (s): wall time, or with clock=time.process_time the
+    process's CPU time (all its threads), which a busy machine's other processes do not inflate."""
     best = float("inf")
     for _ in range(repeat):
-        t = time.perf_counter()
+        t = clock()
         fn()
-        best = min(best, time.perf_counter() - t)
+        best = min(best, clock() - t)
     return n / best
 
 
-def net_rate(be, x: np.ndarray, batch: int) -> float:
+def net_rate(be, x: np.ndarray, batch: int, clock=time.perf_counter) -> float:
     be.probs(x[:batch])  # warm-up: onnxruntime allocates its arena on the first run
-    return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x), 2)
+    return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x), 2, clock)
+
+
+def writer_rates(res: dict, grid, tmp: Path, repeat: int = 3) -> dict:
+    """The store writers alone on one scene's prediction (predict_scene's dict), frames per CPU second:
+    written once (stage_scene + write_pred_store) under the pred store's codecs and under the dataset
+    store's (zstd 5, bit shuffle: the two-pass writer's), and the two-pass writer (stage_npz + reference_write_pred_store)."""
+    from labelgen.common.staged import stage_npz
+    from labelgen.store import COMPRESSORS
+    from occnet.deploy import pred_store
+    n, attrs = int(res["channel"].shape[0]), {"scenes": ["scene-0000"]}
+
+    def once():
+        pred_store.stage_scene(tmp / "w" / "00000.chunks", res, 0, n)
+        pred_store.write_pred_store(tmp / "w" / "store.zarr", [tmp / "w" / "00000.chunks"], attrs, grid)
+
+    def two_pass():
+        stage_npz(tmp / "w" / "00000.npz", res)
+        reference_write_pred_store(tmp / "w" / "store.zarr", [tmp / "w" / "00000.npz"], attrs, grid)
+    out = {}
+    for name, fn, codecs in (("written once", once, None), ("written once, zstd 5 bitshuffle", once, COMPRESSORS),
+                             ("two-pass", two_pass, None)):
+        keep = pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS
+        if codecs:
+            pred_store.PRED_COMPRESSORS = pred_store.PRED_ROW_COMPRESSORS = codecs
+        try:
+            best = float("inf")
+            for _ in range(repeat):
+                shutil.rmtree(tmp / "w", ignore_errors=True)
+                t = time.process_time()
+                fn()
+                best = min(best, time.process_time() - t)
+            out[name] = n / best
+        finally:
+            pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS = keep
+    shutil.rmtree(tmp / "w", ignore_errors=True)
+    return out
 
 
 def options_sweep(paths: dict, x: np.ndarray, rounds: int = 3) -> None:
@@ -133,6 +239,7 @@ def main(argv=None):
     ap.add_argument("--duration", type=float, default=8.0, help="s per synthetic scene")
     ap.add_argument("--batch-size", type=int, default=32, help="frames per Backend.probs call (predict's --batch-size)")
     ap.add_argument("--build-ks", dest="build_frames", metavar="KS", default="1,5,10,20", help="K of the build row (make all's)")
+    ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of end to end (best of)")
     ap.add_argument("--options", action="store_true", help="also the onnxruntime session options sweep")
     ap.add_argument("--profile", action="store_true", help="also cProfile of end to end with onnxruntime int8 (top by own time)")
     a = ap.parse_args(argv)
@@ -182,18 +289,51 @@ def main(argv=None):
         ref = rate(lambda: [reference_scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)], n_frames)
         stream = rate(lambda: [scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)], n_frames, 3)
         rows += [("window: today's per-window path", ref), ("window: streaming", stream)]
-        nets = {}
+        nets, nets_cpu = {}, {}
         for name, be in (("torch eager", tb), ("onnxruntime float32", ob), ("onnxruntime int8", qb)):
             nets[name] = net_rate(be, x, a.batch_size)
+            nets_cpu[name] = net_rate(be, x, a.batch_size, time.process_time)
             rows.append((f"net only, {name}", nets[name]))
+        # end to end: each variant once per round, interleaved, best of --rounds (a change of machine load hits all alike)
+        runs = {"torch eager": lambda: predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1, device="cpu",
+                                               batch_size=a.batch_size, checkpoint=ck)["frames"]}
+        for name, path in (("onnxruntime float32", onnx_path), ("onnxruntime int8", int8_path)):
+            runs[name] = lambda path=path: predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1,
+                                                   device="cpu", batch_size=a.batch_size, onnx=path)["frames"]
+            runs[f"{name}, two-pass"] = lambda path=path: two_pass_predict(root, "v1.0-synth", tmp / "two-pass.zarr",
+                                                                           path, a.batch_size)
+        from labelgen.store import COMPRESSORS
+        from occnet.deploy import pred_store
+
+        def with_codecs(fn, codecs):  # the grids under other codecs: the store's codec choice, measured in this run
+            def run():
+                keep = pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS
+                pred_store.PRED_COMPRESSORS = pred_store.PRED_ROW_COMPRESSORS = codecs
+                try:
+                    return fn()
+                finally:
+                    pred_store.PRED_COMPRESSORS, pred_store.PRED_ROW_COMPRESSORS = keep
+            return run
+        runs["onnxruntime int8, once, zstd 5 bitshuffle"] = with_codecs(lambda: predict(
+            root, "v1.0-synth", tmp / "pred-zstd5.zarr", overwrite=True, threads=1, device="cpu", batch_size=a.batch_size,
+            onnx=int8_path)["frames"], COMPRESSORS)
         e2e = {}
-        for name, kw in (("torch eager", {"checkpoint": ck}), ("onnxruntime float32", {"onnx": onnx_path}),
-                         ("onnxruntime int8", {"onnx": int8_path})):
-            out = tmp / "pred.zarr"
-            t = time.perf_counter()
-            s = predict(root, "v1.0-synth", out, overwrite=True, threads=1, device="cpu", batch_size=a.batch_size, **kw)
-            e2e[name] = s["frames"] / (time.perf_counter() - t)
-            rows.append((f"end to end, {name}", e2e[name]))
+        e2e_cpu = {}
+        for _ in range(a.rounds):
+            for name, fn in runs.items():
+                t, c = time.perf_counter(), time.process_time()
+                nf = fn()
+                e2e[name] = max(e2e.get(name, 0.0), nf / (time.perf_counter() - t))
+                e2e_cpu[name] = max(e2e_cpu.get(name, 0.0), nf / (time.process_time() - c))
+        from occnet.deploy.predict import predict_scene
+        res0 = predict_scene(scenes[0], qb, 1, a.batch_size)
+        g0n = res0["channel"].shape[0]
+        writers = writer_rates(res0, tb.grid, tmp)
+        rows += [(f"end to end, {name}" + (" writer" if name.endswith("two-pass") else ""), fps) for name, fps in e2e.items()]
+        size = {k: sum(f.stat().st_size for f in (tmp / k).rglob("*") if f.is_file()) for k in ("pred.zarr", "pred-zstd5.zarr", "two-pass.zarr")}
+        import zarr
+        two, once = zarr.open_group(str(tmp / "two-pass.zarr"), mode="r"), open_pred(tmp / "pred.zarr")
+        same = all(np.array_equal(two[k][:], once[k][:]) for k in ("probs", "inputs", "frames/pose", "points/xy"))
         g = open_pred(tmp / "pred.zarr")
         sgrid = tb.grid
 
@@ -230,8 +370,24 @@ def main(argv=None):
         print("\nratios (same run)")
         print(f"  streaming window / today's per-window path   {stream / ref:6.2f}")
         for name in e2e:
-            print(f"  end to end {name:<20} / real time   {e2e[name] / REAL_TIME:6.2f}   net alone / end to end "
-                  f"{nets[name] / e2e[name]:5.2f}")
+            net = nets[name.split(",")[0]]
+            print(f"  end to end {name:<30} / real time   {e2e[name] / REAL_TIME:6.2f}   net alone / end to end "
+                  f"{net / e2e[name]:5.2f}   outside the net {1e3 / e2e[name] - 1e3 / net:6.3f} ms a frame")
+        print("\nCPU time (the process's, all threads; what a core of its own would take), ms a frame")
+        print(f"  {'end to end':<52} {'end to end':>10} {'net alone':>10} {'outside the net':>16}")
+        for name in e2e_cpu:
+            net = nets_cpu[name.split(",")[0]]
+            print(f"  {name:<52} {1e3 / e2e_cpu[name]:10.3f} {1e3 / net:10.3f} {1e3 / e2e_cpu[name] - 1e3 / net:16.3f}")
+        for name, fps in writers.items():
+            print(f"  store writer alone (1st scene, {int(g0n)} frames), {name:<38} {1e3 / fps:8.3f}")
+        print(f"  store writer alone, two-pass / written once   {writers['written once'] / writers['two-pass']:6.2f}")
+        for name in ("onnxruntime float32", "onnxruntime int8"):
+            print(f"  end to end {name}, written once / two-pass writer   {e2e[name] / e2e[name + ', two-pass']:6.2f}")
+        print(f"  end to end onnxruntime int8, written once, zstd 1 / zstd 5 bitshuffle (the two-pass writer's) "
+              f"{e2e['onnxruntime int8'] / e2e['onnxruntime int8, once, zstd 5 bitshuffle']:6.2f}")
+        print(f"  the two writers' stores hold equal probs, inputs, poses, points: {same}; store bytes a frame, "
+              f"written once {size['pred.zarr'] / int(once.attrs['n_frames']):.0f} (zstd 5 bitshuffle "
+              f"{size['pred-zstd5.zarr'] / int(once.attrs['n_frames']):.0f}), two-pass {size['two-pass.zarr'] / int(once.attrs['n_frames']):.0f}")
         print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
         print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")
         print(f"  map fusion, visibility gated / none          {fb['frames_per_s'] / fbn['frames_per_s']:6.2f}")
