@@ -50,4 +50,6 @@ def test_counts_speeds_and_files(tmp_path):
              "--max-frames", "0")
     one_line(invoke("export", "--checkpoint", tmp_path / "x.pt", "--out", tmp_path / "m.onnx", "--max-frames", 0),
              "--max-frames", "0")
+    one_line(invoke("predict", "--dataroot", tmp_path / "nowhere", "--checkpoint", tmp_path / "x.pt", "--out",
+                    tmp_path / "p.zarr", "--batch-size", 0), "--batch-size", "0")
     assert sorted(p.name for p in tmp_path.iterdir()) == []
