@@ -36,7 +36,6 @@ GHOSTS_PER_SWEEP = 18.0       # mean returns per sweep from behind a detected su
 # Gain hardly sets the cluster count: -16 dB on every channel moved FRONT / FL / FR 120 / 63 / 115 to 116 / 49 /
 # 104 clusters per sweep (radar-only sweeps at every 4th keyframe time of seed 0's keep-left scenes among 0-9):
 # within 60 m nearly every centre clears the SNR, and the RCS report floor and the geometry set the count.
-# (It was 4 / -4 / 12 / 1 / 1 dB, fitted to scene-0916's counts with a world that kept right.)
 RADAR_GAIN_DB = {"RADAR_FRONT": 0.0, "RADAR_FRONT_LEFT": 0.0, "RADAR_FRONT_RIGHT": 0.0,
                  "RADAR_BACK_LEFT": 0.0, "RADAR_BACK_RIGHT": 0.0}
 # A cluster is one scattering centre of an object, not the whole object: RADAR_KINDS' means are whole-target
@@ -62,7 +61,7 @@ FOLIAGE_SIGMA0_DB, FOLIAGE_CELL_M2_PER_M = -10.0, 1.8 * math.radians(3.2)
 # level layer only (the path runs under the body), with a two-way loss drawn per scene
 # (RadarModel.under_body_loss_db). The measured statistic is the share of keyframe clusters within 70 m in the
 # shadow of an annotated vehicle (labelgen.synth.stats.vehicle_shadow_share, printed by bench/synth_stats.py):
-# 0.362 on scene-0916, 0.171 on seed 0's scenes 0-9 before this path, 0.355 with 10-20 dB (0.363 on their lots).
+# 0.362 on scene-0916, 0.171 on seed 0's scenes 0-9 without this path, 0.355 with 10-20 dB (0.363 on their lots).
 # The path exists where the bounce clears the body: from a radar h m up, the ray that meets the road at x_b
 # passes under a body c m above the road from x_b (1 - c / h) on, so a vehicle entered at d and left at d + w
 # lets it under when d h / (h - c) >= d + w (bounce beyond the body; a lower bounce needs the far leg under it
@@ -355,7 +354,7 @@ def _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, spacing_kin
 # detections of one scan closer than a cell in range and azimuth with about the same radial velocity, the
 # weaker is not reported. Measured on scene-0916's near-scan clusters of a keyframe: 3-4 % have another within
 # 0.4 m in range and 1 deg in azimuth (0-30, 30-60, 60+ m: 0.043 / 0.035 / 0.030 within +-30 deg), against
-# 15 / 24 / 28 % in the world before this rule, whose façade and car centres (0.5-2 m apart) each made a
+# 15 / 24 / 28 % in the world without this rule, whose façade and car centres (0.5-2 m apart) each made a
 # cluster (labelgen.synth.stats.cluster_neighbours).
 RANGE_RES_M = (0.39, 1.79)                           # near, far scan
 AZ_RES_NEAR = (np.array([0.0, 45.0, 60.0]), np.array([3.2, 4.5, 12.3]))   # |azimuth| deg -> resolution deg
