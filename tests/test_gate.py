@@ -27,8 +27,9 @@ def test_none_meets_the_bar_the_nearest_wins_then_the_miou():
     # shortfalls 0.10, 0.05 + 0.02, 0.01 + 0.05, 0.30: rows 1 and 2 tie at 0.07, row 2 has the better mIoU
     assert select_operating_point(rows, GAUSS) == 2
     assert select_operating_point(rows[:2], GAUSS) == 1
-    # a map with no free cell claims no false free space: it meets the bar (and a None miou is the worst)
-    assert shortfall(row(None, 0.5, 0.1), GAUSS) == 0.0
+    # a map with no free cell claims no false free space but misses the mIoU bar (a None miou is the worst)
+    assert shortfall(row(None, 0.5, 0.1), GAUSS) == pytest.approx(0.2)
+    assert shortfall(row(None, 0.5, 0.35), GAUSS) == 0.0
     assert select_operating_point([row(0.5, 0.5, 0.2), row(None, 0.5, 0.1), row(None, 0.5, None)], GAUSS) == 1
     with pytest.raises(ValueError):
         select_operating_point([], GAUSS)

@@ -11,7 +11,7 @@ split (and on a real scene, which chooses nothing), as `--ism-params` carries th
 
 The criterion is issue #32's done-when, with the Gaussian ISM's val map as the bar:
   shortfall = max(0, false_free - false_free_gaussian) + max(0, occupied_recall_gaussian - occupied_recall)
-              + max(0, free_precision_gaussian - free_precision)
+              + max(0, free_precision_gaussian - free_precision) + max(0, miou_gaussian - miou)
 (the free precisions at the Gaussian's free recall, of each map's free PR curve over its log-odds
 thresholds, map_scores.precision_at_recall; 0 where the curve never reaches that recall), taken on
 the val scenes pooled and, but for the precision term, on each val scene alone (the done-when asks it of every real
@@ -48,19 +48,22 @@ GATE_FILE = "gate.json"
 PRECISION = "free_precision_at_gaussian_recall"
 CRITERION = ("least shortfall against the Gaussian ISM's val map, shortfall = max(0, false_free_share - "
              "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) + max(0, gaussian's "
-             "free_precision_at_gaussian_recall - the map's, pooled only) (0: all met), the worst of the "
+             "free_precision_at_gaussian_recall - the map's, pooled only) + max(0, gaussian's miou - miou) (0: all met), the worst of the "
              "pooled val scenes and each val scene alone, then the highest pooled map mIoU")
 
 
 def shortfall(row: dict, gaussian: dict) -> float:
     """How far a scored map misses the bar of the Gaussian ISM's map (module doc); 0 when it meets it.
-    A map without free cells claims no false free space; a reference without occupied cells asks no recall."""
+    A map without free cells claims no false free space (but misses the mIoU bar); a reference without
+    occupied cells asks no recall."""
     ff, rec = row["false_free_share"] or 0.0, row["occupied_recall"]
     g_ff, g_rec = gaussian["false_free_share"] or 0.0, gaussian["occupied_recall"]
     out = max(0.0, ff - g_ff) + (0.0 if rec is None or g_rec is None else max(0.0, g_rec - rec))
     g_p = gaussian.get(PRECISION)
     if g_p is not None and PRECISION in row:  # a curve that never reaches the Gaussian's recall: precision 0
         out += max(0.0, g_p - (row[PRECISION] or 0.0))
+    if gaussian.get("miou") is not None:  # the map mIoU bar: a map that calls nothing free scores low here
+        out += max(0.0, gaussian["miou"] - (row.get("miou") or 0.0))
     return out
 
 
