@@ -79,7 +79,7 @@ def create_array(g, name, shape, dtype, chunk0, compressors=COMPRESSORS):
 
 
 
-class _ChunkBuffer:
+class ChunkBuffer:
     """Buffers rows per array so every chunk is written once, whole: no read-modify-write across scenes."""
 
     def __init__(self, arrs: dict):
@@ -129,7 +129,7 @@ def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int],
     pchunk = 1 << 18
     for f, (dt, width) in POINT_FIELDS.items():
         arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, pchunk)
-    buf = _ChunkBuffer(arrs)
+    buf = ChunkBuffer(arrs)
     point_base = 0
     buf.add("points/offsets", np.zeros(1, np.int64))
     for r in scene_results:

@@ -15,9 +15,8 @@ The criterion is issue #32's done-when, with the Gaussian ISM's val map as the b
 (the free precisions at the Gaussian's free recall, of each map's free PR curve over its log-odds
 thresholds, map_scores.precision_at_recall; 0 where the curve never reaches that recall), taken on
 the val scenes pooled and, but for the precision term, on each val scene alone (the done-when asks it of every real
-scene), the worst of them counting; the candidate with the least worst shortfall wins (0: a
-false-free share at or below the Gaussian's and an occupied recall at or above it, pooled and in
-every val scene), ties by the highest pooled map mIoU. So among the points that meet the bar the
+scene), the worst of them counting; the candidate with the least worst shortfall wins (0: every
+bar met, pooled and in every val scene), ties by the highest pooled map mIoU. So among the points that meet the bar the
 best mIoU wins, and when none meets it the one nearest to it (`meets_gaussian` false in gate.json).
 """
 from __future__ import annotations
@@ -31,7 +30,8 @@ import numpy as np
 from labelgen.grid import FREE, UNOBSERVED, GridSpec
 from labelgen.store import read_array
 from occnet.deploy.fusion import MapParams, fuse, logit, map_classes, map_grid, time_order
-from occnet.deploy.map_scores import add_counts, map_counts, map_scores, pr_thresholds, precision_at_recall
+from occnet.deploy.map_scores import (add_counts, free_pr_counts, free_pr_curve, map_counts, map_scores, pr_thresholds,
+                                      precision_at_recall)
 
 # (blocker, blocker_p_occ, gated_evidence): the frame's clusters always block; "hard" also stops at
 # p_occ > threshold (1.0: the clusters alone), "soft" weighs by the transmittance prod (1 - p_occ),
@@ -145,10 +145,8 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
         def count(cls):
             return map_counts(cls, ref_cls, (ref_cls != UNOBSERVED) | (cls != UNOBSERVED))
 
-        def add_pr(key, m):  # the free PR curve over the map's log-odds thresholds (map_scores.claim_counts)
-            v, vf = m.lo[m.seen != 0], m.lo[(m.seen != 0) & (ref_cls == FREE)]
-            pr[key] += np.stack([np.searchsorted(np.sort(v), thresholds, "left"),
-                                 np.searchsorted(np.sort(vf), thresholds, "left")])
+        def add_pr(key, m):  # the free PR curve over the map's log-odds thresholds
+            pr[key] += np.stack(free_pr_counts(m.lo, m.seen, ref_cls == FREE, thresholds))
         ref_free += int((ref_cls == FREE).sum())
         kind, frames = scene_measurements(g, rows, "gaussian", "probabilistic", gp, params)
         mg = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic")
@@ -171,9 +169,7 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
     gauss = _pooled(counts["gaussian"])
 
     def at_gauss_recall(key):
-        curve = {"precision": [a and b / a for a, b in pr[key].T.tolist()],
-                 "recall": [b / ref_free if ref_free else None for _, b in pr[key].T.tolist()]}
-        return precision_at_recall(curve, gauss["free_recall"])
+        return precision_at_recall(free_pr_curve(pr[key][0], pr[key][1], ref_free), gauss["free_recall"])
     gauss[PRECISION] = at_gauss_recall("gaussian")
     table = [{"blocker": b, "blocker_p_occ": p, "gated_evidence": e, "gated_free_thresh": t} | _pooled(c)
              | {PRECISION: at_gauss_recall((b, p, e))} for (b, p, e, t), c in grid_counts.items()]

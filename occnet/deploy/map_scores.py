@@ -122,12 +122,27 @@ def claim_counts(pred: np.ndarray, ref: np.ndarray, dist: np.ndarray, lo: np.nda
     nb_ = len(BAND_NAMES)
     free, rfree = pred == FREE, ref == FREE
     cnt = lambda m: np.bincount(band[m], minlength=nb_).astype(np.int64)
-    v = lo[seen != 0].astype(np.float64)
-    vf = lo[(seen != 0) & rfree].astype(np.float64)
+    map_free, map_free_ref_free = free_pr_counts(lo, seen, rfree, thresholds)
     return {"band_map_free": cnt(free), "band_map_free_ref_free": cnt(free & rfree), "band_ref_free": cnt(rfree),
             "band_ref_unobserved": cnt(ref == UNOBSERVED), "pr_ref_free": int(rfree.sum()),
-            "pr_map_free": np.searchsorted(np.sort(v), thresholds, "left").astype(np.int64),
-            "pr_map_free_ref_free": np.searchsorted(np.sort(vf), thresholds, "left").astype(np.int64)}
+            "pr_map_free": map_free, "pr_map_free_ref_free": map_free_ref_free}
+
+
+def free_pr_counts(lo: np.ndarray, seen: np.ndarray, ref_free: np.ndarray, thresholds: np.ndarray):
+    """Per log-odds threshold t (int64 each, they add over scenes): the cells a map (log-odds `lo`,
+    `seen`) thresholded at t calls free (seen and lo < t), and those of them the reference calls free."""
+    v = lo[seen != 0].astype(np.float64)
+    vf = lo[(seen != 0) & ref_free].astype(np.float64)
+    return (np.searchsorted(np.sort(v), thresholds, "left").astype(np.int64),
+            np.searchsorted(np.sort(vf), thresholds, "left").astype(np.int64))
+
+
+def free_pr_curve(map_free, map_free_ref_free, ref_free: int) -> dict:
+    """free_pr_counts (summed) and the reference's free cells -> {precision, recall} per threshold
+    (None where a denominator is empty)."""
+    ratio = (lambda a, b: float(a / b) if b else None)
+    return {"precision": [ratio(int(a), int(b)) for a, b in zip(map_free_ref_free, map_free)],
+            "recall": [ratio(int(a), int(ref_free)) for a in map_free_ref_free]}
 
 
 def claim_scores(c: dict, thresholds: np.ndarray) -> dict:
@@ -140,10 +155,8 @@ def claim_scores(c: dict, thresholds: np.ndarray) -> dict:
         rf = int(c["band_ref_free"][k])
         bands[name] = {"map_free": mf, "false_free_share": None if not mf else 1.0 - tp / mf,
                        "free_recall": ratio(tp, rf), "ref_free": rf, "ref_unobserved": int(c["band_ref_unobserved"][k])}
-    mf, tp = np.asarray(c["pr_map_free"]), np.asarray(c["pr_map_free_ref_free"])
-    prec = [ratio(int(a), int(b)) for a, b in zip(tp, mf)]
-    rec = [ratio(int(a), int(c["pr_ref_free"])) for a in tp]
-    return {"bands": bands, "free_pr": {"thresholds": [float(t) for t in thresholds], "precision": prec, "recall": rec}}
+    curve = free_pr_curve(c["pr_map_free"], c["pr_map_free_ref_free"], c["pr_ref_free"])
+    return {"bands": bands, "free_pr": {"thresholds": [float(t) for t in thresholds], **curve}}
 
 
 def precision_at_recall(curve: dict, recall: float | None) -> float | None:

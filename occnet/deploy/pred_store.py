@@ -23,7 +23,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 from labelgen.common.atomic import atomic_dir
 from labelgen.common.errors import StoreError
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS, GridSpec
-from labelgen.store import (REBUILD_BY_KIND, _ChunkBuffer, check_manifest, check_names, chunk_file, create_array,
+from labelgen.store import (REBUILD_BY_KIND, ChunkBuffer, check_manifest, check_names, chunk_file, create_array,
                             finish_store, open_group, open_npz, read_array)
 
 PRED_KIND = "occ-pred"
@@ -156,7 +156,7 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
         arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18,
                                              PRED_ROW_COMPRESSORS)
     # whole chunks only, each written once; the shared grid chunks are built from the scenes' head/tail rows
-    small, shared = _ChunkBuffer(arrs), {name: _RowRuns(a) for name, a in grids.items()}
+    small, shared = ChunkBuffer(arrs), {name: _RowRuns(a) for name, a in grids.items()}
     small.add("points/offsets", np.zeros(1, np.int64))
     f0, p0 = 0, 0
     for si, p in enumerate(staged):
