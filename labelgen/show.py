@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from .common.atomic import refuse_existing, write_bytes
-from .common.errors import ConfigError, DataError
+from .common.errors import DataError, check_int
 from .common.colors import PAPER_GRAY
 from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
 
@@ -61,9 +61,8 @@ def render_scene_labels(dataroot, version, scene, out, n_frames: int = 4, frames
                         grid: GridSpec = DEFAULT_GRID, overwrite: bool = False) -> Path:
     """Ground truth of a few target frames per radar of one scene, radar points of the last `frames` (K) sweeps in red.
     An existing `out` is replaced only with `overwrite`."""
-    for name, v in (("n_frames", n_frames), ("frames", frames)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-            raise ConfigError(f"{name} {v!r}: expected an integer >= 1", param=name, value=v)
+    check_int("n_frames", n_frames)
+    check_int("frames", frames)
     refuse_existing(out, overwrite)
     from .build import BuildConfig
     from .window import read_radar_scene, window_sweeps

@@ -26,3 +26,9 @@ class StoreError(OccError):
 
 class ConfigError(OccError):
     """A parameter value outside what is accepted."""
+
+
+def check_int(name: str, value, lo: int = 1, note: str = "") -> None:
+    """ConfigError naming `name` unless `value` is an int (not a bool) >= lo; `note` ends the message."""
+    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+        raise ConfigError(f"{name} {value!r}: expected an integer >= {lo}{note}", param=name, value=value)

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from labelgen.common.atomic import temp_path, write_bytes
-from labelgen.common.errors import ConfigError, StoreError
+from labelgen.common.errors import ConfigError, StoreError, check_int
 from labelgen.grid import GridSpec
 from occnet.deploy.backends import ONNX_FORMAT, ORT_BATCH, OnnxBackend, TorchBackend
 
@@ -160,9 +160,7 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
     if quantize not in QUANTIZE:
         raise ConfigError(f"quantize {quantize!r}: expected one of {', '.join(QUANTIZE)}", param="quantize",
                           value=quantize)
-    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
-        raise ConfigError(f"max_frames {max_frames!r}: expected an integer >= 1 (the frames the export is verified on)",
-                          param="max_frames", value=max_frames)
+    check_int("max_frames", max_frames, note=" (the frames the export is verified on)")
     out = Path(out)
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: already exists; pass --overwrite to replace it")

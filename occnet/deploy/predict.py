@@ -28,7 +28,7 @@ from labelgen import __version__
 from labelgen.config import BuildConfig
 from labelgen.scenes import resolve_scenes
 from labelgen.window import check_sweep_files, read_radar_scene, scene_targets, scene_windows
-from labelgen.common.errors import ConfigError, DataError, StoreError
+from labelgen.common.errors import ConfigError, DataError, StoreError, check_int
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS
 from labelgen.nuscenes_io import NuScenesIndex
 from labelgen.common.staged import Staging, lock
@@ -186,8 +186,7 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
         raise ConfigError(f"stride {stride}: expected a positive number of sweeps", param="stride", value=stride)
     if workers < 1:
         raise ConfigError(f"workers {workers}: expected at least 1", param="workers", value=workers)
-    if isinstance(batch_size, bool) or not isinstance(batch_size, int) or batch_size < 1:
-        raise ConfigError(f"batch_size {batch_size!r}: expected an integer >= 1", param="batch_size", value=batch_size)
+    check_int("batch_size", batch_size)
     with lock(out, "the prediction store"):  # one predict at a time into `out` (and its .partial)
         return _predict(dataroot, version, out, checkpoint, onnx, scenes, sweeps, stride, workers, device, batch_size,
                         overwrite, on_start, on_scene, threads, allow_window_mismatch, calibration)

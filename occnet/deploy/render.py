@@ -55,7 +55,7 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
                  progress=None) -> dict:
     """Write the video of `scene` of the prediction store `pred` to `out`: H.264 for a .mp4 (the encoder of
     imageio-ffmpeg), an animated GIF for a .gif; the suffix says which, and nothing else is written."""
-    from labelgen.common.errors import ConfigError, StoreError
+    from labelgen.common.errors import ConfigError, StoreError, check_int
     from occnet.deploy.fusion import Mapper, MapParams, map_grid, time_order
     from occnet.deploy.pred_store import open_pred, scene_slices
     from labelgen.geometry import invert_transform
@@ -69,8 +69,8 @@ def render_scene(pred, scene: str, out, every: int = 1, fps: float | None = None
         raise StoreError(f"{out}: already exists; pass --overwrite to replace it")
     if every < 1:
         raise ConfigError(f"every {every}: expected a positive number of frames", param="every", value=every)
-    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1):
-        raise ConfigError(f"max_frames {max_frames!r}: expected an integer >= 1", param="max_frames", value=max_frames)
+    if max_frames is not None:
+        check_int("max_frames", max_frames)
     g = open_pred(pred)
     slices = scene_slices(g)
     if scene is None:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from labelgen.common.errors import ConfigError, StoreError
+from labelgen.common.errors import ConfigError, StoreError, check_int
 from labelgen.grid import IGNORE
 
 N_BINS = 15
@@ -115,8 +115,7 @@ def _check_frames_args(split: str, max_frames: int) -> None:
     from labelgen.store import SPLITS
     if split not in SPLITS + ("all",):
         raise ConfigError(f"split {split!r}: expected one of {', '.join(SPLITS)}, or all", param="split", value=split)
-    if isinstance(max_frames, bool) or not isinstance(max_frames, int) or max_frames < 1:
-        raise ConfigError(f"max_frames {max_frames!r}: expected an integer >= 1", param="max_frames", value=max_frames)
+    check_int("max_frames", max_frames)
 
 
 def _frames_of(g, split: str, max_frames: int) -> np.ndarray:

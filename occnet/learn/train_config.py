@@ -13,7 +13,7 @@ from pathlib import Path
 
 import torch
 
-from labelgen.common.errors import ConfigError, DataError
+from labelgen.common.errors import ConfigError, DataError, check_int
 from labelgen.common.hashing import sha256_file
 from labelgen.grid import GridSpec
 from occnet.learn.augment import augment_config
@@ -49,12 +49,10 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
     `distill` records it.
     ConfigError / DataError naming the first option the store or the code does not accept.
     """
-    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 1):
-        raise ConfigError(f"threads {threads!r}: expected an integer >= 1", param="threads", value=threads)
-    for name, v, lo in (("epochs", epochs, 1), ("batch_size", batch_size, 1), ("width", width, 1),
-                        ("depth", depth, 1), ("loader_workers", loader_workers, 0)):
-        if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < lo):
-            raise ConfigError(f"{name} {v!r}: expected an integer >= {lo}", param=name, value=v)
+    for name, v, lo in (("threads", threads, 1), ("epochs", epochs, 1), ("batch_size", batch_size, 1),
+                        ("width", width, 1), ("depth", depth, 1), ("loader_workers", loader_workers, 0)):
+        if v is not None:
+            check_int(name, v, lo)
     if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr < 0:
         raise ConfigError(f"lr {lr!r}: expected a number >= 0 (0: the weights stay as they start)", param="lr", value=lr)
     dev = resolve_device(device)
