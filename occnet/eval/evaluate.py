@@ -422,7 +422,8 @@ def run(store, models=(), frames=None, checkpoint=None, runs=Path("runs"), out=P
                           f"--frames {net_k} or leave --frames out", param="checkpoint")
     nets = {}
     if "net" in models:
-        nets = {k: check_checkpoint(checkpoint if checkpoint is not None else run_checkpoint(runs, k)) for k in frames}
+        # an explicit checkpoint was loaded and checked by checkpoint_frames above; runs/k{K}/best.pt is checked here
+        nets = {k: Path(checkpoint) if checkpoint is not None else check_checkpoint(run_checkpoint(runs, k)) for k in frames}
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)  # an unusable folder fails now, not after the evaluation
     if not models:
