@@ -19,6 +19,7 @@ Process-global state the tests share is pinned, so that no test's result depends
 """
 from __future__ import annotations
 
+import ast
 import inspect
 import os
 import random
@@ -83,9 +84,19 @@ def _source(obj) -> str:
 
 
 def _real_names(module) -> set[str]:
-    """REAL, and the module's own functions that reach it (helpers calling helpers included)."""
+    """REAL, and the module's own functions and module-level constants that reach it (helpers calling
+    helpers included, e.g. FILES = _files(...) where _files reads REAL)."""
     names, funcs = {"REAL"}, {n: _source(f) for n, f in vars(module).items()
                               if inspect.isfunction(f) and f.__module__ == module.__name__}
+    try:
+        tree = ast.parse(_source(module))
+    except SyntaxError:
+        tree = ast.Module(body=[], type_ignores=[])
+    for node in tree.body:
+        if isinstance(node, ast.Assign):
+            for t in node.targets:
+                if isinstance(t, ast.Name):
+                    funcs.setdefault(t.id, ast.unparse(node.value))
     while True:
         pattern = re.compile(r"\b(" + "|".join(map(re.escape, names)) + r")\b")
         more = {n for n, src in funcs.items() if n not in names and pattern.search(src)}
