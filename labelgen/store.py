@@ -80,28 +80,41 @@ def create_array(g, name, shape, dtype, chunk0, compressors=COMPRESSORS):
 
 
 class ChunkBuffer:
-    """Buffers rows per array so every chunk is written once, whole: no read-modify-write across scenes."""
+    """Buffers rows per array so every chunk is written once, whole: no read-modify-write across scenes.
+
+    An array's rows arrive in runs: `add` continues the array's last run, or with `start` begins one at that
+    row, where a whole chunk or the last run ends (the rows between are written otherwise: the prediction
+    store links the chunks a scene owns). `flush` writes the whole chunks buffered, every row when final."""
 
     def __init__(self, arrs: dict):
         self.arrs = arrs
         self.pending = {k: [] for k in arrs}
-        self.written = {k: 0 for k in arrs}
+        self.written = {k: 0 for k in arrs}  # the first row of the array's pending run
 
-    def add(self, key: str, rows: np.ndarray) -> None:
+    def add(self, key: str, rows: np.ndarray, start: int | None = None) -> None:
+        if not len(rows):
+            return
+        if start is not None and start != self.written[key] + sum(len(r) for r in self.pending[key]):
+            self._write(key, final=True)  # a gap: the run so far ends a chunk (or the array)
+            self.written[key] = start
         self.pending[key].append(rows)
+
+    def _write(self, key: str, final: bool) -> None:
+        if not self.pending[key]:
+            return
+        a, s = self.arrs[key], self.written[key]
+        data = np.concatenate(self.pending[key])
+        c = a.chunks[0]
+        take = len(data) if final else max(0, (s + len(data)) // c * c - s)
+        if take:
+            a[s:s + take] = data[:take]
+            self.written[key] += take
+        self.pending[key] = [data[take:]] if take < len(data) else []
 
     def flush(self, final: bool = False) -> None:
         """Write the whole chunks buffered (every row when final)."""
-        for key, a in self.arrs.items():
-            if not self.pending[key]:
-                continue
-            data = np.concatenate(self.pending[key])
-            c = a.chunks[0]
-            take = len(data) if final else (len(data) // c) * c
-            if take:
-                a[self.written[key]:self.written[key] + take] = data[:take]
-                self.written[key] += take
-            self.pending[key] = [data[take:]] if take < len(data) else []
+        for key in self.arrs:
+            self._write(key, final)
 
 
 def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int], grid: GridSpec) -> None:

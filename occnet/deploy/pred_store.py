@@ -156,8 +156,8 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
         arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18,
                                              PRED_ROW_COMPRESSORS)
     # whole chunks only, each written once; the shared grid chunks are built from the scenes' head/tail rows
-    small, shared = ChunkBuffer(arrs), {name: _RowRuns(a) for name, a in grids.items()}
-    small.add("points/offsets", np.zeros(1, np.int64))
+    buf = ChunkBuffer(dict(arrs, **grids))
+    buf.add("points/offsets", np.zeros(1, np.int64))
     f0, p0 = 0, 0
     for si, p in enumerate(staged):
         nf, npt = sizes[si]
@@ -167,56 +167,25 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
                 raise StoreError(f"{p}: staged for frame rows {z['rows'].tolist()[:2]} of {z['rows'][2]}, the store "
                                  f"puts them at [{f0}, {f0 + nf}] of {n}; {REWRITE}")
             for name, a in grids.items():
-                shared[name].add(f0, z[f"{name}_head"])
+                buf.add(name, z[f"{name}_head"], start=f0)
                 for c in own:
                     src = p / "chunks" / name / str(c)
                     checked_chunk(src)
                     _link(src, chunk_file(path, a, (c,) + (0,) * (a.ndim - 1)))
-                shared[name].add(f0 + nf - z[f"{name}_tail"].shape[0], z[f"{name}_tail"])
-            small.add("frames/scene", np.full(nf, si, np.int32))
+                buf.add(name, z[f"{name}_tail"], start=f0 + nf - z[f"{name}_tail"].shape[0])
+            buf.add("frames/scene", np.full(nf, si, np.int32))
             for f in FRAME_ARRAYS:
-                small.add(f"frames/{f}", z[f])
-            small.add("points/offsets", z["offsets"][1:] + p0)
+                buf.add(f"frames/{f}", z[f])
+            buf.add("points/offsets", z["offsets"][1:] + p0)
             for f in PRED_POINT_FIELDS:
-                small.add(f"points/{f}", z[f"pt_{f}"])
-        small.flush()
+                buf.add(f"points/{f}", z[f"pt_{f}"])
+        buf.flush()
         f0, p0 = f0 + nf, p0 + npt
-    small.flush(final=True)
-    for r in shared.values():
-        r.flush()
+    buf.flush(final=True)
     attrs = dict(attrs, kind=PRED_KIND, pred_schema_version=PRED_SCHEMA_VERSION, grid=grid.to_dict(),
                  class_names=list(CLASS_NAMES), channels=list(RADAR_CHANNELS), n_frames=n, n_points=m,
                  quantization=f"uint8 round(p * {QUANT})")
     finish_store(g, path, dict(arrs, **grids), attrs)  # the chunk manifest, then `complete` last
-
-
-class _RowRuns:
-    """Rows of an array that arrive in runs (at given start rows, in order, each run starting where a whole
-    chunk or the last run ends): written as whole chunks, each once, when the chunk is complete."""
-
-    def __init__(self, arr):
-        self.arr, self.start, self.rows = arr, 0, []
-
-    def add(self, start: int, rows: np.ndarray) -> None:
-        if not len(rows):
-            return
-        if start != self.start + sum(len(r) for r in self.rows):
-            self.flush()
-            self.start = start
-        self.rows.append(rows)
-        have = sum(len(r) for r in self.rows)
-        c = self.arr.chunks[0]
-        whole = (self.start + have) // c * c - self.start
-        if whole > 0 and self.start % c == 0:
-            data = np.concatenate(self.rows)
-            self.arr[self.start:self.start + whole] = data[:whole]
-            self.start, self.rows = self.start + whole, [data[whole:]] if whole < have else []
-
-    def flush(self) -> None:
-        if self.rows:
-            data = np.concatenate(self.rows)
-            self.arr[self.start:self.start + len(data)] = data
-            self.start, self.rows = self.start + len(data), []
 
 
 def open_pred(path, check_chunks: bool = True):
