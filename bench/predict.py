@@ -245,7 +245,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(1)
-    import labelgen.build as build_module
+    import labelgen.window as window_module
     from labelgen.build import BuildConfig, process_scene
     from labelgen.window import read_radar_scene, scene_windows
     from labelgen.grid import RADAR_CHANNELS
@@ -358,11 +358,11 @@ def main(argv=None):
         bcfg = BuildConfig(frames=tuple(int(k) for k in a.build_frames.split(",")))
         nb_frames = int(process_scene(scenes[0], bcfg)["labels"].shape[0])
         b_stream = rate(lambda: process_scene(scenes[0], bcfg), nb_frames)
-        build_module.scene_windows = reference_scene_windows
+        window_module.scene_windows = reference_scene_windows
         try:
             b_ref = rate(lambda: process_scene(scenes[0], bcfg), nb_frames)
         finally:
-            build_module.scene_windows = scene_windows
+            window_module.scene_windows = scene_windows
         rows += [(f"build scene (K {a.build_frames}): per-window", b_ref), (f"build scene (K {a.build_frames}): streaming", b_stream)]
         print(f"\n{'stage':<44} {'frames/s':>9} {'x real time (65 frames/s)':>26}")
         for name, fps in rows:

@@ -27,8 +27,8 @@ from .lidar_gt import aggregate_scene, fov_mask, label_frame
 from .nuscenes_io import DataError, NuScenesIndex, Scene
 from .config import BuildConfig, validate_config
 from .scenes import resolve_scenes
-from .window import check_sweep_files, read_radar_scene, scene_windows
-from .store import POINT_FIELDS, SPLITS, open_npz, read_array, token_bytes, write_store
+from .window import check_sweep_files, scene_window_arrays, window_scene
+from .store import POINT_FIELDS, SPLITS, open_npz, read_array, write_store
 
 def ego_travel(scene: Scene) -> float:
     """Path length (m) of the ego over the scene, from the densest channel's ego poses."""
@@ -50,8 +50,7 @@ def exclusion_reason(scene: Scene, cfg: BuildConfig) -> str | None:
 
 def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     """All target frames of one scene -> arrays (see labelgen/SCHEMA.md), or {'excluded': reason}."""
-    if cfg.sweeps == "keyframes":
-        scene = scene.keyframes_only()
+    scene = window_scene(scene, cfg.window)  # the lidar labels read the sweeps the radar windows read
     reason = exclusion_reason(scene, cfg)
     if reason:
         return {"excluded": reason}
@@ -59,36 +58,20 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
     agg = aggregate_scene(scene, cfg.labels)
     if agg.n_points == 0 or agg.hull is None:
         return {"excluded": "no usable lidar returns"}
-    raw = read_radar_scene(scene)
-    fov = fov_mask(cfg.grid, cfg.labels)
-    labels, inputs, channel, tokens, stamps, poses, offsets = [], {k: [] for k in cfg.frames}, [], [], [], [], [0]
-    pts = {f: [] for f in POINT_FIELDS}
-    for ch_idx, t, wp, grids in scene_windows(scene, cfg.window, raw):
-        target = scene.sweeps[RADAR_CHANNELS[ch_idx]][t]
-        labels.append(label_frame(agg, target.sensor_to_global, cfg.labels, cfg.grid, fov))
-        for k, g in grids.items():
-            inputs[k].append(g)
-        channel.append(ch_idx)
-        tokens.append(target.token)
-        stamps.append(target.timestamp)
-        poses.append(target.sensor_to_global)
-        for f in POINT_FIELDS:
-            pts[f].append(getattr(wp, f))
-        offsets.append(offsets[-1] + wp.xy.shape[0])
-    n = len(labels)
+    win = scene_window_arrays(scene, cfg.window, POINT_FIELDS)
+    n = len(win["channel"])
     if n == 0:
         return {"excluded": f"no radar channel has {cfg.k_max} sweeps (the largest K)"}
+    fov = fov_mask(cfg.grid, cfg.labels)
     H, W = cfg.grid.shape
+    labels = [label_frame(agg, pose, cfg.labels, cfg.grid, fov) for pose in win["pose"]]
     out = {"labels": np.array(labels, np.uint8).reshape(n, H, W),
-           "channel": np.array(channel, np.uint8), "token": token_bytes(tokens),
-           "timestamp": np.array(stamps, np.int64), "pose": np.array(poses, np.float64).reshape(n, 4, 4),
-           "offsets": np.array(offsets, np.int64), "n_lidar_sweeps": agg.n_sweeps, "n_lidar_points": agg.n_points,
-           "n_annotations": len(scene.boxes)}
+           **{key: win[key] for key in ("channel", "token", "timestamp", "pose", "offsets")},
+           "n_lidar_sweeps": agg.n_sweeps, "n_lidar_points": agg.n_points, "n_annotations": len(scene.boxes)}
     for k in cfg.frames:
-        out[f"input_k{k}"] = np.array(inputs[k], np.uint8).reshape(n, H, W)
-    for f, (dt, width) in POINT_FIELDS.items():
-        shape = (0,) if width is None else (0, width)
-        out[f"pt_{f}"] = np.concatenate(pts[f]).astype(dt) if pts[f] else np.zeros(shape, dt)
+        out[f"input_k{k}"] = win["inputs"][k]
+    for f in POINT_FIELDS:
+        out[f"pt_{f}"] = win[f"pt_{f}"]
     return out
 
 

@@ -4,8 +4,9 @@ A window holds the last K sweeps of the target's radar (`window_start`: never ac
 more than MAX_SWEEP_GAP_US) and, with input_radars "all", the other radars' sweeps of the same time
 span (`window_sweeps`). `scene_windows` makes every window of a scene as build-dataset and occ
 predict both do: targets in time order, every radar's sweeps filtered once into its ring buffer
-(`SweepBuffer`), warped and rasterised by labelgen.radar_input. `window_input` is the per-window
-reference it is tested byte-equal against. WindowConfig is what a window depends on.
+(`SweepBuffer`), warped and rasterised by labelgen.radar_input; `scene_window_arrays` is them as the
+per-frame arrays both stores keep. `window_input` is the per-window reference it is tested byte-equal
+against. WindowConfig is what a window depends on; its `sweeps` is applied here (`window_scene`).
 """
 from __future__ import annotations
 
@@ -111,9 +112,17 @@ def window_input(scene: Scene, ch_idx: int, t: int, cfg: WindowConfig, raw: dict
     return wp, input_grids(wp, list(cfg.frames), cfg.grid)
 
 
+def window_scene(scene: Scene, cfg: WindowConfig) -> Scene:
+    """The scene as its windows read it: keyframe sample_data only when cfg.sweeps is 'keyframes'
+    (a dataroot without sweeps/, the real scene's 2 Hz regime), else every sweep."""
+    return scene.keyframes_only() if cfg.sweeps == "keyframes" else scene
+
+
 def scene_targets(scene: Scene, cfg: WindowConfig) -> list[tuple[int, int]]:
-    """(channel index, target sweep index) of every window scene_windows makes, in its order; from the
-    scene's index alone (no file read), so a writer knows each scene's frame count before it predicts."""
+    """(channel index, target sweep index in window_scene's sweeps) of every window scene_windows makes,
+    in its order; from the scene's index alone (no file read), so a writer knows each scene's frame count
+    before it predicts."""
+    scene = window_scene(scene, cfg)
     return [(ch_idx, t) for ch_idx, name in enumerate(RADAR_CHANNELS)
             for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, cfg.stride)]
 
@@ -124,9 +133,11 @@ def scene_windows(scene: Scene, cfg: WindowConfig, raw: dict, buffer: SweepBuffe
     occ predict both make it, byte-equal to `window_input`, from the streaming window.
 
     Targets are processed in time order (every radar's sweeps arrive as on the vehicle, so each
-    sweep is filtered once into its radar's ring buffer), then returned in channel order.
+    sweep is filtered once into its radar's ring buffer), then returned in channel order; the
+    target index is into window_scene's sweeps (keyframes only under cfg.sweeps 'keyframes').
     raw: sweep token -> (N, 18) clusters (`read_radar_scene`). buffer: a SweepBuffer to reuse/inspect.
     """
+    scene = window_scene(scene, cfg)
     targets = scene_targets(scene, cfg)
     stamp = [scene.sweeps[RADAR_CHANNELS[ch]][t].timestamp for ch, t in targets]
     order = sorted(range(len(targets)), key=lambda i: (stamp[i], targets[i][0]))
@@ -141,6 +152,39 @@ def scene_windows(scene: Scene, cfg: WindowConfig, raw: dict, buffer: SweepBuffe
         items = [(age, ch, buffer.get(ch, sw, pts)) for age, ch, sw, pts in windows[i]]
         wp = stream_window_points(items, scene.sweeps[RADAR_CHANNELS[ch_idx]][t])
         out[i] = (ch_idx, t, wp, rasterize_window(wp, ks, cfg.grid))
+    return out
+
+
+def scene_window_arrays(scene: Scene, cfg: WindowConfig, point_fields: dict) -> dict:
+    """Every window of a scene (scene_windows, in its order) as per-frame arrays, from its radar files
+    alone: inputs {K: (n, H, W) uint8}, channel (n,) uint8, token (n, 32) uint8, timestamp (n,) int64 us,
+    pose (n, 4, 4) float64 (target sensor -> global), offsets (n + 1,) int64 into the points, and
+    pt_<field> of each WindowPoints field of point_fields ({field: (dtype, width or None)})."""
+    from .store import token_bytes  # the store's token encoding; zarr is imported only by what writes a store
+    scene = window_scene(scene, cfg)
+    channel, tokens, stamps, poses, offsets = [], [], [], [], [0]
+    inputs = {k: [] for k in cfg.frames}
+    pts = {f: [] for f in point_fields}
+    for ch_idx, t, wp, grids in scene_windows(scene, cfg, read_radar_scene(scene)):
+        target = scene.sweeps[RADAR_CHANNELS[ch_idx]][t]
+        for k, g in grids.items():
+            inputs[k].append(g)
+        channel.append(ch_idx)
+        tokens.append(target.token)
+        stamps.append(target.timestamp)
+        poses.append(target.sensor_to_global)
+        for f in point_fields:
+            pts[f].append(getattr(wp, f))
+        offsets.append(offsets[-1] + wp.xy.shape[0])
+    n = len(channel)
+    H, W = cfg.grid.shape
+    out = {"inputs": {k: np.array(inputs[k], np.uint8).reshape(n, H, W) for k in cfg.frames},
+           "channel": np.array(channel, np.uint8), "token": token_bytes(tokens),
+           "timestamp": np.array(stamps, np.int64), "pose": np.array(poses, np.float64).reshape(n, 4, 4),
+           "offsets": np.array(offsets, np.int64)}
+    for f, (dt, width) in point_fields.items():
+        shape = (0,) if width is None else (0, width)
+        out[f"pt_{f}"] = np.concatenate(pts[f]).astype(dt) if pts[f] else np.zeros(shape, dt)
     return out
 
 

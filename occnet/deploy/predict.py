@@ -27,12 +27,12 @@ import numpy as np
 from labelgen import __version__
 from labelgen.config import BuildConfig
 from labelgen.scenes import resolve_scenes
-from labelgen.window import check_sweep_files, read_radar_scene, scene_targets, scene_windows
+from labelgen.window import check_sweep_files, scene_targets, scene_window_arrays, window_scene
 from labelgen.common.errors import ConfigError, DataError, StoreError, check_int
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS
 from labelgen.nuscenes_io import NuScenesIndex
 from labelgen.common.staged import Staging, lock
-from labelgen.store import (read_array, token_bytes)
+from labelgen.store import read_array
 from occnet.deploy.backends import Backend, load_backend, with_sweeps
 from occnet.deploy.pred_store import PRED_POINT_FIELDS, open_pred, quantize, stage_scene, write_pred_store
 
@@ -99,42 +99,19 @@ def check_radars(scene, where: str = "") -> None:
 
 def scene_frames(scene, cfg: BuildConfig, stride: int = 1) -> int:
     """How many frames scene_inputs makes of a scene: from its index alone (no file read)."""
-    if cfg.sweeps == "keyframes":
-        scene = scene.keyframes_only()
     return len(scene_targets(scene, dataclasses.replace(cfg.window, stride=stride)))
 
 
 def scene_inputs(scene, cfg: BuildConfig, stride: int = 1) -> dict:
     """Every target sweep (windows every `stride` sweeps) of every radar of a scene -> input grids,
     window points, channel, token, timestamp, pose (target sensor -> global). Reads radar files only."""
-    if cfg.sweeps == "keyframes":
-        scene = scene.keyframes_only()
+    wcfg = dataclasses.replace(cfg.window, stride=stride)
+    scene = window_scene(scene, wcfg)
     check_radars(scene)
-    if cfg.sweeps == "all":
-        check_sweep_files(scene, RADAR_CHANNELS)
-    raw = read_radar_scene(scene)
-    k = cfg.k_max
-    grids, channel, tokens, stamps, poses, offsets = [], [], [], [], [], [0]
-    pts = {f: [] for f in PRED_POINT_FIELDS}
-    for ch_idx, t, wp, g in scene_windows(scene, dataclasses.replace(cfg.window, stride=stride), raw):
-        own = scene.sweeps[RADAR_CHANNELS[ch_idx]]
-        grids.append(g[k])
-        channel.append(ch_idx)
-        tokens.append(own[t].token)
-        stamps.append(own[t].timestamp)
-        poses.append(own[t].sensor_to_global)
-        for f in PRED_POINT_FIELDS:
-            pts[f].append(getattr(wp, f))
-        offsets.append(offsets[-1] + wp.xy.shape[0])
-    n = len(grids)
-    H, W = cfg.grid.shape
-    out = {"inputs": np.array(grids, np.uint8).reshape(n, H, W), "channel": np.array(channel, np.uint8),
-           "token": token_bytes(tokens), "timestamp": np.array(stamps, np.int64),
-           "pose": np.array(poses, np.float64).reshape(n, 4, 4), "offsets": np.array(offsets, np.int64)}
-    for f, (dt, width) in PRED_POINT_FIELDS.items():
-        shape = (0,) if width is None else (0, width)
-        out[f"pt_{f}"] = np.concatenate(pts[f]).astype(dt) if pts[f] else np.zeros(shape, dt)
-    return out
+    check_sweep_files(scene, RADAR_CHANNELS)
+    res = scene_window_arrays(scene, wcfg, PRED_POINT_FIELDS)
+    res["inputs"] = res["inputs"][cfg.k_max]
+    return res
 
 
 def predict_scene(scene, backend: Backend, stride: int = 1, batch_size: int = 32) -> dict:
@@ -203,7 +180,7 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     counts, tracks = [], []  # every scene's frames (its rows in the store, whose chunks its worker writes)
     for name in names:  # every scene checked before anything is written; the index read once here
         sc = index.scene(name)
-        sc_in = sc.keyframes_only() if cfg.sweeps == "keyframes" else sc
+        sc_in = window_scene(sc, cfg.window)
         check_radars(sc_in, f"{index.dataroot / version}")
         counts.append(scene_frames(sc, cfg, stride))
         tracks += radar_tracks(sc_in)
