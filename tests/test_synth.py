@@ -117,6 +117,15 @@ def test_bad_arguments(tmp_path, kwargs, param):
     assert not (tmp_path / "x").exists()
 
 
+def test_numpy_integer_arguments(tmp_path):
+    # scene counts and seeds from numpy pass the integer check (labelgen.common.errors.check_int, numpy=True)
+    from labelgen.synth.writer import _check_args
+    _check_args(tmp_path / "x", np.int64(1), np.int32(0), VERSION, 1.0, np.uint8(1), False)
+    for bad in (np.float64(1.0), np.bool_(True), np.int64(0)):
+        with pytest.raises(ConfigError, match=r"^scenes .*: expected an integer >= 1$"):
+            _check_args(tmp_path / "x", bad, 0, VERSION, 1.0, 1, False)
+
+
 def test_existing_out_and_overwrite(tmp_path):
     out = tmp_path / "d"
     out.mkdir()

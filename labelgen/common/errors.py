@@ -28,7 +28,13 @@ class ConfigError(OccError):
     """A parameter value outside what is accepted."""
 
 
-def check_int(name: str, value, lo: int = 1, note: str = "") -> None:
-    """ConfigError naming `name` unless `value` is an int (not a bool) >= lo; `note` ends the message."""
-    if isinstance(value, bool) or not isinstance(value, int) or value < lo:
+def check_int(name: str, value, lo: int = 1, note: str = "", numpy: bool = False) -> None:
+    """ConfigError naming `name` unless `value` is an int (not a bool; with `numpy` a numpy integer too)
+    >= lo; `note` ends the message."""
+    if numpy:
+        import numpy as np  # only here: this module imports nothing
+        ints = (int, np.integer)
+    else:
+        ints = int
+    if isinstance(value, bool) or not isinstance(value, ints) or value < lo:
         raise ConfigError(f"{name} {value!r}: expected an integer >= {lo}{note}", param=name, value=value)

@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from ..common.atomic import atomic_dir, remove_stale_temporaries
-from ..common.errors import ConfigError, DataError
+from ..common.errors import ConfigError, DataError, check_int
 from ..common.locks import output_lock
 from ..geometry import make_transform, quat_z, yaw_of_rot
 from ..grid import RADAR_CHANNELS
@@ -323,8 +323,7 @@ def _scene_tables(out: Path, seed: int, index: int, duration: float, calib_token
 
 def _check_args(out: Path, scenes, seed, version, duration, workers, overwrite) -> None:
     for name, v, lo in (("scenes", scenes, 1), ("seed", seed, 0), ("workers", workers, 1)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-            raise ConfigError(f"{name} {v!r}: expected an integer >= {lo}", param=name, value=v)
+        check_int(name, v, lo, numpy=True)
     if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
         raise ConfigError(f"duration {duration!r}: expected a number of seconds > 0", param="duration",
                           value=duration)
