@@ -171,6 +171,14 @@ def finish_store(g, path, arrays: dict, attrs: dict) -> None:
     g.attrs["complete"] = True
 
 
+def quiet_node(g, name: str):
+    """g[name] with zarr's warnings silenced: a missing or garbled node is the caller's one-line error,
+    from what this raises or returns."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return g[name]
+
+
 def chunk_file(path, arr, coords) -> Path:
     """The file of chunk `coords` (chunk-grid indices) of array `arr` in the store at `path`."""
     return Path(path) / arr.path / arr.metadata.encode_chunk_key(tuple(int(c) for c in coords))
@@ -203,9 +211,7 @@ def manifest_problems(g, path, stop_at_first: bool = False) -> list[tuple]:
     for name in sorted(man):
         sizes = man[name]
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                arr = g[name]
+            arr = quiet_node(g, name)
         except Exception as e:  # a manifest array whose metadata is gone
             problems.append((name, None, f"{p}: array {name} is missing or unreadable ({type(e).__name__})"))
             continue
@@ -310,9 +316,7 @@ def _check_arrays(g, a: dict, p: Path) -> None:
     lengths = {}
     for name in frame_arrays + ["points/offsets"] + point_arrays:
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                arr = g[name]
+            arr = quiet_node(g, name)
         except Exception as e:  # KeyError when zarr.json is gone, JSON/metadata errors when it is garbled
             raise DataError(f"{p}: array {name} is missing or unreadable ({type(e).__name__}); {damaged}") from None
         if not isinstance(arr, zarr.Array):

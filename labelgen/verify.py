@@ -10,14 +10,13 @@ found by the manifest (Zarr would read it back as zeros), a cut one by its size 
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from .common.errors import OccError
-from .store import chunk_file, chunk_label, manifest_problems, open_store
+from .store import chunk_file, chunk_label, manifest_problems, open_store, quiet_node
 
 
 def verify_store(path, progress: Callable[[int, int], None] | None = None, opener: Callable = open_store) -> dict:
@@ -43,9 +42,7 @@ def verify_store(path, progress: Callable[[int, int], None] | None = None, opene
     done, nbytes = 0, 0
     for name in sorted(man):
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                arr = g[name]
+            arr = quiet_node(g, name)
         except Exception:
             continue  # already a problem of the manifest check
         for c in np.ndindex(*arr.cdata_shape):
