@@ -705,7 +705,7 @@ def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):
     assert {k: s["params"][k] for k in GATE_FIELDS} == gj["gate"]
     ev = json.loads((out / "map_eval.json").read_text())["models"]["net"]
     assert ev["miou"] == pytest.approx(gj["chosen"]["miou"]) and ev["false_free_share"] == pytest.approx(gj["chosen"]["false_free_share"])
-    again = tmp_path / "again"  # the maps the choice fused and kept are those a fusion at its gate.json makes
+    again = tmp_path / "again"  # the maps --choose-gate writes are those a fusion at its gate.json makes
     build_maps(pred, again, ("net", "gaussian"), MapParams(res=0.4, visibility="gated"), store=store, gate_params=out)
     for name in s["scenes"]:
         for m in ("net", "gaussian", "reference"):

@@ -94,13 +94,14 @@ def _scores(counts: dict) -> dict:
         "free_recall": float(counts["confusion"][0][0] / max(1, int(np.sum(counts["confusion"][0]))))}
 
 
-def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapParams(), candidates=GATE_CANDIDATES,
-               free_grid=FREE_THRESH_GRID, progress=None, keep_maps: bool = False) -> dict:
+def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapParams(),
+               candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID, progress=None) -> dict:
     """Score every gate candidate x free threshold on the scenes of the open prediction store `g` (at
     `pred`) against the open dataset store `ref_g`'s (at `store`) reference maps (module doc). Returns
     {"rows": [{blocker, blocker_p_occ, gated_free_thresh, miou, false_free_share, occupied_recall,
-    free_recall, ...}], "gaussian": scores, "ungated": scores, "scenes": [...], "chosen": index} (and
-    score_candidates' "maps" with keep_maps); ism_params: the Gaussian ISM's (ISMParams)."""
+    free_recall, ...}], "gaussian": scores, "ungated": scores, "scenes": [...], "chosen": index};
+    ism_params: the Gaussian ISM's (ISMParams). Scene by scene: only the scores are kept, so memory is
+    one val scene's maps whatever the split's size (the chosen map is fused again to be written)."""
     from labelgen.common.errors import StoreError
     from occnet.deploy.mapping import check_pred_grid, default_ism_params
     from occnet.deploy.pred_store import scene_slices
@@ -114,17 +115,13 @@ def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapPa
     if GridSpec.from_dict(ref_g.attrs["grid"]) != sgrid:
         raise StoreError(f"{pred}: a prediction store from another grid than the reference store {store}")
     return score_candidates(g, ref_g, names, ism_params or default_ism_params("gaussian", params), params, candidates,
-                            free_grid, progress, keep_maps)
+                            free_grid, progress)
 
 
 def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID,
-                     progress=None, keep_maps: bool = False) -> dict:
+                     progress=None) -> dict:
     """sweep_gate's table for scenes `names` of the open prediction store g against the open dataset
-    store ref_g, whatever their split (sweep_gate checks it; a test or real split only reports).
-    keep_maps: also "maps" {scene: {"reference", "gaussian", "net": Mapper}, with "seconds" {model: s}}, the
-    net's gated at the chosen point, so `occ map --choose-gate` writes them without fusing them again
-    (every candidate's map of every scene is held until the choice: 5 bytes a map cell each)."""
-    import time
+    store ref_g, whatever their split (sweep_gate checks it; a test or real split only reports)."""
     from occnet.deploy.mapping import fuse_stream, reference_scene, scene_measurements
     from occnet.deploy.pred_store import scene_slices
     sgrid = GridSpec.from_dict(g.attrs["grid"])
@@ -136,15 +133,13 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
     thresholds = pr_thresholds(params)
     pr = {k: np.zeros((2, len(thresholds)), np.int64) for k in cand + ["gaussian"]}  # map free, of them ref free
     ref_free = 0
-    kept = {}
     for si, name in enumerate(names):
         rows = slices[name]
         ref = reference_scene(ref_g, name)
         poses = read_array(g, "frames/pose", rows)
         order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
         mgrid = map_grid(poses, sgrid, params.res)
-        rm = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params)
-        ref_cls = rm.classes()
+        ref_cls = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params).classes()
 
         def count(cls):
             return map_counts(cls, ref_cls, (ref_cls != UNOBSERVED) | (cls != UNOBSERVED))
@@ -152,10 +147,8 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
         def add_pr(key, m):  # the free PR curve over the map's log-odds thresholds
             pr[key] += np.stack(free_pr_counts(m.lo, m.seen, ref_cls == FREE, thresholds))
         ref_free += int((ref_cls == FREE).sum())
-        t0 = time.time()
         kind, frames = scene_measurements(g, rows, "gaussian", "probabilistic", gp, params)
         mg = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic")
-        seconds = {"gaussian": time.time() - t0}
         counts["gaussian"].append(count(mg.classes()))
         add_pr("gaussian", mg)
         kind, frames = scene_measurements(g, rows, "net", "probabilistic", None, params)
@@ -164,16 +157,12 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
                                                    "probabilistic").classes()))
         clusters = read_array(g, "inputs", rows)
         for b, p, e in cand:
-            t0 = time.time()
             gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p, gated_evidence=e)
             m = fuse_stream(kind, frames, poses, order, mgrid, sgrid, gp_, "probabilistic", clusters)
-            seconds[(b, p, e)] = time.time() - t0
             add_pr((b, p, e), m)
             for t in free_grid:
                 cls = map_classes(m.lo, m.seen, logit(t), l_occ)
                 grid_counts[(b, p, e, t)].append(count(cls))
-            if keep_maps:
-                kept.setdefault(name, {"reference": rm, "gaussian": mg, "seconds": seconds})[(b, p, e)] = m
         if progress:
             progress(si + 1, len(names), name)
     gauss = _pooled(counts["gaussian"])
@@ -186,17 +175,7 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
     for r in table:
         r["shortfall"] = worst_shortfall(r, gauss)
     i = select_operating_point(table, gauss)
-    out = {"rows": table, "gaussian": gauss, "ungated": _pooled(counts["ungated"]), "scenes": names, "chosen": i}
-    if keep_maps:
-        c = table[i]
-        key = (c["blocker"], c["blocker_p_occ"], c["gated_evidence"])
-        out["maps"] = {}
-        for name, k in kept.items():
-            net = k[key]
-            net.params = replace(net.params, gated_free_thresh=c["gated_free_thresh"])  # its classes at the chosen point
-            out["maps"][name] = {"reference": k["reference"], "gaussian": k["gaussian"], "net": net,
-                                 "seconds": {"gaussian": k["seconds"]["gaussian"], "net": k["seconds"][key]}}
-    return out
+    return {"rows": table, "gaussian": gauss, "ungated": _pooled(counts["ungated"]), "scenes": names, "chosen": i}
 
 
 def _pooled(per_scene: list) -> dict:

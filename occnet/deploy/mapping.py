@@ -172,8 +172,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     export ("ros",): also <model>.pgm + <model>.yaml (map_server). With `store` (a dataset store)
     also the reference map and out/map_eval.json (per model: the scores of map_scores).
     choose_gate: `pred` holds the store's val scenes; the visibility gate's operating point is chosen
-    on them (occnet.deploy.gate) into out/gate.json and the maps are gated at it (the reference, Gaussian
-    and chosen net maps of the val scenes are those the choice fused, not fused again). gate_params: a
+    on them (occnet.deploy.gate) into out/gate.json and the maps are gated at it. gate_params: a
     gate.json (or its folder) whose blocker and free threshold the gated net map takes."""
     import time
     from dataclasses import replace
@@ -235,16 +234,14 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
                 ism_p[m] = default_ism_params(m, params)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    gate, kept = None, {}
+    gate = None
     if choose_gate:
         from occnet.deploy.gate import GATE_FILE, gate_record, sweep_gate
         gp = ism_p.get("gaussian")
         if gp is None and ism_params is not None:
             from occnet.eval.evaluate import load_ism_params
             gp = load_ism_params(ism_params, "gaussian", int(g.attrs["frames"]))
-        sweep = sweep_gate(g, ref_g, pred, store, gp, params, keep_maps=True)
-        kept = sweep.pop("maps")  # the val maps it fused (the net's at the chosen point), written below as they are
-        gate = gate_record(sweep, pred, store)
+        gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params), pred, store)
         write_json(out / GATE_FILE, gate, indent=1)
         params = replace(params, **gate["gate"])
     per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
@@ -258,11 +255,10 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
         sdir.mkdir(exist_ok=True)
         entry = {"map_grid": mgrid.to_dict(), "frames": int(rows.stop - rows.start), "models": {}}
         ref_cls = None
-        done = kept.pop(name, {})  # the maps choose_gate fused of this scene
         if ref_g is not None:
             ref = reference_scene(ref_g, name)
             if ref is not None:
-                rm = done.get("reference") or fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params)
+                rm = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params)
                 ref_cls = rm.classes()
                 _save_map(sdir / "reference", rm, name, "reference (lidar ground truth)", export)
                 entry["reference_frames"] = int(len(ref[1]))
@@ -270,14 +266,10 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
         dist = track_distance(mgrid, poses[:, :2, 3]) if ref_cls is not None else None
         for m in models:
             t = time.time()
-            if m in done:
-                mp = done[m]
-                seconds[m] += done["seconds"][m]
-            else:
-                kind, frames = scene_measurements(g, rows, m, fusion, ism_p.get(m), params)
-                mp = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, fusion, scene_clusters(g, rows, kind, params))
-                del frames
-                seconds[m] += time.time() - t
+            kind, frames = scene_measurements(g, rows, m, fusion, ism_p.get(m), params)
+            mp = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, fusion, scene_clusters(g, rows, kind, params))
+            del frames
+            seconds[m] += time.time() - t
             maps[m] = _save_map(sdir / m, mp, name, f"{m} ({fusion})", export)
             if ref_cls is not None:
                 claims[m] = add_counts(claims[m], claim_counts(maps[m], ref_cls, dist, mp.lo, mp.seen, thresholds))
