@@ -80,28 +80,41 @@ def create_array(g, name, shape, dtype, chunk0, compressors=COMPRESSORS):
 
 
 class ChunkBuffer:
-    """Buffers rows per array so every chunk is written once, whole: no read-modify-write across scenes."""
+    """Buffers rows per array so every chunk is written once, whole: no read-modify-write across scenes.
+
+    An array's rows arrive in runs: `add` continues the array's last run, or with `start` begins one at that
+    row, where a whole chunk or the last run ends (the rows between are written otherwise: the prediction
+    store links the chunks a scene owns). `flush` writes the whole chunks buffered, every row when final."""
 
     def __init__(self, arrs: dict):
         self.arrs = arrs
         self.pending = {k: [] for k in arrs}
-        self.written = {k: 0 for k in arrs}
+        self.written = {k: 0 for k in arrs}  # the first row of the array's pending run
 
-    def add(self, key: str, rows: np.ndarray) -> None:
+    def add(self, key: str, rows: np.ndarray, start: int | None = None) -> None:
+        if not len(rows):
+            return
+        if start is not None and start != self.written[key] + sum(len(r) for r in self.pending[key]):
+            self._write(key, final=True)  # a gap: the run so far ends a chunk (or the array)
+            self.written[key] = start
         self.pending[key].append(rows)
+
+    def _write(self, key: str, final: bool) -> None:
+        if not self.pending[key]:
+            return
+        a, s = self.arrs[key], self.written[key]
+        data = np.concatenate(self.pending[key])
+        c = a.chunks[0]
+        take = len(data) if final else max(0, (s + len(data)) // c * c - s)
+        if take:
+            a[s:s + take] = data[:take]
+            self.written[key] += take
+        self.pending[key] = [data[take:]] if take < len(data) else []
 
     def flush(self, final: bool = False) -> None:
         """Write the whole chunks buffered (every row when final)."""
-        for key, a in self.arrs.items():
-            if not self.pending[key]:
-                continue
-            data = np.concatenate(self.pending[key])
-            c = a.chunks[0]
-            take = len(data) if final else (len(data) // c) * c
-            if take:
-                a[self.written[key]:self.written[key] + take] = data[:take]
-                self.written[key] += take
-            self.pending[key] = [data[take:]] if take < len(data) else []
+        for key in self.arrs:
+            self._write(key, final)
 
 
 def write_store(path: Path, scene_results: list, attrs: dict, frames: list[int], grid: GridSpec) -> None:
@@ -158,6 +171,14 @@ def finish_store(g, path, arrays: dict, attrs: dict) -> None:
     g.attrs["complete"] = True
 
 
+def quiet_node(g, name: str):
+    """g[name] with zarr's warnings silenced: a missing or garbled node is the caller's one-line error,
+    from what this raises or returns."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return g[name]
+
+
 def chunk_file(path, arr, coords) -> Path:
     """The file of chunk `coords` (chunk-grid indices) of array `arr` in the store at `path`."""
     return Path(path) / arr.path / arr.metadata.encode_chunk_key(tuple(int(c) for c in coords))
@@ -190,9 +211,7 @@ def manifest_problems(g, path, stop_at_first: bool = False) -> list[tuple]:
     for name in sorted(man):
         sizes = man[name]
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                arr = g[name]
+            arr = quiet_node(g, name)
         except Exception as e:  # a manifest array whose metadata is gone
             problems.append((name, None, f"{p}: array {name} is missing or unreadable ({type(e).__name__})"))
             continue
@@ -297,9 +316,7 @@ def _check_arrays(g, a: dict, p: Path) -> None:
     lengths = {}
     for name in frame_arrays + ["points/offsets"] + point_arrays:
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                arr = g[name]
+            arr = quiet_node(g, name)
         except Exception as e:  # KeyError when zarr.json is gone, JSON/metadata errors when it is garbled
             raise DataError(f"{p}: array {name} is missing or unreadable ({type(e).__name__}); {damaged}") from None
         if not isinstance(arr, zarr.Array):

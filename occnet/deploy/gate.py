@@ -94,19 +94,18 @@ def _scores(counts: dict) -> dict:
         "free_recall": float(counts["confusion"][0][0] / max(1, int(np.sum(counts["confusion"][0]))))}
 
 
-def sweep_gate(pred, store, ism_params=None, params: MapParams = MapParams(), candidates=GATE_CANDIDATES,
-               free_grid=FREE_THRESH_GRID, progress=None) -> dict:
-    """Score every gate candidate x free threshold on the scenes of the prediction store `pred` against
-    the dataset store's reference maps (module doc). Returns {"rows": [{blocker, blocker_p_occ,
-    gated_free_thresh, miou, false_free_share, occupied_recall, free_recall, ...}], "gaussian": scores,
-    "ungated": scores, "scenes": [...], "chosen": index}; ism_params: the Gaussian ISM's (ISMParams)."""
+def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapParams(),
+               candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID, progress=None) -> dict:
+    """Score every gate candidate x free threshold on the scenes of the open prediction store `g` (at
+    `pred`) against the open dataset store `ref_g`'s (at `store`) reference maps (module doc). Returns
+    {"rows": [{blocker, blocker_p_occ, gated_free_thresh, miou, false_free_share, occupied_recall,
+    free_recall, ...}], "gaussian": scores, "ungated": scores, "scenes": [...], "chosen": index};
+    ism_params: the Gaussian ISM's (ISMParams). Scene by scene: only the scores are kept, so memory is
+    one val scene's maps whatever the split's size (the chosen map is fused again to be written)."""
     from labelgen.common.errors import StoreError
-    from labelgen.store import open_store
     from occnet.deploy.mapping import check_pred_grid, default_ism_params
-    from occnet.deploy.pred_store import open_pred, scene_slices
-    g = open_pred(pred)
+    from occnet.deploy.pred_store import scene_slices
     sgrid = check_pred_grid(g, pred)
-    ref_g = open_store(store)
     names = list(scene_slices(g))
     val = set((ref_g.attrs.get("split") or {}).get("val", []))
     not_val = [n for n in names if n not in val]

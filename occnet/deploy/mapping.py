@@ -241,7 +241,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
         if gp is None and ism_params is not None:
             from occnet.eval.evaluate import load_ism_params
             gp = load_ism_params(ism_params, "gaussian", int(g.attrs["frames"]))
-        gate = gate_record(sweep_gate(pred, store, gp, params), pred, store)
+        gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params), pred, store)
         write_json(out / GATE_FILE, gate, indent=1)
         params = replace(params, **gate["gate"])
     per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
