@@ -5,12 +5,14 @@ to global, both 4x4 float64 (metres). Timestamps are integer microseconds.
 """
 from __future__ import annotations
 
+import functools
 import json
 import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 
 from .common.errors import DataError  # noqa: F401  (re-exported: callers catch it from here too)
@@ -41,8 +43,32 @@ _LIDAR_RANGES = {0: (-1e3, 1e3, False), 1: (-1e3, 1e3, False), 2: (-1e3, 1e3, Fa
 _LIDAR_NAMES = ("x", "y", "z", "intensity", "ring")
 
 
+def _range_table(ranges: dict) -> tuple:
+    """A ranges dict -> (columns int64, lo float64, hi float64, integer bool) arrays for `_in_ranges`."""
+    cols = sorted(ranges)
+    return (np.array(cols, np.int64), np.array([ranges[c][0] for c in cols], np.float64),
+            np.array([ranges[c][1] for c in cols], np.float64), np.array([ranges[c][2] for c in cols], np.bool_))
+
+
+@nb.njit(cache=True)
+def _in_ranges(pts, cols, lo, hi, integer):
+    """True when every value of the columns lies in its [lo, hi] (NaN does not) and, where integer, is one:
+    _check_ranges' test in one pass (the bounds are exact in float32, so the comparison is the same)."""
+    for i in range(pts.shape[0]):
+        for j in range(cols.shape[0]):
+            v = pts[i, cols[j]]
+            if not (v >= lo[j] and v <= hi[j]):
+                return False
+            if integer[j] and v != np.floor(v):  # finite here: not an integer <=> not its own floor
+                return False
+    return True
+
+
 def _check_ranges(path, kind: str, pts: np.ndarray, ranges: dict) -> None:
     """DataError naming the file, the field and the first bad value when a column leaves its range."""
+    table = _RADAR_TABLE if ranges is _RADAR_RANGES else _LIDAR_TABLE if ranges is _LIDAR_RANGES else _range_table(ranges)
+    if pts.dtype == np.float32 and pts.ndim == 2 and _in_ranges(pts, *table):
+        return  # the common case: one numba pass; the message below only for a damaged file
     names = _LIDAR_NAMES if kind == "lidar" else RADAR_FIELDS
     for col, (lo, hi, integer) in ranges.items():
         v = pts[:, col]
@@ -54,6 +80,9 @@ def _check_ranges(path, kind: str, pts: np.ndarray, ranges: dict) -> None:
             raise DataError(f"{os.fspath(path)}: {kind} file has {int(bad.sum())} of {len(v)} points with "
                             f"{names[col]} {float(first)!r}, expected {'an integer ' if integer else ''}in [{lo}, {hi}] "
                             f"(finite); damaged?")
+
+
+_RADAR_TABLE, _LIDAR_TABLE = _range_table(_RADAR_RANGES), _range_table(_LIDAR_RANGES)
 
 
 QUAT_TOLERANCE = 1e-3   # |norm - 1| a pose or calibration quaternion may have (JSON rounding); more is damage
@@ -99,6 +128,39 @@ def read_pcd_structured(path) -> np.ndarray:
         raise DataError(f"{path}: radar file does not exist") from None
     except OSError as e:
         raise DataError(f"{path}: cannot read radar file ({e.strerror})") from None
+    dtype, n_points, pos = _pcd_header(blob, path)
+    need = n_points * dtype.itemsize
+    if len(blob) - pos < need:
+        raise DataError(f"{path}: PCD file truncated: header says {n_points} points "
+                        f"({need} bytes), found {len(blob) - pos} bytes of data")
+    return np.frombuffer(blob, dtype=dtype, count=n_points, offset=pos)
+
+
+def _pcd_header(blob: bytes, path: str) -> tuple:
+    """(record dtype, POINTS, offset of the data) of a PCD file's bytes. The header up to the end of the
+    first line holding b"DATA" is looked up in a cache of parsed headers (files of one sensor differ only in
+    WIDTH / POINTS): `_parse_pcd_header` of those bytes alone ends exactly there, or raises and the file is
+    parsed whole, so the result and every message are the parser's own."""
+    d = blob.find(b"DATA")
+    e = blob.find(b"\n", d) if d >= 0 else -1
+    if e >= 0:
+        try:
+            return _cached_pcd_header(blob[:e + 1])
+        except DataError:
+            pass
+    return _parse_pcd_header(blob, path)
+
+
+@functools.lru_cache(maxsize=1024)
+def _cached_pcd_header(header: bytes) -> tuple:
+    dtype, n_points, pos = _parse_pcd_header(header, "")
+    if pos != len(header):  # a DATA line the parser does not stop at: parse the file whole
+        raise DataError("header does not end at its first DATA line")
+    return dtype, n_points, pos
+
+
+def _parse_pcd_header(blob: bytes, path: str) -> tuple:
+    """(record dtype, POINTS, offset of the data) of a binary PCD v0.7 file's bytes; DataError naming `path`."""
     header, pos = {}, 0
     for _ in range(20):
         end = blob.find(b"\n", pos)
@@ -134,11 +196,7 @@ def read_pcd_structured(path) -> np.ndarray:
                           for f, s, t, c in zip(fields, sizes, types, counts)])
     except (KeyError, ValueError, IndexError, TypeError):
         raise DataError(f"{path}: malformed PCD header {header}") from None
-    need = n_points * dtype.itemsize
-    if len(blob) - pos < need:
-        raise DataError(f"{path}: PCD file truncated: header says {n_points} points "
-                        f"({need} bytes), found {len(blob) - pos} bytes of data")
-    return np.frombuffer(blob, dtype=dtype, count=n_points, offset=pos)
+    return dtype, n_points, pos
 
 
 def read_radar(path) -> np.ndarray:
@@ -146,18 +204,51 @@ def read_radar(path) -> np.ndarray:
 
     An empty sweep (a NaN in the first record, as nuScenes writes it; or POINTS 0) gives (0, 18)."""
     rec = read_pcd_structured(path)
-    missing = [f for f in RADAR_FIELDS if f not in (rec.dtype.names or ())]
-    if missing:
-        raise DataError(f"{os.fspath(path)}: radar PCD lacks fields {missing}")
-    out = np.empty((rec.shape[0], len(RADAR_FIELDS)), np.float32)
-    for i, f in enumerate(RADAR_FIELDS):
-        if rec.dtype[f].shape:  # a COUNT > 1 field: one column per field is what the devkit reads
-            raise DataError(f"{os.fspath(path)}: radar PCD field {f} has COUNT {rec.dtype[f].shape[0]}, expected 1")
-        out[:, i] = rec[f]
-    if is_empty_sweep(rec):
+    fields, floats_are_columns = _radar_layout(rec.dtype)
+    if isinstance(fields, str):
+        raise DataError(f"{os.fspath(path)}: {fields}")
+    # one cast of the 18 fields, each converted to float32 as a column assignment converts it (a structured
+    # cast goes by position: the view holds them in RADAR_FIELDS order)
+    out = rec.view(fields).astype(_RADAR_F32).view(np.float32).reshape(rec.shape[0], len(RADAR_FIELDS))
+    if floats_are_columns:  # an integer column is never NaN: a NaN in row 0 is one in a float field
+        state = _radar_state(out, *_RADAR_TABLE)
+        if state == 1:
+            return out[:0]
+        if state == 0:
+            return out
+    elif is_empty_sweep(rec):
         return out[:0]
     _check_ranges(path, "radar", out, _RADAR_RANGES)
     return out
+
+
+@nb.njit(cache=True)
+def _radar_state(pts, cols, lo, hi, integer):
+    """1: an empty sweep (a NaN in the first record), else 0 when _in_ranges, 2 when not."""
+    if pts.shape[0]:
+        for j in range(pts.shape[1]):
+            if np.isnan(pts[0, j]):
+                return 1
+    return 0 if _in_ranges(pts, cols, lo, hi, integer) else 2
+
+
+@functools.lru_cache(maxsize=64)
+def _radar_layout(dtype: np.dtype) -> tuple:
+    """A radar PCD's record dtype -> (a view of its RADAR_FIELDS in that order, or what is wrong with it;
+    whether every float field of the record is one of them)."""
+    names = dtype.names or ()
+    missing = [f for f in RADAR_FIELDS if f not in names]
+    if missing:
+        return f"radar PCD lacks fields {missing}", False
+    for f in RADAR_FIELDS:
+        if dtype[f].shape:  # a COUNT > 1 field: one column per field is what the devkit reads
+            return f"radar PCD field {f} has COUNT {dtype[f].shape[0]}, expected 1", False
+    view = np.dtype({"names": list(RADAR_FIELDS), "formats": [dtype[f] for f in RADAR_FIELDS],
+                     "offsets": [dtype.fields[f][1] for f in RADAR_FIELDS], "itemsize": dtype.itemsize})
+    return view, all(f in RADAR_COL for f in names if dtype[f].kind == "f")
+
+
+_RADAR_F32 = np.dtype([(f, "<f4") for f in RADAR_FIELDS])
 
 
 def is_empty_sweep(rec: np.ndarray) -> bool:
@@ -368,7 +459,9 @@ class NuScenesIndex:
     def scene_names(self) -> list[str]:
         return [s["name"] for s in self.tables["scene"]]
 
-    def scene(self, name: str) -> Scene:
+    def scene(self, name: str, channels=None, boxes: bool = True) -> Scene:
+        """The scene's sweeps (only those of `channels`, None: every channel) and, with `boxes`, its
+        annotation boxes; each record checked as it is read."""
         if name not in self.scene_by_name:
             raise DataError(f"{self.dataroot / self.version}: no scene named {name!r}")
         rec = self.scene_by_name[name]
@@ -379,8 +472,10 @@ class NuScenesIndex:
         calib, poses = {}, {}
         for sd in self._sd_by_scene.get(rec["token"], []):
             cs = self._ref("sample_data", sd, "calibrated_sensor_token", "calibrated_sensor")
-            ep = self._ref("sample_data", sd, "ego_pose_token", "ego_pose")
             ch = self._sensor_channel[cs["token"]]
+            if channels is not None and ch not in channels:
+                continue
+            ep = self._ref("sample_data", sd, "ego_pose_token", "ego_pose")
             if cs["token"] not in calib:
                 calib[cs["token"]] = self._transform("calibrated_sensor", cs)
             if ep["token"] not in poses:
@@ -408,7 +503,7 @@ class NuScenesIndex:
                                     f"consecutive sweeps) are {step:.0f} m apart, {speed:.0f} m/s; expected "
                                     f"a vehicle's motion (< {MAX_EGO_SPEED:g} m/s)")
         samples = bt["sample"]
-        for a in self._ann_by_scene.get(rec["token"], []):
+        for a in self._ann_by_scene.get(rec["token"], []) if boxes else ():
             inst = self._ref("sample_annotation", a, "instance_token", "instance")
             cat = self._ref("instance", inst, "category_token", "category")
             attrs = self._field("sample_annotation", a, "attribute_tokens", list)

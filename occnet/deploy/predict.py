@@ -202,7 +202,7 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     names = resolve_scenes(index, scenes)
     counts, tracks = [], []  # every scene's frames (its rows in the store, whose chunks its worker writes)
     for name in names:  # every scene checked before anything is written; the index read once here
-        sc = index.scene(name)
+        sc = index.scene(name, RADAR_CHANNELS, boxes=False)
         sc_in = sc.keyframes_only() if cfg.sweeps == "keyframes" else sc
         check_radars(sc_in, f"{index.dataroot / version}")
         counts.append(scene_frames(sc, cfg, stride))
@@ -223,12 +223,12 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     if workers > 1 and len(todo) > 1:
         spec = (checkpoint, onnx, device, sweeps, calibration)
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(spec,)) as pool:
-            jobs = ((i, index.scene(names[i]), st.item(i, "chunks"), span[i], stride, batch_size, None) for i in todo)
+            jobs = ((i, index.scene(names[i], RADAR_CHANNELS, boxes=False), st.item(i, "chunks"), span[i], stride, batch_size, None) for i in todo)
             for i, n in pool.map(_stage, jobs):
                 on_scene and on_scene(names[i], n)
     else:
         for i in todo:
-            _, n = _stage((i, index.scene(names[i]), st.item(i, "chunks"), span[i], stride, batch_size, backend))
+            _, n = _stage((i, index.scene(names[i], RADAR_CHANNELS, boxes=False), st.item(i, "chunks"), span[i], stride, batch_size, backend))
             on_scene and on_scene(names[i], n)
     attrs = {"scenes": names, "net": backend.identity, "input": cfg.to_dict(), "frames": backend.frames,
              "stride": int(stride), "dataroot": manifest["dataroot"], "version": version,
