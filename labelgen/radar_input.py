@@ -23,6 +23,9 @@ from typing import TYPE_CHECKING
 
 import numba as nb
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
 from .grid import DEFAULT_GRID, GridSpec
 from .common.errors import ConfigError
@@ -68,19 +71,37 @@ class RadarParams:
 def keep_mask(points: np.ndarray, params: RadarParams) -> np.ndarray:
     """(N, 18) radar clusters -> True where a cluster passes quality and dynamic filters."""
     c = RADAR_COL
-    keep = np.isin(points[:, c["invalid_state"]], params.invalid_states)
-    keep &= np.isin(points[:, c["ambig_state"]], params.ambig_states)
     speed = np.hypot(points[:, c["vx_comp"]], points[:, c["vy_comp"]])
-    static_v = speed <= params.max_speed
-    static_d = np.isin(points[:, c["dyn_prop"]], STATIC_DYNPROP)
     f = params.dynamic_filter
-    if f == "velocity":
-        keep &= static_v
-    elif f == "dynprop":
-        keep &= static_d
-    elif f == "both":
-        keep &= static_v & static_d
-    return keep
+    # the comparisons numpy makes (np.isin: the column against the states as float64; speed against the
+    # limit in the points' dtype), in one numba pass
+    return _keep(points, np.asarray(params.invalid_states, np.float64), np.asarray(params.ambig_states, np.float64),
+                 speed, speed.dtype.type(params.max_speed), f in ("velocity", "both"), f in ("dynprop", "both"),
+                 _STATIC_DYNPROP, c["invalid_state"], c["ambig_state"], c["dyn_prop"])
+
+
+_STATIC_DYNPROP = np.asarray(STATIC_DYNPROP, np.float64)
+
+
+@nb.njit(cache=True)
+def _isin(v, states):
+    for s in states:
+        if v == s:
+            return True
+    return False
+
+
+@nb.njit(cache=True)
+def _keep(points, invalid, ambig, speed, max_speed, by_speed, by_dynprop, static_dynprop, c_inv, c_amb, c_dyn):
+    out = np.empty(points.shape[0], np.bool_)
+    for i in range(points.shape[0]):
+        k = _isin(np.float64(points[i, c_inv]), invalid) and _isin(np.float64(points[i, c_amb]), ambig)
+        if by_speed:
+            k = k and speed[i] <= max_speed
+        if by_dynprop:
+            k = k and _isin(np.float64(points[i, c_dyn]), static_dynprop)
+        out[i] = k
+    return out
 
 
 @dataclass
@@ -148,25 +169,70 @@ def target_indices(n_sweeps: int, k_max: int, stride: int) -> list[int]:
 # ---------------------------------------------------------------- streaming window
 
 def stream_window_points(window: list[tuple[int, int, FilteredSweep]], target: Sweep) -> WindowPoints:
-    """window: (age, channel index, FilteredSweep) oldest first -> WindowPoints in the target sensor frame.
-    The float64 arithmetic of `window_points`/`warp_sweep`, operation for operation (byte-equal)."""
+    """window: (age, channel index, FilteredSweep) oldest first -> WindowPoints in the target sensor frame:
+    `window_points`/`warp_sweep`'s float64 arithmetic (see `_warp_window`), the window's sweeps in one numba pass."""
     if not window:
         z2 = np.zeros((0, 2), np.float32)
         return WindowPoints(z2, z2, np.zeros(0, np.float32), z2, np.zeros(0, np.uint8), np.zeros(0, np.uint8))
     g2s = invert_transform(target.sensor_to_global)
-    xy, v, sensor, n = [], [], [], []
-    for a, ch, f in window:
-        m = g2s @ f.sensor_to_global
-        r = m[:3, :3].T
-        xy.append((f.xyz @ r + m[:3, 3])[:, :2])
-        v.append((f.vel @ r)[:, :2])
-        sensor.append(m[:2, 3])
-        n.append(f.xyz.shape[0])
-    # per-sweep constants repeated once per window rather than one small array per sweep
-    return WindowPoints(np.concatenate(xy).astype(np.float32), np.repeat(np.array(sensor), n, axis=0).astype(np.float32),
-                        np.concatenate([f.rcs for _, _, f in window]).astype(np.float32),
-                        np.concatenate(v).astype(np.float32), np.repeat(np.array([a for a, _, _ in window], np.uint8), n),
-                        np.repeat(np.array([ch for _, ch, _ in window], np.uint8), n))
+    fs = [f for _, _, f in window]
+    xy, sensor, v, rcs, age, radar = _warp_window(
+        np.concatenate([f.block for f in fs]), np.array([f.block.shape[0] for f in fs], np.int64),
+        np.concatenate([f.sensor_to_global for f in fs]), g2s,
+        np.array([a for a, _, _ in window], np.uint8), np.array([ch for _, ch, _ in window], np.uint8))
+    return WindowPoints(xy, sensor, rcs, v, age, radar)
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """a * b + c rounded once (llvm.fma: the FMA instruction, or libm's exact fma where there is none)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        d = ir.DoubleType()
+        return builder.call(builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d])), args)
+    return sig, codegen
+
+
+@nb.njit(cache=True)
+def _warp_window(block, counts, sensor_to_global, g2s, ages, chans):
+    """Sweep s's points (rows counts[:s].sum() onwards of block: FilteredSweep.block, float64, its sensor
+    frame) warped by m_s = g2s @ sensor_to_global[4 s: 4 s + 4] -> xy, sensor_xy, v float32 (M, 2), rcs
+    float32 (M,), age, radar uint8 (M,).
+
+    numpy's float64 arithmetic of warp_sweep, product for product: each element of a matrix product is
+    the fused multiply-add chain over k (k = 0 first) that OpenBLAS's dgemm forms on an FMA core; the
+    translation is added after (`xyz @ r + t`). tests/test_stream_window.py checks the float32 results
+    equal the numpy reference on every frame of a synthetic and the real scene."""
+    m_total = block.shape[0]
+    xy = np.empty((m_total, 2), np.float32)
+    sensor = np.empty((m_total, 2), np.float32)
+    v = np.empty((m_total, 2), np.float32)
+    rcs = np.empty(m_total, np.float32)
+    age = np.empty(m_total, np.uint8)
+    radar = np.empty(m_total, np.uint8)
+    m = np.empty((4, 4))
+    i0 = 0
+    for s in range(counts.shape[0]):
+        a = sensor_to_global[4 * s:4 * s + 4]
+        for r in range(4):
+            for c in range(4):
+                acc = g2s[r, 0] * a[0, c]
+                for k in range(1, 4):
+                    acc = _fma(g2s[r, k], a[k, c], acc)
+                m[r, c] = acc
+        for i in range(i0, i0 + counts[s]):
+            for j in range(2):
+                p = _fma(block[i, 2], m[j, 2], _fma(block[i, 1], m[j, 1], block[i, 0] * m[j, 0]))
+                xy[i, j] = np.float32(p + m[j, 3])
+                q = _fma(block[i, 5], m[j, 2], _fma(block[i, 4], m[j, 1], block[i, 3] * m[j, 0]))
+                v[i, j] = np.float32(q)
+                sensor[i, j] = np.float32(m[j, 3])
+            rcs[i] = np.float32(block[i, 6])
+            age[i] = ages[s]
+            radar[i] = chans[s]
+        i0 += counts[s]
+    return xy, sensor, v, rcs, age, radar
 
 
 @nb.njit(cache=True)

@@ -152,18 +152,30 @@ class FilteredSweep:
 
     sweep: Sweep
     sensor_to_global: np.ndarray  # (4, 4) float64
-    xyz: np.ndarray               # (n, 3) float64, m, source sensor frame
-    vel: np.ndarray               # (n, 3) float64, m/s, compensated, z = 0, source sensor frame
-    rcs: np.ndarray               # (n,) float32, dBsm
+    block: np.ndarray             # (n, 7) float64, source sensor frame: x y z (m), vx vy 0 (m/s, compensated), rcs (dBsm)
+
+    @property
+    def xyz(self) -> np.ndarray:
+        return self.block[:, :3]
+
+    @property
+    def vel(self) -> np.ndarray:
+        return self.block[:, 3:6]
+
+    @property
+    def rcs(self) -> np.ndarray:
+        return self.block[:, 6].astype(np.float32)  # float32 in the file: exact through float64
 
 
 def filter_sweep(sweep: Sweep, points: np.ndarray, params: RadarParams) -> FilteredSweep:
     """Raw (N, 18) clusters of `sweep` -> FilteredSweep (the filter and float64 copies of `warp_sweep`)."""
     p = points[keep_mask(points, params)]
-    vel = np.zeros((p.shape[0], 3))
-    vel[:, 0] = p[:, RADAR_COL["vx_comp"]]
-    vel[:, 1] = p[:, RADAR_COL["vy_comp"]]
-    return FilteredSweep(sweep, sweep.sensor_to_global, p[:, :3].astype(np.float64), vel, p[:, RADAR_COL["rcs"]])
+    block = np.zeros((p.shape[0], 7))
+    block[:, :3] = p[:, :3]
+    block[:, 3] = p[:, RADAR_COL["vx_comp"]]
+    block[:, 4] = p[:, RADAR_COL["vy_comp"]]
+    block[:, 6] = p[:, RADAR_COL["rcs"]]
+    return FilteredSweep(sweep, sweep.sensor_to_global, block)
 
 
 class SweepBuffer:
