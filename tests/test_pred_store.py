@@ -148,3 +148,14 @@ def test_a_scene_staged_for_other_rows_is_refused(tmp_path):
     with pytest.raises(StoreError, match=r"00001.chunks: staged for frame rows \[70, 73\] of 391, the store puts "
                                          r"them at \[69, 72\] of 391; rerun"):
         write_pred_store(tmp_path / "pred.zarr", dirs, {"scenes": [f"scene-{i}" for i in range(len(dirs))]}, GRID)
+
+
+def test_quantize_in_place_equals_the_formula():
+    from occnet.deploy.pred_store import quantize
+    rng = np.random.default_rng(2)
+    p = (rng.random((5, 3, 4, 6), dtype=np.float32) * 1.2 - 0.1).astype(np.float32)
+    p.flat[:8] = [np.inf, -np.inf, 0.5 / 255, 1.5 / 255, 2.5 / 255, 1.0, 0.0, -0.0]  # ties round to even
+    want = np.rint(np.clip(p, 0.0, 1.0) * 255).astype(np.uint8)
+    assert np.array_equal(quantize(p), want)
+    out = np.empty_like(want)
+    assert quantize(p.copy(), out, overwrite=True) is out and np.array_equal(out, want)

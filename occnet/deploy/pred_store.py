@@ -33,9 +33,11 @@ QUANT = 255                     # probabilities stored as round(p * 255) uint8 (
 CHUNK_FRAMES = 64
 PRED_POINT_FIELDS = {"xy": (np.float32, 2), "sensor_xy": (np.float32, 2), "age": (np.uint8, None),
                      "radar": (np.uint8, None)}
-# the grids' codecs: zstd level 1 without shuffle (a trained K = 20 net's probs + inputs: 3306 B a frame at 0.53 ms,
-# against the dataset store's level 5 with bit shuffle 3633 B at 1.76 ms; one busy core, bench/predict.py), crc32c last
-PRED_COMPRESSORS = (BloscCodec(cname="zstd", clevel=1, shuffle="noshuffle"), Crc32cCodec())
+# the grids' codecs: lz4 level 5 with bit shuffle, crc32c last. make all's K = 20 net's probs + inputs on 640 frames
+# of two synthetic scenes, CPU ms a frame to encode / decode and bytes a frame: lz4 5 bitshuffle 0.042 / 0.057,
+# 19771 B; zstd 1 without shuffle (the codec before) 0.142 / 0.103, 16973 B; lz4 5 without shuffle 0.050, 20933 B
+# (numcodecs.Blosc on 64-frame chunks, one core, load ~6): 16 % more bytes for 3.4x less encoding, 1.8x less decoding.
+PRED_COMPRESSORS = (BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"), Crc32cCodec())
 # the frame and point arrays' (encoded at assembly): zstd level 1 with byte shuffle (that net's points, 738 a frame:
 # 4331 B a frame at 0.016 ms, against level 5 with bit shuffle 4664 B at 0.147 ms; one busy core)
 PRED_ROW_COMPRESSORS = (BloscCodec(cname="zstd", clevel=1, shuffle="shuffle"), Crc32cCodec())
@@ -43,9 +45,19 @@ GRID_ARRAYS = ("probs", "inputs")  # written chunk by chunk by the scenes' worke
 FRAME_ARRAYS = ("channel", "token", "timestamp", "pose")  # frames/<name>, from the staged rest.npz
 
 
-def quantize(p: np.ndarray) -> np.ndarray:
-    """Probabilities in [0, 1] -> uint8 round(p * 255)."""
-    return np.rint(np.clip(p, 0.0, 1.0) * QUANT).astype(np.uint8)
+def quantize(p: np.ndarray, out: np.ndarray | None = None, overwrite: bool = False) -> np.ndarray:
+    """Probabilities in [0, 1] -> uint8 round(p * 255), into `out` if given. overwrite: p (float32, the
+    caller's to spend) is worked on in place: the same operations in the same dtype, no temporaries."""
+    if not overwrite:
+        p = np.clip(p, 0.0, 1.0)
+    else:
+        np.clip(p, 0.0, 1.0, out=p)
+    np.multiply(p, QUANT, out=p)
+    np.rint(p, out=p)
+    if out is None:
+        return p.astype(np.uint8)
+    out[...] = p  # the unsafe float -> uint8 cast astype makes
+    return out
 
 
 def grid_shapes(n: int, grid: GridSpec) -> dict:
@@ -156,7 +168,7 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
         arrs[f"points/{f}"] = create_array(g, f"points/{f}", (m,) if width is None else (m, width), np.dtype(dt).name, 1 << 18,
                                              PRED_ROW_COMPRESSORS)
     # whole chunks only, each written once; the shared grid chunks are built from the scenes' head/tail rows
-    small, shared = ChunkBuffer(arrs), {name: _RowRuns(a) for name, a in grids.items()}
+    small, shared = _ChunkFiles(path, arrs, PRED_ROW_COMPRESSORS), {name: _RowRuns(a) for name, a in grids.items()}
     small.add("points/offsets", np.zeros(1, np.int64))
     f0, p0 = 0, 0
     for si, p in enumerate(staged):
@@ -188,6 +200,31 @@ def write_pred_store(path: Path, staged: list[Path], attrs: dict, grid: GridSpec
                  class_names=list(CLASS_NAMES), channels=list(RADAR_CHANNELS), n_frames=n, n_points=m,
                  quantization=f"uint8 round(p * {QUANT})")
     finish_store(g, path, dict(arrs, **grids), attrs)  # the chunk manifest, then `complete` last
+
+
+class _ChunkFiles(ChunkBuffer):
+    """labelgen.store.ChunkBuffer whose whole chunks are encoded by ChunkEncoder (zarr's own bytes, the last
+    chunk padded with the fill value 0 as zarr pads it) and written as the store's chunk files: no zarr
+    call per chunk (its per-call cost was most of an assembly's)."""
+
+    def __init__(self, path: Path, arrs: dict, compressors):
+        super().__init__(arrs)
+        self.path = path
+        self.encoders = {k: ChunkEncoder(a.chunks, a.dtype, compressors) for k, a in arrs.items()}
+
+    def flush(self, final: bool = False) -> None:
+        for key, a in self.arrs.items():
+            if not self.pending[key]:
+                continue
+            data = np.concatenate(self.pending[key])
+            c = a.chunks[0]
+            take = len(data) if final else (len(data) // c) * c
+            for s in range(0, take, c):
+                f = chunk_file(self.path, a, ((self.written[key] + s) // c,) + (0,) * (a.ndim - 1))
+                f.parent.mkdir(parents=True, exist_ok=True)
+                f.write_bytes(self.encoders[key].encode(data[s:s + c]))
+            self.written[key] += take
+            self.pending[key] = [data[take:]] if take < len(data) else []
 
 
 class _RowRuns:
