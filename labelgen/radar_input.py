@@ -10,7 +10,8 @@ Two implementations of one window, byte-equal (tests/test_radar_input.py):
   sweeps again, so a sweep in 20 windows is filtered 20 times.
 - the streaming window (labelgen.window's `SweepBuffer` + `stream_window_points` + `rasterize_window`):
   per radar a ring buffer of its last sweeps, each filtered once (float64 points and its pose cached); a window is one
-  composed 4x4 per buffered sweep applied to its cached points, then one numba pass for all K.
+  numba pass composing a 4x4 per buffered sweep and applying it to its cached points (`_warp_window`, the float64
+  products as numpy's BLAS forms them), then one numba pass rasterising all K.
   The points are not stored in the global frame: float32(inv(T_t) @ T_s @ p) through a global
   intermediate would round differently from the composed matrix, so the float64 4x4 product
   inv(sensor_to_global_t) @ sensor_to_global_s is formed per (target, sweep) pair.

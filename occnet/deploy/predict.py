@@ -38,6 +38,7 @@ from occnet.deploy.pred_store import PRED_POINT_FIELDS, open_pred, quantize, sta
 
 
 WINDOW_FACTOR = 2.0
+KEEP_SWEEPS = 200_000  # radar sweeps of the checked scenes kept in memory for the loop (~1 kB each: ~200 MB)
 NOMINAL_PERIOD_S = {"all": 1 / 13, "keyframes": 0.5}  # ARS408 sweeps at ~13 Hz; nuScenes keyframes at 2 Hz
 
 
@@ -144,7 +145,7 @@ def predict_scene(scene, backend: Backend, stride: int = 1, batch_size: int = 32
     H, W = backend.grid.shape
     q = np.empty((len(x), len(CLASS_NAMES), H, W), np.uint8)
     for s in range(0, len(x), batch_size):
-        q[s:s + batch_size] = quantize(backend.probs(x[s:s + batch_size]))
+        quantize(backend.probs(x[s:s + batch_size]), q[s:s + batch_size], overwrite=True)  # its own probs array
     res["probs"] = q
     return res
 
@@ -201,8 +202,12 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
     counts, tracks = [], []  # every scene's frames (its rows in the store, whose chunks its worker writes)
-    for name in names:  # every scene checked before anything is written; the index read once here
+    kept, n_kept = {}, 0  # the scenes read here, kept for the loop (not read twice) up to KEEP_SWEEPS
+    for i, name in enumerate(names):  # every scene checked before anything is written
         sc = index.scene(name, RADAR_CHANNELS, boxes=False)
+        n_kept += sum(len(v) for v in sc.sweeps.values())
+        if n_kept <= KEEP_SWEEPS:
+            kept[i] = sc
         sc_in = sc.keyframes_only() if cfg.sweeps == "keyframes" else sc
         check_radars(sc_in, f"{index.dataroot / version}")
         counts.append(scene_frames(sc, cfg, stride))
@@ -220,15 +225,18 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     if on_start:
         on_start(len(names), len(names) - len(todo))
     t0 = time.time()
+
+    def scene_of(i):
+        return kept.pop(i, None) or index.scene(names[i], RADAR_CHANNELS, boxes=False)
     if workers > 1 and len(todo) > 1:
         spec = (checkpoint, onnx, device, sweeps, calibration)
         with ProcessPoolExecutor(max_workers=workers, initializer=_worker_init, initargs=(spec,)) as pool:
-            jobs = ((i, index.scene(names[i], RADAR_CHANNELS, boxes=False), st.item(i, "chunks"), span[i], stride, batch_size, None) for i in todo)
+            jobs = ((i, scene_of(i), st.item(i, "chunks"), span[i], stride, batch_size, None) for i in todo)
             for i, n in pool.map(_stage, jobs):
                 on_scene and on_scene(names[i], n)
     else:
         for i in todo:
-            _, n = _stage((i, index.scene(names[i], RADAR_CHANNELS, boxes=False), st.item(i, "chunks"), span[i], stride, batch_size, backend))
+            _, n = _stage((i, scene_of(i), st.item(i, "chunks"), span[i], stride, batch_size, backend))
             on_scene and on_scene(names[i], n)
     attrs = {"scenes": names, "net": backend.identity, "input": cfg.to_dict(), "frames": backend.frames,
              "stride": int(stride), "dataroot": manifest["dataroot"], "version": version,
