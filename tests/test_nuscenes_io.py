@@ -435,3 +435,38 @@ def test_find_version_from_the_table_folder(tmp_path):
         find_version(tmp_path)
     with pytest.raises(DataError, match="does not exist"):
         find_version(tmp_path / "nope")
+
+
+# ---------------------------------------------------------------- the fast paths of read_radar against the parser's
+
+def test_cached_header_reads_as_the_parser_reads_the_file_whole(tmp_path):
+    from labelgen.nuscenes_io import _parse_pcd_header
+    rng = np.random.default_rng(7)
+    files = [_pcd(tmp_path / f"{n}.pcd", _radar_records(n, rng)) for n in (3, 5, 3)]  # one header twice
+    blob = files[1].read_bytes()
+    first_line = blob.index(b"\n") + 1  # a comment holding DATA before the DATA line: the cache must not stop there
+    files.append(tmp_path / "comment.pcd")
+    files[-1].write_bytes(blob[:first_line] + b"# DATA ascii, said a comment\n" + blob[first_line:])
+    for p in files:
+        b = p.read_bytes()
+        dtype, n, pos = _parse_pcd_header(b, str(p))
+        want = np.frombuffer(b, dtype=dtype, count=n, offset=pos)
+        got = read_pcd_structured(p)
+        assert got.dtype == want.dtype and got.tobytes() == want.tobytes()
+    assert np.array_equal(read_radar(files[-1]), read_radar(files[1]))
+
+
+def test_range_pass_equals_the_per_column_check(tmp_path):
+    from labelgen.nuscenes_io import _RADAR_RANGES, _RADAR_TABLE, RADAR_FIELDS, _check_ranges, _in_ranges
+    pts = np.zeros((6, len(RADAR_FIELDS)), np.float32)
+    assert _in_ranges(pts, *_RADAR_TABLE)
+    for col, (lo, hi, integer) in _RADAR_RANGES.items():
+        for bad in [lo - 1.0, hi + 0.5, np.nan] + ([lo + 0.5] if integer else []):
+            p = pts.copy()
+            p[4, col] = bad
+            assert not _in_ranges(p, *_RADAR_TABLE), (col, bad)
+            with pytest.raises(DataError, match=RADAR_FIELDS[col]):
+                _check_ranges(tmp_path / "x.pcd", "radar", p, _RADAR_RANGES)
+        p = pts.copy()
+        p[4, col] = hi  # the bounds themselves are in range
+        assert _in_ranges(p, *_RADAR_TABLE)

@@ -278,3 +278,51 @@ def test_keyframes_window_holds_only_keyframes_warped_by_their_poses():
     assert len({tuple(c) for c in np.array(DEFAULT_GRID.to_cells(exp[0::2].astype(np.float64))[:2]).T}) == 1
     # the same target in the all-sweeps chain (index 48) has sweeps 46, 47, 48: not keyframes
     assert [sw.token for _, _, sw, _ in window_sweeps(scene, 0, 48, cfg, raw)] == ["r46", "r47", "r48"]
+
+
+# ---------------------------------------------------------------- the numba kernels against their numpy references
+
+def _keep_mask_numpy(points: np.ndarray, params: RadarParams) -> np.ndarray:
+    """keep_mask as numpy computed it before its numba pass: the reference."""
+    keep = np.isin(points[:, C["invalid_state"]], params.invalid_states)
+    keep &= np.isin(points[:, C["ambig_state"]], params.ambig_states)
+    static_v = np.hypot(points[:, C["vx_comp"]], points[:, C["vy_comp"]]) <= params.max_speed
+    static_d = np.isin(points[:, C["dyn_prop"]], STATIC_DYNPROP)
+    f = params.dynamic_filter
+    return keep & (static_v if f == "velocity" else static_d if f == "dynprop" else
+                   static_v & static_d if f == "both" else True)
+
+
+@pytest.mark.parametrize("mode", ["velocity", "dynprop", "both", "none"])
+def test_keep_mask_equals_the_numpy_filter(mode):
+    rng = np.random.default_rng(3)
+    pts = np.zeros((400, len(RADAR_FIELDS)), np.float32)
+    for f, hi in (("invalid_state", 18), ("ambig_state", 5), ("dyn_prop", 8)):
+        pts[:, C[f]] = rng.integers(0, hi, len(pts))
+    pts[:, C["vx_comp"]], pts[:, C["vy_comp"]] = rng.normal(0, 0.5, (2, len(pts)))
+    pts[:4, C["vx_comp"]], pts[:4, C["vy_comp"]] = np.float32(0.3), 0.0  # speed == float32(0.3): numpy compares in float32
+    for params in (RadarParams(dynamic_filter=mode),
+                   RadarParams(dynamic_filter=mode, max_speed=0.3, invalid_states=(0, 1), ambig_states=(3, 4))):
+        got, want = keep_mask(pts, params), _keep_mask_numpy(pts, params)
+        assert got.dtype == np.bool_ and np.array_equal(got, want) and 0 < want.sum() < len(pts)
+
+
+def test_streaming_warp_equals_warp_sweep_on_sweeps_of_0_1_2_and_many_points():
+    from labelgen.geometry import make_transform
+    from labelgen.radar_input import stream_window_points
+    from labelgen.window import filter_sweep
+    rng = np.random.default_rng(5)
+
+    def pose():
+        q = rng.normal(size=4)
+        return make_transform(rng.normal(0, 300, 3), q / np.linalg.norm(q))
+    sweeps = [Sweep(f"t{i}", "RADAR_FRONT", i, Path("x"), False, "s", pose(), pose()) for i in range(5)]
+    params = RadarParams(dynamic_filter="none")
+    raw = [clusters([{"x": float(x), "y": float(y), "z": float(z), "v": (float(a), float(b)), "rcs": float(r)}
+                     for x, y, z, a, b, r in rng.normal(0, 40, (n, 6))]) for n in (0, 1, 2, 60, 7)]
+    window = [(4 - i, i % 3, sweeps[i], raw[i]) for i in range(5)]
+    want = window_points(window, sweeps[4], params)
+    got = stream_window_points([(a, ch, filter_sweep(sw, p, params)) for a, ch, sw, p in window], sweeps[4])
+    for f in ("xy", "sensor_xy", "rcs", "v", "age", "radar"):
+        a, b = getattr(got, f), getattr(want, f)
+        assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), f
