@@ -19,9 +19,16 @@ radars at 13 Hz are 65 frames/s), all measured in one run:
   build      : labelgen.build.process_scene (lidar labels + radar inputs of one synthetic scene, K
                --build-ks) with the streaming window vs with today's per-window path.
 
+Beside them, end to end with onnxruntime float32 and int8 by stage (StageClock: each function predict
+calls, own CPU time, ms a frame): the index, the net's load, the checks, radar parse + check, the streaming
+window, quantisation, the store's chunks and assembly, the net (Backend.probs) and what lies outside it,
+and end to end as x real time on a core of its own.
+
+--quick keeps only those (no torch end to end, store writers, map or build rows).
 --profile adds a cProfile of end to end with int8 (top functions by own time).
 --options adds the onnxruntime session sweep that chose occnet.deploy.backends.session_options / ORT_BATCH:
-graph optimisation level x frames per session.run, float32 and int8, net alone.
+graph optimisation level x frames per session.run, float32 and int8, net alone; and end to end CPU time per
+`occ predict --batch-size` (which chose its default).
 
 One core: torch.set_num_threads(1), onnxruntime intra-op 1 thread, numba / OpenMP / MKL 1 thread;
 pin the process too (taskset -c 0). Default net: the default U-Net ('small': width 8, depth 4) with
@@ -137,6 +144,98 @@ def two_pass_predict(root, version: str, out: Path, onnx: Path, batch_size: int)
     return int(zarr.open_group(str(out), mode="r").attrs["n_frames"])
 
 
+class StageClock:
+    """CPU time (time.process_time, s) of named stages of one run, each exclusive of the stages it calls."""
+
+    def __init__(self):
+        self.own: dict[str, float] = {}
+        self.stack: list[float] = []
+
+    def wrap(self, name: str, fn):
+        def run(*args, **kwargs):
+            t = time.process_time()
+            self.stack.append(0.0)
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                dt = time.process_time() - t
+                inner = self.stack.pop()
+                self.own[name] = self.own.get(name, 0.0) + dt - inner
+                if self.stack:
+                    self.stack[-1] += dt
+        return run
+
+
+# stage name -> the (module[:class], attribute) that occnet.deploy.predict.predict calls it through
+_P = "occnet.deploy.predict"
+STAGES = {"index: tables (NuScenesIndex)": [(_P, "NuScenesIndex")],
+          "index: scene records (NuScenesIndex.scene)": [("labelgen.nuscenes_io:NuScenesIndex", "scene")],
+          "net load (load_backend)": [(_P, "load_backend")],
+          "checks (window, radars, sweep files)": [(_P, f) for f in ("check_window", "check_radars", "check_sweep_files",
+                                                                    "scene_frames")],
+          "radar parse + check (read_radar_scene)": [(_P, "read_radar_scene")],
+          "streaming window (scene_windows)": [(_P, "scene_windows")],
+          "inputs gathered (scene_inputs' own)": [(_P, "scene_inputs")],
+          "quantise (quantize)": [(_P, "quantize")],
+          "store: scene chunks (stage_scene)": [(_P, "stage_scene")],
+          "store: assembly (write_pred_store)": [(_P, "write_pred_store")]}
+NET = "net (Backend.probs)"
+
+
+def staged_predict(run) -> tuple[dict, float, int]:
+    """run() (an occnet.deploy.predict.predict call returning its frames) with every STAGES function and the
+    backend's `probs` (NET) wrapped by a StageClock -> (stage -> CPU s, total CPU s of the run, frames)."""
+    import importlib
+    clock, keep = StageClock(), []
+    for name, where in STAGES.items():
+        for mod, attr in where:
+            mod, _, cls = mod.partition(":")
+            owner = importlib.import_module(mod)
+            owner = getattr(owner, cls) if cls else owner
+            keep.append((owner, attr, getattr(owner, attr)))
+            setattr(owner, attr, clock.wrap(name, getattr(owner, attr)))
+    pm = importlib.import_module("occnet.deploy.predict")
+    load = pm.load_backend
+
+    def load_wrapped(*a, **k):
+        be = load(*a, **k)
+        be.probs = clock.wrap(NET, be.probs)
+        return be
+    pm.load_backend = load_wrapped
+    try:
+        t = time.process_time()
+        frames = run()
+        total = time.process_time() - t
+    finally:
+        pm.load_backend = load
+        for owner, attr, fn in reversed(keep):
+            setattr(owner, attr, fn)
+    return clock.own, total, frames
+
+
+def print_stages(rounds: dict) -> None:
+    """rounds: label -> [staged_predict's (stage -> CPU s, total, frames) of each round]: ms a frame by stage,
+    side by side, each row the least over the rounds (a busy machine's noise only adds time)."""
+    results = {}
+    for lb, rs in rounds.items():
+        stages = {n: min(r[0].get(n, 0.0) for r in rs) for n in set().union(*(r[0] for r in rs))}
+        results[lb] = (stages, min(r[1] for r in rs), rs[0][2], min(r[1] - r[0].get(NET, 0.0) for r in rs))
+    labels = list(results)
+    names = [n for n in list(STAGES) + [NET] if any(n in r[0] for r in results.values())]
+    print(f"\nend to end by stage, CPU ms a frame (the stages' own time; each row the least of {len(rs)} rounds)")
+    print(f"  {'stage':<48}" + "".join(f"{lb:>22}" for lb in labels))
+    for n in names:
+        print(f"  {n:<48}" + "".join(f"{1e3 * r[0].get(n, 0.0) / r[2]:22.3f}" for r in results.values()))
+    other = {lb: min(r[1] - sum(r[0].values()) for r in rounds[lb]) for lb in labels}
+    print(f"  {'other (lock, staging, manifest, open_pred)':<48}" + "".join(
+        f"{1e3 * other[lb] / results[lb][2]:22.3f}" for lb in labels))
+    print(f"  {'outside the net (total - net, least of a round)':<48}" + "".join(
+        f"{1e3 * r[3] / r[2]:22.3f}" for r in results.values()))
+    print(f"  {'end to end (total)':<48}" + "".join(f"{1e3 * r[1] / r[2]:22.3f}" for r in results.values()))
+    print(f"  {'end to end, x real time on a core of its own':<48}" + "".join(
+        f"{r[2] / r[1] / REAL_TIME:22.2f}" for r in results.values()))
+
+
 def core_peak_gflops(fma_units: int = 2) -> tuple[float | None, str]:
     """One core's float32 FMA peak, GFLOP/s = FMA units x SIMD lanes (AVX-512: 16, AVX2 / FMA: 8, SSE: 4)
     x 2 (a multiply and an add) x clock (GHz, /proc/cpuinfo's 'cpu MHz'), and how it was derived.
@@ -207,7 +306,7 @@ def writer_rates(res: dict, grid, tmp: Path, repeat: int = 3) -> dict:
 
 
 def options_sweep(paths: dict, x: np.ndarray, rounds: int = 3) -> None:
-    """Net alone, frames/s per (model, graph level, frames per run): the best of `rounds` interleaved rounds
+    """Net alone, frames per CPU second per (model, graph level, frames per run): the best of `rounds` interleaved rounds
     (every setting once per round, so a change of machine load hits all settings alike)."""
     import onnxruntime as ort
     from occnet.deploy.backends import session_options
@@ -220,13 +319,30 @@ def options_sweep(paths: dict, x: np.ndarray, rounds: int = 3) -> None:
         for key, s in sessions.items():
             for b in batches:
                 s.run(None, {"input": xb[:b]})
-                r = rate(lambda: [s.run(None, {"input": xb[i:i + b]}) for i in range(0, len(xb), b)], len(xb))
+                r = rate(lambda: [s.run(None, {"input": xb[i:i + b]}) for i in range(0, len(xb), b)], len(xb),
+                         clock=time.process_time)  # CPU time: the other processes of a busy machine do not count
                 best[key + (b,)] = max(best.get(key + (b,), 0.0), r)
-    print(f"\nonnxruntime session options, net alone, frames/s, best of {rounds} interleaved rounds "
+    print(f"\nonnxruntime session options, net alone, frames per CPU second, best of {rounds} interleaved rounds "
           f"(1 intra-op thread, 1 inter-op, sequential)")
     print(f"{'model':<8} {'graph level':<12}" + "".join(f"{'batch ' + str(b):>10}" for b in batches))
     for name, level in sessions:
         print(f"{name:<8} {level:<12}" + "".join(f"{best[(name, level, b)]:10.1f}" for b in batches))
+
+
+def batch_sweep(run, paths: dict, rounds: int = 3, batches=(4, 8, 16, 32, 64, 128)) -> None:
+    """End to end (run(onnx path, batch size) -> frames: occnet.deploy.predict.predict), CPU ms a frame per
+    model and predict --batch-size: the best of `rounds` interleaved rounds."""
+    best = {}
+    for _ in range(rounds):
+        for name, path in paths.items():
+            for b in batches:
+                t = time.process_time()
+                n = run(path, b)
+                best[(name, b)] = min(best.get((name, b), float("inf")), (time.process_time() - t) / n)
+    print(f"\nocc predict --batch-size, end to end CPU ms a frame, best of {rounds} interleaved rounds")
+    print(f"{'model':<8}" + "".join(f"{'batch ' + str(b):>11}" for b in batches))
+    for name in paths:
+        print(f"{name:<8}" + "".join(f"{1e3 * best[(name, b)]:11.3f}" for b in batches))
 
 
 def main(argv=None):
@@ -242,6 +358,8 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds of end to end (best of)")
     ap.add_argument("--options", action="store_true", help="also the onnxruntime session options sweep")
     ap.add_argument("--profile", action="store_true", help="also cProfile of end to end with onnxruntime int8 (top by own time)")
+    ap.add_argument("--quick", action="store_true", help="only the reads, the window, the net alone and end to end with "
+                    "onnxruntime (and its stages); no torch end to end, writers, map or build")
     a = ap.parse_args(argv)
     import torch
     torch.set_num_threads(1)
@@ -317,14 +435,31 @@ def main(argv=None):
         runs["onnxruntime int8, once, zstd 5 bitshuffle"] = with_codecs(lambda: predict(
             root, "v1.0-synth", tmp / "pred-zstd5.zarr", overwrite=True, threads=1, device="cpu", batch_size=a.batch_size,
             onnx=int8_path)["frames"], COMPRESSORS)
+        if a.quick:
+            runs = {name: runs[name] for name in ("onnxruntime float32", "onnxruntime int8")}
         e2e = {}
         e2e_cpu = {}
+        staged = {}  # the same end to end with its stages clocked (StageClock), every round's, per backend
         for _ in range(a.rounds):
             for name, fn in runs.items():
                 t, c = time.perf_counter(), time.process_time()
                 nf = fn()
                 e2e[name] = max(e2e.get(name, 0.0), nf / (time.perf_counter() - t))
                 e2e_cpu[name] = max(e2e_cpu.get(name, 0.0), nf / (time.process_time() - c))
+            for name in ("onnxruntime float32", "onnxruntime int8"):
+                staged.setdefault(name, []).append(staged_predict(runs[name]))
+        if a.quick:
+            print(f"\n{'stage':<44} {'frames/s':>9} {'x real time (65 frames/s)':>26}")
+            for name, fps in rows + [(f"end to end, {n}", f) for n, f in e2e.items()]:
+                print(f"{name:<44} {fps:9.1f} {fps / REAL_TIME:26.2f}")
+            print("\nCPU time, ms a frame: net alone " + ", ".join(f"{n} {1e3 / f:.3f}" for n, f in nets_cpu.items()))
+            print_stages(staged)
+            if a.options:
+                options_sweep({"float32": onnx_path, "int8": int8_path}, x[:128])
+                batch_sweep(lambda path, b: predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1,
+                                                    device="cpu", batch_size=b, onnx=path)["frames"],
+                            {"float32": onnx_path, "int8": int8_path}, a.rounds)
+            return
         from occnet.deploy.predict import predict_scene
         res0 = predict_scene(scenes[0], qb, 1, a.batch_size)
         g0n = res0["channel"].shape[0]
@@ -390,6 +525,7 @@ def main(argv=None):
               f"{size['pred-zstd5.zarr'] / int(once.attrs['n_frames']):.0f}), two-pass {size['two-pass.zarr'] / int(once.attrs['n_frames']):.0f}")
         print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
         print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")
+        print_stages(staged)
         print(f"  map fusion, visibility gated / none          {fb['frames_per_s'] / fbn['frames_per_s']:6.2f}")
         peak, how = core_peak_gflops(a.fma_units)
         print(f"\nthe net: {flops / 1e9:.4f} GFLOP a frame (torch.utils.flop_counter); one core's fp32 FMA peak "
@@ -411,6 +547,9 @@ def main(argv=None):
                 print(f"  {v[2]:7.3f} s {100 * v[2] / total:5.1f} %  {Path(f).name}:{line}({fn})")
         if a.options:
             options_sweep({"float32": onnx_path, "int8": int8_path}, x[:128])
+            batch_sweep(lambda path, b: predict(root, "v1.0-synth", tmp / "pred.zarr", overwrite=True, threads=1,
+                                                device="cpu", batch_size=b, onnx=path)["frames"],
+                        {"float32": onnx_path, "int8": int8_path}, a.rounds)
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
 
