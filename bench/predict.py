@@ -525,8 +525,8 @@ def main(argv=None):
               f"{size['pred-zstd5.zarr'] / int(once.attrs['n_frames']):.0f}), two-pass {size['two-pass.zarr'] / int(once.attrs['n_frames']):.0f}")
         print(f"  int8 / float32 onnxruntime, net alone        {nets['onnxruntime int8'] / nets['onnxruntime float32']:6.2f}")
         print(f"  build scene, streaming / per-window          {b_stream / b_ref:6.2f}")
-        print_stages(staged)
         print(f"  map fusion, visibility gated / none          {fb['frames_per_s'] / fbn['frames_per_s']:6.2f}")
+        print_stages(staged)
         peak, how = core_peak_gflops(a.fma_units)
         print(f"\nthe net: {flops / 1e9:.4f} GFLOP a frame (torch.utils.flop_counter); one core's fp32 FMA peak "
               + (f"{peak:.1f} GFLOP/s ({how})" if peak else f"unknown ({how})"))

@@ -17,7 +17,7 @@ import numpy as np
 
 from .common.errors import DataError  # noqa: F401  (re-exported: callers catch it from here too)
 from .geometry import make_transform
-from .names import check_name, check_relative
+from .names import check_name, check_relative, name_problem
 
 TABLES = ("attribute", "calibrated_sensor", "category", "ego_pose", "instance", "log", "map",
           "sample", "sample_annotation", "sample_data", "scene", "sensor", "visibility")
@@ -387,15 +387,16 @@ class NuScenesIndex:
         return f"{self._vdir / (table + '.json')}: record {tok!r}"
 
     def _tokens(self, table: str) -> dict:
-        out = {}
+        out, where = {}, f"{self._vdir / (table + '.json')}"  # the file named once: a Path per record was most of the index's time
         for r in self.tables[table]:
             tok = r.get("token")
             if not isinstance(tok, str) or not tok:
-                raise DataError(f"{self._vdir / (table + '.json')}: a record has token {tok!r}, expected a string")
+                raise DataError(f"{where}: a record has token {tok!r}, expected a string")
             # stores keep tokens and an export may name files by them: a plain name
-            check_name(tok, f"{self._vdir / (table + '.json')}: record {len(out)} token")
+            if name_problem(tok) is not None:
+                check_name(tok, f"{where}: record {len(out)} token")
             if not tok.isascii():  # stores keep a token as 32 ASCII bytes
-                raise DataError(f"{self._vdir / (table + '.json')}: record {len(out)} token is {tok!r}, expected ASCII")
+                raise DataError(f"{where}: record {len(out)} token is {tok!r}, expected ASCII")
             if tok in out:
                 raise DataError(f"{self._where(table, r)} appears twice, expected unique tokens")
             out[tok] = r
@@ -480,8 +481,11 @@ class NuScenesIndex:
                 calib[cs["token"]] = self._transform("calibrated_sensor", cs)
             if ep["token"] not in poses:
                 poses[ep["token"]] = self._transform("ego_pose", ep)
-            fname = check_relative(self._field("sample_data", sd, "filename", str),
-                                   f"{self._where('sample_data', sd)} filename")
+            fname = self._field("sample_data", sd, "filename", str)
+            try:
+                check_relative(fname, "")
+            except DataError:  # the message's record named only when it is needed (a Path per sweep otherwise)
+                check_relative(fname, f"{self._where('sample_data', sd)} filename")
             scene.sweeps.setdefault(ch, []).append(Sweep(
                 token=sd["token"], channel=ch, timestamp=self._field("sample_data", sd, "timestamp", int),
                 path=self.dataroot / fname, is_key_frame=bool(self._field("sample_data", sd, "is_key_frame", bool)),
