@@ -77,6 +77,7 @@ VOCABULARY: dict[str, str] = {
     "--depth": "down-sampling levels of the U-Net",
     "--preset": "a named U-Net: small (default) | fast | paper",
     "--coords": "add range and lateral position input channels (CoordConv)",
+    "--inputs": "the net's input channels: radar | radar+visibility (with the ray-traced free corridor)",
     "--cache": "hold the training split in memory",
     "--resume": "continue from last.pt in --out",
     "--channels-last": "NHWC memory format",
@@ -496,7 +497,11 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
                                                  "of this grid and --frames whose probabilities are soft targets beside the labels."),
           distill_temperature: float = typer.Option(1.0, help="With --teacher: the temperature T of teacher and student "
                                                     "softmax (1: the teacher's calibrated probabilities)."),
-          distill_weight: float = typer.Option(1.0, help="With --teacher: the weight of the T^2 x KL term added to --loss.")):
+          distill_weight: float = typer.Option(1.0, help="With --teacher: the weight of the T^2 x KL term added to --loss."),
+          inputs: str = typer.Option("radar", help="The net's input channels: radar (the binary K-sweep grid) | "
+                                     "radar+visibility (and its ray-traced free corridor: the cells a ray from the radar "
+                                     "crosses before its first cluster, as the ray-trace baseline computes it). "
+                                     "config.json and the checkpoint record it; eval, calibrate, export and predict follow it.")):
     """Train the occupancy U-Net (SGD, Lovász-softmax) from the store; writes runs/NAME/.
 
     The augmentations act on training frames only (never val); each is off by default and
@@ -510,7 +515,8 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
                        preset=preset, width=width, depth=depth, coords=coords, seed=seed, loader_workers=loader_workers,
                        cache=cache, device=device, threads=threads, channels_last=channels_last, init=init,
                        aug_dropout=aug_dropout, aug_clutter=aug_clutter, aug_rotate=aug_rotate, aug_shift=aug_shift,
-                       teacher=teacher, distill_temperature=distill_temperature, distill_weight=distill_weight)
+                       teacher=teacher, distill_temperature=distill_temperature, distill_weight=distill_weight,
+                       inputs=inputs)
     summary = run(cfg, out=out or run_dir(frames), resume=resume, overwrite=overwrite, console=console, ddp=ddp)
     if not ddp or os.environ.get("RANK", "0") == "0":  # under torchrun, rank 0 reports
         out_console.print(json.dumps(summary, indent=1, default=str))

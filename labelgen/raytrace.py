@@ -9,6 +9,9 @@ Contract of `raytrace(obstacles, origin)`:
     cells that forms the first obstacle is OCCUPIED, everything after is UNOBSERVED.
   - where rays disagree on a cell: OCCUPIED > FREE > UNOBSERVED.
   - an obstacle in the origin cell makes that run the first obstacle of every ray.
+`raytrace_inputs(inputs, grid)` runs it on binary K-sweep input grids from the radar (GridSpec.origin_cell):
+the ray-trace baseline (occnet.eval.baselines.raytrace_baseline) and, its FREE cells, the net's
+visibility input channel (`free_corridor`, occnet.learn.inputs) are that one call.
 Every other module that walks cells along a line (ISM baselines) uses `segment_cells`.
 """
 from __future__ import annotations
@@ -18,7 +21,7 @@ import math
 import numba as nb
 import numpy as np
 
-from .grid import FREE, OCCUPIED, UNOBSERVED
+from .grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
 
 _BIG = 1e30
 
@@ -145,3 +148,19 @@ def raytrace_batch(obstacles: np.ndarray, origin: tuple[float, float]) -> np.nda
     out = np.empty(obs.shape, np.uint8)
     _raytrace_batch(obs, float(origin[0]), float(origin[1]), out)
     return out
+
+
+def raytrace_inputs(inputs: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """Binary input grids (n, rows, cols) or one (rows, cols) -> class codes of the same shape (uint8) by
+    `raytrace` from the radar origin (GridSpec.origin_cell): free before the first occupied input cell
+    along a ray, that run occupied, unobserved after. A stack is traced frames in parallel (raytrace_batch)."""
+    inputs = np.ascontiguousarray(inputs, np.uint8)
+    if inputs.ndim == 2:
+        return raytrace(inputs, grid.origin_cell())
+    return raytrace_batch(inputs, grid.origin_cell())
+
+
+def free_corridor(inputs: np.ndarray, grid: GridSpec) -> np.ndarray:
+    """Binary input grids (n, rows, cols) -> uint8 0/1 of the same shape: 1 on the cells `raytrace_inputs`
+    calls FREE (a ray from the radar crosses them before its first cluster cell), 0 elsewhere."""
+    return (raytrace_inputs(inputs, grid) == FREE).astype(np.uint8)

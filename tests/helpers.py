@@ -70,17 +70,23 @@ def leftovers(folder: Path) -> list[str]:
 
 # ---------------------------------------------------------------- data
 
-def save_checkpoint(path: Path, store: Path, frames: int = 3, seed: int = 0) -> Path:
-    """A tiny untrained checkpoint (width 2, depth 2) for `store`'s grid at K = frames."""
+def save_checkpoint(path: Path, store: Path, frames: int = 3, seed: int = 0, inputs: str | None = None,
+                    in_channels: int | None = None) -> Path:
+    """A tiny untrained checkpoint (width 2, depth 2) for `store`'s grid at K = frames; inputs (None: no
+    `inputs` key, as checkpoints before it) and in_channels (None: the channels of inputs) as given."""
     import torch
     from labelgen.store import open_store
     from occnet.learn.checkpoint import save_checkpoint as save
     from occnet.learn.model import UNet
+    from occnet.learn.inputs import channel_count
     torch.manual_seed(seed)
-    net = UNet(1, 3, width=2, depth=2)
+    n_in = in_channels or channel_count(inputs or "radar")
+    net = UNet(n_in, 3, width=2, depth=2)
     a = open_store(store).attrs.asdict()
-    cfg = {"frames": frames, "grid": a["grid"], "model": net.hparams(), "in_channels": 1, "store": str(store),
+    cfg = {"frames": frames, "grid": a["grid"], "model": net.hparams(), "in_channels": n_in, "store": str(store),
            "store_identity": {"scenes": a["scenes"], "frames": a["frames"], "grid": a["grid"], "build": a.get("build")}}
+    if inputs is not None:
+        cfg["inputs"] = inputs
     return save({"model": net.state_dict(), "config": cfg}, path)
 
 

@@ -1,7 +1,9 @@
 """Inference backends of `occ predict`: one interface (`Backend.probs`, binary input grids -> class
 probabilities) over a torch checkpoint and an ONNX model run by onnxruntime. torch is imported only
 inside TorchBackend, so `predict --onnx` runs without torch. A backend also says which input its
-net was trained on (`input_cfg`: K, grid, the training store's radar input).
+net was trained on (`input_cfg`: K, grid, the training store's radar input) and which input channels
+it takes (`inputs`, occnet.learn.inputs): `probs` makes them from the binary grids it is given, so
+every caller hands it the streaming window's radar grid alone.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from labelgen.common.hashing import sha256_file
 from labelgen.common.errors import ConfigError, StoreError
 from labelgen.grid import CLASS_NAMES, GridSpec
 from labelgen.radar_input import RadarParams
+from occnet.learn.inputs import channel_count, net_inputs, stack_inputs
 
 ONNX_FORMAT = "occ-onnx-1"      # metadata_props key occ_format of an exported model
 
@@ -54,6 +57,7 @@ class Backend(abc.ABC):
     name = "?"
     frames: int
     grid: GridSpec
+    inputs: str       # occnet.learn.inputs: the channels the net takes, made by probs from the radar grids
     net_cfg: dict
     identity: dict
 
@@ -63,7 +67,8 @@ class Backend(abc.ABC):
 
     @abc.abstractmethod
     def probs(self, x: np.ndarray) -> np.ndarray:
-        """(B, H, W) uint8 input grids -> (B, 3, H, W) float32 class probabilities."""
+        """(B, H, W) uint8 binary radar grids -> (B, 3, H, W) float32 class probabilities (the net's other
+        input channels, if it takes any, made from them: occnet.learn.inputs.stack_inputs)."""
 
 
 class TorchBackend(Backend):
@@ -87,9 +92,10 @@ class TorchBackend(Backend):
             raise
         except Exception as e:  # a truncated file, another pickle, a state dict of another net
             raise StoreError(f"{path}: not an occ checkpoint ({type(e).__name__}: {str(e)[:120]})") from None
+        n_in = channel_count(cfg["inputs"])  # load_model checked the name against the net's depth
         if model.in_channels != int(cfg.get("in_channels", 1)) or model.n_classes != len(CLASS_NAMES):
             raise StoreError(f"{path}: net has {model.in_channels} input / {model.n_classes} output channels, "
-                             f"expected 1 / {len(CLASS_NAMES)}")
+                             f"expected {n_in} / {len(CLASS_NAMES)}")
         if not (cfg.get("store_identity") or {}).get("build") and cfg.get("build") is None:
             cfg = dict(cfg, build=_training_store_build(cfg.get("store")))
         if calibration is not None:  # an explicit calibration.json, fit for exactly these weights
@@ -104,14 +110,15 @@ class TorchBackend(Backend):
         self.net_cfg = cfg
         self.frames = int(cfg["frames"])
         self.grid = GridSpec.from_dict(cfg["grid"])
+        self.inputs = cfg["inputs"]
         self.identity = {"backend": "torch", "path": str(path.resolve()), "sha256": sha256_file(path),
-                         "frames": self.frames, "grid": self.grid.to_dict(), "model": cfg["model"],
+                         "frames": self.frames, "grid": self.grid.to_dict(), "inputs": self.inputs, "model": cfg["model"],
                          "store_identity": cfg.get("store_identity"), "calibration": calibration_identity(cfg)}
 
     def probs(self, x: np.ndarray) -> np.ndarray:
         t = self.torch
         with t.no_grad():
-            xb = t.from_numpy(np.ascontiguousarray(x, np.uint8)).to(self.device).float().unsqueeze(1)
+            xb = t.from_numpy(stack_inputs(x, self.inputs, self.grid)).to(self.device).float()
             z = self.model(xb)
             if self.temperature != 1.0:
                 z = z / self.temperature
@@ -167,9 +174,15 @@ class OnnxBackend(Backend):
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise StoreError(f"{path}: ONNX metadata occ_config is not an occ net config ({type(e).__name__}: "
                              f"{str(e)[:120]}); export it with occ export") from None
-        self.input_name = self.session.get_inputs()[0].name
+        self.inputs = net_inputs(self.net_cfg, path)  # an unknown name or another depth: one line
+        graph_in = self.session.get_inputs()[0]
+        self.input_name = graph_in.name
+        if len(graph_in.shape) != 4 or graph_in.shape[1] != channel_count(self.inputs):
+            raise StoreError(f"{path}: the graph takes input {graph_in.shape}, but its occ_config says inputs "
+                             f"{self.inputs!r} ({channel_count(self.inputs)} channels); export it again with occ export")
         self.identity = {"backend": "onnx", "path": str(path.resolve()), "sha256": sha256_file(path),
-                         "frames": self.frames, "grid": self.grid.to_dict(), "model": self.net_cfg.get("model"),
+                         "frames": self.frames, "grid": self.grid.to_dict(), "inputs": self.inputs,
+                         "model": self.net_cfg.get("model"),
                          "checkpoint_sha256": meta.get("occ_checkpoint_sha256"),
                          "quantize": meta.get("occ_quantize", "none"),
                          "store_identity": self.net_cfg.get("store_identity"),
@@ -183,7 +196,7 @@ class OnnxBackend(Backend):
                              f"{self.temperature} but occ_config's {t_cfg}); export it again with occ export")
 
     def probs(self, x: np.ndarray) -> np.ndarray:
-        xb = np.ascontiguousarray(x, np.uint8).astype(np.float32)[:, None]
+        xb = stack_inputs(x, self.inputs, self.grid).astype(np.float32)
         if len(xb) <= self.batch:
             return self.session.run(None, {self.input_name: xb})[0]
         # the session's own batch, whatever the caller's: small batches keep activations in cache

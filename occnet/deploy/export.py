@@ -1,7 +1,9 @@
 """`occ export`: a checkpoint -> ONNX (opset 17, dynamic batch axis), verified with onnxruntime.
 
-The exported graph takes the binary input grid as float32 (B, 1, H, W) and returns the class
-probabilities (B, 3, H, W) (softmax inside the graph), so a deployment needs no post-processing
+The exported graph takes the net's input channels as float32 (B, C, H, W) (C = 1, the binary input
+grid, or 2 for a net of inputs "radar+visibility": the grid and its ray-traced free corridor, which
+the caller makes with occnet.learn.inputs.stack_inputs, as OnnxBackend.probs does; occ_config's
+`inputs` says which) and returns the class probabilities (B, 3, H, W) (softmax inside the graph), so a deployment needs no post-processing
 beyond argmax. The net's configuration (K, grid, the training store's input build record, the
 calibration) rides in the model's metadata_props, which is all `occ predict --onnx` reads; a
 calibrated checkpoint's temperature T (`occ calibrate`) is inside the graph (softmax(logits / T))
@@ -29,6 +31,7 @@ from labelgen.common.atomic import temp_path, write_bytes
 from labelgen.common.errors import ConfigError, StoreError, check_int
 from labelgen.grid import GridSpec
 from occnet.deploy.backends import ONNX_FORMAT, ORT_BATCH, OnnxBackend, TorchBackend
+from occnet.learn.inputs import channel_count, net_inputs, stack_inputs
 
 OPSET = 17
 TOLERANCE = 1e-4  # max abs probability difference torch vs onnxruntime
@@ -78,11 +81,11 @@ def onnx_bytes(tb: TorchBackend) -> bytes:
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
-        torch.onnx.export(Probs(tb.model).eval(), (torch.zeros(2, 1, *tb.grid.shape),), buf, dynamo=False,
+        torch.onnx.export(Probs(tb.model).eval(), (torch.zeros(2, channel_count(tb.inputs), *tb.grid.shape),), buf, dynamo=False,
                           opset_version=OPSET, input_names=["input"], output_names=["probs"],
                           dynamic_axes={"input": {0: "batch"}, "probs": {0: "batch"}})
     m = onnx.load_from_string(buf.getvalue())
-    cfg = {k: tb.net_cfg.get(k) for k in ("frames", "grid", "model", "in_channels", "class_names", "store",
+    cfg = {k: tb.net_cfg.get(k) for k in ("frames", "grid", "model", "in_channels", "inputs", "class_names", "store",
                                           "store_identity", "build", "calibration")}
     meta = {"occ_format": ONNX_FORMAT, "occ_config": json.dumps(cfg, default=str),
             "occ_checkpoint_sha256": tb.identity["sha256"], "occ_temperature": repr(float(tb.temperature))}
@@ -99,7 +102,8 @@ CALIBRATION_METHODS = ("minmax", "entropy", "percentile")
 def quantize_int8(blob: bytes, calibration: np.ndarray, batch_size: int = 8, quant_format: str = "qdq",
                   per_channel: bool = True, calibration_method: str = "minmax") -> bytes:
     """A float32 occ ONNX model -> its static int8 model, activation ranges from `calibration`
-    (B, H, W) uint8 input grids; the occ metadata is kept, occ_quantize = int8 added.
+    (B, H, W) uint8 input grids (the net's other channels made from them, as its occ_config's inputs
+    say); the occ metadata is kept, occ_quantize = int8 added.
     quant_format: qdq (QuantizeLinear/DequantizeLinear pairs around float ops, fused by onnxruntime) |
     qoperator (QLinearConv etc.); per_channel: one weight scale per output channel (else per tensor);
     calibration_method: minmax | entropy | percentile (99.999 %, onnxruntime's default) activation ranges."""
@@ -118,9 +122,12 @@ def quantize_int8(blob: bytes, calibration: np.ndarray, batch_size: int = 8, qua
     method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
               "percentile": CalibrationMethod.Percentile}[calibration_method]
 
+    occ_cfg = json.loads({p.key: p.value for p in onnx.load_from_string(blob).metadata_props}["occ_config"])
+    net_in = stack_inputs(calibration, net_inputs(occ_cfg, "the model to quantize"), GridSpec.from_dict(occ_cfg["grid"]))
+
     class Reader(CalibrationDataReader):
         def __init__(self):
-            x = calibration.astype(np.float32)[:, None]
+            x = net_in.astype(np.float32)
             self.it = iter({"input": x[s:s + batch_size]} for s in range(0, len(x), batch_size))
 
         def get_next(self):

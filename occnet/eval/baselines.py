@@ -39,7 +39,7 @@ import numba as nb
 import numpy as np
 
 from labelgen.grid import FREE, N_CLASSES, OCCUPIED, UNOBSERVED, GridSpec
-from labelgen.raytrace import raytrace, raytrace_batch, segment_cells
+from labelgen.raytrace import raytrace_inputs, segment_cells
 ISM_RULE = ("per sweep (oldest first) a cell gets l_occ * G if G > 0, else l_free if a line of sight of the "
             "sweep crosses it, else 0; G = max over the sweep's returns of the occupied weight (Delta: 1 in the "
             "return's cell; Gaussian: exp(-dr^2/2sr^2 - dphi^2/2st^2) truncated at 3 sigma, 1 in the return's "
@@ -372,8 +372,6 @@ def grid_search_l(occ: np.ndarray, free: np.ndarray, labels: np.ndarray,
 def raytrace_baseline(inputs: np.ndarray, grid: GridSpec) -> np.ndarray:
     """Binary input grids (n, rows, cols) -> class codes (n, rows, cols) uint8 by labelgen's raytrace
     from the radar origin (GridSpec.origin_cell): free before the first occupied input cell along a
-    ray, that run occupied, unobserved after. Batched in parallel over frames (same kernel as raytrace)."""
-    inputs = np.ascontiguousarray(inputs, np.uint8)
-    if inputs.ndim == 2:
-        return raytrace(inputs, grid.origin_cell())
-    return raytrace_batch(inputs, grid.origin_cell())
+    ray, that run occupied, unobserved after. Batched in parallel over frames (same kernel as raytrace).
+    It is labelgen.raytrace.raytrace_inputs, whose FREE cells are also the net's visibility channel."""
+    return raytrace_inputs(inputs, grid)

@@ -268,6 +268,7 @@ def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "a
 
     Writes out/net_k{K}.json (with the checkpoint path and sha256) and returns its content.
     """
+    from occnet.learn.inputs import stack_inputs
     from occnet.learn.model import predict
     model, cfg, dev = _load_net(checkpoint, device)
     k = int(cfg["frames"])
@@ -283,7 +284,7 @@ def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "a
     res = _header("net", "net", k, store_identity(store, g), len(test_idx))
     inputs = read_frames(g, f"inputs/k{k}", test_idx)
     t = time.perf_counter()
-    pred = predict(model, inputs, batch_size)
+    pred = predict(model, stack_inputs(inputs, cfg["inputs"], grid), batch_size)  # the net's channels, timed with it
     predict_s = time.perf_counter() - t
     if pred.shape != inputs.shape:
         raise DataError(f"{checkpoint}: predicts {pred.shape[1:]} grids, store {store} has {inputs.shape[1:]}")
@@ -291,7 +292,7 @@ def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "a
     channel = read_frames(g, "frames/channel", test_idx)
     res["checkpoint"] = {"path": str(Path(checkpoint).resolve()), "sha256": sha256_file(checkpoint),
                          "device": str(dev), "config": {k_: cfg.get(k_) for k_ in
-                                                        ("frames", "model", "loss", "epochs", "lr", "seed", "grid", "store")}}
+                                                        ("frames", "inputs", "model", "loss", "epochs", "lr", "seed", "grid", "store")}}
     res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
     res.update(iou=res["metrics"]["iou"], miou=res["metrics"]["miou"])  # top-level copies for quick reading
     res["panels"] = panel_record(g, attrs, test_idx, pred)

@@ -89,16 +89,21 @@ def softmax_t(logits: np.ndarray, temperature: float) -> np.ndarray:
     return np.exp(_log_softmax(np.asarray(logits, np.float64) / temperature))
 
 
-def cell_logits(model, g, idx: np.ndarray, frames: int, max_cells: int, seed: int = 0, batch: int = 16):
+def cell_logits(model, g, idx: np.ndarray, frames: int, max_cells: int, seed: int = 0, batch: int = 16,
+                inputs: str = "radar"):
     """(logits (N, 3) float32, labels (N,) int64) of up to max_cells labelled cells of frames idx:
-    every labelled cell of each frame, then a seeded uniform subsample if there are more."""
+    every labelled cell of each frame, then a seeded uniform subsample if there are more. inputs: the
+    net's input channels (occnet.learn.inputs), made from inputs/k{frames}."""
     import torch
+    from labelgen.grid import GridSpec
     from occnet.learn.data import read_frames
+    from occnet.learn.inputs import stack_inputs
+    grid = GridSpec.from_dict(g.attrs["grid"])
     zs, ys = [], []
     with torch.no_grad():
         for s in range(0, len(idx), batch):
             sl = idx[s:s + batch]
-            x = torch.from_numpy(read_frames(g, f"inputs/k{frames}", sl)).float().unsqueeze(1)
+            x = torch.from_numpy(stack_inputs(read_frames(g, f"inputs/k{frames}", sl), inputs, grid)).float()
             y = read_frames(g, "labels", sl)
             z = model(x).numpy()  # (B, 3, H, W)
             keep = y != IGNORE
@@ -141,9 +146,10 @@ def _open_for(store, cfg, path):
     return g
 
 
-def ece_before_after(model, g, frames: int, temperature: float, split: str, max_frames: int, max_cells: int) -> dict:
+def ece_before_after(model, g, frames: int, temperature: float, split: str, max_frames: int, max_cells: int,
+                     inputs: str = "radar") -> dict:
     idx = _frames_of(g, split, max_frames)
-    z, y = cell_logits(model, g, idx, frames, max_cells)
+    z, y = cell_logits(model, g, idx, frames, max_cells, inputs=inputs)
     return {"split": split, "frames": int(len(idx)), "before": ece(softmax_t(z, 1.0), y),
             "after": ece(softmax_t(z, temperature), y)}
 
@@ -155,6 +161,7 @@ def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_
     import torch
     from labelgen.common.atomic import write_json, write_text
     from occnet.learn.checkpoint import load_checkpoint, save_checkpoint, state_digest
+    from occnet.learn.inputs import net_inputs
     from occnet.learn.model import UNet
     if threads:
         torch.set_num_threads(int(threads))
@@ -166,6 +173,7 @@ def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_
     if store is None or not store.exists():
         raise ConfigError(f"store {store}: the training store to fit the temperature on does not exist (pass --store)",
                           param="store", value=str(store))
+    inputs = net_inputs(cfg, path)
     g = _open_for(store, cfg, path)
     model = UNet(**cfg["model"]).eval()
     model.load_state_dict(ck["model"])
@@ -174,7 +182,7 @@ def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_
     if val.size == 0:
         raise ConfigError(f"store {store}: no val frames; the temperature is fit on the val split only",
                           param="store", value=str(store))
-    z, y = cell_logits(model, g, val, k, max_cells)
+    z, y = cell_logits(model, g, val, k, max_cells, inputs=inputs)
     t = fit_temperature(z, y)
     digest = ck.get("digest") or state_digest(ck["model"])
     rec = {"temperature": t, "fit_split": "val", "store": str(store), "val_frames": int(len(val)),
@@ -186,7 +194,7 @@ def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_
                               "after": ece(softmax_t(z, t), y)}}}
     from occnet.learn.data import split_indices
     if split_indices(g, "test").size:
-        report["ece"]["test"] = ece_before_after(model, g, k, t, "test", max_frames, max_cells)
+        report["ece"]["test"] = ece_before_after(model, g, k, t, "test", max_frames, max_cells, inputs)
     save_checkpoint({**ck, "calibration": rec}, path)
     cj = path.parent / "config.json"
     if cj.exists():
@@ -207,6 +215,7 @@ def evaluate_calibration(checkpoint, store, out, split: str = "test", max_frames
     `overwrite`."""
     from labelgen.common.atomic import refuse_existing, write_json
     from occnet.learn.checkpoint import check_calibration, load_checkpoint, state_digest
+    from occnet.learn.inputs import net_inputs
     from occnet.learn.model import UNet
     _check_frames_args(split, max_frames)
     path = Path(checkpoint)
@@ -216,10 +225,11 @@ def evaluate_calibration(checkpoint, store, out, split: str = "test", max_frames
     if "calibration" not in ck:
         raise StoreError(f"{path}: checkpoint carries no calibration; run `occ calibrate --checkpoint {path}` first")
     t = check_calibration(ck["calibration"], ck.get("digest") or state_digest(ck["model"]), path)
+    inputs = net_inputs(cfg, path)
     g = _open_for(store, cfg, path)
     model = UNet(**cfg["model"]).eval()
     model.load_state_dict(ck["model"])
-    r = ece_before_after(model, g, int(cfg["frames"]), t, split, max_frames, max_cells)
+    r = ece_before_after(model, g, int(cfg["frames"]), t, split, max_frames, max_cells, inputs)
     if r["frames"] == 0:
         raise ConfigError(f"store {store}: no {split} frames", param="split", value=split)
     name = label or f"{Path(store).name} {split}"

@@ -4,7 +4,8 @@ The same record goes into every checkpoint (`config`), and `--resume` reloads it
 Keys and their order are those of config.json; `init`, `distill`, `ddp`, `class_weights` and
 `class_weights_method` appear only when set (a run from random weights, without a teacher, a
 single-process run, a loss without class weights), as in files written before. `augment` holds hflip_p and, only when
-on, the transfer augmentations' values (occnet.learn.augment.AUG_KEYS).
+on, the transfer augmentations' values (occnet.learn.augment.AUG_KEYS). `inputs` names the net's input
+channels (occnet.learn.inputs); a record without it is of a radar-only net.
 """
 from __future__ import annotations
 
@@ -42,6 +43,7 @@ class TrainConfig:
     grid: dict
     model: dict
     in_channels: int = 1
+    inputs: str = "radar"           # occnet.learn.inputs: what the net takes ("radar" | "radar+visibility")
     class_names: list = field(default_factory=lambda: list(CLASS_NAMES))
     preset: str | None = None
     init: dict | None = None
@@ -65,7 +67,7 @@ class TrainConfig:
     threads: int | None = None          # torch intra-op threads (None: torch's default, every core)
     channels_last: bool | None = None   # True: NHWC model (faster CPU convolutions, same net up to float rounding)
 
-    _ORDER = ("store", "store_identity", "frames", "in_channels", "grid", "class_names", "model", "preset",
+    _ORDER = ("store", "store_identity", "frames", "in_channels", "inputs", "grid", "class_names", "model", "preset",
               "init", "distill", "epochs", "batch_size", "lr", "momentum", "scheduler", "loss", "augment", "seed", "loader_workers",
               "cache", "device", "amp", "torch", "ddp", "class_weights", "class_weights_method", "threads",
               "channels_last")

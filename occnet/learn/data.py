@@ -19,6 +19,7 @@ import base64
 import zlib
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 import zarr
@@ -33,6 +34,7 @@ from labelgen.store import store_identity as labelgen_store_identity
 from occnet.learn.augment import AUG_KEYS, RNG_TAGS
 from occnet.learn.augment import apply as apply_augmentations
 from occnet.learn.config import HFLIP_P
+from occnet.learn.inputs import DEFAULT_INPUTS, check_inputs, stack_inputs
 
 
 def open_store(store, frames: int):
@@ -105,7 +107,9 @@ def _chunk_groups(idx: np.ndarray, chunk: int):
 
 
 class FrameStream(IterableDataset):
-    """Yields (input uint8 (H, W), label uint8 (H, W)) tensors of one split of the store.
+    """Yields (input uint8 (H, W), label uint8 (H, W)) tensors of one split of the store; with inputs
+    other than "radar" (occnet.learn.inputs) the input is the net's (C, H, W), its extra channels made
+    from the frame's radar grid after the flip and the augmentations.
 
     train=True: chunks in seeded random order, frames shuffled within a pool of `buffer_chunks`
     chunks, horizontal flip (columns, y -> -y) with p=0.5. train=False: store order, no flip.
@@ -120,7 +124,7 @@ class FrameStream(IterableDataset):
 
     def __init__(self, store, frames: int, split: str, train: bool, seed: int = 0,
                  buffer_chunks: int = 4, cache: bool = False, rank: int = 0, world_size: int = 1,
-                 augment: dict | None = None):
+                 augment: dict | None = None, inputs: str = DEFAULT_INPUTS):
         if not 0 <= rank < world_size:
             raise ValueError(f"FrameStream: rank {rank} outside world_size {world_size}")
         self.rank, self.world_size = rank, world_size
@@ -128,6 +132,7 @@ class FrameStream(IterableDataset):
         self.aug = {k: float(v) for k, v in (augment or {}).items() if k in AUG_KEYS and v}
         self.hflip_p = float((augment or {}).get("hflip_p", HFLIP_P))
         self.store, self.key = str(store), f"inputs/k{frames}"
+        self.inputs = check_inputs(inputs)
         self.idx = split_indices(g, split)
         self.chunk = g[self.key].chunks[0]
         if g["labels"].chunks[0] != self.chunk:
@@ -193,6 +198,8 @@ class FrameStream(IterableDataset):
                 x[flip], y[flip] = x[flip, :, ::-1], y[flip, :, ::-1]  # columns = y; mirror y -> -y
                 if self.aug:
                     x, y = apply_augmentations(x, y, self.aug, self.grid, aug_rngs)
+            if self.inputs != DEFAULT_INPUTS:
+                x = stack_inputs(x, self.inputs, self.grid)
             pos = np.arange(j, j + len(x))
             j += len(x)
             for i in np.flatnonzero((pos % W == r) & (pos < keep)) if W > 1 else range(len(x)):
@@ -200,8 +207,9 @@ class FrameStream(IterableDataset):
 
 
 def worker_init(_):
-    """DataLoader workers decode chunks; one torch thread each so they do not fight the model."""
+    """DataLoader workers decode chunks; one torch (and ray-tracing numba) thread each so they do not fight the model."""
     torch.set_num_threads(1)
+    numba.set_num_threads(1)
 
 
 def make_loader(ds: FrameStream, batch_size: int, workers: int = 0, pin: bool = False):

@@ -36,7 +36,7 @@ class Teacher:
 
     @torch.no_grad()
     def logits(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, 1, H, W) float input -> (B, C, H, W) float32 teacher logits (eval mode: BatchNorm's running statistics)."""
+        """(B, C, H, W) float input -> (B, C, H, W) float32 teacher logits (eval mode: BatchNorm's running statistics)."""
         return self.net.eval()(x).float()
 
     def loss(self, z: torch.Tensor, zt: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -71,6 +71,9 @@ def load_teacher(path, cfg, temperature: float, weight: float) -> tuple[Teacher,
     if c.get("frames") != cfg.frames:
         raise DataError(f"{path}: teacher K={c.get('frames')} differs from this run's K={cfg.frames}; "
                         f"--teacher needs a net trained on the same inputs")
+    if c.get("inputs", "radar") != cfg.inputs:  # the teacher sees the student's input batch
+        raise DataError(f"{path}: teacher inputs {c.get('inputs', 'radar')!r} differ from this run's {cfg.inputs!r}; "
+                        f"--teacher needs a net of the same --inputs")
     for key, want in (("in_channels", cfg.model["in_channels"]), ("n_classes", cfg.model.get("n_classes"))):
         if c["model"].get(key) != want:
             raise DataError(f"{path}: teacher {key} {c['model'].get(key)} differs from this run's {want}")

@@ -136,8 +136,8 @@ def hparams(in_channels: int = 1, n_classes: int = N_CLASSES, width: int = PRESE
 def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
     """A checkpoint written by occnet.learn.train (best.pt or last.pt) -> (model in eval mode on device, config).
 
-    config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels',
-    the rest of the training configuration and, once `occ calibrate` ran, 'calibration' (its temperature).
+    config holds 'model' (UNet kwargs), 'grid' (GridSpec dict), 'frames' (K), 'in_channels', 'inputs'
+    (occnet.learn.inputs; "radar" for a checkpoint written before the key; StoreError when unknown), the rest of the training configuration and, once `occ calibrate` ran, 'calibration' (its temperature).
     """
     from labelgen.common.errors import StoreError
     from occnet.learn.checkpoint import check_calibration, load_checkpoint
@@ -150,6 +150,8 @@ def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
         check_calibration(ck["calibration"], ck.get("digest"), checkpoint_path)
         cfg = {**cfg, "calibration": ck["calibration"]}
     model = UNet(**model_kwargs(cfg["model"], path))
+    from occnet.learn.inputs import net_inputs
+    cfg = {**cfg, "inputs": net_inputs(cfg, path)}  # a name this code makes, of the net's depth ("radar" if unsaid)
     try:
         model.load_state_dict(ck["model"])
     except (RuntimeError, TypeError, ValueError) as e:
@@ -185,13 +187,15 @@ def model_kwargs(rec, path) -> dict:
 
 @torch.no_grad()
 def predict(model: nn.Module, inputs: np.ndarray, batch_size: int = 64) -> np.ndarray:
-    """(B, H, W) uint8 binary radar grids -> (B, H, W) uint8 class codes (0 free, 1 occupied, 2 unobserved)."""
+    """(B, H, W) uint8 binary radar grids, or (B, C, H, W) net inputs (occnet.learn.inputs.stack_inputs) ->
+    (B, H, W) uint8 class codes (0 free, 1 occupied, 2 unobserved)."""
     model.eval()
     device = next(model.parameters()).device
     inputs = np.asarray(inputs)
-    out = np.empty(inputs.shape, np.uint8)
+    out = np.empty((inputs.shape[0],) + inputs.shape[-2:], np.uint8)
     for s in range(0, len(inputs), batch_size):
-        x = torch.from_numpy(np.ascontiguousarray(inputs[s:s + batch_size])).to(device).float().unsqueeze(1)
+        x = torch.from_numpy(np.ascontiguousarray(inputs[s:s + batch_size])).to(device).float()
+        x = x.unsqueeze(1) if x.dim() == 3 else x
         out[s:s + batch_size] = model(x).argmax(1).to(torch.uint8).cpu().numpy()
     return out
 

@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numba
 import numpy as np
 import torch
 from rich.console import Console
@@ -53,8 +54,15 @@ class NonFiniteLoss(OccError):
 RUN_FILES = ("config.json", "metrics.jsonl", "last.pt", "best.pt", "calibration.json", "reliability.png")
 
 
+def net_batch(x: torch.Tensor, device) -> torch.Tensor:
+    """A FrameStream batch (B, H, W) radar grids or (B, C, H, W) net inputs, uint8 -> (B, C, H, W) float on device."""
+    x = x.to(device, non_blocking=True).float()
+    return x.unsqueeze(1) if x.dim() == 3 else x
+
+
 def train_step(model, batch, loss, optimizer, scaler, dist_: distributed.Dist | None = None, teacher=None) -> float:
-    """One SGD step on batch (x uint8 (B, H, W) radar grids, y (B, H, W) class codes) -> the loss value.
+    """One SGD step on batch (x uint8 (B, H, W) radar grids or (B, C, H, W) net inputs, y (B, H, W) class
+    codes) -> the loss value.
 
     On the model's device; with an enabled scaler (CUDA) the forward runs under autocast and the
     loss is scaled, with a disabled one (CPU) it is a plain step. The loss sees float32 logits.
@@ -63,7 +71,7 @@ def train_step(model, batch, loss, optimizer, scaler, dist_: distributed.Dist | 
     input is added to the loss.
     """
     dev = next(model.parameters()).device
-    x = batch[0].to(dev, non_blocking=True).float().unsqueeze(1)
+    x = net_batch(batch[0], dev)
     y = batch[1].to(dev, non_blocking=True).long()
     with torch.autocast(dev.type, enabled=scaler.is_enabled()):
         z = model(x)
@@ -89,7 +97,7 @@ def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
     cm = np.zeros((N_CLASSES, N_CLASSES), np.int64)
     for x, y in loader:
         with torch.autocast(device.type, enabled=amp):
-            z = model(x.to(device).float().unsqueeze(1))
+            z = model(net_batch(x, device))
         cm += metrics.confusion(z.argmax(1).cpu().numpy(), y.numpy())
     return cm
 
@@ -111,8 +119,8 @@ def _set_rng_state(st: dict):
 
 def _check_same(ck_cfg: dict, cfg: dict, path: Path):
     """Refuse to resume a checkpoint whose grid, K or model differ from this run's."""
-    for key in ("grid", "frames", "in_channels", "model"):
-        if ck_cfg.get(key) != cfg[key]:
+    for key in ("grid", "frames", "in_channels", "model", "inputs"):
+        if ck_cfg.get(key, "radar" if key == "inputs" else None) != cfg[key]:  # no inputs: a radar-only run
             raise DataError(f"{path}: checkpoint {key} {ck_cfg.get(key)} differs from this run's {cfg[key]}; "
                             f"use another --out or --overwrite")
     # the stream and the objective of the epochs before: another value would continue another run
@@ -169,9 +177,11 @@ def train(config: TrainConfig, out: Path = Path("runs/k20"), resume: bool = Fals
 
 def _train_locked(cfg: TrainConfig, out: Path, resume: bool, overwrite: bool, console: Console, ddp: bool) -> dict:
     """train() under its run folder's lock."""
-    threads_before = torch.get_num_threads()
+    threads_before, numba_before = torch.get_num_threads(), numba.get_num_threads()
     if cfg.threads is not None:
         torch.set_num_threads(cfg.threads)  # back to threads_before on return: the caller's process keeps its own
+        # the visibility channel's ray tracer (numba, parallel over frames) keeps to the same budget
+        numba.set_num_threads(min(cfg.threads, numba.config.NUMBA_NUM_THREADS))
     dev = torch.device(cfg.device)
     dist_, dev = distributed.init(dev) if ddp else (distributed.Dist(), dev)
     try:
@@ -193,6 +203,7 @@ def _train_locked(cfg: TrainConfig, out: Path, resume: bool, overwrite: bool, co
     finally:
         distributed.close(dist_)
         torch.set_num_threads(threads_before)
+        numba.set_num_threads(numba_before)
 
 
 @dataclass
@@ -313,13 +324,14 @@ def _train(cfg: TrainConfig, g, out: Path, resume: bool, overwrite: bool, consol
         r.model = torch.nn.parallel.DistributedDataParallel(r.net, device_ids=[dev.index] if dev.type == "cuda" else None)
     share = dict(rank=dist_.rank, world_size=dist_.world_size)
     train_ds = FrameStream(cfg.store, cfg.frames, "train", train=True, seed=cfg.seed, cache=cfg.cache,
-                           augment=cfg.augment, **share)
-    val_ds = FrameStream(cfg.store, cfg.frames, "val", train=False, seed=cfg.seed, cache=cfg.cache, **share)
+                           augment=cfg.augment, inputs=cfg.inputs, **share)
+    val_ds = FrameStream(cfg.store, cfg.frames, "val", train=False, seed=cfg.seed, cache=cfg.cache,
+                         inputs=cfg.inputs, **share)
     per_rank, pin = cfg.batch_size // dist_.world_size, dev.type == "cuda"
     loaders = (train_ds, make_loader(train_ds, per_rank, cfg.loader_workers, pin), make_loader(val_ds, per_rank, cfg.loader_workers, pin))
     n_split = cfg.store_identity["split_frames"]
     console.print(f"training {out}: K={cfg.frames}, {n_split['train']} train / {n_split['val']} val frames, "
-                  f"model {cfg.model}, loss {cfg.loss}, device {dev}{' (amp)' if cfg.amp else ''}"
+                  f"inputs {cfg.inputs}, model {cfg.model}, loss {cfg.loss}, device {dev}{' (amp)' if cfg.amp else ''}"
                   + (f", augment {r.cfg.augment}" if len(r.cfg.augment) > 1 else "")
                   + (f", initialised from {r.cfg.init['checkpoint']}" if r.cfg.init else "")
                   + (f", distilled from {r.cfg.distill['teacher']} (T {r.cfg.distill['temperature']:g}, weight "

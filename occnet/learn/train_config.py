@@ -20,6 +20,7 @@ from occnet.learn.augment import augment_config
 from occnet.learn.checkpoint import load_checkpoint
 from occnet.learn.config import DEFAULT_BATCH, DEFAULT_LR, HFLIP_P, TrainConfig
 from occnet.learn.data import open_store, store_identity
+from occnet.learn.inputs import DEFAULT_INPUTS, channel_count
 from occnet.learn.model import PRESETS, UNet, hparams
 from occnet.learn.objective import LOSSES, SCHEDULES, _choice, resolve_device, scheduler_config
 
@@ -30,7 +31,8 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
                  cache: bool = False, device: str = "auto", threads: int | None = None, channels_last: bool = False,
                  init: Path | None = None, aug_dropout: float = 0.0, aug_clutter: float = 0.0,
                  aug_rotate: float = 0.0, aug_shift: float = 0.0, teacher: Path | None = None,
-                 distill_temperature: float = 1.0, distill_weight: float = 1.0) -> TrainConfig:
+                 distill_temperature: float = 1.0, distill_weight: float = 1.0,
+                 inputs: str = DEFAULT_INPUTS) -> TrainConfig:
     """The TrainConfig of training on store's `inputs/k{frames}` (train split; val split every epoch).
 
     width/depth/coords override the preset ('small' when none is given: width 8, depth 4; see
@@ -46,7 +48,8 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
     channels_last: the net in NHWC memory format (both change only the speed and the float rounding).
     teacher: a calibrated checkpoint of this grid and K whose probabilities are soft targets beside
     the labels (occnet.learn.distill: distill_weight x T^2 x KL at temperature T = distill_temperature);
-    `distill` records it.
+    `distill` records it. inputs: the net's input channels (occnet.learn.inputs: "radar", the binary
+    grid alone; "radar+visibility", with its ray-traced free corridor), in the config and so the checkpoint.
     ConfigError / DataError naming the first option the store or the code does not accept.
     """
     for name, v, lo in (("threads", threads, 1), ("epochs", epochs, 1), ("batch_size", batch_size, 1),
@@ -58,6 +61,7 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
     dev = resolve_device(device)
     store = Path(store)
     aug = {"hflip_p": HFLIP_P, **augment_config(aug_dropout, aug_clutter, aug_rotate, aug_shift)}
+    n_in = channel_count(inputs)
     _choice("loss", loss, LOSSES)
     _choice("schedule", schedule, SCHEDULES)
     if preset is not None:
@@ -72,7 +76,8 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
     hp = dict(PRESETS[preset or "small"])
     hp.update({k: v for k, v in (("width", width), ("depth", depth), ("coords", coords)) if v is not None})
     cfg = TrainConfig(store=str(store.resolve()), store_identity=ident, frames=int(frames), grid=grid.to_dict(),
-                      model=hparams(in_channels=1, **hp), preset=preset, epochs=int(epochs),
+                      model=hparams(in_channels=n_in, **hp), in_channels=n_in,
+                      inputs=inputs, preset=preset, epochs=int(epochs),
                       batch_size=int(batch_size), lr=float(lr), scheduler=scheduler_config(schedule, epochs, lr),
                       loss=loss, augment=aug, seed=int(seed), loader_workers=int(loader_workers), cache=bool(cache),
                       device=str(dev), amp=dev.type == "cuda", torch=str(torch.__version__), threads=threads,
@@ -105,6 +110,9 @@ def init_record(path, cfg: TrainConfig) -> tuple[dict, dict]:
     if in_ch != cfg.in_channels or c["model"].get("in_channels", 1) != cfg.model["in_channels"]:
         raise DataError(f"{path}: checkpoint in_channels {in_ch} differs from this run's {cfg.in_channels}; "
                         f"--init needs a net of this input depth")
+    if c.get("inputs", DEFAULT_INPUTS) != cfg.inputs:  # same depth, other channels: weights of another meaning
+        raise DataError(f"{path}: checkpoint inputs {c.get('inputs', DEFAULT_INPUTS)!r} differ from this run's "
+                        f"{cfg.inputs!r}; --init needs a net of these --inputs")
     if c["model"] != cfg.model:
         raise DataError(f"{path}: checkpoint model {c['model']} differs from this run's {cfg.model}; set --width, "
                         f"--depth, --preset and --coords to the checkpoint's")
