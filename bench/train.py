@@ -1,10 +1,12 @@
 """CPU training throughput of the default occupancy net vs the data loader alone, on one store.
 
     python -m bench.train [--store data/store.zarr] [--frames 20] [--batch-size 16] [--steps 20]
+                          [--inputs radar|radar+visibility]
 
 Without --store a fake store (labelgen/fake_store.py, 640 frames in 64-frame chunks) is written to
 a temporary folder. The loader must outrun training by >= 5x so it never bounds an epoch; the
-last line printed is `loader samples/s / train samples/s: X.XX`.
+last line printed is `loader samples/s / train samples/s: X.XX`. --inputs radar+visibility: the loader
+makes the ray-traced free corridor of every frame too (occnet.learn.inputs), and the net takes 2 channels.
 """
 from __future__ import annotations
 
@@ -17,15 +19,16 @@ import torch
 
 from occnet.learn.config import DEFAULT_LR
 from occnet.learn.data import FrameStream, make_loader
+from occnet.learn.inputs import INPUTS, channel_count
 from labelgen.fake_store import make_fake_store
 from occnet.learn.model import PRESETS, UNet
 from occnet.learn.objective import make_loss, make_optimizer, make_scaler
 from occnet.learn.train import train_step
 
 
-def loader_rate(store, frames, batch_size, workers, min_seconds=2.0) -> float:
+def loader_rate(store, frames, batch_size, workers, min_seconds=2.0, inputs="radar") -> float:
     """Samples/s of full shuffled, flipped train epochs (uint8 batches as training receives them)."""
-    ds = FrameStream(store, frames, "train", train=True, seed=0)
+    ds = FrameStream(store, frames, "train", train=True, seed=0, inputs=inputs)
     n, t0, epoch = 0, time.perf_counter(), 0
     while time.perf_counter() - t0 < min_seconds:
         ds.set_epoch(epoch)
@@ -35,14 +38,14 @@ def loader_rate(store, frames, batch_size, workers, min_seconds=2.0) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def train_rate(store, frames, batch_size, steps, width, depth, workers) -> float:
+def train_rate(store, frames, batch_size, steps, width, depth, workers, inputs="radar") -> float:
     """Samples/s of occnet.learn.train.train_step (forward, Lovász loss, backward, SGD step) fed by the same loader."""
     torch.manual_seed(0)
-    model = UNet(width=width, depth=depth).train()
+    model = UNet(channel_count(inputs), width=width, depth=depth).train()
     opt = make_optimizer(model, DEFAULT_LR)
     scaler = make_scaler(torch.device("cpu"))
     loss_fn = make_loss("lovasz", None, "cpu")
-    ds = FrameStream(store, frames, "train", train=True, seed=0)
+    ds = FrameStream(store, frames, "train", train=True, seed=0, inputs=inputs)
     done, n, t0, epoch, warm = 0, 0, None, 0, 2
     while done < steps + warm:
         ds.set_epoch(epoch)
@@ -66,16 +69,17 @@ def main():
     ap.add_argument("--width", type=int, default=PRESETS["small"]["width"])
     ap.add_argument("--depth", type=int, default=PRESETS["small"]["depth"])
     ap.add_argument("--loader-workers", dest="workers", type=int, default=0, help="DataLoader worker processes")
+    ap.add_argument("--inputs", default="radar", choices=list(INPUTS), help="the net's input channels")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         store = a.store
         if store is None:
             store = make_fake_store(Path(tmp) / "store.zarr", n_frames=640, frames=(1, a.frames))
         print(f"store {store}  K={a.frames}  batch {a.batch_size}  model width {a.width} depth {a.depth}  "
-              f"torch threads {torch.get_num_threads()}  loader workers {a.workers}")
-        tr = train_rate(store, a.frames, a.batch_size, a.steps, a.width, a.depth, a.workers)
+              f"torch threads {torch.get_num_threads()}  loader workers {a.workers}  inputs {a.inputs}")
+        tr = train_rate(store, a.frames, a.batch_size, a.steps, a.width, a.depth, a.workers, a.inputs)
         print(f"train samples/s: {tr:.1f}")
-        ld = loader_rate(store, a.frames, a.batch_size, a.workers)
+        ld = loader_rate(store, a.frames, a.batch_size, a.workers, inputs=a.inputs)
         print(f"loader samples/s: {ld:.1f}")
         print(f"loader samples/s / train samples/s: {ld / tr:.2f}")
 

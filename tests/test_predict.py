@@ -86,6 +86,24 @@ def test_predict_keyframes_with_two_workers_equals_a_keyframe_build(world, tmp_p
     assert np.array_equal(p["inputs"][:], s[f"inputs/k{K}"][:])
 
 
+def test_a_radar_visibility_net_predicts_from_two_channels_made_from_the_window(world, tmp_path):
+    import torch
+    from occnet.deploy.pred_store import quantize
+    from occnet.learn.inputs import stack_inputs
+    from occnet.learn.model import load_model
+    ck = save_checkpoint(tmp_path / "vis.pt", world["store"], inputs="radar+visibility")
+    out = tmp_path / "pred.zarr"
+    predict(world["root"], VERSION, out, checkpoint=ck)
+    p = open_pred(out)
+    assert p.attrs["net"]["inputs"] == "radar+visibility"
+    x = p["inputs"][:]  # the streaming window's radar grid, byte-equal to the build's (test above)
+    model, _ = load_model(ck)
+    assert model.in_channels == 2
+    with torch.no_grad():  # the second channel is the corridor of that grid, made as training makes it
+        q = torch.softmax(model(torch.from_numpy(stack_inputs(x, "radar+visibility", GridSpec.from_dict(p.attrs["grid"]))).float()), 1)
+    assert np.abs(p["probs"][:].astype(int) - quantize(q.numpy()).astype(int)).max() <= 1
+
+
 def test_predict_reads_no_lidar(world, tmp_path):
     root = tmp_path / "root"
     shutil.copytree(world["root"], root)

@@ -122,8 +122,10 @@ def quantize_int8(blob: bytes, calibration: np.ndarray, batch_size: int = 8, qua
     method = {"minmax": CalibrationMethod.MinMax, "entropy": CalibrationMethod.Entropy,
               "percentile": CalibrationMethod.Percentile}[calibration_method]
 
-    occ_cfg = json.loads({p.key: p.value for p in onnx.load_from_string(blob).metadata_props}["occ_config"])
-    net_in = stack_inputs(calibration, net_inputs(occ_cfg, "the model to quantize"), GridSpec.from_dict(occ_cfg["grid"]))
+    # a graph without occ metadata takes the radar grid alone, as every model before `inputs`
+    occ_cfg = json.loads({p.key: p.value for p in onnx.load_from_string(blob).metadata_props}.get("occ_config", "{}"))
+    inputs = net_inputs(occ_cfg, "the model to quantize")
+    net_in = stack_inputs(calibration, inputs, GridSpec.from_dict(occ_cfg["grid"]) if inputs != "radar" else None)
 
     class Reader(CalibrationDataReader):
         def __init__(self):

@@ -54,8 +54,9 @@ def net_inputs(cfg: dict, where) -> str:
     return inputs
 
 
-def stack_inputs(x: np.ndarray, inputs: str, grid: GridSpec) -> np.ndarray:
-    """(B, H, W) binary radar grids -> (B, C, H, W) uint8 net input of `inputs` (see the module doc)."""
+def stack_inputs(x: np.ndarray, inputs: str, grid: GridSpec | None) -> np.ndarray:
+    """(B, H, W) binary radar grids -> (B, C, H, W) uint8 net input of `inputs` (see the module doc); grid
+    (the grids' GridSpec: where the radar sits) is read only for channels beyond the radar grid."""
     x = np.ascontiguousarray(x, np.uint8)
     names = INPUTS[check_inputs(inputs)]
     if names == ("radar",):
