@@ -8,9 +8,10 @@ radar grid, the same way in train, eval, calibrate, export and predict.
     from the radar crosses before its first cluster cell, 0 elsewhere (labelgen.raytrace.free_corridor:
     the FREE cells of the ray-trace baseline's own call, raytrace_inputs).
 The corridor is a function of the radar grid alone, so it is computed on the fly from `inputs/k{K}` (or
-from the streaming window's grid in occ predict), never stored: about 2-3 ms a frame on one core
-against tens of ms for a training step's frame, any store has it, and an augmented training frame
-(flip, dropout, clutter, rotation, shift) gets the corridor of its augmented clusters.
+from the streaming window's grid in occ predict), never stored: it is cheap beside a training step
+(`python -m bench.train --inputs radar+visibility` prints the loader's rate against training's), any
+store has it, and an augmented training frame (flip, dropout, clutter, rotation, shift) gets the
+corridor of its augmented clusters.
 Arrays: (B, H, W) uint8 grids in, (B, C, H, W) uint8 out, channel 0 the radar grid. No torch here:
 `occ predict --onnx` runs without it.
 """
