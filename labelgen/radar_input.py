@@ -5,13 +5,17 @@ Warp of a point seen by sweep s into target sweep t (all 4x4, metres):
 sensor_s -> ego_s -> global -> ego_t -> sensor_t, i.e. inv(sensor_to_global_t) @ sensor_to_global_s.
 Velocities are rotated by the rotation part only (the devkit's multisweep helper does not).
 
-Two implementations of one window, byte-equal (tests/test_radar_input.py):
+Two implementations of one window, byte-equal on any machine (tests/test_stream_window.py):
 - `window_points` + `input_grids`: the per-window reference; each window filters and warps all its
   sweeps again, so a sweep in 20 windows is filtered 20 times.
 - the streaming window (labelgen.window's `SweepBuffer` + `stream_window_points` + `rasterize_window`):
-  per radar a ring buffer of its last sweeps, each filtered once (float64 points and its pose cached); a window is one
-  numba pass composing a 4x4 per buffered sweep and applying it to its cached points (`_warp_window`, the float64
-  products as numpy's BLAS forms them), then one numba pass rasterising all K.
+  per radar a ring buffer of its last sweeps, each filtered once (float64 points and its pose cached), then
+  one numba pass rasterising all K.
+Both warp with one kernel, `_warp_window`: a 4x4 composed per (target, sweep) pair and applied to the
+sweep's points, each product a fused multiply-add chain with a fixed order, so the two paths agree
+bit for bit whatever BLAS numpy uses. `warp_sweep` states the same arithmetic in numpy; it agrees to
+1 float32 ulp (bit for bit where numpy's BLAS forms the products in that order, as OpenBLAS's dgemm on
+an FMA core does).
   The points are not stored in the global frame: float32(inv(T_t) @ T_s @ p) through a global
   intermediate would round differently from the composed matrix, so the float64 4x4 product
   inv(sensor_to_global_t) @ sensor_to_global_s is formed per (target, sweep) pair.
@@ -129,23 +133,37 @@ def warp_sweep(points: np.ndarray, source: Sweep, target_global_to_sensor: np.nd
     return xy, v, m[:2, 3]
 
 
+def filtered_block(points: np.ndarray, params: RadarParams) -> np.ndarray:
+    """Raw (N, 18) clusters -> the (n, 7) float64 block of those that pass `keep_mask`, as the warp reads
+    them: x y z (m, sensor frame), vx vy 0 (m/s, compensated), rcs (dBsm)."""
+    p = points[keep_mask(points, params)]
+    block = np.zeros((p.shape[0], 7))
+    block[:, :3] = p[:, :3]
+    block[:, 3] = p[:, RADAR_COL["vx_comp"]]
+    block[:, 4] = p[:, RADAR_COL["vy_comp"]]
+    block[:, 6] = p[:, RADAR_COL["rcs"]]
+    return block
+
+
 def window_points(window: list[tuple[int, int, Sweep, np.ndarray]], target: Sweep, params: RadarParams) -> WindowPoints:
-    """window: (age, channel index, sweep, raw (N, 18) points) oldest first -> WindowPoints."""
-    g2s = invert_transform(target.sensor_to_global)
-    parts = []
-    for age, ch, sw, pts in window:
-        keep = keep_mask(pts, params)
-        p = pts[keep]
-        xy, v, sensor = warp_sweep(p, sw, g2s)
-        n = p.shape[0]
-        parts.append((xy, np.broadcast_to(sensor, (n, 2)), p[:, RADAR_COL["rcs"]], v,
-                      np.full(n, age, np.uint8), np.full(n, ch, np.uint8)))
-    if not parts:
+    """window: (age, channel index, sweep, raw (N, 18) points) oldest first -> WindowPoints: each sweep
+    filtered again, then warped by `_warp_window` as the streaming window does."""
+    return warp_blocks([(age, ch, sw.sensor_to_global, filtered_block(pts, params)) for age, ch, sw, pts in window],
+                       target)
+
+
+def warp_blocks(window: list[tuple[int, int, np.ndarray, np.ndarray]], target: Sweep) -> WindowPoints:
+    """window: (age, channel index, sensor_to_global (4, 4), filtered_block (n, 7)) oldest first ->
+    WindowPoints in the target sensor frame, in one `_warp_window` pass."""
+    if not window:
         z2 = np.zeros((0, 2), np.float32)
         return WindowPoints(z2, z2, np.zeros(0, np.float32), z2, np.zeros(0, np.uint8), np.zeros(0, np.uint8))
-    cat = [np.concatenate(c) for c in zip(*parts)]
-    return WindowPoints(cat[0].astype(np.float32), cat[1].astype(np.float32), cat[2].astype(np.float32),
-                        cat[3].astype(np.float32), cat[4], cat[5])
+    g2s = invert_transform(target.sensor_to_global)
+    xy, sensor, v, rcs, age, radar = _warp_window(
+        np.concatenate([b for *_, b in window]), np.array([b.shape[0] for *_, b in window], np.int64),
+        np.concatenate([t for _, _, t, _ in window]), g2s,
+        np.array([a for a, _, _, _ in window], np.uint8), np.array([ch for _, ch, _, _ in window], np.uint8))
+    return WindowPoints(xy, sensor, rcs, v, age, radar)
 
 
 def rasterize(xy: np.ndarray, grid: GridSpec = DEFAULT_GRID) -> np.ndarray:
@@ -170,18 +188,9 @@ def target_indices(n_sweeps: int, k_max: int, stride: int) -> list[int]:
 # ---------------------------------------------------------------- streaming window
 
 def stream_window_points(window: list[tuple[int, int, FilteredSweep]], target: Sweep) -> WindowPoints:
-    """window: (age, channel index, FilteredSweep) oldest first -> WindowPoints in the target sensor frame:
-    `window_points`/`warp_sweep`'s float64 arithmetic (see `_warp_window`), the window's sweeps in one numba pass."""
-    if not window:
-        z2 = np.zeros((0, 2), np.float32)
-        return WindowPoints(z2, z2, np.zeros(0, np.float32), z2, np.zeros(0, np.uint8), np.zeros(0, np.uint8))
-    g2s = invert_transform(target.sensor_to_global)
-    fs = [f for _, _, f in window]
-    xy, sensor, v, rcs, age, radar = _warp_window(
-        np.concatenate([f.block for f in fs]), np.array([f.block.shape[0] for f in fs], np.int64),
-        np.concatenate([f.sensor_to_global for f in fs]), g2s,
-        np.array([a for a, _, _ in window], np.uint8), np.array([ch for _, ch, _ in window], np.uint8))
-    return WindowPoints(xy, sensor, rcs, v, age, radar)
+    """window: (age, channel index, FilteredSweep) oldest first -> WindowPoints in the target sensor frame
+    (`warp_blocks` of the sweeps' cached blocks)."""
+    return warp_blocks([(a, ch, f.sensor_to_global, f.block) for a, ch, f in window], target)
 
 
 @intrinsic
@@ -201,10 +210,9 @@ def _warp_window(block, counts, sensor_to_global, g2s, ages, chans):
     frame) warped by m_s = g2s @ sensor_to_global[4 s: 4 s + 4] -> xy, sensor_xy, v float32 (M, 2), rcs
     float32 (M,), age, radar uint8 (M,).
 
-    numpy's float64 arithmetic of warp_sweep, product for product: each element of a matrix product is
-    the fused multiply-add chain over k (k = 0 first) that OpenBLAS's dgemm forms on an FMA core; the
-    translation is added after (`xyz @ r + t`). tests/test_stream_window.py checks the float32 results
-    equal the numpy reference on every frame of a synthetic and the real scene."""
+    warp_sweep's float64 arithmetic, product for product: each element of a matrix product is the fused
+    multiply-add chain over k (k = 0 first; OpenBLAS's dgemm forms the same on an FMA core), the translation
+    added after (`xyz @ r + t`); llvm.fma rounds once on any CPU (libm's fma where there is no instruction)."""
     m_total = block.shape[0]
     xy = np.empty((m_total, 2), np.float32)
     sensor = np.empty((m_total, 2), np.float32)

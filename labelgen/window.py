@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
-from .nuscenes_io import RADAR_COL, DataError, Scene, Sweep, read_radar
-from .radar_input import (RadarParams, input_grids, keep_mask, rasterize_window, stream_window_points,
+from .nuscenes_io import DataError, Scene, Sweep, read_radar
+from .radar_input import (RadarParams, filtered_block, input_grids, rasterize_window, stream_window_points,
                           target_indices, window_points)
 
 
@@ -212,14 +212,8 @@ class FilteredSweep:
 
 
 def filter_sweep(sweep: Sweep, points: np.ndarray, params: RadarParams) -> FilteredSweep:
-    """Raw (N, 18) clusters of `sweep` -> FilteredSweep (the filter and float64 copies of `warp_sweep`)."""
-    p = points[keep_mask(points, params)]
-    block = np.zeros((p.shape[0], 7))
-    block[:, :3] = p[:, :3]
-    block[:, 3] = p[:, RADAR_COL["vx_comp"]]
-    block[:, 4] = p[:, RADAR_COL["vy_comp"]]
-    block[:, 6] = p[:, RADAR_COL["rcs"]]
-    return FilteredSweep(sweep, sweep.sensor_to_global, block)
+    """Raw (N, 18) clusters of `sweep` -> FilteredSweep (radar_input.filtered_block, made once per sweep)."""
+    return FilteredSweep(sweep, sweep.sensor_to_global, filtered_block(points, params))
 
 
 class SweepBuffer:

@@ -307,9 +307,12 @@ def test_keep_mask_equals_the_numpy_filter(mode):
         assert got.dtype == np.bool_ and np.array_equal(got, want) and 0 < want.sum() < len(pts)
 
 
-def test_streaming_warp_equals_warp_sweep_on_sweeps_of_0_1_2_and_many_points():
+def test_the_warp_kernel_is_warp_sweeps_arithmetic_on_sweeps_of_0_1_2_and_many_points():
+    # the kernel against numpy's statement of the warp: within one float32 ulp (bit for bit where numpy's BLAS
+    # forms the products in the kernel's order, as OpenBLAS on an FMA core; another BLAS may round otherwise);
+    # both window paths use the kernel, so they agree bit for bit on any machine (test_stream_window)
     from labelgen.geometry import make_transform
-    from labelgen.radar_input import stream_window_points
+    from labelgen.radar_input import filtered_block, stream_window_points
     from labelgen.window import filter_sweep
     rng = np.random.default_rng(5)
 
@@ -321,8 +324,15 @@ def test_streaming_warp_equals_warp_sweep_on_sweeps_of_0_1_2_and_many_points():
     raw = [clusters([{"x": float(x), "y": float(y), "z": float(z), "v": (float(a), float(b)), "rcs": float(r)}
                      for x, y, z, a, b, r in rng.normal(0, 40, (n, 6))]) for n in (0, 1, 2, 60, 7)]
     window = [(4 - i, i % 3, sweeps[i], raw[i]) for i in range(5)]
-    want = window_points(window, sweeps[4], params)
     got = stream_window_points([(a, ch, filter_sweep(sw, p, params)) for a, ch, sw, p in window], sweeps[4])
+    same = window_points(window, sweeps[4], params)
     for f in ("xy", "sensor_xy", "rcs", "v", "age", "radar"):
-        a, b = getattr(got, f), getattr(want, f)
+        a, b = getattr(got, f), getattr(same, f)
         assert a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes(), f
+    g2s = invert_transform(sweeps[4].sensor_to_global)
+    parts = [warp_sweep(p[keep_mask(p, params)], sw, g2s) for _, _, sw, p in window]
+    xy, v = (np.concatenate([q[j] for q in parts]).astype(np.float32) for j in (0, 1))
+    sensor = np.concatenate([np.broadcast_to(q[2], (len(q[0]), 2)) for q in parts]).astype(np.float32)
+    assert len(xy) == 70 and filtered_block(raw[3], params).shape == (60, 7)
+    for a, b in ((got.xy, xy), (got.v, v), (got.sensor_xy, sensor)):
+        np.testing.assert_array_max_ulp(a, b, maxulp=1)
