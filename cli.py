@@ -722,8 +722,9 @@ def export(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A tra
            out: Path = typer.Option(Path("model.onnx"), help="ONNX file to write."),
            store: Optional[Path] = typer.Option(None, help="Store whose test split verifies the export (default: the training store)."),
            max_frames: int = typer.Option(512, help="At most this many test frames for the check."),
-           quantize: str = typer.Option("none", help="none | int8 (static int8, calibrated on the store's train split; "
-                                        "reports the test-split mIoU change)."),
+           quantize: str = typer.Option("int8", help="int8 (static QDQ, per-tensor weight scales, MinMax ranges, "
+                                        "calibrated on the store's train split; reports the test-split mIoU change "
+                                        "against float32) | none (float32)."),
            overwrite: bool = typer.Option(False, help="Replace --out.")):
     """Export the net to ONNX (opset 17, dynamic batch), verified with onnxruntime against torch."""
     from occnet.deploy.export import export_onnx

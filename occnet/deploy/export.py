@@ -100,12 +100,14 @@ CALIBRATION_METHODS = ("minmax", "entropy", "percentile")
 
 
 def quantize_int8(blob: bytes, calibration: np.ndarray, batch_size: int = 8, quant_format: str = "qdq",
-                  per_channel: bool = True, calibration_method: str = "minmax") -> bytes:
+                  per_channel: bool = False, calibration_method: str = "minmax") -> bytes:
     """A float32 occ ONNX model -> its static int8 model, activation ranges from `calibration`
     (B, H, W) uint8 input grids (the net's other channels made from them, as its occ_config's inputs
     say); the occ metadata is kept, occ_quantize = int8 added.
     quant_format: qdq (QuantizeLinear/DequantizeLinear pairs around float ops, fused by onnxruntime) |
-    qoperator (QLinearConv etc.); per_channel: one weight scale per output channel (else per tensor);
+    qoperator (QLinearConv etc.); per_channel: one weight scale per output channel (else per tensor, the
+    default: nearer float32 on each net measured, bench/int8.py: make all's K = 20 net +0.0035 vs +0.0036 test
+    mIoU and scene-0916 -0.0013 vs -0.0039, a 10-scene world's +0.0007 vs +0.0051);
     calibration_method: minmax | entropy | percentile (99.999 %, onnxruntime's default) activation ranges."""
     import tempfile
     import onnx
@@ -198,7 +200,8 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
             if len(calib) == 0:  # never the test split: the mIoU it reports would be calibrated on itself
                 calib = verification_inputs(store, tb.frames, tb.grid, split="val", max_frames=CALIB_FRAMES, fallback=False)
             if len(calib) == 0:
-                raise ConfigError(f"store {store}: no train or val frames to calibrate int8 on (pass the training store)",
+                raise ConfigError(f"store {store}: no train or val frames to calibrate int8 on (pass the training store, "
+                                  f"or --quantize none for float32)",
                                   param="store", value=str(store))
             tmp.write_bytes(quantize_int8(blob, calib))
             qb = OnnxBackend(tmp)
@@ -206,7 +209,8 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
                        for s in range(0, len(x), batch_size))
             xt, lt = verification_inputs(store, tb.frames, tb.grid, max_frames=None, labels=True, fallback=False)
             if len(xt) == 0:  # the mIoU change is a test-split score, never one of the frames it calibrated on
-                raise ConfigError(f"store {store}: no test frames to score the int8 net on", param="store",
+                raise ConfigError(f"store {store}: no test frames to score the int8 net on (pass a store with a test "
+                                  f"split, or --quantize none for float32)", param="store",
                                   value=str(store))
             m32, m8 = onnx_miou(ob, xt, lt), onnx_miou(qb, xt, lt)
             extra = {"quantize": "int8", "calibration_frames": int(len(calib)), "miou_float32": m32, "miou_int8": m8,
