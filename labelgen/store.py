@@ -295,6 +295,8 @@ def open_store(path, need_complete: bool = True, check_chunks: bool = True):
     if a.get("schema_version") == 1:
         raise StoreError(f"{p}: schema_version 1, expected {SCHEMA_VERSION}: a store from before chunk checksums "
                          f"and the chunk manifest; {REBUILD} with the parameters it was built with (its attribute 'build')")
+    if a.get("kind") is not None:  # another occ store (a prediction store) where a dataset store is asked for
+        raise DataError(f"{p}: a store of kind {a['kind']!r}, expected a dataset store written by occ build-dataset")
     if a.get("schema_version") != SCHEMA_VERSION:
         raise DataError(f"{p}: schema_version {a.get('schema_version')!r}, expected {SCHEMA_VERSION}")
     if need_complete and not a.get("complete"):

@@ -149,6 +149,14 @@ def test_store_of_another_schema_version(env, fake, tmp_path):
     user_error(occ(env, "inspect", "--store", s), s, "schema_version 99")
 
 
+def test_a_prediction_store_where_a_dataset_store_is_asked_for(env, fake, tmp_path):
+    s = tmp_path / "pred.zarr"  # a dataset store's bytes with a prediction store's kind: named, not a schema mismatch
+    shutil.copytree(fake, s)
+    zarr.open_group(str(s), mode="r+").attrs["kind"] = "occ-pred"
+    line = user_error(occ(env, "inspect", "--store", s), s, "kind 'occ-pred'")
+    assert "build-dataset" in line and "schema_version" not in line
+
+
 # ---------------------------------------------------------------- corrupt files
 
 @need_real
