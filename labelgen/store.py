@@ -107,9 +107,13 @@ class ChunkBuffer:
         c = a.chunks[0]
         take = len(data) if final else max(0, (s + len(data)) // c * c - s)
         if take:
-            a[s:s + take] = data[:take]
+            self._put(key, s, data[:take])
             self.written[key] += take
         self.pending[key] = [data[take:]] if take < len(data) else []
+
+    def _put(self, key: str, start: int, rows: np.ndarray) -> None:
+        """Write `rows` at row `start` of array `key`: whole chunks, and the array's last (or a run's) tail."""
+        self.arrs[key][start:start + len(rows)] = rows
 
     def flush(self, final: bool = False) -> None:
         """Write the whole chunks buffered (every row when final)."""

@@ -122,7 +122,11 @@ def scene_targets(scene: Scene, cfg: WindowConfig) -> list[tuple[int, int]]:
     """(channel index, target sweep index in window_scene's sweeps) of every window scene_windows makes,
     in its order; from the scene's index alone (no file read), so a writer knows each scene's frame count
     before it predicts."""
-    scene = window_scene(scene, cfg)
+    return _targets(window_scene(scene, cfg), cfg)
+
+
+def _targets(scene: Scene, cfg: WindowConfig) -> list[tuple[int, int]]:
+    """scene_targets of a scene window_scene already gave."""
     return [(ch_idx, t) for ch_idx, name in enumerate(RADAR_CHANNELS)
             for t in target_indices(len(scene.sweeps.get(name, [])), cfg.k_max, cfg.stride)]
 
@@ -138,7 +142,7 @@ def scene_windows(scene: Scene, cfg: WindowConfig, raw: dict, buffer: SweepBuffe
     raw: sweep token -> (N, 18) clusters (`read_radar_scene`). buffer: a SweepBuffer to reuse/inspect.
     """
     scene = window_scene(scene, cfg)
-    targets = scene_targets(scene, cfg)
+    targets = _targets(scene, cfg)
     stamp = [scene.sweeps[RADAR_CHANNELS[ch]][t].timestamp for ch, t in targets]
     order = sorted(range(len(targets)), key=lambda i: (stamp[i], targets[i][0]))
     # which sweeps each window takes (indices and raw arrays, nothing copied), then the stream over them
@@ -197,18 +201,6 @@ class FilteredSweep:
     sweep: Sweep
     sensor_to_global: np.ndarray  # (4, 4) float64
     block: np.ndarray             # (n, 7) float64, source sensor frame: x y z (m), vx vy 0 (m/s, compensated), rcs (dBsm)
-
-    @property
-    def xyz(self) -> np.ndarray:
-        return self.block[:, :3]
-
-    @property
-    def vel(self) -> np.ndarray:
-        return self.block[:, 3:6]
-
-    @property
-    def rcs(self) -> np.ndarray:
-        return self.block[:, 6].astype(np.float32)  # float32 in the file: exact through float64
 
 
 def filter_sweep(sweep: Sweep, points: np.ndarray, params: RadarParams) -> FilteredSweep:

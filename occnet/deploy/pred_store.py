@@ -212,19 +212,12 @@ class _ChunkFiles(ChunkBuffer):
         self.path = path
         self.encoders = {k: ChunkEncoder(a.chunks, a.dtype, compressors) for k, a in arrs.items()}
 
-    def _write(self, key: str, final: bool) -> None:
-        if not self.pending[key]:
-            return
-        a, s = self.arrs[key], self.written[key]
-        data = np.concatenate(self.pending[key])
-        c = a.chunks[0]
-        take = len(data) if final else (len(data) // c) * c  # s is a chunk's first row: one run from row 0
-        for o in range(0, take, c):
-            f = chunk_file(self.path, a, ((s + o) // c,) + (0,) * (a.ndim - 1))
+    def _put(self, key: str, start: int, rows: np.ndarray) -> None:
+        a, c = self.arrs[key], self.arrs[key].chunks[0]  # start is a chunk's first row: one run from row 0
+        for o in range(0, len(rows), c):
+            f = chunk_file(self.path, a, ((start + o) // c,) + (0,) * (a.ndim - 1))
             f.parent.mkdir(parents=True, exist_ok=True)
-            f.write_bytes(self.encoders[key].encode(data[o:o + c]))
-        self.written[key] += take
-        self.pending[key] = [data[take:]] if take < len(data) else []
+            f.write_bytes(self.encoders[key].encode(rows[o:o + c]))
 
 
 def open_pred(path, check_chunks: bool = True):
