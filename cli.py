@@ -230,6 +230,16 @@ def _fail(line: str):
     raise typer.Exit(2)
 
 
+def _quiet_interrupted_io() -> None:
+    """An interrupted async Zarr read leaves a pending task and a never-awaited coroutine in Zarr's
+    I/O loop; at exit Python reports them (asyncio's log, unraisable hook, a warning) after our line."""
+    import logging
+    import sys
+    warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL + 1)
+    sys.unraisablehook = lambda unraisable: None
+
+
 def user_errors(fn=None, *, interrupted: str = _INTERRUPTED):
     """Turn a user's mistake (an OccError, an unusable path, a damaged store) into one line on
     stderr and exit code 2; an interrupt into one line and exit code 130."""
@@ -249,8 +259,7 @@ def user_errors(fn=None, *, interrupted: str = _INTERRUPTED):
                 raise
             _fail(line)
         except KeyboardInterrupt:
-            # an interrupted async Zarr read leaves a never-awaited coroutine whose warning would follow our line
-            warnings.filterwarnings("ignore", message=r"coroutine .* was never awaited", category=RuntimeWarning)
+            _quiet_interrupted_io()
             console.print(f"[yellow]{escape(interrupted)}[/yellow]", highlight=False, soft_wrap=True)
             raise typer.Exit(130)
     return wrapper

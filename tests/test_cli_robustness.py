@@ -359,6 +359,33 @@ def test_sigint_eval(env, tmp_path):
     assert not (res_dir / "raytrace_k20.json").exists()
 
 
+_PENDING_ZARR_READ = """
+import asyncio, sys
+import typer
+import zarr.core.sync as zs
+from cli import user_errors
+
+@user_errors
+def interrupted_mid_read():
+    asyncio.run_coroutine_threadsafe(zs._runner(asyncio.sleep(100)), zs._get_loop())
+    raise KeyboardInterrupt
+
+try:
+    interrupted_mid_read()
+except typer.Exit as e:
+    sys.exit(e.exit_code)
+"""
+
+
+def test_interrupt_during_a_zarr_read_ends_on_one_line(env):
+    """Ctrl-C while Zarr's I/O loop still holds a read: the pending task Python reports at exit
+    ("Task was destroyed but it is pending!") must not follow the interrupt line."""
+    proc = subprocess.run([sys.executable, "-c", _PENDING_ZARR_READ], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip().splitlines() == ["interrupted; finished work is kept, rerun the same command to resume"]
+
+
 def test_interrupted_result_write_leaves_nothing(tmp_path, monkeypatch):
     """An interrupt between writing the temporary file and the rename: neither a half-written
     result nor the temporary file is left."""
