@@ -56,10 +56,10 @@ runs/k%/best.pt: $(STORE)/zarr.json
 
 train: $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
 
+# Table 1 and the frames curve in one call: ray trace and the nets at each K, both ISMs (their val grid search) at
+# K = 20; the same result files `--baseline all --frames 20` and `--checkpoint runs/k20/best.pt` write, computed once
 eval: train
-	$(TIMED) eval-baselines $(TIMES) -- $(OCC) eval --store $(STORE) --baseline all --frames 20 --overwrite
-	$(TIMED) eval-net $(TIMES) -- $(OCC) eval --store $(STORE) --models net --checkpoint runs/k20/best.pt --overwrite
-	$(TIMED) eval-frames-sweep $(TIMES) -- $(OCC) eval --store $(STORE) --frames $(KS) --overwrite
+	$(TIMED) eval $(TIMES) -- $(OCC) eval --store $(STORE) --frames $(KS) --overwrite
 
 # The net as the sensor model of a mapper: predict the test scenes from radar alone, fuse global maps
 # (net, both ISMs with the parameters eval chose, ray trace) scored against the lidar reference, one video.

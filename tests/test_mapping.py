@@ -193,6 +193,20 @@ def test_temperature_recovered_and_ece():
     assert e["ece"] == pytest.approx(0.4) and sum(e["bins"]["count"]) == 4
 
 
+def test_nll_is_the_mean_negative_log_softmax():
+    from occnet.learn.calibration import nll
+    # equal logits: -log(1/3) for any label and T; one dominant logit at T: log(1 + 2 e^(-d/T))
+    assert nll(np.zeros((5, 3), np.float32), np.array([0, 1, 2, 0, 1]), 0.7) == pytest.approx(np.log(3), abs=1e-15)
+    z = np.array([[4.0, 0.0, 0.0]], np.float32)
+    assert nll(z, np.array([0]), 2.0) == pytest.approx(np.log1p(2 * np.exp(-2.0)), rel=1e-14)
+    rng = np.random.default_rng(0)  # float32 or float64 logits: the numpy formula in float64
+    z = rng.normal(0, 5, size=(1000, 3)).astype(np.float32)
+    y = rng.integers(0, 3, 1000)
+    zt = z.astype(np.float64) / 1.3
+    ref = -(zt[np.arange(1000), y] - zt.max(1) - np.log(np.exp(zt - zt.max(1, keepdims=True)).sum(1))).mean()
+    assert nll(z, y, 1.3) == pytest.approx(ref, rel=1e-13) == nll(z.astype(np.float64), y, 1.3)
+
+
 def test_calibration_of_other_weights_is_refused(tmp_path):
     from occnet.learn.checkpoint import check_calibration, load_calibration_file
     f = tmp_path / "calibration.json"

@@ -25,6 +25,7 @@ import json
 import math
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 
 from labelgen.common.errors import ConfigError, StoreError, check_int
@@ -39,17 +40,35 @@ def _log_softmax(z: np.ndarray) -> np.ndarray:
     return z - np.log(np.exp(z).sum(1, keepdims=True))
 
 
+@nb.njit(cache=True)
+def _nll_sum(z, labels, temperature):
+    """Sum over the N rows of -log softmax(z / T)[label], in float64 (one pass: the golden-section
+    search evaluates it ~60 times on up to a million cells)."""
+    s = 0.0
+    for i in range(z.shape[0]):
+        m = -np.inf
+        for c in range(z.shape[1]):
+            m = max(m, np.float64(z[i, c]) / temperature)
+        e = 0.0
+        for c in range(z.shape[1]):
+            e += math.exp(np.float64(z[i, c]) / temperature - m)
+        s += math.log(e) - (np.float64(z[i, labels[i]]) / temperature - m)
+    return s
+
+
 def nll(logits: np.ndarray, labels: np.ndarray, temperature: float = 1.0) -> float:
     """Mean negative log-likelihood (nats) of labels (N,) under softmax(logits (N, C) / T)."""
-    lp = _log_softmax(np.asarray(logits, np.float64) / temperature)
-    return float(-lp[np.arange(len(labels)), labels].mean())
+    if len(labels) == 0:
+        return float("nan")
+    z = np.ascontiguousarray(logits)
+    return float(_nll_sum(z, np.ascontiguousarray(labels, np.int64), float(temperature)) / len(labels))
 
 
 def fit_temperature(logits: np.ndarray, labels: np.ndarray, iters: int = 60) -> float:
     """T minimising nll(logits, labels, T): golden-section search over b = 1 / T in B_RANGE (convex in b)."""
     if len(labels) == 0:
         raise ConfigError("calibration: no labelled cells to fit the temperature on", param="store")
-    z = np.asarray(logits, np.float64)
+    z = np.ascontiguousarray(logits)
     f = (lambda b: nll(z, labels, 1.0 / b))
     lo, hi = math.log(B_RANGE[0]), math.log(B_RANGE[1])  # search in log b: the same minimum, even steps
     g = (math.sqrt(5) - 1) / 2
