@@ -23,6 +23,14 @@ cell's transmittance is what the cells strictly in front of it let through:
     `threshold`;
   - blocker "soft": T_m = prod_{m' < m} (1 - p_occ[m']) over the cells in front of cell m on the
     ray, the clusters still hard (0 behind the first cluster cell);
+  - blocker "max": T_m = 1 - max_{m' < m} p_occ[m'], the clusters still hard. The product of
+    "soft" treats the cells of a ray as independent blockers, so the net's residual p_occ of free
+    cells (0.058 on the lidar's free cells of the K = 20 net) multiplies up to a mean visibility of
+    0.52 there; but neighbouring cells share the net's receptive field and the same returns, so
+    their errors are far from independent. 1 - max is the Frechet-Hoeffding upper bound of the
+    chance that no cell in front blocks (P(no blocker) <= min(1 - p_m'), whatever their dependence),
+    the visibility of fully dependent cells; it is also the hard gate averaged over a threshold
+    drawn uniformly in [0, 1]. A ray of free cells keeps 1 - its largest p_occ.
   - blocker "return": OctoMap's end-point rule itself: 1 on the cells of a ray in front of its first
     cluster cell, 0 on a ray that meets no cluster (p_occ ignored). A radar ray without a return
     says nothing here, where "hard" lets it see to the grid's edge.
@@ -49,7 +57,7 @@ import numpy as np
 from .grid import GridSpec
 from .raytrace import ray_set, segment_cells
 
-BLOCKERS = ("soft", "hard", "return")
+BLOCKERS = ("soft", "hard", "return", "max")
 
 
 @nb.njit(cache=True)
@@ -127,7 +135,7 @@ def ray_tree(rows: int, cols: int, r0: float, c0: float) -> tuple[np.ndarray, np
 @nb.njit(cache=True)
 def _visibility(clusters, p_occ, node_cell, node_parent, mode, threshold, out):
     """Fill out (flat, float32) with each cell's visibility: module doc. clusters, p_occ flat;
-    mode 0 soft, 1 hard, 2 return."""
+    mode 0 soft, 1 hard, 2 return, 3 max."""
     out[:] = 0.0
     thr = np.float32(threshold)  # compared in p_occ's precision: a p_occ of 0.6 does not exceed 0.6
     n = node_cell.shape[0]
@@ -142,6 +150,8 @@ def _visibility(clusters, p_occ, node_cell, node_parent, mode, threshold, out):
             through[k] = 0.0 if p > thr else t
         elif mode == 0:
             through[k] = t * (1.0 - p)
+        elif mode == 3:
+            through[k] = min(t, 1.0 - p)  # 1 - the largest p_occ so far on the ray
         else:
             through[k] = t
         if mode != 2 and t > out[c]:
@@ -168,7 +178,8 @@ def visibility(clusters: np.ndarray, p_occ: np.ndarray, grid: GridSpec, blocker:
     """One frame's visibility (rows, cols) float32 in [0, 1] (module doc). clusters: the frame's
     radar input grid (rows, cols), nonzero = a cluster cell; p_occ: the occupancy probability per
     cell (rows, cols; zeros: clusters alone block); blocker "soft" (transmittance), "hard"
-    (p_occ > threshold blocks) or "return" (only in front of a ray's first cluster)."""
+    (p_occ > threshold blocks), "return" (only in front of a ray's first cluster) or "max"
+    (1 - the largest p_occ in front)."""
     if blocker not in BLOCKERS:
         raise ValueError(f"blocker {blocker!r}: expected {' or '.join(BLOCKERS)}")
     if clusters.shape != grid.shape or p_occ.shape != grid.shape:

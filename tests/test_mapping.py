@@ -296,9 +296,56 @@ def test_a_gated_map_is_free_below_its_own_threshold():
     assert set(np.unique(b.classes()[b.seen == 1])) == {UNOBSERVED}
 
 
+def test_returns_the_map_already_holds_block_later_frames_without_a_return():
+    """blocker "persistent": frame 1 returns from a wall on sensor row 2 (x 2-3 m): the returns' map has
+    a hit there (logit 0.7 = 0.85 > logit 0.65) and misses in front. Frame 2 sees the same place with no
+    return: the held wall blocks its free evidence behind it, not in front of it nor on it. The net's
+    own p_occ (0.9 on row 2, no return) never blocks: a fresh map lets such a frame see everywhere.
+    A later frame whose rays cross the wall's cells without a return clears them (one miss: 0.85 - 0.41)."""
+    q = probs(0.6, 0.2, 0.2)
+    pf, po, pu = (float(q[i, 0, 0]) for i in (0, 1, 2))
+    s = pf + po + pu
+    none, wall = np.zeros(SG.shape, np.uint8), np.zeros(SG.shape, np.uint8)
+    wall[2] = 1
+    m = Mapper(MG, SG, gated(blocker="persistent", blocker_p_occ=1.0), "probabilistic")
+    m.add_probs(q, POSE, wall)
+    assert np.allclose(m.returns_map()[10:14, 8:12], np.array([[L_MISS] * 4, [L_MISS] * 4, [L_HIT] * 4, [0] * 4]))
+    assert np.array_equal(m.occupied_in_view(POSE), wall)
+    before = footprint_cells(m).copy()
+    m.add_probs(q, POSE, none)
+    d = footprint_cells(m) - before
+    assert np.allclose(d[:3], (po * L_HIT + pf * L_MISS) / s, atol=1e-6)  # in front and on the wall: seen
+    assert np.allclose(d[3], po * L_HIT / s, atol=1e-6)  # behind the wall the returns' map holds: no free evidence
+    assert not m.occupied_in_view(POSE).any()  # frame 2's rays crossed the wall's cells without a return
+    strong = probs(0.05, 0.9, 0.05)
+    fresh = Mapper(MG, SG, gated(blocker="persistent", blocker_p_occ=1.0), "probabilistic")
+    fresh.add_probs(strong, POSE, none)
+    fresh.add_probs(strong, POSE, none)
+    pf, po, pu = (float(strong[i, 0, 0]) for i in (0, 1, 2))
+    s = pf + po + pu
+    assert np.allclose(footprint_cells(fresh), 2 * (po * L_HIT + pf * L_MISS) / s, atol=1e-6)
+    # blocker_p_occ below the frame's p_occ: its own cells block too (the first row stops every ray)
+    own = Mapper(MG, SG, gated(blocker="persistent", blocker_p_occ=0.5), "probabilistic")
+    own.add_probs(strong, POSE, none)
+    assert np.allclose(footprint_cells(own)[1:], po * L_HIT / s, atol=1e-6)
+
+
+def test_the_maps_occupied_cells_seen_from_a_turned_frame():
+    # the radar at (5, -3) looking along global +y: sensor x is global y, sensor y is global -x
+    pose = np.eye(4)
+    pose[:2, :2] = [[0.0, -1.0], [1.0, 0.0]]
+    pose[:2, 3] = [5.0, -3.0]
+    m = Mapper(MG, SG, gated(blocker="persistent"), "probabilistic")
+    m.returns_map()[15, 9] = 1.0  # the map cell x 5-6, y -1..0: global (5.5, -0.5) -> sensor (2.5, -0.5) -> cell (2, 1)
+    m.returns_map()[15, 10] = 0.5  # below logit 0.65 = 0.62: not occupied
+    want = np.zeros(SG.shape, np.uint8)
+    want[2, 1] = 1
+    assert np.array_equal(m.occupied_in_view(pose), want)
+
+
 def test_bad_visibility_parameters():
     from labelgen.common.errors import ConfigError
-    for kw in ({"visibility": "maybe"}, {"blocker": "fuzzy"}, {"blocker_p_occ": 1.5}, {"gated_free_thresh": 0.6},
+    for kw in ({"visibility": "maybe"}, {"blocker": "fuzzy"}, {"blocker": "persistant"}, {"blocker_p_occ": 1.5}, {"gated_free_thresh": 0.6},
                {"gated_evidence": "some"}):
         with pytest.raises(ConfigError):
             MapParams(**kw)

@@ -26,7 +26,7 @@ def test_every_cell_is_on_a_ray_once_per_ray():
         assert len(np.unique(ray)) == len(ray)
 
 
-@pytest.mark.parametrize("blocker", ["soft", "hard", "return"])
+@pytest.mark.parametrize("blocker", ["soft", "hard", "return", "max"])
 def test_the_ray_tree_walks_each_ray_as_the_ray_table_lists_it(blocker):
     """The tree's visibility equals the module doc's rule walked ray by ray over ray_table (plain Python)."""
     g = GridSpec(x_min=0.0, x_max=12.0, y_min=-4.0, y_max=4.0, res=0.4)  # 30 x 20 cells
@@ -49,7 +49,7 @@ def test_the_ray_tree_walks_each_ray_as_the_ray_table_lists_it(blocker):
             p = float(p_occ.flat[c])
             if clusters.flat[c] or (blocker == "hard" and p > 0.5):
                 break
-            t = t * (1.0 - p) if blocker == "soft" else t
+            t = t * (1.0 - p) if blocker == "soft" else (min(t, 1.0 - p) if blocker == "max" else t)
     want[clusters.ravel() != 0] = 0.0
     got = visibility(clusters, p_occ, g, blocker, 0.5)
     assert np.array_equal(got.ravel(), want.astype(np.float32))
@@ -93,6 +93,27 @@ def test_soft_form_on_a_three_cell_ray_by_hand():
     assert visibility(clusters, p, g, "soft")[:, 0].tolist() == [1.0, 0.0, 0.0]  # a return: nothing behind
     assert visibility(np.zeros(g.shape, np.uint8), p, g, "hard", 0.4)[:, 0].tolist() == [1.0, 0.0, 0.0]
     assert visibility(np.zeros(g.shape, np.uint8), p, g, "hard", 0.5)[:, 0].tolist() == [1.0, 1.0, 1.0]
+
+
+def test_max_form_on_a_three_cell_ray_by_hand():
+    g = GridSpec(x_min=0.0, x_max=1.2, y_min=-0.2, y_max=0.2, res=0.4)  # 3 x 1 cells, the radar at (0, 0.5)
+    p = np.array([[0.25], [0.5], [0.9]], np.float32)
+    v = visibility(np.zeros(g.shape, np.uint8), p, g, "max")
+    assert v[:, 0].tolist() == [1.0, 0.75, 0.5]  # 1; 1 - 0.25; 1 - max(0.25, 0.5)
+    p2 = np.array([[0.5], [0.25], [0.9]], np.float32)  # a smaller p_occ behind a larger one lets no more through
+    assert visibility(np.zeros(g.shape, np.uint8), p2, g, "max")[:, 0].tolist() == [1.0, 0.5, 0.5]
+    clusters = np.array([[0], [1], [0]], np.uint8)
+    assert visibility(clusters, p, g, "max")[:, 0].tolist() == [1.0, 0.0, 0.0]  # a return: nothing behind
+
+
+def test_max_form_does_not_multiply_up_the_free_cells_residual_p_occ():
+    # every cell at the K = 20 net's mean p_occ of lidar-free cells (module doc): straight ahead the
+    # product of "soft" falls to 0.942^(x / 0.4 m) (0.003 at 40 m), "max" keeps 1 - 0.058 on the whole ray
+    p = np.full(G.shape, 0.058, np.float32)
+    clusters = np.zeros(G.shape, np.uint8)
+    soft, mx = visibility(clusters, p, G, "soft"), visibility(clusters, p, G, "max")
+    assert soft[100, 25] == pytest.approx((1 - 0.058) ** 100, rel=1e-4) and soft[100, 25] < 0.003
+    assert mx[0, 25] == 1.0 and np.allclose(mx[1:, 25], 1 - 0.058) and (mx >= np.float32(1 - 0.058)).all()
 
 
 def test_hard_clusters_alone_see_exactly_the_ray_trace_free_cells():

@@ -36,7 +36,18 @@ Hornung et al. 2013), l0 = 0, clamped after every update:
   cell's visibility w in [0, 1] in that frame (labelgen.visibility: a ray of the frame's radar must
   reach the cell before one of the frame's own radar clusters; blocker "hard" stops at
   p_occ > blocker_p_occ, "soft" weighs it by the transmittance prod (1 - p_occ) of the cells in
-  front), and the share (1 - w) p_free becomes p_unobs, no evidence. Occupied evidence is not
+  front, "max" by 1 - the largest p_occ in front; "persistent": the blockers are the frame's
+  clusters, the persistent returns and the cells with p_occ > blocker_p_occ in this frame (1.0:
+  none). The persistent returns are the occupied cells (P(occ) > occupied_thresh) of a second
+  OctoMap the mapper keeps of the radar's returns alone, as the ray-trace baseline fuses them (a
+  hit on each cluster cell, a miss on each cell in front of a frame's returns; the frames fused
+  before this one, any radar): a facade that several frames returned from still blocks in a frame
+  whose radar missed it (a reflector is detected in only some sweeps) and from the radars that do
+  not see it now, while a return that later rays cross without a return is cleared (moving objects)
+  and the net's own p_occ never feeds back into what blocks. It is the beam model's expected range,
+  ray cast in the map (Thrun, Burgard, Fox, Probabilistic Robotics, 2005, sec. 6.3,
+  beam_range_finder_model: z* by ray casting in m), streaming: the map before the frame;
+  the share (1 - w) p_free becomes p_unobs, no evidence. Occupied evidence is not
   gated (gated_evidence "free", the issue's rule) or gated alike but on the frame's own clusters
   ("all": behind a return the net's residual p_occ, 0.1 in a free cell, would otherwise be a
   weak vote for occupied that hundreds of frames sum, now that no free vote balances it). This is OctoMap's (`computeUpdate`) and costmap_2d's (`raytraceFreespace`) rule, free only
@@ -87,10 +98,13 @@ import numba as nb
 import numpy as np
 
 from labelgen.grid import FREE, OCCUPIED, UNOBSERVED, GridSpec
+from labelgen.visibility import BLOCKERS
 
 FUSIONS = ("probabilistic", "classes")
 NET_UPDATES = ("expected", "mixture")
 VISIBILITIES = ("gated", "none")
+# labelgen.visibility's blockers of one frame, and "persistent": the returns' own map's occupied cells block too
+MAP_BLOCKERS = BLOCKERS + ("persistent",)
 GATED_EVIDENCE = ("free", "all")
 
 
@@ -136,10 +150,9 @@ class MapParams:
         if self.visibility not in VISIBILITIES:
             raise ConfigError(f"visibility {self.visibility!r}: expected {' or '.join(VISIBILITIES)}",
                               param="visibility", value=self.visibility)
-        from labelgen.visibility import BLOCKERS
-        if self.blocker not in BLOCKERS or not 0.0 <= self.blocker_p_occ <= 1.0:
+        if self.blocker not in MAP_BLOCKERS or not 0.0 <= self.blocker_p_occ <= 1.0:
             raise ConfigError(f"blocker {self.blocker!r}, blocker_p_occ {self.blocker_p_occ}: expected "
-                              f"{' or '.join(BLOCKERS)} and a probability", param="blocker", value=self.blocker)
+                              f"{' or '.join(MAP_BLOCKERS)} and a probability", param="blocker", value=self.blocker)
         if self.gated_evidence not in GATED_EVIDENCE:
             raise ConfigError(f"gated_evidence {self.gated_evidence!r}: expected {' or '.join(GATED_EVIDENCE)}",
                               param="gated_evidence", value=self.gated_evidence)
@@ -239,6 +252,22 @@ def _fuse_update(lo, seen, d, rot, trans, sparams, mparams, i0, i1, j0, j1, l_mi
             seen[i, j] = 1
 
 
+@nb.njit(cache=True)
+def _map_blockers(lo, l_occ, out, rot, trans, sparams, mparams, i0, i1, j0, j1):
+    """Set out[r, c] = 1 (sensor grid, uint8) where a map cell of the frame's footprint (rows i0..i1, cols
+    j0..j1) whose centre falls into sensor cell (r, c) has log-odds above l_occ: the map's occupied cells
+    seen from the frame, by the inverse mapping _fuse_update writes with (a sensor cell holds 4 map cells
+    at 0.4 / 0.2 m: one occupied map cell blocks it)."""
+    for i in range(i0, i1):
+        ja, jb = _row_span(i, rot, trans, sparams, mparams, j0, j1)
+        for j in range(ja, jb):
+            if lo[i, j] <= l_occ:
+                continue
+            r, c = _sensor_cell(i, j, rot, trans, sparams, mparams)
+            if r >= 0:
+                out[r, c] = 1
+
+
 # ---------------------------------------------------------------- per-frame updates (sensor grid)
 
 @nb.njit(cache=True)
@@ -310,6 +339,7 @@ class Mapper:
         self.seen = np.zeros(mgrid.shape, np.uint8)
         self._l = params.logodds()
         self._ones = None
+        self._returns = None  # blocker "persistent": the returns' own log-odds map and its seen mask
         self.gated = False  # True once a visibility-gated net frame is fused: classes() uses gated_free_thresh
         self.n_frames = 0
 
@@ -351,10 +381,45 @@ class Mapper:
         q = np.ascontiguousarray(q, np.uint8)
         if self._ones is None:
             self._ones = np.ones(self.sgrid.shape, np.float32)
-        vis, vis_occ = self._visibility(q, clusters)
+        vis, vis_occ = self._visibility(q, clusters, pose)
         self.add_update(probs_update(q, vis, vis_occ, l_hit, l_miss, NET_UPDATES.index(self.params.net_update)), pose)
 
-    def _visibility(self, q: np.ndarray, clusters: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    def occupied_in_view(self, pose: np.ndarray, lo: np.ndarray | None = None) -> np.ndarray:
+        """uint8 (sensor rows, cols): 1 where the log-odds map `lo` (the returns' map of blocker
+        "persistent" by default) as fused so far calls a cell under the frame at `pose` occupied
+        (P(occ) > occupied_thresh): the persistent blockers."""
+        out = np.zeros(self.sgrid.shape, np.uint8)
+        lo = self.returns_map() if lo is None else lo
+        w = self._window(pose)
+        if w is not None:
+            _map_blockers(lo, np.float32(logit(self.params.occupied_thresh)), out,
+                          np.ascontiguousarray(pose[:2, :2], np.float64), np.ascontiguousarray(pose[:2, 3], np.float64),
+                          self.sgrid.params(), self.mgrid.params(), *w)
+        return out
+
+    def returns_map(self) -> np.ndarray:
+        """The log-odds map (float32, map grid) of the radar's returns alone that blocker "persistent"
+        keeps: each gated frame's clusters are hits, the cells in front of them on their rays misses."""
+        if self._returns is None:
+            self._returns = np.zeros(self.mgrid.shape, np.float32), np.zeros(self.mgrid.shape, np.uint8)
+        return self._returns[0]
+
+    def _add_returns(self, clusters: np.ndarray, pose: np.ndarray) -> None:
+        """Fuse a frame's returns into returns_map, as the ray-trace baseline's classes (labelgen.raytrace:
+        the hard visibility of the clusters alone, tests/test_visibility.py)."""
+        from labelgen.visibility import visibility
+        vis = visibility(clusters, np.zeros(self.sgrid.shape, np.float32), self.sgrid, "hard")
+        cls = np.where(clusters != 0, np.uint8(OCCUPIED), np.where(vis == 1.0, np.uint8(FREE), np.uint8(UNOBSERVED)))
+        l_hit, l_miss, l_min, l_max = self._l
+        w = self._window(pose)
+        if w is not None:
+            lo, seen = self.returns_map(), self._returns[1]
+            _fuse_update(lo, seen, classes_update(cls, l_hit, l_miss), np.ascontiguousarray(pose[:2, :2], np.float64),
+                         np.ascontiguousarray(pose[:2, 3], np.float64), self.sgrid.params(), self.mgrid.params(), *w,
+                         l_min, l_max)
+
+    def _visibility(self, q: np.ndarray, clusters: np.ndarray | None,
+                    pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The weights of the frame's p_free and p_occ per sensor cell: ones ungated, else labelgen.visibility
         of the frame's clusters and the net's p_occ for p_free, and for p_occ ones (gated_evidence "free")
         or that visibility with 1 on the cluster cells (gated_evidence "all": a return is a measurement
@@ -367,7 +432,12 @@ class Mapper:
         self.gated = True
         s = q.sum(0, dtype=np.float32)
         p_occ = np.divide(q[1], s, out=np.zeros(s.shape, np.float32), where=s > 0)
-        vis = visibility(clusters, p_occ, self.sgrid, self.params.blocker, self.params.blocker_p_occ)
+        if self.params.blocker == "persistent":  # the returns' map's occupied cells, this frame's p_occ > blocker_p_occ
+            block = self.occupied_in_view(pose) | (p_occ > np.float32(self.params.blocker_p_occ))
+            vis = visibility(clusters, block.astype(np.float32), self.sgrid, "hard", 0.5)
+            self._add_returns(clusters, pose)  # after the gate: the frame blocks by what came before it
+        else:
+            vis = visibility(clusters, p_occ, self.sgrid, self.params.blocker, self.params.blocker_p_occ)
         if self.params.gated_evidence == "free":
             return vis, self._ones
         return vis, np.where(clusters != 0, np.float32(1.0), vis)
