@@ -6,7 +6,7 @@ import json
 import pytest
 
 from labelgen.common.errors import DataError
-from occnet.deploy.gate import load_gate_params, select_operating_point, shortfall, worst_shortfall
+from occnet.deploy.gate import bar_scores, load_gate_params, select_operating_point, shortfall, worst_shortfall
 
 GAUSS = {"false_free_share": 0.20, "occupied_recall": 0.40, "miou": 0.30}
 
@@ -53,6 +53,24 @@ def test_free_precision_below_the_gaussians_at_its_recall_is_a_shortfall_too():
     assert [shortfall(r, g) for r in rows] == [pytest.approx(0.05), 0.0, pytest.approx(0.70)]
     assert select_operating_point(rows, g) == 1
     assert select_operating_point(rows, GAUSS) == 2  # a bar without the precision: the best mIoU
+
+
+def test_the_miou_bar_is_the_best_baselines_pooled_and_in_each_scene():
+    """Issue #32's done-when asks a map mIoU above every baseline's: the bar's mIoU is the best of Delta,
+    Gaussian and ray trace, scene by scene too; its false free and occupied recall stay the Gaussian's."""
+    gauss = GAUSS | {"scenes": [row(0.10, 0.40, 0.30), row(0.30, 0.40, 0.30)]}
+    base = {"delta": row(0.5, 0.1, 0.25) | {"scenes": [row(0.5, 0.1, 0.35), row(0.5, 0.1, 0.20)]},
+            "gaussian": gauss,
+            "raytrace": row(0.6, 0.1, 0.33) | {"scenes": [row(0.6, 0.1, 0.20), row(0.6, 0.1, 0.40)]}}
+    bar = bar_scores(gauss, base)
+    assert (bar["miou"], bar["miou_of"]) == (0.33, "raytrace")
+    assert [(s["miou"], s["miou_of"]) for s in bar["scenes"]] == [(0.35, "delta"), (0.40, "raytrace")]
+    assert (bar["false_free_share"], bar["occupied_recall"]) == (0.20, 0.40)
+    assert [s["false_free_share"] for s in bar["scenes"]] == [0.10, 0.30]
+    # a map at the Gaussian's mIoU 0.32 in each scene meets the Gaussian's bar but not ray trace's
+    r = row(0.15, 0.5, 0.32) | {"scenes": [row(0.05, 0.5, 0.32), row(0.25, 0.5, 0.32)]}
+    assert worst_shortfall(r, gauss) == 0.0
+    assert shortfall(r, bar) == pytest.approx(0.01) and worst_shortfall(r, bar) == pytest.approx(0.08)
 
 
 def test_gate_json_read_back_and_bad_files_in_one_line(tmp_path):

@@ -716,10 +716,11 @@ def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):
     out = tmp_path / "val-maps"
     s = build_maps(pred, out, ("net", "gaussian"), MapParams(res=0.4), store=store, choose_gate=True)
     gj = json.loads((out / "gate.json").read_text())
-    i = select_operating_point(gj["rows"], gj["gaussian"])
+    i = select_operating_point(gj["rows"], gj["bar"])
+    assert gj["bar"]["miou"] == max(gj["baselines"][b]["miou"] for b in ("delta", "gaussian", "raytrace"))
     assert gj["chosen"] == gj["rows"][i] and len(gj["rows"]) > 1
     assert {k: gj["gate"][k] for k in GATE_FIELDS[1:]} == {k: gj["rows"][i][k] for k in GATE_FIELDS[1:]}
-    assert gj["meets_gaussian"] == (gj["rows"][i]["shortfall"] == 0.0)
+    assert gj["meets_bar"] == (gj["rows"][i]["shortfall"] == 0.0)
     assert {k: s["params"][k] for k in GATE_FIELDS} == gj["gate"]
     ev = json.loads((out / "map_eval.json").read_text())["models"]["net"]
     assert ev["miou"] == pytest.approx(gj["chosen"]["miou"]) and ev["false_free_share"] == pytest.approx(gj["chosen"]["false_free_share"])

@@ -2,22 +2,43 @@
 
 `occ map --choose-gate` on a prediction store of a dataset store's val scenes (`occ predict --split
 val`) fuses each scene's net map once per gate candidate (blocker soft | hard | return, the hard
-blocker's p_occ threshold, the evidence gated: free only or free and occupied; GATE_CANDIDATES) and
-scores it at every free threshold of FREE_THRESH_GRID against the store's lidar reference map,
-beside the Gaussian ISM's map of the same scenes and the ungated net's. Each candidate costs one
-gated fusion of the val scenes; the thresholds only re-read its log-odds map.
+blocker's p_occ threshold, the evidence gated: free only or free and occupied; GATE_CANDIDATES) and scores it at every free threshold of FREE_THRESH_GRID against the store's
+lidar reference map, beside the baselines' maps of the same scenes (Delta and Gaussian ISM, ray
+trace) and the ungated net's. Each candidate costs one gated fusion of the val scenes; the
+thresholds only re-read its log-odds map.
 The chosen point goes to gate.json, which `occ map --visibility gated --gate-params` reads on the test
 split (and on a real scene, which chooses nothing), as `--ism-params` carries the ISMs' val choice.
 
-The criterion is issue #32's done-when, with the Gaussian ISM's val map as the bar:
+The candidates' rules (labelgen.visibility, occnet.deploy.fusion) and their sources: the frame's
+clusters always block, OctoMap's end points (`OccupancyOcTreeBase::computeUpdate`) and costmap_2d's
+cleared lines (`ObstacleLayer::raytraceFreespace`): free only up to the first return. "hard" also
+stops at the net's p_occ > threshold, "soft" weighs by the transmittance prod (1 - p_occ), "return"
+is free only in front of a ray's first cluster; and, to lose less of the true free space that
+"soft" and "hard 0.2" give up:
+  - (EXTRA_CANDIDATES, measured beside them, not swept by --choose-gate: no val split chose one)
+    "max": 1 - the largest p_occ in front, the Frechet-Hoeffding bound of the product for cells
+    whose errors are dependent (the net's neighbouring cells share its receptive field): the net's
+    small p_occ of free cells no longer multiplies up along a ray;
+  - "persistent" (free and all): the blockers are the clusters and the occupied cells (P >
+    occupied_thresh) of an OctoMap of the radar's returns alone that the mapper keeps beside the
+    net's (hits on the clusters, misses in front of them, every radar, the frames before this one):
+    a return several frames agree on, as the beam model ray-casts the expected range in the map
+    (Thrun et al., Probabilistic Robotics, sec. 6.3); a facade this sweep missed still blocks, the
+    net's p_occ never does (a first form that blocked at the net map's own occupied cells fed back:
+    behind a blocker only occupied evidence is left, so the blockers grew; val free recall 0.29).
+
+The criterion is issue #32's done-when, with the Gaussian ISM's val map as the bar of false free,
+occupied recall and free precision, and the best baseline's val map mIoU (Delta, Gaussian, ray
+trace: the done-when asks a map mIoU "above every baseline's") as the bar of mIoU:
   shortfall = max(0, false_free - false_free_gaussian) + max(0, occupied_recall_gaussian - occupied_recall)
-              + max(0, free_precision_gaussian - free_precision) + max(0, miou_gaussian - miou)
+              + max(0, free_precision_gaussian - free_precision) + max(0, max_b miou_b - miou)
 (the free precisions at the Gaussian's free recall, of each map's free PR curve over its log-odds
 thresholds, map_scores.precision_at_recall; 0 where the curve never reaches that recall), taken on
-the val scenes pooled and, but for the precision term, on each val scene alone (the done-when asks it of every real
-scene), the worst of them counting; the candidate with the least worst shortfall wins (0: every
-bar met, pooled and in every val scene), ties by the highest pooled map mIoU. So among the points that meet the bar the
-best mIoU wins, and when none meets it the one nearest to it (`meets_gaussian` false in gate.json).
+the val scenes pooled and, but for the precision term, on each val scene alone (the done-when asks it
+of every real scene; the mIoU bar of a scene is the best baseline's of that scene), the worst of them
+counting; the candidate with the least worst shortfall wins (0: every bar met, pooled and in every
+val scene), ties by the highest pooled map mIoU. So among the points that meet the bar the best mIoU
+wins, and when none meets it the one nearest to it (`meets_bar` false in gate.json).
 """
 from __future__ import annotations
 
@@ -35,27 +56,34 @@ from occnet.deploy.map_scores import (add_counts, free_pr_counts, free_pr_curve,
 
 # (blocker, blocker_p_occ, gated_evidence): the frame's clusters always block; "hard" also stops at
 # p_occ > threshold (1.0: the clusters alone), "soft" weighs by the transmittance prod (1 - p_occ),
-# "return" sees only the cells in front of a ray's first cluster (OctoMap's end points; p_occ unused);
-# gated_evidence "free" gates the net's free evidence only, "all" its occupied too
+# "return" sees only the cells in front of a ray's first cluster (OctoMap's end points; p_occ unused),
+# "max" by 1 - the largest p_occ in front, "persistent" stops at the map's occupied cells too (1.0: and
+# at no p_occ of the frame); gated_evidence "free" gates the net's free evidence only, "all" its occupied too
 GATE_CANDIDATES = (tuple(("hard", p, "free") for p in (0.2, 0.3, 0.5, 0.7, 1.0))
                    + (("soft", 0.7, "free"), ("soft", 0.7, "all"), ("hard", 0.3, "all"), ("hard", 0.5, "all"),
                       ("return", 1.0, "free"), ("return", 1.0, "all")))
+# gates that lose less true free space ("max"; "persistent", the returns' own map blocking too): measured
+# beside GATE_CANDIDATES by bench/gate_variants.py, chosen on neither val split (docs/visibility-gate.md),
+# so not swept by --choose-gate (each candidate is one more gated fusion of the val scenes)
+EXTRA_CANDIDATES = (("max", 1.0, "free"), ("persistent", 1.0, "free"), ("persistent", 1.0, "all"))
+BASELINES = ("delta", "gaussian", "raytrace")  # the done-when's "every baseline": the map mIoU bar is their best
 # P(occ) below which a gated map cell is free (its frames carry less free evidence than map_saver's
 # 0.196 was made for); 0.5 calls free every cell with net free evidence
 FREE_THRESH_GRID = (0.1, 0.15, 0.196, 0.25, 0.3, 0.35, 0.4, 0.45, 0.48, 0.5)
 GATE_FIELDS = ("visibility", "blocker", "blocker_p_occ", "gated_evidence", "gated_free_thresh")
 GATE_FILE = "gate.json"
 PRECISION = "free_precision_at_gaussian_recall"
-CRITERION = ("least shortfall against the Gaussian ISM's val map, shortfall = max(0, false_free_share - "
+CRITERION = ("least shortfall against the baselines' val maps, shortfall = max(0, false_free_share - "
              "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) + max(0, gaussian's "
-             "free_precision_at_gaussian_recall - the map's, pooled only) + max(0, gaussian's miou - miou) (0: all met), the worst of the "
-             "pooled val scenes and each val scene alone, then the highest pooled map mIoU")
+             "free_precision_at_gaussian_recall - the map's, pooled only) + max(0, the best miou of delta, gaussian "
+             "and raytrace - miou) (0: all met), the worst of the pooled val scenes and each val scene alone, then "
+             "the highest pooled map mIoU")
 
 
 def shortfall(row: dict, gaussian: dict) -> float:
-    """How far a scored map misses the bar of the Gaussian ISM's map (module doc); 0 when it meets it.
-    A map without free cells claims no false free space (but misses the mIoU bar); a reference without
-    occupied cells asks no recall."""
+    """How far a scored map misses the bar (module doc; `gaussian`: the Gaussian ISM map's scores, its
+    miou the best baseline's, bar_scores); 0 when it meets it. A map without free cells claims no false
+    free space (but misses the mIoU bar); a reference without occupied cells asks no recall."""
     ff, rec = row["false_free_share"] or 0.0, row["occupied_recall"]
     g_ff, g_rec = gaussian["false_free_share"] or 0.0, gaussian["occupied_recall"]
     out = max(0.0, ff - g_ff) + (0.0 if rec is None or g_rec is None else max(0.0, g_rec - rec))
@@ -73,6 +101,20 @@ def worst_shortfall(row: dict, gaussian: dict) -> float:
     asks it of every real scene, not only on their sum."""
     pairs = zip(row.get("scenes") or [], gaussian.get("scenes") or [])
     return max([shortfall(row, gaussian)] + [shortfall(r, g) for r, g in pairs])
+
+
+def bar_scores(gaussian: dict, baselines: dict) -> dict:
+    """The bar (module doc): the Gaussian ISM map's scores with miou the best of the baselines' map mIoU
+    (`baselines`: name -> scores, each with its per-scene "scenes"), pooled and per scene; "miou_of" names it."""
+    def best(rows):
+        ok = [(r["miou"], n) for n, r in rows if r.get("miou") is not None]
+        return max(ok) if ok else (None, None)
+    m, who = best(baselines.items())
+    out = gaussian | {"miou": m, "miou_of": who}
+    per = [best([(n, b["scenes"][k]) for n, b in baselines.items()]) for k in range(len(gaussian.get("scenes") or []))]
+    if per:
+        out["scenes"] = [s | {"miou": v, "miou_of": n} for s, (v, n) in zip(gaussian["scenes"], per)]
+    return out
 
 
 def select_operating_point(rows: list[dict], gaussian: dict) -> int:
@@ -99,8 +141,9 @@ def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapPa
     """Score every gate candidate x free threshold on the scenes of the open prediction store `g` (at
     `pred`) against the open dataset store `ref_g`'s (at `store`) reference maps (module doc). Returns
     {"rows": [{blocker, blocker_p_occ, gated_free_thresh, miou, false_free_share, occupied_recall,
-    free_recall, ...}], "gaussian": scores, "ungated": scores, "scenes": [...], "chosen": index};
-    ism_params: the Gaussian ISM's (ISMParams). Scene by scene: only the scores are kept, so memory is
+    free_recall, ...}], "gaussian": scores, "baselines": {delta, gaussian, raytrace: scores}, "bar":
+    bar_scores, "ungated": scores, "scenes": [...], "chosen": index}; ism_params: the Gaussian ISM's
+    (ISMParams), or {"gaussian": ..., "delta": ...}. Scene by scene: only the scores are kept, so memory is
     one val scene's maps whatever the split's size (the chosen map is fused again to be written)."""
     from labelgen.common.errors import StoreError
     from occnet.deploy.mapping import check_pred_grid, default_ism_params
@@ -114,20 +157,22 @@ def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapPa
                          f"the val split only (occ predict --store {store} --split val)")
     if GridSpec.from_dict(ref_g.attrs["grid"]) != sgrid:
         raise StoreError(f"{pred}: a prediction store from another grid than the reference store {store}")
-    return score_candidates(g, ref_g, names, ism_params or default_ism_params("gaussian", params), params, candidates,
-                            free_grid, progress)
+    isms = ism_params if isinstance(ism_params, dict) else {"gaussian": ism_params}
+    isms = {m: isms.get(m) or default_ism_params(m, params) for m in ("delta", "gaussian")}
+    return score_candidates(g, ref_g, names, isms, params, candidates, free_grid, progress)
 
 
-def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID,
+def score_candidates(g, ref_g, names, isms, params: MapParams, candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID,
                      progress=None) -> dict:
     """sweep_gate's table for scenes `names` of the open prediction store g against the open dataset
-    store ref_g, whatever their split (sweep_gate checks it; a test or real split only reports)."""
+    store ref_g, whatever their split (sweep_gate checks it; a test or real split only reports);
+    isms: {"delta": ISMParams, "gaussian": ISMParams}."""
     from occnet.deploy.mapping import fuse_stream, reference_scene, scene_measurements
     from occnet.deploy.pred_store import scene_slices
     sgrid = GridSpec.from_dict(g.attrs["grid"])
     slices = scene_slices(g)
     _, l_occ = params.thresholds()
-    counts = {"gaussian": [], "ungated": []}  # per scene
+    counts = {m: [] for m in BASELINES + ("ungated",)}  # per scene
     cand = [tuple(c) for c in candidates]
     grid_counts = {(b, p, e, t): [] for b, p, e in cand for t in free_grid}
     thresholds = pr_thresholds(params)
@@ -147,10 +192,12 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
         def add_pr(key, m):  # the free PR curve over the map's log-odds thresholds
             pr[key] += np.stack(free_pr_counts(m.lo, m.seen, ref_cls == FREE, thresholds))
         ref_free += int((ref_cls == FREE).sum())
-        kind, frames = scene_measurements(g, rows, "gaussian", "probabilistic", gp, params)
-        mg = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic")
-        counts["gaussian"].append(count(mg.classes()))
-        add_pr("gaussian", mg)
+        for b in BASELINES:
+            kind, frames = scene_measurements(g, rows, b, "probabilistic", isms.get(b), params)
+            mb = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic")
+            counts[b].append(count(mb.classes()))
+            if b == "gaussian":
+                add_pr("gaussian", mb)
         kind, frames = scene_measurements(g, rows, "net", "probabilistic", None, params)
         ung = replace(params, visibility="none")
         counts["ungated"].append(count(fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung,
@@ -165,17 +212,20 @@ def score_candidates(g, ref_g, names, gp, params: MapParams, candidates=GATE_CAN
                 grid_counts[(b, p, e, t)].append(count(cls))
         if progress:
             progress(si + 1, len(names), name)
-    gauss = _pooled(counts["gaussian"])
+    base = {b: _pooled(counts[b]) for b in BASELINES}
+    gauss = base["gaussian"]
 
     def at_gauss_recall(key):
         return precision_at_recall(free_pr_curve(pr[key][0], pr[key][1], ref_free), gauss["free_recall"])
     gauss[PRECISION] = at_gauss_recall("gaussian")
     table = [{"blocker": b, "blocker_p_occ": p, "gated_evidence": e, "gated_free_thresh": t} | _pooled(c)
              | {PRECISION: at_gauss_recall((b, p, e))} for (b, p, e, t), c in grid_counts.items()]
+    bar = bar_scores(gauss, base)
     for r in table:
-        r["shortfall"] = worst_shortfall(r, gauss)
-    i = select_operating_point(table, gauss)
-    return {"rows": table, "gaussian": gauss, "ungated": _pooled(counts["ungated"]), "scenes": names, "chosen": i}
+        r["shortfall"] = worst_shortfall(r, bar)
+    i = select_operating_point(table, bar)
+    return {"rows": table, "gaussian": gauss, "baselines": base, "bar": bar, "ungated": _pooled(counts["ungated"]),
+            "scenes": names, "chosen": i}
 
 
 def _pooled(per_scene: list) -> dict:
@@ -187,11 +237,13 @@ def _pooled(per_scene: list) -> dict:
 
 
 def gate_record(sweep: dict, pred, store) -> dict:
-    """gate.json's content: the chosen parameters (GATE_FIELDS), the criterion, the bar and the whole table."""
+    """gate.json's content: the chosen parameters (GATE_FIELDS), the criterion, the bar (and the baselines'
+    scores it is made of) and the whole table."""
     r = sweep["rows"][sweep["chosen"]]
     return {"gate": {"visibility": "gated"} | {k: r[k] for k in GATE_FIELDS[1:]},
-            "meets_gaussian": r["shortfall"] == 0.0, "criterion": CRITERION, "chosen": r,
-            "gaussian": sweep["gaussian"], "ungated": sweep["ungated"], "pred": str(pred), "store": str(store),
+            "meets_bar": r["shortfall"] == 0.0, "criterion": CRITERION, "chosen": r,
+            "gaussian": sweep["gaussian"], "bar": sweep["bar"], "baselines": sweep["baselines"],
+            "ungated": sweep["ungated"], "pred": str(pred), "store": str(store),
             "scenes": sweep["scenes"], "rows": sweep["rows"]}
 
 

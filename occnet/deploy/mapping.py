@@ -237,10 +237,11 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     gate = None
     if choose_gate:
         from occnet.deploy.gate import GATE_FILE, gate_record, sweep_gate
-        gp = ism_p.get("gaussian")
-        if gp is None and ism_params is not None:
-            from occnet.eval.evaluate import load_ism_params
-            gp = load_ism_params(ism_params, "gaussian", int(g.attrs["frames"]))
+        gp = {m: ism_p.get(m) for m in ("delta", "gaussian")}  # the baselines' val maps: the chooser's bar
+        for m in gp:
+            if gp[m] is None and ism_params is not None:
+                from occnet.eval.evaluate import load_ism_params
+                gp[m] = load_ism_params(ism_params, m, int(g.attrs["frames"]))
         gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params), pred, store)
         write_json(out / GATE_FILE, gate, indent=1)
         params = replace(params, **gate["gate"])
@@ -289,7 +290,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
                "fusion": fusion, "export": list(export),
                "ism_params": {m: p.to_dict() for m, p in ism_p.items()}, "scenes": per_scene,
                "gate_params": None if gate_params is None else str(gate_params),
-               "gate": None if gate is None else {k: gate[k] for k in ("gate", "meets_gaussian", "chosen", "gaussian")},
+               "gate": None if gate is None else {k: gate[k] for k in ("gate", "meets_bar", "chosen", "gaussian", "bar")},
                "seconds": {m: round(v, 2) for m, v in seconds.items()}, "total_seconds": round(time.time() - t0, 2)}
     if ref_g is not None:
         net = g.attrs.get("net") or {}
