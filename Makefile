@@ -202,11 +202,12 @@ presets: setup $(foreach n,fast-k20 fast-kd-k20 fast-kf fast-kd-kf,$(PRESET_RUNS
 	cat $(RESULTS)/presets/.int8.tmp && mv $(RESULTS)/presets/.int8.tmp $(RESULTS)/presets/int8.txt
 
 # bench/transfer.py is `make transfer` (it needs make real's stores and trains 5 nets);
-# bench/int8.py runs in `make presets` (it needs a trained net)
+# bench/int8.py runs in `make presets` (it needs a trained net); bench/gate_variants.py is run by hand
+# after make all / make real (it scores every gate candidate on their outputs: docs/visibility-gate.md)
 # benches run as modules (python -m bench.NAME): those that write a fake store use labelgen/fake_store.py;
 # each bench's output is also kept in results/bench/NAME.txt, for make results
 bench: setup
-	@mkdir -p $(RESULTS)/bench; for f in $(filter-out bench/transfer.py bench/int8.py,$(wildcard bench/*.py)); do n=$$(basename $$f .py); echo "== $$f"; \
+	@mkdir -p $(RESULTS)/bench; for f in $(filter-out bench/transfer.py bench/int8.py bench/gate_variants.py,$(wildcard bench/*.py)); do n=$$(basename $$f .py); echo "== $$f"; \
 	  $(PY) -m bench.$$n > $(RESULTS)/bench/.$$n.tmp || exit 1; cat $(RESULTS)/bench/.$$n.tmp; \
 	  mv $(RESULTS)/bench/.$$n.tmp $(RESULTS)/bench/$$n.txt; done
 
