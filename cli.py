@@ -442,8 +442,9 @@ def verify(store: Path = typer.Option(DEFAULT_STORE, help="A store written by bu
     for line in r["problems"]:
         console.print(f"[red]damaged:[/red] {escape(line)}", highlight=False, soft_wrap=True)
     if r["problems"]:
-        console.print(f"{store}: {len(r['problems'])} damaged of {r['chunks']} chunks; {escape(rebuild)}",
-                      highlight=False, soft_wrap=True)
+        n = len(r["problems"])
+        console.print(f"{store}: {n} problem{'s' if n > 1 else ''}, {r['damaged_chunks']} of {r['chunks']} chunks "
+                      f"damaged or unreadable; {escape(rebuild)}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
     out_console.print(f"{store}: ok, {r['arrays']} arrays, {r['chunks']} chunks, {r['bytes'] / 1e6:.1f} MB read, "
                       f"every checksum and the manifest match", highlight=False, soft_wrap=True)

@@ -27,7 +27,7 @@ from .names import check_name
 SCHEMA_VERSION = 2  # 2: crc32c per chunk, every chunk written, attribute `manifest`
 CHUNK_FRAMES = 64
 SPLITS = ("train", "val", "test")   # frames/split code == index
-_DAMAGED = "the store is damaged; rebuild it (--overwrite)"
+DAMAGED = "the store is damaged; rebuild it (--overwrite)"
 _COMPRESSOR = BloscCodec(cname="zstd", clevel=5, shuffle="bitshuffle")
 FRAME_FIELDS = ("scene", "channel", "token", "timestamp", "split", "pose")   # frames/<field>, one row per frame
 # crc32c last: it checksums the bytes as stored, so a flipped bit or a cut file fails the read
@@ -183,6 +183,15 @@ def quiet_node(g, name: str):
         return g[name]
 
 
+def node_problem(path, name: str, e: Exception) -> str:
+    """The line for array `name` of the store at `path` that g[name] could not open (raised `e`):
+    which metadata file is missing, or that it is unreadable."""
+    meta = Path(path) / name / "zarr.json"
+    if not meta.is_file():
+        return f"{path}: array {name}: {name}/zarr.json is missing"
+    return f"{path}: array {name}: {name}/zarr.json is unreadable ({type(e).__name__})"
+
+
 def chunk_file(path, arr, coords) -> Path:
     """The file of chunk `coords` (chunk-grid indices) of array `arr` in the store at `path`."""
     return Path(path) / arr.path / arr.metadata.encode_chunk_key(tuple(int(c) for c in coords))
@@ -206,18 +215,25 @@ def chunk_label(arr, coords) -> str:
 
 def manifest_problems(g, path, stop_at_first: bool = False) -> list[tuple]:
     """Chunks of the manifest that are missing or of another size (stat only, no read)
-    -> [(array name, chunk coords or None, one line)]."""
+    -> [(array or group name, chunk coords or None, one line)]; None: every chunk of the array, or of
+    the arrays in the group (a group without its zarr.json hides them from a reader)."""
     p = Path(path)
     man = g.attrs.get("manifest")
     if not isinstance(man, dict):
         return [(None, None, f"{p}: no chunk manifest in the store attributes")]
     problems = []
+    groups = {str(parent) for name in man for parent in Path(name).parents} - {"."}
+    for name in sorted(groups):
+        if not (p / name / "zarr.json").is_file():
+            problems.append((name, None, f"{p}: group {name}: {name}/zarr.json is missing"))
+            if stop_at_first:
+                return problems
     for name in sorted(man):
         sizes = man[name]
         try:
             arr = quiet_node(g, name)
         except Exception as e:  # a manifest array whose metadata is gone
-            problems.append((name, None, f"{p}: array {name} is missing or unreadable ({type(e).__name__})"))
+            problems.append((name, None, node_problem(p, name, e)))
             continue
         coords = list(np.ndindex(*arr.cdata_shape))
         if len(coords) != len(sizes):
@@ -269,6 +285,11 @@ def open_group(p: Path, missing: str, error=DataError):
     """The Zarr group at p, read-only; error(missing) if p does not exist, error if it is not a group."""
     if not p.exists():
         raise error(f"{p}: {missing}")
+    if not p.is_dir():
+        raise error(f"{p}: a file, expected a store (a folder with a zarr.json)")
+    if not (p / "zarr.json").is_file():
+        what = "an empty folder" if not any(p.iterdir()) else "a folder without a zarr.json"
+        raise error(f"{p}: {what}, expected a store (a folder with a zarr.json)")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -315,7 +336,7 @@ def open_store(path, need_complete: bool = True, check_chunks: bool = True):
 
 def _check_arrays(g, a: dict, p: Path) -> None:
     """Every array of the schema is there, readable and of consistent length (metadata only)."""
-    damaged = _DAMAGED
+    damaged = DAMAGED
     frame_arrays = ["labels"] + [f"inputs/k{k}" for k in a.get("frames", [])] + \
         [f"frames/{f}" for f in FRAME_FIELDS]
     point_arrays = [f"points/{f}" for f in POINT_FIELDS]
@@ -324,7 +345,7 @@ def _check_arrays(g, a: dict, p: Path) -> None:
         try:
             arr = quiet_node(g, name)
         except Exception as e:  # KeyError when zarr.json is gone, JSON/metadata errors when it is garbled
-            raise DataError(f"{p}: array {name} is missing or unreadable ({type(e).__name__}); {damaged}") from None
+            raise DataError(f"{node_problem(p, name, e)}; {damaged}") from None
         if not isinstance(arr, zarr.Array):
             raise DataError(f"{p}: {name} is not an array; {damaged}")
         lengths[name] = arr.shape[0] if arr.shape else None

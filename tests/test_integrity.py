@@ -78,7 +78,28 @@ def test_verify_names_the_damaged_chunk(env, fake, tmp_path, how):
     assert len(damaged) == 1, res.stderr
     assert "array labels chunk c/1/0/0 (rows 16-31)" in damaged[0]
     assert {"missing": "missing", "truncated": "bytes, the manifest says", "flipped": "checksum mismatch"}[how] in damaged[0]
-    assert "1 damaged of" in res.stderr.splitlines()[-1]
+    assert "1 problem, 1 of 34 chunks damaged" in res.stderr.splitlines()[-1]
+
+
+@pytest.mark.parametrize("node", ["labels", "inputs", ""])
+def test_verify_names_a_missing_zarr_json(env, fake, tmp_path, node):
+    """An array's or a group's metadata file gone: verify names that file and counts the chunks it
+    hides (it said "1 damaged of 0 chunks"); the store's own: not a store, exit 2."""
+    s = _copy(fake, tmp_path)
+    (s / node / "zarr.json").unlink()
+    res = occ(env, "verify", "--store", s)
+    if not node:
+        user_error(res, s, "without a zarr.json", "expected a store")
+        return
+    assert res.returncode == 1 and "Traceback" not in res.stderr, res.stderr
+    damaged = [ln for ln in res.stderr.splitlines() if ln.startswith("damaged:")]
+    what = "array labels" if node == "labels" else "group inputs"
+    assert damaged == [f"damaged: {s}: {what}: {node}/zarr.json is missing"], res.stderr
+    hidden = {"labels": 3, "inputs": 6}[node]  # 40 frames in chunks of 16: 3 a frame array, inputs k1 and k20
+    assert f"1 problem, {hidden} of 34 chunks damaged or unreadable" in res.stderr.splitlines()[-1]
+    assert "occ build-dataset --overwrite" in res.stderr.splitlines()[-1]
+    user_error(occ(env, "eval", "--store", s, "--models", "raytrace", "--frames", 20, "--out", tmp_path / "res"),
+               s, f"{node}/zarr.json is missing", "damaged")
 
 
 @pytest.mark.parametrize("how", ["missing", "truncated"])

@@ -332,7 +332,7 @@ def test_verify_names_the_damaged_pred_chunk(world, tmp_path, how):
     assert len(damaged) == 1, res.stderr
     assert "array probs chunk c/1/0/0/0 (rows 64-127)" in damaged[0]
     assert {"missing": "missing", "truncated": "bytes, the manifest says", "flipped": "checksum mismatch"}[how] in damaged[0]
-    assert "1 damaged of" in res.stderr.splitlines()[-1] and "occ predict --overwrite" in res.stderr.splitlines()[-1]
+    assert "1 problem, 1 of" in res.stderr.splitlines()[-1] and "occ predict --overwrite" in res.stderr.splitlines()[-1]
 
 
 def test_map_and_render_refuse_a_damaged_pred_store(world, tmp_path):
