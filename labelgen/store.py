@@ -213,10 +213,12 @@ def chunk_label(arr, coords) -> str:
     return f"{arr.metadata.encode_chunk_key(tuple(int(c) for c in coords))} (rows {lo}-{hi})"
 
 
-def manifest_problems(g, path, stop_at_first: bool = False) -> list[tuple]:
+def manifest_problems(g, path, stop_at_first: bool = False, nodes: dict | None = None) -> list[tuple]:
     """Chunks of the manifest that are missing or of another size (stat only, no read)
     -> [(array or group name, chunk coords or None, one line)]; None: every chunk of the array, or of
-    the arrays in the group (a group without its zarr.json hides them from a reader)."""
+    the arrays in the group (a group without its zarr.json hides them from a reader).
+    nodes: arrays already opened by name (each g[name] is a round trip through zarr's event loop)."""
+    nodes = nodes or {}
     p = Path(path)
     man = g.attrs.get("manifest")
     if not isinstance(man, dict):
@@ -231,7 +233,7 @@ def manifest_problems(g, path, stop_at_first: bool = False) -> list[tuple]:
     for name in sorted(man):
         sizes = man[name]
         try:
-            arr = quiet_node(g, name)
+            arr = nodes[name] if name in nodes else quiet_node(g, name)
         except Exception as e:  # a manifest array whose metadata is gone
             problems.append((name, None, node_problem(p, name, e)))
             continue
@@ -263,9 +265,10 @@ def rebuild_hint(g) -> str:
     return REBUILD_BY_KIND.get(kind, REBUILD)
 
 
-def check_manifest(g, path) -> None:
-    """StoreError (one line) if a chunk the store must have is missing or of the wrong size."""
-    problems = manifest_problems(g, path, stop_at_first=True)
+def check_manifest(g, path, nodes: dict | None = None) -> None:
+    """StoreError (one line) if a chunk the store must have is missing or of the wrong size (nodes: as
+    manifest_problems)."""
+    problems = manifest_problems(g, path, stop_at_first=True, nodes=nodes)
     if problems:
         raise StoreError(f"{problems[0][2]}; the store is damaged, {rebuild_hint(g)}")
 
@@ -328,22 +331,23 @@ def open_store(path, need_complete: bool = True, check_chunks: bool = True):
         raise DataError(f"{p}: store is unfinished (an interrupted build); rerun the same build to finish it")
     check_names(a, p)
     if need_complete:
-        _check_arrays(g, a, p)
+        nodes = _check_arrays(g, a, p)
         if check_chunks:
-            check_manifest(g, p)
+            check_manifest(g, p, nodes)
     return g
 
 
-def _check_arrays(g, a: dict, p: Path) -> None:
-    """Every array of the schema is there, readable and of consistent length (metadata only)."""
+def _check_arrays(g, a: dict, p: Path) -> dict:
+    """Every array of the schema is there, readable and of consistent length (metadata only) -> the
+    arrays by name."""
     damaged = DAMAGED
     frame_arrays = ["labels"] + [f"inputs/k{k}" for k in a.get("frames", [])] + \
         [f"frames/{f}" for f in FRAME_FIELDS]
     point_arrays = [f"points/{f}" for f in POINT_FIELDS]
-    lengths = {}
+    lengths, nodes = {}, {}
     for name in frame_arrays + ["points/offsets"] + point_arrays:
         try:
-            arr = quiet_node(g, name)
+            arr = nodes[name] = quiet_node(g, name)
         except Exception as e:  # KeyError when zarr.json is gone, JSON/metadata errors when it is garbled
             raise DataError(f"{node_problem(p, name, e)}; {damaged}") from None
         if not isinstance(arr, zarr.Array):
@@ -359,6 +363,7 @@ def _check_arrays(g, a: dict, p: Path) -> None:
     for name in point_arrays:
         if lengths[name] != m:
             raise DataError(f"{p}: {name} has {lengths[name]} points, {point_arrays[0]} has {m}; {damaged}")
+    return nodes
 
 
 def store_identity(g, path) -> dict:
