@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 import time
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
@@ -195,8 +196,10 @@ def _assemble(st: Staging, names: list, cfg: BuildConfig, dataroot, version: str
             excluded[name] = json.loads(ex.read_text())["reason"]
         else:
             included.append((i, name))
-    if not included:
-        raise DataError(f"{dataroot}: every selected scene was excluded: {excluded}")
+    if not included:  # nothing to resume: a rerun with other flags must not be refused by this partial folder
+        shutil.rmtree(st.partial, ignore_errors=True)
+        reasons = "; ".join(f"{name}: {why}" for name, why in excluded.items())
+        raise DataError(f"{dataroot}: every selected scene was excluded ({reasons}); nothing was written")
     split = assign_split([n for _, n in included], cfg, official_splits() if cfg.split_by == "official" else None)
     split_of = {n: s for s, ns in split.items() for n in ns}
     results, unannotated = [], []

@@ -341,6 +341,18 @@ def test_sigkill_build_dataset(env, synth_root, tmp_path):
     user_error(occ(env, *cmd), out, "--overwrite")  # a finished store is not rebuilt silently
 
 
+def test_every_scene_excluded_leaves_no_partial_build(env, synth_root, tmp_path):
+    """Every scene excluded (--min-ego-travel beyond every drive): one line with each scene's reason, and no
+    partial folder, so the corrected command is not refused as 'an unfinished build with other parameters'."""
+    out = tmp_path / "s.zarr"
+    cmd = ["build-dataset", "--dataroot", synth_root, "--out", out, "--frames", 1, "--split-by", "test"]
+    user_error(occ(env, *cmd, "--min-ego-travel", 1e6), synth_root, "every selected scene was excluded (scene-0000: ",
+               "scene-0001: ", "nothing was written", strict=False)
+    assert not out.exists() and not (tmp_path / "s.zarr.partial").exists()
+    res = occ(env, *cmd)
+    assert res.returncode == 0, res.stderr[-3000:]
+
+
 @pytest.mark.slow
 def test_sigint_eval(env, tmp_path):
     # default grid: the Gaussian ISM's grid search takes long enough to be interrupted in
