@@ -323,7 +323,7 @@ def find_version(dataroot) -> str:
     holds the tables (scene.json). DataError when there is none, or several to choose from."""
     root = Path(dataroot)
     if not root.is_dir():
-        raise DataError(f"{root}: dataroot does not exist")
+        raise DataError(f"{root}: " + ("a file, expected a dataroot folder" if root.exists() else "dataroot does not exist"))
     found = sorted(p.name for p in root.iterdir() if p.is_dir() and (p / "scene.json").is_file())
     if len(found) != 1:
         raise DataError(f"{root}: expected one version folder holding scene.json, found "
@@ -337,6 +337,8 @@ class NuScenesIndex:
     def __init__(self, dataroot, version: str):
         self.dataroot = Path(dataroot)
         self.version = version
+        if self.dataroot.exists() and not self.dataroot.is_dir():
+            raise DataError(f"{self.dataroot}: a file, expected a dataroot folder", param="dataroot")
         if not self.dataroot.is_dir():
             raise DataError(f"{self.dataroot}: no such dataroot; run occ synth first for the synthetic one, or pass --dataroot", param="dataroot")
         vdir = self.dataroot / version

@@ -126,6 +126,16 @@ def test_missing_path(env, fake, tmp_path, cmd):
     assert not (tmp_path / "run").exists() and not list(tmp_path.glob("res/*.json"))
 
 
+@pytest.mark.parametrize("cmd", ["dataroot-version", "build-dataset"])
+def test_a_file_where_a_dataroot_is_asked_for(env, tmp_path, cmd):
+    """Said as a file, not as 'dataroot does not exist' / 'no such dataroot' (it exists)."""
+    f = tmp_path / "scene.json"
+    f.write_text("[]")
+    out = ["--out", tmp_path / "s.zarr"] if cmd == "build-dataset" else []
+    user_error(occ(env, cmd, "--dataroot", f, *out), f, "a file, expected a dataroot folder")
+    assert not (tmp_path / "s.zarr").exists()
+
+
 # ---------------------------------------------------------------- wrong --version / schema
 
 @need_real
