@@ -303,7 +303,7 @@ def _parse_ints(flag: str, text: str, positive: bool = True) -> list[int]:
 @app.command()
 @user_errors(interrupted="interrupted; --out was not written (only a temporary folder beside it), rerun the command")
 def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic dataroot."),
-          scenes: int = typer.Option(24, help="Number of 20 s scenes."),
+          scenes: int = typer.Option(24, help="Number of scenes, each of --duration seconds."),
           seed: int = typer.Option(0, help="World seed; same seed, same bytes."),
           version: str = typer.Option(SYNTH_VERSION, help="Version folder name (what --version reads)."),
           duration: float = typer.Option(20.0, help="Seconds per scene (nuScenes: 20)."),

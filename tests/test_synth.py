@@ -109,7 +109,8 @@ def test_workers_same_bytes(synth, tmp_path):
 
 
 @pytest.mark.parametrize("kwargs, param", [({"scenes": 0}, "scenes"), ({"seed": -1}, "seed"),
-                                           ({"duration": 0.0}, "duration"), ({"duration": -2.0}, "duration")])
+                                           ({"duration": 0.0}, "duration"), ({"duration": -2.0}, "duration"),
+                                           ({"duration": 1e9}, "duration")])
 def test_bad_arguments(tmp_path, kwargs, param):
     with pytest.raises(ConfigError, match=f"^{param} ") as e:
         write_synth(tmp_path / "x", **kwargs)

@@ -321,12 +321,17 @@ def _scene_tables(out: Path, seed: int, index: int, duration: float, calib_token
     return run.tables
 
 
+# a ceiling against a typo, not a model parameter: an hour of one scene is ~44 GB of sensor files (12 MB a
+# second, measured on a 3-scene 20 s world); 1e9 s failed in numpy with a MemoryError traceback
+MAX_DURATION_S = 3600
+
+
 def _check_args(out: Path, scenes, seed, version, duration, workers, overwrite) -> None:
     for name, v, lo in (("scenes", scenes, 1), ("seed", seed, 0), ("workers", workers, 1)):
         check_int(name, v, lo, numpy=True)
-    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and duration > 0):
-        raise ConfigError(f"duration {duration!r}: expected a number of seconds > 0", param="duration",
-                          value=duration)
+    if not (isinstance(duration, (int, float)) and math.isfinite(duration) and 0 < duration <= MAX_DURATION_S):
+        raise ConfigError(f"duration {duration!r}: expected a number of seconds > 0 and at most {MAX_DURATION_S} "
+                          f"(nuScenes scenes are 20 s)", param="duration", value=duration)
     if not version or "/" in version or version.startswith("."):
         raise ConfigError(f"version {version!r}: expected a folder name such as v1.0-synth", param="version",
                           value=version)
