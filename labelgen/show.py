@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from .common.atomic import refuse_existing, write_bytes
-from .common.errors import DataError, check_int
+from .common.errors import ConfigError, DataError, check_int
 from .common.colors import PAPER_GRAY
 from .grid import DEFAULT_GRID, RADAR_CHANNELS, GridSpec
 
@@ -73,6 +73,12 @@ def render_scene_labels(dataroot, version, scene, out, n_frames: int = 4, frames
     index = NuScenesIndex(dataroot, version)
     name = scene or index.scene_names[0]
     scene = index.scene(name)
+    # the distinct target frames a radar has (from its K-th sweep on); more panels would repeat them, and
+    # --n-frames 100000 took every byte of memory before any was drawn
+    distinct = [max(len(v) - (frames - 1), 1) for ch in RADAR_CHANNELS if (v := scene.sweeps.get(ch))]
+    if distinct and n_frames > min(distinct):
+        raise ConfigError(f"n_frames {n_frames}: expected at most {min(distinct)}, the target frames of a radar "
+                          f"of scene {name} at frames {frames}", param="n_frames", value=n_frames)
     agg = aggregate_scene(scene, LabelParams())
     raw = read_radar_scene(scene)
     cfg = BuildConfig(frames=(frames,))
