@@ -194,7 +194,8 @@ def _path_error(e: OSError, command, kw: dict) -> str | None:
         return None  # mkdir of an existing folder: a bug, not the user's path
     else:
         why = (e.strerror or type(e).__name__).lower()
-    fa, best = f.absolute(), None
+    from labelgen.common.atomic import temp_target
+    fa, best = (temp_target(f) or f).absolute(), None  # a temporary is about the output it becomes
     for name, v in kw.items():  # the path parameter it is about: the nearest one
         if isinstance(v, Path):
             va = v.absolute()

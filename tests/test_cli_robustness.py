@@ -136,6 +136,30 @@ def test_a_file_where_a_dataroot_is_asked_for(env, tmp_path, cmd):
     assert not (tmp_path / "s.zarr").exists()
 
 
+def test_a_folder_where_a_file_is_written(env, synth_root, tmp_path):
+    """show-labels --out FOLDER --overwrite: the folder is named by its flag as what it is (it was
+    '--dataroot ...: cannot write .../.FOLDER.tmp-...: is a directory', the temporary beside both), and kept."""
+    d = tmp_path / "labels"
+    (d / "keep").mkdir(parents=True)
+    line = user_error(occ(env, "show-labels", "--dataroot", synth_root, "--out", d, "--overwrite", "--n-frames", 1,
+                          "--frames", 1), strict=False)
+    assert line == f"error: --out {d}: a folder, expected a file"
+    assert (d / "keep").is_dir() and not leftovers(tmp_path)
+
+
+def test_show_labels_more_frames_than_a_radar_has(env, synth_root, tmp_path):
+    """--n-frames beyond a radar's target frames is refused before any work (100000 repeated panels took
+    every byte of memory), naming how many there are."""
+    from labelgen.nuscenes_io import NuScenesIndex
+    sc = NuScenesIndex(synth_root, "v1.0-synth").scene("scene-0000")
+    most = min(len(v) for v in sc.sweeps.values() if v) - 4  # from the 5th sweep on at --frames 5
+    out = tmp_path / "l.png"
+    args = ["show-labels", "--dataroot", synth_root, "--out", out, "--frames", 5]
+    user_error(occ(env, *args, "--n-frames", 100000), "--n-frames 100000", f"expected at most {most}", "scene-0000")
+    user_error(occ(env, *args, "--n-frames", most + 1), f"--n-frames {most + 1}", f"expected at most {most}")
+    assert not out.exists()
+
+
 # ---------------------------------------------------------------- wrong --version / schema
 
 @need_real

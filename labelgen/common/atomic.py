@@ -8,6 +8,7 @@ recognisable afterwards, so a rerun can remove what its own killed predecessors 
 """
 from __future__ import annotations
 
+import errno
 import json
 import os
 import re
@@ -25,6 +26,12 @@ def temp_path(path) -> Path:
     """A temporary sibling of `path`, unique to this process."""
     path = Path(path)
     return path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
+
+
+def temp_target(path) -> Path | None:
+    """The destination whose temporary (temp_path) `path` is, or None if it is not one."""
+    m = _TMP.match(Path(path).name)
+    return Path(path).with_name(m["name"]) if m else None
 
 
 def refuse_existing(path, overwrite: bool) -> None:
@@ -47,6 +54,8 @@ def _discard(tmp: Path) -> None:
 def atomic_file(path, mode: str = "wb"):
     """Open a temporary file for writing; on success it replaces `path`, on any error it is removed."""
     path = Path(path)
+    if path.is_dir():  # said of `path`, not by the rename as 'is a directory' of the temporary
+        raise IsADirectoryError(errno.EISDIR, "a folder, expected a file", str(path))
     path.parent.mkdir(parents=True, exist_ok=True)  # a writer's --out may name folders not made yet
     tmp = temp_path(path)
     try:
