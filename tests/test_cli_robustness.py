@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from helpers import NET, SMALL, clone, leftovers, occ, sigint_default, user_error
+from helpers import NET, SMALL, clone, leftovers, occ, save_checkpoint, sigint_default, user_error
 from labelgen.fake_store import make_fake_store
 from realdata import REAL
 
@@ -158,6 +158,20 @@ def test_show_labels_more_frames_than_a_radar_has(env, synth_root, tmp_path):
     user_error(occ(env, *args, "--n-frames", 100000), "--n-frames 100000", f"expected at most {most}", "scene-0000")
     user_error(occ(env, *args, "--n-frames", most + 1), f"--n-frames {most + 1}", f"expected at most {most}")
     assert not out.exists()
+
+
+@pytest.mark.parametrize("cmd", ["eval", "predict", "calibrate"])
+def test_a_run_folder_where_a_checkpoint_is_asked_for(env, fake, tmp_path, cmd):
+    """--checkpoint runs/NAME: a folder, and the best.pt in it named (it was 'checkpoint not found', or
+    calibrate's 'cannot load checkpoint (IsADirectoryError: ...)')."""
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint(run / "best.pt", fake, frames=20)
+    args = {"eval": ["eval", "--store", fake, "--out", tmp_path / "res"],
+            "predict": ["predict", "--dataroot", tmp_path, "--out", tmp_path / "p.zarr"],
+            "calibrate": ["calibrate", "--store", fake]}[cmd]
+    user_error(occ(env, *args, "--checkpoint", run), f"{run}: a folder, expected a checkpoint file such as {run / 'best.pt'}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"] and sorted(p.name for p in run.iterdir()) == ["best.pt"]
 
 
 # ---------------------------------------------------------------- wrong --version / schema

@@ -81,7 +81,10 @@ class TorchBackend(Backend):
         from occnet.learn.model import load_model
         from occnet.learn.objective import resolve_device
         device = resolve_device(device)  # a bad --device in one line, before anything is read
+        from occnet.learn.checkpoint import folder_given
         path = Path(checkpoint)
+        if folder_given(path):
+            raise StoreError(folder_given(path))
         if not path.is_file():
             raise StoreError(f"{path}: checkpoint not found (train one with occ train)")
         if threads:

@@ -145,7 +145,10 @@ def parse_models(models: str, all_models=MODELS) -> list[str]:
 def check_checkpoint(checkpoint, load: bool = True) -> Path:
     """The checkpoint path, if it is a file (and, with `load`, loads as a checkpoint: StoreError
     otherwise); DataError naming it when it is not there."""
+    from occnet.learn.checkpoint import folder_given
     checkpoint = Path(checkpoint)
+    if folder_given(checkpoint):
+        raise DataError(folder_given(checkpoint))
     if not checkpoint.is_file():
         raise DataError(f"{checkpoint}: checkpoint not found; run occ train first (or pass --checkpoint)")
     if load:

@@ -95,11 +95,22 @@ def save_checkpoint(ck: dict, path) -> Path:
     return path
 
 
+def folder_given(path) -> str | None:
+    """The line for a checkpoint path that is a folder (a run folder: its best.pt is named), else None."""
+    path = Path(path)
+    if not path.is_dir():
+        return None
+    best = path / "best.pt"
+    return f"{path}: a folder, expected a checkpoint file" + (f" such as {best}" if best.is_file() else "")
+
+
 def load_checkpoint(path, hint: str = "") -> dict:
     """The checkpoint dict at path (on CPU); StoreError when it is not there, does not load, lacks
     a model, or its weights do not match its digest. hint: what to do instead (ends the line)."""
     path = Path(path)
     tail = f"; {hint}" if hint else ""
+    if folder_given(path):
+        raise StoreError(folder_given(path))
     try:
         with warnings.catch_warnings(), torch.serialization.safe_globals(SAFE_GLOBALS):
             warnings.simplefilter("ignore")  # torch's note on the pickle protocol would follow our line
