@@ -611,7 +611,8 @@ def test_window_mismatch_refused_in_one_line(world, tmp_path):
     out = tmp_path / "p.zarr"
     line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", world["ck"],
                           "--sweeps", "keyframes", "--out", out))
-    assert "window: K=3 sweeps (keyframes)" in line and "--allow-window-mismatch" in line and "2x" in line
+    assert "K=3 sweeps (keyframes)" in line and "--allow-window-mismatch" in line and "2x" in line
+    assert "--window" not in line  # no such flag (the line began '--window: K=3 ...')
     assert not out.exists()
 
 

@@ -82,7 +82,7 @@ def check_window(backend: Backend, tracks: list, where: str) -> dict:
     out = {"frames": k, "train_window_s": k * p_tr, "input_window_s": k * p_in if p_in else None,
            "factor": WINDOW_FACTOR}
     if p_in and max(p_in / p_tr, p_tr / p_in) > WINDOW_FACTOR:
-        raise ConfigError(f"window: K={k} sweeps ({cfg.sweeps}) of {where} span {k * p_in:.2f} s but the net was "
+        raise ConfigError(f"K={k} sweeps ({cfg.sweeps}) of {where} span {k * p_in:.2f} s but the net was "
                           f"trained on {k * p_tr:.2f} s windows (more than {WINDOW_FACTOR:g}x apart); use a net "
                           f"trained in this regime or pass --allow-window-mismatch", param="window", value=k)
     return out
