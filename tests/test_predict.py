@@ -700,8 +700,17 @@ def test_map_reads_the_val_chosen_gate_and_refuses_a_bad_one(world, tmp_path):
     line = error_line(occ("map", "--pred", world["pred"], "--out", tmp_path / "m2", "--visibility", "gated",
                           "--gate-params", f))
     assert "gate.json" in line and str(f) in line and not (tmp_path / "m2" / "maps.json").exists()
-    with pytest.raises(ConfigError, match="only with visibility gated"):
+    with pytest.raises(ConfigError, match="only with --visibility gated"):
         build_maps(world["pred"], tmp_path / "m3", ("net",), MapParams(res=0.4), gate_params=tmp_path / "lib")
+
+
+def test_map_refuses_a_cell_size_too_fine_before_writing(world, tmp_path):
+    """--res 1e-6 asked numpy for a map of 10^13 cells (a MemoryError traceback); now one line naming --res and
+    the least cell size that fits, before --out is made."""
+    out = tmp_path / "m"
+    line = error_line(occ("map", "--pred", world["pred"], "--out", out, "--res", 1e-6))
+    assert line.startswith("error: --res 1e-06: the map of ") and "expected a cell size of at least" in line, line
+    assert not out.exists()
 
 
 def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):

@@ -92,6 +92,9 @@ FUSIONS = ("probabilistic", "classes")
 NET_UPDATES = ("expected", "mixture")
 VISIBILITIES = ("gated", "none")
 GATED_EVIDENCE = ("free", "all")
+# a guard against a typo in --res, not a model parameter: 2^27 cells are 512 MB a float32 layer, ~180x a 20 s
+# scene's map at 0.2 m; --res 1e-6 failed in numpy with a MemoryError traceback
+MAX_MAP_CELLS = 1 << 27
 
 
 def logit(p: float) -> float:
@@ -174,6 +177,12 @@ def map_grid(poses: np.ndarray, grid: GridSpec, res: float, margin: float = 2.0)
     hi = np.ceil((pts.max(0) + margin) / res) * res
     # round to a whole number of cells (GridSpec checks it), without float drift
     nx, ny = int(round((hi[0] - lo[0]) / res)), int(round((hi[1] - lo[1]) / res))
+    if nx * ny > MAX_MAP_CELLS:
+        from labelgen.common.errors import ConfigError
+        least = math.sqrt(nx * ny / MAX_MAP_CELLS) * res
+        raise ConfigError(f"res {res:g}: the map of {hi[0] - lo[0]:.0f} x {hi[1] - lo[1]:.0f} m would be {nx} x {ny} "
+                          f"cells, more than {MAX_MAP_CELLS}; expected a cell size of at least {least:.3g} m",
+                          param="res", value=res)
     return GridSpec(x_min=float(lo[0]), x_max=float(lo[0] + nx * res), y_min=float(lo[1]), y_max=float(lo[1] + ny * res),
                     res=float(res))
 

@@ -196,13 +196,13 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     if gate_params is not None:
         from occnet.deploy.gate import load_gate_params
         if choose_gate or params.visibility != "gated" or fusion != "probabilistic":
-            raise ConfigError(f"gate_params {gate_params}: only with visibility gated under fusion probabilistic and "
-                              f"without choose_gate", param="gate_params", value=str(gate_params))
+            raise ConfigError(f"gate_params {gate_params}: only with --visibility gated under --fusion probabilistic "
+                              f"and without --choose-gate", param="gate_params", value=str(gate_params))
         params = replace(params, **load_gate_params(gate_params))
     if choose_gate:
         if store is None or fusion != "probabilistic" or "net" not in models:
-            raise ConfigError("choose_gate: needs a dataset store (its val split's lidar reference), fusion "
-                              "probabilistic and the net among the models", param="choose_gate", value=True)
+            raise ConfigError("choose_gate: needs --store (a dataset store: its val split's lidar reference), "
+                              "--fusion probabilistic and net among --models", param="choose_gate", value=True)
     g = open_pred(pred)
     sgrid = check_pred_grid(g, pred)
     slices = scene_slices(g)
@@ -232,6 +232,8 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
                 ism_p[m] = load_ism_params(ism_params, m, int(g.attrs["frames"]))
             else:
                 ism_p[m] = default_ism_params(m, params)
+    for name in names:  # every scene's map grid (its size under --res) checked before anything is written
+        map_grid(read_array(g, "frames/pose", slices[name]), sgrid, params.res)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     gate = None
