@@ -19,7 +19,10 @@ def store(fake_store):
     return fake_store(n_frames=24, frames=(3,))
 
 
+# --width 100000 / --depth 20 ended in torch's allocation traceback; within memory they would make a
+# checkpoint load_model refuses
 @pytest.mark.parametrize("flag, value", [("--epochs", 0), ("--batch-size", 0), ("--lr", -1), ("--width", 0),
+                                         ("--width", 100000), ("--depth", 20),
                                          ("--loader-workers", -1), ("--device", "gpu")])
 def test_train_refuses_before_touching_out(store, tmp_path, flag, value):
     out = tmp_path / "run"

@@ -162,7 +162,7 @@ def load_model(checkpoint_path, device="cpu") -> tuple[UNet, dict]:
 
 # what a checkpoint's model record may ask for: the U-Net's arguments, within sizes a net of this
 # project has (a larger one is a hostile or damaged file asking for all the memory)
-_HPARAM_RANGE = {"in_channels": (1, 16), "n_classes": (1, 16), "width": (1, 1024), "depth": (1, 8),
+HPARAM_RANGE = {"in_channels": (1, 16), "n_classes": (1, 16), "width": (1, 1024), "depth": (1, 8),
                  "decoder_convs": (1, 4), "separable_from": (0, 8)}
 _HPARAM_CHOICE = {"coords": (True, False), "skip": SKIPS}
 
@@ -176,10 +176,10 @@ def model_kwargs(rec, path) -> dict:
                 raise StoreError(f"{path}: checkpoint model {k} is {v!r}, expected one of "
                                  f"{', '.join(map(repr, _HPARAM_CHOICE[k]))}")
             continue
-        lo_hi = _HPARAM_RANGE.get(k)
+        lo_hi = HPARAM_RANGE.get(k)
         if lo_hi is None:
             raise StoreError(f"{path}: checkpoint model record has field {k!r}, expected only "
-                             f"{', '.join((*_HPARAM_RANGE, *_HPARAM_CHOICE))}")
+                             f"{', '.join((*HPARAM_RANGE, *_HPARAM_CHOICE))}")
         if not (isinstance(v, int) and not isinstance(v, bool) and lo_hi[0] <= v <= lo_hi[1]):
             raise StoreError(f"{path}: checkpoint model {k} is {v!r}, expected an integer in [{lo_hi[0]}, {lo_hi[1]}]")
     return dict(rec)

@@ -21,7 +21,7 @@ from occnet.learn.checkpoint import load_checkpoint
 from occnet.learn.config import DEFAULT_BATCH, DEFAULT_LR, HFLIP_P, TrainConfig
 from occnet.learn.data import open_store, store_identity
 from occnet.learn.inputs import DEFAULT_INPUTS, channel_count
-from occnet.learn.model import PRESETS, UNet, hparams
+from occnet.learn.model import HPARAM_RANGE, PRESETS, UNet, hparams
 from occnet.learn.objective import LOSSES, SCHEDULES, _choice, resolve_device, scheduler_config
 
 
@@ -56,6 +56,10 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
                         ("width", width, 1), ("depth", depth, 1), ("loader_workers", loader_workers, 0)):
         if v is not None:
             check_int(name, v, lo)
+    for name, v in (("width", width), ("depth", depth)):  # a larger net would train into a checkpoint no one loads
+        if v is not None and v > HPARAM_RANGE[name][1]:
+            raise ConfigError(f"{name} {v}: expected an integer in [1, {HPARAM_RANGE[name][1]}], the sizes a "
+                              f"checkpoint may ask for", param=name, value=v)
     if isinstance(lr, bool) or not isinstance(lr, (int, float)) or not math.isfinite(lr) or lr < 0:
         raise ConfigError(f"lr {lr!r}: expected a number >= 0 (0: the weights stay as they start)", param="lr", value=lr)
     dev = resolve_device(device)
