@@ -194,7 +194,8 @@ def _path_error(e: OSError, command, kw: dict) -> str | None:
         return None  # mkdir of an existing folder: a bug, not the user's path
     else:
         why = (e.strerror or type(e).__name__).lower()
-    fa, best = f.absolute(), None
+    from labelgen.common.atomic import temp_target
+    fa, best = (temp_target(f) or f).absolute(), None  # a temporary is about the output it becomes
     for name, v in kw.items():  # the path parameter it is about: the nearest one
         if isinstance(v, Path):
             va = v.absolute()
@@ -303,7 +304,7 @@ def _parse_ints(flag: str, text: str, positive: bool = True) -> list[int]:
 @app.command()
 @user_errors(interrupted="interrupted; --out was not written (only a temporary folder beside it), rerun the command")
 def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic dataroot."),
-          scenes: int = typer.Option(24, help="Number of 20 s scenes."),
+          scenes: int = typer.Option(24, help="Number of scenes, each of --duration seconds."),
           seed: int = typer.Option(0, help="World seed; same seed, same bytes."),
           version: str = typer.Option(SYNTH_VERSION, help="Version folder name (what --version reads)."),
           duration: float = typer.Option(20.0, help="Seconds per scene (nuScenes: 20)."),
@@ -442,8 +443,9 @@ def verify(store: Path = typer.Option(DEFAULT_STORE, help="A store written by bu
     for line in r["problems"]:
         console.print(f"[red]damaged:[/red] {escape(line)}", highlight=False, soft_wrap=True)
     if r["problems"]:
-        console.print(f"{store}: {len(r['problems'])} damaged of {r['chunks']} chunks; {escape(rebuild)}",
-                      highlight=False, soft_wrap=True)
+        n = len(r["problems"])
+        console.print(f"{store}: {n} problem{'s' if n > 1 else ''}, {r['damaged_chunks']} of {r['chunks']} chunks "
+                      f"damaged or unreadable; {escape(rebuild)}", highlight=False, soft_wrap=True)
         raise typer.Exit(1)
     out_console.print(f"{store}: ok, {r['arrays']} arrays, {r['chunks']} chunks, {r['bytes'] / 1e6:.1f} MB read, "
                       f"every checksum and the manifest match", highlight=False, soft_wrap=True)

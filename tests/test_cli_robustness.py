@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from helpers import NET, SMALL, clone, leftovers, occ, sigint_default, user_error
+from helpers import NET, SMALL, clone, leftovers, occ, save_checkpoint, sigint_default, user_error
 from labelgen.fake_store import make_fake_store
 from realdata import REAL
 
@@ -124,6 +124,54 @@ def test_missing_path(env, fake, tmp_path, cmd):
     assert not nope.exists()
     assert not (tmp_path / "s.zarr").exists() and not (tmp_path / "l.png").exists()
     assert not (tmp_path / "run").exists() and not list(tmp_path.glob("res/*.json"))
+
+
+@pytest.mark.parametrize("cmd", ["dataroot-version", "build-dataset"])
+def test_a_file_where_a_dataroot_is_asked_for(env, tmp_path, cmd):
+    """Said as a file, not as 'dataroot does not exist' / 'no such dataroot' (it exists)."""
+    f = tmp_path / "scene.json"
+    f.write_text("[]")
+    out = ["--out", tmp_path / "s.zarr"] if cmd == "build-dataset" else []
+    user_error(occ(env, cmd, "--dataroot", f, *out), f, "a file, expected a dataroot folder")
+    assert not (tmp_path / "s.zarr").exists()
+
+
+def test_a_folder_where_a_file_is_written(env, synth_root, tmp_path):
+    """show-labels --out FOLDER --overwrite: the folder is named by its flag as what it is (it was
+    '--dataroot ...: cannot write .../.FOLDER.tmp-...: is a directory', the temporary beside both), and kept."""
+    d = tmp_path / "labels"
+    (d / "keep").mkdir(parents=True)
+    line = user_error(occ(env, "show-labels", "--dataroot", synth_root, "--out", d, "--overwrite", "--n-frames", 1,
+                          "--frames", 1), strict=False)
+    assert line == f"error: --out {d}: a folder, expected a file"
+    assert (d / "keep").is_dir() and not leftovers(tmp_path)
+
+
+def test_show_labels_more_frames_than_a_radar_has(env, synth_root, tmp_path):
+    """--n-frames beyond a radar's target frames is refused before any work (100000 repeated panels took
+    every byte of memory), naming how many there are."""
+    from labelgen.nuscenes_io import NuScenesIndex
+    sc = NuScenesIndex(synth_root, "v1.0-synth").scene("scene-0000")
+    most = min(len(v) for v in sc.sweeps.values() if v) - 4  # from the 5th sweep on at --frames 5
+    out = tmp_path / "l.png"
+    args = ["show-labels", "--dataroot", synth_root, "--out", out, "--frames", 5]
+    user_error(occ(env, *args, "--n-frames", 100000), "--n-frames 100000", f"expected at most {most}", "scene-0000")
+    user_error(occ(env, *args, "--n-frames", most + 1), f"--n-frames {most + 1}", f"expected at most {most}")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("cmd", ["eval", "predict", "calibrate"])
+def test_a_run_folder_where_a_checkpoint_is_asked_for(env, fake, tmp_path, cmd):
+    """--checkpoint runs/NAME: a folder, and the best.pt in it named (it was 'checkpoint not found', or
+    calibrate's 'cannot load checkpoint (IsADirectoryError: ...)')."""
+    run = tmp_path / "run"
+    run.mkdir()
+    save_checkpoint(run / "best.pt", fake, frames=20)
+    args = {"eval": ["eval", "--store", fake, "--out", tmp_path / "res"],
+            "predict": ["predict", "--dataroot", tmp_path, "--out", tmp_path / "p.zarr"],
+            "calibrate": ["calibrate", "--store", fake]}[cmd]
+    user_error(occ(env, *args, "--checkpoint", run), f"{run}: a folder, expected a checkpoint file such as {run / 'best.pt'}")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run"] and sorted(p.name for p in run.iterdir()) == ["best.pt"]
 
 
 # ---------------------------------------------------------------- wrong --version / schema
@@ -339,6 +387,18 @@ def test_sigkill_build_dataset(env, synth_root, tmp_path):
     from labelgen.store import open_store
     assert open_store(out).attrs["complete"] is True
     user_error(occ(env, *cmd), out, "--overwrite")  # a finished store is not rebuilt silently
+
+
+def test_every_scene_excluded_leaves_no_partial_build(env, synth_root, tmp_path):
+    """Every scene excluded (--min-ego-travel beyond every drive): one line with each scene's reason, and no
+    partial folder, so the corrected command is not refused as 'an unfinished build with other parameters'."""
+    out = tmp_path / "s.zarr"
+    cmd = ["build-dataset", "--dataroot", synth_root, "--out", out, "--frames", 1, "--split-by", "test"]
+    user_error(occ(env, *cmd, "--min-ego-travel", 1e6), synth_root, "every selected scene was excluded (scene-0000: ",
+               "scene-0001: ", "nothing was written", strict=False)
+    assert not out.exists() and not (tmp_path / "s.zarr.partial").exists()
+    res = occ(env, *cmd)
+    assert res.returncode == 0, res.stderr[-3000:]
 
 
 @pytest.mark.slow

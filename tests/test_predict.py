@@ -332,7 +332,7 @@ def test_verify_names_the_damaged_pred_chunk(world, tmp_path, how):
     assert len(damaged) == 1, res.stderr
     assert "array probs chunk c/1/0/0/0 (rows 64-127)" in damaged[0]
     assert {"missing": "missing", "truncated": "bytes, the manifest says", "flipped": "checksum mismatch"}[how] in damaged[0]
-    assert "1 damaged of" in res.stderr.splitlines()[-1] and "occ predict --overwrite" in res.stderr.splitlines()[-1]
+    assert "1 problem, 1 of" in res.stderr.splitlines()[-1] and "occ predict --overwrite" in res.stderr.splitlines()[-1]
 
 
 def test_map_and_render_refuse_a_damaged_pred_store(world, tmp_path):
@@ -611,7 +611,8 @@ def test_window_mismatch_refused_in_one_line(world, tmp_path):
     out = tmp_path / "p.zarr"
     line = error_line(occ("predict", "--dataroot", world["root"], "--version", VERSION, "--checkpoint", world["ck"],
                           "--sweeps", "keyframes", "--out", out))
-    assert "window: K=3 sweeps (keyframes)" in line and "--allow-window-mismatch" in line and "2x" in line
+    assert "K=3 sweeps (keyframes)" in line and "--allow-window-mismatch" in line and "2x" in line
+    assert "--window" not in line  # no such flag (the line began '--window: K=3 ...')
     assert not out.exists()
 
 
@@ -699,8 +700,17 @@ def test_map_reads_the_val_chosen_gate_and_refuses_a_bad_one(world, tmp_path):
     line = error_line(occ("map", "--pred", world["pred"], "--out", tmp_path / "m2", "--visibility", "gated",
                           "--gate-params", f))
     assert "gate.json" in line and str(f) in line and not (tmp_path / "m2" / "maps.json").exists()
-    with pytest.raises(ConfigError, match="only with visibility gated"):
+    with pytest.raises(ConfigError, match="only with --visibility gated"):
         build_maps(world["pred"], tmp_path / "m3", ("net",), MapParams(res=0.4), gate_params=tmp_path / "lib")
+
+
+def test_map_refuses_a_cell_size_too_fine_before_writing(world, tmp_path):
+    """--res 1e-6 asked numpy for a map of 10^13 cells (a MemoryError traceback); now one line naming --res and
+    the least cell size that fits, before --out is made."""
+    out = tmp_path / "m"
+    line = error_line(occ("map", "--pred", world["pred"], "--out", out, "--res", 1e-6))
+    assert line.startswith("error: --res 1e-06: the map of ") and "expected a cell size of at least" in line, line
+    assert not out.exists()
 
 
 def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):
