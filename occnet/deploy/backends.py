@@ -83,8 +83,8 @@ class TorchBackend(Backend):
         device = resolve_device(device)  # a bad --device in one line, before anything is read
         from occnet.learn.checkpoint import folder_given
         path = Path(checkpoint)
-        if folder_given(path):
-            raise StoreError(folder_given(path))
+        if line := folder_given(path):
+            raise StoreError(line)
         if not path.is_file():
             raise StoreError(f"{path}: checkpoint not found (train one with occ train)")
         if threads:

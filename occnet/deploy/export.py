@@ -189,9 +189,12 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
     try:
         tmp.write_bytes(blob)
         ob = OnnxBackend(tmp)
-        ref = [tb.probs(x[s:s + batch_size]) for s in range(0, len(x), batch_size)]  # torch's, kept for the int8 check
-        diff = max((float(np.abs(ob.probs(x[s:s + batch_size]) - r).max())
-                    for s, r in zip(range(0, len(x), batch_size), ref)), default=0.0)
+        batches = [x[s:s + batch_size] for s in range(0, len(x), batch_size)]
+        ref = [tb.probs(b) for b in batches]  # torch's, kept for the int8 check
+
+        def max_diff(backend) -> float:  # largest |probability - torch's| over the verification frames
+            return max((float(np.abs(backend.probs(b) - r).max()) for b, r in zip(batches, ref)), default=0.0)
+        diff = max_diff(ob)
         if diff > TOLERANCE:
             raise StoreError(f"{out}: onnxruntime differs from torch by {diff:.3g} in probability on {len(x)} frames "
                              f"of {store}, over the tolerance {TOLERANCE}; not written")
@@ -205,8 +208,7 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
                                   param="store", value=str(store))
             tmp.write_bytes(quantize_int8(blob, calib))
             qb = OnnxBackend(tmp)
-            diff = max((float(np.abs(qb.probs(x[s:s + batch_size]) - r).max())
-                        for s, r in zip(range(0, len(x), batch_size), ref)), default=0.0)
+            diff = max_diff(qb)
             xt, lt = verification_inputs(store, tb.frames, tb.grid, max_frames=None, labels=True, fallback=False)
             if len(xt) == 0:  # the mIoU change is a test-split score, never one of the frames it calibrated on
                 raise ConfigError(f"store {store}: no test frames to score the int8 net on (pass a store with a test "

@@ -363,12 +363,17 @@ class Mapper:
     def add_update(self, d: np.ndarray, pose: np.ndarray) -> None:
         """One frame's per-cell log-odds update d (rows, cols) in its sensor frame (0: no measurement),
         pose sensor -> global (4x4); the map is clamped to [logit p_min, logit p_max] after it."""
-        w = self._window(pose)
         self.n_frames += 1
+        self._fuse_into(self.lo, self.seen, d, pose)
+
+    def _fuse_into(self, lo: np.ndarray, seen: np.ndarray, d: np.ndarray, pose: np.ndarray) -> None:
+        """add_update's fusion of d at pose into the log-odds map lo and its seen mask (this map's or
+        the returns' map of blocker "persistent")."""
+        w = self._window(pose)
         if w is None:
             return
         _, _, l_min, l_max = self._l
-        _fuse_update(self.lo, self.seen, np.ascontiguousarray(d, np.float64),
+        _fuse_update(lo, seen, np.ascontiguousarray(d, np.float64),
                      np.ascontiguousarray(pose[:2, :2], np.float64), np.ascontiguousarray(pose[:2, 3], np.float64),
                      self.sgrid.params(), self.mgrid.params(), *w, l_min, l_max)
 
@@ -419,13 +424,8 @@ class Mapper:
         from labelgen.visibility import visibility
         vis = visibility(clusters, np.zeros(self.sgrid.shape, np.float32), self.sgrid, "hard")
         cls = np.where(clusters != 0, np.uint8(OCCUPIED), np.where(vis == 1.0, np.uint8(FREE), np.uint8(UNOBSERVED)))
-        l_hit, l_miss, l_min, l_max = self._l
-        w = self._window(pose)
-        if w is not None:
-            lo, seen = self.returns_map(), self._returns[1]
-            _fuse_update(lo, seen, classes_update(cls, l_hit, l_miss), np.ascontiguousarray(pose[:2, :2], np.float64),
-                         np.ascontiguousarray(pose[:2, 3], np.float64), self.sgrid.params(), self.mgrid.params(), *w,
-                         l_min, l_max)
+        l_hit, l_miss, _, _ = self._l
+        self._fuse_into(self.returns_map(), self._returns[1], classes_update(cls, l_hit, l_miss), pose)
 
     def _visibility(self, q: np.ndarray, clusters: np.ndarray | None,
                     pose: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:

@@ -2,8 +2,9 @@
 
 `occ map --choose-gate` on a prediction store of a dataset store's val scenes (`occ predict --split
 val`) fuses each scene's net map once per gate candidate (blocker soft | hard | return, the hard
-blocker's p_occ threshold, the evidence gated: free only or free and occupied; GATE_CANDIDATES) and scores it at every free threshold of FREE_THRESH_GRID against the store's
-lidar reference map, beside the baselines' maps of the same scenes (Delta and Gaussian ISM, ray
+blocker's p_occ threshold, the evidence gated: free only or free and occupied; GATE_CANDIDATES) and
+scores it at every free threshold of FREE_THRESH_GRID against the store's lidar reference map,
+beside the baselines' maps of the same scenes (Delta and Gaussian ISM, ray
 trace) and the ungated net's. Each candidate costs one gated fusion of the val scenes; the
 thresholds only re-read its log-odds map.
 The chosen point goes to gate.json, which `occ map --visibility gated --gate-params` reads on the test

@@ -224,14 +224,12 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
         if GridSpec.from_dict(ref_g.attrs["grid"]) != sgrid:
             raise StoreError(f"{pred}: a prediction store from another grid ({sgrid.to_dict()}) than the reference "
                              f"store {store} ({ref_g.attrs['grid']}); predict with a net trained on that grid")
-    ism_p = {}
-    for m in models:
-        if m in ("delta", "gaussian"):
-            if ism_params is not None:
-                from occnet.eval.evaluate import load_ism_params
-                ism_p[m] = load_ism_params(ism_params, m, int(g.attrs["frames"]))
-            else:
-                ism_p[m] = default_ism_params(m, params)
+    def isms_of(names) -> dict:  # the ISMs' parameters: eval's val choice from --ism-params, else the defaults
+        if ism_params is None:
+            return {m: default_ism_params(m, params) for m in names}
+        from occnet.eval.evaluate import load_ism_params
+        return {m: load_ism_params(ism_params, m, int(g.attrs["frames"])) for m in names}
+    ism_p = isms_of([m for m in models if m in ("delta", "gaussian")])
     for name in names:  # every scene's map grid (its size under --res) checked before anything is written
         map_grid(read_array(g, "frames/pose", slices[name]), sgrid, params.res)
     out.mkdir(parents=True, exist_ok=True)
@@ -239,11 +237,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     gate = None
     if choose_gate:
         from occnet.deploy.gate import GATE_FILE, gate_record, sweep_gate
-        gp = {m: ism_p.get(m) for m in ("delta", "gaussian")}  # the baselines' val maps: the chooser's bar
-        for m in gp:
-            if gp[m] is None and ism_params is not None:
-                from occnet.eval.evaluate import load_ism_params
-                gp[m] = load_ism_params(ism_params, m, int(g.attrs["frames"]))
+        gp = isms_of(("delta", "gaussian"))  # the baselines' val maps: the chooser's bar
         gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params), pred, store)
         write_json(out / GATE_FILE, gate, indent=1)
         params = replace(params, **gate["gate"])

@@ -147,8 +147,8 @@ def check_checkpoint(checkpoint, load: bool = True) -> Path:
     otherwise); DataError naming it when it is not there."""
     from occnet.learn.checkpoint import folder_given
     checkpoint = Path(checkpoint)
-    if folder_given(checkpoint):
-        raise DataError(folder_given(checkpoint))
+    if line := folder_given(checkpoint):
+        raise DataError(line)
     if not checkpoint.is_file():
         raise DataError(f"{checkpoint}: checkpoint not found; run occ train first (or pass --checkpoint)")
     if load:

@@ -109,8 +109,8 @@ def load_checkpoint(path, hint: str = "") -> dict:
     a model, or its weights do not match its digest. hint: what to do instead (ends the line)."""
     path = Path(path)
     tail = f"; {hint}" if hint else ""
-    if folder_given(path):
-        raise StoreError(folder_given(path))
+    if line := folder_given(path):
+        raise StoreError(line)
     try:
         with warnings.catch_warnings(), torch.serialization.safe_globals(SAFE_GLOBALS):
             warnings.simplefilter("ignore")  # torch's note on the pickle protocol would follow our line
