@@ -83,10 +83,10 @@ $(PRED_VAL)/zarr.json: runs/k20/best.pt
 # threshold) is chosen first on the val scenes (--choose-gate: against the Gaussian ISM's val map, occnet/deploy/gate.py)
 # into $(RESULTS)/maps-val/gate.json, which the gated test map reads.
 maps: predict $(PRED_VAL)/zarr.json eval
-	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --models all --fusion probabilistic --export ros --store $(STORE) --ism-params $(RESULTS) --overwrite
-	$(TIMED) map-classes $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-classes --models all --fusion classes --store $(STORE) --ism-params $(RESULTS) --overwrite
-	$(TIMED) choose-gate $(TIMES) -- $(OCC) map --pred $(PRED_VAL) --out $(RESULTS)/maps-val --models net,gaussian --choose-gate --store $(STORE) --ism-params $(RESULTS) --overwrite
-	$(TIMED) map-gated $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-gated --models net,gaussian --fusion probabilistic --visibility gated --gate-params $(RESULTS)/maps-val --store $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --workers 2 --models all --fusion probabilistic --export ros --store $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map-classes $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-classes --workers 2 --models all --fusion classes --store $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) choose-gate $(TIMES) -- $(OCC) map --pred $(PRED_VAL) --out $(RESULTS)/maps-val --workers 2 --models net,gaussian --choose-gate --store $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map-gated $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-gated --workers 2 --models net,gaussian --fusion probabilistic --visibility gated --gate-params $(RESULTS)/maps-val --store $(STORE) --ism-params $(RESULTS) --overwrite
 
 # ECE before / after the temperature of the net that maps, on the synthetic test split (reliability diagram)
 calibration: runs/k20/best.pt
@@ -149,11 +149,11 @@ real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --models all --frames $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --out $(REAL_OUT) --overwrite; \
 	done
 	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(TIMED) predict-real $(REAL_TIMES) -- $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --out $(REAL_PRED) --overwrite
-	$(TIMED) map-real $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps --models all --fusion probabilistic --export ros --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
-	$(TIMED) map-real-classes $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-classes --models all --fusion classes --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) map-real $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps --workers 2 --models all --fusion probabilistic --export ros --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) map-real-classes $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-classes --workers 2 --models all --fusion classes --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
 	$(TIMED) predict-synth-keyframes-val $(REAL_TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(KF_STORE) --split val --out $(KF_PRED_VAL) --workers 2 --overwrite
-	$(TIMED) choose-gate-keyframes $(REAL_TIMES) -- $(OCC) map --pred $(KF_PRED_VAL) --out $(KF_RESULTS)/maps-val --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite
-	$(TIMED) map-real-gated $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-gated --models all --fusion probabilistic --visibility gated --gate-params $(KF_RESULTS)/maps-val --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) choose-gate-keyframes $(REAL_TIMES) -- $(OCC) map --pred $(KF_PRED_VAL) --out $(KF_RESULTS)/maps-val --workers 2 --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) map-real-gated $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-gated --workers 2 --models all --fusion probabilistic --visibility gated --gate-params $(KF_RESULTS)/maps-val --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
 	$(OCC) render --pred $(REAL_PRED) --out $(REAL_OUT)/drive.mp4 --overwrite
 	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(KF_STORE) --split test --label "synthetic keyframe test" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_synthetic_test --overwrite
 	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(REAL_STORE) --split test --label "real scene (information only)" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_real --overwrite

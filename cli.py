@@ -677,6 +677,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          visibility: str = typer.Option("none", help="none: the net's p_free counts everywhere | gated: under --fusion probabilistic only where a ray of the frame's radar reaches before a return (labelgen/visibility.py; README: measured below the baselines on make all's net)."),
          gate_params: Optional[Path] = typer.Option(None, help="With --visibility gated: the gate.json (or its folder) of `occ map --choose-gate` on the val split, whose blocker and free threshold the net's map takes."),
          choose_gate: bool = typer.Option(False, help="--pred holds --store's val scenes: choose the visibility gate's operating point on them (occnet/deploy/gate.py) into --out/gate.json and gate the net's maps at it."),
+         workers: int = typer.Option(1, help="Scenes fused in parallel processes, the gate's val sweep too (the same maps and scores for any number)."),
          overwrite: bool = typer.Option(False, help="Replace maps in --out.")):
     """Fuse each scene's per-frame grids of all five radars into a global log-odds occupancy map (OctoMap update, occnet/deploy/mapping.py)."""
     from labelgen.scenes import parse_scenes
@@ -695,7 +696,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
     with _bar(prog):
         s = build_maps(pred, out, models, params, store=store, ism_params=ism_params,
                        scenes=parse_scenes(scenes), overwrite=overwrite,
-                       progress=progress, fusion=fusion, gate_params=gate_params, choose_gate=choose_gate,
+                       progress=progress, fusion=fusion, gate_params=gate_params, choose_gate=choose_gate, workers=workers,
                        export=tuple(x.strip() for x in export.split(",") if x.strip()) if export else ())
     if "evaluation" in s:
         f3 = (lambda v: "-" if v is None else f"{v:.3f}")

@@ -215,6 +215,34 @@ def test_map_all_models_and_evaluate(world, tmp_path):
     assert all(f"| {m} | " in text.split("free precision at the Gaussian's recall")[1] for m in ev["models"])
 
 
+def test_two_workers_write_the_same_maps_and_gate_table(world, tmp_path):
+    """Scenes fused in parallel processes: every map file equals the serial run's byte for byte, the scores too
+    (integer counts summed in scene order), and so does the gate's sweep; --workers 0 is refused in one line."""
+    from occnet.deploy.gate import GATE_CANDIDATES, score_candidates
+    from occnet.deploy.mapping import default_ism_params
+    from occnet.deploy.pred_store import scene_slices
+    assert len(scene_slices(open_pred(world["pred"]))) == 2
+    runs = {}
+    for w in (1, 2):
+        out = tmp_path / f"w{w}"
+        build_maps(world["pred"], out, ("net", "gaussian", "raytrace"), MapParams(res=0.4, visibility="gated"),
+                   store=world["store"], export=("ros",), workers=w)
+        runs[w] = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file() and p.name != "maps.json"}
+        s = json.loads((out / "maps.json").read_text())
+        runs[w]["scenes"] = s["scenes"]
+    assert runs[1].keys() == runs[2].keys() and len(runs[1]) > 10
+    assert all(runs[1][k] == runs[2][k] for k in runs[1])
+    params = MapParams(res=0.4)
+    isms = {m: default_ism_params(m, params) for m in ("delta", "gaussian")}
+    names = list(scene_slices(open_pred(world["pred"])))
+    tables = [score_candidates(open_pred(world["pred"]), open_store(world["store"]), names, isms, params,
+                               GATE_CANDIDATES[:3], (0.2, 0.4), workers=w, paths=(world["pred"], world["store"]))
+              for w in (1, 2)]
+    assert json.dumps(tables[0], sort_keys=True) == json.dumps(tables[1], sort_keys=True)
+    line = error_line(occ("map", "--pred", world["pred"], "--out", tmp_path / "w0", "--workers", "0"))
+    assert "workers 0" in line and not (tmp_path / "w0").exists()
+
+
 def test_render_writes_a_video(world, tmp_path):
     from occnet.deploy.render import render_scene
     r = render_scene(world["pred"], None, tmp_path / "drive.mp4", max_frames=4)
@@ -496,6 +524,9 @@ def test_onnx_int8_export_reports_test_miou_and_predicts(world, tmp_path):
     r = export_onnx(world["ck"], model, store=store, quantize="int8")
     assert r["quantize"] == "int8" and r["calibration_frames"] > 0 and r["miou_frames"] > 0
     assert 0.0 <= r["miou_int8"] <= 1.0 and r["miou_change"] == r["miou_int8"] - r["miou_float32"]
+    from occnet.deploy.export import onnx_miou, verification_inputs  # its one pass scores as a pass of its own
+    xt, lt = verification_inputs(store, K, OnnxBackend(model).grid, max_frames=None, labels=True, fallback=False)
+    assert onnx_miou(OnnxBackend(model), xt, lt) == r["miou_int8"] and len(xt) == r["miou_frames"]
     ob = OnnxBackend(model, threads=1)
     assert ob.identity["quantize"] == "int8"
     assert any(n.op_type == "QuantizeLinear" for n in __import__("onnx").load(str(model)).graph.node)

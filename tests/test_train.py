@@ -13,7 +13,7 @@ from labelgen.common.errors import ConfigError
 from labelgen.nuscenes_io import DataError
 from occnet.learn import train as train_mod
 from occnet.learn.data import FrameStream, class_counts, make_loader, split_indices
-from occnet.learn.model import PRESETS, UNet, coord_channels, load_model, predict
+from occnet.learn.model import PRESETS, UNet, class_codes, coord_channels, load_model, predict
 from occnet.learn.objective import COSINE_FLOOR, class_weights
 from helpers import run_training
 
@@ -61,6 +61,14 @@ def test_model_shapes_and_presets():
     assert UNet(in_channels=2, width=4, depth=2)(torch.zeros(1, 2, 37, 11)).shape == (1, 3, 37, 11)
     with torch.no_grad():
         assert UNet(**PRESETS["paper"]).eval()(torch.zeros(1, 1, 215, 50)).shape == (1, 3, 215, 50)
+
+
+def test_class_codes_are_argmax_with_its_first_max_rule():
+    z = torch.tensor([[[[0.0, 1.0, 2.0]], [[0.0, 1.0, 2.0]], [[0.0, 0.5, 2.0]]]])  # ties at every cell: the first largest wins
+    assert class_codes(z).tolist() == [[[0, 0, 0]]]
+    g = torch.Generator().manual_seed(0)
+    z = torch.randint(0, 3, (4, 3, 40, 12), generator=g).float()[..., :37, :11]  # many ties, a strided view as the net's crop
+    assert torch.equal(class_codes(z), z.argmax(1))
 
 
 def test_coord_channels_and_coords_model():

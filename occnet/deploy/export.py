@@ -164,6 +164,30 @@ def onnx_miou(model, x: np.ndarray, labels: np.ndarray, batch_size: int = ORT_BA
     return metrics.miou(cm)
 
 
+def check_backend(backend, batches: list, ref: list, xt=None, lt=None) -> tuple[float, float | None]:
+    """One pass of an OnnxBackend -> (the largest |probability - torch's ref| over the verification frames
+    `batches`, its test mIoU on input grids xt against labels lt, or None without them). The verification
+    frames are the test split's first ones (verification_inputs), so with xt one pass over the test split
+    scores both: its batches are those of `batches` (of the same size, from frame 0), then the rest."""
+    from occnet.learn import metrics
+    diff = 0.0
+    if xt is None:
+        for b, r in zip(batches, ref):
+            diff = max(diff, float(np.abs(backend.probs(b) - r).max()))
+        return diff, None
+    size = len(batches[0]) if batches else ORT_BATCH
+    cm = np.zeros((3, 3), np.int64)
+    for k, s in enumerate(range(0, len(xt), size)):
+        p = backend.probs(xt[s:s + size])
+        if k < len(ref):
+            n = len(ref[k])
+            if not np.array_equal(xt[s:s + n], batches[k]):
+                raise RuntimeError("the verification frames are not the test split's first frames")
+            diff = max(diff, float(np.abs(p[:n] - ref[k]).max()))
+        cm += metrics.confusion(p.argmax(1).astype(np.uint8), lt[s:s + size])
+    return diff, metrics.miou(cm)
+
+
 def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames: int = 512, batch_size: int = 32,
                 quantize: str = "none") -> dict:
     """Export `checkpoint` to `out` and verify it; returns {path, max_abs_diff, n_frames, opset}, and with
@@ -191,10 +215,14 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
         ob = OnnxBackend(tmp)
         batches = [x[s:s + batch_size] for s in range(0, len(x), batch_size)]
         ref = [tb.probs(b) for b in batches]  # torch's, kept for the int8 check
-
-        def max_diff(backend) -> float:  # largest |probability - torch's| over the verification frames
-            return max((float(np.abs(backend.probs(b) - r).max()) for b, r in zip(batches, ref)), default=0.0)
-        diff = max_diff(ob)
+        xt = lt = None
+        if quantize == "int8":
+            xt, lt = verification_inputs(store, tb.frames, tb.grid, max_frames=None, labels=True, fallback=False)
+            if len(xt) == 0:  # the mIoU change is a test-split score, never one of the frames it calibrated on
+                raise ConfigError(f"store {store}: no test frames to score the int8 net on (pass a store with a test "
+                                  f"split, or --quantize none for float32)", param="store",
+                                  value=str(store))
+        diff, m32 = check_backend(ob, batches, ref, xt, lt)
         if diff > TOLERANCE:
             raise StoreError(f"{out}: onnxruntime differs from torch by {diff:.3g} in probability on {len(x)} frames "
                              f"of {store}, over the tolerance {TOLERANCE}; not written")
@@ -207,14 +235,7 @@ def export_onnx(checkpoint, out, store=None, overwrite: bool = False, max_frames
                                   f"or --quantize none for float32)",
                                   param="store", value=str(store))
             tmp.write_bytes(quantize_int8(blob, calib))
-            qb = OnnxBackend(tmp)
-            diff = max_diff(qb)
-            xt, lt = verification_inputs(store, tb.frames, tb.grid, max_frames=None, labels=True, fallback=False)
-            if len(xt) == 0:  # the mIoU change is a test-split score, never one of the frames it calibrated on
-                raise ConfigError(f"store {store}: no test frames to score the int8 net on (pass a store with a test "
-                                  f"split, or --quantize none for float32)", param="store",
-                                  value=str(store))
-            m32, m8 = onnx_miou(ob, xt, lt), onnx_miou(qb, xt, lt)
+            diff, m8 = check_backend(OnnxBackend(tmp), batches, ref, xt, lt)
             extra = {"quantize": "int8", "calibration_frames": int(len(calib)), "miou_float32": m32, "miou_int8": m8,
                      "miou_change": m8 - m32, "miou_frames": int(len(xt))}
         write_bytes(out, tmp.read_bytes())

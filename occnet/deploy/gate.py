@@ -138,14 +138,15 @@ def _scores(counts: dict) -> dict:
 
 
 def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapParams(),
-               candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID, progress=None) -> dict:
+               candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID, progress=None, workers: int = 1) -> dict:
     """Score every gate candidate x free threshold on the scenes of the open prediction store `g` (at
     `pred`) against the open dataset store `ref_g`'s (at `store`) reference maps (module doc). Returns
     {"rows": [{blocker, blocker_p_occ, gated_free_thresh, miou, false_free_share, occupied_recall,
     free_recall, ...}], "gaussian": scores, "baselines": {delta, gaussian, raytrace: scores}, "bar":
     bar_scores, "ungated": scores, "scenes": [...], "chosen": index}; ism_params: the Gaussian ISM's
     (ISMParams), or {"gaussian": ..., "delta": ...}. Scene by scene: only the scores are kept, so memory is
-    one val scene's maps whatever the split's size (the chosen map is fused again to be written)."""
+    one val scene's maps (per worker: `workers` scenes in parallel processes) whatever the split's size (the
+    chosen map is fused again to be written)."""
     from labelgen.common.errors import StoreError
     from occnet.deploy.mapping import check_pred_grid, default_ism_params
     from occnet.deploy.pred_store import scene_slices
@@ -160,59 +161,37 @@ def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapPa
         raise StoreError(f"{pred}: a prediction store from another grid than the reference store {store}")
     isms = ism_params if isinstance(ism_params, dict) else {"gaussian": ism_params}
     isms = {m: isms.get(m) or default_ism_params(m, params) for m in ("delta", "gaussian")}
-    return score_candidates(g, ref_g, names, isms, params, candidates, free_grid, progress)
+    return score_candidates(g, ref_g, names, isms, params, candidates, free_grid, progress,
+                            workers=workers, paths=(pred, store))
 
 
 def score_candidates(g, ref_g, names, isms, params: MapParams, candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID,
-                     progress=None) -> dict:
+                     progress=None, workers: int = 1, paths=None) -> dict:
     """sweep_gate's table for scenes `names` of the open prediction store g against the open dataset
     store ref_g, whatever their split (sweep_gate checks it; a test or real split only reports);
-    isms: {"delta": ISMParams, "gaussian": ISMParams}."""
-    from occnet.deploy.mapping import fuse_stream, reference_scene, scene_measurements
+    isms: {"delta": ISMParams, "gaussian": ISMParams}. workers > 1: the scenes in parallel processes that
+    open the stores at paths (prediction store, dataset store) themselves."""
+    from occnet.deploy.mapping import over_scenes
     from occnet.deploy.pred_store import scene_slices
-    sgrid = GridSpec.from_dict(g.attrs["grid"])
     slices = scene_slices(g)
-    _, l_occ = params.thresholds()
-    counts = {m: [] for m in BASELINES + ("ungated",)}  # per scene
     cand = [tuple(c) for c in candidates]
-    grid_counts = {(b, p, e, t): [] for b, p, e in cand for t in free_grid}
     thresholds = pr_thresholds(params)
+    counts = {m: [] for m in BASELINES + ("ungated",)}  # per scene
+    grid_counts = {(b, p, e, t): [] for b, p, e in cand for t in free_grid}
     pr = {k: np.zeros((2, len(thresholds)), np.int64) for k in cand + ["gaussian"]}  # map free, of them ref free
     ref_free = 0
-    for si, name in enumerate(names):
-        rows = slices[name]
-        ref = reference_scene(ref_g, name)
-        poses = read_array(g, "frames/pose", rows)
-        order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
-        mgrid = map_grid(poses, sgrid, params.res)
-        ref_cls = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params).classes()
-
-        def count(cls):
-            return map_counts(cls, ref_cls, (ref_cls != UNOBSERVED) | (cls != UNOBSERVED))
-
-        def add_pr(key, m):  # the free PR curve over the map's log-odds thresholds
-            pr[key] += np.stack(free_pr_counts(m.lo, m.seen, ref_cls == FREE, thresholds))
-        ref_free += int((ref_cls == FREE).sum())
-        for b in BASELINES:
-            kind, frames = scene_measurements(g, rows, b, "probabilistic", isms.get(b), params)
-            mb = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic")
-            counts[b].append(count(mb.classes()))
-            if b == "gaussian":
-                add_pr("gaussian", mb)
-        kind, frames = scene_measurements(g, rows, "net", "probabilistic", None, params)
-        ung = replace(params, visibility="none")
-        counts["ungated"].append(count(fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung,
-                                                   "probabilistic").classes()))
-        clusters = read_array(g, "inputs", rows)
-        for b, p, e in cand:
-            gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p, gated_evidence=e)
-            m = fuse_stream(kind, frames, poses, order, mgrid, sgrid, gp_, "probabilistic", clusters)
-            add_pr((b, p, e), m)
-            for t in free_grid:
-                cls = map_classes(m.lo, m.seen, logit(t), l_occ)
-                grid_counts[(b, p, e, t)].append(count(cls))
+    jobs = [(name, slices[name], isms, params, cand, tuple(free_grid), thresholds) for name in names]
+    pred, store = paths if paths is not None else (None, None)
+    for si, sc in enumerate(over_scenes(score_scene, jobs, workers if paths is not None else 1, pred, store, g, ref_g)):
+        for m, c in sc["counts"].items():  # integer counts, summed in scene order
+            counts[m].append(c)
+        for k, c in sc["grid_counts"].items():
+            grid_counts[k].append(c)
+        for k, c in sc["pr"].items():
+            pr[k] += c
+        ref_free += sc["ref_free"]
         if progress:
-            progress(si + 1, len(names), name)
+            progress(si + 1, len(names), names[si])
     base = {b: _pooled(counts[b]) for b in BASELINES}
     gauss = base["gaussian"]
 
@@ -227,6 +206,46 @@ def score_candidates(g, ref_g, names, isms, params: MapParams, candidates=GATE_C
     i = select_operating_point(table, bar)
     return {"rows": table, "gaussian": gauss, "baselines": base, "bar": bar, "ungated": _pooled(counts["ungated"]),
             "scenes": names, "chosen": i}
+
+
+def score_scene(g, ref_g, name: str, rows: slice, isms: dict, params: MapParams, cand: list, free_grid: tuple,
+                thresholds: np.ndarray) -> dict:
+    """One scene of score_candidates: the baselines', the ungated net's and every candidate's maps fused and
+    counted against the reference map -> {"counts": {baseline or "ungated": map_counts}, "grid_counts":
+    {(blocker, p_occ, evidence, free threshold): map_counts}, "pr": {candidate or "gaussian": free PR counts},
+    "ref_free": the reference's free cells}; integer counts, so any order sums them alike."""
+    from occnet.deploy.mapping import fuse_stream, reference_scene, scene_measurements
+    sgrid = GridSpec.from_dict(g.attrs["grid"])
+    _, l_occ = params.thresholds()
+    ref = reference_scene(ref_g, name)
+    poses = read_array(g, "frames/pose", rows)
+    order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
+    mgrid = map_grid(poses, sgrid, params.res)
+    ref_cls = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params).classes()
+    out = {"counts": {}, "grid_counts": {}, "pr": {}, "ref_free": int((ref_cls == FREE).sum())}
+
+    def count(cls):
+        return map_counts(cls, ref_cls, (ref_cls != UNOBSERVED) | (cls != UNOBSERVED))
+
+    def pr_of(m):  # the free PR curve over the map's log-odds thresholds
+        return np.stack(free_pr_counts(m.lo, m.seen, ref_cls == FREE, thresholds))
+    for b in BASELINES:
+        kind, frames = scene_measurements(g, rows, b, "probabilistic", isms.get(b), params)
+        mb = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, "probabilistic")
+        out["counts"][b] = count(mb.classes())
+        if b == "gaussian":
+            out["pr"]["gaussian"] = pr_of(mb)
+    kind, frames = scene_measurements(g, rows, "net", "probabilistic", None, params)
+    ung = replace(params, visibility="none")
+    out["counts"]["ungated"] = count(fuse_stream(kind, frames, poses, order, mgrid, sgrid, ung, "probabilistic").classes())
+    clusters = read_array(g, "inputs", rows)
+    for b, p, e in cand:
+        gp_ = replace(params, visibility="gated", blocker=b, blocker_p_occ=p, gated_evidence=e)
+        m = fuse_stream(kind, frames, poses, order, mgrid, sgrid, gp_, "probabilistic", clusters)
+        out["pr"][(b, p, e)] = pr_of(m)
+        for t in free_grid:
+            out["grid_counts"][(b, p, e, t)] = count(map_classes(m.lo, m.seen, logit(t), l_occ))
+    return out
 
 
 def _pooled(per_scene: list) -> dict:

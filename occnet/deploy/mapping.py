@@ -166,18 +166,19 @@ def reference_scene(store_g, scene: str):
 
 def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), store=None, ism_params=None,
                scenes=None, overwrite: bool = False, progress=None, fusion: str = "probabilistic",
-               export: tuple = (), gate_params=None, choose_gate: bool = False) -> dict:
+               export: tuple = (), gate_params=None, choose_gate: bool = False, workers: int = 1) -> dict:
     """Fuse every scene of the prediction store `pred` under each sensor model into out/<scene>/<model>.npz
     (log-odds float32, class uint8, the map grid) and .png; fusion: probabilistic | classes (module doc);
     export ("ros",): also <model>.pgm + <model>.yaml (map_server). With `store` (a dataset store)
     also the reference map and out/map_eval.json (per model: the scores of map_scores).
     choose_gate: `pred` holds the store's val scenes; the visibility gate's operating point is chosen
     on them (occnet.deploy.gate) into out/gate.json and the maps are gated at it. gate_params: a
-    gate.json (or its folder) whose blocker and free threshold the gated net map takes."""
+    gate.json (or its folder) whose blocker and free threshold the gated net map takes. workers: scenes
+    fused in parallel processes, the gate's sweep too (the same files and scores for any number)."""
     import time
     from dataclasses import replace
     from labelgen.common.atomic import write_json
-    from labelgen.common.errors import ConfigError, StoreError
+    from labelgen.common.errors import ConfigError, StoreError, check_int
     from labelgen.names import check_name, inside
     from occnet.deploy.pred_store import open_pred, scene_slices
     out = Path(out)
@@ -199,6 +200,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
             raise ConfigError(f"gate_params {gate_params}: only with --visibility gated under --fusion probabilistic "
                               f"and without --choose-gate", param="gate_params", value=str(gate_params))
         params = replace(params, **load_gate_params(gate_params))
+    check_int("workers", workers)
     if choose_gate:
         if store is None or fusion != "probabilistic" or "net" not in models:
             raise ConfigError("choose_gate: needs --store (a dataset store: its val split's lidar reference), "
@@ -238,47 +240,20 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     if choose_gate:
         from occnet.deploy.gate import GATE_FILE, gate_record, sweep_gate
         gp = isms_of(("delta", "gaussian"))  # the baselines' val maps: the chooser's bar
-        gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params), pred, store)
+        gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params, workers=workers), pred, store)
         write_json(out / GATE_FILE, gate, indent=1)
         params = replace(params, **gate["gate"])
     per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
     claims, thresholds = {m: None for m in models}, pr_thresholds(params)
-    for si, name in enumerate(names):
-        rows = slices[name]
-        poses = read_array(g, "frames/pose", rows)
-        order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
-        mgrid = map_grid(poses, sgrid, params.res)
-        sdir = inside(out, out / check_name(name, f"{pred}: scene", StoreError), StoreError)
-        sdir.mkdir(exist_ok=True)
-        entry = {"map_grid": mgrid.to_dict(), "frames": int(rows.stop - rows.start), "models": {}}
-        ref_cls = None
-        if ref_g is not None:
-            ref = reference_scene(ref_g, name)
-            if ref is not None:
-                rm = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params)
-                ref_cls = rm.classes()
-                _save_map(sdir / "reference", rm, name, "reference (lidar ground truth)", export)
-                entry["reference_frames"] = int(len(ref[1]))
-        maps = {}
-        dist = track_distance(mgrid, poses[:, :2, 3]) if ref_cls is not None else None
-        for m in models:
-            t = time.time()
-            kind, frames = scene_measurements(g, rows, m, fusion, ism_p.get(m), params)
-            mp = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, fusion, scene_clusters(g, rows, kind, params))
-            del frames
-            seconds[m] += time.time() - t
-            maps[m] = _save_map(sdir / m, mp, name, f"{m} ({fusion})", export)
-            if ref_cls is not None:
-                claims[m] = add_counts(claims[m], claim_counts(maps[m], ref_cls, dist, mp.lo, mp.seen, thresholds))
-        if ref_cls is not None:
-            # every cell any model or the reference maps: the three-class score's domain
-            mapped = ref_cls != UNOBSERVED
-            for c in maps.values():
-                mapped |= c != UNOBSERVED
-            for m, c in maps.items():
-                cnt = map_counts(c, ref_cls, mapped)
-                totals[m] = add_counts(totals[m], cnt)
-                entry["models"][m] = map_scores(cnt)
+    jobs = [(name, slices[name], inside(out, out / check_name(name, f"{pred}: scene", StoreError), StoreError),
+             models, fusion, ism_p, params, export, thresholds) for name in names]
+    for si, (name, entry, counts, claim, sec) in enumerate(over_scenes(map_scene, jobs, workers, pred, store, g, ref_g)):
+        for m in models:  # integer counts, summed in scene order
+            seconds[m] += sec[m]
+            if claim[m] is not None:
+                claims[m] = add_counts(claims[m], claim[m])
+            if counts[m] is not None:
+                totals[m] = add_counts(totals[m], counts[m])
         per_scene[name] = entry
         if progress:
             progress(si + 1, len(names), name)
@@ -308,6 +283,81 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
     write_json(summary_path, summary, indent=1, default=str)
     return summary
 
+
+
+def map_scene(g, ref_g, name: str, rows: slice, sdir: Path, models, fusion: str, ism_p: dict, params: MapParams,
+              export, thresholds) -> tuple:
+    """One scene of build_maps: each model's map (and the reference's, with a dataset store ref_g) fused and
+    saved into sdir -> (name, its maps.json entry, per model its map_counts, its claim_counts (None without
+    a reference) and its fusion seconds). The scores it returns are integer counts: any order sums them alike."""
+    import time
+    poses = read_array(g, "frames/pose", rows)
+    order = time_order(read_array(g, "frames/timestamp", rows), read_array(g, "frames/channel", rows))
+    sgrid = GridSpec.from_dict(g.attrs["grid"])
+    mgrid = map_grid(poses, sgrid, params.res)
+    sdir.mkdir(exist_ok=True)
+    entry = {"map_grid": mgrid.to_dict(), "frames": int(rows.stop - rows.start), "models": {}}
+    ref_cls = None
+    if ref_g is not None:
+        ref = reference_scene(ref_g, name)
+        if ref is not None:
+            rm = fuse(ref[0], ref[1], mgrid, GridSpec.from_dict(ref_g.attrs["grid"]), params)
+            ref_cls = rm.classes()
+            _save_map(sdir / "reference", rm, name, "reference (lidar ground truth)", export)
+            entry["reference_frames"] = int(len(ref[1]))
+    maps, claims, counts, seconds = {}, {m: None for m in models}, {m: None for m in models}, {}
+    dist = track_distance(mgrid, poses[:, :2, 3]) if ref_cls is not None else None
+    for m in models:
+        t = time.time()
+        kind, frames = scene_measurements(g, rows, m, fusion, ism_p.get(m), params)
+        mp = fuse_stream(kind, frames, poses, order, mgrid, sgrid, params, fusion, scene_clusters(g, rows, kind, params))
+        del frames
+        seconds[m] = time.time() - t
+        maps[m] = _save_map(sdir / m, mp, name, f"{m} ({fusion})", export)
+        if ref_cls is not None:
+            claims[m] = claim_counts(maps[m], ref_cls, dist, mp.lo, mp.seen, thresholds)
+    if ref_cls is not None:
+        # every cell any model or the reference maps: the three-class score's domain
+        mapped = ref_cls != UNOBSERVED
+        for c in maps.values():
+            mapped |= c != UNOBSERVED
+        for m, c in maps.items():
+            counts[m] = map_counts(c, ref_cls, mapped)
+            entry["models"][m] = map_scores(counts[m])
+    return name, entry, counts, claims, seconds
+
+
+_WORKER: dict = {}
+
+
+def _init_worker(pred, store) -> None:
+    """A map worker's stores, opened once (the parent checked them); Ctrl-C is the parent's to handle."""
+    import signal
+    from labelgen.store import open_store
+    from occnet.deploy.pred_store import open_pred
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _WORKER["g"] = open_pred(pred, check_chunks=False)
+    _WORKER["ref_g"] = None if store is None else open_store(store)
+
+
+def _call_in_worker(job):
+    fn, args = job
+    return fn(_WORKER["g"], _WORKER["ref_g"], *args)
+
+
+def over_scenes(fn, jobs: list, workers: int, pred, store, g, ref_g):
+    """fn(g, ref_g, *job) for each job, yielded in job order: in this process, or in `workers` processes
+    that open the prediction store `pred` and the dataset store `store` (or None) themselves."""
+    if workers <= 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield fn(g, ref_g, *job)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+    # spawned, not forked: a process that already ran numba's OpenMP pool (a test, an earlier map) cannot fork
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_init_worker, initargs=(str(pred), None if store is None else str(store))) as pool:
+        yield from pool.map(_call_in_worker, [(fn, job) for job in jobs])
 
 def add_claim_scores(ev: dict, claims: dict, thresholds: np.ndarray, out: Path, fusion: str) -> None:
     """Into map_eval `ev`: per model the distance bands and the free PR curve (claim_scores), the free

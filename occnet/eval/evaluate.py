@@ -25,7 +25,7 @@ from occnet.eval import baselines
 from occnet.learn import metrics
 from occnet.learn.config import run_dir
 from labelgen.store import read_array
-from occnet.learn.data import encode_codes, open_store, read_frames, split_indices, store_identity
+from occnet.learn.store_frames import encode_codes, open_store, read_frames, split_indices, store_identity
 from occnet.eval.figures import plot_frames_curve
 from occnet.eval.ism_fit import SIGMA_GRID, fit_ism, ism_predict
 
@@ -266,13 +266,13 @@ def _load_net(checkpoint, device: str):
 
 
 def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "auto",
-                        overwrite: bool = False, batch_size: int = 64) -> dict:
+                        overwrite: bool = False, batch_size: int | None = None) -> dict:
     """Evaluate an occnet.learn.train checkpoint on the test split of inputs/k{K} (K from its config).
 
     Writes out/net_k{K}.json (with the checkpoint path and sha256) and returns its content.
     """
     from occnet.learn.inputs import stack_inputs
-    from occnet.learn.model import predict
+    from occnet.learn.model import INFER_BATCH, predict
     model, cfg, dev = _load_net(checkpoint, device)
     k = int(cfg["frames"])
     path = result_path(out, "net", k)
@@ -287,7 +287,7 @@ def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "a
     res = _header("net", "net", k, store_identity(store, g), len(test_idx))
     inputs = read_frames(g, f"inputs/k{k}", test_idx)
     t = time.perf_counter()
-    pred = predict(model, stack_inputs(inputs, cfg["inputs"], grid), batch_size)  # the net's channels, timed with it
+    pred = predict(model, stack_inputs(inputs, cfg["inputs"], grid), batch_size or INFER_BATCH)  # the net's channels, timed with it
     predict_s = time.perf_counter() - t
     if pred.shape != inputs.shape:
         raise DataError(f"{checkpoint}: predicts {pred.shape[1:]} grids, store {store} has {inputs.shape[1:]}")

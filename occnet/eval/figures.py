@@ -17,7 +17,7 @@ import numpy as np
 
 from labelgen.common.atomic import atomic_file
 from labelgen.grid import IGNORE, LABEL_COLORS
-from occnet.learn.data import decode_codes, open_store, read_frames
+from occnet.learn.store_frames import decode_codes, open_store, read_frames
 
 
 def save(fig, path, dpi: int) -> Path:

@@ -10,7 +10,7 @@ from labelgen.grid import GridSpec
 from labelgen.store import read_array
 from occnet.eval import baselines
 from occnet.learn import metrics
-from occnet.learn.data import frame_runs, read_frames
+from occnet.learn.store_frames import frame_runs, read_frames
 
 # Gaussian ISM sigmas searched (sigma_r m, sigma_theta deg); the first is the default, see REPORT notes:
 # ARS408 accuracy is ~0.1-0.4 m in range and ~0.1-1 deg in azimuth per cluster, but the K-sweep

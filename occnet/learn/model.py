@@ -185,8 +185,19 @@ def model_kwargs(rec, path) -> dict:
     return dict(rec)
 
 
+# frames per forward pass of occ eval's net: on a 2-core AVX2 machine 4-16 frames run 1.4-2x faster a frame
+# than 32-64 (activations stay in cache); at 2 threads the logits were bit-equal across these batches
+INFER_BATCH = 8
+
+
+def class_codes(logits: torch.Tensor) -> torch.Tensor:
+    """(B, C, H, W) logits -> (B, H, W) int64 class codes, the first largest on ties (torch.argmax's rule).
+    Over a contiguous last axis: argmax across the strided class axis is ~14x slower on CPU."""
+    return logits.permute(0, 2, 3, 1).contiguous().argmax(-1)
+
+
 @torch.no_grad()
-def predict(model: nn.Module, inputs: np.ndarray, batch_size: int = 64) -> np.ndarray:
+def predict(model: nn.Module, inputs: np.ndarray, batch_size: int = INFER_BATCH) -> np.ndarray:
     """(B, H, W) uint8 binary radar grids, or (B, C, H, W) net inputs (occnet.learn.inputs.stack_inputs) ->
     (B, H, W) uint8 class codes (0 free, 1 occupied, 2 unobserved)."""
     model.eval()
@@ -196,7 +207,7 @@ def predict(model: nn.Module, inputs: np.ndarray, batch_size: int = 64) -> np.nd
     for s in range(0, len(inputs), batch_size):
         x = torch.from_numpy(np.ascontiguousarray(inputs[s:s + batch_size])).to(device).float()
         x = x.unsqueeze(1) if x.dim() == 3 else x
-        out[s:s + batch_size] = model(x).argmax(1).to(torch.uint8).cpu().numpy()
+        out[s:s + batch_size] = class_codes(model(x)).to(torch.uint8).cpu().numpy()
     return out
 
 

@@ -42,7 +42,7 @@ from occnet.learn.checkpoint import load_checkpoint, save_checkpoint
 from occnet.learn.config import HFLIP_P, TrainConfig
 from occnet.learn.data import FrameStream, class_counts, make_loader, open_store, split_indices
 from occnet.learn.objective import class_weights, make_loss, make_optimizer, make_scaler, make_scheduler
-from occnet.learn.model import UNet
+from occnet.learn.model import UNet, class_codes
 from occnet.learn.distill import run_teacher
 from occnet.learn.train_config import init_state
 
@@ -98,7 +98,7 @@ def evaluate(model, loader, device, amp: bool = False) -> np.ndarray:
     for x, y in loader:
         with torch.autocast(device.type, enabled=amp):
             z = model(net_batch(x, device))
-        cm += metrics.confusion(z.argmax(1).cpu().numpy(), y.numpy())
+        cm += metrics.confusion(class_codes(z).cpu().numpy(), y.numpy())
     return cm
 
 
