@@ -241,15 +241,46 @@ def _quiet_interrupted_io() -> None:
     sys.unraisablehook = lambda unraisable: None
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (kill, timeout, a job scheduler's stop) taken as an interrupt: the same unwinding, so every
+    temporary of an atomic write is removed and the line says what is kept."""
+
+
+def _terminate_as_interrupt() -> None:
+    """In the main thread of the command's process, while SIGTERM has its default action: raise Terminated
+    on it. A forked worker that inherits the handler dies of the signal as before."""
+    import signal
+    import threading
+    if threading.current_thread() is not threading.main_thread() or signal.getsignal(signal.SIGTERM) != signal.SIG_DFL:
+        return
+    pid = os.getpid()
+
+    def handler(signum, frame):
+        if os.getpid() != pid:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+            return
+        raise Terminated()
+    signal.signal(signal.SIGTERM, handler)
+
+
+def _stopped(e: KeyboardInterrupt, interrupted: str):
+    """The interrupt's one line; exit 130 (Ctrl-C) or 143 (SIGTERM)."""
+    _quiet_interrupted_io()
+    console.print(f"[yellow]{escape(interrupted)}[/yellow]", highlight=False, soft_wrap=True)
+    raise typer.Exit(143 if isinstance(e, Terminated) else 130)
+
+
 def user_errors(fn=None, *, interrupted: str = _INTERRUPTED):
     """Turn a user's mistake (an OccError, an unusable path, a damaged store) into one line on
-    stderr and exit code 2; an interrupt into one line and exit code 130."""
+    stderr and exit code 2; an interrupt into one line and exit code 130 (SIGTERM: 143)."""
     if fn is None:
         return functools.partial(user_errors, interrupted=interrupted)
 
     @functools.wraps(fn)
     def wrapper(*a, **kw):
         from labelgen.common.errors import OccError
+        _terminate_as_interrupt()
         try:
             return fn(*a, **kw)
         except OccError as e:
@@ -259,10 +290,15 @@ def user_errors(fn=None, *, interrupted: str = _INTERRUPTED):
             if line is None:
                 raise
             _fail(line)
-        except KeyboardInterrupt:
-            _quiet_interrupted_io()
-            console.print(f"[yellow]{escape(interrupted)}[/yellow]", highlight=False, soft_wrap=True)
-            raise typer.Exit(130)
+        except KeyboardInterrupt as e:
+            _stopped(e, interrupted)
+        except SystemError as e:  # an interrupt raised inside a numba call: Python wraps it in SystemErrors
+            cause = e
+            while cause is not None and not isinstance(cause, KeyboardInterrupt):
+                cause = cause.__cause__ or cause.__context__
+            if cause is None:
+                raise
+            _stopped(cause, interrupted)
     return wrapper
 
 
@@ -302,7 +338,7 @@ def _parse_ints(flag: str, text: str, positive: bool = True) -> list[int]:
 # ---------------------------------------------------------------- synth
 
 @app.command()
-@user_errors(interrupted="interrupted; --out was not written (only a temporary folder beside it), rerun the command")
+@user_errors(interrupted="interrupted; --out was not written (its temporary folder is removed), rerun the command")
 def synth(out: Path = typer.Option(DEFAULT_SYNTH, help="Folder for the synthetic dataroot."),
           scenes: int = typer.Option(24, help="Number of scenes, each of --duration seconds."),
           seed: int = typer.Option(0, help="World seed; same seed, same bytes."),

@@ -371,6 +371,21 @@ def test_sigkill_synth(env, tmp_path):
     assert len(scenes) == 3
 
 
+def test_sigterm_unwinds_as_an_interrupt(env, tmp_path):
+    """SIGTERM (a kill, `timeout`, a job scheduler's stop) takes the interrupt's path: one line, exit 143,
+    and the atomic write's temporary folder removed, where SIGKILL leaves it for the next run to clear."""
+    out, err = tmp_path / "root", tmp_path / "stderr"
+    with open(err, "w") as fh:
+        proc = signal_when(env, "synth", "--out", out, "--scenes", 3, "--duration", 2.0, sig=signal.SIGTERM, timeout=30,
+                           stderr=fh, what="synth started writing",
+                           when=lambda: any(p.name.startswith(".root.tmp-") and _has_files(p / "samples")
+                                            for p in tmp_path.iterdir()))
+    text = err.read_text()
+    assert proc.returncode == 143, text[-3000:]
+    assert "Traceback" not in text and "interrupted" in [ln for ln in text.splitlines() if ln.strip()][-1], text[-2000:]
+    assert not out.exists() and not any(p.name.startswith(".root.tmp-") for p in tmp_path.iterdir())
+
+
 @pytest.mark.slow
 def test_sigkill_build_dataset(env, synth_root, tmp_path):
     out = tmp_path / "s.zarr"
@@ -443,6 +458,37 @@ def test_interrupt_during_a_zarr_read_ends_on_one_line(env):
     proc = subprocess.run([sys.executable, "-c", _PENDING_ZARR_READ], cwd=REPO, env=env, capture_output=True, text=True,
                           timeout=60)
     assert proc.returncode == 130, proc.stderr
+    assert proc.stderr.strip().splitlines() == ["interrupted; finished work is kept, rerun the same command to resume"]
+
+
+_WRAPPED_INTERRUPT = """
+import sys
+import typer
+from cli import Terminated, user_errors
+
+@user_errors
+def interrupted_in_numba():  # as Python reports a signal handler's exception raised inside a numba call
+    try:
+        raise Terminated()
+    except Terminated as e:
+        try:
+            raise SystemError("<function _numba_unpickle> returned a result with an exception set") from e
+        except SystemError as f:
+            raise SystemError("CPUDispatcher(<function cast_rays>) returned a result with an exception set") from f
+
+try:
+    interrupted_in_numba()
+except typer.Exit as e:
+    sys.exit(e.exit_code)
+"""
+
+
+def test_an_interrupt_wrapped_in_system_errors_ends_on_one_line(env):
+    """A signal whose handler raises inside a numba call reaches the command as SystemError chained to the
+    interrupt: the interrupt's line and exit code (143 for SIGTERM), no traceback."""
+    proc = subprocess.run([sys.executable, "-c", _WRAPPED_INTERRUPT], cwd=REPO, env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 143, proc.stderr
     assert proc.stderr.strip().splitlines() == ["interrupted; finished work is kept, rerun the same command to resume"]
 
 

@@ -87,6 +87,9 @@ RADAR_KINDS = np.array([
     [-10.0, 3.0, 1.5, 0.0],   # hedge / shrub (foliage: RCS from FOLIAGE_SIGMA0_DB, see RADAR_TRANSPARENT)
     [-12.0, 3.0, 1.0, 0.0],   # terrain: an earth slope at grazing incidence, opaque but rarely over the RCS floor
 ])
+# kind -> membership, indexed by a box's kind: the same booleans np.isin gives, without its per-call cost
+_TRANSPARENT_KIND = np.isin(np.arange(len(RADAR_KINDS)), RADAR_TRANSPARENT)
+_VEHICLE_KIND = np.isin(np.arange(len(RADAR_KINDS)), VEHICLE_KINDS)
 _MU, _SD, _SPACING, _CLUSTERS = range(4)
 SPECULAR_SPACING = 1.4       # kinds spaced wider than this are walls/façades: specular
 
@@ -270,7 +273,7 @@ def _first_surfaces(boxes, kinds, sensor_to_global, model: RadarModel = DEFAULT_
     index, box, range (m), cosine of incidence, face, elevation (rad), the global direction of its ray, the
     two-way propagation loss (dB) and the range (m) from its entry point into its box, plus the origin."""
     origin = sensor_to_global[:3, 3].copy()
-    fol_mask = np.isin(kinds, RADAR_TRANSPARENT)
+    fol_mask = _TRANSPARENT_KIND[kinds]
     seen, fol = np.flatnonzero(~fol_mask), np.flatnonzero(fol_mask)
     sub = np.ascontiguousarray(boxes[seen])
     dirs_g = np.ascontiguousarray(_LAYER_DIRS @ sensor_to_global[:3, :3].T)
@@ -293,9 +296,9 @@ def _first_surfaces(boxes, kinds, sensor_to_global, model: RadarModel = DEFAULT_
         d = np.minimum(-np.log1p(-u * (1.0 - np.exp(-alpha2 * chord))) / alpha2, chord)
         parts.append((vol, fol[f_hit[vol]], t_in[vol], f_face[vol], np.zeros(len(vol)), d))
     n_fan = len(_FAN)
-    under = hits[(hits < n_fan) & np.isin(kinds[seen[hit[hits]]], VEHICLE_KINDS)]
+    under = hits[(hits < n_fan) & _VEHICLE_KIND[kinds[seen[hit[hits]]]]]
     if len(under):
-        veh = seen[np.isin(kinds[seen], VEHICLE_KINDS)]
+        veh = seen[_VEHICLE_KIND[kinds[seen]]]
         w = path_through(origin, np.ascontiguousarray(dirs_g[under]), _LAYER_RANGE[under],
                          np.ascontiguousarray(boxes[veh]), 720)[4] - t[under]    # the chord through the body met
         c = np.where(kinds[seen[hit[under]]] == K_TRUCK, UNDER_BODY_CLEARANCE_M[K_TRUCK], UNDER_BODY_CLEARANCE_M[K_CAR])
@@ -303,7 +306,7 @@ def _first_surfaces(boxes, kinds, sensor_to_global, model: RadarModel = DEFAULT_
         under = under[t[under] * h / np.maximum(h - c, 1e-6) >= t[under] + w]
     if len(under):
         # the level layer's rays under the vehicle bodies they met: the next opaque surface past every vehicle
-        rest = seen[~np.isin(kinds[seen], VEHICLE_KINDS)]
+        rest = seen[~_VEHICLE_KIND[kinds[seen]]]
         d_u = np.ascontiguousarray(dirs_g[under])
         t2, hit2, face2 = cast_rays(origin, d_u, _LAYER_RANGE[under], np.ascontiguousarray(boxes[rest]), False, 720)
         ok = np.flatnonzero(hit2 >= 0)
@@ -415,7 +418,7 @@ def _detections(boxes, kinds, vel, sensor_to_global, gain_db, rng, model: RadarM
     kt = RADAR_KINDS[kinds[b]]
     ext = kt[:, _SPACING] > 0
     sel_ext, key = _scattering_centres(boxes, vel, origin, dirs_h, ray, b, r, face, kt[:, _SPACING])
-    foliage = np.isin(kinds[b], RADAR_TRANSPARENT)
+    foliage = _TRANSPARENT_KIND[kinds[b]]
     # a box's volume clusters are centres of their own (keys apart from its face's), drawn once per sweep
     key = np.where(foliage & (dr > 0), key + 50021, key)
     r = r + dr
