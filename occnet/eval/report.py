@@ -15,7 +15,7 @@ from labelgen.common.atomic import refuse_existing, write_text
 from labelgen.common.errors import DataError
 from labelgen.grid import N_CLASSES
 from labelgen.store import SPLITS
-from occnet.learn.data import class_counts, open_store, split_indices
+from occnet.learn.store_frames import class_counts, open_store, split_indices
 from occnet.eval.figures import plot_panels, plot_training
 from occnet.eval.map_report import report_section as map_report_section
 
