@@ -219,7 +219,7 @@ def test_two_workers_write_the_same_maps_and_gate_table(world, tmp_path):
     """Scenes fused in parallel processes: every map file equals the serial run's byte for byte, the scores too
     (integer counts summed in scene order), and so does the gate's sweep; --workers 0 is refused in one line."""
     from occnet.deploy.gate import GATE_CANDIDATES, score_candidates
-    from occnet.deploy.mapping import default_ism_params
+    from occnet.deploy.mapping import default_ism_params, scene_pool
     from occnet.deploy.pred_store import scene_slices
     assert len(scene_slices(open_pred(world["pred"]))) == 2
     runs = {}
@@ -235,9 +235,12 @@ def test_two_workers_write_the_same_maps_and_gate_table(world, tmp_path):
     params = MapParams(res=0.4)
     isms = {m: default_ism_params(m, params) for m in ("delta", "gaussian")}
     names = list(scene_slices(open_pred(world["pred"])))
-    tables = [score_candidates(open_pred(world["pred"]), open_store(world["store"]), names, isms, params,
-                               GATE_CANDIDATES[:3], (0.2, 0.4), workers=w, paths=(world["pred"], world["store"]))
-              for w in (1, 2)]
+    tables = []
+    for w in (1, 2):
+        with scene_pool(w, len(names), world["pred"], world["store"]) as pool:
+            assert (pool is None) == (w == 1)
+            tables.append(score_candidates(open_pred(world["pred"]), open_store(world["store"]), names, isms, params,
+                                           GATE_CANDIDATES[:3], (0.2, 0.4), pool=pool))
     assert json.dumps(tables[0], sort_keys=True) == json.dumps(tables[1], sort_keys=True)
     line = error_line(occ("map", "--pred", world["pred"], "--out", tmp_path / "w0", "--workers", "0"))
     assert "workers 0" in line and not (tmp_path / "w0").exists()

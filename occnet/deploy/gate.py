@@ -138,15 +138,15 @@ def _scores(counts: dict) -> dict:
 
 
 def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapParams(),
-               candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID, progress=None, workers: int = 1) -> dict:
+               candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID, progress=None, pool=None) -> dict:
     """Score every gate candidate x free threshold on the scenes of the open prediction store `g` (at
     `pred`) against the open dataset store `ref_g`'s (at `store`) reference maps (module doc). Returns
     {"rows": [{blocker, blocker_p_occ, gated_free_thresh, miou, false_free_share, occupied_recall,
     free_recall, ...}], "gaussian": scores, "baselines": {delta, gaussian, raytrace: scores}, "bar":
     bar_scores, "ungated": scores, "scenes": [...], "chosen": index}; ism_params: the Gaussian ISM's
     (ISMParams), or {"gaussian": ..., "delta": ...}. Scene by scene: only the scores are kept, so memory is
-    one val scene's maps (per worker: `workers` scenes in parallel processes) whatever the split's size (the
-    chosen map is fused again to be written)."""
+    one val scene's maps (per process of `pool`, occnet.deploy.mapping.scene_pool, when given) whatever the
+    split's size (the chosen map is fused again to be written)."""
     from labelgen.common.errors import StoreError
     from occnet.deploy.mapping import check_pred_grid, default_ism_params
     from occnet.deploy.pred_store import scene_slices
@@ -161,16 +161,15 @@ def sweep_gate(g, ref_g, pred, store, ism_params=None, params: MapParams = MapPa
         raise StoreError(f"{pred}: a prediction store from another grid than the reference store {store}")
     isms = ism_params if isinstance(ism_params, dict) else {"gaussian": ism_params}
     isms = {m: isms.get(m) or default_ism_params(m, params) for m in ("delta", "gaussian")}
-    return score_candidates(g, ref_g, names, isms, params, candidates, free_grid, progress,
-                            workers=workers, paths=(pred, store))
+    return score_candidates(g, ref_g, names, isms, params, candidates, free_grid, progress, pool=pool)
 
 
 def score_candidates(g, ref_g, names, isms, params: MapParams, candidates=GATE_CANDIDATES, free_grid=FREE_THRESH_GRID,
-                     progress=None, workers: int = 1, paths=None) -> dict:
+                     progress=None, pool=None) -> dict:
     """sweep_gate's table for scenes `names` of the open prediction store g against the open dataset
     store ref_g, whatever their split (sweep_gate checks it; a test or real split only reports);
-    isms: {"delta": ISMParams, "gaussian": ISMParams}. workers > 1: the scenes in parallel processes that
-    open the stores at paths (prediction store, dataset store) themselves."""
+    isms: {"delta": ISMParams, "gaussian": ISMParams}. pool: occnet.deploy.mapping.scene_pool's processes
+    (on these stores) to score the scenes in, or None for this process."""
     from occnet.deploy.mapping import over_scenes
     from occnet.deploy.pred_store import scene_slices
     slices = scene_slices(g)
@@ -181,8 +180,7 @@ def score_candidates(g, ref_g, names, isms, params: MapParams, candidates=GATE_C
     pr = {k: np.zeros((2, len(thresholds)), np.int64) for k in cand + ["gaussian"]}  # map free, of them ref free
     ref_free = 0
     jobs = [(name, slices[name], isms, params, cand, tuple(free_grid), thresholds) for name in names]
-    pred, store = paths if paths is not None else (None, None)
-    for si, sc in enumerate(over_scenes(score_scene, jobs, workers if paths is not None else 1, pred, store, g, ref_g)):
+    for si, sc in enumerate(over_scenes(score_scene, jobs, pool, g, ref_g)):
         for m, c in sc["counts"].items():  # integer counts, summed in scene order
             counts[m].append(c)
         for k, c in sc["grid_counts"].items():

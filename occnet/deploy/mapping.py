@@ -9,6 +9,7 @@ Sensor models (per target frame, in its sensor frame): `net` the net's stored cl
 """
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 
 import numpy as np
@@ -236,27 +237,28 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
         map_grid(read_array(g, "frames/pose", slices[name]), sgrid, params.res)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    gate = None
-    if choose_gate:
-        from occnet.deploy.gate import GATE_FILE, gate_record, sweep_gate
-        gp = isms_of(("delta", "gaussian"))  # the baselines' val maps: the chooser's bar
-        gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params, workers=workers), pred, store)
-        write_json(out / GATE_FILE, gate, indent=1)
-        params = replace(params, **gate["gate"])
-    per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
-    claims, thresholds = {m: None for m in models}, pr_thresholds(params)
-    jobs = [(name, slices[name], inside(out, out / check_name(name, f"{pred}: scene", StoreError), StoreError),
-             models, fusion, ism_p, params, export, thresholds) for name in names]
-    for si, (name, entry, counts, claim, sec) in enumerate(over_scenes(map_scene, jobs, workers, pred, store, g, ref_g)):
-        for m in models:  # integer counts, summed in scene order
-            seconds[m] += sec[m]
-            if claim[m] is not None:
-                claims[m] = add_counts(claims[m], claim[m])
-            if counts[m] is not None:
-                totals[m] = add_counts(totals[m], counts[m])
-        per_scene[name] = entry
-        if progress:
-            progress(si + 1, len(names), name)
+    with scene_pool(workers, len(names), pred, store) as pool:  # one pool for the gate's sweep and the maps
+        gate = None
+        if choose_gate:
+            from occnet.deploy.gate import GATE_FILE, gate_record, sweep_gate
+            gp = isms_of(("delta", "gaussian"))  # the baselines' val maps: the chooser's bar
+            gate = gate_record(sweep_gate(g, ref_g, pred, store, gp, params, pool=pool), pred, store)
+            write_json(out / GATE_FILE, gate, indent=1)
+            params = replace(params, **gate["gate"])
+        per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
+        claims, thresholds = {m: None for m in models}, pr_thresholds(params)
+        jobs = [(name, slices[name], inside(out, out / check_name(name, f"{pred}: scene", StoreError), StoreError),
+                 models, fusion, ism_p, params, export, thresholds) for name in names]
+        for si, (name, entry, counts, claim, sec) in enumerate(over_scenes(map_scene, jobs, pool, g, ref_g)):
+            for m in models:  # integer counts, summed in scene order
+                seconds[m] += sec[m]
+                if claim[m] is not None:
+                    claims[m] = add_counts(claims[m], claim[m])
+                if counts[m] is not None:
+                    totals[m] = add_counts(totals[m], counts[m])
+            per_scene[name] = entry
+            if progress:
+                progress(si + 1, len(names), name)
     summary = {"pred": str(pred), "net": g.attrs.get("net"), "params": params.to_dict(), "models": list(models),
                "fusion": fusion, "export": list(export),
                "ism_params": {m: p.to_dict() for m, p in ism_p.items()}, "scenes": per_scene,
@@ -282,7 +284,6 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
         summary["evaluation"] = ev["models"]
     write_json(summary_path, summary, indent=1, default=str)
     return summary
-
 
 
 def map_scene(g, ref_g, name: str, rows: slice, sdir: Path, models, fusion: str, ism_p: dict, params: MapParams,
@@ -345,19 +346,31 @@ def _call_in_worker(job):
     return fn(_WORKER["g"], _WORKER["ref_g"], *args)
 
 
-def over_scenes(fn, jobs: list, workers: int, pred, store, g, ref_g):
-    """fn(g, ref_g, *job) for each job, yielded in job order: in this process, or in `workers` processes
-    that open the prediction store `pred` and the dataset store `store` (or None) themselves."""
-    if workers <= 1 or len(jobs) <= 1:
-        for job in jobs:
-            yield fn(g, ref_g, *job)
+@contextlib.contextmanager
+def scene_pool(workers: int, n_scenes: int, pred, store):
+    """Processes that fuse scenes, each opening the prediction store `pred` and the dataset store `store`
+    (or None) once; None (this process) for one worker or one scene. One pool serves every over_scenes of a
+    call (the gate's sweep, then the maps)."""
+    if workers <= 1 or n_scenes <= 1:
+        yield None
         return
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
     # spawned, not forked: a process that already ran numba's OpenMP pool (a test, an earlier map) cannot fork
-    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=multiprocessing.get_context("spawn"),
+    with ProcessPoolExecutor(max_workers=min(workers, n_scenes), mp_context=multiprocessing.get_context("spawn"),
                              initializer=_init_worker, initargs=(str(pred), None if store is None else str(store))) as pool:
-        yield from pool.map(_call_in_worker, [(fn, job) for job in jobs])
+        yield pool
+
+
+def over_scenes(fn, jobs: list, pool, g, ref_g):
+    """fn(g, ref_g, *job) for each job, yielded in job order: in this process (pool None) or in scene_pool's
+    processes, on their own handles of the same stores."""
+    if pool is None:
+        for job in jobs:
+            yield fn(g, ref_g, *job)
+        return
+    yield from pool.map(_call_in_worker, [(fn, job) for job in jobs])
+
 
 def add_claim_scores(ev: dict, claims: dict, thresholds: np.ndarray, out: Path, fusion: str) -> None:
     """Into map_eval `ev`: per model the distance bands and the free PR curve (claim_scores), the free
