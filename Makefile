@@ -22,7 +22,7 @@ RESULTS := results
 TIMES   := $(RESULTS)/timings.jsonl
 REAL    := ../shared/nuscenes-real
 
-.PHONY: setup test all bench clean real transfer presets train eval report predict maps render export calibration results
+.PHONY: setup test all bench clean real transfer presets train train-keyframes train-presets eval report predict maps render export calibration results
 
 setup: $(STAMP)
 
@@ -48,13 +48,24 @@ $(SYNTH)/v1.0-synth/scene.json: | $(STAMP)
 $(STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 	$(TIMED) build-dataset $(TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(STORE) --frames $(KS) $(SPLIT) --workers 2 --overwrite
 
+# The nets train TRAIN_JOBS at a time, each on one torch thread in NHWC layout (TRAIN_LAYOUT): on 2 cores two
+# such runs side by side train 1.39x the samples/s of one run on both threads (bench/train_layout.py, make all's
+# store). A net's numbers are reproducible for the same threads and layout, which fix its reductions' order.
+# On more cores raise TRAIN_JOBS; TRAIN_LAYOUT= trains each net on every core.
+TRAIN_JOBS   ?= 2
+TRAIN_LAYOUT ?= --threads 1 --channels-last
+# the side-by-side runs' output line by line (GNU make 4; make 3.81, macOS's, interleaves it)
+OSYNC        := $(if $(filter 3.%,$(MAKE_VERSION)),,--output-sync=line)
+NETS         := $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
+
 # each net is calibrated right after training: temperature scaling on the val split (a few seconds),
 # written into best.pt, config.json and runs/kK/calibration.json (occnet/learn/calibration.py)
 runs/k%/best.pt: $(STORE)/zarr.json
-	$(TIMED) train-k$* $(TIMES) -- $(OCC) train --store $(STORE) --frames $* --out runs/k$* --epochs $(EPOCHS) $(TRAIN) --overwrite
+	$(TIMED) train-k$* $(TIMES) -- $(OCC) train --store $(STORE) --frames $* --out runs/k$* --epochs $(EPOCHS) $(TRAIN) $(TRAIN_LAYOUT) --overwrite
 	$(TIMED) calibrate-k$* $(TIMES) -- $(OCC) calibrate --checkpoint runs/k$*/best.pt
 
-train: $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
+train: setup
+	$(MAKE) --no-print-directory -j$(TRAIN_JOBS) $(OSYNC) $(NETS)
 
 # Table 1 and the frames curve in one call: ray trace and the nets at each K, both ISMs (their val grid search) at
 # K = 20; the same result files `--baseline all --frames 20` and `--checkpoint runs/k20/best.pt` write, computed once
@@ -133,8 +144,12 @@ $(KF_STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 	$(TIMED) build-synth-keyframes $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(KF_STORE) --sweeps keyframes --frames $(REAL_KS) --stride $(KF_STRIDE) $(SPLIT) --workers 2 --overwrite
 
 $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
-	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --frames $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
+	$(TIMED) train-keyframes-k$* $(REAL_TIMES) -- $(OCC) train --store $(KF_STORE) --frames $* --out $(KF_RUNS)/k$* --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) $(TRAIN_LAYOUT) --overwrite
 	$(TIMED) calibrate-keyframes-k$* $(REAL_TIMES) -- $(OCC) calibrate --checkpoint $(KF_RUNS)/k$*/best.pt
+
+KF_NETS := $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
+train-keyframes: setup
+	$(MAKE) --no-print-directory -j$(TRAIN_JOBS) $(OSYNC) $(KF_NETS)
 
 # The net that maps the real scene: the keyframe-regime net whose window spans what make all's mapping net
 # (K = 20 sweeps, 1.5 s) spans: K = 3 keyframes = 1.5 s, the paper's span, fixed before any real frame is
@@ -142,7 +157,7 @@ $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
 REAL_MAP_K ?= 3
 REAL_PRED  := data/real-pred.zarr
 
-real: setup $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
+real: setup train-keyframes
 	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --frames $(REAL_KS) --stride 1 --split-by test --overwrite
 	@set -e; for k in $(subst $(comma), ,$(REAL_KS)); do \
 	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --models all --frames $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --out $(KF_RESULTS) --overwrite; \
@@ -178,19 +193,23 @@ transfer: setup $(KF_STORE)/zarr.json
 # make all or make real.
 PRESET_RUNS := runs-presets
 $(PRESET_RUNS)/fast-k20/best.pt: runs/k20/best.pt
-	$(OCC) train --store $(STORE) --frames 20 --out $(@D) --preset fast --epochs $(EPOCHS) $(TRAIN) --overwrite
+	$(OCC) train --store $(STORE) --frames 20 --out $(@D) --preset fast --epochs $(EPOCHS) $(TRAIN) $(TRAIN_LAYOUT) --overwrite
 	$(OCC) calibrate --checkpoint $@
 $(PRESET_RUNS)/fast-kd-k20/best.pt: runs/k20/best.pt
-	$(OCC) train --store $(STORE) --frames 20 --out $(@D) --preset fast --teacher $< --epochs $(EPOCHS) $(TRAIN) --overwrite
+	$(OCC) train --store $(STORE) --frames 20 --out $(@D) --preset fast --teacher $< --epochs $(EPOCHS) $(TRAIN) $(TRAIN_LAYOUT) --overwrite
 	$(OCC) calibrate --checkpoint $@
 $(PRESET_RUNS)/fast-kf/best.pt: $(KF_RUNS)/k$(REAL_MAP_K)/best.pt
-	$(OCC) train --store $(KF_STORE) --frames $(REAL_MAP_K) --out $(@D) --preset fast --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
+	$(OCC) train --store $(KF_STORE) --frames $(REAL_MAP_K) --out $(@D) --preset fast --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) $(TRAIN_LAYOUT) --overwrite
 	$(OCC) calibrate --checkpoint $@
 $(PRESET_RUNS)/fast-kd-kf/best.pt: $(KF_RUNS)/k$(REAL_MAP_K)/best.pt
-	$(OCC) train --store $(KF_STORE) --frames $(REAL_MAP_K) --out $(@D) --preset fast --teacher $< --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) --overwrite
+	$(OCC) train --store $(KF_STORE) --frames $(REAL_MAP_K) --out $(@D) --preset fast --teacher $< --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) $(TRAIN_LAYOUT) --overwrite
 	$(OCC) calibrate --checkpoint $@
 
-presets: setup $(foreach n,fast-k20 fast-kd-k20 fast-kf fast-kd-kf,$(PRESET_RUNS)/$(n)/best.pt)
+PRESET_NETS := $(foreach n,fast-k20 fast-kd-k20 fast-kf fast-kd-kf,$(PRESET_RUNS)/$(n)/best.pt)
+train-presets: setup
+	$(MAKE) --no-print-directory -j$(TRAIN_JOBS) $(OSYNC) $(PRESET_NETS)
+
+presets: train-presets
 	@mkdir -p $(RESULTS)/presets
 	taskset -c 0 $(PY) -m bench.presets --store $(STORE) --real $(REAL_STORE) \
 	  --checkpoint small=runs/k20/best.pt --checkpoint fast=$(PRESET_RUNS)/fast-k20/best.pt --checkpoint fast-kd=$(PRESET_RUNS)/fast-kd-k20/best.pt \

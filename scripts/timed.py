@@ -1,6 +1,7 @@
 """Run a command and record its wall time: `python scripts/timed.py STAGE FILE -- cmd ...`.
 
-Appends {"stage", "seconds", "command"} to FILE (JSON lines) so the report can show how long
+Appends {"stage", "seconds", "start", "end", "command"} to FILE (JSON lines; start and end in unix
+seconds, so the report can count stages that ran side by side once) so the report can show how long
 each stage of `make all` took. Exits with the command's exit code.
 """
 import json
@@ -16,5 +17,7 @@ rc = subprocess.call(cmd)
 if rc == 0:
     out.parent.mkdir(parents=True, exist_ok=True)
     with open(out, "a") as f:
-        f.write(json.dumps({"stage": stage, "seconds": round(time.time() - t0, 1), "command": " ".join(cmd)}) + "\n")
+        t1 = time.time()  # one short write in append mode: lines of stages run side by side do not interleave
+        f.write(json.dumps({"stage": stage, "seconds": round(t1 - t0, 1), "start": round(t0, 1), "end": round(t1, 1),
+                            "command": " ".join(cmd)}) + "\n")
 sys.exit(rc)

@@ -58,19 +58,40 @@ def _pick(by_k: dict[int, dict]) -> dict:
     return by_k[20] if 20 in by_k else by_k[max(by_k)]
 
 
-def read_timings(results_dir: Path) -> list[tuple[str, float]]:
-    """(stage, seconds) from results_dir/timings.jsonl, one line per stage (the last run of a stage wins)."""
+def _timing_records(results_dir: Path) -> dict[str, dict]:
+    """stage -> its scripts/timed.py line (the last run of a stage wins; a line cut short is skipped)."""
     f = Path(results_dir) / "timings.jsonl"
     if not f.exists():
-        return []
-    stages: dict[str, float] = {}
+        return {}
+    stages: dict[str, dict] = {}
     for line in f.read_text().splitlines():
         try:
             d = json.loads(line)
-            stages[str(d["stage"])] = float(d["seconds"])
-        except (ValueError, KeyError, TypeError):
+            stages[str(d["stage"])] = {"seconds": float(d["seconds"]),
+                                       **{k: float(d[k]) for k in ("start", "end") if k in d}}
+        except (ValueError, KeyError, TypeError, AttributeError):
             continue      # a line cut short by an interrupted write
-    return list(stages.items())
+    return stages
+
+
+def read_timings(results_dir: Path) -> list[tuple[str, float]]:
+    """(stage, seconds) from results_dir/timings.jsonl, one line per stage (the last run of a stage wins)."""
+    return [(name, d["seconds"]) for name, d in _timing_records(results_dir).items()]
+
+
+def wall_seconds(results_dir: Path) -> float | None:
+    """Wall time the stages of results_dir/timings.jsonl cover, stages that ran side by side counted
+    once (the union of their [start, end] intervals, unix seconds); None when a line has no interval."""
+    spans = sorted((d["start"], d["end"]) for d in _timing_records(results_dir).values() if "start" in d and "end" in d)
+    if not spans or len(spans) < len(_timing_records(results_dir)):
+        return None
+    total, (lo, hi) = 0.0, spans[0]
+    for a, b in spans[1:]:
+        if a > hi:
+            total, lo, hi = total + hi - lo, a, b
+        else:
+            hi = max(hi, b)
+    return total + hi - lo
 
 
 def _fractions(attrs: dict) -> str:
@@ -269,8 +290,12 @@ def _times_section(table: dict, results_dir: Path) -> list[str]:
         L += ["Wall time of each stage of the run that made these results (`scripts/timed.py`):", "",
               "| stage | seconds | minutes |", "|---|---|---|"]
         L += [f"| {name} | {sec:.1f} | {sec / 60:.1f} |" for name, sec in stages]
-        total = sum(sec for _, sec in stages)
-        L += [f"| **total** | {total:.1f} | {total / 60:.1f} |", ""]
+        total, wall = sum(sec for _, sec in stages), wall_seconds(results_dir)
+        if wall is not None and wall < total - 1.0:  # make all trains its nets side by side
+            L += [f"| sum of the stages | {total:.1f} | {total / 60:.1f} |",
+                  f"| **total** (wall time: stages that ran side by side counted once) | {wall:.1f} | {wall / 60:.1f} |", ""]
+        else:
+            L += [f"| **total** | {total:.1f} | {total / 60:.1f} |", ""]
     else:
         L += ["No `timings.jsonl` (stage times are recorded when the stages run through `make all`).", ""]
     if table:
