@@ -120,12 +120,14 @@ all: setup report
 # and the ISM parameters for `make real` come from a keyframes-only build of make all's synthetic
 # dataroot (K counts keyframes: K = 3 is 1.5 s, the paper's span). Nothing of the real scene trains
 # or tunes anything: every real frame (stride 1) is a test frame. The keyframe store takes every
-# 2nd keyframe as a target and each net trains 6 epochs (4 nets x 7680 samples, about 9 min at the
-# ~57 samples/s of an idle 2-core machine): 2 epochs left the nets noisy on the synthetic val split
-# itself (the K=3 net's val mIoU fell from 0.443 after epoch 1 to 0.398 after epoch 2), and 6 keep
-# make real within its 20 min. Never chosen on the real scene.
+# 2nd keyframe as a target and each net trains 8 epochs, as make all's nets do (4 nets x 8 x 1280
+# samples, two nets at a time, about 10 min on an idle 2-core machine). The epochs are set by time:
+# 2 left the nets noisy on the synthetic val split itself (the K=3 net's val mIoU fell from 0.443 after
+# epoch 1 to 0.398 after epoch 2); 6 kept make real within its 20 min while each net trained alone, and at
+# 6 the nets' synthetic val mIoU was still rising (best epoch 5 or 6 of 6 for every K). Never chosen on
+# the real scene.
 REAL_KS     ?= 1,3,5,10
-REAL_EPOCHS ?= 6
+REAL_EPOCHS ?= 8
 # No training augmentation: make transfer finds input dropout best on the synthetic val split at K = 3,
 # but at K = 1 a net trained with it can fail to learn the occupied class in 6 epochs (CHANGELOG.md),
 # so none is applied across K. Opt in: REAL_AUG="--aug-dropout 0.26".
