@@ -6,7 +6,7 @@ STAMP   := .venv/.installed
 TIMED   := $(PY) scripts/timed.py
 export NUMBA_CACHE_DIR ?= $(CURDIR)/.numba_cache
 
-# The synthetic study `make all` runs (sized to finish in ~20 min on 2 CPU cores).
+# The synthetic study `make all` runs (sized to finish in ~15 min on 2 CPU cores, 20 on a slow day).
 # 30 scenes split 60/10/30 rather than the paper's 80/5/15: with so few scenes, 3 test scenes and
 # 1 val scene make noisy numbers, and the train split keeps about as many frames as 80 % of 24.
 # Lovasz+CE with a cosine schedule: in 8 CPU epochs Lovasz alone (the paper's, run to convergence)

@@ -82,8 +82,9 @@ def read_timings(results_dir: Path) -> list[tuple[str, float]]:
 def wall_seconds(results_dir: Path) -> float | None:
     """Wall time the stages of results_dir/timings.jsonl cover, stages that ran side by side counted
     once (the union of their [start, end] intervals, unix seconds); None when a line has no interval."""
-    spans = sorted((d["start"], d["end"]) for d in _timing_records(results_dir).values() if "start" in d and "end" in d)
-    if not spans or len(spans) < len(_timing_records(results_dir)):
+    records = _timing_records(results_dir)
+    spans = sorted((d["start"], d["end"]) for d in records.values() if "start" in d and "end" in d)
+    if not spans or len(spans) < len(records):
         return None
     total, (lo, hi) = 0.0, spans[0]
     for a, b in spans[1:]:
