@@ -150,18 +150,18 @@ def test_report_with_baselines_only(store, tmp_path):
 
 
 def test_wall_time_counts_stages_run_side_by_side_once(tmp_path):
-    from occnet.eval.report import _times_section, read_timings, wall_seconds
+    from occnet.eval.timings import read_timings, times_section, wall_seconds
     line = lambda stage, a, b: json.dumps({"stage": stage, "seconds": b - a, "start": a, "end": b}) + "\n"
     # synth 0-10, two trainings side by side 10-40 and 12-50, eval 50-55 after a 5 s gap: covered 10 + 40 + 5
     (tmp_path / "timings.jsonl").write_text(line("synth", 100.0, 110.0) + line("train-k1", 110.0, 140.0)
                                             + line("train-k5", 112.0, 150.0) + line("eval", 155.0, 160.0))
     assert wall_seconds(tmp_path) == 55.0 and sum(s for _, s in read_timings(tmp_path)) == 83.0
-    text = "\n".join(_times_section({}, tmp_path))
+    text = "\n".join(times_section(tmp_path))
     assert "| sum of the stages | 83.0 | 1.4 |" in text and "counted once) | 55.0 | 0.9 |" in text
     # one line without an interval (an older scripts/timed.py): the plain sum, as before
     with open(tmp_path / "timings.jsonl", "a") as f:
         f.write(json.dumps({"stage": "render", "seconds": 2.0}) + "\n")
-    assert wall_seconds(tmp_path) is None and "| **total** | 85.0 | 1.4 |" in "\n".join(_times_section({}, tmp_path))
+    assert wall_seconds(tmp_path) is None and "| **total** | 85.0 | 1.4 |" in "\n".join(times_section(tmp_path))
 
 
 def test_checkpoint_evaluation_and_report(store, tmp_path):

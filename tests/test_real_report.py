@@ -71,6 +71,9 @@ def test_real_report_from_measured_results(tmp_path):
     assert "**Ray trace, K=1 (0.1 s)**" in text and "| true \\ predicted | free | occupied | unobserved | cells |" in text
     assert "| Delta ISM | - | - |" in text  # a missing result is shown as missing, never filled in
     assert "Map mIoU by sensor model" not in text  # no `occ map --store` ran: no map section
+    assert "## Times" not in text  # no stage ran through make real
+    (res / "timings.jsonl").write_text(json.dumps({"stage": "train-keyframes-k1", "seconds": 30.0, "start": 0.0, "end": 30.0})
+                                       + "\n" + json.dumps({"stage": "train-keyframes-k3", "seconds": 20.0, "start": 5.0, "end": 25.0}) + "\n")
     (res / "maps").mkdir()
     (res / "maps" / "map_eval.json").write_text(json.dumps({
         "K": 3, "scenes": ["fake"], "params": {"p_hit": 0.7, "p_miss": 0.4, "p_min": 0.12, "p_max": 0.97, "res": 0.2},
@@ -79,6 +82,7 @@ def test_real_report_from_measured_results(tmp_path):
         write_real_report(res, store, [1, 3])
     text = write_real_report(res, store, [1, 3], overwrite=True).read_text()
     assert "## Map mIoU by sensor model" in text and "| net | 0.500 | 0.250 | **0.375** | — | — | — | 123 |" in text
+    assert "| train-keyframes-k3 | 20.0 | 0.3 |" in text and "counted once) | 30.0 | 0.5 |" in text
     g = open_store(store)
     assert g["labels"].shape[0] == 40
 

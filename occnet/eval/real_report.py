@@ -17,6 +17,7 @@ from labelgen.common.atomic import refuse_existing, write_text
 from labelgen.grid import CLASS_NAMES
 from labelgen.store_stats import band_fractions
 from labelgen.store import open_store, read_array
+from occnet.eval.timings import times_section
 
 METHODS = (("delta", "Delta ISM"), ("gaussian", "Gaussian ISM"), ("raytrace", "Ray trace"), ("net", "Occupancy net"))
 BASELINES = ("delta", "gaussian", "raytrace")
@@ -166,7 +167,10 @@ def write_real_report(out, store, frames, synth_results=None, report_path: Path 
           "|---|---|---|---|---|"]
     for b, d in fr.items():
         L.append(f"| {b} | " + " | ".join(f"{d[c]:.3f}" for c in ("free", "occupied", "unobserved", "ignore")) + " |")
-    L += ["", "## Provenance", ""]
+    L += [""]
+    if (results_dir / "timings.jsonl").exists():  # the stages ran through make real (scripts/timed.py)
+        L += times_section(results_dir)
+    L += ["## Provenance", ""]
     for m, title in METHODS:
         for k in ks:
             r = res[m].get(k)

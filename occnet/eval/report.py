@@ -18,6 +18,7 @@ from labelgen.store import SPLITS
 from occnet.learn.store_frames import class_counts, open_store, split_indices
 from occnet.eval.figures import plot_panels, plot_training
 from occnet.eval.map_report import report_section as map_report_section
+from occnet.eval.timings import times_section
 
 # Sless et al. 2019, Table 1: test-set IoU on real nuScenes (100 scenes), ray trace and net with 20 frames.
 PAPER_TABLE1 = {
@@ -56,43 +57,6 @@ def load_results(results_dir: Path) -> dict[str, dict[int, dict]]:
 def _pick(by_k: dict[int, dict]) -> dict:
     """The result with K=20 (the paper's Table 1 setting), else the largest K."""
     return by_k[20] if 20 in by_k else by_k[max(by_k)]
-
-
-def _timing_records(results_dir: Path) -> dict[str, dict]:
-    """stage -> its scripts/timed.py line (the last run of a stage wins; a line cut short is skipped)."""
-    f = Path(results_dir) / "timings.jsonl"
-    if not f.exists():
-        return {}
-    stages: dict[str, dict] = {}
-    for line in f.read_text().splitlines():
-        try:
-            d = json.loads(line)
-            stages[str(d["stage"])] = {"seconds": float(d["seconds"]),
-                                       **{k: float(d[k]) for k in ("start", "end") if k in d}}
-        except (ValueError, KeyError, TypeError, AttributeError):
-            continue      # a line cut short by an interrupted write
-    return stages
-
-
-def read_timings(results_dir: Path) -> list[tuple[str, float]]:
-    """(stage, seconds) from results_dir/timings.jsonl, one line per stage (the last run of a stage wins)."""
-    return [(name, d["seconds"]) for name, d in _timing_records(results_dir).items()]
-
-
-def wall_seconds(results_dir: Path) -> float | None:
-    """Wall time the stages of results_dir/timings.jsonl cover, stages that ran side by side counted
-    once (the union of their [start, end] intervals, unix seconds); None when a line has no interval."""
-    records = _timing_records(results_dir)
-    spans = sorted((d["start"], d["end"]) for d in records.values() if "start" in d and "end" in d)
-    if not spans or len(spans) < len(records):
-        return None
-    total, (lo, hi) = 0.0, spans[0]
-    for a, b in spans[1:]:
-        if a > hi:
-            total, lo, hi = total + hi - lo, a, b
-        else:
-            hi = max(hi, b)
-    return total + hi - lo
 
 
 def _fractions(attrs: dict) -> str:
@@ -285,20 +249,7 @@ def _training_section(runs_dir, results_dir: Path) -> list[str]:
 
 
 def _times_section(table: dict, results_dir: Path) -> list[str]:
-    L = ["## Times", ""]
-    stages = read_timings(results_dir)
-    if stages:
-        L += ["Wall time of each stage of the run that made these results (`scripts/timed.py`):", "",
-              "| stage | seconds | minutes |", "|---|---|---|"]
-        L += [f"| {name} | {sec:.1f} | {sec / 60:.1f} |" for name, sec in stages]
-        total, wall = sum(sec for _, sec in stages), wall_seconds(results_dir)
-        if wall is not None and wall < total - 1.0:  # make all trains its nets side by side
-            L += [f"| sum of the stages | {total:.1f} | {total / 60:.1f} |",
-                  f"| **total** (wall time: stages that ran side by side counted once) | {wall:.1f} | {wall / 60:.1f} |", ""]
-        else:
-            L += [f"| **total** | {total:.1f} | {total / 60:.1f} |", ""]
-    else:
-        L += ["No `timings.jsonl` (stage times are recorded when the stages run through `make all`).", ""]
+    L = times_section(results_dir)
     if table:
         L += ["Evaluation speed on the test split (frames per second, prediction only):", "",
               "| method | K | frames | fps |", "|---|---|---|---|"]
