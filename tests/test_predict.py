@@ -774,3 +774,19 @@ def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):
         for m in ("net", "gaussian", "reference"):
             a, b = (np.load(d / name / f"{m}.npz") for d in (out, again))
             assert np.array_equal(a["logodds"], b["logodds"]) and np.array_equal(a["classes"], b["classes"]), (name, m)
+
+
+def test_the_inference_bench_clocks_functions_that_predict_calls():
+    # bench/predict.py's stage clock wraps each STAGES function in the module where predict's call finds it; a function
+    # that moved module stops the bench with an AttributeError (as once after a merge)
+    code = ("import importlib, bench.predict as b\n"
+            "for name, where in b.STAGES.items():\n"
+            "    for mod, attr in where:\n"
+            "        mod, _, cls = mod.partition(':')\n"
+            "        owner = importlib.import_module(mod)\n"
+            "        owner = getattr(owner, cls) if cls else owner\n"
+            "        assert callable(getattr(owner, attr, None)), (name, mod, cls, attr)\n"
+            "print(sum(len(w) for w in b.STAGES.values()))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parents[1])
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert int(r.stdout) == 13  # every stage was checked
