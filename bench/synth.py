@@ -10,9 +10,10 @@ current  : labelgen.synth.cast.cast_rays (bins nearest first, a ray stops at the
 kernel   : the LIDAR_TOP sweeps and the five radars' fans of `--sweeps` sweep times along each
            scene's drive; both ways on the same input, alternately, `--repeat` times; the outputs
            (t, hit, face) must be equal element for element.
-scene    : writer._scene_tables of the first scene, 20 s, the previous way (previous kernel in the
-           lidar and radar modules, the previous numpy simulate_lidar, both copied here) and the
-           current way, alternately; sha256 of every file written and of the tables must match.
+scene    : writer._scene_tables of the first scene, 20 s, the previous way (the previous kernel in the
+           lidar and radar modules) and the current way, alternately; sha256 of every file written and of
+           the tables must match. (The previous numpy lidar post-processing, once copied here too, is gone:
+           the lidar model has since gained cabin glass, so it no longer simulated the same sensor.)
 Times are process CPU seconds (all of it single-threaded here), steadier than wall time on a shared
 machine. Prints the ratio previous / current; nothing is asserted
 beyond the equality of outputs.
@@ -118,29 +119,6 @@ def cast_rays_prev(origin, dirs, max_range, boxes, ground, nbins):
     return t_out, hit, face
 
 
-def simulate_lidar_prev(boxes, kinds, sensor_to_global, rng):
-    """The previous simulate_lidar (numpy after the cast), with the previous kernel."""
-    R = sensor_to_global[:3, :3]
-    origin = sensor_to_global[:3, 3].copy()
-    dirs_g = np.ascontiguousarray(lidar._LIDAR_DIRS @ R.T)
-    m = len(dirs_g)
-    t, hit, face = cast_rays_prev(origin, dirs_g, np.full(m, lidar.LIDAR_MAX_RANGE), boxes, True, lidar.LIDAR_AZ_STEPS)
-    keep = (hit != cast.MISS) & (rng.random(m) > 0.015 + 0.25 * (t / lidar.DROPOUT_RANGE) ** 2)
-    idx = np.nonzero(keep)[0]
-    t, hit, face = t[idx], hit[idx], face[idx]
-    nrm = cast.surface_normals(dirs_g[idx], hit, face, boxes)
-    cos_inc = np.abs(np.einsum("ij,ij->i", nrm, dirs_g[idx]))
-    refl = np.where(hit == cast.GROUND, lidar.GROUND_REFLECTIVITY,
-                    lidar.LIDAR_REFLECTIVITY[np.maximum(kinds[np.maximum(hit, 0)], 0)])
-    inten = np.clip(np.round(refl * (0.3 + 0.7 * cos_inc) * rng.uniform(0.7, 1.3, len(idx))), 0, 255)
-    r = t + rng.normal(0.0, 0.02, len(idx))
-    pts = np.empty((len(idx), 5), np.float32)
-    pts[:, :3] = lidar._LIDAR_DIRS[idx] * r[:, None]
-    pts[:, 3] = inten
-    pts[:, 4] = lidar._LIDAR_RING[idx]
-    return pts, hit
-
-
 def sweep_inputs(seed: int, index: int, n_sweeps: int) -> list:
     """(origin, dirs, max_range, boxes, ground, nbins) of LIDAR_TOP and the radars at n_sweeps times."""
     rng = np.random.default_rng(np.random.SeedSequence([seed, index]))
@@ -184,7 +162,7 @@ def scene_once(previous: bool, seed: int, index: int) -> tuple[float, str]:
     """writer._scene_tables of one 20 s scene the previous or the current way -> (seconds, digest of
     files + tables)."""
     if previous:
-        radar.cast_rays, writer.simulate_lidar = cast_rays_prev, simulate_lidar_prev
+        radar.cast_rays, lidar.cast_rays = cast_rays_prev, cast_rays_prev
     try:
         with tempfile.TemporaryDirectory() as tmp:
             out = Path(tmp)
@@ -197,7 +175,7 @@ def scene_once(previous: bool, seed: int, index: int) -> tuple[float, str]:
             dt = time.process_time() - t0
             return dt, tree_digest(out, tables)
     finally:
-        radar.cast_rays, writer.simulate_lidar = cast.cast_rays, lidar.simulate_lidar
+        radar.cast_rays, lidar.cast_rays = cast.cast_rays, cast.cast_rays
 
 
 def main():
