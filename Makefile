@@ -182,7 +182,7 @@ real: setup train-keyframes
 # one net per training augmentation (none; cluster dropout, clutter, pose jitter alone; those chosen
 # together) on the synthetic keyframe store, as make real trains. An augmentation is chosen when it
 # raises the synthetic val mIoU; each net's real-scene mIoU is reported, never used to choose.
-# Not part of make all or make real (5 nets, about 12 min on 2 cores).
+# Not part of make all or make real (5 nets of REAL_EPOCHS epochs; about 12 min on 2 cores at the former 6 epochs).
 TRANSFER_K ?= 3
 transfer: setup $(KF_STORE)/zarr.json
 	$(PY) -m bench.transfer --synth $(KF_STORE) --real $(REAL_STORE) --frames $(TRANSFER_K) --epochs $(REAL_EPOCHS) --ism-results $(REAL_OUT) --out $(REAL_OUT)/transfer
