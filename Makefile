@@ -57,6 +57,12 @@ TRAIN_LAYOUT ?= --threads 1 --channels-last
 # the side-by-side runs' output line by line (GNU make 4; make 3.81, macOS's, interleaves it)
 OSYNC        := $(if $(filter 3.%,$(MAKE_VERSION)),,--output-sync=line)
 NETS         := $(foreach k,$(subst $(comma), ,$(KS)),runs/k$(k)/best.pt)
+# The stages run one after the other even under `make -j` (each uses both cores itself, and a parallel parent
+# would build a net beside the sub-make that trains it); only the nets' sub-make runs jobs side by side.
+SUBMAKE      := $(MAKE) --no-print-directory OCC_SUBMAKE=1 -j$(TRAIN_JOBS) $(OSYNC)
+ifndef OCC_SUBMAKE
+.NOTPARALLEL:
+endif
 
 # each net is calibrated right after training: temperature scaling on the val split (a few seconds),
 # written into best.pt, config.json and runs/kK/calibration.json (occnet/learn/calibration.py)
@@ -65,7 +71,7 @@ runs/k%/best.pt: $(STORE)/zarr.json
 	$(TIMED) calibrate-k$* $(TIMES) -- $(OCC) calibrate --checkpoint runs/k$*/best.pt
 
 train: setup
-	$(MAKE) --no-print-directory -j$(TRAIN_JOBS) $(OSYNC) $(NETS)
+	$(SUBMAKE) $(NETS)
 
 # Table 1 and the frames curve in one call: ray trace and the nets at each K, both ISMs (their val grid search) at
 # K = 20; the same result files `--baseline all --frames 20` and `--checkpoint runs/k20/best.pt` write, computed once
@@ -151,7 +157,7 @@ $(KF_RUNS)/k%/best.pt: $(KF_STORE)/zarr.json
 
 KF_NETS := $(foreach k,$(subst $(comma), ,$(REAL_KS)),$(KF_RUNS)/k$(k)/best.pt)
 train-keyframes: setup
-	$(MAKE) --no-print-directory -j$(TRAIN_JOBS) $(OSYNC) $(KF_NETS)
+	$(SUBMAKE) $(KF_NETS)
 
 # The net that maps the real scene: the keyframe-regime net whose window spans what make all's mapping net
 # (K = 20 sweeps, 1.5 s) spans: K = 3 keyframes = 1.5 s, the paper's span, fixed before any real frame is
@@ -209,7 +215,7 @@ $(PRESET_RUNS)/fast-kd-kf/best.pt: $(KF_RUNS)/k$(REAL_MAP_K)/best.pt
 
 PRESET_NETS := $(foreach n,fast-k20 fast-kd-k20 fast-kf fast-kd-kf,$(PRESET_RUNS)/$(n)/best.pt)
 train-presets: setup
-	$(MAKE) --no-print-directory -j$(TRAIN_JOBS) $(OSYNC) $(PRESET_NETS)
+	$(SUBMAKE) $(PRESET_NETS)
 
 presets: train-presets
 	@mkdir -p $(RESULTS)/presets
