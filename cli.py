@@ -46,6 +46,7 @@ VOCABULARY: dict[str, str] = {
     "--split-by": "how build-dataset assigns scenes to splits: random | official | test",
     "--val-fraction": "share of scenes in val (random split)",
     "--test-fraction": "share of scenes in test (random split)",
+    "--stratify": "random split within each scene stratum (location; synth: scene type)",
     "--scenes": "the scenes: a count N (synth: how many to write; otherwise the first N) or comma-separated names",
     "--scene": "one scene name",
     "--seed": "the seed of the command's randomness (same seed, same output)",
@@ -386,7 +387,9 @@ def _print_summary(s: dict):
     t = Table("", "frames", title=f"{s['path']}: {s['frames']} frames, {s['scenes']} scenes, "
                                   f"{s['size_bytes'] / 1e6:.1f} MB")
     for k, v in s["per_split"].items():
-        t.add_row(f"split {k}", f"{v} ({s['split_scenes'].get(k, 0)} scenes)")
+        strata = s.get("split_strata", {}).get(k)
+        t.add_row(f"split {k}", f"{v} ({s['split_scenes'].get(k, 0)} scenes"
+                  + (": " + ", ".join(f"{n} {c}" for c, n in strata.items()) if strata else "") + ")")
     for k, v in s["per_channel"].items():
         t.add_row(k, str(v))
     out_console.print(t)
@@ -412,6 +415,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   split_by: str = typer.Option("random", help="How scenes are split: random (seeded by scene, --val-fraction / --test-fraction) | official | test (all frames test)."),
                   val_fraction: float = typer.Option(0.05, help="Share of scenes in val (random split; paper 0.05)."),
                   test_fraction: float = typer.Option(0.15, help="Share of scenes in test (random split; paper 0.15)."),
+                  stratify: bool = typer.Option(True, "--stratify/--no-stratify", help="Random split: draw val and test within each stratum (the log's location; on occ synth's world also the scene type), each its share of their scenes."),
                   seed: int = typer.Option(0, help="Split seed."),
                   min_ego_travel: float = typer.Option(5.0, help="m; scenes where the ego travels less are excluded."),
                   workers: int = typer.Option(1, help="Scenes processed in parallel processes."),
@@ -425,7 +429,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
     sel = parse_scenes(scenes)
     radar = RadarParams(dynamic_filter=dynamic_filter, max_speed=max_speed)
     cfg = BuildConfig(frames=tuple(frames), stride=stride, input_radars=input_radars, sweeps=sweeps, split_by=split_by, seed=seed,
-                      val_fraction=val_fraction, test_fraction=test_fraction, min_ego_travel=min_ego_travel, radar=radar)
+                      stratify=stratify, val_fraction=val_fraction, test_fraction=test_fraction, min_ego_travel=min_ego_travel, radar=radar)
     prog = _progress()
     task = prog.add_task("scenes", total=None, info="")
     state = {"frames": 0}

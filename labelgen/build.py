@@ -13,6 +13,7 @@ import hashlib
 import json
 import shutil
 import time
+from collections import Counter
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
 from pathlib import Path
@@ -27,7 +28,7 @@ from .common.staged import Staging, lock, stage_json, stage_npz
 from .lidar_gt import aggregate_scene, fov_mask, label_frame
 from .nuscenes_io import DataError, NuScenesIndex, Scene
 from .config import BuildConfig, validate_config
-from .scenes import resolve_scenes
+from .scenes import resolve_scenes, scene_strata
 from .window import check_sweep_files, scene_window_arrays, window_scene
 from .store import POINT_FIELDS, SPLITS, open_npz, read_array, write_store
 
@@ -78,9 +79,12 @@ def process_scene(scene: Scene, cfg: BuildConfig) -> dict:
 
 # ---------------------------------------------------------------- split
 
-def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = None) -> dict[str, list[str]]:
+def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = None,
+                 strata: dict[str, str] | None = None) -> dict[str, list[str]]:
     """Scene names -> {train, val, test}: seeded by scene (cfg.val_fraction / test_fraction, paper
-    80/5/15), nuScenes official, or all test."""
+    80/5/15), nuScenes official, or all test. strata (name -> stratum, labelgen.scenes.scene_strata):
+    with cfg.stratify and more than one stratum, the random split's val and test take each stratum's
+    share of their scenes (_stratified); the split sizes are the same either way."""
     if cfg.split_by == "test":
         return {"train": [], "val": [], "test": list(names)}
     rng = np.random.default_rng(cfg.seed)
@@ -103,15 +107,50 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
         train = [n for n in train_pool if n not in set(val)]
         return {"train": train, "val": [n for n in names if n in set(val)], "test": test}
     n = len(names)
-    perm = rng.permutation(n)
     n_test = int(round(cfg.test_fraction * n))
     n_val = int(round(cfg.val_fraction * n))
     if n >= 3:
         n_test, n_val = max(1, n_test), max(1, n_val)
-    test_i, val_i = set(perm[:n_test].tolist()), set(perm[n_test:n_test + n_val].tolist())
+    groups: dict[str, list[int]] = {}
+    for i, name in enumerate(names):
+        groups.setdefault((strata or {}).get(name, "") if cfg.stratify else "", []).append(i)
+    if len(groups) > 1:
+        test_i, val_i = _stratified(groups, n_test, n_val, rng)
+    else:
+        perm = rng.permutation(n)
+        test_i, val_i = set(perm[:n_test].tolist()), set(perm[n_test:n_test + n_val].tolist())
     return {"train": [x for i, x in enumerate(names) if i not in test_i | val_i],
             "val": [x for i, x in enumerate(names) if i in val_i],
             "test": [x for i, x in enumerate(names) if i in test_i]}
+
+
+def _apportion(total: int, sizes: np.ndarray, room: np.ndarray, rng) -> np.ndarray:
+    """`total` scenes over strata of `sizes` in proportion (Hamilton's largest remainders, ties in a
+    seeded order), at most `room` each."""
+    quota = total * sizes / sizes.sum()
+    out = np.minimum(np.floor(quota).astype(int), room)
+    tie = rng.random(len(sizes))
+    while out.sum() < min(total, room.sum()):  # one more to the stratum furthest below its quota
+        j = min((j for j in range(len(sizes)) if out[j] < room[j]), key=lambda j: (out[j] - quota[j], tie[j]))
+        out[j] += 1
+    return out
+
+
+def _stratified(groups: dict[str, list[int]], n_test: int, n_val: int, rng) -> tuple[set, set]:
+    """Indices of the test and val scenes: each stratum (groups: stratum -> scene indices) gives test
+    and val its share of their sizes (_apportion), its scenes drawn in a seeded order. A val of 3
+    scenes drawn at random from 27 of six layouts had held two of the eight lots and no street, where
+    streets are a third of the world."""
+    keys = sorted(groups)
+    sizes = np.array([len(groups[k]) for k in keys])
+    t = _apportion(n_test, sizes, sizes, rng)
+    v = _apportion(n_val, sizes, sizes - t, rng)
+    test_i, val_i = set(), set()
+    for k, nt, nv in zip(keys, t, v):
+        idx = np.asarray(groups[k])[rng.permutation(len(groups[k]))].tolist()
+        test_i |= set(idx[:nt])
+        val_i |= set(idx[nt:nt + nv])
+    return test_i, val_i
 
 
 def official_splits() -> dict:
@@ -159,6 +198,7 @@ def _build(dataroot, version, out: Path, cfg: BuildConfig, scenes, workers, over
         raise DataError(f"{out}: store already exists; pass --overwrite to rebuild it", param="overwrite")
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
+    strata = scene_strata(index, names) if cfg.split_by == "random" and cfg.stratify else None
     if cfg.split_by == "official":  # refused now, not after every scene is processed
         assign_split(names, cfg, official_splits())
     manifest = {"config": cfg.to_dict(), "scenes": names, "dataroot": str(Path(dataroot).resolve()),
@@ -180,14 +220,15 @@ def _build(dataroot, version, out: Path, cfg: BuildConfig, scenes, workers, over
             for i, res in (pool.map(_stage_scene, jobs) if parallel else map(_stage_scene, jobs)):
                 if on_scene:
                     on_scene(names[i], res)
-    _assemble(st, names, cfg, dataroot, version)
+    _assemble(st, names, cfg, dataroot, version, strata)
     summary = summarize(out)
     summary["seconds"] = time.time() - t0
     return summary
 
 
-def _assemble(st: Staging, names: list, cfg: BuildConfig, dataroot, version: str) -> None:
-    """Split the staged scenes, write the store in scene order and move it into place."""
+def _assemble(st: Staging, names: list, cfg: BuildConfig, dataroot, version: str, strata: dict | None = None) -> None:
+    """Split the staged scenes (strata: scene -> stratum of a stratified random split), write the store
+    in scene order and move it into place."""
     staging = st.scenes
     excluded, included = {}, []
     for i, name in enumerate(names):
@@ -200,7 +241,8 @@ def _assemble(st: Staging, names: list, cfg: BuildConfig, dataroot, version: str
         shutil.rmtree(st.partial, ignore_errors=True)
         reasons = "; ".join(f"{name}: {why}" for name, why in excluded.items())
         raise DataError(f"{dataroot}: every selected scene was excluded ({reasons}); nothing was written")
-    split = assign_split([n for _, n in included], cfg, official_splits() if cfg.split_by == "official" else None)
+    split = assign_split([n for _, n in included], cfg, official_splits() if cfg.split_by == "official" else None,
+                         strata)
     split_of = {n: s for s, ns in split.items() for n in ns}
     results, unannotated = [], []
     for si, (i, name) in enumerate(included):
@@ -213,6 +255,7 @@ def _assemble(st: Staging, names: list, cfg: BuildConfig, dataroot, version: str
                         "load": (lambda npz=npz, si=si, name=name: _load_staged(npz, si, SPLITS.index(split_of[name]), cfg))})
     attrs = {"stride": cfg.window_stride, "channels": list(RADAR_CHANNELS), "scenes": [n for _, n in included],
              "split": split, "split_mode": cfg.split_by, "seed": cfg.seed, "excluded": excluded,
+             "strata": {n: strata[n] for _, n in included} if strata else {},
              # scenes without annotations (v1.0-test withholds them): no moving-object box removed
              # their lidar points, so their labels rest on the per-cell sweep count threshold alone
              "unannotated_scenes": unannotated,
@@ -296,4 +339,7 @@ def summarize(store: Path) -> dict:
             "class_fraction": {name: counts[code] / cells for name, code in LABEL_CODES.items()},
             "input_density": {k: dens[k] / max(1, g["labels"].size) for k in a["frames"]},
             "scenes": len(a["scenes"]), "excluded": a.get("excluded", {}), "size_bytes": size,
-            "k": a["frames"], "split_scenes": {s: len(v) for s, v in a["split"].items()}}
+            "k": a["frames"], "split_scenes": {s: len(v) for s, v in a["split"].items()},
+            # scenes per stratum of each split (a stratified random split; {} otherwise)
+            "split_strata": {s: dict(sorted(Counter(a["strata"][n] for n in v).items())) for s, v in a["split"].items()}
+            if a.get("strata") else {}}

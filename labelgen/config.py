@@ -26,6 +26,7 @@ class BuildConfig:
     split_by: str = "random"        # how scenes are assigned to splits: random | official | test
     val_fraction: float = 0.05       # paper: 80 / 5 / 15 by scene
     test_fraction: float = 0.15
+    stratify: bool = True            # random split: val and test take each stratum's share (labelgen.scenes.scene_strata)
     seed: int = 0
     min_ego_travel: float = 5.0      # m over the scene; below it the ego "stands still" (paper drops those)
     labels: LabelParams = field(default_factory=LabelParams)
@@ -50,7 +51,7 @@ class BuildConfig:
         return {"frames": list(self.frames), "stride": self.window_stride, "input_radars": self.input_radars,
                 "sweeps": self.sweeps,
                 "split": self.split_by, "val_fraction": self.val_fraction, "test_fraction": self.test_fraction,
-                "seed": self.seed, "min_ego_travel": self.min_ego_travel, "labels": self.labels.to_dict(),
+                "stratify": self.stratify, "seed": self.seed, "min_ego_travel": self.min_ego_travel, "labels": self.labels.to_dict(),
                 "radar": self.radar.to_dict(), "grid": self.grid.to_dict()}
 
 

@@ -462,6 +462,10 @@ class NuScenesIndex:
     def scene_names(self) -> list[str]:
         return [s["name"] for s in self.tables["scene"]]
 
+    def scene_location(self, name: str) -> str:
+        """The location of the scene's log ("" where the log has none)."""
+        return self._ref("scene", self.scene_by_name[name], "log_token", "log").get("location", "")
+
     def scene(self, name: str, channels=None, boxes: bool = True) -> Scene:
         """The scene's sweeps (only those of `channels`, None: every channel) and, with `boxes`, its
         annotation boxes; each record checked as it is read."""

@@ -1,6 +1,8 @@
 """Which scenes a command works on: a count, names, or a dataset store's split, resolved against a dataroot."""
 from __future__ import annotations
 
+import json
+
 from .common.errors import ConfigError
 from .nuscenes_io import DataError, NuScenesIndex
 
@@ -42,3 +44,19 @@ def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
         raise ConfigError(f"scenes: unknown scene {unknown[0]!r} in {index.dataroot / index.version} "
                           f"(it has {len(names)} scenes, e.g. {', '.join(names[:3])})", param="scenes", value=scenes)
     return list(dict.fromkeys(scenes))
+
+
+SCENE_TYPE_TABLE = "synth_scene.json"  # occ synth's own table (the devkit ignores it): each scene's layout type
+
+
+def scene_strata(index: NuScenesIndex, names: list[str]) -> dict[str, str]:
+    """Scene name -> its stratum for the random split (labelgen.build.assign_split): the location of
+    its log (nuScenes' four areas: the city, and with it the driving side) and, on an `occ synth`
+    dataroot, its layout type (street, lot, ...; synth_scene.json), as "location/type"."""
+    types, path = {}, index.dataroot / index.version / SCENE_TYPE_TABLE
+    if path.is_file():
+        try:
+            types = {r["name"]: str(r["scene_type"]) for r in json.loads(path.read_text())}
+        except (ValueError, KeyError, TypeError) as e:
+            raise DataError(f"{path}: expected a JSON list of records with name and scene_type ({e})") from None
+    return {n: "/".join(x for x in (index.scene_location(n), types.get(n, "")) if x) for n in names}

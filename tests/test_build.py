@@ -8,6 +8,7 @@ and resume after a real SIGKILL of the CLI.
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 import json
 import os
 import shutil
@@ -262,6 +263,39 @@ def test_assign_split_small(n, sizes):
     assert sorted(s["train"] + s["val"] + s["test"]) == sorted(names)
 
 
+def test_stratified_split_gives_each_stratum_its_share():
+    # 12 streets, 6 lots, 2 plazas: test 0.3 (6 scenes) holds 3.6 / 1.8 / 0.6 by share -> 4 / 2 / 0 or
+    # 3 / 2 / 1 by largest remainders; val 0.1 (2 scenes) 1.2 / 0.6 / 0.2 -> 1 / 1 / 0
+    names = [f"s{i:02d}" for i in range(20)]
+    strata = {n: "street" if i < 12 else "lot" if i < 18 else "plaza" for i, n in enumerate(names)}
+    for seed in range(6):
+        cfg = BuildConfig(split_by="random", seed=seed, val_fraction=0.1, test_fraction=0.3)
+        s = assign_split(names, cfg, strata=strata)
+        count = {k: Counter(strata[n] for n in v) for k, v in s.items()}
+        assert (len(s["train"]), len(s["val"]), len(s["test"])) == (12, 2, 6)
+        assert count["val"] == {"street": 1, "lot": 1}
+        assert count["test"]["lot"] == 2 and count["test"]["street"] in (3, 4)
+        assert count["test"]["street"] + count["test"].get("plaza", 0) == 4
+        assert sorted(s["train"] + s["val"] + s["test"]) == names
+        assert s == assign_split(names, cfg, strata=dict(reversed(strata.items())))  # seeded, not by dict order
+        # one stratum, or --no-stratify: the unstratified split, scene for scene
+        plain = assign_split(names, cfg)
+        assert assign_split(names, cfg, strata={n: "x" for n in names}) == plain
+        assert assign_split(names, BuildConfig(split_by="random", seed=seed, val_fraction=0.1, test_fraction=0.3,
+                                               stratify=False), strata=strata) == plain
+
+
+def test_stratified_split_where_a_stratum_is_too_small_for_its_share():
+    # val's share of the single-scene stratum goes to test first; its val quota moves to the others
+    names = ["a0", "a1", "a2", "a3", "b0"]
+    strata = {n: n[0] for n in names}
+    for seed in range(6):
+        s = assign_split(names, BuildConfig(split_by="random", seed=seed, val_fraction=0.2, test_fraction=0.2),
+                         strata=strata)
+        assert (len(s["train"]), len(s["val"]), len(s["test"])) == (3, 1, 1)
+        assert sorted(s["train"] + s["val"] + s["test"]) == names
+
+
 def test_assign_split_test_and_official():
     names = ["a", "b", "c", "d"]
     assert assign_split(names, BuildConfig(split_by="test")) == {"train": [], "val": [], "test": names}
@@ -512,6 +546,8 @@ def test_synth_workers_determinism_all_radars(synth_root, tmp_path):
     build_dataset(synth_root, version, b, cfg, workers=2)
     assert_stores_equal(a, b)
     g = open_store(a)
+    types = {r["name"]: r["scene_type"] for r in json.loads((synth_root / version / "synth_scene.json").read_text())}
+    assert g.attrs["strata"] == {n: f"synth-town/{types[n]}" for n in g.attrs["scenes"]}
     assert g.attrs["n_frames"] > 0
     off, xy, age = g["points/offsets"][:], g["points/xy"][:], g["points/age"][:]
     for f in range(g.attrs["n_frames"]):
