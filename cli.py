@@ -415,7 +415,7 @@ def build_dataset(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-fo
                   split_by: str = typer.Option("random", help="How scenes are split: random (seeded by scene, --val-fraction / --test-fraction) | official | test (all frames test)."),
                   val_fraction: float = typer.Option(0.05, help="Share of scenes in val (random split; paper 0.05)."),
                   test_fraction: float = typer.Option(0.15, help="Share of scenes in test (random split; paper 0.15)."),
-                  stratify: bool = typer.Option(True, "--stratify/--no-stratify", help="Random split: draw val and test within each stratum (the log's location; on occ synth's world also the scene type), each its share of their scenes."),
+                  stratify: bool = typer.Option(True, "--stratify/--no-stratify", help="Random split: draw val and test within each stratum (the log's location; on occ synth's world also the scene type), each its share of their scenes; official: its val, drawn from the train scenes."),
                   seed: int = typer.Option(0, help="Split seed."),
                   min_ego_travel: float = typer.Option(5.0, help="m; scenes where the ego travels less are excluded."),
                   workers: int = typer.Option(1, help="Scenes processed in parallel processes."),

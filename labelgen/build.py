@@ -101,9 +101,13 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
         if not train_pool or not test:
             raise ConfigError("split_by official: none of the dataroot's scenes are in the official "
                               "train and val lists; use --split-by random", param="split_by")
-        perm = list(rng.permutation(len(train_pool)))
         n_val = max(1, int(round(cfg.val_fraction * len(train_pool))))
-        val = sorted(train_pool[i] for i in perm[:n_val])
+        groups = _groups(train_pool, strata if cfg.stratify else None)
+        if len(groups) > 1:
+            val = [train_pool[i] for i in sorted(_stratified(groups, 0, n_val, rng)[1])]
+        else:
+            perm = list(rng.permutation(len(train_pool)))
+            val = sorted(train_pool[i] for i in perm[:n_val])
         train = [n for n in train_pool if n not in set(val)]
         return {"train": train, "val": [n for n in names if n in set(val)], "test": test}
     n = len(names)
@@ -111,9 +115,7 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
     n_val = int(round(cfg.val_fraction * n))
     if n >= 3:
         n_test, n_val = max(1, n_test), max(1, n_val)
-    groups: dict[str, list[int]] = {}
-    for i, name in enumerate(names):
-        groups.setdefault((strata or {}).get(name, "") if cfg.stratify else "", []).append(i)
+    groups = _groups(names, strata if cfg.stratify else None)
     if len(groups) > 1:
         test_i, val_i = _stratified(groups, n_test, n_val, rng)
     else:
@@ -122,6 +124,14 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
     return {"train": [x for i, x in enumerate(names) if i not in test_i | val_i],
             "val": [x for i, x in enumerate(names) if i in val_i],
             "test": [x for i, x in enumerate(names) if i in test_i]}
+
+
+def _groups(names: list[str], strata: dict | None) -> dict[str, list[int]]:
+    """stratum -> the indices of its names (one group "" without strata)."""
+    out: dict[str, list[int]] = {}
+    for i, name in enumerate(names):
+        out.setdefault((strata or {}).get(name, ""), []).append(i)
+    return out
 
 
 def _apportion(total: int, sizes: np.ndarray, room: np.ndarray, rng) -> np.ndarray:
@@ -198,7 +208,7 @@ def _build(dataroot, version, out: Path, cfg: BuildConfig, scenes, workers, over
         raise DataError(f"{out}: store already exists; pass --overwrite to rebuild it", param="overwrite")
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
-    strata = scene_strata(index, names) if cfg.split_by == "random" and cfg.stratify else None
+    strata = scene_strata(index, names) if cfg.split_by != "test" and cfg.stratify else None
     if cfg.split_by == "official":  # refused now, not after every scene is processed
         assign_split(names, cfg, official_splits())
     manifest = {"config": cfg.to_dict(), "scenes": names, "dataroot": str(Path(dataroot).resolve()),

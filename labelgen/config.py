@@ -26,7 +26,7 @@ class BuildConfig:
     split_by: str = "random"        # how scenes are assigned to splits: random | official | test
     val_fraction: float = 0.05       # paper: 80 / 5 / 15 by scene
     test_fraction: float = 0.15
-    stratify: bool = True            # random split: val and test take each stratum's share (labelgen.scenes.scene_strata)
+    stratify: bool = True            # val and test (official: val) take each stratum's share (labelgen.scenes.scene_strata)
     seed: int = 0
     min_ego_travel: float = 5.0      # m over the scene; below it the ego "stands still" (paper drops those)
     labels: LabelParams = field(default_factory=LabelParams)

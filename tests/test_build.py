@@ -296,6 +296,17 @@ def test_stratified_split_where_a_stratum_is_too_small_for_its_share():
         assert sorted(s["train"] + s["val"] + s["test"]) == names
 
 
+def test_official_split_draws_its_val_within_strata():
+    names = [f"b{i}" for i in range(6)] + [f"s{i}" for i in range(6)] + ["t0", "t1"]
+    official = {"train": set(names[:12]), "val": {"t0", "t1"}}
+    strata = {n: "boston-seaport" if n[0] == "b" else "singapore-onenorth" for n in names}
+    for seed in range(4):
+        s = assign_split(names, BuildConfig(split_by="official", seed=seed, val_fraction=0.2), official, strata)
+        assert s["test"] == ["t0", "t1"] and Counter(strata[n] for n in s["val"]) == {"boston-seaport": 1,
+                                                                                      "singapore-onenorth": 1}
+        assert sorted(s["train"] + s["val"]) == sorted(names[:12])
+
+
 def test_assign_split_test_and_official():
     names = ["a", "b", "c", "d"]
     assert assign_split(names, BuildConfig(split_by="test")) == {"train": [], "val": [], "test": names}
