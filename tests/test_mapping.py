@@ -394,3 +394,47 @@ def test_distance_bands_and_free_pr_curve_by_hand():
     assert precision_at_recall(pr, None) is None
     s2 = claim_scores(add_counts(c, c), t)  # counts add over scenes
     assert s2["bands"]["20-40"]["false_free_share"] == 0.5 and s2["free_pr"]["precision"] == pr["precision"]
+
+
+def _scores(miou, ff, rec, prec):
+    return {"iou": {"free": 0.5, "occupied": 0.5}, "miou": miou, "false_free_share": ff, "occupied_recall": rec,
+            "free_precision_at_gaussian_recall": prec, "cells": 10, "free_recall": 0.5,
+            "bands": {"0-10": {"ref_free": 1000, "ref_unobserved": 0, "map_free": 900, "false_free_share": 0.1,
+                               "free_recall": 0.9}}}
+
+
+def test_the_report_scores_the_gated_map_against_each_bar(tmp_path):
+    """bar_rows: false free <= the Gaussian's, occupied recall and precision >= it, mIoU > the best baseline's
+    (ray trace here); the gated section reads maps-gated and names the val split's gate from gate_dir."""
+    from occnet.eval.map_report import bar_rows, report_section
+    base = {"delta": _scores(0.40, 0.30, 0.20, 0.60), "gaussian": _scores(0.45, 0.35, 0.50, 0.65),
+            "raytrace": _scores(0.55, 0.40, 0.10, 0.70)}
+    rows = bar_rows(_scores(0.55, 0.35, 0.49, 0.66), base)
+    assert rows[2:6] == ["| false-free share <= | 0.350 | 0.350 (gaussian) | yes |",
+                         "| occupied recall >= | 0.490 | 0.500 (gaussian) | **no** |",
+                         "| map mIoU > | 0.550 | 0.550 (raytrace) | **no** |",
+                         "| free precision at the Gaussian's recall >= | 0.660 | 0.650 (gaussian) | yes |"]
+    assert bar_rows(_scores(0.6, 0.1, 0.9, 0.9), {"delta": base["delta"]}) == []  # no Gaussian map: no bar
+    params = {"p_hit": 0.7, "p_miss": 0.4, "p_min": 0.12, "p_max": 0.97, "res": 0.2}
+    ev = {"K": 3, "fusion": "probabilistic", "params": params, "scenes": ["s"],
+          "models": {"net": _scores(0.5, 0.5, 0.6, 0.5), **base}}
+    gated = {**ev, "params": {**params, "visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.5,
+                              "gated_evidence": "free", "gated_free_thresh": 0.4},
+             "models": {"net": _scores(0.6, 0.2, 0.7, 0.8), "gaussian": base["gaussian"]}}
+    for d, e in (("maps", ev), ("maps-gated", gated)):
+        (tmp_path / "r" / d).mkdir(parents=True)
+        (tmp_path / "r" / d / "map_eval.json").write_text(json.dumps(e))
+    (tmp_path / "g" / "maps-val").mkdir(parents=True)
+    (tmp_path / "g" / "maps-val" / "gate.json").write_text(json.dumps(
+        {"scenes": ["v1", "v2"], "meets_bar": False, "chosen": {"shortfall": 0.0123}}))
+    text = "\n".join(report_section(tmp_path / "r", tmp_path / "g"))
+    ungated, gated_text = text.split("### The net's map with the visibility gate")
+    assert "| false-free share <= | 0.500 | 0.350 (gaussian) | **no** |" in ungated
+    assert ("blocker hard (p_occ > 0.5), gated evidence free, free below P = 0.4: the choice of the val split "
+            "(v1, v2), which missed the val bar (shortfall 0.012)") in gated_text
+    assert all(f"| {b} | {v} | 0.{w} (gaussian) | yes |" in gated_text for b, v, w in (
+        ("false-free share <=", "0.200", "350"), ("occupied recall >=", "0.700", "500"),
+        ("free precision at the Gaussian's recall >=", "0.800", "650")))
+    assert "| map mIoU > | 0.600 | 0.550 (raytrace) | yes |" in gated_text
+    assert "| net (gated): free, false share, recall | gaussian: free, false share, recall |" in gated_text
+    assert "### The net's map with" not in "\n".join(report_section(tmp_path / "g"))  # no maps there: not run

@@ -52,9 +52,62 @@ def claims_section(ev: dict, maps_dir: Path) -> list[str]:
     return L
 
 
-def report_section(results_dir) -> list[str]:
+BAR = ("false_free_share", "occupied_recall", "miou", "free_precision_at_gaussian_recall")
+
+
+def bar_rows(net: dict, baselines: dict) -> list[str]:
+    """REPORT.md lines: the net's map against the bars of a map that claims no more than the classic ISM (false free at or below the Gaussian ISM
+    map's, occupied recall and free precision at the Gaussian's recall at or above it, map mIoU above
+    every baseline's), one row each; `baselines`: name -> scores of the maps of the same scenes."""
+    g = baselines.get("gaussian")
+    if g is None:
+        return []
+    best = max(((r["miou"], m) for m, r in baselines.items() if r.get("miou") is not None), default=(None, None))
+    rows = [("false-free share", net.get("false_free_share"), g.get("false_free_share"), "gaussian", "<="),
+            ("occupied recall", net.get("occupied_recall"), g.get("occupied_recall"), "gaussian", ">="),
+            ("map mIoU", net.get("miou"), best[0], best[1], ">"),
+            ("free precision at the Gaussian's recall", net.get("free_precision_at_gaussian_recall"),
+             g.get("free_precision_at_gaussian_recall"), "gaussian", ">=")]
+    f3 = (lambda v: "—" if v is None else f"{v:.3f}")
+    ok = {"<=": lambda a, b: a <= b, ">=": lambda a, b: a >= b, ">": lambda a, b: a > b}
+    L = ["| bar | net | bar (whose) | met |", "|---|---|---|---|"]
+    for name, a, b, who, op in rows:
+        met = "—" if a is None or b is None else ("yes" if ok[op](a, b) else "**no**")
+        L.append(f"| {name} {op} | {f3(a)} | {f3(b)} ({who}) | {met} |")
+    return L + [""]
+
+
+def gated_section(results_dir: Path, ev_ungated: dict, gate_dir: Path | None = None) -> list[str]:
+    """REPORT.md lines for maps-gated/map_eval.json (`occ map --visibility gated` at the gate its val split
+    chose, maps-val/gate.json in gate_dir, results_dir by default), or nothing where it was not run: its scores, the bars against the
+    baselines' maps of the ungated run (the same scenes) and where its free space is claimed."""
+    f = results_dir / "maps-gated" / "map_eval.json"
+    if not f.exists():
+        return []
+    ev = json.loads(f.read_text())
+    p = ev.get("params", {})
+    gf = Path(gate_dir or results_dir) / "maps-val" / "gate.json"
+    gate = json.loads(gf.read_text()) if gf.exists() else None
+    L = ["### The net's map with the visibility gate", "",
+         f"`occ map --visibility gated` at blocker {p.get('blocker')}"
+         + (f" (p_occ > {p.get('blocker_p_occ')})" if p.get("blocker") == "hard" else "")
+         + f", gated evidence {p.get('gated_evidence')}, free below P = {p.get('gated_free_thresh')}"
+         + (f": the choice of the val split ({', '.join(gate['scenes'])}), "
+            + ("which met the val bar" if gate.get("meets_bar") else
+               f"which missed the val bar (shortfall {gate['chosen']['shortfall']:.3f})")
+            if gate and gate.get("scenes") else "") + " (occnet/deploy/gate.py). The net's gated map against the "
+         "baselines' maps of the same scenes:", ""]
+    base = {m: r for m, r in ev_ungated["models"].items() if m != "net"}
+    L += bar_rows(ev["models"]["net"], base)
+    L += claims_section({**ev, "models": {(f"{m} (gated)" if m == "net" else m): r for m, r in ev["models"].items()}},
+                        results_dir / "maps-gated")
+    return L
+
+
+def report_section(results_dir, gate_dir=None) -> list[str]:
     """REPORT.md lines: 'map mIoU by sensor model' from results_dir/maps/map_eval.json (and, when there,
-    maps-classes/map_eval.json: the same maps with --fusion classes), and the drive video."""
+    maps-classes/map_eval.json: the same maps with --fusion classes; maps-gated/map_eval.json: the net's
+    map at the gate chosen in gate_dir/maps-val, gated_section), and the drive video."""
     results_dir = Path(results_dir)
     L = ["## Map mIoU by sensor model", ""]
     f = results_dir / "maps" / "map_eval.json"
@@ -93,6 +146,11 @@ def report_section(results_dir) -> list[str]:
         L += _score_rows(ev_c, f" ({ev_c.get('fusion', 'classes')})")
     L.append("")
     L += claims_section(ev, results_dir / "maps")
+    if fusion == "probabilistic" and "net" in ev["models"]:
+        L += ["The net's map against the baselines' maps (false free at or below the Gaussian ISM's, occupied "
+              "recall and free precision at or above it, map mIoU above every baseline's):", ""] + bar_rows(ev["models"]["net"], {
+            m: r for m, r in ev["models"].items() if m != "net"})
+    L += gated_section(results_dir, ev, gate_dir)
     w = ev.get("window") or {}
     if w.get("train_window_s") is not None:
         L += [f"The net's window: K={w['frames']}, {w['input_window_s']:.2f} s of radar here, trained on "

@@ -158,7 +158,7 @@ def write_real_report(out, store, frames, synth_results=None, report_path: Path 
             L.append("")
     if (results_dir / "maps" / "map_eval.json").exists():  # `occ map --store` ran on this scene (make real)
         from occnet.eval.map_report import report_section as map_report_section
-        L += map_report_section(results_dir)
+        L += map_report_section(results_dir, synth_results)  # the gate: the synthetic keyframe val split's choice
     if (results_dir / "calibration").is_dir():  # `occ calibrate --store --split` ran (make real)
         from occnet.learn.calibration import report_section as calibration_section
         L += calibration_section(results_dir)
