@@ -94,13 +94,13 @@ PRED_VAL := data/pred-val.zarr
 $(PRED_VAL)/zarr.json: runs/k20/best.pt
 	$(TIMED) predict-val $(TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint runs/k20/best.pt --store $(STORE) --split val --out $(PRED_VAL) $(PREDICT) --workers 2 --overwrite
 
-# --fusion probabilistic (occnet/deploy/mapping.py) for every model, and the net's map once more with --fusion classes
-# (each frame's argmax as a hit or miss) and once gated (--visibility gated: free evidence only up to the first return)
-# for comparison; ROS map_server maps (.pgm + .yaml) beside the PNGs. The gate's operating point (blocker, free
+# --fusion probabilistic (occnet/deploy/mapping.py) for every model with the net ungated (--visibility none), and the
+# net's map once more with --fusion classes (each frame's argmax as a hit or miss) and once gated (occ map's default,
+# --visibility gated: free evidence only up to the first return); ROS map_server maps (.pgm + .yaml) beside the PNGs. The gate's operating point (blocker, free
 # threshold) is chosen first on the val scenes (--choose-gate: against the Gaussian ISM's val map, occnet/deploy/gate.py)
 # into $(RESULTS)/maps-val/gate.json, which the gated test map reads.
 maps: predict $(PRED_VAL)/zarr.json eval
-	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --workers 2 --models all --fusion probabilistic --export ros --store $(STORE) --ism-params $(RESULTS) --overwrite
+	$(TIMED) map $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps --workers 2 --models all --fusion probabilistic --visibility none --export ros --store $(STORE) --ism-params $(RESULTS) --overwrite
 	$(TIMED) map-classes $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-classes --workers 2 --models all --fusion classes --store $(STORE) --ism-params $(RESULTS) --overwrite
 	$(TIMED) choose-gate $(TIMES) -- $(OCC) map --pred $(PRED_VAL) --out $(RESULTS)/maps-val --workers 2 --models net,gaussian --choose-gate --store $(STORE) --ism-params $(RESULTS) --overwrite
 	$(TIMED) map-gated $(TIMES) -- $(OCC) map --pred $(PRED) --out $(RESULTS)/maps-gated --workers 2 --models net,gaussian --fusion probabilistic --visibility gated --gate-params $(RESULTS)/maps-val --store $(STORE) --ism-params $(RESULTS) --overwrite
@@ -172,7 +172,7 @@ real: setup train-keyframes
 	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --models all --frames $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --out $(REAL_OUT) --overwrite; \
 	done
 	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(TIMED) predict-real $(REAL_TIMES) -- $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --out $(REAL_PRED) --overwrite
-	$(TIMED) map-real $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps --workers 2 --models all --fusion probabilistic --export ros --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(TIMED) map-real $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps --workers 2 --models all --fusion probabilistic --visibility none --export ros --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
 	$(TIMED) map-real-classes $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-classes --workers 2 --models all --fusion classes --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
 	$(TIMED) predict-synth-keyframes-val $(REAL_TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(KF_STORE) --split val --out $(KF_PRED_VAL) --workers 2 --overwrite
 	$(TIMED) choose-gate-keyframes $(REAL_TIMES) -- $(OCC) map --pred $(KF_PRED_VAL) --out $(KF_RESULTS)/maps-val --workers 2 --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite

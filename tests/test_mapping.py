@@ -302,7 +302,7 @@ def test_gated_equals_ungated_when_nothing_blocks_and_none_needs_no_clusters():
 def test_a_gated_map_is_free_below_its_own_threshold():
     # one full miss (-0.41): below logit 0.48 = -0.08, not below map_saver's logit 0.196 = -1.41
     q, clusters = probs(1.0, 0.0, 0.0), np.zeros(SG.shape, np.uint8)
-    a, b = Mapper(MG, SG, gated(), "probabilistic"), Mapper(MG, SG, P, "probabilistic")
+    a, b = Mapper(MG, SG, gated(gated_free_thresh=0.48), "probabilistic"), Mapper(MG, SG, P, "probabilistic")
     a.add_probs(q, POSE, clusters)
     b.add_probs(q, POSE)
     assert np.array_equal(a.lo, b.lo) and a.gated and not b.gated

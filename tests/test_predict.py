@@ -211,7 +211,7 @@ def test_map_all_models_and_evaluate(world, tmp_path):
     from occnet.eval.map_report import report_section
     text = "\n".join(report_section(tmp_path))
     assert "## Map mIoU by sensor model" in text and all(f"| {m} |" in text for m in ev["models"])
-    assert "| 40+ m |" in text and "maps/free_pr.png" in text and "visibility gated, blocker soft, gated evidence free, the net's map free below P = 0.48" in text
+    assert "| 40+ m |" in text and "maps/free_pr.png" in text and "visibility gated, blocker hard p_occ > 0.5, gated evidence free, the net's map free below P = 0.4;" in text
     assert all(f"| {m} | " in text.split("free precision at the Gaussian's recall")[1] for m in ev["models"])
 
 
@@ -736,6 +736,27 @@ def test_map_reads_the_val_chosen_gate_and_refuses_a_bad_one(world, tmp_path):
     assert "gate.json" in line and str(f) in line and not (tmp_path / "m2" / "maps.json").exists()
     with pytest.raises(ConfigError, match="only with --visibility gated"):
         build_maps(world["pred"], tmp_path / "m3", ("net",), MapParams(res=0.4), gate_params=tmp_path / "lib")
+
+
+def test_occ_map_gates_the_net_by_default_and_classes_fusion_has_nothing_to_gate(world, tmp_path):
+    """`occ map` without --visibility: the gated map at MapParams' gate (make all's K = 20 net's val choice),
+    equal to build_maps with visibility "gated"; --fusion classes records visibility none."""
+    out = tmp_path / "maps"
+    r = occ("map", "--pred", world["pred"], "--out", out, "--res", 0.4)
+    assert r.returncode == 0, r.stderr[-2000:]
+    s = json.loads((out / "maps.json").read_text())
+    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.5, "gated_evidence": "free",
+            "gated_free_thresh": 0.4}
+    assert {k: s["params"][k] for k in gate} == gate
+    lib, plain = tmp_path / "lib", tmp_path / "plain"
+    build_maps(world["pred"], lib, ("net",), MapParams(res=0.4, visibility="gated"))
+    build_maps(world["pred"], plain, ("net",), MapParams(res=0.4))
+    name = s["scenes"] and next(iter(s["scenes"]))
+    a, b, c = (np.load(d / name / "net.npz") for d in (out, lib, plain))
+    assert np.array_equal(a["logodds"], b["logodds"]) and not np.array_equal(a["logodds"], c["logodds"])
+    r = occ("map", "--pred", world["pred"], "--out", tmp_path / "cls", "--res", 0.4, "--fusion", "classes")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((tmp_path / "cls" / "maps.json").read_text())["params"]["visibility"] == "none"
 
 
 def test_map_refuses_a_cell_size_too_fine_before_writing(world, tmp_path):

@@ -31,8 +31,9 @@ Hornung et al. 2013), l0 = 0, clamped after every update:
   It is kept for comparison: a cell the net calls unobserved with p_free >> p_occ still gets a
   full miss (p_unobs 0.6, p_free 0.35: ln(0.35 / 0.65) = -0.62, clipped to -0.41), so it
   accumulates false free much as argmax fusion does (README, map table).
-  Visibility gating (MapParams.visibility "gated"; "none", the default, leaves p_free as
-  it is, the maps byte-identical to ungated fusion): before the update, p_free is multiplied by the
+  Visibility gating (MapParams.visibility "gated", `occ map`'s default; "none", MapParams' own
+  default, the plain update of the kernels here, leaves p_free as it is, the maps byte-identical to
+  ungated fusion): before the update, p_free is multiplied by the
   cell's visibility w in [0, 1] in that frame (labelgen.visibility: a ray of the frame's radar must
   reach the cell before one of the frame's own radar clusters; blocker "hard" stops at
   p_occ > blocker_p_occ, "soft" weighs it by the transmittance prod (1 - p_occ) of the cells in
@@ -128,12 +129,13 @@ class MapParams:
     occupied_thresh: float = 0.65
     free_thresh: float = 0.196
     net_update: str = "expected"
-    # "gated": free evidence of the net only where a ray of the frame's radar reaches (labelgen.visibility);
-    # the gate's fields below are chosen on the val split of the net that maps (occnet.deploy.gate, gate.json)
+    # "gated" (occ map's default): free evidence of the net only where a ray of the frame's radar reaches
+    # (labelgen.visibility); the gate's fields below are chosen on the val split of the net that maps
+    # (occnet.deploy.gate, gate.json); their defaults are make all's K = 20 net's val choice (README, maps)
     visibility: str = "none"
-    blocker: str = "soft"
-    blocker_p_occ: float = 0.7
-    gated_free_thresh: float = 0.48
+    blocker: str = "hard"
+    blocker_p_occ: float = 0.5
+    gated_free_thresh: float = 0.4
     # "free": only the net's free evidence is gated (the rule); "all": its occupied evidence too,
     # but on the frame's own clusters (without it p_occ's residue behind a return is a vote for occupied)
     gated_evidence: str = "free"

@@ -201,6 +201,8 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
             raise ConfigError(f"gate_params {gate_params}: only with --visibility gated under --fusion probabilistic "
                               f"and without --choose-gate", param="gate_params", value=str(gate_params))
         params = replace(params, **load_gate_params(gate_params))
+    if fusion == "classes":  # argmax classes carry no p_free to gate: the maps.json / map_eval.json say so
+        params = replace(params, visibility="none")
     check_int("workers", workers)
     if choose_gate:
         if store is None or fusion != "probabilistic" or "net" not in models:
