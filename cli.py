@@ -30,7 +30,7 @@ VOCABULARY: dict[str, str] = {
     "--onnx": "a model written by export",
     "--runs": "the folder of run folders runs/k{K}",
     "--ism-params": "a results folder whose Delta / Gaussian ISM parameters are taken instead of a search on val",
-    "--synth-results": "a results folder of the synthetic keyframe store, shown for context",
+    "--synth-results": "a results folder of the synthetic keyframe store, shown for context (and its chosen gate)",
     "--real": "a real nuScenes-format dataroot to compare with",
     "--out": "what the command writes: a file, a folder or a store",
     "--overwrite": "replace an existing --out",
@@ -800,7 +800,7 @@ def report_real(out: Path = typer.Option(Path("results-real"), help="Results of 
                 store: Path = typer.Option(Path("data/real.zarr"), help="The real scene's store (all frames test)."),
                 frames: str = typer.Option("1,3,5,10", help="The K values to tabulate (keyframes)."),
                 synth_results: Optional[Path] = typer.Option(None, help="Results of the same methods on the synthetic "
-                                                             "keyframe store, shown for context."),
+                                                             "keyframe store, shown for context; its maps-val/gate.json names the gate of the gated map."),
                 overwrite: bool = typer.Option(False, help="Replace an existing REPORT.md.")):
     """Write RESULTS/REPORT.md for a real scene: per-class IoU and mIoU of every method at every K (in
     keyframes and seconds), whether the net beats every baseline, and each method's confusion matrix."""

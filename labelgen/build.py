@@ -136,12 +136,14 @@ def _groups(names: list[str], strata: dict | None) -> dict[str, list[int]]:
 
 def _apportion(total: int, sizes: np.ndarray, room: np.ndarray, rng) -> np.ndarray:
     """`total` scenes over strata of `sizes` in proportion (Hamilton's largest remainders, ties in a
-    seeded order), at most `room` each."""
-    quota = total * sizes / sizes.sum()
-    out = np.minimum(np.floor(quota).astype(int), room)
+    seeded order), at most `room` each. In integers (quota j = num[j] / S): float remainders would
+    break exact ties by rounding (3.6 against 0.6) instead of by the seed."""
+    sizes, room = np.asarray(sizes, np.int64), np.asarray(room, np.int64)
+    num, S = total * sizes, int(sizes.sum())
+    out = np.minimum(num // S, room)
     tie = rng.random(len(sizes))
     while out.sum() < min(total, room.sum()):  # one more to the stratum furthest below its quota
-        j = min((j for j in range(len(sizes)) if out[j] < room[j]), key=lambda j: (out[j] - quota[j], tie[j]))
+        j = min((j for j in range(len(sizes)) if out[j] < room[j]), key=lambda j: (out[j] * S - num[j], tie[j]))
         out[j] += 1
     return out
 
@@ -150,7 +152,8 @@ def _stratified(groups: dict[str, list[int]], n_test: int, n_val: int, rng) -> t
     """Indices of the test and val scenes: each stratum (groups: stratum -> scene indices) gives test
     and val its share of their sizes (_apportion), its scenes drawn in a seeded order. A val of 3
     scenes drawn at random from 27 of six layouts had held two of the eight lots and no street, where
-    streets are a third of the world."""
+    streets are a third of the world. A stratum may give test and val all its scenes (sizes 2 and 1
+    of 3 scenes: the pair gives one to each), as an unstratified draw may."""
     keys = sorted(groups)
     sizes = np.array([len(groups[k]) for k in keys])
     t = _apportion(n_test, sizes, sizes, rng)
@@ -352,4 +355,4 @@ def summarize(store: Path) -> dict:
             "k": a["frames"], "split_scenes": {s: len(v) for s, v in a["split"].items()},
             # scenes per stratum of each split (a stratified random split; {} otherwise)
             "split_strata": {s: dict(sorted(Counter(a["strata"][n] for n in v).items())) for s, v in a["split"].items()}
-            if a.get("strata") else {}}
+            if len(set((a.get("strata") or {}).values())) > 1 else {}}

@@ -464,7 +464,11 @@ class NuScenesIndex:
 
     def scene_location(self, name: str) -> str:
         """The location of the scene's log ("" where the log has none)."""
-        return self._ref("scene", self.scene_by_name[name], "log_token", "log").get("location", "")
+        log = self._ref("scene", self.scene_by_name[name], "log_token", "log")
+        loc = log.get("location") or ""
+        if not isinstance(loc, str):
+            raise DataError(f"{self._where('log', log)} location {loc!r}: expected a string (a place name)")
+        return loc
 
     def scene(self, name: str, channels=None, boxes: bool = True) -> Scene:
         """The scene's sweeps (only those of `channels`, None: every channel) and, with `boxes`, its

@@ -58,5 +58,6 @@ def scene_strata(index: NuScenesIndex, names: list[str]) -> dict[str, str]:
         try:
             types = {r["name"]: str(r["scene_type"]) for r in json.loads(path.read_text())}
         except (ValueError, KeyError, TypeError) as e:
-            raise DataError(f"{path}: expected a JSON list of records with name and scene_type ({e})") from None
+            raise DataError(f"{path}: expected a JSON list of records with name and scene_type ({e}); fix it, "
+                            "or pass --no-stratify") from None
     return {n: "/".join(x for x in (index.scene_location(n), types.get(n, "")) if x) for n in names}

@@ -27,7 +27,7 @@ from labelgen.build import BuildConfig, assign_split, build_dataset, validate_co
 from labelgen.common.errors import ConfigError
 from labelgen.grid import DEFAULT_GRID, LABEL_CODES, RADAR_CHANNELS
 from labelgen.lidar_gt import LabelParams, aggregate_scene, label_frame
-from labelgen.nuscenes_io import NuScenesIndex, read_radar
+from labelgen.nuscenes_io import DataError, NuScenesIndex, read_radar
 from labelgen.radar_input import RadarParams, keep_mask, rasterize
 from labelgen.store import SCHEMA_VERSION, open_store, token_str
 from realdata import REAL
@@ -268,7 +268,8 @@ def test_stratified_split_gives_each_stratum_its_share():
     # 3 / 2 / 1 by largest remainders; val 0.1 (2 scenes) 1.2 / 0.6 / 0.2 -> 1 / 1 / 0
     names = [f"s{i:02d}" for i in range(20)]
     strata = {n: "street" if i < 12 else "lot" if i < 18 else "plaza" for i, n in enumerate(names)}
-    for seed in range(6):
+    plazas_in_test = set()
+    for seed in range(8):
         cfg = BuildConfig(split_by="random", seed=seed, val_fraction=0.1, test_fraction=0.3)
         s = assign_split(names, cfg, strata=strata)
         count = {k: Counter(strata[n] for n in v) for k, v in s.items()}
@@ -276,6 +277,7 @@ def test_stratified_split_gives_each_stratum_its_share():
         assert count["val"] == {"street": 1, "lot": 1}
         assert count["test"]["lot"] == 2 and count["test"]["street"] in (3, 4)
         assert count["test"]["street"] + count["test"].get("plaza", 0) == 4
+        plazas_in_test.add(count["test"].get("plaza", 0))
         assert sorted(s["train"] + s["val"] + s["test"]) == names
         assert s == assign_split(names, cfg, strata=dict(reversed(strata.items())))  # seeded, not by dict order
         # one stratum, or --no-stratify: the unstratified split, scene for scene
@@ -283,17 +285,19 @@ def test_stratified_split_gives_each_stratum_its_share():
         assert assign_split(names, cfg, strata={n: "x" for n in names}) == plain
         assert assign_split(names, BuildConfig(split_by="random", seed=seed, val_fraction=0.1, test_fraction=0.3,
                                                stratify=False), strata=strata) == plain
+    assert plazas_in_test == {0, 1}  # the street's and the plaza's equal remainders (0.6) tie: the seed decides
 
 
-def test_stratified_split_where_a_stratum_is_too_small_for_its_share():
-    # val's share of the single-scene stratum goes to test first; its val quota moves to the others
-    names = ["a0", "a1", "a2", "a3", "b0"]
-    strata = {n: n[0] for n in names}
-    for seed in range(6):
-        s = assign_split(names, BuildConfig(split_by="random", seed=seed, val_fraction=0.2, test_fraction=0.2),
-                         strata=strata)
-        assert (len(s["train"]), len(s["val"]), len(s["test"])) == (3, 1, 1)
-        assert sorted(s["train"] + s["val"] + s["test"]) == names
+def test_stratified_split_where_a_stratum_has_no_room_left():
+    # three single-scene strata, one test and one val scene: equal quotas (1/3) tie, the seed picks test's
+    # stratum, and val, with no room left there, goes to another
+    names, tests = ["a0", "b0", "c0"], set()
+    for seed in range(8):
+        s = assign_split(names, BuildConfig(split_by="random", seed=seed, val_fraction=0.34, test_fraction=0.34),
+                         strata={n: n[0] for n in names})
+        assert (len(s["train"]), len(s["val"]), len(s["test"])) == (1, 1, 1)
+        tests.add(s["test"][0])
+    assert len(tests) > 1
 
 
 def test_official_split_draws_its_val_within_strata():
@@ -566,6 +570,24 @@ def test_synth_workers_determinism_all_radars(synth_root, tmp_path):
         assert (np.diff(age[s].astype(int)) <= 0).all()
         for k in (1, 5, 20):
             assert np.array_equal(g[f"inputs/k{k}"][f], rasterize(xy[s][age[s] < k])), (f, k)
+
+
+def test_strata_of_a_bad_scene_type_table_or_log_location_are_one_line(synth_root, tmp_path):
+    from labelgen.scenes import scene_strata
+    version = next(p.name for p in synth_root.iterdir() if p.is_dir() and p.name.startswith("v1.0"))
+    root = tmp_path / "root"
+    shutil.copytree(synth_root / version, root / version)  # the tables only: strata read no sensor file
+    (root / version / "synth_scene.json").write_text('[{"name": "scene-0000"}]')
+    index = NuScenesIndex(root, version)
+    with pytest.raises(DataError, match=r"synth_scene.json: expected a JSON list .*or pass --no-stratify$"):
+        scene_strata(index, index.scene_names)
+    (root / version / "synth_scene.json").unlink()
+    assert set(scene_strata(index, index.scene_names).values()) == {"synth-town"}  # the location alone
+    logs = json.loads((root / version / "log.json").read_text())
+    (root / version / "log.json").write_text(json.dumps([{**r, "location": 7} for r in logs]))
+    index = NuScenesIndex(root, version)
+    with pytest.raises(DataError, match=r"log.json: record .* location 7: expected a string"):
+        scene_strata(index, index.scene_names)
 
 
 def _keyframes_copy(root: Path, dst: Path, version: str) -> Path:

@@ -425,8 +425,10 @@ def test_the_report_scores_the_gated_map_against_each_bar(tmp_path):
         (tmp_path / "r" / d).mkdir(parents=True)
         (tmp_path / "r" / d / "map_eval.json").write_text(json.dumps(e))
     (tmp_path / "g" / "maps-val").mkdir(parents=True)
+    gate = {"visibility": "gated", "blocker": "hard", "blocker_p_occ": 0.5, "gated_evidence": "free",
+            "gated_free_thresh": 0.4}
     (tmp_path / "g" / "maps-val" / "gate.json").write_text(json.dumps(
-        {"scenes": ["v1", "v2"], "meets_bar": False, "chosen": {"shortfall": 0.0123}}))
+        {"gate": gate, "scenes": ["v1", "v2"], "meets_bar": False, "chosen": {"shortfall": 0.0123}}))
     text = "\n".join(report_section(tmp_path / "r", tmp_path / "g"))
     ungated, gated_text = text.split("### The net's map with the visibility gate")
     assert "| false-free share <= | 0.500 | 0.350 (gaussian) | **no** |" in ungated
@@ -437,4 +439,11 @@ def test_the_report_scores_the_gated_map_against_each_bar(tmp_path):
         ("free precision at the Gaussian's recall >=", "0.800", "650")))
     assert "| map mIoU > | 0.600 | 0.550 (raytrace) | yes |" in gated_text
     assert "| net (gated): free, false share, recall | gaussian: free, false share, recall |" in gated_text
-    assert "### The net's map with" not in "\n".join(report_section(tmp_path / "g"))  # no maps there: not run
+    # a gate.json of other parameters, or not a gate.json: the gate is named by its parameters alone
+    for other in (json.dumps({"gate": {**gate, "gated_free_thresh": 0.3}}), "[1, 2", "[]"):
+        (tmp_path / "g" / "maps-val" / "gate.json").write_text(other)
+        t = "\n".join(report_section(tmp_path / "r", tmp_path / "g"))
+        assert "free below P = 0.4 (occnet/deploy/gate.py)." in t and "choice of the val split" not in t
+    (tmp_path / "r" / "maps-gated" / "map_eval.json").unlink()  # the ungated maps alone: no gated section
+    t = "\n".join(report_section(tmp_path / "r", tmp_path / "g"))
+    assert "| false-free share <= | 0.500 |" in t and "### The net's map with" not in t

@@ -52,13 +52,11 @@ def claims_section(ev: dict, maps_dir: Path) -> list[str]:
     return L
 
 
-BAR = ("false_free_share", "occupied_recall", "miou", "free_precision_at_gaussian_recall")
-
-
 def bar_rows(net: dict, baselines: dict) -> list[str]:
-    """REPORT.md lines: the net's map against the bars of a map that claims no more than the classic ISM (false free at or below the Gaussian ISM
-    map's, occupied recall and free precision at the Gaussian's recall at or above it, map mIoU above
-    every baseline's), one row each; `baselines`: name -> scores of the maps of the same scenes."""
+    """REPORT.md lines: the net's map against the bars of a map that claims no more than the classic ISM
+    (false free at or below the Gaussian ISM map's, occupied recall and free precision at the Gaussian's
+    recall at or above it, map mIoU above every baseline's), one row each; `baselines`: name -> scores
+    of the maps of the same scenes. Nothing without a Gaussian map."""
     g = baselines.get("gaussian")
     if g is None:
         return []
@@ -77,28 +75,49 @@ def bar_rows(net: dict, baselines: dict) -> list[str]:
     return L + [""]
 
 
+GATE_KEYS = ("blocker", "blocker_p_occ", "gated_evidence", "gated_free_thresh")
+
+
+def _read_gate(path: Path) -> dict | None:
+    """gate.json of `occ map --choose-gate`, or None where it is missing or not such a file (the report
+    then names the gate by its parameters alone)."""
+    try:
+        gate = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return gate if isinstance(gate, dict) and isinstance(gate.get("gate"), dict) else None
+
+
 def gated_section(results_dir: Path, ev_ungated: dict, gate_dir: Path | None = None) -> list[str]:
-    """REPORT.md lines for maps-gated/map_eval.json (`occ map --visibility gated` at the gate its val split
-    chose, maps-val/gate.json in gate_dir, results_dir by default), or nothing where it was not run: its scores, the bars against the
-    baselines' maps of the ungated run (the same scenes) and where its free space is claimed."""
+    """REPORT.md lines for maps-gated/map_eval.json (`occ map --visibility gated`, at the gate its val split
+    chose where its parameters are those of gate_dir/maps-val/gate.json, results_dir by default), or
+    nothing where it was not run: the bars against the baselines' maps of the same scenes (the ungated
+    run's, else the gated run's own) and where its free space is claimed."""
     f = results_dir / "maps-gated" / "map_eval.json"
     if not f.exists():
         return []
     ev = json.loads(f.read_text())
+    if "net" not in ev.get("models", {}):
+        return ["### The net's map with the visibility gate", "", f"`{f}` holds no net map.", ""]
     p = ev.get("params", {})
-    gf = Path(gate_dir or results_dir) / "maps-val" / "gate.json"
-    gate = json.loads(gf.read_text()) if gf.exists() else None
+    gate = _read_gate(Path(gate_dir or results_dir) / "maps-val" / "gate.json")
+    chosen = gate is not None and all(gate["gate"].get(k) == p.get(k) for k in GATE_KEYS)
+    shortfall = ((gate or {}).get("chosen") or {}).get("shortfall")
+    val = ""
+    if chosen:
+        val = (f": the choice of the val split ({', '.join(gate.get('scenes') or []) or 'its scenes'}), "
+               + ("which met the val bar" if gate.get("meets_bar") else "which missed the val bar (shortfall "
+                  + ("—" if shortfall is None else f"{shortfall:.3f}") + ")"))
     L = ["### The net's map with the visibility gate", "",
          f"`occ map --visibility gated` at blocker {p.get('blocker')}"
          + (f" (p_occ > {p.get('blocker_p_occ')})" if p.get("blocker") == "hard" else "")
-         + f", gated evidence {p.get('gated_evidence')}, free below P = {p.get('gated_free_thresh')}"
-         + (f": the choice of the val split ({', '.join(gate['scenes'])}), "
-            + ("which met the val bar" if gate.get("meets_bar") else
-               f"which missed the val bar (shortfall {gate['chosen']['shortfall']:.3f})")
-            if gate and gate.get("scenes") else "") + " (occnet/deploy/gate.py). The net's gated map against the "
-         "baselines' maps of the same scenes:", ""]
-    base = {m: r for m, r in ev_ungated["models"].items() if m != "net"}
-    L += bar_rows(ev["models"]["net"], base)
+         + f", gated evidence {p.get('gated_evidence')}, free below P = {p.get('gated_free_thresh')}{val}"
+         + " (occnet/deploy/gate.py).", ""]
+    same = ev_ungated.get("scenes") == ev.get("scenes")
+    base = {m: r for m, r in (ev_ungated if same else ev)["models"].items() if m != "net"}
+    rows = bar_rows(ev["models"]["net"], base)
+    if rows:
+        L += ["The net's gated map against the baselines' maps of the same scenes:", ""] + rows
     L += claims_section({**ev, "models": {(f"{m} (gated)" if m == "net" else m): r for m, r in ev["models"].items()}},
                         results_dir / "maps-gated")
     return L
@@ -146,10 +165,11 @@ def report_section(results_dir, gate_dir=None) -> list[str]:
         L += _score_rows(ev_c, f" ({ev_c.get('fusion', 'classes')})")
     L.append("")
     L += claims_section(ev, results_dir / "maps")
-    if fusion == "probabilistic" and "net" in ev["models"]:
+    rows = bar_rows(ev["models"]["net"], {m: r for m, r in ev["models"].items() if m != "net"}) \
+        if fusion == "probabilistic" and "net" in ev["models"] else []
+    if rows:
         L += ["The net's map against the baselines' maps (false free at or below the Gaussian ISM's, occupied "
-              "recall and free precision at or above it, map mIoU above every baseline's):", ""] + bar_rows(ev["models"]["net"], {
-            m: r for m, r in ev["models"].items() if m != "net"})
+              "recall and free precision at or above it, map mIoU above every baseline's):", ""] + rows
     L += gated_section(results_dir, ev, gate_dir)
     w = ev.get("window") or {}
     if w.get("train_window_s") is not None:

@@ -60,12 +60,14 @@ def _pick(by_k: dict[int, dict]) -> dict:
 
 
 def _fractions(attrs: dict) -> str:
-    """' (train / val / test 60 / 10 / 30 % of scenes)' for a random split, else ''."""
+    """' (train / val / test 60 / 10 / 30 % of scenes, drawn within N strata)' for a random split, else ''."""
     b = attrs.get("build") or {}
     if attrs.get("split_mode") != "random" or "val_fraction" not in b:
         return ""
     v, t = float(b["val_fraction"]), float(b["test_fraction"])
-    return f" (train / val / test {100 * (1 - v - t):.0f} / {100 * v:.0f} / {100 * t:.0f} % of scenes)"
+    n = len(set((attrs.get("strata") or {}).values()))
+    return (f" (train / val / test {100 * (1 - v - t):.0f} / {100 * v:.0f} / {100 * t:.0f} % of scenes"
+            + (f", drawn within {n} strata: {', '.join(sorted(set(attrs['strata'].values())))}" if n > 1 else "") + ")")
 
 
 def _dataset_section(store) -> list[str]:
