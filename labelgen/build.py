@@ -102,12 +102,7 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
             raise ConfigError("split_by official: none of the dataroot's scenes are in the official "
                               "train and val lists; use --split-by random", param="split_by")
         n_val = max(1, int(round(cfg.val_fraction * len(train_pool))))
-        groups = _groups(train_pool, strata if cfg.stratify else None)
-        if len(groups) > 1:
-            val = [train_pool[i] for i in sorted(_stratified(groups, 0, n_val, rng)[1])]
-        else:
-            perm = list(rng.permutation(len(train_pool)))
-            val = sorted(train_pool[i] for i in perm[:n_val])
+        val = [train_pool[i] for i in sorted(_draw(train_pool, strata if cfg.stratify else None, 0, n_val, rng)[1])]
         train = [n for n in train_pool if n not in set(val)]
         return {"train": train, "val": [n for n in names if n in set(val)], "test": test}
     n = len(names)
@@ -115,23 +110,22 @@ def assign_split(names: list[str], cfg: BuildConfig, official: dict | None = Non
     n_val = int(round(cfg.val_fraction * n))
     if n >= 3:
         n_test, n_val = max(1, n_test), max(1, n_val)
-    groups = _groups(names, strata if cfg.stratify else None)
-    if len(groups) > 1:
-        test_i, val_i = _stratified(groups, n_test, n_val, rng)
-    else:
-        perm = rng.permutation(n)
-        test_i, val_i = set(perm[:n_test].tolist()), set(perm[n_test:n_test + n_val].tolist())
+    test_i, val_i = _draw(names, strata if cfg.stratify else None, n_test, n_val, rng)
     return {"train": [x for i, x in enumerate(names) if i not in test_i | val_i],
             "val": [x for i, x in enumerate(names) if i in val_i],
             "test": [x for i, x in enumerate(names) if i in test_i]}
 
 
-def _groups(names: list[str], strata: dict | None) -> dict[str, list[int]]:
-    """stratum -> the indices of its names (one group "" without strata)."""
-    out: dict[str, list[int]] = {}
+def _draw(names: list[str], strata: dict | None, n_test: int, n_val: int, rng) -> tuple[set, set]:
+    """Indices of the test and val scenes among `names`: within strata (_stratified) where `strata`
+    gives more than one, else the first n_test and the next n_val of a seeded permutation."""
+    groups: dict[str, list[int]] = {}  # stratum -> the indices of its names
     for i, name in enumerate(names):
-        out.setdefault((strata or {}).get(name, ""), []).append(i)
-    return out
+        groups.setdefault((strata or {}).get(name, ""), []).append(i)
+    if len(groups) > 1:
+        return _stratified(groups, n_test, n_val, rng)
+    perm = rng.permutation(len(names)).tolist()
+    return set(perm[:n_test]), set(perm[n_test:n_test + n_val])
 
 
 def _apportion(total: int, sizes: np.ndarray, room: np.ndarray, rng) -> np.ndarray:
