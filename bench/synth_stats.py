@@ -18,9 +18,11 @@ here from the dataroots. Percentiles over 2 scenes say little: pass --dataroot d
 Then, per target radar and band, the shares of the target keyframe's clusters in lidar-unobserved, occupied and
 free cells and occ_hit (labelgen.store_stats.radar_label_shares), synthetic / real / ratio, for all synthetic
 scenes and for those that keep left; then per band how far each of those clusters lies from its nearest neighbour
-of the sweep (labelgen.store_stats.cluster_spacing) and the lidar-occupied blobs per frame (occupied_blobs), synthetic / real;
+of the sweep (labelgen.store_stats.cluster_spacing) and the lidar-occupied blobs per frame, all and those no
+annotated object touches, with the share of them holding a cluster (occupied_blobs), synthetic / real;
 then the realism targets (target_rows: those shares over the whole grid,
-and per radar the clusters per sweep, median range and share beyond 60 m), each ratio against TARGET_FACTOR.
+and per radar the clusters per sweep, median range and share beyond 60 m), each ratio against TARGET_FACTOR,
+for all synthetic scenes, those that keep left and the enclosed lots (scene-0916's type; with their label shares).
 Percentiles of 27 scenes still move by a few hundredths from world seed to world seed, so --seeds pools
 the coverage over worlds of those seeds (--scenes each, generated and built here, about 2 min per 30
 scenes on 2 cores), e.g. --scenes 30 --seeds 0,1,2: 81 moving-ego scenes.
@@ -39,7 +41,8 @@ from labelgen.store import open_store
 from labelgen.store_stats import (SHARE_CLASSES, SPACING_EDGES_M, cluster_spacing, coverage_rows, occupied_blobs,
                                   radar_label_shares, radar_stats, scene_band_fractions)
 from labelgen.synth import compare_stats, synth_stats, write_synth
-from labelgen.synth.stats import cluster_neighbours, compare_radar_detail, radar_detail, vehicle_shadow_share
+from labelgen.synth.stats import (annotation_masks, cluster_neighbours, compare_radar_detail, radar_detail,
+                                  vehicle_shadow_share)
 
 
 def keyframe_store(root: Path, version: str, out: Path, split: str) -> Path:
@@ -107,17 +110,24 @@ def print_spacing(synth_store: Path, real_store: Path) -> None:
               f" {sv['below_2m']:>6.2f} {r['below_2m']:>6.2f} {_ratio(sv['below_2m'], r['below_2m']):>6.2f}")
 
 
-def print_blobs(synth_store: Path, real_store: Path) -> None:
-    """Per range band: the lidar-occupied blobs per frame and the median blob's cells
-    (labelgen.store_stats.occupied_blobs), synth / real / ratio."""
+def print_blobs(synth_store: Path, real_store: Path, synth_root: Path, real_root: Path, synth_version: str,
+                real_version: str) -> None:
+    """Per range band: the lidar-occupied blobs per frame, the median blob's cells and the share of blobs
+    holding a target-sweep cluster, then the same for the blobs no annotated object touches
+    (labelgen.store_stats.occupied_blobs with labelgen.synth.stats.annotation_masks), synth / real."""
     gs, gr = open_store(synth_store), open_store(real_store)
     grid = GridSpec.from_dict(gr.attrs["grid"])
-    syn, real = occupied_blobs(gs, grid), occupied_blobs(gr, grid)
-    print("\nlidar-occupied blobs (8-connected) per target keyframe, per band: synth / real / ratio; median cells a blob")
-    for band, r in real.items():
-        s = syn[band]
-        print(f"{band:<8} {s['per_frame']:>7.2f} {r['per_frame']:>7.2f} {_ratio(s['per_frame'], r['per_frame']):>6.2f}"
-              f"   {s['median_cells']:>6.1f} {r['median_cells']:>6.1f}")
+    syn = occupied_blobs(gs, grid, annotated=annotation_masks(synth_root, synth_version, gs, grid))
+    real = occupied_blobs(gr, grid, annotated=annotation_masks(real_root, real_version, gr, grid))
+    print("\nlidar-occupied blobs (8-connected) per target keyframe, per band: synth / real / ratio; median cells a "
+          "blob; share of blobs holding a cluster of the target sweep")
+    for p, what in (("", "all blobs"), ("unannotated_", "blobs no annotated object touches")):
+        print(what)
+        for band, r in real.items():
+            s = syn[band]
+            print(f"{band:<8} {s[p + 'per_frame']:>7.2f} {r[p + 'per_frame']:>7.2f} "
+                  f"{_ratio(s[p + 'per_frame'], r[p + 'per_frame']):>6.2f}   {s[p + 'median_cells']:>6.1f} "
+                  f"{r[p + 'median_cells']:>6.1f}   {s[p + 'hit_share']:>6.2f} {r[p + 'hit_share']:>6.2f}")
 
 
 def print_label_shares(synth_store: Path, real_store: Path, scenes=None, title: str = "") -> None:
@@ -169,13 +179,14 @@ def print_targets(rows: list, title: str = "") -> int:
     return out
 
 
-def keep_left_scenes(root: Path, version: str) -> list[str]:
-    """Names of the synthetic scenes that keep left (synth_scene.json's driving side)."""
+def synth_scenes(root: Path, version: str, **match) -> list[str]:
+    """Names of the synthetic scenes whose synth_scene.json record has every field of `match`
+    (e.g. side="left", scene_type="lot"); [] where the dataroot has no such table."""
     import json
     path = Path(root) / version / "synth_scene.json"
     if not path.is_file():
         return []
-    return [r["name"] for r in json.loads(path.read_text()) if r.get("side") == "left"]
+    return [r["name"] for r in json.loads(path.read_text()) if all(r.get(k) == v for k, v in match.items())]
 
 
 def print_radar_detail(root: Path, version: str, real: Path, real_version: str, scenes=None, title: str = "") -> None:
@@ -226,7 +237,7 @@ def main() -> int:
             print(f"{name:<40} {s:>10.3f} {r:>10.3f} {ratio:>7.2f}")
         print_radar_detail(root, args.version, args.real, args.real_version)
         # scene-0916 keeps left (Singapore): which side radar looks across the road is the driving side's
-        left = keep_left_scenes(root, args.version)
+        left = synth_scenes(root, args.version, side="left")
         if left:
             print_radar_detail(root, args.version, args.real, args.real_version, scenes=left,
                                title=f", the {len(left)} keep-left scenes")
@@ -247,7 +258,7 @@ def main() -> int:
         if left:
             print_label_shares(sstores[0], rstore, scenes=left, title=f", the {len(left)} keep-left scenes")
         print_spacing(sstores[0], rstore)
-        print_blobs(sstores[0], rstore)
+        print_blobs(sstores[0], rstore, root, args.real, args.version, args.real_version)
         gr = open_store(rstore)
         grid = GridSpec.from_dict(gr.attrs["grid"])
         shares_r, detail_r = radar_label_shares(gr, grid), radar_detail(args.real, args.real_version)
@@ -257,6 +268,13 @@ def main() -> int:
         if left:
             print_targets(target_rows(radar_detail(root, args.version, scenes=left), detail_r,
                                       radar_label_shares(gs, grid, left), shares_r), f" (the {len(left)} keep-left scenes)")
+        # scene-0916 is an enclosed parking lot: the world's scenes of that type, whose label coverage is like its
+        # own, tell how much of a gap is the scene mix (open streets) rather than the sensors
+        lots = synth_scenes(root, args.version, scene_type="lot")
+        if lots:
+            print_label_shares(sstores[0], rstore, scenes=lots, title=f", the {len(lots)} lot scenes")
+            print_targets(target_rows(radar_detail(root, args.version, scenes=lots), detail_r,
+                                      radar_label_shares(gs, grid, lots), shares_r), f" (the {len(lots)} lot scenes)")
         if args.seeds:
             pooled = []
             for seed in dict.fromkeys(args.seeds):    # each seed once

@@ -236,19 +236,29 @@ def cluster_spacing(g, grid: GridSpec, scenes=None) -> dict[str, dict]:
     return out
 
 
-def occupied_blobs(g, grid: GridSpec, scenes=None) -> dict[str, dict]:
+def occupied_blobs(g, grid: GridSpec, scenes=None, annotated=None) -> dict[str, dict]:
     """Per range band (bands()): the lidar-occupied objects of a store's labels. Each frame's occupied cells
     are split into 8-connected blobs, each counted in the band of its mean row; {band: {"per_frame": blobs per
-    frame, "median_cells": the median blob's cells (0.16 m^2 each at 0.4 m), "blobs": all counted}}. How many
-    separate things the lidar sees around a radar, apart from how much of the grid they cover.
+    frame, "median_cells": the median blob's cells (0.16 m^2 each at 0.4 m), "blobs": all counted, "hit_share":
+    the share of them holding a cluster of the target sweep (age 0)}}. How many separate things the lidar sees
+    around a radar, apart from how much of the grid they cover, and how many of them the radar returns from.
+    annotated: (N, rows, cols) bool, the cells of each frame under an annotated object (see
+    labelgen.synth.stats.annotation_masks); a blob touching one is annotated, and the same four numbers of the
+    others come as "unannotated_per_frame", "unannotated_blobs", "unannotated_median_cells" and
+    "unannotated_hit_share" (street furniture, posts, trunks and label fragments: what no annotator boxed).
     scenes: only the frames of these scene names (default all)."""
     import cv2
     labels = read_array(g, "labels")
+    off, xy, age = read_array(g, "points/offsets"), read_array(g, "points/xy"), read_array(g, "points/age")
     take = scene_frames(g, scenes)
     band_of_row = np.full(grid.rows, -1)
     for k, (_, rows) in enumerate(bands(grid)):
         band_of_row[rows] = k
-    counts, sizes = np.zeros(len(bands(grid))), [[] for _ in bands(grid)]
+    nb = len(bands(grid))
+    groups = ("", "unannotated_") if annotated is not None else ("",)
+    counts = {p: np.zeros(nb) for p in groups}
+    hit_n = {p: np.zeros(nb) for p in groups}
+    sizes = {p: [[] for _ in range(nb)] for p in groups}
     for f in np.flatnonzero(take):
         n, lab = cv2.connectedComponents((labels[f] == OCCUPIED).astype(np.uint8), connectivity=8)
         if n <= 1:
@@ -258,10 +268,29 @@ def occupied_blobs(g, grid: GridSpec, scenes=None) -> dict[str, dict]:
         cells = np.bincount(ids, minlength=n)[1:]
         rows_mean = np.bincount(ids, weights=rr, minlength=n)[1:] / cells
         band = band_of_row[np.floor(rows_mean).astype(int)]
-        for k in range(len(sizes)):
-            counts[k] += (band == k).sum()
-            sizes[k].extend(cells[band == k].tolist())
+        s = slice(int(off[f]), int(off[f + 1]))
+        r, c, inside = grid.to_cells(xy[s].astype(np.float64))
+        cur = inside & (age[s] == 0)
+        hit = np.zeros(n, bool)
+        hit[lab[r[cur], c[cur]]] = True
+        hit = hit[1:]
+        keep = {"": np.ones(n - 1, bool)}
+        if annotated is not None:
+            touched = np.zeros(n, bool)
+            touched[lab[annotated[f] & (lab > 0)]] = True
+            keep["unannotated_"] = ~touched[1:]
+        for p in groups:
+            for k in range(nb):
+                m = keep[p] & (band == k)
+                counts[p][k] += m.sum()
+                hit_n[p][k] += (m & hit).sum()
+                sizes[p][k].extend(cells[m].tolist())
     n_frames = max(int(take.sum()), 1)
-    return {b: {"per_frame": float(counts[k] / n_frames), "blobs": int(counts[k]),
-                "median_cells": float(np.median(sizes[k])) if sizes[k] else float("nan")}
-            for k, (b, _) in enumerate(bands(grid))}
+    out = {}
+    for k, (b, _) in enumerate(bands(grid)):
+        out[b] = {}
+        for p in groups:
+            out[b].update({f"{p}per_frame": float(counts[p][k] / n_frames), f"{p}blobs": int(counts[p][k]),
+                           f"{p}median_cells": float(np.median(sizes[p][k])) if sizes[p][k] else float("nan"),
+                           f"{p}hit_share": float(hit_n[p][k] / counts[p][k]) if counts[p][k] else float("nan")})
+    return out

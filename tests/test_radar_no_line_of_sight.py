@@ -246,23 +246,106 @@ def test_cluster_spacing_counts_each_in_grid_cluster_against_its_nearest_other_o
     assert none["n"] == 0 and np.isnan(none["shares"]).all() and np.isnan(none["below_2m"])
 
 
-def test_occupied_blobs_are_counted_per_band_by_their_mean_row(tmp_path):
-    # frame 0: a 2 x 2 blob at rows 10-11 and a diagonal pair at rows 20-21 (one blob, 8-connected) in 0-30 m,
-    # a 3-cell bar across rows 74-76 (mean row 75, 30.2 m: 30-60 m); frame 1: nothing occupied
+def _blob_store(tmp_path):
+    """frame 0: a 2 x 2 blob at rows 10-11 and a diagonal pair at rows 20-21 (one blob, 8-connected) in 0-30 m,
+    a 3-cell bar across rows 74-76 (mean row 75, 30.2 m: 30-60 m); frame 1: nothing occupied. One cluster of the
+    target sweep on the 2 x 2 blob, one of the sweep before (age 1) on the pair, one target cluster off every blob."""
     import zarr
     from labelgen.grid import FREE, OCCUPIED, GridSpec
-    from labelgen.store_stats import occupied_blobs
     grid = GridSpec()
     labels = np.full((2, *grid.shape), FREE, np.uint8)
     labels[0, 10:12, 5:7] = OCCUPIED
     labels[0, 20, 30] = labels[0, 21, 31] = OCCUPIED
     labels[0, 74:77, 40] = OCCUPIED
+    cx, cy = grid.cell_centers()
+    xy = np.array([[cx[10, 5], cy[10, 5]], [cx[20, 30], cy[20, 30]], [50.0, 0.0]], np.float32)
     g = zarr.open_group(str(tmp_path / "s.zarr"), mode="w")
     g.create_array("labels", data=labels)
+    g.create_array("points/xy", data=xy)
+    g.create_array("points/age", data=np.array([0, 1, 0], np.uint8))
+    g.create_array("points/offsets", data=np.array([0, 3, 3], np.int64))
     g.create_array("frames/scene", data=np.array([0, 1], np.int32))
     g.attrs["scenes"] = ["a", "b"]
+    return g, grid, labels
+
+
+def test_occupied_blobs_are_counted_per_band_by_their_mean_row(tmp_path):
+    from labelgen.store_stats import occupied_blobs
+    g, grid, _ = _blob_store(tmp_path)
     out = occupied_blobs(g, grid)
-    assert out["0-30"] == {"per_frame": 1.0, "blobs": 2, "median_cells": 3.0}
-    assert out["30-60"] == {"per_frame": 0.5, "blobs": 1, "median_cells": 3.0}
-    assert out["60-86"]["blobs"] == 0 and np.isnan(out["60-86"]["median_cells"])
+    assert out["0-30"] == {"per_frame": 1.0, "blobs": 2, "median_cells": 3.0, "hit_share": 0.5}
+    assert out["30-60"] == {"per_frame": 0.5, "blobs": 1, "median_cells": 3.0, "hit_share": 0.0}
+    assert out["60-86"]["blobs"] == 0 and np.isnan(out["60-86"]["median_cells"]) and np.isnan(out["60-86"]["hit_share"])
     assert occupied_blobs(g, grid, scenes=["b"])["0-30"]["blobs"] == 0
+
+
+def test_a_blob_touching_an_annotated_cell_is_annotated(tmp_path):
+    # one cell of the 2 x 2 blob lies under an annotation: the 0-30 m band keeps the diagonal pair alone
+    from labelgen.store_stats import occupied_blobs
+    g, grid, labels = _blob_store(tmp_path)
+    ann = np.zeros(labels.shape, bool)
+    ann[0, 11, 6] = True
+    out = occupied_blobs(g, grid, annotated=ann)["0-30"]
+    assert (out["per_frame"], out["blobs"], out["hit_share"]) == (1.0, 2, 0.5)
+    assert out["unannotated_per_frame"] == 0.5 and out["unannotated_blobs"] == 1
+    assert out["unannotated_median_cells"] == 2.0 and out["unannotated_hit_share"] == 0.0
+
+
+def test_footprint_mask_covers_the_grown_box_and_the_cells_its_outline_crosses():
+    # a 2 m wide, 4 m long box centred 10.1 m ahead and 0.0 m left, turned 90 degrees (its length along y),
+    # grown 0.4 m a side: x 8.7-11.5 m, y -2.4-2.4 m (no cell centre on an edge); the sensor is the global frame
+    from labelgen.grid import GridSpec
+    from labelgen.nuscenes_io import Box
+    from labelgen.synth.stats import footprint_mask
+    grid = GridSpec()
+    q = [math.cos(math.pi / 4), 0.0, 0.0, math.sin(math.pi / 4)]
+    bx = Box(instance="i", timestamp=0, center=np.array([10.1, 0.0, 0.8]), size=np.array([2.0, 4.0, 1.6]),
+             rotation=np.array(q), category="vehicle.car", attributes=())
+    m = footprint_mask([bx], np.eye(4), grid, margin=0.4)
+    x, y = grid.cell_centers()
+    inside = (np.abs(x - 10.1) < 1.4) & (np.abs(y) < 2.4)         # 7 x 12 centres
+    near = (np.abs(x - 10.1) < 1.4 + 0.4) & (np.abs(y) < 2.4 + 0.4)  # and the cells the outline crosses
+    assert inside.sum() == 7 * 12 and np.all(m[inside]) and not np.any(m & ~near)
+    assert not footprint_mask([], np.eye(4), grid).any()
+
+
+def test_annotation_masks_mark_each_frames_nearest_keyframe_boxes(tmp_path):
+    # a one-scene world's keyframe store: every annotated box of a frame's keyframe whose centre falls in the
+    # grid has that centre's cell marked; a frame of a scene the dataroot does not hold gets no mask
+    from labelgen.build import BuildConfig, build_dataset
+    from labelgen.grid import GridSpec
+    from labelgen.nuscenes_io import NuScenesIndex
+    from labelgen.store import open_store, read_array
+    from labelgen.synth import write_synth
+    from labelgen.synth.stats import annotation_masks
+    root = write_synth(tmp_path / "root", scenes=1, seed=1, duration=2.0)
+    store = tmp_path / "kf.zarr"
+    build_dataset(root, "v1.0-synth", store, BuildConfig(frames=(1,), stride=1, sweeps="keyframes", split_by="test"))
+    g = open_store(store)
+    grid = GridSpec.from_dict(g.attrs["grid"])
+    masks = annotation_masks(root, "v1.0-synth", g, grid)
+    name = g.attrs["scenes"][0]
+    boxes = NuScenesIndex(root, "v1.0-synth").scene(name, channels=()).boxes
+    stamps, pose = read_array(g, "frames/timestamp"), read_array(g, "frames/pose")
+    key = sorted({b.timestamp for b in boxes})
+    checked = 0
+    for f in range(len(masks)):
+        t = min(key, key=lambda k: abs(k - int(stamps[f])))
+        c = np.array([b.center[:2] for b in boxes if b.timestamp == t])
+        loc = (c - pose[f][:2, 3]) @ pose[f][:2, :2]
+        r, col, inside = grid.to_cells(loc)
+        assert masks[f][r[inside], col[inside]].all()
+        checked += int(inside.sum())
+    assert checked > 0 and 0 < masks.mean() < 0.5
+    assert not annotation_masks(tmp_path / "root", "v1.0-synth", _renamed(g, tmp_path), grid).any()
+
+
+def _renamed(g, tmp_path):
+    """A copy of store g's frame tables whose one scene has a name the dataroot does not hold."""
+    import zarr
+    from labelgen.store import read_array
+    h = zarr.open_group(str(tmp_path / "renamed.zarr"), mode="w")
+    for a in ("frames/scene", "frames/timestamp", "frames/pose"):
+        h.create_array(a, data=read_array(g, a))
+    h.attrs["scenes"] = ["scene-not-there"]
+    return h

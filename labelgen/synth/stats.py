@@ -297,3 +297,50 @@ def near_scan_azimuth(dataroot, version, scenes=None) -> dict[str, dict[str, tup
                                         float(np.median(q[:, 0])) if len(q) else float("nan"),
                                         float(np.median(mid)) if len(mid) else float("nan"))
     return out
+
+
+ANNOTATION_MARGIN_M = 0.4   # one cell: the labels' morphology grows an object by about that much
+
+
+def footprint_mask(boxes, global_to_sensor: np.ndarray, grid, margin: float = ANNOTATION_MARGIN_M) -> np.ndarray:
+    """Cells (bool) under the 2-D footprints of boxes (labelgen.nuscenes_io.Box, global frame: centre, size w l h
+    in m, rotation w x y z), each side grown by `margin` m, seen in the sensor frame of global_to_sensor: the cells
+    labelgen.lidar_gt.rasterize_polygon fills, those whose centre lies inside and those the outline crosses."""
+    from shapely.geometry import Polygon
+
+    from ..lidar_gt import rasterize_polygon
+    out = np.zeros(grid.shape, bool)
+    for bx in boxes:
+        yaw = _yaw_of(bx.rotation)
+        c, s = math.cos(yaw), math.sin(yaw)
+        hl, hw = bx.size[1] / 2.0 + margin, bx.size[0] / 2.0 + margin
+        corners = [(bx.center[0] + c * u - s * v, bx.center[1] + s * u + c * v)
+                   for u, v in ((hl, hw), (-hl, hw), (-hl, -hw), (hl, -hw))]
+        out |= rasterize_polygon(Polygon(corners), global_to_sensor, grid)
+    return out
+
+
+def annotation_masks(dataroot, version, g, grid, margin: float = ANNOTATION_MARGIN_M) -> np.ndarray:
+    """(N, rows, cols) bool for the N frames of store g built from this dataroot: footprint_mask of the annotated
+    objects (any category) of the frame's scene at the keyframe nearest the target sweep, in the target sensor
+    frame. What labelgen.store_stats.occupied_blobs calls annotated; a frame whose scene the dataroot lacks, or
+    that has no annotation, gets none."""
+    from ..store import read_array
+    idx = NuScenesIndex(dataroot, version)
+    names = list(g.attrs["scenes"])
+    scene_of, stamp, pose = read_array(g, "frames/scene"), read_array(g, "frames/timestamp"), read_array(g, "frames/pose")
+    out = np.zeros((len(scene_of), *grid.shape), bool)
+    known = set(idx.scene_names)
+    for si in np.unique(scene_of):
+        if names[si] not in known:
+            continue
+        by_t: dict[int, list] = {}
+        for bx in idx.scene(names[si], channels=()).boxes:
+            by_t.setdefault(bx.timestamp, []).append(bx)
+        if not by_t:
+            continue
+        stamps = np.array(sorted(by_t), np.int64)
+        for f in np.flatnonzero(scene_of == si):
+            near = by_t[int(stamps[np.argmin(np.abs(stamps - stamp[f]))])]
+            out[f] = footprint_mask(near, np.linalg.inv(pose[f]), grid, margin)
+    return out
