@@ -7,7 +7,8 @@ Statistics are over keyframes for both (the reference scene has keyframes only).
 for all five pooled (labelgen.synth.stats.radar_detail): clusters per sweep (mean, p10, p90), the share
 of sweeps at the 125 cap, median range and share beyond 60 m, the range histogram in 10 m bins to 250 m,
 RCS against range and the share of each cluster state, synthetic / real / ratio; the same for the synthetic
-scenes that keep left (as scene-0916 does); the share of clusters in the shadow of annotated vehicles; the share
+scenes that keep left (as scene-0916 does); the ego's pitch and roll and the lowest lidar return per azimuth
+sector against the ego's ground plane (labelgen.synth.stats.ground_deviation); the share of clusters in the shadow of annotated vehicles; the share
 of clusters with a neighbour of their sweep closer than a resolution cell (labelgen.synth.stats.cluster_neighbours).
 
 Then the label-statistics coverage table: per range band (0-30, 30-60, 60-86 m) the real scene's
@@ -41,8 +42,9 @@ from labelgen.store import open_store
 from labelgen.store_stats import (SHARE_CLASSES, SPACING_EDGES_M, cluster_spacing, coverage_rows, occupied_blobs,
                                   radar_label_shares, radar_stats, scene_band_fractions)
 from labelgen.synth import compare_stats, synth_stats, write_synth
-from labelgen.synth.stats import (annotation_masks, cluster_neighbours, compare_radar_detail, radar_detail,
-                                  vehicle_shadow_share)
+from labelgen.lidar_gt import LabelParams
+from labelgen.synth.stats import (annotation_masks, cluster_neighbours, compare_radar_detail, ground_deviation,
+                                  radar_detail, vehicle_shadow_share)
 
 
 def keyframe_store(root: Path, version: str, out: Path, split: str) -> Path:
@@ -128,6 +130,22 @@ def print_blobs(synth_store: Path, real_store: Path, synth_root: Path, real_root
             print(f"{band:<8} {s[p + 'per_frame']:>7.2f} {r[p + 'per_frame']:>7.2f} "
                   f"{_ratio(s[p + 'per_frame'], r[p + 'per_frame']):>6.2f}   {s[p + 'median_cells']:>6.1f} "
                   f"{r[p + 'median_cells']:>6.1f}   {s[p + 'hit_share']:>6.2f} {r[p + 'hit_share']:>6.2f}")
+
+
+def print_ground(root: Path, version: str, real: Path, real_version: str) -> None:
+    """The ego's pitch and roll and, per range band, the lowest lidar return per 2-degree sector in the ego
+    frame (labelgen.synth.stats.ground_deviation), synth / real."""
+    cut = LabelParams().z_min
+    syn, rl = ground_deviation(root, version, cut), ground_deviation(real, real_version, cut)
+    print("\nground against the ego's plane (LIDAR_TOP keyframes): synth / real")
+    for q in ("pitch_deg", "roll_deg"):
+        print(f"ego {q[:-4]} (deg) p5 / p50 / p95     " + " / ".join(f"{v:.2f}" for v in syn[q]) + "    "
+              + " / ".join(f"{v:.2f}" for v in rl[q]))
+    print(f"lowest return per 2-deg sector, ego frame (m): p10 / p50 / p90, share above the {cut:g} m ground cut")
+    for band, r in rl["bands"].items():
+        s = syn["bands"][band]
+        print(f"{band + ' m':<10} " + " / ".join(f"{v:5.2f}" for v in s["lowest_z"]) + f"  {s['above_cut']:.3f}    "
+              + " / ".join(f"{v:5.2f}" for v in r["lowest_z"]) + f"  {r['above_cut']:.3f}")
 
 
 def print_label_shares(synth_store: Path, real_store: Path, scenes=None, title: str = "") -> None:
@@ -236,6 +254,7 @@ def main() -> int:
         for name, s, r, ratio in compare_stats(synth, real):
             print(f"{name:<40} {s:>10.3f} {r:>10.3f} {ratio:>7.2f}")
         print_radar_detail(root, args.version, args.real, args.real_version)
+        print_ground(root, args.version, args.real, args.real_version)
         # scene-0916 keeps left (Singapore): which side radar looks across the road is the driving side's
         left = synth_scenes(root, args.version, side="left")
         if left:

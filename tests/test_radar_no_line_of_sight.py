@@ -349,3 +349,18 @@ def _renamed(g, tmp_path):
         h.create_array(a, data=read_array(g, a))
     h.attrs["scenes"] = ["scene-not-there"]
     return h
+
+
+def test_lowest_per_sector_finds_each_sectors_lowest_point_per_band():
+    # a plane rising 0.02 m per metre along x (a 2 % grade ahead), sampled every degree (at +-0.5, +-1.5, ...) on
+    # rings at 10, 20 and 40 m, and one point 5 m down (a pit) at 1 degree, 20 m: each 2-degree sector's lowest z
+    # is the plane's at its sample farthest from straight ahead; the sector 0-2 degrees at 20 m holds the pit
+    from labelgen.synth.stats import lowest_per_sector
+    az = np.radians(np.arange(-179.5, 180.0, 1.0))
+    pts = [np.c_[r * np.cos(az), r * np.sin(az), 0.02 * r * np.cos(az)] for r in (10.0, 20.0, 40.0)]
+    pts.append(np.array([[20.0 * math.cos(math.radians(1.0)), 20.0 * math.sin(math.radians(1.0)), -5.0]]))
+    low = lowest_per_sector(np.concatenate(pts), bands=((5.0, 15.0), (15.0, 30.0), (30.0, 50.0)), sector_deg=2.0)
+    assert [len(v) for v in low] == [180, 180, 180]
+    assert np.isclose(low[0].min(), -0.2, atol=1e-3) and np.isclose(low[0].max(), 0.2 * math.cos(math.radians(1.5)))
+    assert low[1].min() == -5.0 and np.isclose(np.sort(low[1])[1], -0.4, atol=1e-3)
+    assert np.isclose(low[2].max(), 0.8 * math.cos(math.radians(1.5)))

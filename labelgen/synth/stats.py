@@ -344,3 +344,53 @@ def annotation_masks(dataroot, version, g, grid, margin: float = ANNOTATION_MARG
             near = by_t[int(stamps[np.argmin(np.abs(stamps - stamp[f]))])]
             out[f] = footprint_mask(near, np.linalg.inv(pose[f]), grid, margin)
     return out
+
+
+GROUND_BANDS_M = ((5.0, 15.0), (15.0, 30.0), (30.0, 50.0))   # horizontal range from the lidar (m)
+GROUND_SECTOR_DEG = 2.0
+
+
+def lowest_per_sector(xyz: np.ndarray, bands=GROUND_BANDS_M, sector_deg: float = GROUND_SECTOR_DEG) -> list[np.ndarray]:
+    """Per band of horizontal range (m), the lowest z of the points (N, 3) in each azimuth sector of
+    `sector_deg` that holds one: where a frame's lidar meets the ground, or the lowest thing in front of it.
+    Frame as given (the ego frame: z = 0 is the ego's ground plane)."""
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    sector = np.floor((np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) + 180.0) / sector_deg).astype(np.int64)
+    out = []
+    for lo, hi in bands:
+        m = (r >= lo) & (r < hi)
+        s, z = sector[m], xyz[m, 2]
+        low = np.full(int(round(360.0 / sector_deg)) + 1, np.inf)
+        np.minimum.at(low, s, z)
+        out.append(low[np.isfinite(low)])
+    return out
+
+
+def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict:
+    """Over the LIDAR_TOP keyframes: the ego's pitch and roll (deg, ego_pose; p5 / p50 / p95) and per
+    GROUND_BANDS_M band, of the lowest return per azimuth sector in the ego frame (lowest_per_sector), the
+    p10 / p50 / p90 (m) and the share above z_cut (the labels' ground cut, LabelParams.z_min). Where the
+    ground is not the ego's plane (grades, ramps, the body's pitch) its returns rise over the cut or sink
+    below the plane, which a flat world never shows."""
+    idx = NuScenesIndex(dataroot, version)
+    lows = [[] for _ in GROUND_BANDS_M]
+    pitch, roll = [], []
+    names = idx.scene_names if scenes is None else [n for n in idx.scene_names if n in set(scenes)]
+    for name in names:
+        for sw in idx.scene(name, channels=("LIDAR_TOP",), boxes=False).sweeps.get("LIDAR_TOP", []):
+            if not sw.is_key_frame:
+                continue
+            R = sw.ego_to_global[:3, :3]
+            pitch.append(math.degrees(-math.asin(max(-1.0, min(1.0, R[2, 0])))))
+            roll.append(math.degrees(math.atan2(R[2, 1], R[2, 2])))
+            p = read_lidar(sw.path)[:, :3].astype(np.float64)
+            ego = p @ sw.sensor_to_ego[:3, :3].T + sw.sensor_to_ego[:3, 3]
+            for k, v in enumerate(lowest_per_sector(ego)):
+                lows[k].append(v)
+    q = lambda v, p: [float(x) for x in np.percentile(v, p)] if len(v) else [float("nan")] * len(p)
+    out = {"pitch_deg": q(pitch, [5, 50, 95]), "roll_deg": q(roll, [5, 50, 95]), "bands": {}}
+    for (lo, hi), v in zip(GROUND_BANDS_M, lows):
+        v = np.concatenate(v) if v else np.zeros(0)
+        out["bands"][f"{lo:g}-{hi:g}"] = {"lowest_z": q(v, [10, 50, 90]),
+                                          "above_cut": float((v > z_cut).mean()) if len(v) else float("nan")}
+    return out
