@@ -57,6 +57,26 @@ def quat_z(yaw: float) -> list[float]:
     return [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
 
 
+def quat_of_rot(r: np.ndarray) -> list[float]:
+    """Quaternion [w, x, y, z] (w >= 0) of a 3x3 rotation matrix; quat_to_rot's inverse (Shepperd's method:
+    the largest of the four squared components is taken first, so no division is by a near zero)."""
+    m = np.asarray(r, dtype=float)[:3, :3]
+    tr = m[0, 0] + m[1, 1] + m[2, 2]
+    k = int(np.argmax([tr, m[0, 0], m[1, 1], m[2, 2]]))
+    if k == 0:
+        w = 0.5 * math.sqrt(1.0 + tr)
+        q = [w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w)]
+    else:
+        i, j, n = (k - 1, k % 3, (k + 1) % 3)
+        v = 0.5 * math.sqrt(max(1.0 + m[i, i] - m[j, j] - m[n, n], 0.0))
+        q = [0.0, 0.0, 0.0, 0.0]
+        q[0] = (m[n, j] - m[j, n]) / (4 * v)
+        q[1 + i], q[1 + j], q[1 + n] = v, (m[j, i] + m[i, j]) / (4 * v), (m[n, i] + m[i, n]) / (4 * v)
+    if q[0] < 0:
+        q = [-v for v in q]
+    return [float(v) for v in q]
+
+
 def yaw_of_rot(r: np.ndarray) -> float:
     """Yaw (rad) of a rotation (3x3, or the rotation part of a 4x4): the heading of its x axis."""
     return math.atan2(r[1, 0], r[0, 0])

@@ -547,3 +547,36 @@ def test_lots_keep_every_sensor_clear_and_annotate_what_they_hold():
                 cats.add((cat, att))
     assert {("vehicle.motorcycle", "cycle.without_rider"), ("vehicle.bicycle", "cycle.without_rider"),
             ("human.pedestrian.adult", "pedestrian.standing")} <= cats
+
+
+def test_body_attitude_tilts_the_ego_and_the_lidar_sees_the_flat_ground_off_its_plane():
+    # one pitch term of 1 degree (nose down, constant), no roll: ego_state's rotation is yaw then pitch about the
+    # ego's y axis, and a lidar on that body sees the flat ground ahead at z = x tan(1 degree) in the ego frame
+    import math
+    from dataclasses import replace
+
+    from labelgen.geometry import quat_of_rot, quat_to_rot, yaw_transform
+    from labelgen.synth.lidar import simulate_lidar
+    from labelgen.synth.world import body_attitude, build_world, draw_attitude, ego_state
+    w = build_world(np.random.default_rng(0), False, 4.0)
+    att = np.zeros((2, 3, 3))
+    att[0, 0] = (math.radians(1.0), 0.0, math.pi / 2.0)         # sin(pi / 2) = 1: a constant 1 degree
+    assert body_attitude(att, 3.0) == (math.radians(1.0), 0.0) and body_attitude(None, 3.0) == (0.0, 0.0)
+    T_level, T = ego_state(w, 1.0)[0], ego_state(replace(w, attitude=att), 1.0)[0]
+    p = math.radians(1.0)
+    pitch = np.array([[math.cos(p), 0.0, math.sin(p)], [0.0, 1.0, 0.0], [-math.sin(p), 0.0, math.cos(p)]])
+    assert np.allclose(T[:3, :3], T_level[:3, :3] @ pitch, atol=1e-15) and np.array_equal(T[:3, 3], T_level[:3, 3])
+    assert np.allclose(quat_to_rot(quat_of_rot(T[:3, :3])), T[:3, :3], atol=1e-12)
+    # the lidar 1.84 m up on that body over empty flat ground
+    body = np.eye(4)
+    body[:3, :3] = pitch
+    calib = yaw_transform(0.0, 0.0, 1.84, 0.0)
+    pts, _ = simulate_lidar(np.zeros((0, 8)), np.zeros(0, np.int64), body @ calib, np.random.default_rng(1))
+    ego = pts[:, :3].astype(np.float64) + calib[:3, 3]
+    ahead = (np.abs(ego[:, 1]) < 0.5) & (ego[:, 0] > 5.0) & (ego[:, 0] < 40.0)
+    assert ahead.sum() > 10
+    assert np.allclose(ego[ahead, 2], ego[ahead, 0] * math.tan(p), atol=0.08)
+    # a drawn attitude: zero mean, stationary scenes keep one tilt
+    a = draw_attitude(np.random.default_rng(2), stationary=True)
+    assert a.shape == (2, 3, 3) and np.all(a[:, :, 1] == 0.0)
+    assert body_attitude(a, 0.0) == body_attitude(a, 17.0)

@@ -189,6 +189,7 @@ class World:
     scene_type: str = "street"         # a LAYOUTS key
     mover_arrays: dict | None = None   # movers as arrays, built on first use
     side: str = "right"                # the driving side: "right" (Boston) or "left" (Singapore)
+    attitude: np.ndarray | None = None  # (2, 3, 3) body pitch / roll sinusoids (see draw_attitude); None: level
 
 
 def mirror_world(world: World) -> World:
@@ -1029,6 +1030,41 @@ def dynamic_state(world: World, t: float):
     return boxes.reshape(-1, 8), a["kind"], vel.reshape(-1, 2)
 
 
+# The ground is not the ego's plane. Over scene-0916's LIDAR_TOP keyframes the lowest return of each 2-degree
+# azimuth sector at 5-15 m lies -0.19 / -0.00 / +0.12 m from the ego's plane (p10 / p50 / p90;
+# labelgen.synth.stats.ground_deviation, printed by bench/synth_stats.py), and its ego_pose rolls -0.25..+0.69
+# degrees (p5..p95) and pitches -4.3..+2.6 (grades and ramps as well as the body). The world's ground is flat,
+# so the body carries that departure: pitch and roll each a sum of ATTITUDE_TERMS sinusoids of periods
+# ATTITUDE_PERIOD_S (grade changes passed at 3.5-6.1 m/s, braking, kerbs), zero mean; a stationary ego keeps
+# one tilt. Roll's sd is the real ego_pose roll's (p5..p95 span / 3.29); pitch's sets the world's 5-15 m
+# p10..p90 span to scene-0916's 0.31 m (0.30 on a 10-scene world of seed 0, against 0.02 flat). The farther
+# bands are what it is checked on, not fitted to: p10 at 15-30 / 30-50 m -0.26 / -0.36 m against -0.29 / -0.26.
+ATTITUDE_TERMS = 3
+ATTITUDE_PERIOD_S = (3.0, 15.0)
+ATTITUDE_SD_DEG = (0.72, 0.29)     # pitch, roll
+
+
+def draw_attitude(rng: np.random.Generator, stationary: bool) -> np.ndarray:
+    """(2, ATTITUDE_TERMS, 3) per axis (pitch, roll) and term: amplitude (rad), angular frequency (rad/s), phase."""
+    out = np.zeros((2, ATTITUDE_TERMS, 3))
+    for a, sd in enumerate(ATTITUDE_SD_DEG):
+        # each term's amplitude: sum of squares sd^2 * 2 over the terms gives the wanted sd of a sinusoid sum
+        amp = np.radians(sd) * math.sqrt(2.0 / ATTITUDE_TERMS) * rng.rayleigh(1.0 / math.sqrt(2.0), ATTITUDE_TERMS)
+        per = rng.uniform(*ATTITUDE_PERIOD_S, ATTITUDE_TERMS)
+        out[a, :, 0] = amp
+        out[a, :, 1] = 0.0 if stationary else 2.0 * math.pi / per
+        out[a, :, 2] = rng.uniform(0.0, 2.0 * math.pi, ATTITUDE_TERMS)
+    return out
+
+
+def body_attitude(attitude: np.ndarray | None, t: float) -> tuple[float, float]:
+    """(pitch, roll) in rad at time t (s) of a draw_attitude array; (0, 0) for None."""
+    if attitude is None:
+        return 0.0, 0.0
+    v = (attitude[:, :, 0] * np.sin(attitude[:, :, 1] * t + attitude[:, :, 2])).sum(axis=1)
+    return float(v[0]), float(v[1])
+
+
 def ego_state(world: World, t: float):
     """Ego at time t (s): 4x4 ego->global, global velocity (2,) m/s, yaw rate rad/s."""
     s = float(np.interp(t, world.ego_t, world.ego_s))
@@ -1036,4 +1072,10 @@ def ego_state(world: World, t: float):
     x, y, h = world.road.at(s, world.ego_d)
     h = float(h)
     T = yaw_transform(float(x), float(y), 0.0, h)
+    pitch, roll = body_attitude(world.attitude, t)
+    if pitch or roll:
+        # about the ego origin (on the ground): x forward pitched by `pitch` (nose down > 0), then rolled
+        cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+        body = np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
+        T[:3, :3] = T[:3, :3] @ body
     return T, np.array([v * math.cos(h), v * math.sin(h)]), v * float(world.road.curvature(s))

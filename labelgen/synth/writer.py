@@ -14,7 +14,7 @@ import json
 import math
 from concurrent.futures import ProcessPoolExecutor
 from contextlib import nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import partial
 from pathlib import Path
 from typing import Callable
@@ -24,11 +24,12 @@ import numpy as np
 from ..common.atomic import atomic_dir, remove_stale_temporaries
 from ..common.errors import ConfigError, DataError, check_int
 from ..common.locks import output_lock
-from ..geometry import make_transform, quat_z, yaw_of_rot
+from ..geometry import make_transform, quat_of_rot, quat_z, yaw_of_rot, yaw_transform
 from ..grid import RADAR_CHANNELS
 from .lidar import LIDAR_AZ_STEPS, LIDAR_HZ, simulate_lidar
 from .radar import DEFAULT_RADAR, PCD_DTYPE, PCD_FIELDS, RADAR_GAIN_DB, RADAR_HZ, RadarModel, draw_radar_model, simulate_radar
-from .world import World, build_world, driving_side, dynamic_state, ego_state, is_stationary_scene, scene_type
+from .world import (World, build_world, draw_attitude, driving_side, dynamic_state, ego_state, is_stationary_scene,
+                    scene_type)
 
 # ---------------------------------------------------------------- constants copied from real nuScenes
 
@@ -224,7 +225,11 @@ def _sense(run: _SceneRun, ch: str, st: int, rel: str, key: int | None, calib: n
         vel = np.concatenate([np.zeros((n_static, 2)), dyn_vel])
         lever = s2g[:2, 3] - ego_T[:2, 3]
         sensor_vel = ego_v + yaw_rate * np.array([-lever[1], lever[0]])
-        rec, pb = simulate_radar(boxes, kinds, vel, s2g, sensor_vel, RADAR_GAIN_DB[ch], n_static, rng, world.scatter,
+        # the radar is cast level: its beam is 14-20 degrees tall, so the body's tilt of a degree changes what it
+        # sees by little, where its few central rays, tilted down, would meet the flat ground at 40 m and see
+        # nothing beyond (its points, x y in the sensor frame, land within 3 cm of where the tilted frame puts them at 86 m)
+        level = yaw_transform(float(ego_T[0, 3]), float(ego_T[1, 3]), 0.0, yaw_of_rot(ego_T)) @ calib
+        rec, pb = simulate_radar(boxes, kinds, vel, level, sensor_vel, RADAR_GAIN_DB[ch], n_static, rng, world.scatter,
                                  run.radar)
         write_pcd(run.out / rel, rec)
         if key is not None:
@@ -245,7 +250,7 @@ def _channel(run: _SceneRun, ch: str) -> None:
         rel = f"{'samples' if is_key else 'sweeps'}/{ch}/{name}"
         ego_T = _sense(run, ch, st, rel, key_of.get(i), calib)
         run.tables["ego_pose"].append({"token": sd_tokens[i], "timestamp": int(st),
-                                       "rotation": [float(v) for v in quat_z(yaw_of_rot(ego_T))],
+                                       "rotation": [float(v) for v in quat_of_rot(ego_T[:3, :3])],
                                        "translation": [float(ego_T[0, 3]), float(ego_T[1, 3]), 0.0]})
         run.tables["sample_data"].append({
             "token": sd_tokens[i], "sample_token": run.sample_tokens[key_of.get(i, int(nearest[i]))],
@@ -306,6 +311,9 @@ def _scene_tables(out: Path, seed: int, index: int, duration: float, calib_token
     radar = draw_radar_model(np.random.default_rng(np.random.SeedSequence([seed, index, 1])))
     kind, side = scene_type(seed, index), driving_side(seed, index)
     world = build_world(rng, is_stationary_scene(seed, index), duration, kind, side)
+    # the body's attitude from a stream of its own too
+    world = replace(world, attitude=draw_attitude(np.random.default_rng(np.random.SeedSequence([seed, index, 2])),
+                                                  is_stationary_scene(seed, index)))
     run = _SceneRun(out, seed, index, world, rng, calib_tokens, {name: [] for name in _TABLES},
                     epoch=EPOCH_US + index * SCENE_SPACING_US, logfile=f"n000-synth-s{seed}-{index:04d}", radar=radar)
     _clock(run, duration)
