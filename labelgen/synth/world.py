@@ -1036,9 +1036,10 @@ def dynamic_state(world: World, t: float):
 # degrees (p5..p95) and pitches -4.3..+2.6 (grades and ramps as well as the body). The world's ground is flat,
 # so the body carries that departure: pitch and roll each a sum of ATTITUDE_TERMS sinusoids of periods
 # ATTITUDE_PERIOD_S (grade changes passed at 3.5-6.1 m/s, braking, kerbs), zero mean; a stationary ego keeps
-# one tilt. Roll's sd is the real ego_pose roll's (p5..p95 span / 3.29); pitch's sets the world's 5-15 m
-# p10..p90 span to scene-0916's 0.31 m (0.30 on a 10-scene world of seed 0, against 0.02 flat). The farther
-# bands are what it is checked on, not fitted to: p10 at 15-30 / 30-50 m -0.26 / -0.36 m against -0.29 / -0.26.
+# one tilt. Roll's sd is the real ego_pose roll's (p5..p95 span / 3.29); pitch's brings the world's 5-15 m
+# p10..p90 to scene-0916's -0.19..+0.12 m (-0.15..+0.12 on the 12-scene world of seed 0, against -0.02..-0.00
+# flat). The farther bands are what it is checked on, not fitted to: p10 at 15-30 / 30-50 m -0.24 / -0.34 m
+# against -0.29 / -0.26.
 ATTITUDE_TERMS = 3
 ATTITUDE_PERIOD_S = (3.0, 15.0)
 ATTITUDE_SD_DEG = (0.72, 0.29)     # pitch, roll
