@@ -1067,7 +1067,8 @@ def body_attitude(attitude: np.ndarray | None, t: float) -> tuple[float, float]:
 
 
 def ego_state(world: World, t: float):
-    """Ego at time t (s): 4x4 ego->global, global velocity (2,) m/s, yaw rate rad/s."""
+    """Ego at time t (s): 4x4 ego->global (the heading, then the body's pitch and roll of world.attitude, about
+    the ego origin on the ground), global velocity (2,) m/s, yaw rate rad/s."""
     s = float(np.interp(t, world.ego_t, world.ego_s))
     v = float(np.interp(t, world.ego_t, world.ego_v))
     x, y, h = world.road.at(s, world.ego_d)
