@@ -1049,7 +1049,7 @@ def draw_attitude(rng: np.random.Generator, stationary: bool) -> np.ndarray:
     """(2, ATTITUDE_TERMS, 3) per axis (pitch, roll) and term: amplitude (rad), angular frequency (rad/s), phase."""
     out = np.zeros((2, ATTITUDE_TERMS, 3))
     for a, sd in enumerate(ATTITUDE_SD_DEG):
-        # each term's amplitude: sum of squares sd^2 * 2 over the terms gives the wanted sd of a sinusoid sum
+        # a sinusoid of amplitude A has variance A^2 / 2; Rayleigh draws with E[R^2] = 1 make E[sum A^2 / 2] = sd^2
         amp = np.radians(sd) * math.sqrt(2.0 / ATTITUDE_TERMS) * rng.rayleigh(1.0 / math.sqrt(2.0), ATTITUDE_TERMS)
         per = rng.uniform(*ATTITUDE_PERIOD_S, ATTITUDE_TERMS)
         out[a, :, 0] = amp
