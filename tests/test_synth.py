@@ -580,3 +580,56 @@ def test_body_attitude_tilts_the_ego_and_the_lidar_sees_the_flat_ground_off_its_
     a = draw_attitude(np.random.default_rng(2), stationary=True)
     assert a.shape == (2, 3, 3) and np.all(a[:, :, 1] == 0.0)
     assert body_attitude(a, 0.0) == body_attitude(a, 17.0)
+
+
+def test_quat_of_rot_inverts_quat_to_rot_on_every_branch():
+    # random rotations (every one of Shepperd's four branches is taken) and the three half turns
+    from labelgen.geometry import quat_of_rot, quat_to_rot
+    rng = np.random.default_rng(0)
+    qs = rng.normal(size=(4000, 4))
+    qs /= np.linalg.norm(qs, axis=1, keepdims=True)
+    qs *= np.sign(qs[:, :1])
+    for q in qs:
+        assert np.allclose(quat_of_rot(quat_to_rot(q)), q, atol=1e-12)
+    for q in ([0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]):
+        R = quat_to_rot(q)
+        assert np.allclose(quat_to_rot(quat_of_rot(R)), R, atol=1e-12)
+
+
+def test_drawn_attitudes_have_zero_mean_and_the_stated_sd():
+    # over many scenes and times the pitch and roll are zero-mean with sd ATTITUDE_SD_DEG (within 5 %)
+    import math
+
+    from labelgen.synth.world import ATTITUDE_SD_DEG, body_attitude, draw_attitude
+    rng = np.random.default_rng(3)
+    v = np.array([body_attitude(draw_attitude(rng, False), t) for t in rng.uniform(0.0, 20.0, 20000)])
+    sd = np.degrees(v.std(axis=0))
+    assert np.allclose(sd, ATTITUDE_SD_DEG, rtol=0.05) and np.all(np.abs(np.degrees(v.mean(axis=0))) < 0.02)
+    assert math.isclose(ATTITUDE_SD_DEG[1], 0.29)
+
+
+def test_the_writer_tilts_the_ego_pose_and_the_lidar_but_casts_the_radar_level(tmp_path, monkeypatch):
+    # a 1 s scene: every ego_pose carries the attitude drawn from the scene's own stream at its time; the lidar
+    # is cast from the tilted pose, the radar from the level one
+    import json
+    import math
+
+    import labelgen.synth.writer as W
+    from labelgen.geometry import quat_to_rot
+    from labelgen.synth.world import body_attitude, draw_attitude, is_stationary_scene
+    poses = {"lidar": [], "radar": []}
+    lidar, radar = W.simulate_lidar, W.simulate_radar
+    monkeypatch.setattr(W, "simulate_lidar", lambda b, k, s2g, rng: poses["lidar"].append(s2g) or lidar(b, k, s2g, rng))
+    monkeypatch.setattr(W, "simulate_radar", lambda b, k, v, s2g, *a: poses["radar"].append(s2g) or radar(b, k, v, s2g, *a))
+    root = W.write_synth(tmp_path / "w", scenes=1, seed=5, duration=1.0)
+    att = draw_attitude(np.random.default_rng(np.random.SeedSequence([5, 0, 2])), is_stationary_scene(5, 0))
+    checked = 0
+    for rec in json.loads((root / "v1.0-synth" / "ego_pose.json").read_text()):
+        R = quat_to_rot(rec["rotation"])
+        pitch, roll = -math.asin(R[2, 0]), math.atan2(R[2, 1], R[2, 2])
+        want = body_attitude(att, (rec["timestamp"] - W.EPOCH_US) * 1e-6)
+        assert abs(pitch - want[0]) < 1e-9 and abs(roll - want[1]) < 1e-9
+        checked += 1
+    assert checked > 80 and max(abs(a) for a in body_attitude(att, 0.5)) > 1e-4
+    assert all(np.allclose(p[:3, 2], [0.0, 0.0, 1.0], atol=1e-12) for p in poses["radar"])   # level
+    assert len(poses["radar"]) > 40 and min(p[2, 2] for p in poses["lidar"]) < 1.0 - 1e-8   # tilted

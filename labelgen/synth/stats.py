@@ -346,7 +346,7 @@ def annotation_masks(dataroot, version, g, grid, margin: float = ANNOTATION_MARG
     return out
 
 
-GROUND_BANDS_M = ((5.0, 15.0), (15.0, 30.0), (30.0, 50.0))   # horizontal range from the lidar (m)
+GROUND_BANDS_M = ((5.0, 15.0), (15.0, 30.0), (30.0, 50.0))   # horizontal range from the ego origin (m)
 GROUND_SECTOR_DEG = 2.0
 
 
@@ -367,8 +367,10 @@ def lowest_per_sector(xyz: np.ndarray, bands=GROUND_BANDS_M, sector_deg: float =
 
 
 def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict:
-    """Over the LIDAR_TOP keyframes: the ego's pitch and roll (deg, ego_pose; p5 / p50 / p95) and per
-    GROUND_BANDS_M band, of the lowest return per azimuth sector in the ego frame (lowest_per_sector), the
+    """Over the LIDAR_TOP keyframes: the ego's pitch (deg, > 0 nose down) and roll (deg, > 0 left side up;
+    both from ego_pose, p5 / p50 / p95) and per
+    GROUND_BANDS_M band (range and azimuth from the ego origin), of the lowest return per azimuth sector in the
+    ego frame (lowest_per_sector), the
     p10 / p50 / p90 (m) and the share above z_cut (the labels' ground cut, LabelParams.z_min). Where the
     ground is not the ego's plane (grades, ramps, the body's pitch) its returns rise over the cut or sink
     below the plane, which a flat world never shows."""

@@ -207,8 +207,12 @@ def mirror_world(world: World) -> World:
         scatter[:, 1] = 2.0 * MIRROR_Y - scatter[:, 1]
     movers = [replace(m, d=-m.d) for m in world.movers]
     side = "left" if world.side == "right" else "right"
+    attitude = None
+    if world.attitude is not None:                # a mirror rolls the other way; pitch is kept
+        attitude = world.attitude.copy()
+        attitude[1, :, 0] = -attitude[1, :, 0]
     return replace(world, road=road, static=static, movers=movers, ego_d=-world.ego_d, scatter=scatter,
-                   mover_arrays=None, side=side, description=world.description + f", keeps {side}")
+                   mover_arrays=None, side=side, attitude=attitude, description=world.description + f", keeps {side}")
 
 
 def box_row(x, y, z0, z1, length, width, yaw) -> list[float]:
@@ -1037,7 +1041,7 @@ def dynamic_state(world: World, t: float):
 # so the body carries that departure: pitch and roll each a sum of ATTITUDE_TERMS sinusoids of periods
 # ATTITUDE_PERIOD_S (grade changes passed at 3.5-6.1 m/s, braking, kerbs), zero mean; a stationary ego keeps
 # one tilt. Roll's sd is the real ego_pose roll's (p5..p95 span / 3.29); pitch's brings the world's 5-15 m
-# p10..p90 to scene-0916's -0.19..+0.12 m (-0.15..+0.12 on the 12-scene world of seed 0, against -0.02..-0.00
+# p10..p90 towards scene-0916's -0.19..+0.12 m (-0.15..+0.12 on the 12-scene world of seed 0, against -0.02..-0.00
 # flat). The farther bands are what it is checked on, not fitted to: p10 at 15-30 / 30-50 m -0.24 / -0.34 m
 # against -0.29 / -0.26.
 ATTITUDE_TERMS = 3
@@ -1046,7 +1050,8 @@ ATTITUDE_SD_DEG = (0.72, 0.29)     # pitch, roll
 
 
 def draw_attitude(rng: np.random.Generator, stationary: bool) -> np.ndarray:
-    """(2, ATTITUDE_TERMS, 3) per axis (pitch, roll) and term: amplitude (rad), angular frequency (rad/s), phase."""
+    """(2, ATTITUDE_TERMS, 3) per axis (pitch: > 0 nose down; roll: > 0 left side up, rotations about the ego's
+    y and x axes) and term: amplitude (rad), angular frequency (rad/s; 0 for a stationary ego), phase (rad)."""
     out = np.zeros((2, ATTITUDE_TERMS, 3))
     for a, sd in enumerate(ATTITUDE_SD_DEG):
         # a sinusoid of amplitude A has variance A^2 / 2; Rayleigh draws with E[R^2] = 1 make E[sum A^2 / 2] = sd^2
@@ -1059,7 +1064,7 @@ def draw_attitude(rng: np.random.Generator, stationary: bool) -> np.ndarray:
 
 
 def body_attitude(attitude: np.ndarray | None, t: float) -> tuple[float, float]:
-    """(pitch, roll) in rad at time t (s) of a draw_attitude array; (0, 0) for None."""
+    """(pitch, roll) in rad at time t (s) of a draw_attitude array (signs as there); (0, 0) for None."""
     if attitude is None:
         return 0.0, 0.0
     v = (attitude[:, :, 0] * np.sin(attitude[:, :, 1] * t + attitude[:, :, 2])).sum(axis=1)

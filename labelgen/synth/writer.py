@@ -3,7 +3,8 @@
 Frames: world geometry, ego poses and annotations are global (metres, z up, ground z = 0);
 sensor files hold points in their sensor frame, as nuScenes does. Timestamps: integer µs.
 
-Determinism: scene i draws everything from SeedSequence([seed, i]); tokens are hashes of
+Determinism: scene i draws its world and sensors from SeedSequence([seed, i]), its radar model from
+[seed, i, 1] and its body's attitude from [seed, i, 2]; tokens are hashes of
 (seed, scene, kind, index); JSON keys are sorted. Same arguments -> same bytes.
 Stationary ego: scene i has a standing ego iff i % 10 == stationary_offset(seed) (one in ten).
 """
@@ -227,7 +228,8 @@ def _sense(run: _SceneRun, ch: str, st: int, rel: str, key: int | None, calib: n
         sensor_vel = ego_v + yaw_rate * np.array([-lever[1], lever[0]])
         # the radar is cast level: its beam is 14-20 degrees tall, so the body's tilt of a degree changes what it
         # sees by little, where its few central rays, tilted down, would meet the flat ground at 40 m and see
-        # nothing beyond (its points, x y in the sensor frame, land within 3 cm of where the tilted frame puts them at 86 m)
+        # nothing beyond (its points, x y in the sensor frame, land about 2.5 cm (1 degree) to 7 cm (2 degrees)
+        # from where the tilted frame puts them at 86 m: a fraction of the 0.4 m cell)
         level = yaw_transform(float(ego_T[0, 3]), float(ego_T[1, 3]), 0.0, yaw_of_rot(ego_T)) @ calib
         rec, pb = simulate_radar(boxes, kinds, vel, level, sensor_vel, RADAR_GAIN_DB[ch], n_static, rng, world.scatter,
                                  run.radar)
