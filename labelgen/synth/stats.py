@@ -188,6 +188,17 @@ def segment_exit(sx, sy, px, py, cx, cy, yaw, half_l, half_w) -> tuple[np.ndarra
     return np.where(ok, t0, np.nan), np.where(ok, t1, np.nan)
 
 
+def keyframe_boxes(boxes, keep=None):
+    """t (µs) -> the boxes (labelgen.nuscenes_io.Box; those `keep` accepts, default all) of the keyframe nearest
+    t, [] where there are none: what the radar statistics hold a sweep against."""
+    by_t: dict[int, list] = {}
+    for bx in boxes:
+        if keep is None or keep(bx):
+            by_t.setdefault(bx.timestamp, []).append(bx)
+    stamps = np.array(sorted(by_t), np.int64)
+    return lambda t: by_t[int(stamps[np.argmin(np.abs(stamps - t))])] if len(stamps) else []
+
+
 def vehicle_shadow_share(dataroot, version, scenes=None) -> dict[str, tuple[float, int]]:
     """Per radar channel (and "ALL"), over keyframes: the share of the clusters (unfiltered) within
     SHADOW_RANGE_M of the radar that lie in the shadow of an annotated vehicle (vehicle.*) of the nearest
@@ -197,11 +208,7 @@ def vehicle_shadow_share(dataroot, version, scenes=None) -> dict[str, tuple[floa
     count = {ch: [0, 0] for ch in RADAR_CHANNELS + ("ALL",)}
     for name in idx.scene_names if scenes is None else [n for n in idx.scene_names if n in set(scenes)]:
         sc = idx.scene(name)
-        by_t: dict[int, list] = {}
-        for bx in sc.boxes:
-            if bx.category.startswith("vehicle."):
-                by_t.setdefault(bx.timestamp, []).append(bx)
-        stamps = np.array(sorted(by_t), np.int64)
+        vehicles_at = keyframe_boxes(sc.boxes, lambda bx: bx.category.startswith("vehicle."))
         for ch in RADAR_CHANNELS:
             for sw in sc.sweeps.get(ch, []):
                 if not sw.is_key_frame:
@@ -212,11 +219,10 @@ def vehicle_shadow_share(dataroot, version, scenes=None) -> dict[str, tuple[floa
                 near = np.hypot(xy[:, 0], xy[:, 1]) <= SHADOW_RANGE_M
                 g = xy[near] @ T[:2, :2].T + T[:2, 3]
                 shadow = np.zeros(len(g), bool)
-                if len(stamps) and len(g):
-                    k = stamps[np.argmin(np.abs(stamps - sw.timestamp))]
+                if len(g):
                     sx, sy = T[0, 3], T[1, 3]
                     seg = np.hypot(g[:, 0] - sx, g[:, 1] - sy)
-                    for bx in by_t[int(k)]:
+                    for bx in vehicles_at(sw.timestamp):
                         _, t1 = segment_exit(sx, sy, g[:, 0], g[:, 1], bx.center[0], bx.center[1], _yaw_of(bx.rotation),
                                              bx.size[1] / 2.0, bx.size[0] / 2.0)
                         shadow |= np.nan_to_num(t1, nan=2.0) * seg <= seg - SHADOW_MARGIN_M
@@ -334,15 +340,9 @@ def annotation_masks(dataroot, version, g, grid, margin: float = ANNOTATION_MARG
     for si in np.unique(scene_of):
         if names[si] not in known:
             continue
-        by_t: dict[int, list] = {}
-        for bx in idx.scene(names[si], channels=()).boxes:
-            by_t.setdefault(bx.timestamp, []).append(bx)
-        if not by_t:
-            continue
-        stamps = np.array(sorted(by_t), np.int64)
+        boxes_at = keyframe_boxes(idx.scene(names[si], channels=()).boxes)
         for f in np.flatnonzero(scene_of == si):
-            near = by_t[int(stamps[np.argmin(np.abs(stamps - stamp[f]))])]
-            out[f] = footprint_mask(near, np.linalg.inv(pose[f]), grid, margin)
+            out[f] = footprint_mask(boxes_at(int(stamp[f])), np.linalg.inv(pose[f]), grid, margin)
     return out
 
 
