@@ -219,13 +219,14 @@ def cluster_spacing(g, grid: GridSpec, scenes=None) -> dict[str, dict]:
     off = read_array(g, "points/offsets")
     xy, age = read_array(g, "points/xy"), read_array(g, "points/age")
     take = scene_frames(g, scenes)
-    dist = {b: [] for b, _ in bands(grid)}
+    band_rows = bands(grid)
+    dist = {b: [] for b, _ in band_rows}
     for f in np.flatnonzero(take):
         s = slice(int(off[f]), int(off[f + 1]))
         p = xy[s][age[s] == 0].astype(np.float64)
         r, _, inside = grid.to_cells(p)
         d = nearest_other(p, np.flatnonzero(inside))
-        for b, rows in bands(grid):
+        for b, rows in band_rows:
             dist[b].append(d[rows[r[inside]]])
     out = {}
     for b, v in dist.items():
@@ -251,10 +252,11 @@ def occupied_blobs(g, grid: GridSpec, scenes=None, annotated=None) -> dict[str, 
     labels = read_array(g, "labels")
     off, xy, age = read_array(g, "points/offsets"), read_array(g, "points/xy"), read_array(g, "points/age")
     take = scene_frames(g, scenes)
+    band_rows = bands(grid)
     band_of_row = np.full(grid.rows, -1)
-    for k, (_, rows) in enumerate(bands(grid)):
+    for k, (_, rows) in enumerate(band_rows):
         band_of_row[rows] = k
-    nb = len(bands(grid))
+    nb = len(band_rows)
     groups = ("", "unannotated_") if annotated is not None else ("",)
     counts = {p: np.zeros(nb) for p in groups}
     hit_n = {p: np.zeros(nb) for p in groups}
@@ -287,7 +289,7 @@ def occupied_blobs(g, grid: GridSpec, scenes=None, annotated=None) -> dict[str, 
                 sizes[p][k].extend(cells[m].tolist())
     n_frames = max(int(take.sum()), 1)
     out = {}
-    for k, (b, _) in enumerate(bands(grid)):
+    for k, (b, _) in enumerate(band_rows):
         out[b] = {}
         for p in groups:
             out[b].update({f"{p}per_frame": float(counts[p][k] / n_frames), f"{p}blobs": int(counts[p][k]),
