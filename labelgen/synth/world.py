@@ -1043,7 +1043,8 @@ def dynamic_state(world: World, t: float):
 # one tilt. Roll's sd is the real ego_pose roll's (p5..p95 span / 3.29); pitch's brings the world's 5-15 m
 # p10..p90 towards scene-0916's -0.19..+0.12 m (-0.15..+0.12 on the 12-scene world of seed 0, against -0.02..-0.00
 # flat). The farther bands are what it is checked on, not fitted to: p10 at 15-30 / 30-50 m -0.24 / -0.34 m
-# against -0.29 / -0.26.
+# against -0.29 / -0.26. The periods are not yet a measured statistic: scene-0916's ego_pose pitch keeps an
+# autocorrelation above 0.5 for 3.5 s and its roll for 1.0 s, where periods uniform over 3-15 s give 1.2 s to both.
 ATTITUDE_TERMS = 3
 ATTITUDE_PERIOD_S = (3.0, 15.0)
 ATTITUDE_SD_DEG = (0.72, 0.29)     # pitch, roll
