@@ -8,7 +8,8 @@ for all five pooled (labelgen.synth.stats.radar_detail): clusters per sweep (mea
 of sweeps at the 125 cap, median range and share beyond 60 m, the range histogram in 10 m bins to 250 m,
 RCS against range and the share of each cluster state, synthetic / real / ratio; the same for the synthetic
 scenes that keep left (as scene-0916 does); the ego's pitch and roll and the lowest lidar return per azimuth
-sector against the ego's ground plane (labelgen.synth.stats.ground_deviation); the share of clusters in the shadow of annotated vehicles; the share
+sector against the ego's ground plane and the ground plane's tilt under the ego, its sd and autocorrelation
+(labelgen.synth.stats.ground_deviation); the share of clusters in the shadow of annotated vehicles; the share
 of clusters with a neighbour of their sweep closer than a resolution cell (labelgen.synth.stats.cluster_neighbours).
 
 Then the label-statistics coverage table: per range band (0-30, 30-60, 60-86 m) the real scene's
@@ -141,6 +142,12 @@ def print_ground(root: Path, version: str, real: Path, real_version: str) -> Non
     for q in ("pitch_deg", "roll_deg"):
         print(f"ego {q[:-4]} (deg) p5 / p50 / p95     " + " / ".join(f"{v:.2f}" for v in syn[q]) + "    "
               + " / ".join(f"{v:.2f}" for v in rl[q]))
+    print("ground plane under the ego at 5-15 m against the ego (moving scenes): within-scene sd (deg), lag (s) its "
+          "autocorrelation falls below 0.5, ego_pose's lag")
+    for axis in ("pitch", "roll"):
+        a, b = syn["tilt"][axis], rl["tilt"][axis]
+        print(f"{axis:<6} " + " / ".join(f"{a[k]:.2f}" for k in ("sd_deg", "acf_half_s", "ego_pose_acf_half_s"))
+              + "    " + " / ".join(f"{b[k]:.2f}" for k in ("sd_deg", "acf_half_s", "ego_pose_acf_half_s")))
     print(f"lowest return per 2-deg sector, ego frame (m): p10 / p50 / p90, share above the {cut:g} m ground cut")
     for band, r in rl["bands"].items():
         s = syn["bands"][band]

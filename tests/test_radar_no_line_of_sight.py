@@ -364,3 +364,40 @@ def test_lowest_per_sector_finds_each_sectors_lowest_point_per_band():
     assert np.isclose(low[0].min(), -0.2, atol=1e-3) and np.isclose(low[0].max(), 0.2 * math.cos(math.radians(1.5)))
     assert low[1].min() == -5.0 and np.isclose(np.sort(low[1])[1], -0.4, atol=1e-3)
     assert np.isclose(low[2].max(), 0.8 * math.cos(math.radians(1.5)))
+
+
+def test_ground_plane_tilt_recovers_the_bodys_pitch_and_roll_in_ego_pose_signs():
+    # flat ground seen from a body pitched 1 deg nose down and rolled 0.5 deg left side up (ego_state's rotation):
+    # the plane fit gives both back, signed as ground_deviation reads ego_pose, though a car fills 20 sectors
+    from labelgen.synth.stats import ground_plane_tilt
+    p, r = math.radians(1.0), math.radians(0.5)
+    cp, sp, cr, sr = math.cos(p), math.sin(p), math.cos(r), math.sin(r)
+    body = np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])   # ego -> global
+    assert math.isclose(math.degrees(-math.asin(body[2, 0])), 1.0) and math.isclose(
+        math.degrees(math.atan2(body[2, 1], body[2, 2])), 0.5)
+    az = np.radians(np.arange(-179.5, 180.0, 1.0))
+    ground = np.concatenate([np.c_[d * np.cos(az), d * np.sin(az), np.zeros_like(az)] for d in (6.0, 9.0, 13.0)])
+    ego = ground @ body                      # global -> ego: body^T p, as rows
+    car = np.radians(np.arange(30.0, 70.0, 1.0))
+    ego = np.concatenate([ego, np.c_[8 * np.cos(car), 8 * np.sin(car), np.full_like(car, 0.6)]])
+    ego = ego[~((np.degrees(np.arctan2(ego[:, 1], ego[:, 0])) > 30) & (np.degrees(np.arctan2(ego[:, 1], ego[:, 0])) < 70)
+                & (ego[:, 2] < 0.5))]        # the car hides the ground behind it
+    pitch, roll = ground_plane_tilt(ego)
+    assert abs(pitch - 1.0) < 0.01 and abs(roll - 0.5) < 0.01
+    assert all(math.isnan(v) for v in ground_plane_tilt(ego[:5]))
+
+
+def test_pooled_acf_half_lag_of_a_sinusoid():
+    # a 10 s sinusoid sampled at 2 Hz for 200 s: acf(lag) = cos(2 pi lag / 10) to within the sample's edge
+    # effect; it falls below 0.5 between 1.5 and 2.0 s, linearly at 1.5 + 0.5 (c1.5 - 0.5) / (c1.5 - c2.0);
+    # a constant series (a parked ego) adds nothing, and a second sinusoid of 5 s halves each lag's mean
+    from labelgen.synth.stats import acf_half_lag, pooled_acf
+    t = np.arange(0.0, 200.0, 0.5)
+    lags, acf = pooled_acf([(t, np.sin(2 * np.pi * t / 10.0)), (t, np.ones_like(t))])
+    assert np.allclose(acf, np.cos(2 * np.pi * lags / 10.0), atol=0.05)
+    c15, c20 = math.cos(2 * math.pi * 0.15), math.cos(2 * math.pi * 0.2)
+    assert abs(acf_half_lag(lags, acf) - (1.5 + 0.5 * (c15 - 0.5) / (c15 - c20))) < 0.02
+    _, two = pooled_acf([(t, np.sin(2 * np.pi * t / 10.0)), (t, np.sin(2 * np.pi * t / 5.0))])
+    _, five = pooled_acf([(t, np.sin(2 * np.pi * t / 5.0))])
+    assert np.allclose(two, (acf + five) / 2, atol=1e-12)
+    assert math.isnan(acf_half_lag(lags, np.ones_like(lags)))

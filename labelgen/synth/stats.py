@@ -366,6 +366,70 @@ def lowest_per_sector(xyz: np.ndarray, bands=GROUND_BANDS_M, sector_deg: float =
     return out
 
 
+TILT_BAND_M = (5.0, 15.0)     # the ground plane the body's tilt is measured against: near, where the lidar sees most of it
+ACF_LAG_STEP_S = 0.5          # the keyframes' spacing (2 Hz)
+ACF_MAX_LAG_S = 8.0
+
+
+def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GROUND_SECTOR_DEG,
+                      iters: int = 10) -> tuple[float, float]:
+    """(pitch, roll) in deg of the ground plane under the ego, as ego_pose signs them (pitch > 0 nose down: the
+    ground rises ahead; roll > 0 left side up: the ground falls to the left), from the lowest point (N, 3; ego
+    frame, m) of each azimuth sector at band m: z = a + b x + c y fitted by iteratively reweighted least squares
+    (Huber weights at 1.5 robust sd), as a car or kerb in a few sectors is not the ground; (nan, nan) under 8 sectors."""
+    r = np.hypot(xyz[:, 0], xyz[:, 1])
+    q = xyz[(r >= band[0]) & (r < band[1])]
+    if len(q) == 0:
+        return float("nan"), float("nan")
+    sector = np.floor((np.degrees(np.arctan2(q[:, 1], q[:, 0])) + 180.0) / sector_deg).astype(np.int64)
+    o = np.lexsort((q[:, 2], sector))
+    q, sector = q[o], sector[o]
+    g = q[np.r_[True, sector[1:] != sector[:-1]]]
+    if len(g) < 8:
+        return float("nan"), float("nan")
+    A = np.c_[np.ones(len(g)), g[:, 0], g[:, 1]]
+    w = np.ones(len(g))
+    for _ in range(iters):
+        coef = np.linalg.lstsq(A * w[:, None], g[:, 2] * w, rcond=None)[0]
+        res = np.abs(g[:, 2] - A @ coef)
+        scale = 1.4826 * np.median(res) + 1e-3
+        w = np.minimum(1.0, 1.5 * scale / np.maximum(res, 1e-9))
+    return math.degrees(math.atan(coef[1])), -math.degrees(math.atan(coef[2]))
+
+
+def pooled_acf(series, step: float = ACF_LAG_STEP_S, max_lag: float = ACF_MAX_LAG_S) -> tuple[np.ndarray, np.ndarray]:
+    """Lags (s) and the autocorrelation at each, the mean over series [(t (s), v)] of each one's own (mean and
+    variance its own; a sample pairs with the one within 0.06 s of its time plus the lag); a constant series
+    (a stationary ego) or one with under 4 pairs at a lag adds nothing there."""
+    lags = np.arange(0.0, max_lag + 1e-9, step)
+    acc = np.zeros(len(lags))
+    n = np.zeros(len(lags))
+    for t, v in series:
+        t, v = np.asarray(t, float), np.asarray(v, float)
+        ok = np.isfinite(v)
+        t, v = t[ok], v[ok] - v[ok].mean()
+        var = float(np.mean(v * v)) if len(v) else 0.0
+        if var < 1e-18:
+            continue
+        for k, lag in enumerate(lags):
+            j = np.clip(np.searchsorted(t, t + lag), 0, len(t) - 1)
+            jm = np.clip(j - 1, 0, len(t) - 1)
+            j = np.where(np.abs(t[jm] - t - lag) < np.abs(t[j] - t - lag), jm, j)
+            m = np.abs(t[j] - t - lag) < 0.06
+            if m.sum() >= 4:
+                acc[k] += float(np.mean(v[m] * v[j[m]])) / var
+                n[k] += 1
+    return lags, np.where(n > 0, acc / np.maximum(n, 1), np.nan)
+
+
+def acf_half_lag(lags: np.ndarray, acf: np.ndarray) -> float:
+    """The lag (s) at which acf first falls below 0.5, linear between lags; nan if it never does."""
+    for k in range(1, len(lags)):
+        if acf[k] < 0.5:
+            return float(lags[k - 1] + (acf[k - 1] - 0.5) / (acf[k - 1] - acf[k]) * (lags[k] - lags[k - 1]))
+    return float("nan")
+
+
 def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict:
     """Over the LIDAR_TOP keyframes: the ego's pitch (deg, > 0 nose down) and roll (deg, > 0 left side up;
     both from ego_pose, p5 / p50 / p95) and per
@@ -373,12 +437,20 @@ def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict
     ego frame (lowest_per_sector), the
     p10 / p50 / p90 (m) and the share above z_cut (the labels' ground cut, LabelParams.z_min). Where the
     ground is not the ego's plane (grades, ramps, the body's pitch) its returns rise over the cut or sink
-    below the plane, which a flat world never shows."""
+    below the plane, which a flat world never shows.
+
+    "tilt": per axis, of the ground plane under the ego (ground_plane_tilt, per keyframe: the body's attitude
+    against the ground, which the world's draw_attitude models; ego_pose also holds the road's grade), the
+    median over scenes of its within-scene sd (deg) and the lag (s) at which its autocorrelation (pooled_acf
+    over scenes) falls below 0.5, beside ego_pose's ("ego_pose_acf_half_s")."""
     idx = NuScenesIndex(dataroot, version)
     lows = [[] for _ in GROUND_BANDS_M]
     pitch, roll = [], []
+    plane, pose = [], []     # per scene: (t (s), pitch, roll) of the ground plane and of ego_pose
     names = idx.scene_names if scenes is None else [n for n in idx.scene_names if n in set(scenes)]
     for name in names:
+        plane.append([])
+        pose.append([])
         for sw in idx.scene(name, channels=("LIDAR_TOP",), boxes=False).sweeps.get("LIDAR_TOP", []):
             if not sw.is_key_frame:
                 continue
@@ -389,8 +461,21 @@ def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict
             ego = p @ sw.sensor_to_ego[:3, :3].T + sw.sensor_to_ego[:3, 3]
             for k, v in enumerate(lowest_per_sector(ego)):
                 lows[k].append(v)
+            t = sw.timestamp * 1e-6
+            plane[-1].append((t,) + ground_plane_tilt(ego) + tuple(sw.ego_to_global[:2, 3]))
+            pose[-1].append((t, pitch[-1], roll[-1]))
+    # a parked ego's tilt does not change: its series would add only the plane fit's noise to the pooled lags
+    moving = [len(s) > 1 and float(np.ptp([x[3] for x in s]) + np.ptp([x[4] for x in s])) > 1.0 for s in plane]
+    plane = [s for s, m in zip(plane, moving) if m]
+    pose = [s for s, m in zip(pose, moving) if m]
     q = lambda v, p: [float(x) for x in np.percentile(v, p)] if len(v) else [float("nan")] * len(p)
-    out = {"pitch_deg": q(pitch, [5, 50, 95]), "roll_deg": q(roll, [5, 50, 95]), "bands": {}}
+    out = {"pitch_deg": q(pitch, [5, 50, 95]), "roll_deg": q(roll, [5, 50, 95]), "bands": {}, "tilt": {}}
+    for a, axis in ((1, "pitch"), (2, "roll")):
+        sds = [float(np.nanstd([x[a] for x in s])) for s in plane if len(s) > 1]
+        series = lambda ss: [([x[0] for x in s], [x[a] for x in s]) for s in ss if len(s) > 1]
+        out["tilt"][axis] = {"sd_deg": float(np.median(sds)) if sds else float("nan"),
+                             "acf_half_s": acf_half_lag(*pooled_acf(series(plane))),
+                             "ego_pose_acf_half_s": acf_half_lag(*pooled_acf(series(pose)))}
     for (lo, hi), v in zip(GROUND_BANDS_M, lows):
         v = np.concatenate(v) if v else np.zeros(0)
         out["bands"][f"{lo:g}-{hi:g}"] = {"lowest_z": q(v, [10, 50, 90]),

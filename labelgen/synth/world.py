@@ -1036,28 +1036,32 @@ def dynamic_state(world: World, t: float):
 
 # The ground is not the ego's plane. Over scene-0916's LIDAR_TOP keyframes the lowest return of each 2-degree
 # azimuth sector at 5-15 m lies -0.19 / -0.00 / +0.12 m from the ego's plane (p10 / p50 / p90;
-# labelgen.synth.stats.ground_deviation, printed by bench/synth_stats.py), and its ego_pose rolls -0.25..+0.69
-# degrees (p5..p95) and pitches -4.3..+2.6 (grades and ramps as well as the body). The world's ground is flat,
-# so the body carries that departure: pitch and roll each a sum of ATTITUDE_TERMS sinusoids of periods
-# ATTITUDE_PERIOD_S (grade changes passed at 3.5-6.1 m/s, braking, kerbs), zero mean; a stationary ego keeps
-# one tilt. Roll's sd is the real ego_pose roll's (p5..p95 span / 3.29); pitch's brings the world's 5-15 m
-# p10..p90 towards scene-0916's -0.19..+0.12 m (-0.15..+0.12 on the 12-scene world of seed 0, against -0.02..-0.00
-# flat). The farther bands are what it is checked on, not fitted to: p10 at 15-30 / 30-50 m -0.24 / -0.34 m
-# against -0.29 / -0.26. The periods are not yet a measured statistic: scene-0916's ego_pose pitch keeps an
-# autocorrelation above 0.5 for 3.5 s and its roll for 1.0 s, where periods uniform over 3-15 s give 1.2 s to both.
+# labelgen.synth.stats.ground_deviation, printed by bench/synth_stats.py). The world's ground is flat, so the
+# body carries that departure: pitch and roll each a sum of ATTITUDE_TERMS sinusoids, zero mean; a stationary
+# ego keeps one tilt. Each number is a statistic of scene-0916 through the estimate that its confound spares
+# (ground_deviation's "tilt"):
+#  - pitch against the ground plane the lidar sees at 5-15 m (ground_plane_tilt; ego_pose's pitch, -4.3..+2.6
+#    deg, holds the road's grades and ramps): its within-scene sd, 0.54 deg, and the lag at which its
+#    autocorrelation falls below 0.5, 1.22 s. The world's plane estimate equals its drawn pitch to 0.02-0.1 deg
+#    but where a kerb or car fills sectors, so the drawn sd is the real sd scaled by the world's ratio of
+#    per-scene sd to drawn sd (0.76 / 0.72 over make all's 27 moving scenes); periods uniform over 3-15 s give
+#    the plane a half-lag of 1.23 s.
+#  - roll from ego_pose (the plane's roll is a kerb's step as much as the body's: in the world it reads 0.56
+#    deg of sd against 0.29 drawn): sd p5..p95 span / 3.29 (-0.25..+0.69 deg), half-lag 0.55 s; periods over
+#    1.35-6.75 s (3-15 s scaled by 0.55 / 1.22, as a sinusoid sum's half-lag scales with its periods).
 ATTITUDE_TERMS = 3
-ATTITUDE_PERIOD_S = (3.0, 15.0)
-ATTITUDE_SD_DEG = (0.72, 0.29)     # pitch, roll
+ATTITUDE_PERIOD_S = ((3.0, 15.0), (1.35, 6.75))   # pitch, roll
+ATTITUDE_SD_DEG = (0.51, 0.29)                    # pitch, roll
 
 
 def draw_attitude(rng: np.random.Generator, stationary: bool) -> np.ndarray:
     """(2, ATTITUDE_TERMS, 3) per axis (pitch: > 0 nose down; roll: > 0 left side up, rotations about the ego's
     y and x axes) and term: amplitude (rad), angular frequency (rad/s; 0 for a stationary ego), phase (rad)."""
     out = np.zeros((2, ATTITUDE_TERMS, 3))
-    for a, sd in enumerate(ATTITUDE_SD_DEG):
+    for a, (sd, period) in enumerate(zip(ATTITUDE_SD_DEG, ATTITUDE_PERIOD_S)):
         # a sinusoid of amplitude A has variance A^2 / 2; Rayleigh draws with E[R^2] = 1 make E[sum A^2 / 2] = sd^2
         amp = np.radians(sd) * math.sqrt(2.0 / ATTITUDE_TERMS) * rng.rayleigh(1.0 / math.sqrt(2.0), ATTITUDE_TERMS)
-        per = rng.uniform(*ATTITUDE_PERIOD_S, ATTITUDE_TERMS)
+        per = rng.uniform(*period, ATTITUDE_TERMS)
         out[a, :, 0] = amp
         out[a, :, 1] = 0.0 if stationary else 2.0 * math.pi / per
         out[a, :, 2] = rng.uniform(0.0, 2.0 * math.pi, ATTITUDE_TERMS)
