@@ -366,31 +366,43 @@ def test_lowest_per_sector_finds_each_sectors_lowest_point_per_band():
     assert np.isclose(low[2].max(), 0.8 * math.cos(math.radians(1.5)))
 
 
+def _body_rotation(world):
+    """The ego -> global rotation labelgen.synth.world.ego_state composes for world.attitude at t = 0, the
+    ego at the origin of a road heading along global x."""
+    from labelgen.synth.world import ego_state
+    road = type("Road", (), {"at": staticmethod(lambda s_, d_: (0.0, 0.0, 0.0)), "curvature": staticmethod(lambda s_: 0.0)})
+    world.ego_t, world.ego_s, world.ego_v, world.ego_d, world.road = np.array([0.0, 1.0]), np.zeros(2), np.zeros(2), 0.0, road
+    return ego_state(world, 0.0)[0][:3, :3]
+
+
 def test_ground_plane_tilt_recovers_the_bodys_pitch_and_roll_in_ego_pose_signs():
-    # flat ground seen from a body pitched 1 deg nose down and rolled 0.5 deg left side up (ego_state's rotation):
-    # the plane fit gives both back, signed as ground_deviation reads ego_pose, though a car fills 20 sectors
-    from labelgen.synth.stats import ground_plane_tilt
+    # flat ground (1 cm of noise) seen from a body pitched 1 deg nose down and rolled 0.5 deg left side up, the
+    # world's ego_state rotation: pose_pitch_roll reads both off the pose, and the plane fit gives both back with
+    # the same signs, though a car fills 40 sectors at 8 m
+    from labelgen.synth.stats import ground_plane_tilt, pose_pitch_roll
+    from labelgen.synth.world import World
+    world = World.__new__(World)
     p, r = math.radians(1.0), math.radians(0.5)
-    cp, sp, cr, sr = math.cos(p), math.sin(p), math.cos(r), math.sin(r)
-    body = np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])   # ego -> global
-    assert math.isclose(math.degrees(-math.asin(body[2, 0])), 1.0) and math.isclose(
-        math.degrees(math.atan2(body[2, 1], body[2, 2])), 0.5)
+    world.attitude = np.array([[[p / 3, 0.0, math.pi / 2]] * 3, [[r / 3, 0.0, math.pi / 2]] * 3])   # constant sums
+    body = _body_rotation(world)
+    assert np.allclose(pose_pitch_roll(body), (1.0, 0.5))
     az = np.radians(np.arange(-179.5, 180.0, 1.0))
     ground = np.concatenate([np.c_[d * np.cos(az), d * np.sin(az), np.zeros_like(az)] for d in (6.0, 9.0, 13.0)])
+    ground[:, 2] += np.random.default_rng(0).normal(0.0, 0.01, len(ground))
     ego = ground @ body                      # global -> ego: body^T p, as rows
     car = np.radians(np.arange(30.0, 70.0, 1.0))
     ego = np.concatenate([ego, np.c_[8 * np.cos(car), 8 * np.sin(car), np.full_like(car, 0.6)]])
     ego = ego[~((np.degrees(np.arctan2(ego[:, 1], ego[:, 0])) > 30) & (np.degrees(np.arctan2(ego[:, 1], ego[:, 0])) < 70)
-                & (ego[:, 2] < 0.5))]        # the car hides the ground behind it
+                & (ego[:, 2] < 0.5))]        # its sectors hold only the car (the ground there dropped)
     pitch, roll = ground_plane_tilt(ego)
-    assert abs(pitch - 1.0) < 0.01 and abs(roll - 0.5) < 0.01
+    assert abs(pitch - 1.0) < 0.02 and abs(roll - 0.5) < 0.02
     assert all(math.isnan(v) for v in ground_plane_tilt(ego[:5]))
 
 
 def test_pooled_acf_half_lag_of_a_sinusoid():
     # a 10 s sinusoid sampled at 2 Hz for 200 s: acf(lag) = cos(2 pi lag / 10) to within the sample's edge
     # effect; it falls below 0.5 between 1.5 and 2.0 s, linearly at 1.5 + 0.5 (c1.5 - 0.5) / (c1.5 - c2.0);
-    # a constant series (a parked ego) adds nothing, and a second sinusoid of 5 s halves each lag's mean
+    # a constant series (a parked ego) adds nothing, and with a 5 s sinusoid the lags' values are the two's mean
     from labelgen.synth.stats import acf_half_lag, pooled_acf
     t = np.arange(0.0, 200.0, 0.5)
     lags, acf = pooled_acf([(t, np.sin(2 * np.pi * t / 10.0)), (t, np.ones_like(t))])
@@ -401,3 +413,13 @@ def test_pooled_acf_half_lag_of_a_sinusoid():
     _, five = pooled_acf([(t, np.sin(2 * np.pi * t / 5.0))])
     assert np.allclose(two, (acf + five) / 2, atol=1e-12)
     assert math.isnan(acf_half_lag(lags, np.ones_like(lags)))
+    # timestamps jittered by up to 0.04 s, shuffled, with nan samples: pairs still meet within 0.06 s of the lag
+    rng = np.random.default_rng(1)
+    tj = t + rng.uniform(-0.04, 0.04, len(t))
+    vj = np.sin(2 * np.pi * tj / 10.0)
+    vj[rng.choice(len(t), 20, replace=False)] = np.nan
+    o = rng.permutation(len(t))
+    _, jit = pooled_acf([(tj[o], vj[o])])
+    assert np.allclose(jit, np.cos(2 * np.pi * lags / 10.0), atol=0.06)
+    # one sample, or all nan: nothing to correlate
+    assert np.all(np.isnan(pooled_acf([([0.0], [1.0]), ([0.0, 0.5], [np.nan, np.nan])])[1]))

@@ -371,12 +371,19 @@ ACF_LAG_STEP_S = 0.5          # the keyframes' spacing (2 Hz)
 ACF_MAX_LAG_S = 8.0
 
 
+def pose_pitch_roll(R: np.ndarray) -> tuple[float, float]:
+    """(pitch, roll) in deg of an ego -> global rotation (3, 3): pitch > 0 nose down, roll > 0 left side up
+    (the world's ego_state composes heading, then pitch about y, then roll about x)."""
+    return math.degrees(-math.asin(max(-1.0, min(1.0, R[2, 0])))), math.degrees(math.atan2(R[2, 1], R[2, 2]))
+
+
 def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GROUND_SECTOR_DEG,
                       iters: int = 10) -> tuple[float, float]:
     """(pitch, roll) in deg of the ground plane under the ego, as ego_pose signs them (pitch > 0 nose down: the
     ground rises ahead; roll > 0 left side up: the ground falls to the left), from the lowest point (N, 3; ego
     frame, m) of each azimuth sector at band m: z = a + b x + c y fitted by iteratively reweighted least squares
-    (Huber weights at 1.5 robust sd), as a car or kerb in a few sectors is not the ground; (nan, nan) under 8 sectors."""
+    (residuals past 1.5 robust sd weighted down as (1.5 sd / |r|)^2, a redescending M-estimator), as a car or
+    kerb in a few sectors is not the ground; (nan, nan) under 8 sectors."""
     r = np.hypot(xyz[:, 0], xyz[:, 1])
     q = xyz[(r >= band[0]) & (r < band[1])]
     if len(q) == 0:
@@ -390,6 +397,9 @@ def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GRO
     A = np.c_[np.ones(len(g)), g[:, 0], g[:, 1]]
     w = np.ones(len(g))
     for _ in range(iters):
+        # rows scaled by w minimise sum(w^2 r^2): the influence w^2 r falls as 1 / r past the cut, so a kerb
+        # or car filling sectors pulls less than under Huber's w r (measured under Huber: the world's plane sd
+        # pitch / roll 0.58 / 0.85 deg where this reads 0.54 / 0.55 for 0.29 of roll drawn; scene-0916's 0.53 / 0.48)
         coef = np.linalg.lstsq(A * w[:, None], g[:, 2] * w, rcond=None)[0]
         res = np.abs(g[:, 2] - A @ coef)
         scale = 1.4826 * np.median(res) + 1e-3
@@ -399,16 +409,21 @@ def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GRO
 
 def pooled_acf(series, step: float = ACF_LAG_STEP_S, max_lag: float = ACF_MAX_LAG_S) -> tuple[np.ndarray, np.ndarray]:
     """Lags (s) and the autocorrelation at each, the mean over series [(t (s), v)] of each one's own (mean and
-    variance its own; a sample pairs with the one within 0.06 s of its time plus the lag); a constant series
-    (a stationary ego) or one with under 4 pairs at a lag adds nothing there."""
+    variance its own, over its finite samples in time order; a sample pairs with the one within 0.06 s of its
+    time plus the lag, the pairs' mean product over the variance, so a short series may pass 1); each series
+    counts once whatever its length; a constant series (a stationary ego), one of under 2 finite samples or
+    one with under 4 pairs at a lag adds nothing there."""
     lags = np.arange(0.0, max_lag + 1e-9, step)
     acc = np.zeros(len(lags))
     n = np.zeros(len(lags))
     for t, v in series:
         t, v = np.asarray(t, float), np.asarray(v, float)
         ok = np.isfinite(v)
-        t, v = t[ok], v[ok] - v[ok].mean()
-        var = float(np.mean(v * v)) if len(v) else 0.0
+        if ok.sum() < 2:
+            continue
+        o = np.argsort(t[ok], kind="stable")
+        t, v = t[ok][o], v[ok][o] - v[ok].mean()
+        var = float(np.mean(v * v))
         if var < 1e-18:
             continue
         for k, lag in enumerate(lags):
@@ -440,13 +455,14 @@ def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict
     below the plane, which a flat world never shows.
 
     "tilt": per axis, of the ground plane under the ego (ground_plane_tilt, per keyframe: the body's attitude
-    against the ground, which the world's draw_attitude models; ego_pose also holds the road's grade), the
-    median over scenes of its within-scene sd (deg) and the lag (s) at which its autocorrelation (pooled_acf
-    over scenes) falls below 0.5, beside ego_pose's ("ego_pose_acf_half_s")."""
+    against the ground, which the world's draw_attitude models; ego_pose also holds the road's grade), over
+    the scenes whose ego moves (its global x and y spans summed over 1 m): the median of its within-scene sd
+    (deg; over a scene's finite keyframes, scenes of under 2 left out) and the lag (s) at which its
+    autocorrelation (pooled_acf over scenes) falls below 0.5, beside ego_pose's ("ego_pose_acf_half_s")."""
     idx = NuScenesIndex(dataroot, version)
     lows = [[] for _ in GROUND_BANDS_M]
     pitch, roll = [], []
-    plane, pose = [], []     # per scene: (t (s), pitch, roll) of the ground plane and of ego_pose
+    plane, pose = [], []     # per scene: (t (s), pitch, roll (deg), ego x, y (global, m)) of the plane; (t, pitch, roll) of ego_pose
     names = idx.scene_names if scenes is None else [n for n in idx.scene_names if n in set(scenes)]
     for name in names:
         plane.append([])
@@ -454,9 +470,9 @@ def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict
         for sw in idx.scene(name, channels=("LIDAR_TOP",), boxes=False).sweeps.get("LIDAR_TOP", []):
             if not sw.is_key_frame:
                 continue
-            R = sw.ego_to_global[:3, :3]
-            pitch.append(math.degrees(-math.asin(max(-1.0, min(1.0, R[2, 0])))))
-            roll.append(math.degrees(math.atan2(R[2, 1], R[2, 2])))
+            p_deg, r_deg = pose_pitch_roll(sw.ego_to_global[:3, :3])
+            pitch.append(p_deg)
+            roll.append(r_deg)
             p = read_lidar(sw.path)[:, :3].astype(np.float64)
             ego = p @ sw.sensor_to_ego[:3, :3].T + sw.sensor_to_ego[:3, 3]
             for k, v in enumerate(lowest_per_sector(ego)):
@@ -471,7 +487,7 @@ def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict
     q = lambda v, p: [float(x) for x in np.percentile(v, p)] if len(v) else [float("nan")] * len(p)
     out = {"pitch_deg": q(pitch, [5, 50, 95]), "roll_deg": q(roll, [5, 50, 95]), "bands": {}, "tilt": {}}
     for a, axis in ((1, "pitch"), (2, "roll")):
-        sds = [float(np.nanstd([x[a] for x in s])) for s in plane if len(s) > 1]
+        sds = [float(np.std(v)) for v in ([x[a] for x in s if math.isfinite(x[a])] for s in plane) if len(v) > 1]
         series = lambda ss: [([x[0] for x in s], [x[a] for x in s]) for s in ss if len(s) > 1]
         out["tilt"][axis] = {"sd_deg": float(np.median(sds)) if sds else float("nan"),
                              "acf_half_s": acf_half_lag(*pooled_acf(series(plane))),

@@ -1045,10 +1045,11 @@ def dynamic_state(world: World, t: float):
 #    autocorrelation falls below 0.5, 1.22 s. The world's plane estimate equals its drawn pitch to 0.02-0.1 deg
 #    but where a kerb or car fills sectors, so the drawn sd is the real sd scaled by the world's ratio of
 #    per-scene sd to drawn sd (0.76 / 0.72 over make all's 27 moving scenes); periods uniform over 3-15 s give
-#    the plane a half-lag of 1.23 s.
-#  - roll from ego_pose (the plane's roll is a kerb's step as much as the body's: in the world it reads 0.56
+#    the plane a half-lag of 1.21 s.
+#  - roll from ego_pose (the plane's roll is a kerb's step as much as the body's: in the world it reads 0.55
 #    deg of sd against 0.29 drawn): sd p5..p95 span / 3.29 (-0.25..+0.69 deg), half-lag 0.55 s; periods over
-#    1.35-6.75 s (3-15 s scaled by 0.55 / 1.22, as a sinusoid sum's half-lag scales with its periods).
+#    1.35-6.75 s: 3-15 s scaled by 0.55 / 1.22, the real half-lag over the world's ego_pose roll's at 3-15 s,
+#    as a sinusoid sum's half-lag scales with its periods.
 ATTITUDE_TERMS = 3
 ATTITUDE_PERIOD_S = ((3.0, 15.0), (1.35, 6.75))   # pitch, roll
 ATTITUDE_SD_DEG = (0.51, 0.29)                    # pitch, roll

@@ -131,7 +131,7 @@ class MapParams:
     net_update: str = "expected"
     # "gated" (occ map's default): free evidence of the net only where a ray of the frame's radar reaches
     # (labelgen.visibility); the gate's fields below are chosen on the val split of the net that maps
-    # (occnet.deploy.gate, gate.json); their defaults are an earlier make all K = 20 net's val choice (README)
+    # (occnet.deploy.gate, gate.json); the defaults serve a net without its own gate.json
     visibility: str = "none"
     blocker: str = "hard"
     blocker_p_occ: float = 0.5
