@@ -22,7 +22,7 @@ RESULTS := results
 TIMES   := $(RESULTS)/timings.jsonl
 REAL    := ../shared/nuscenes-real
 
-.PHONY: setup test all bench clean real transfer presets train train-keyframes train-presets eval report predict maps render export calibration results
+.PHONY: setup test all bench clean real transfer presets seeds train train-keyframes train-presets eval report predict maps render export calibration results
 
 setup: $(STAMP)
 
@@ -228,9 +228,50 @@ presets: train-presets
 	  --real-checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --real-store $(KF_STORE) > $(RESULTS)/presets/.int8.tmp
 	cat $(RESULTS)/presets/.int8.tmp && mv $(RESULTS)/presets/.int8.tmp $(RESULTS)/presets/int8.txt
 
+# Seeds of make real's keyframe nets (after make real: it needs its stores, ISM parameters and seed-0 nets):
+# SEEDS x SEED_KS nets trained as make real trains seed 0, each scored per frame on scene-0916 and on the
+# synthetic keyframe test split; the K = $(REAL_MAP_K) ones through make real's map chain (val predictions,
+# --choose-gate, scene-0916's map gated at that choice and ungated); then bench/gate_variants.py for seed 0 and
+# each seed: every gate candidate at its own val point, on the synthetic keyframe test split and on scene-0916
+# (docs/visibility-gate.md). Information only: nothing here chooses anything. Not part of make real (~25 min).
+SEEDS     ?= 1 2
+SEED_KS   ?= 1 3
+SEED_RUNS := runs-seeds
+SEED_OUT  := results-seeds
+define seed_net
+$(SEED_RUNS)/kf-k$(1)-s$(2)/best.pt: $(KF_STORE)/zarr.json
+	$(OCC) train --store $(KF_STORE) --frames $(1) --out $$(@D) --epochs $(REAL_EPOCHS) $(TRAIN) $(REAL_AUG) $(TRAIN_LAYOUT) --seed $(2) --overwrite
+	$(OCC) calibrate --checkpoint $$@
+endef
+$(foreach k,$(SEED_KS),$(foreach s,$(SEEDS),$(eval $(call seed_net,$(k),$(s)))))
+
+seeds: setup
+	$(SUBMAKE) $(foreach k,$(SEED_KS),$(foreach s,$(SEEDS),$(SEED_RUNS)/kf-k$(k)-s$(s)/best.pt))
+	@set -e; v=$$($(OCC) dataroot-version --dataroot $(REAL)); for s in $(SEEDS); do \
+	  for k in $(SEED_KS); do c=$(SEED_RUNS)/kf-k$$k-s$$s/best.pt; \
+	    $(OCC) eval --store $(REAL_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/real-k$$k-s$$s --overwrite; \
+	    $(OCC) eval --store $(KF_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/synth-k$$k-s$$s --overwrite; done; \
+	  c=$(SEED_RUNS)/kf-k$(REAL_MAP_K)-s$$s/best.pt; o=$(SEED_OUT)/maps-k$(REAL_MAP_K)-s$$s; \
+	  $(OCC) predict --dataroot $(SYNTH) --checkpoint $$c --store $(KF_STORE) --split val --out data/seeds-pv-s$$s.zarr --workers 2 --overwrite; \
+	  $(OCC) map --pred data/seeds-pv-s$$s.zarr --out $$o/maps-val --workers 2 --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite; \
+	  $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $$c --out data/seeds-rp-s$$s.zarr --overwrite; \
+	  $(OCC) map --pred data/seeds-rp-s$$s.zarr --out $$o/maps-ungated --workers 2 --models all --fusion probabilistic --visibility none --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite; \
+	  $(OCC) map --pred data/seeds-rp-s$$s.zarr --out $$o/maps-gated --workers 2 --models all --fusion probabilistic --visibility gated --gate-params $$o/maps-val --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite; \
+	done
+	@mkdir -p $(SEED_OUT); set -e; for s in 0 $(SEEDS); do \
+	  if [ $$s = 0 ]; then c=$(KF_RUNS)/k$(REAL_MAP_K)/best.pt; pv=$(KF_PRED_VAL); rp=$(REAL_PRED); \
+	  else c=$(SEED_RUNS)/kf-k$(REAL_MAP_K)-s$$s/best.pt; pv=data/seeds-pv-s$$s.zarr; rp=data/seeds-rp-s$$s.zarr; fi; \
+	  $(OCC) predict --dataroot $(SYNTH) --checkpoint $$c --store $(KF_STORE) --split test --out data/seeds-pt-s$$s.zarr --workers 2 --overwrite; \
+	  $(PY) -m bench.gate_variants --val-pred $$pv --val-store $(KF_STORE) --pred data/seeds-pt-s$$s.zarr --store $(KF_STORE) --ism-params $(KF_RESULTS) --out $(SEED_OUT)/gate-test-s$$s.json > $(SEED_OUT)/.gate-test-s$$s.tmp; \
+	  mv $(SEED_OUT)/.gate-test-s$$s.tmp $(SEED_OUT)/gate-test-s$$s.txt; \
+	  $(PY) -m bench.gate_variants --val-pred $$pv --val-store $(KF_STORE) --pred $$rp --store $(REAL_STORE) --ism-params $(KF_RESULTS) --out $(SEED_OUT)/gate-real-s$$s.json > $(SEED_OUT)/.gate-real-s$$s.tmp; \
+	  mv $(SEED_OUT)/.gate-real-s$$s.tmp $(SEED_OUT)/gate-real-s$$s.txt; \
+	done
+	@echo "seeds: $(SEED_OUT)/"
+
 # bench/transfer.py is `make transfer` (it needs make real's stores and trains 5 nets);
-# bench/int8.py runs in `make presets` (it needs a trained net); bench/gate_variants.py is run by hand
-# after make all / make real (it scores every gate candidate on their outputs: docs/visibility-gate.md)
+# bench/int8.py runs in `make presets` (it needs a trained net); bench/gate_variants.py runs in `make seeds`
+# and by hand after make all / make real (it scores every gate candidate on their outputs: docs/visibility-gate.md)
 # benches run as modules (python -m bench.NAME): those that write a fake store use labelgen/fake_store.py;
 # each bench's output is also kept in results/bench/NAME.txt, for make results
 bench: setup
