@@ -233,7 +233,8 @@ presets: train-presets
 # synthetic keyframe test split; the K = $(REAL_MAP_K) ones through make real's map chain (val predictions,
 # --choose-gate, scene-0916's map gated at that choice and ungated); then bench/gate_variants.py for seed 0 and
 # each seed: every gate candidate at its own val point, on the synthetic keyframe test split and on scene-0916
-# (docs/visibility-gate.md). Information only: nothing here chooses anything. Not part of make real (~25 min).
+# (docs/visibility-gate.md). Information only: nothing here chooses anything. Not part of make real (13 min 23 s
+# on the idle 2-core machine).
 SEEDS     ?= 1 2
 SEED_KS   ?= 1 3
 SEED_RUNS := runs-seeds
