@@ -77,6 +77,19 @@ def quat_of_rot(r: np.ndarray) -> list[float]:
     return [float(v) for v in q]
 
 
+def rot_pitch_roll(pitch: float, roll: float) -> np.ndarray:
+    """3x3 rotation Ry(pitch) @ Rx(roll) (rad): a body's pitch about its y axis (> 0 nose down), then its roll
+    about its x axis (> 0 left side up); rot_z(yaw) @ it is a vehicle's ego -> global rotation."""
+    cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
+    return np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
+
+
+def pitch_roll_of_rot(r: np.ndarray) -> tuple[float, float]:
+    """(pitch, roll) in rad of a rotation rot_z(yaw) @ rot_pitch_roll(pitch, roll) (3x3, or the rotation part
+    of a 4x4), whatever its yaw: rot_pitch_roll's inverse."""
+    return -math.asin(max(-1.0, min(1.0, r[2, 0]))), math.atan2(r[2, 1], r[2, 2])
+
+
 def yaw_of_rot(r: np.ndarray) -> float:
     """Yaw (rad) of a rotation (3x3, or the rotation part of a 4x4): the heading of its x axis."""
     return math.atan2(r[1, 0], r[0, 0])

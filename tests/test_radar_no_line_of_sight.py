@@ -377,15 +377,16 @@ def _body_rotation(world):
 
 def test_ground_plane_tilt_recovers_the_bodys_pitch_and_roll_in_ego_pose_signs():
     # flat ground (1 cm of noise) seen from a body pitched 1 deg nose down and rolled 0.5 deg left side up, the
-    # world's ego_state rotation: pose_pitch_roll reads both off the pose, and the plane fit gives both back with
+    # world's ego_state rotation: pitch_roll_of_rot reads both off the pose, and the plane fit gives both back with
     # the same signs, though a car fills 40 sectors at 8 m
-    from labelgen.synth.stats import ground_plane_tilt, pose_pitch_roll
+    from labelgen.geometry import pitch_roll_of_rot
+    from labelgen.synth.stats import ground_plane_tilt
     from labelgen.synth.world import World
     world = World.__new__(World)
     p, r = math.radians(1.0), math.radians(0.5)
     world.attitude = np.array([[[p / 3, 0.0, math.pi / 2]] * 3, [[r / 3, 0.0, math.pi / 2]] * 3])   # constant sums
     body = _body_rotation(world)
-    assert np.allclose(pose_pitch_roll(body), (1.0, 0.5))
+    assert np.allclose(np.degrees(pitch_roll_of_rot(body)), (1.0, 0.5))
     az = np.radians(np.arange(-179.5, 180.0, 1.0))
     ground = np.concatenate([np.c_[d * np.cos(az), d * np.sin(az), np.zeros_like(az)] for d in (6.0, 9.0, 13.0)])
     ground[:, 2] += np.random.default_rng(0).normal(0.0, 0.01, len(ground))

@@ -582,6 +582,19 @@ def test_body_attitude_tilts_the_ego_and_the_lidar_sees_the_flat_ground_off_its_
     assert body_attitude(a, 0.0) == body_attitude(a, 17.0)
 
 
+def test_pitch_roll_of_rot_inverts_rot_pitch_roll_whatever_the_yaw():
+    # rot_z(yaw) @ rot_pitch_roll(p, r) reads back (p, r) at every yaw; Ry(p) @ Rx(r) as the textbook writes them
+    import math
+
+    from labelgen.geometry import pitch_roll_of_rot, rot_pitch_roll, rot_z
+    for p, r in ((0.02, -0.01), (-0.3, 0.4), (0.0, 0.0)):
+        ry = np.array([[math.cos(p), 0, math.sin(p)], [0, 1, 0], [-math.sin(p), 0, math.cos(p)]])
+        rx = np.array([[1, 0, 0], [0, math.cos(r), -math.sin(r)], [0, math.sin(r), math.cos(r)]])
+        assert np.allclose(rot_pitch_roll(p, r), ry @ rx, atol=1e-15)
+        for yaw in (0.0, 1.0, -2.5, math.pi):
+            assert np.allclose(pitch_roll_of_rot(rot_z(yaw) @ rot_pitch_roll(p, r)), (p, r), atol=1e-12)
+
+
 def test_quat_of_rot_inverts_quat_to_rot_on_every_branch():
     # random rotations (every one of Shepperd's four branches is taken) and the three half turns
     from labelgen.geometry import quat_of_rot, quat_to_rot

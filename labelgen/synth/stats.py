@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from ..geometry import pitch_roll_of_rot
 from ..grid import RADAR_CHANNELS
 from ..nuscenes_io import RADAR_COL, NuScenesIndex, radar_quality_mask, read_lidar, read_radar
 
@@ -371,12 +372,6 @@ ACF_LAG_STEP_S = 0.5          # the keyframes' spacing (2 Hz)
 ACF_MAX_LAG_S = 8.0
 
 
-def pose_pitch_roll(R: np.ndarray) -> tuple[float, float]:
-    """(pitch, roll) in deg of an ego -> global rotation (3, 3): pitch > 0 nose down, roll > 0 left side up
-    (the world's ego_state composes heading, then pitch about y, then roll about x)."""
-    return math.degrees(-math.asin(max(-1.0, min(1.0, R[2, 0])))), math.degrees(math.atan2(R[2, 1], R[2, 2]))
-
-
 def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GROUND_SECTOR_DEG,
                       iters: int = 10) -> tuple[float, float]:
     """(pitch, roll) in deg of the ground plane under the ego, as ego_pose signs them (pitch > 0 nose down: the
@@ -470,9 +465,9 @@ def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict
         for sw in idx.scene(name, channels=("LIDAR_TOP",), boxes=False).sweeps.get("LIDAR_TOP", []):
             if not sw.is_key_frame:
                 continue
-            p_deg, r_deg = pose_pitch_roll(sw.ego_to_global[:3, :3])
-            pitch.append(p_deg)
-            roll.append(r_deg)
+            p_rad, r_rad = pitch_roll_of_rot(sw.ego_to_global)
+            pitch.append(math.degrees(p_rad))
+            roll.append(math.degrees(r_rad))
             p = read_lidar(sw.path)[:, :3].astype(np.float64)
             ego = p @ sw.sensor_to_ego[:3, :3].T + sw.sensor_to_ego[:3, 3]
             for k, v in enumerate(lowest_per_sector(ego)):

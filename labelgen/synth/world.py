@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from ..geometry import yaw_transform
+from ..geometry import rot_pitch_roll, yaw_transform
 
 # Box kinds: world object classes (the sensor models give each kind its reflectivity and RCS).
 (K_BUILDING, K_WALL, K_FENCE, K_RAIL, K_KERB, K_POLE, K_TRUNK, K_CANOPY, K_CAR, K_TRUCK, K_PED, K_BARRIER,
@@ -1088,7 +1088,5 @@ def ego_state(world: World, t: float):
     pitch, roll = body_attitude(world.attitude, t)
     if pitch or roll:
         # about the ego origin (on the ground): x forward pitched by `pitch` (nose down > 0), then rolled
-        cp, sp, cr, sr = math.cos(pitch), math.sin(pitch), math.cos(roll), math.sin(roll)
-        body = np.array([[cp, sp * sr, sp * cr], [0.0, cr, -sr], [-sp, cp * sr, cp * cr]])
-        T[:3, :3] = T[:3, :3] @ body
+        T[:3, :3] = T[:3, :3] @ rot_pitch_roll(pitch, roll)
     return T, np.array([v * math.cos(h), v * math.sin(h)]), v * float(world.road.curvature(s))
