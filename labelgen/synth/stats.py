@@ -351,42 +351,37 @@ GROUND_BANDS_M = ((5.0, 15.0), (15.0, 30.0), (30.0, 50.0))   # horizontal range 
 GROUND_SECTOR_DEG = 2.0
 
 
-def lowest_per_sector(xyz: np.ndarray, bands=GROUND_BANDS_M, sector_deg: float = GROUND_SECTOR_DEG) -> list[np.ndarray]:
-    """Per band of horizontal range (m), the lowest z of the points (N, 3) in each azimuth sector of
-    `sector_deg` that holds one: where a frame's lidar meets the ground, or the lowest thing in front of it.
-    Frame as given (the ego frame: z = 0 is the ego's ground plane)."""
+def lowest_points_per_sector(xyz: np.ndarray, bands=GROUND_BANDS_M,
+                             sector_deg: float = GROUND_SECTOR_DEG) -> list[np.ndarray]:
+    """Per band of horizontal range (m), the lowest point (M, 3) of the points (N, 3) in each azimuth sector of
+    `sector_deg` that holds one, by sector: where a frame's lidar meets the ground, or the lowest thing in front
+    of it. Frame as given (the ego frame: z = 0 is the ego's ground plane)."""
     r = np.hypot(xyz[:, 0], xyz[:, 1])
     sector = np.floor((np.degrees(np.arctan2(xyz[:, 1], xyz[:, 0])) + 180.0) / sector_deg).astype(np.int64)
     out = []
     for lo, hi in bands:
-        m = (r >= lo) & (r < hi)
-        s, z = sector[m], xyz[m, 2]
-        low = np.full(int(round(360.0 / sector_deg)) + 1, np.inf)
-        np.minimum.at(low, s, z)
-        out.append(low[np.isfinite(low)])
+        m = np.flatnonzero((r >= lo) & (r < hi))
+        m = m[np.lexsort((xyz[m, 2], sector[m]))]
+        out.append(xyz[m[np.r_[True, sector[m][1:] != sector[m][:-1]]]] if len(m) else xyz[:0])
     return out
 
 
-TILT_BAND_M = (5.0, 15.0)     # the ground plane the body's tilt is measured against: near, where the lidar sees most of it
+def lowest_per_sector(xyz: np.ndarray, bands=GROUND_BANDS_M, sector_deg: float = GROUND_SECTOR_DEG) -> list[np.ndarray]:
+    """Per band, the z (m) of lowest_points_per_sector."""
+    return [p[:, 2] for p in lowest_points_per_sector(xyz, bands, sector_deg)]
+
+
+TILT_BAND_M = GROUND_BANDS_M[0]   # the ground plane the body's tilt is measured against: near, where the lidar sees most of it
 ACF_LAG_STEP_S = 0.5          # the keyframes' spacing (2 Hz)
 ACF_MAX_LAG_S = 8.0
 
 
-def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GROUND_SECTOR_DEG,
-                      iters: int = 10) -> tuple[float, float]:
-    """(pitch, roll) in deg of the ground plane under the ego, as ego_pose signs them (pitch > 0 nose down: the
-    ground rises ahead; roll > 0 left side up: the ground falls to the left), from the lowest point (N, 3; ego
-    frame, m) of each azimuth sector at band m: z = a + b x + c y fitted by iteratively reweighted least squares
-    (residuals past 1.5 robust sd weighted down as (1.5 sd / |r|)^2, a redescending M-estimator), as a car or
-    kerb in a few sectors is not the ground; (nan, nan) under 8 sectors."""
-    r = np.hypot(xyz[:, 0], xyz[:, 1])
-    q = xyz[(r >= band[0]) & (r < band[1])]
-    if len(q) == 0:
-        return float("nan"), float("nan")
-    sector = np.floor((np.degrees(np.arctan2(q[:, 1], q[:, 0])) + 180.0) / sector_deg).astype(np.int64)
-    o = np.lexsort((q[:, 2], sector))
-    q, sector = q[o], sector[o]
-    g = q[np.r_[True, sector[1:] != sector[:-1]]]
+def plane_tilt(g: np.ndarray, iters: int = 10) -> tuple[float, float]:
+    """(pitch, roll) in deg of the ground plane through points g (M, 3; ego frame, m), as ego_pose signs them
+    (pitch > 0 nose down: the ground rises ahead; roll > 0 left side up: the ground falls to the left):
+    z = a + b x + c y fitted by iteratively reweighted least squares (residuals past 1.5 robust sd weighted down
+    as (1.5 sd / |r|)^2, a redescending M-estimator), as a car or kerb in a few sectors is not the ground;
+    (nan, nan) under 8 points."""
     if len(g) < 8:
         return float("nan"), float("nan")
     A = np.c_[np.ones(len(g)), g[:, 0], g[:, 1]]
@@ -400,6 +395,13 @@ def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GRO
         scale = 1.4826 * np.median(res) + 1e-3
         w = np.minimum(1.0, 1.5 * scale / np.maximum(res, 1e-9))
     return math.degrees(math.atan(coef[1])), -math.degrees(math.atan(coef[2]))
+
+
+def ground_plane_tilt(xyz: np.ndarray, band=TILT_BAND_M, sector_deg: float = GROUND_SECTOR_DEG,
+                      iters: int = 10) -> tuple[float, float]:
+    """plane_tilt of the lowest point of each azimuth sector (lowest_points_per_sector) of the points xyz (N, 3;
+    ego frame, m) at band m: the ground plane under the ego; (nan, nan) under 8 sectors."""
+    return plane_tilt(lowest_points_per_sector(xyz, (band,), sector_deg)[0], iters)
 
 
 def pooled_acf(series, step: float = ACF_LAG_STEP_S, max_lag: float = ACF_MAX_LAG_S) -> tuple[np.ndarray, np.ndarray]:
@@ -470,10 +472,11 @@ def ground_deviation(dataroot, version, z_cut: float = 0.3, scenes=None) -> dict
             roll.append(math.degrees(r_rad))
             p = read_lidar(sw.path)[:, :3].astype(np.float64)
             ego = p @ sw.sensor_to_ego[:3, :3].T + sw.sensor_to_ego[:3, 3]
-            for k, v in enumerate(lowest_per_sector(ego)):
-                lows[k].append(v)
+            low = lowest_points_per_sector(ego)
+            for k, v in enumerate(low):
+                lows[k].append(v[:, 2])
             t = sw.timestamp * 1e-6
-            plane[-1].append((t,) + ground_plane_tilt(ego) + tuple(sw.ego_to_global[:2, 3]))
+            plane[-1].append((t,) + plane_tilt(low[0]) + tuple(sw.ego_to_global[:2, 3]))   # low[0]: TILT_BAND_M
             pose[-1].append((t, pitch[-1], roll[-1]))
     # a parked ego's tilt does not change: its series would add only the plane fit's noise to the pooled lags
     moving = [len(s) > 1 and float(np.ptp([x[3] for x in s]) + np.ptp([x[4] for x in s])) > 1.0 for s in plane]
