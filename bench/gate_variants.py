@@ -4,7 +4,7 @@
         --pred data/pred.zarr --store data/store.zarr --ism-params results --out results/gate_variants.json
 
 The val sweep of `occ map --choose-gate` (occnet.deploy.gate.sweep_gate on `--val-pred`, the val scenes of
-`--val-store`) over GATE_CANDIDATES and EXTRA_CANDIDATES; each candidate gets the free threshold the
+`--val-store`) over GATE_CANDIDATES; each candidate gets the free threshold the
 criterion picks among its own rows (select_operating_point against the bar), and the one the criterion
 picks among them all is marked. Then the net's map of each scene of `--pred` (a test split or a real
 scene, against `--store`'s lidar reference: nothing there chooses) is fused once per candidate at its
@@ -28,7 +28,7 @@ import numpy as np
 from labelgen.grid import UNOBSERVED, GridSpec
 from labelgen.store import open_store, read_array
 from occnet.deploy.fusion import MapParams, fuse, logit, map_classes, map_grid, time_order
-from occnet.deploy.gate import BASELINES, EXTRA_CANDIDATES, GATE_CANDIDATES, select_operating_point, sweep_gate
+from occnet.deploy.gate import BASELINES, GATE_CANDIDATES, select_operating_point, sweep_gate
 from occnet.deploy.map_scores import (BAND_NAMES, add_counts, claim_counts, claim_scores, map_counts, map_scores,
                                       pr_thresholds, precision_at_recall, track_distance)
 from occnet.deploy.mapping import fuse_stream, reference_scene, scene_measurements
@@ -108,8 +108,7 @@ def main(argv=None):
     a = ap.parse_args(argv)
     vg, vref = open_pred(a.val_pred), open_store(a.val_store)
     isms = {m: load_ism_params(a.ism_params, m, int(vg.attrs["frames"])) for m in ("delta", "gaussian")}
-    sweep = sweep_gate(vg, vref, a.val_pred, a.val_store, isms, MapParams(),
-                       candidates=GATE_CANDIDATES + EXTRA_CANDIDATES)
+    sweep = sweep_gate(vg, vref, a.val_pred, a.val_store, isms, MapParams(), candidates=GATE_CANDIDATES)
     choices = val_choices(sweep)
     chosen = label(sweep["rows"][sweep["chosen"]])
     res = measure(a.pred, a.store, isms, choices)
@@ -118,15 +117,15 @@ def main(argv=None):
     val = {"bar": {k: sweep["bar"].get(k) for k in SCORES + ("miou_of",)},
            "baselines": {b: {k: s.get(k) for k in SCORES} for b, s in sweep["baselines"].items()},
            "ungated": {k: sweep["ungated"].get(k) for k in SCORES}, "chosen": chosen,
-           "candidates": {label(c): {k: c.get(k) for k in SCORES + ("shortfall",)} for c in choices}}
+           "candidates": {label(c): {k: c.get(k) for k in SCORES + ("shortfall", "slack")} for c in choices}}
     tmp.write_text(json.dumps({"val_pred": str(a.val_pred), "pred": str(a.pred), "store": str(a.store),
                                "val": val, "models": res}, indent=1))
     tmp.replace(a.out)
     f3 = (lambda v: "-" if v is None else f"{v:.3f}")
     print(f"val ({a.val_pred}): bar mIoU {f3(val['bar']['miou'])} ({val['bar']['miou_of']}), chosen: {chosen}")
-    print("candidate | val: mIoU / false free / occ recall / free recall / free prec @ Gaussian recall / shortfall")
+    print("candidate | val: mIoU / false free / occ recall / free recall / free prec @ Gaussian recall / shortfall / slack")
     for k, r in val["candidates"].items():
-        print(k, "|", " / ".join(f3(r[x]) for x in SCORES + ("shortfall",)))
+        print(k, "|", " / ".join(f3(r[x]) for x in SCORES + ("shortfall", "slack")))
     print(f"\n{a.pred}: model | mIoU | false free | occ recall | free recall | free prec @ Gaussian recall | free cells 40+ m")
     for k, r in res.items():
         print(k + (" (val's choice)" if k == chosen else ""), "|", " | ".join(f3(r[x]) for x in SCORES), "|",

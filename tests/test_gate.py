@@ -6,7 +6,8 @@ import json
 import pytest
 
 from labelgen.common.errors import DataError
-from occnet.deploy.gate import bar_scores, load_gate_params, select_operating_point, shortfall, worst_shortfall
+from occnet.deploy.gate import (bar_scores, load_gate_params, select_operating_point, shortfall, slacks, worst_shortfall,
+                                worst_slack)
 
 GAUSS = {"false_free_share": 0.20, "occupied_recall": 0.40, "miou": 0.30}
 
@@ -15,10 +16,21 @@ def row(ff, rec, miou):
     return {"false_free_share": ff, "occupied_recall": rec, "miou": miou}
 
 
-def test_the_best_miou_among_the_points_that_meet_the_gaussian_bar():
+def test_the_largest_margin_among_the_points_that_meet_the_gaussian_bar():
     rows = [row(0.10, 0.50, 0.40), row(0.15, 0.45, 0.45), row(0.30, 0.90, 0.60), row(0.20, 0.40, 0.44)]
     # rows 0, 1, 3 meet it (row 3 exactly: "at or below", "at or above"); row 2 has the best mIoU but too much false free
     assert [shortfall(r, GAUSS) for r in rows] == [0.0, 0.0, pytest.approx(0.10), 0.0]
+    # margins (false free, occupied recall, mIoU): row 0 0.10 on every term, row 1 0.05 on two, row 3 none
+    assert slacks(rows[0], GAUSS) == pytest.approx([0.10, 0.10, 0.10])
+    assert slacks(rows[1], GAUSS) == pytest.approx([0.05, 0.05, 0.15])
+    assert [worst_slack(r, GAUSS) for r in rows] == pytest.approx([0.10, 0.05, -0.10, 0.0])
+    assert select_operating_point(rows, GAUSS) == 0  # row 1's better mIoU sits 0.05 from the false-free bar
+    assert select_operating_point(rows[1:], GAUSS) == 0  # 0.05 inside the bar beats row 3 on its edge
+
+
+def test_equal_margins_fall_to_the_best_miou():
+    rows = [row(0.10, 0.50, 0.40), row(0.10, 0.50, 0.55), row(0.10, 0.55, 0.50)]
+    assert [worst_slack(r, GAUSS) for r in rows] == pytest.approx([0.10, 0.10, 0.10])
     assert select_operating_point(rows, GAUSS) == 1
 
 
@@ -43,6 +55,8 @@ def test_the_bar_holds_in_every_val_scene_not_only_pooled():
     assert worst_shortfall(rows[0], g) == pytest.approx(0.05) and worst_shortfall(rows[1], g) == 0.0
     assert select_operating_point(rows, g) == 1
     assert select_operating_point(rows, GAUSS) == 0  # without per-scene scores: the pooled bar alone
+    # the margin is the worst scene's too: row 1 is 0.02 inside the bar in its first scene and pooled
+    assert worst_slack(rows[1], g) == pytest.approx(0.02) and worst_slack(rows[0], GAUSS) == pytest.approx(0.05)
 
 
 def test_free_precision_below_the_gaussians_at_its_recall_is_a_shortfall_too():
@@ -52,7 +66,7 @@ def test_free_precision_below_the_gaussians_at_its_recall_is_a_shortfall_too():
     # row 0 falls 0.05 short of the precision, row 1 meets it, row 2's curve never reaches the Gaussian's recall
     assert [shortfall(r, g) for r in rows] == [pytest.approx(0.05), 0.0, pytest.approx(0.70)]
     assert select_operating_point(rows, g) == 1
-    assert select_operating_point(rows, GAUSS) == 2  # a bar without the precision: the best mIoU
+    assert select_operating_point(rows, GAUSS) == 2  # a bar without the precision: equal margins, the best mIoU
 
 
 def test_the_miou_bar_is_the_best_baselines_pooled_and_in_each_scene():

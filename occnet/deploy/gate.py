@@ -16,8 +16,7 @@ cleared lines (`ObstacleLayer::raytraceFreespace`): free only up to the first re
 stops at the net's p_occ > threshold, "soft" weighs by the transmittance prod (1 - p_occ), "return"
 is free only in front of a ray's first cluster; and, to lose less of the true free space that
 "soft" and "hard 0.2" give up:
-  - (EXTRA_CANDIDATES, measured beside them, not swept by --choose-gate: no val split chose one)
-    "max": 1 - the largest p_occ in front, the Frechet-Hoeffding bound of the product for cells
+  - "max": 1 - the largest p_occ in front, the Frechet-Hoeffding bound of the product for cells
     whose errors are dependent (the net's neighbouring cells share its receptive field): the net's
     small p_occ of free cells no longer multiplies up along a ray;
   - "persistent" (free and all): the blockers are the clusters and the occupied cells (P >
@@ -38,8 +37,14 @@ thresholds, map_scores.precision_at_recall; 0 where the curve never reaches that
 the val scenes pooled and, but for the precision term, on each val scene alone (the done-when asks it
 of every real scene; the mIoU bar of a scene is the best baseline's of that scene), the worst of them
 counting; the candidate with the least worst shortfall wins (0: every bar met, pooled and in every
-val scene), ties by the highest pooled map mIoU. So among the points that meet the bar the best mIoU
-wins, and when none meets it the one nearest to it (`meets_bar` false in gate.json).
+val scene), ties by the largest worst slack: the smallest margin, over the same terms, scenes and the pooled
+split, by which the map meets a term of the bar (`slacks`, `worst_slack`), then the highest pooled map mIoU.
+So among the points that meet the bar the one furthest inside it on its tightest term wins, and when none
+meets it the one nearest to it (`meets_bar` false in gate.json). Why the margin and not the best mIoU: the
+gate is chosen on synthetic scenes and used on real ones, and a map's scores move between them; the point of
+best mIoU among those that meet the bar is taken however near the bar's edge it lies, so a small shift that
+raises its false free or lowers its precision takes it over; the point of largest margin stands the largest
+shift on its tightest term (the max-min rule of robust choice).
 """
 from __future__ import annotations
 
@@ -58,15 +63,13 @@ from occnet.deploy.map_scores import (add_counts, free_pr_counts, free_pr_curve,
 # (blocker, blocker_p_occ, gated_evidence): the frame's clusters always block; "hard" also stops at
 # p_occ > threshold (1.0: the clusters alone), "soft" weighs by the transmittance prod (1 - p_occ),
 # "return" sees only the cells in front of a ray's first cluster (OctoMap's end points; p_occ unused),
-# "max" by 1 - the largest p_occ in front, "persistent" stops at the map's occupied cells too (1.0: and
-# at no p_occ of the frame); gated_evidence "free" gates the net's free evidence only, "all" its occupied too
+# "max" by 1 - the largest p_occ in front, "persistent" stops at the returns' own map's occupied cells too
+# (1.0: and at no p_occ of the frame); gated_evidence "free" gates the net's free evidence only, "all" its
+# occupied too. Every rule is swept: each is one gated fusion of the val scenes.
 GATE_CANDIDATES = (tuple(("hard", p, "free") for p in (0.2, 0.3, 0.5, 0.7, 1.0))
                    + (("soft", 0.7, "free"), ("soft", 0.7, "all"), ("hard", 0.3, "all"), ("hard", 0.5, "all"),
-                      ("return", 1.0, "free"), ("return", 1.0, "all")))
-# gates that lose less true free space ("max"; "persistent", the returns' own map blocking too): measured
-# beside GATE_CANDIDATES by bench/gate_variants.py, chosen on neither val split (docs/visibility-gate.md),
-# so not swept by --choose-gate (each candidate is one more gated fusion of the val scenes)
-EXTRA_CANDIDATES = (("max", 1.0, "free"), ("persistent", 1.0, "free"), ("persistent", 1.0, "all"))
+                      ("return", 1.0, "free"), ("return", 1.0, "all"),
+                      ("max", 1.0, "free"), ("persistent", 1.0, "free"), ("persistent", 1.0, "all")))
 BASELINES = ("delta", "gaussian", "raytrace")  # the done-when's "every baseline": the map mIoU bar is their best
 # P(occ) below which a gated map cell is free (its frames carry less free evidence than map_saver's
 # 0.196 was made for); 0.5 calls free every cell with net free evidence
@@ -78,30 +81,50 @@ CRITERION = ("least shortfall against the baselines' val maps, shortfall = max(0
              "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) + max(0, gaussian's "
              "free_precision_at_gaussian_recall - the map's, pooled only) + max(0, the best miou of delta, gaussian "
              "and raytrace - miou) (0: all met), the worst of the pooled val scenes and each val scene alone, then "
-             "the highest pooled map mIoU")
+             "the largest worst slack (the smallest signed margin of those terms, pooled and per scene), then the "
+             "highest pooled map mIoU")
 
 
-def shortfall(row: dict, gaussian: dict) -> float:
-    """How far a scored map misses the bar (module doc; `gaussian`: the Gaussian ISM map's scores, its
-    miou the best baseline's, bar_scores); 0 when it meets it. A map without free cells claims no false
-    free space (but misses the mIoU bar); a reference without occupied cells asks no recall."""
+def slacks(row: dict, gaussian: dict) -> list[float]:
+    """The signed margin of a scored map to each term of the bar (module doc; `gaussian`: bar_scores):
+    the Gaussian's false free minus the map's, the map's occupied recall minus the Gaussian's, its free
+    precision at the Gaussian's recall minus the Gaussian's (when the bar has one), its mIoU minus the bar's;
+    >= 0 where it meets that term. A map without free cells claims no false free space (but misses the mIoU
+    bar); a reference without occupied cells asks no recall."""
     ff, rec = row["false_free_share"] or 0.0, row["occupied_recall"]
     g_ff, g_rec = gaussian["false_free_share"] or 0.0, gaussian["occupied_recall"]
-    out = max(0.0, ff - g_ff) + (0.0 if rec is None or g_rec is None else max(0.0, g_rec - rec))
+    out = [g_ff - ff]
+    if rec is not None and g_rec is not None:
+        out.append(rec - g_rec)
     g_p = gaussian.get(PRECISION)
     if g_p is not None and PRECISION in row:  # a curve that never reaches the Gaussian's recall: precision 0
-        out += max(0.0, g_p - (row[PRECISION] or 0.0))
+        out.append((row[PRECISION] or 0.0) - g_p)
     if gaussian.get("miou") is not None:  # the map mIoU bar: a map that calls nothing free scores low here
-        out += max(0.0, gaussian["miou"] - (row.get("miou") or 0.0))
+        out.append((row.get("miou") or 0.0) - gaussian["miou"])
     return out
 
 
+def shortfall(row: dict, gaussian: dict) -> float:
+    """How far a scored map misses the bar: the sum of its negative slacks; 0 when it meets it."""
+    return sum(max(0.0, -s) for s in slacks(row, gaussian))
+
+
+def _pooled_and_scenes(row: dict, gaussian: dict):
+    """(row, bar) pairs: the pooled scores, then each scene's (row["scenes"][k] against gaussian["scenes"][k],
+    when both carry them)."""
+    return [(row, gaussian)] + list(zip(row.get("scenes") or [], gaussian.get("scenes") or []))
+
+
 def worst_shortfall(row: dict, gaussian: dict) -> float:
-    """The largest shortfall of the pooled scores and of each scene's (row["scenes"][k] against
-    gaussian["scenes"][k], when both carry them): the bar is met on every val scene, as the done-when
-    asks it of every real scene, not only on their sum."""
-    pairs = zip(row.get("scenes") or [], gaussian.get("scenes") or [])
-    return max([shortfall(row, gaussian)] + [shortfall(r, g) for r, g in pairs])
+    """The largest shortfall of the pooled scores and of each scene's: the bar is met on every val scene,
+    as the done-when asks it of every real scene, not only on their sum."""
+    return max(shortfall(r, g) for r, g in _pooled_and_scenes(row, gaussian))
+
+
+def worst_slack(row: dict, gaussian: dict) -> float:
+    """The smallest slack of any term of the bar, pooled or in any one scene (a share, like the scores): how
+    far the map can move on the term nearest its bar before it misses it; negative where it misses one."""
+    return min(min(slacks(r, g)) for r, g in _pooled_and_scenes(row, gaussian))
 
 
 def bar_scores(gaussian: dict, baselines: dict) -> dict:
@@ -119,14 +142,16 @@ def bar_scores(gaussian: dict, baselines: dict) -> dict:
 
 
 def select_operating_point(rows: list[dict], gaussian: dict) -> int:
-    """Index of the row chosen by the criterion (module doc): least shortfall, then highest miou.
-    rows: dicts with false_free_share, occupied_recall, miou (shortfall's None; a None miou counts as the worst)."""
+    """Index of the row chosen by the criterion (module doc): least worst shortfall, then the largest worst
+    slack, then the highest miou. rows: dicts with false_free_share, occupied_recall, miou (shortfall's
+    None; a None miou counts as the worst)."""
     if not rows:
         raise ValueError("no gate candidates to choose from")
 
     def key(i):
         r = rows[i]
-        return (round(worst_shortfall(r, gaussian), 12), -(r["miou"] if r["miou"] is not None else -1.0))
+        return (round(worst_shortfall(r, gaussian), 12), -round(worst_slack(r, gaussian), 12),
+                -(r["miou"] if r["miou"] is not None else -1.0))
     return min(range(len(rows)), key=key)
 
 
@@ -200,7 +225,7 @@ def score_candidates(g, ref_g, names, isms, params: MapParams, candidates=GATE_C
              | {PRECISION: at_gauss_recall((b, p, e))} for (b, p, e, t), c in grid_counts.items()]
     bar = bar_scores(gauss, base)
     for r in table:
-        r["shortfall"] = worst_shortfall(r, bar)
+        r["shortfall"], r["slack"] = worst_shortfall(r, bar), worst_slack(r, bar)
     i = select_operating_point(table, bar)
     return {"rows": table, "gaussian": gauss, "baselines": base, "bar": bar, "ungated": _pooled(counts["ungated"]),
             "scenes": names, "chosen": i}
