@@ -1,7 +1,7 @@
 """The visibility gate's operating point, chosen on the synthetic val split of the net that maps.
 
 `occ map --choose-gate` on a prediction store of a dataset store's val scenes (`occ predict --split
-val`) fuses each scene's net map once per gate candidate (blocker soft | hard | return, the hard
+val`) fuses each scene's net map once per gate candidate (blocker hard | soft | return | max | persistent, the hard
 blocker's p_occ threshold, the evidence gated: free only or free and occupied; GATE_CANDIDATES) and
 scores it at every free threshold of FREE_THRESH_GRID against the store's lidar reference map,
 beside the baselines' maps of the same scenes (Delta and Gaussian ISM, ray
@@ -88,7 +88,7 @@ CRITERION = ("least shortfall against the baselines' val maps, shortfall = max(0
 def slacks(row: dict, gaussian: dict) -> list[float]:
     """The signed margin of a scored map to each term of the bar (module doc; `gaussian`: bar_scores):
     the Gaussian's false free minus the map's, the map's occupied recall minus the Gaussian's, its free
-    precision at the Gaussian's recall minus the Gaussian's (when the bar has one), its mIoU minus the bar's;
+    precision at the Gaussian's recall minus the Gaussian's (when the bar and the row have one), its mIoU minus the bar's;
     >= 0 where it meets that term. A map without free cells claims no false free space (but misses the mIoU
     bar); a reference without occupied cells asks no recall."""
     ff, rec = row["false_free_share"] or 0.0, row["occupied_recall"]
@@ -106,7 +106,10 @@ def slacks(row: dict, gaussian: dict) -> list[float]:
 
 def shortfall(row: dict, gaussian: dict) -> float:
     """How far a scored map misses the bar: the sum of its negative slacks; 0 when it meets it."""
-    return sum(max(0.0, -s) for s in slacks(row, gaussian))
+    out = 0.0
+    for s in slacks(row, gaussian):  # in order, one addition at a time: the same float on every Python
+        out += max(0.0, -s)
+    return out
 
 
 def _pooled_and_scenes(row: dict, gaussian: dict):
