@@ -6,8 +6,8 @@ import json
 import pytest
 
 from labelgen.common.errors import DataError
-from occnet.deploy.gate import (bar_scores, load_gate_params, select_operating_point, shortfall, slacks, worst_shortfall,
-                                worst_slack)
+from occnet.deploy.gate import (FREE_THRESH_GRID, GATE_CANDIDATES, PRECISION, bar_scores, load_gate_params, meets_bar,
+                                select_operating_point, shortfall, slacks, worst_shortfall, worst_slack)
 
 GAUSS = {"false_free_share": 0.20, "occupied_recall": 0.40, "miou": 0.30}
 
@@ -36,7 +36,8 @@ def test_equal_margins_fall_to_the_best_miou():
 
 def test_none_meets_the_bar_the_nearest_wins_then_the_miou():
     rows = [row(0.30, 0.90, 0.60), row(0.25, 0.38, 0.30), row(0.21, 0.35, 0.50), row(0.5, 0.5, None)]
-    # shortfalls 0.10, 0.05 + 0.02, 0.01 + 0.05, 0.30: rows 1 and 2 tie at 0.07, row 2 has the better mIoU
+    # shortfalls 0.10, 0.05 + 0.02, 0.01 + 0.05, 0.30 + 0.30: row 2 is nearest, then row 1
+    assert [shortfall(r, GAUSS) for r in rows] == pytest.approx([0.10, 0.07, 0.06, 0.60])
     assert select_operating_point(rows, GAUSS) == 2
     assert select_operating_point(rows[:2], GAUSS) == 1
     # a map with no free cell claims no false free space but misses the mIoU bar (a None miou is the worst)
@@ -45,6 +46,46 @@ def test_none_meets_the_bar_the_nearest_wins_then_the_miou():
     assert select_operating_point([row(0.5, 0.5, 0.2), row(None, 0.5, 0.1), row(None, 0.5, None)], GAUSS) == 1
     with pytest.raises(ValueError):
         select_operating_point([], GAUSS)
+
+
+def test_equal_shortfalls_short_of_the_bar_fall_to_the_margin_then_the_miou():
+    # each 0.05 short: row 0 all on false free, rows 1 and 2 0.02 of it and 0.03 of occupied recall (the same
+    # sum to 1e-12, not to the last bit); rows 1 and 2 are nearer the bar on their worst term, row 2 has the mIoU
+    rows = [row(0.25, 0.40, 0.30), row(0.22, 0.37, 0.30), row(0.22, 0.37, 0.40)]
+    assert [shortfall(r, GAUSS) for r in rows] == pytest.approx([0.05, 0.05, 0.05])
+    assert [worst_slack(r, GAUSS) for r in rows] == pytest.approx([-0.05, -0.03, -0.03])
+    assert select_operating_point(rows, GAUSS) == 2
+    assert select_operating_point(rows[:2], GAUSS) == 1
+    assert select_operating_point([rows[1], rows[1]], GAUSS) == 0  # a full tie: the first in the table
+
+
+def test_a_scenes_margin_outweighs_a_wider_pooled_one():
+    g = GAUSS | {"scenes": [row(0.20, 0.40, 0.30), row(0.20, 0.40, 0.30)]}
+    # both meet the bar everywhere; row 0 is 0.15 inside it pooled but 0.02 in its first scene, row 1 0.08 everywhere
+    rows = [row(0.05, 0.55, 0.45) | {"scenes": [row(0.18, 0.55, 0.45), row(0.05, 0.55, 0.45)]},
+            row(0.12, 0.50, 0.40) | {"scenes": [row(0.12, 0.50, 0.40), row(0.12, 0.50, 0.40)]}]
+    assert [worst_shortfall(r, g) for r in rows] == [0.0, 0.0]
+    assert [worst_slack(r, g) for r in rows] == pytest.approx([0.02, 0.08])
+    assert select_operating_point(rows, g) == 1
+    assert select_operating_point(rows, GAUSS) == 0  # pooled alone, row 0's margin is the wider
+
+
+def test_the_precision_term_is_pooled_only():
+    g = GAUSS | {PRECISION: 0.70, "scenes": [GAUSS | {PRECISION: 0.70}]}
+    # the scene's own precision (0.10) is not read, even where the bar's scene carries one
+    r = row(0.10, 0.50, 0.40) | {PRECISION: 0.75, "scenes": [row(0.10, 0.50, 0.40) | {PRECISION: 0.10}]}
+    assert worst_shortfall(r, g) == 0.0 and worst_slack(r, g) == pytest.approx(0.05)
+    # a pooled row without a precision reaches no precision: 0, as a curve that never reaches the recall
+    assert shortfall(row(0.10, 0.50, 0.40), g) == pytest.approx(0.70)
+    assert shortfall(row(0.10, 0.50, 0.40), g, precision=False) == 0.0
+    assert meets_bar({"shortfall": 1e-17}) and not meets_bar({"shortfall": 1e-9})
+
+
+def test_every_blocker_rule_is_swept():
+    assert len(set(GATE_CANDIDATES)) == len(GATE_CANDIDATES) == 14
+    assert {b for b, _, _ in GATE_CANDIDATES} == {"hard", "soft", "return", "max", "persistent"}
+    assert ("persistent", 1.0, "free") in GATE_CANDIDATES and ("max", 1.0, "free") in GATE_CANDIDATES
+    assert len(FREE_THRESH_GRID) == len(set(FREE_THRESH_GRID)) and max(FREE_THRESH_GRID) == 0.5
 
 
 def test_the_bar_holds_in_every_val_scene_not_only_pooled():

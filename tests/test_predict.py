@@ -771,7 +771,7 @@ def test_map_refuses_a_cell_size_too_fine_before_writing(world, tmp_path):
 def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):
     """--choose-gate refuses test scenes; on a val split its gate.json holds the row the criterion picks and
     the maps it writes are those of that gate (gate.json read back by --gate-params gives the same maps)."""
-    from occnet.deploy.gate import GATE_FIELDS, select_operating_point
+    from occnet.deploy.gate import FREE_THRESH_GRID, GATE_CANDIDATES, GATE_FIELDS, select_operating_point, worst_slack
     with pytest.raises(StoreError, match="not in the val split"):
         build_maps(world["pred"], tmp_path / "m0", ("net",), MapParams(res=0.4), store=world["store"], choose_gate=True)
     store = tmp_path / "split.zarr"
@@ -783,9 +783,11 @@ def test_the_gate_is_chosen_on_val_scenes_only(world, tmp_path):
     gj = json.loads((out / "gate.json").read_text())
     i = select_operating_point(gj["rows"], gj["bar"])
     assert gj["bar"]["miou"] == max(gj["baselines"][b]["miou"] for b in ("delta", "gaussian", "raytrace"))
-    assert gj["chosen"] == gj["rows"][i] and len(gj["rows"]) > 1
+    assert gj["chosen"] == gj["rows"][i] and len(gj["rows"]) == len(GATE_CANDIDATES) * len(FREE_THRESH_GRID)
+    assert [r["slack"] for r in gj["rows"]] == [worst_slack(r, gj["bar"]) for r in gj["rows"]]
     assert {k: gj["gate"][k] for k in GATE_FIELDS[1:]} == {k: gj["rows"][i][k] for k in GATE_FIELDS[1:]}
-    assert gj["meets_bar"] == (gj["rows"][i]["shortfall"] == 0.0)
+    assert gj["meets_bar"] == (round(gj["rows"][i]["shortfall"], 12) == 0.0)
+    assert all((r["shortfall"] == 0.0) == (r["slack"] >= 0.0) for r in gj["rows"])
     assert {k: s["params"][k] for k in GATE_FIELDS} == gj["gate"]
     ev = json.loads((out / "map_eval.json").read_text())["models"]["net"]
     assert ev["miou"] == pytest.approx(gj["chosen"]["miou"]) and ev["false_free_share"] == pytest.approx(gj["chosen"]["false_free_share"])

@@ -81,53 +81,54 @@ CRITERION = ("least shortfall against the baselines' val maps, shortfall = max(0
              "gaussian's) + max(0, gaussian's occupied_recall - occupied_recall) + max(0, gaussian's "
              "free_precision_at_gaussian_recall - the map's, pooled only) + max(0, the best miou of delta, gaussian "
              "and raytrace - miou) (0: all met), the worst of the pooled val scenes and each val scene alone, then "
-             "the largest worst slack (the smallest signed margin of those terms, pooled and per scene), then the "
-             "highest pooled map mIoU")
+             "the largest worst slack (the smallest signed margin of those terms, pooled and per scene, the "
+             "precision pooled only), then the highest pooled map mIoU")
 
 
-def slacks(row: dict, gaussian: dict) -> list[float]:
+def slacks(row: dict, gaussian: dict, precision: bool = True) -> list[float]:
     """The signed margin of a scored map to each term of the bar (module doc; `gaussian`: bar_scores):
     the Gaussian's false free minus the map's, the map's occupied recall minus the Gaussian's, its free
-    precision at the Gaussian's recall minus the Gaussian's (when the bar and the row have one), its mIoU minus the bar's;
-    >= 0 where it meets that term. A map without free cells claims no false free space (but misses the mIoU
-    bar); a reference without occupied cells asks no recall."""
+    precision at the Gaussian's recall minus the Gaussian's (when `precision` and the bar has one), its mIoU
+    minus the bar's; >= 0 where it meets that term. A map without free cells claims no false free space (but
+    misses the mIoU bar); a reference without occupied cells asks no recall."""
     ff, rec = row["false_free_share"] or 0.0, row["occupied_recall"]
     g_ff, g_rec = gaussian["false_free_share"] or 0.0, gaussian["occupied_recall"]
     out = [g_ff - ff]
     if rec is not None and g_rec is not None:
         out.append(rec - g_rec)
-    g_p = gaussian.get(PRECISION)
-    if g_p is not None and PRECISION in row:  # a curve that never reaches the Gaussian's recall: precision 0
-        out.append((row[PRECISION] or 0.0) - g_p)
+    g_p = gaussian.get(PRECISION) if precision else None
+    if g_p is not None:  # a curve that never reaches the Gaussian's recall (None, or no score): precision 0
+        out.append((row.get(PRECISION) or 0.0) - g_p)
     if gaussian.get("miou") is not None:  # the map mIoU bar: a map that calls nothing free scores low here
         out.append((row.get("miou") or 0.0) - gaussian["miou"])
     return out
 
 
-def shortfall(row: dict, gaussian: dict) -> float:
+def shortfall(row: dict, gaussian: dict, precision: bool = True) -> float:
     """How far a scored map misses the bar: the sum of its negative slacks; 0 when it meets it."""
     out = 0.0
-    for s in slacks(row, gaussian):  # in order, one addition at a time: the same float on every Python
+    for s in slacks(row, gaussian, precision):  # in order, one addition at a time: the same float on every Python
         out += max(0.0, -s)
     return out
 
 
 def _pooled_and_scenes(row: dict, gaussian: dict):
-    """(row, bar) pairs: the pooled scores, then each scene's (row["scenes"][k] against gaussian["scenes"][k],
-    when both carry them)."""
-    return [(row, gaussian)] + list(zip(row.get("scenes") or [], gaussian.get("scenes") or []))
+    """(row, bar, precision) triples: the pooled scores with the precision term, then each scene's
+    (row["scenes"][k] against gaussian["scenes"][k], when both carry them) without it: a val scene's free PR
+    curve is too few cells to read a precision at the Gaussian's recall from."""
+    return [(row, gaussian, True)] + [(r, g, False) for r, g in zip(row.get("scenes") or [], gaussian.get("scenes") or [])]
 
 
 def worst_shortfall(row: dict, gaussian: dict) -> float:
     """The largest shortfall of the pooled scores and of each scene's: the bar is met on every val scene,
     as the done-when asks it of every real scene, not only on their sum."""
-    return max(shortfall(r, g) for r, g in _pooled_and_scenes(row, gaussian))
+    return max(shortfall(r, g, p) for r, g, p in _pooled_and_scenes(row, gaussian))
 
 
 def worst_slack(row: dict, gaussian: dict) -> float:
     """The smallest slack of any term of the bar, pooled or in any one scene (a share, like the scores): how
     far the map can move on the term nearest its bar before it misses it; negative where it misses one."""
-    return min(min(slacks(r, g)) for r, g in _pooled_and_scenes(row, gaussian))
+    return min(min(slacks(r, g, p)) for r, g, p in _pooled_and_scenes(row, gaussian))
 
 
 def bar_scores(gaussian: dict, baselines: dict) -> dict:
@@ -146,8 +147,9 @@ def bar_scores(gaussian: dict, baselines: dict) -> dict:
 
 def select_operating_point(rows: list[dict], gaussian: dict) -> int:
     """Index of the row chosen by the criterion (module doc): least worst shortfall, then the largest worst
-    slack, then the highest miou. rows: dicts with false_free_share, occupied_recall, miou (shortfall's
-    None; a None miou counts as the worst)."""
+    slack, then the highest miou, then the first in `rows` (GATE_CANDIDATES x FREE_THRESH_GRID order).
+    rows: dicts with false_free_share, occupied_recall, miou (shortfall's None; a None miou counts as the
+    worst); scores equal to 1e-12 count as equal, and a worst shortfall that rounds to 0 meets the bar."""
     if not rows:
         raise ValueError("no gate candidates to choose from")
 
@@ -156,6 +158,11 @@ def select_operating_point(rows: list[dict], gaussian: dict) -> int:
         return (round(worst_shortfall(r, gaussian), 12), -round(worst_slack(r, gaussian), 12),
                 -(r["miou"] if r["miou"] is not None else -1.0))
     return min(range(len(rows)), key=key)
+
+
+def meets_bar(row: dict) -> bool:
+    """Whether a swept row (with its "shortfall", the worst) meets the bar, as select_operating_point rounds it."""
+    return round(row["shortfall"], 12) == 0.0
 
 
 def _scores(counts: dict) -> dict:
@@ -287,7 +294,7 @@ def gate_record(sweep: dict, pred, store) -> dict:
     scores it is made of) and the whole table."""
     r = sweep["rows"][sweep["chosen"]]
     return {"gate": {"visibility": "gated"} | {k: r[k] for k in GATE_FIELDS[1:]},
-            "meets_bar": r["shortfall"] == 0.0, "criterion": CRITERION, "chosen": r,
+            "meets_bar": meets_bar(r), "criterion": CRITERION, "chosen": r,
             "gaussian": sweep["gaussian"], "bar": sweep["bar"], "baselines": sweep["baselines"],
             "ungated": sweep["ungated"], "pred": str(pred), "store": str(store),
             "scenes": sweep["scenes"], "rows": sweep["rows"]}
