@@ -165,18 +165,27 @@ train-keyframes: setup
 REAL_MAP_K ?= 3
 REAL_PRED  := data/real-pred.zarr
 
+# How a keyframe net maps the real scene, make real's net and make seeds' alike (one shell line, each stage
+# timed): its synthetic keyframe val predictions and the gate's choice on them (--choose-gate), then its
+# real-scene predictions, their map ungated and their map gated at that choice. $(1) the checkpoint, $(2) the
+# val prediction store, $(3) the gate's folder, $(4) the real prediction store, $(5) the maps' folder (gated:
+# $(5)-gated), $(6) the timings file, $(7) a suffix of the stages' names, $(8) more flags of the ungated map.
+real_map_chain = \
+  $(TIMED) predict-synth-keyframes-val$(7) $(6) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint $(1) --store $(KF_STORE) --split val --out $(2) --workers 2 --overwrite && \
+  $(TIMED) choose-gate-keyframes$(7) $(6) -- $(OCC) map --pred $(2) --out $(3) --workers 2 --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite && \
+  v=$$($(OCC) dataroot-version --dataroot $(REAL)) && \
+  $(TIMED) predict-real$(7) $(6) -- $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $(1) --out $(4) --overwrite && \
+  $(TIMED) map-real$(7) $(6) -- $(OCC) map --pred $(4) --out $(5) --workers 2 --models all --fusion probabilistic --visibility none $(8) --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite && \
+  $(TIMED) map-real-gated$(7) $(6) -- $(OCC) map --pred $(4) --out $(5)-gated --workers 2 --models all --fusion probabilistic --visibility gated --gate-params $(3) --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+
 real: setup train-keyframes
 	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(TIMED) build-real $(REAL_TIMES) -- $(OCC) build-dataset --dataroot $(REAL) --version $$v --out $(REAL_STORE) --sweeps keyframes --frames $(REAL_KS) --stride 1 --split-by test --overwrite
 	@set -e; for k in $(subst $(comma), ,$(REAL_KS)); do \
 	  $(TIMED) eval-synth-keyframes-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(KF_STORE) --models all --frames $$k --checkpoint $(KF_RUNS)/k$$k/best.pt --out $(KF_RESULTS) --overwrite; \
 	  $(TIMED) eval-real-k$$k $(REAL_TIMES) -- $(OCC) eval --store $(REAL_STORE) --models all --frames $$k --ism-params $(KF_RESULTS) --checkpoint $(KF_RUNS)/k$$k/best.pt --out $(REAL_OUT) --overwrite; \
 	done
-	v=$$($(OCC) dataroot-version --dataroot $(REAL)) && $(TIMED) predict-real $(REAL_TIMES) -- $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --out $(REAL_PRED) --overwrite
-	$(TIMED) map-real $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps --workers 2 --models all --fusion probabilistic --visibility none --export ros --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
+	$(call real_map_chain,$(KF_RUNS)/k$(REAL_MAP_K)/best.pt,$(KF_PRED_VAL),$(KF_RESULTS)/maps-val,$(REAL_PRED),$(REAL_OUT)/maps,$(REAL_TIMES),,--export ros)
 	$(TIMED) map-real-classes $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-classes --workers 2 --models all --fusion classes --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
-	$(TIMED) predict-synth-keyframes-val $(REAL_TIMES) -- $(OCC) predict --dataroot $(SYNTH) --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(KF_STORE) --split val --out $(KF_PRED_VAL) --workers 2 --overwrite
-	$(TIMED) choose-gate-keyframes $(REAL_TIMES) -- $(OCC) map --pred $(KF_PRED_VAL) --out $(KF_RESULTS)/maps-val --workers 2 --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite
-	$(TIMED) map-real-gated $(REAL_TIMES) -- $(OCC) map --pred $(REAL_PRED) --out $(REAL_OUT)/maps-gated --workers 2 --models all --fusion probabilistic --visibility gated --gate-params $(KF_RESULTS)/maps-val --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite
 	$(OCC) render --pred $(REAL_PRED) --out $(REAL_OUT)/drive.mp4 --overwrite
 	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(KF_STORE) --split test --label "synthetic keyframe test" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_synthetic_test --overwrite
 	$(OCC) calibrate --checkpoint $(KF_RUNS)/k$(REAL_MAP_K)/best.pt --store $(REAL_STORE) --split test --label "real scene (information only)" --out $(REAL_OUT)/calibration/k$(REAL_MAP_K)_real --overwrite
@@ -248,17 +257,10 @@ $(foreach k,$(SEED_KS),$(foreach s,$(SEEDS),$(eval $(call seed_net,$(k),$(s)))))
 
 seeds: setup
 	$(SUBMAKE) $(foreach k,$(SEED_KS),$(foreach s,$(SEEDS),$(SEED_RUNS)/kf-k$(k)-s$(s)/best.pt))
-	@set -e; v=$$($(OCC) dataroot-version --dataroot $(REAL)); for s in $(SEEDS); do \
-	  for k in $(SEED_KS); do c=$(SEED_RUNS)/kf-k$$k-s$$s/best.pt; \
-	    $(OCC) eval --store $(REAL_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/real-k$$k-s$$s --overwrite; \
-	    $(OCC) eval --store $(KF_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/synth-k$$k-s$$s --overwrite; done; \
-	  c=$(SEED_RUNS)/kf-k$(REAL_MAP_K)-s$$s/best.pt; o=$(SEED_OUT)/maps-k$(REAL_MAP_K)-s$$s; \
-	  $(OCC) predict --dataroot $(SYNTH) --checkpoint $$c --store $(KF_STORE) --split val --out data/seeds-pv-s$$s.zarr --workers 2 --overwrite; \
-	  $(OCC) map --pred data/seeds-pv-s$$s.zarr --out $$o/maps-val --workers 2 --models net,gaussian --choose-gate --store $(KF_STORE) --ism-params $(KF_RESULTS) --overwrite; \
-	  $(OCC) predict --dataroot $(REAL) --version $$v --checkpoint $$c --out data/seeds-rp-s$$s.zarr --overwrite; \
-	  $(OCC) map --pred data/seeds-rp-s$$s.zarr --out $$o/maps-ungated --workers 2 --models all --fusion probabilistic --visibility none --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite; \
-	  $(OCC) map --pred data/seeds-rp-s$$s.zarr --out $$o/maps-gated --workers 2 --models all --fusion probabilistic --visibility gated --gate-params $$o/maps-val --store $(REAL_STORE) --ism-params $(KF_RESULTS) --overwrite; \
-	done
+	@set -e; for s in $(SEEDS); do for k in $(SEED_KS); do c=$(SEED_RUNS)/kf-k$$k-s$$s/best.pt; \
+	  $(OCC) eval --store $(REAL_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/real-k$$k-s$$s --overwrite; \
+	  $(OCC) eval --store $(KF_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/synth-k$$k-s$$s --overwrite; done; done
+	$(foreach s,$(SEEDS),$(call real_map_chain,$(SEED_RUNS)/kf-k$(REAL_MAP_K)-s$(s)/best.pt,data/seeds-pv-s$(s).zarr,$(SEED_OUT)/maps-k$(REAL_MAP_K)-s$(s)/maps-val,data/seeds-rp-s$(s).zarr,$(SEED_OUT)/maps-k$(REAL_MAP_K)-s$(s)/maps,$(SEED_OUT)/timings.jsonl,-s$(s)) &&) true
 	@mkdir -p $(SEED_OUT); set -e; for s in 0 $(SEEDS); do \
 	  if [ $$s = 0 ]; then c=$(KF_RUNS)/k$(REAL_MAP_K)/best.pt; pv=$(KF_PRED_VAL); rp=$(REAL_PRED); \
 	  else c=$(SEED_RUNS)/kf-k$(REAL_MAP_K)-s$$s/best.pt; pv=data/seeds-pv-s$$s.zarr; rp=data/seeds-rp-s$$s.zarr; fi; \
