@@ -35,56 +35,15 @@ import numpy as np
 from labelgen.geometry import make_transform
 from labelgen.grid import RADAR_CHANNELS
 from labelgen.synth import cast, lidar, radar, writer
-from labelgen.synth.cast import INF, ray_box
+from labelgen.synth.cast import ray_box
 from labelgen.synth.world import build_world, dynamic_state, ego_state, is_stationary_scene, scene_type
 
 
 @nb.njit
 def _bin_boxes_prev(ox, oy, boxes, rmax, nbins):
-    n = boxes.shape[0]
-    bw = 2.0 * math.pi / nbins
-    lo = np.empty(n, np.int64)
-    hi = np.empty(n, np.int64)
-    for i in range(n):
-        cx, cy, hl, hw, c, s = boxes[i, 0], boxes[i, 1], boxes[i, 4], boxes[i, 5], boxes[i, 6], boxes[i, 7]
-        rad = math.sqrt(hl * hl + hw * hw)
-        d = math.hypot(cx - ox, cy - oy)
-        if d - rad > rmax:
-            lo[i], hi[i] = 0, -1
-            continue
-        if d <= rad * 1.01:
-            lo[i], hi[i] = 0, nbins - 1
-            continue
-        a0 = math.atan2(cy - oy, cx - ox)
-        dmin, dmax = INF, -INF
-        for sx in (-1.0, 1.0):
-            for sy in (-1.0, 1.0):
-                px = cx + sx * hl * c - sy * hw * s
-                py = cy + sx * hl * s + sy * hw * c
-                da = math.atan2(py - oy, px - ox) - a0
-                if da > math.pi:
-                    da -= 2.0 * math.pi
-                elif da < -math.pi:
-                    da += 2.0 * math.pi
-                dmin = min(dmin, da)
-                dmax = max(dmax, da)
-        lo[i] = int(math.floor((a0 + dmin) / bw)) - 1
-        hi[i] = int(math.floor((a0 + dmax) / bw)) + 1
-        if hi[i] - lo[i] >= nbins:
-            lo[i], hi[i] = 0, nbins - 1
-    count = np.zeros(nbins + 1, np.int64)
-    for i in range(n):
-        for k in range(lo[i], hi[i] + 1):
-            count[(k % nbins) + 1] += 1
-    start = np.cumsum(count)
-    fill = start[:-1].copy()
-    idx = np.empty(start[-1], np.int64)
-    for i in range(n):
-        for k in range(lo[i], hi[i] + 1):
-            b = k % nbins
-            idx[fill[b]] = i
-            fill[b] += 1
-    return start, idx
+    """The previous bins: the same azimuth spans, each bin's list in box index order."""
+    lo, hi, _ = cast.box_bin_spans(ox, oy, boxes, rmax, nbins)
+    return cast.fill_bins(lo, hi, np.arange(boxes.shape[0]), nbins)
 
 
 @nb.njit

@@ -94,9 +94,9 @@ def _azimuth(dy, dx):
 
 
 @nb.njit(cache=True)
-def _bin_boxes(ox, oy, boxes, rmax, nbins):
-    """CSR lists of box indices per azimuth bin (bin width 2*pi/nbins, global azimuth from origin),
-    each list nearest first, and per box a lower bound (m) on the distance of any of its points.
+def box_bin_spans(ox, oy, boxes, rmax, nbins):
+    """Per box the azimuth bins it covers from the origin (lo..hi, unwrapped: bin k % nbins; hi < lo for
+    none; bin width 2*pi/nbins, global azimuth) and a lower bound (m) on the distance of any of its points.
 
     Boxes farther than rmax are culled; a box whose bounding circle holds the origin goes to every bin.
     """
@@ -136,18 +136,34 @@ def _bin_boxes(ox, oy, boxes, rmax, nbins):
         hi[i] = int(math.floor((a0 + dmax) / bw)) + 1
         if hi[i] - lo[i] >= nbins:
             lo[i], hi[i] = 0, nbins - 1
+    return lo, hi, near
+
+
+@nb.njit(cache=True)
+def fill_bins(lo, hi, order, nbins):
+    """CSR lists (start (nbins + 1,), idx) of the boxes of each azimuth bin (box_bin_spans' lo, hi), each
+    list in the order of `order` (box indices)."""
     count = np.zeros(nbins + 1, np.int64)
-    for i in range(n):
+    for i in range(lo.shape[0]):
         for k in range(lo[i], hi[i] + 1):
             count[(k % nbins) + 1] += 1
     start = np.cumsum(count)
     fill = start[:-1].copy()
     idx = np.empty(start[-1], np.int64)
-    for i in np.argsort(near):  # filled nearest first, so every bin's list is sorted by near
+    for i in order:
         for k in range(lo[i], hi[i] + 1):
             b = k % nbins
             idx[fill[b]] = i
             fill[b] += 1
+    return start, idx
+
+
+@nb.njit(cache=True)
+def _bin_boxes(ox, oy, boxes, rmax, nbins):
+    """CSR lists of box indices per azimuth bin (box_bin_spans), each list nearest first, and per box a
+    lower bound (m) on the distance of any of its points."""
+    lo, hi, near = box_bin_spans(ox, oy, boxes, rmax, nbins)
+    start, idx = fill_bins(lo, hi, np.argsort(near), nbins)  # nearest first: every bin's list sorted by near
     return start, idx, near
 
 
