@@ -260,6 +260,7 @@ seeds: setup
 	@set -e; for s in $(SEEDS); do for k in $(SEED_KS); do c=$(SEED_RUNS)/kf-k$$k-s$$s/best.pt; \
 	  $(OCC) eval --store $(REAL_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/real-k$$k-s$$s --overwrite; \
 	  $(OCC) eval --store $(KF_STORE) --models net --frames $$k --checkpoint $$c --out $(SEED_OUT)/synth-k$$k-s$$s --overwrite; done; done
+	@rm -f $(SEED_OUT)/timings.jsonl
 	$(foreach s,$(SEEDS),$(call real_map_chain,$(SEED_RUNS)/kf-k$(REAL_MAP_K)-s$(s)/best.pt,data/seeds-pv-s$(s).zarr,$(SEED_OUT)/maps-k$(REAL_MAP_K)-s$(s)/maps-val,data/seeds-rp-s$(s).zarr,$(SEED_OUT)/maps-k$(REAL_MAP_K)-s$(s)/maps,$(SEED_OUT)/timings.jsonl,-s$(s)) &&) true
 	@mkdir -p $(SEED_OUT); set -e; for s in 0 $(SEEDS); do \
 	  if [ $$s = 0 ]; then c=$(KF_RUNS)/k$(REAL_MAP_K)/best.pt; pv=$(KF_PRED_VAL); rp=$(REAL_PRED); \
