@@ -102,10 +102,12 @@ def gated_section(results_dir: Path, ev_ungated: dict, gate_dir: Path | None = N
     gate = _read_gate(Path(gate_dir or results_dir) / "maps-val" / "gate.json")
     chosen = gate is not None and all(gate["gate"].get(k) == p.get(k) for k in GATE_FIELDS[1:])  # not "visibility"
     shortfall = ((gate or {}).get("chosen") or {}).get("shortfall")
+    slack = ((gate or {}).get("chosen") or {}).get("slack")  # the margin on its tightest term (gate.worst_slack)
     val = ""
     if chosen:
         val = (f": the choice of the val split ({', '.join(gate.get('scenes') or []) or 'its scenes'}), "
-               + ("which met the val bar" if gate.get("meets_bar") else "which missed the val bar (shortfall "
+               + (("which met the val bar" + ("" if slack is None else f" (margin {slack:.3f} on its tightest term)"))
+                  if gate.get("meets_bar") else "which missed the val bar (shortfall "
                   + ("—" if shortfall is None else f"{shortfall:.3f}") + ")"))
     L = ["### The net's map with the visibility gate", "",
          f"`occ map --visibility gated` at blocker {p.get('blocker')}"
