@@ -443,7 +443,7 @@ def test_the_report_scores_the_gated_map_against_each_bar(tmp_path):
     assert "| net (gated): free, false share, recall | gaussian: free, false share, recall |" in gated_text
     (tmp_path / "g" / "maps-val" / "gate.json").write_text(json.dumps(  # met: its margin is named
         {"gate": gate, "scenes": ["v1"], "meets_bar": True, "chosen": {"shortfall": 0.0, "slack": 0.0766}}))
-    assert "(v1), which met the val bar (margin 0.077 on its tightest term)" in "\n".join(
+    assert "(v1), which met the val bar, by 0.077 on its tightest term" in "\n".join(
         report_section(tmp_path / "r", tmp_path / "g"))
     # a gate.json of other parameters, or not a gate.json: the gate is named by its parameters alone
     for other in (json.dumps({"gate": {**gate, "gated_free_thresh": 0.3}}), "[1, 2", "[]"):

@@ -106,7 +106,7 @@ def gated_section(results_dir: Path, ev_ungated: dict, gate_dir: Path | None = N
     val = ""
     if chosen:
         val = (f": the choice of the val split ({', '.join(gate.get('scenes') or []) or 'its scenes'}), "
-               + (("which met the val bar" + ("" if slack is None else f" (margin {slack:.3f} on its tightest term)"))
+               + (("which met the val bar" + ("" if slack is None else f", by {slack:.3f} on its tightest term"))
                   if gate.get("meets_bar") else "which missed the val bar (shortfall "
                   + ("—" if shortfall is None else f"{shortfall:.3f}") + ")"))
     L = ["### The net's map with the visibility gate", "",
