@@ -101,8 +101,8 @@ def gated_section(results_dir: Path, ev_ungated: dict, gate_dir: Path | None = N
     from occnet.deploy.gate import GATE_FIELDS
     gate = _read_gate(Path(gate_dir or results_dir) / "maps-val" / "gate.json")
     chosen = gate is not None and all(gate["gate"].get(k) == p.get(k) for k in GATE_FIELDS[1:])  # not "visibility"
-    shortfall = ((gate or {}).get("chosen") or {}).get("shortfall")
-    slack = ((gate or {}).get("chosen") or {}).get("slack")  # the margin on its tightest term (gate.worst_slack)
+    row = (gate or {}).get("chosen") or {}
+    shortfall, slack = row.get("shortfall"), row.get("slack")  # slack: the margin on its tightest term (worst_slack)
     val = ""
     if chosen:
         val = (f": the choice of the val split ({', '.join(gate.get('scenes') or []) or 'its scenes'}), "
