@@ -624,7 +624,7 @@ def report(out: Path = typer.Option(Path("results"), help="The results folder: r
            store: Optional[Path] = typer.Option(None, help=f"The store for the dataset section (default {DEFAULT_STORE}, if it exists)."),
            runs: Path = typer.Option(Path("runs")),
            overwrite: bool = typer.Option(False, help="Replace an existing REPORT.md.")):
-    """Collect results/*.json into results/REPORT.md (Table 1 vs the paper, frames curve, panels)."""
+    """Collect the *.json of --out (results/) into its REPORT.md (Table 1 vs the paper, frames curve, panels)."""
     from occnet.eval.report import summary, write_report
     path = write_report(out, store=store or (DEFAULT_STORE if DEFAULT_STORE.exists() else None), runs=runs, overwrite=overwrite)
     console.print(f"wrote {path}")
@@ -805,7 +805,7 @@ def report_real(out: Path = typer.Option(Path("results-real"), help="Results of 
                 synth_results: Optional[Path] = typer.Option(None, help="Results of the same methods on the synthetic "
                                                              "keyframe store, shown for context; its maps-val/gate.json names the gate of the gated map."),
                 overwrite: bool = typer.Option(False, help="Replace an existing REPORT.md.")):
-    """Write RESULTS/REPORT.md for a real scene: per-class IoU and mIoU of every method at every K (in
+    """Write REPORT.md into --out for a real scene: per-class IoU and mIoU of every method at every K (in
     keyframes and seconds), whether the net beats every baseline, and each method's confusion matrix."""
     from occnet.eval.real_report import write_real_report
     frames = _parse_ints("--frames", frames)
