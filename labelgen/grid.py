@@ -93,9 +93,11 @@ RANGE_BAND_EDGES_M = (0.0, 30.0, 60.0)  # band starts (m, sensor x); the last ba
 
 def range_bands(grid: GridSpec) -> list[tuple[str, int, int]]:
     """(name, row_start, row_stop) per range band of RANGE_BAND_EDGES_M, rows chosen by cell-centre x (m,
-    sensor frame; rows ascend in x, so a band is a row range); the scores and the label statistics share them."""
+    sensor frame; rows ascend in x, so a band is a row range); the scores and the label statistics share them.
+    The bands partition the rows: a grid reaching behind the sensor (x_min < 0) gets a band from x_min."""
     x = grid.cell_centers()[0][:, 0]
-    edges = [e for e in RANGE_BAND_EDGES_M if e < grid.x_max] + [grid.x_max]
+    start = min(grid.x_min, RANGE_BAND_EDGES_M[0])
+    edges = [start] + [e for e in RANGE_BAND_EDGES_M if start < e < grid.x_max] + [grid.x_max]
     out = []
     for lo, hi in zip(edges[:-1], edges[1:]):
         rows = np.flatnonzero((x >= lo) & ((x < hi) | (hi == grid.x_max)))

@@ -4,7 +4,7 @@ Per scene, once: every lidar sweep is brought into its ego frame, the ground and
 body are removed by a height band and a box, points inside moving-object boxes are dropped,
 and the rest is binned into a fine global raster that counts, per 0.1 m cell, how many
 *distinct sweeps* hit it. All returns (ground included) also feed a concave hull of lidar
-coverage. Per target frame: the raster is sampled into the radar grid, thresholded, cleaned by
+coverage. Per target frame: the raster is summed into the radar grid (4 x 4 samples a cell), thresholded, cleaned by
 dilation / hole filling / erosion, ray traced from the radar, and masked by the radar's field
 of view and the hull. Points never leave numba kernels one frame at a time, so the cost per
 target frame is independent of how many lidar points the scene has.
@@ -40,8 +40,10 @@ class LabelParams:
     moving_min_displacement: float = 1.0  # m between first and last keyframe => moving
     fine_res: float = 0.1           # m, global hit raster
     samples_per_cell: int = 4       # per axis: the raster is sampled 4x4 times per grid cell
-    # A cell is an obstacle if distinct-sweep hits >= max(min_hits, rel_hits * sweeps in range):
-    # a static obstacle is hit by a share of every sweep that sees it, a passing car by a few.
+    # A cell's count is the sum of the fine raster's distinct-sweep counts at its 4 x 4 sample points
+    # (sweep x 0.1 m cell hits, up to 16 per sweep); it is an obstacle if the count is
+    # >= max(min_hits, rel_hits * sweeps in range): a static obstacle is hit by a share of every
+    # sweep that sees it, a passing car by a few.
     min_hits: int = 6
     rel_hits: float = 0.3
     seen_range: float = 60.0        # m, a sweep "sees" a cell within this distance of its sensor
@@ -354,7 +356,9 @@ def fov_mask(grid: GridSpec, params: LabelParams) -> np.ndarray:
 
 
 def rasterize_polygon(poly, global_to_sensor: np.ndarray, grid: GridSpec) -> np.ndarray:
-    """Cells (bool) whose centre lies inside a global-frame polygon, seen in a sensor frame."""
+    """Cells (bool) a global-frame polygon covers, seen in a sensor frame: cv2.fillPoly's, so every cell
+    whose centre lies inside and the cells its edge passes through (centres up to about half a cell
+    outside: a generous edge, for a hull drawn on 1 m voxels)."""
     out = np.zeros(grid.shape, np.uint8)
     if poly is None:
         return out.astype(bool)

@@ -37,8 +37,8 @@ cell's transmittance is what the cells strictly in front of it let through:
 
 A cell's visibility is the largest transmittance of the rays that cross it (OctoMap's free keys are
 the union over the rays of a scan), and 0 on a cluster cell (OctoMap's occupied end point).
-Visibility weighs only free evidence (the mapper multiplies the net's p_free by it); occupied
-evidence is never gated. Units: cells; p_occ a probability in [0, 1]; output float32 in [0, 1].
+Visibility weighs the net's free evidence (the mapper multiplies p_free by it); its occupied
+evidence is gated only where the gate says so (occnet.deploy.fusion, gated_evidence "all"). Units: cells; p_occ a probability in [0, 1]; output float32 in [0, 1].
 
 The rays depend only on the grid, so their cells are listed once per grid (`ray_table`: 5448 rays,
 206k steps on the 215 x 50 grid) and merged into a tree (`ray_tree`): near the radar neighbouring rays

@@ -55,6 +55,17 @@ def test_score_matches_hand_computed_confusion():
     np.testing.assert_array_equal(total, want)
 
 
+
+def test_range_bands_cover_a_grid_reaching_behind_the_sensor():
+    # rows behind the sensor (x < 0) form a band of their own, so the totals still count every cell
+    g = GridSpec(x_min=-4.0, x_max=40.0, y_min=-2.0, y_max=2.0, res=0.4)
+    rng = np.random.default_rng(0)
+    labels = rng.integers(0, 3, (2,) + g.shape).astype(np.uint8)
+    pred = rng.integers(0, 3, (2,) + g.shape).astype(np.uint8)
+    s = evaluate.score(pred, labels, np.zeros(2, np.uint8), ["A"], g)
+    assert list(s["per_range"]) == ["-4-0", "0-30", "30-40"] and s["per_range"]["-4-0"]["rows"] == [0, 10]
+    np.testing.assert_array_equal(s["metrics"]["confusion"], metrics.confusion(pred, labels))
+
 def test_ignore_cells_never_counted():
     labels = np.full((3,) + G4.shape, X, np.uint8)
     labels[0, 0, 0] = O

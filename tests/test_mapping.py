@@ -396,6 +396,25 @@ def test_distance_bands_and_free_pr_curve_by_hand():
     assert s2["bands"]["20-40"]["false_free_share"] == 0.5 and s2["free_pr"]["precision"] == pr["precision"]
 
 
+
+def test_a_classes_maps_own_threshold_is_on_its_free_pr_curve():
+    # a classes map calls FREE l < 0: its curve holds t = 0, where precision and recall are the map's own
+    from occnet.deploy.fusion import map_classes
+    from occnet.deploy.map_scores import claim_counts, claim_scores, pr_thresholds, track_distance
+    mg = GridSpec(x_min=0.0, x_max=30.0, y_min=0.0, y_max=10.0, res=10.0)
+    dist = track_distance(mg, np.array([[5.0, 5.0]]))
+    pm = MapParams(res=10.0)
+    lo = np.array([[-0.3], [0.0], [-0.01]], np.float32)  # l = 0 is seen but not FREE
+    seen = np.ones(lo.shape, np.uint8)
+    pred = map_classes(lo, seen)
+    ref = np.array([[FREE], [FREE], [OCCUPIED]], np.uint8)
+    t = pr_thresholds(pm, "classes")
+    assert 0.0 in t.tolist() and pm.thresholds()[0] not in t.tolist()
+    pr = claim_scores(add_counts(None, claim_counts(pred, ref, dist, lo, seen, t)), t)["free_pr"]
+    k = pr["thresholds"].index(0.0)
+    assert pr["precision"][k] == 0.5 and pr["recall"][k] == 0.5  # cells 0 and 2 free, cell 0 right
+    assert 0.0 not in pr_thresholds(pm).tolist()  # a probabilistic map's curve: its own thresholds instead
+
 def _scores(miou, ff, rec, prec):
     return {"iou": {"free": 0.5, "occupied": 0.5}, "miou": miou, "false_free_share": ff, "occupied_recall": rec,
             "free_precision_at_gaussian_recall": prec, "cells": 10, "free_recall": 0.5,

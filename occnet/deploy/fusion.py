@@ -421,8 +421,9 @@ class Mapper:
         return self._returns[0]
 
     def _add_returns(self, clusters: np.ndarray, pose: np.ndarray) -> None:
-        """Fuse a frame's returns into returns_map, as the ray-trace baseline's classes (labelgen.raytrace:
-        the hard visibility of the clusters alone, tests/test_visibility.py)."""
+        """Fuse a frame's returns into returns_map: every cluster cell OCCUPIED (a hidden one too: each is a
+        return), FREE the cells in front of a ray's first cluster (the hard visibility of the clusters alone,
+        the ray-trace baseline's free cells: tests/test_visibility.py), the rest UNOBSERVED."""
         from labelgen.visibility import visibility
         vis = visibility(clusters, np.zeros(self.sgrid.shape, np.float32), self.sgrid, "hard")
         cls = np.where(clusters != 0, np.uint8(OCCUPIED), np.where(vis == 1.0, np.uint8(FREE), np.uint8(UNOBSERVED)))

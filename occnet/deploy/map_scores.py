@@ -103,12 +103,13 @@ def track_distance(mgrid: GridSpec, positions: np.ndarray) -> np.ndarray:
     return (cv2.distanceTransform(src, cv2.DIST_L2, cv2.DIST_MASK_PRECISE) * mgrid.res).astype(np.float32)
 
 
-def pr_thresholds(params) -> np.ndarray:
+def pr_thresholds(params, fusion: str = "probabilistic") -> np.ndarray:
     """The log-odds thresholds (float64, ascending) of the free PR curve: PR_STEPS evenly over the clamp
-    [l_min, l_max] and the maps' own free thresholds logit(free_thresh), logit(gated_free_thresh)."""
+    [l_min, l_max] and the maps' own free thresholds: logit(free_thresh), logit(gated_free_thresh) of a
+    probabilistic map, 0 of a classes map (FREE l < 0)."""
     _, _, l_min, l_max = params.logodds()
-    return np.unique(np.r_[np.linspace(l_min, l_max, PR_STEPS + 1)[1:], params.thresholds()[0],
-                               params.thresholds(gated=True)[0]])
+    own = [0.0] if fusion == "classes" else [params.thresholds()[0], params.thresholds(gated=True)[0]]
+    return np.unique(np.r_[np.linspace(l_min, l_max, PR_STEPS + 1)[1:], own])
 
 
 def claim_counts(pred: np.ndarray, ref: np.ndarray, dist: np.ndarray, lo: np.ndarray, seen: np.ndarray,

@@ -248,7 +248,7 @@ def build_maps(pred, out, models=("net",), params: MapParams = MapParams(), stor
             write_json(out / GATE_FILE, gate, indent=1)
             params = replace(params, **gate["gate"])
         per_scene, totals, seconds = {}, {m: None for m in models}, {m: 0.0 for m in models}
-        claims, thresholds = {m: None for m in models}, pr_thresholds(params)
+        claims, thresholds = {m: None for m in models}, pr_thresholds(params, fusion)
         jobs = [(name, slices[name], inside(out, out / check_name(name, f"{pred}: scene", StoreError), StoreError),
                  models, fusion, ism_p, params, export, thresholds) for name in names]
         for si, (name, entry, counts, claim, sec) in enumerate(over_scenes(map_scene, jobs, pool, g, ref_g)):
