@@ -6,6 +6,7 @@ import errno
 import functools
 import json
 import os
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -163,6 +164,34 @@ class _Group(typer.core.TyperGroup):
         return name, cmd, rest
 
 
+def _usage_line(self, file=None) -> None:
+    """click's usage error (a bad flag or value) as one line naming the command, the flag and the value given,
+    in place of its usage block: a user's mistake is one line."""
+    cmd = self.ctx.command_path if getattr(self, "ctx", None) is not None else "occ"
+    msg = self.format_message().rstrip(".")
+    param = getattr(self, "param", None)
+    if param is not None and getattr(param, "opts", None):
+        argv = sys.argv[1:]
+        for i, a in enumerate(argv):
+            name, eq, value = a.partition("=")
+            if name in param.opts:
+                given = value if eq else (argv[i + 1] if i + 1 < len(argv) else "")
+                msg = f"{msg} (given {given!r})"
+                break
+    print(f"error: {cmd}: {msg}; see {cmd} --help", file=file or sys.stderr)
+
+
+def _one_line_usage_errors() -> None:
+    import click
+    classes = {click.exceptions.UsageError}
+    with contextlib.suppress(ImportError):  # typer vendors its own click and raises that one's errors
+        from typer import _click as vendored
+        classes.add(vendored.exceptions.UsageError)
+    for c in classes:
+        c.show = _usage_line
+
+
+_one_line_usage_errors()
 app = typer.Typer(cls=_Group, add_completion=False, no_args_is_help=True, rich_markup_mode=None,
                   help="occ: radar occupancy grids learned from lidar (Sless et al. 2019) on nuScenes-format data.\n\n"
                        "Typical run: occ synth; occ build-dataset --frames 20; occ train; "
@@ -550,9 +579,10 @@ def train(store: Path = typer.Option(DEFAULT_STORE, help="Store written by build
                                           "in x and y, both alike (street layouts at other offsets). 0: off."),
           teacher: Optional[Path] = typer.Option(None, help="Knowledge distillation: a calibrated checkpoint (occ calibrate) "
                                                  "of this grid and --frames whose probabilities are soft targets beside the labels."),
-          distill_temperature: float = typer.Option(1.0, help="With --teacher: the temperature T of teacher and student "
-                                                    "softmax (1: the teacher's calibrated probabilities)."),
-          distill_weight: float = typer.Option(1.0, help="With --teacher: the weight of the T^2 x KL term added to --loss."),
+          distill_temperature: Optional[float] = typer.Option(None, help="With --teacher: the temperature T of teacher and "
+                                                              "student softmax (default 1: the teacher's calibrated probabilities)."),
+          distill_weight: Optional[float] = typer.Option(None, help="With --teacher: the weight of the T^2 x KL term added to "
+                                                         "--loss (default 1)."),
           inputs: str = typer.Option("radar", help="The net's input channels: radar (the binary K-sweep grid) | "
                                      "radar+visibility (and its ray-traced free corridor: the cells a ray from the radar "
                                      "crosses before its first cluster, as the ray-trace baseline computes it). "
@@ -597,7 +627,9 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE, help="The dataset store whos
           device: str = typer.Option("auto"),
           ism_params: Optional[Path] = typer.Option(None, help="Take the ISM parameters from an earlier results folder "
                                                     "instead of searching on val (for a store without val, e.g. the real scene)."),
-          overwrite: bool = typer.Option(False, help="Replace existing result files.")):
+          overwrite: bool = typer.Option(False, help="Replace existing result files."),
+          allow_window_mismatch: bool = typer.Option(False, help="Score a net even when K sweeps of the store span more "
+                                                     "than 2x longer or shorter than the net's training windows.")):
     """Evaluate baselines and/or a trained net on the test split: IoU per class, mIoU, per channel and range.
 
     occ eval --baseline delta (Delta ISM, K = 20); --checkpoint runs/k20/best.pt (the net);
@@ -608,7 +640,23 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE, help="The dataset store whos
     from occnet.eval import evaluate
     names = evaluate.model_names(baseline=baseline, models=models, checkpoint=checkpoint)
     done = evaluate.run(store, names, frames=frames, checkpoint=checkpoint, runs=runs, out=out, device=device,
-                        ism_params=ism_params, overwrite=overwrite)
+                        ism_params=ism_params, overwrite=overwrite, allow_window_mismatch=allow_window_mismatch)
+    if done and "ks" in done[0]:  # the frames curve
+        sweep = done[0]
+        t = Table("K", "ray trace mIoU", "net mIoU")
+        for k in sweep["ks"]:
+            net = sweep["net"].get(k, sweep["net"].get(str(k)))
+            rt = sweep["raytrace"].get(k, sweep["raytrace"].get(str(k)))
+            t.add_row(str(k), f"{rt:.3f}", f"{net:.3f}" if net is not None else "-")
+        out_console.print(t)
+        ism = sweep["ism"]
+        if ism and ism.get("miou") is not None:
+            out_console.print(f"best ISM: {ism['method']} at K = {ism['K']}, mIoU {ism['miou']:.3f}")
+        if not sweep["net"]:
+            out_console.print(f"no net at any of these K in {runs} (runs/k{{K}}/best.pt): the curve holds ray trace "
+                              "and the ISM only")
+        out_console.print(f"wrote {Path(out) / 'frames_sweep.json'} and {sweep['figure']}")
+        return
     t = Table("result", "occupied", "free", "unobserved", "mIoU")
     for r in done:
         if "iou" in r:
@@ -641,7 +689,7 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
             out: Path = typer.Option(Path("data/pred.zarr"), help="The prediction store to write (occnet/deploy/PRED_SCHEMA.md)."),
             scenes: Optional[str] = typer.Option(None, help="A count N (the first N) or comma-separated scene names (default: all)."),
             store: Optional[Path] = typer.Option(None, help="Predict the scenes of --split of this dataset store instead."),
-            split: str = typer.Option("test", help="With --store, the split: train | val | test."),
+            split: Optional[str] = typer.Option(None, help="With --store, the split: train | val | test (default test)."),
             sweeps: Optional[str] = typer.Option(None, help="all | keyframes (default: as the net's training store)."),
             stride: int = typer.Option(1, help="Sweeps between target frames of one radar (1: every sweep)."),
             workers: int = typer.Option(1, help="Scenes in parallel processes."),
@@ -666,7 +714,7 @@ def predict(dataroot: Path = typer.Option(DEFAULT_SYNTH, help="nuScenes-format d
     with _bar(prog):
         s = run(dataroot, version, out, checkpoint=checkpoint, onnx=onnx, scenes=sel, sweeps=sweeps, stride=stride,
                 workers=workers, device=device, batch_size=batch_size, overwrite=overwrite, on_start=start,
-                on_scene=scene_done, allow_window_mismatch=allow_window_mismatch, calibration=calibration)
+                on_scene=scene_done, allow_window_mismatch=allow_window_mismatch, calibration=calibration, store=store)
     console.print(f"wrote {out}: {s['frames']} frames of {s['scenes']} scenes, K={s['K']}, {s['backend']} "
                   f"in {s['seconds']:.1f} s ({s['frames'] / max(s['seconds'], 1e-9):.1f} frames/s)")
 
@@ -680,7 +728,7 @@ def calibrate(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A 
               label: Optional[str] = typer.Option(None, help="With --split: the panel's name."),
               max_frames: int = typer.Option(128, help="Frames of each split used (evenly spread over its scenes and radars)."),
               threads: Optional[int] = typer.Option(None, help="torch CPU threads."),
-              overwrite: bool = typer.Option(False, help="With --split: replace an existing OUT.json / OUT.png.")):
+              overwrite: bool = typer.Option(False, help="Fit again a checkpoint that carries a temperature; with --split: replace an existing OUT.json / OUT.png.")):
     """Temperature scaling on the val split: T into the checkpoint, config.json and calibration.json, ECE + reliability.png."""
     from labelgen.common.errors import ConfigError
     from occnet.learn.calibration import calibrate as fit, evaluate_calibration
@@ -696,7 +744,7 @@ def calibrate(checkpoint: Path = typer.Option(Path("runs/k20/best.pt"), help="A 
     if out is not None or label is not None:
         raise ConfigError(f"{'--out' if out is not None else '--label'}: only with --split (fitting writes next to "
                           f"the checkpoint)")
-    r = fit(checkpoint, store, max_frames, threads=threads)
+    r = fit(checkpoint, store, max_frames, threads=threads, overwrite=overwrite)
     c = r["calibration"]
     t = r["ece"].get("test") or r["ece"]["val"]
     console.print(f"wrote {checkpoint} + {checkpoint.parent / 'calibration.json'}: T = {c['temperature']:.4f} "
@@ -715,7 +763,7 @@ def map_(pred: Path = typer.Option(Path("data/pred.zarr"), help="A prediction st
          scenes: Optional[str] = typer.Option(None, help="A count N (the first N of --pred) or comma-separated scene names (default: all of --pred)."),
          fusion: str = typer.Option("probabilistic", help="probabilistic: each frame's log-odds from the model's own evidence (the net's calibrated probabilities, the ISMs' log-odds) | classes: each frame's argmax class as a hit or miss."),
          export: Optional[str] = typer.Option(None, help="ros: also write <scene>/<model>.pgm + .yaml (map_server / nav2 map)."),
-         visibility: str = typer.Option("gated", help="gated: under --fusion probabilistic the net's p_free counts only where a ray of the frame's radar reaches before a return (labelgen/visibility.py; at the gate.json given below, else at make all's K = 20 net's val choice: hard blocker p_occ > 0.5, free below P = 0.4) | none: the net's p_free counts everywhere (the plain OctoMap update)."),
+         visibility: str = typer.Option("gated", help="gated: under --fusion probabilistic the net's p_free counts only where a ray of the frame's radar reaches before a return (labelgen/visibility.py; at the gate.json of --gate-params, else at the built-in gate: hard blocker p_occ > 0.5, free below P = 0.4; make all and make real pass their val split's choice) | none: the net's p_free counts everywhere (the plain OctoMap update)."),
          gate_params: Optional[Path] = typer.Option(None, help="With --visibility gated: the gate.json (or its folder) of `occ map --choose-gate` on the net's own val split, whose blocker and free threshold the net's map takes."),
          choose_gate: bool = typer.Option(False, help="--pred holds --store's val scenes: choose the visibility gate's operating point on them (occnet/deploy/gate.py) into --out/gate.json and gate the net's maps at it."),
          workers: int = typer.Option(1, help="Scenes fused in parallel processes, the gate's val sweep too (the same maps and scores for any number)."),
@@ -814,4 +862,4 @@ def report_real(out: Path = typer.Option(Path("results-real"), help="Results of 
 
 
 if __name__ == "__main__":
-    app()
+    app(prog_name="occ")  # python -m cli (as torchrun runs it) names itself as the installed command does

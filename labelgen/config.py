@@ -2,6 +2,7 @@
 Its radar window is a WindowConfig (labelgen.window), which occ predict makes the same way."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from .common.errors import ConfigError
@@ -63,7 +64,11 @@ def validate_config(cfg: BuildConfig) -> None:
     if cfg.k_max > 255:
         raise ConfigError(f"frames {cfg.k_max}: at most 255 sweeps per window", param="frames", value=frames)
     if cfg.stride < 0:
-        raise ConfigError(f"stride {cfg.stride}: expected a positive number of sweeps", param="stride", value=cfg.stride)
+        raise ConfigError(f"stride {cfg.stride}: expected a number of sweeps >= 1, or 0 for the largest K "
+                          f"(non-overlapping windows)", param="stride", value=cfg.stride)
+    if not math.isfinite(cfg.min_ego_travel) or cfg.min_ego_travel < 0:
+        raise ConfigError(f"min_ego_travel {cfg.min_ego_travel}: expected a distance >= 0 in m", param="min_ego_travel",
+                          value=cfg.min_ego_travel)
     for name, v, allowed in (("input_radars", cfg.input_radars, INPUT_RADARS), ("sweeps", cfg.sweeps, SWEEP_MODES),
                              ("split_by", cfg.split_by, SPLIT_MODES)):
         if v not in allowed:

@@ -3,18 +3,25 @@ from __future__ import annotations
 
 import json
 
+import numpy as np
+
 from .common.errors import ConfigError
 from .nuscenes_io import DataError, NuScenesIndex
 
 
-def parse_scenes(text: str | None = None, store=None, split: str = "test"):
+def parse_scenes(text: str | None = None, store=None, split: str | None = None):
     """The scenes a command line asks for, as `resolve_scenes` takes them: `text` a count N (the
-    first N) or comma-separated names, or, with a dataset `store`, the scenes of its `split`;
-    None (every scene) when neither is given; both given is refused (one would be ignored)."""
+    first N) or comma-separated names, or, with a dataset `store`, the scenes of its `split` (default
+    test); None (every scene) when neither is given; both given, or a split without a store, is
+    refused (one would be ignored)."""
     if store is not None and text:
         raise ConfigError(f"scenes {text}: pass either --scenes or --store with --split, not both", param="scenes",
                           value=text)
+    if store is None and split is not None:
+        raise ConfigError(f"split {split}: a split is of a dataset store; pass --store with it (or --scenes)",
+                          param="split", value=split)
     if store is not None:
+        split = "test" if split is None else split
         from .store import open_store
         a = open_store(store).attrs.asdict()
         if split not in a["split"]:
@@ -28,6 +35,26 @@ def parse_scenes(text: str | None = None, store=None, split: str = "test"):
     return None
 
 
+def check_store_scenes(store, names, index: NuScenesIndex) -> None:
+    """The scenes `names` of a dataset store must be the dataroot's scenes of those names (names alone
+    collide across worlds): each scene's first target sweep token in the store must be one of the
+    dataroot's sample_data. DataError (one line naming both) otherwise."""
+    from .store import open_store, read_array
+    g = open_store(store)
+    a = g.attrs.asdict()
+    idx, rows = np.unique(read_array(g, "frames/scene").astype(np.int64), return_index=True)
+    first = dict(zip(idx.tolist(), rows.tolist()))  # scene index -> its first row
+    sample_data = index.by_token["sample_data"]
+    for name in names:
+        i = a["scenes"].index(name) if name in a["scenes"] else None
+        if i is None or i not in first:
+            continue
+        token = bytes(read_array(g, "frames/token", first[i])).decode("ascii", "replace")
+        if token not in sample_data:
+            raise DataError(f"{store}: scene {name}'s target sweep {token} is not in {index.dataroot / index.version}; "
+                            f"the store was built from {a.get('dataroot')} ({a.get('version')}): pass that --dataroot")
+
+
 def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
     """scenes: None (all), an int N (the first N), or a list of names."""
     names = index.scene_names
@@ -38,6 +65,9 @@ def resolve_scenes(index: NuScenesIndex, scenes) -> list[str]:
     if isinstance(scenes, int):
         if scenes < 1:
             raise ConfigError(f"scenes {scenes}: expected a positive count or scene names", param="scenes", value=scenes)
+        if scenes > len(names):  # the first N of fewer is not what was asked for
+            raise ConfigError(f"scenes {scenes}: {index.dataroot / index.version} has {len(names)} scenes; pass at most "
+                              f"{len(names)} (or leave --scenes out for all)", param="scenes", value=scenes)
         return names[:scenes]
     unknown = [s for s in scenes if s not in index.scene_by_name]
     if unknown:

@@ -64,6 +64,8 @@ def render_scene_labels(dataroot, version, scene, out, n_frames: int = 4, frames
     check_int("n_frames", n_frames)
     check_int("frames", frames)
     refuse_existing(out, overwrite)
+    if not Path(out).is_dir() and Path(out).suffix.lower() != ".png":  # it is a PNG whatever its name says (a folder: the writer's line)
+        raise ConfigError(f"out {out}: expected a .png file", param="out", value=str(out))
     from .build import BuildConfig
     from .window import read_radar_scene, window_sweeps
     from .lidar_gt import LabelParams, aggregate_scene, label_frame

@@ -30,6 +30,25 @@ def test_train_refuses_before_touching_out(store, tmp_path, flag, value):
     assert not out.exists()
 
 
+def test_distillation_settings_need_a_teacher(store, tmp_path):
+    out = tmp_path / "run"
+    for flag in ("--distill-weight", "--distill-temperature"):  # they would be ignored, and not recorded
+        one_line(invoke("train", "--store", store, "--frames", 3, "--out", out, flag, 5), flag, "5", "--teacher")
+    assert not out.exists()
+
+
+def test_calibrate_fits_a_calibrated_checkpoint_again_only_with_overwrite(fake_store, tmp_path):
+    store = fake_store(n_frames=40, frames=(3,))  # 5 scenes: one of them val
+    (tmp_path / "run").mkdir()
+    ck = save_checkpoint(tmp_path / "run" / "best.pt", store)
+    args = ("calibrate", "--checkpoint", ck, "--store", store, "--max-frames", 4)
+    assert invoke(*args).exit_code == 0
+    before = ck.read_bytes()
+    one_line(invoke(*args), "best.pt", "already calibrated", "--overwrite")
+    assert ck.read_bytes() == before
+    assert invoke(*args, "--overwrite").exit_code == 0
+
+
 def test_calibrate_split_and_frames(store, tmp_path):
     (tmp_path / "run").mkdir()
     ck = save_checkpoint(tmp_path / "run" / "best.pt", store)
@@ -46,6 +65,12 @@ def test_counts_speeds_and_files(tmp_path):
                     "--out", tmp_path / "l.png"), "--frames", "0")
     one_line(invoke("build-dataset", "--dataroot", tmp_path / "nowhere", "--out", tmp_path / "s.zarr",
                     "--max-speed", -1), "--max-speed", "-1")
+    one_line(invoke("build-dataset", "--dataroot", tmp_path / "nowhere", "--out", tmp_path / "s.zarr",
+                    "--min-ego-travel", -1), "--min-ego-travel", "-1")
+    one_line(invoke("build-dataset", "--dataroot", tmp_path / "nowhere", "--out", tmp_path / "s.zarr",
+                    "--stride", -1), "--stride", "-1", "or 0 for the largest K")
+    one_line(invoke("show-labels", "--dataroot", tmp_path / "nowhere", "--out", tmp_path / "l.txt"), "--out", "l.txt",
+             ".png")
     one_line(invoke("synth", "--out", tmp_path / "w", "--scenes", 1, "--stats", "--real", tmp_path / "nope"),
              "--real", "nope")
     one_line(invoke("render", "--pred", tmp_path / "p.zarr", "--out", tmp_path / "v.avi"), "--out", "v.avi")

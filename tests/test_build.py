@@ -657,3 +657,22 @@ def test_parse_scenes(fake_store):
     with pytest.raises(ConfigError, match="split 'dev': expected train, val or test") as e:
         parse_scenes(store=store, split="dev")
     assert e.value.param == "split"
+    with pytest.raises(ConfigError, match="^split val: a split is of a dataset store; pass --store") as e:
+        parse_scenes(split="val")  # it would be ignored: every scene predicted
+    assert e.value.param == "split"
+
+
+def test_a_stores_scenes_are_checked_against_the_dataroot(real_store, real_index, fake_store, tmp_path):
+    from labelgen.scenes import check_store_scenes, resolve_scenes
+    out, _, _ = real_store
+    names = zarr.open_group(str(out), mode="r").attrs["split"]["test"]
+    check_store_scenes(out, names, real_index)  # the store's own dataroot: its scenes' tokens are there
+    other = fake_store(n_frames=16, frames=(20,))
+    g = zarr.open_group(str(other), mode="r+")
+    g.attrs["scenes"] = ["scene-0916"] + g.attrs["scenes"][1:]  # the same name, another world's sweeps
+    g.attrs["dataroot"] = "/elsewhere/synth"
+    with pytest.raises(DataError, match=r"scene scene-0916's target sweep .* is not in .*nuscenes-real.*"
+                                        r"built from /elsewhere/synth .*pass that --dataroot"):
+        check_store_scenes(other, ["scene-0916"], real_index)
+    with pytest.raises(ConfigError, match="^scenes 2: .* has 1 scenes; pass at most 1"):
+        resolve_scenes(real_index, 2)  # the first 2 of 1 is not what was asked for

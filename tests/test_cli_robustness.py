@@ -323,6 +323,18 @@ def test_path_error_line_names_the_flag(tmp_path):
     assert cli._path_error(FileExistsError(errno.EEXIST, "File exists", str(tmp_path)), cli.build_dataset, {}) is None
 
 
+@pytest.mark.parametrize("args, names", [
+    (["train", "--epochs", "abc"], ["occ train", "--epochs", "'abc'", "occ train --help"]),
+    (["train", "--epochs=x"], ["--epochs", "'x'"]),
+    (["train", "--epoch", "3"], ["No such option: --epoch", "--epochs"]),
+    (["synth", "--scenes", "x"], ["occ synth", "--scenes", "'x'"]),
+    (["nosuch"], ["No such command 'nosuch'", "occ --help"]),
+])
+def test_a_bad_flag_or_value_is_one_line(env, args, names):
+    # click's usage block (Usage / Try / Error) is one line naming the command, the flag and the value given
+    user_error(occ(env, *args), *names)
+
+
 # ---------------------------------------------------------------- interrupted runs
 
 def test_sigint_train(env, fake, tmp_path):

@@ -66,6 +66,29 @@ def test_range_bands_cover_a_grid_reaching_behind_the_sensor():
     assert list(s["per_range"]) == ["-4-0", "0-30", "30-40"] and s["per_range"]["-4-0"]["rows"] == [0, 10]
     np.testing.assert_array_equal(s["metrics"]["confusion"], metrics.confusion(pred, labels))
 
+
+def test_a_net_is_not_scored_on_scenes_it_trained_on_nor_on_windows_of_another_span(tmp_path):
+    from labelgen.common.errors import ConfigError
+    from occnet.eval.evaluate import check_net_on_store
+    store = make_fake_store(tmp_path / "s.zarr", n_frames=48, frames=(20,))  # 13.3 Hz frames
+    g = zarr.open_group(str(store), mode="r+")
+    g.attrs.update({"dataroot": str(tmp_path / "root"), "version": "v1.0-x"})
+    test = g.attrs["split"]["test"]
+    net = {"frames": 20, "store": str(tmp_path / "gone.zarr"),
+           "store_identity": {"dataroot": str(tmp_path / "root"), "version": "v1.0-x", "build": {"sweeps": "all"},
+                              "split": {"train": ["scene-x"] + test[:1], "val": [], "test": []}}}
+    with pytest.raises(DataError, match=rf"ck.pt: the net was trained on {test[0]} of .*root \(its train split\), "
+                                        r"which .*s.zarr's test split holds"):
+        check_net_on_store(net, "ck.pt", store, g)
+    other_root = {**net, "store_identity": {**net["store_identity"], "dataroot": str(tmp_path / "other")}}
+    w = check_net_on_store(other_root, "ck.pt", store, g)  # names alone collide across worlds: scored
+    assert w["train_window_s"] == pytest.approx(20 / 13) and w["input_window_s"] == pytest.approx(20 * 0.075)
+    keyframe_net = {**other_root, "store_identity": {**other_root["store_identity"], "build": {"sweeps": "keyframes"}}}
+    with pytest.raises(ConfigError, match=r"K=20 sweeps \(all\) of .*s.zarr span 1.50 s but the net was trained on "
+                                          r"10.00 s windows .*--allow-window-mismatch"):
+        check_net_on_store(keyframe_net, "ck.pt", store, g)
+    assert check_net_on_store(keyframe_net, "ck.pt", store, g, allow_window_mismatch=True) is None
+
 def test_ignore_cells_never_counted():
     labels = np.full((3,) + G4.shape, X, np.uint8)
     labels[0, 0, 0] = O

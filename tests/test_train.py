@@ -267,6 +267,15 @@ def test_bad_inputs(store, tmp_path):
         run_training(store, 20, tmp_path / "o", resume=True, **q)
     with pytest.raises(ConfigError, match="^loss dice: unknown"):
         run_training(store, 20, tmp_path / "o", loss="dice", **q)
+    stub = tmp_path / "stub"  # a run stopped in its first epoch leaves config.json alone: no run to keep
+    stub.mkdir()
+    (stub / "config.json").write_text("{}")
+    with pytest.raises(DataError, match="no epoch finished.*without --resume"):
+        run_training(store, 20, stub, resume=True, **q)
+    run_training(store, 20, stub, epochs=1, **q)
+    assert (stub / "last.pt").exists() and json.loads((stub / "config.json").read_text())["frames"] == 20
+    with pytest.raises(ConfigError, match="--resume .* or --overwrite .*not both"):
+        run_training(store, 20, stub, epochs=1, resume=True, overwrite=True, **q)
     run_training(store, 20, tmp_path / "o", epochs=1, **q)
     with pytest.raises(DataError, match="already holds a run"):
         run_training(store, 20, tmp_path / "o", epochs=1, **q)

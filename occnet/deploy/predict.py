@@ -26,45 +26,18 @@ import numpy as np
 
 from labelgen import __version__
 from labelgen.config import BuildConfig
-from labelgen.scenes import resolve_scenes
+from labelgen.scenes import check_store_scenes, resolve_scenes
 from labelgen.window import check_sweep_files, scene_targets, scene_window_arrays, window_scene
 from labelgen.common.errors import ConfigError, DataError, StoreError, check_int
 from labelgen.grid import CLASS_NAMES, RADAR_CHANNELS
 from labelgen.nuscenes_io import NuScenesIndex
 from labelgen.common.staged import Staging, lock
-from labelgen.store import read_array
 from occnet.deploy.backends import Backend, load_backend, with_sweeps
 from occnet.deploy.pred_store import PRED_POINT_FIELDS, open_pred, quantize, stage_scene, write_pred_store
+from occnet.learn.window_span import check_span, median_period_s, training_period_s
 
 
-WINDOW_FACTOR = 2.0
 KEEP_SWEEPS = 200_000  # radar sweeps of the checked scenes kept in memory for the loop (~1 kB each: ~200 MB)
-NOMINAL_PERIOD_S = {"all": 1 / 13, "keyframes": 0.5}  # ARS408 sweeps at ~13 Hz; nuScenes keyframes at 2 Hz
-
-
-def median_period_s(timestamps_by_track) -> float | None:
-    """Median interval (s) between consecutive timestamps (microseconds) of each track."""
-    d = [np.diff(np.asarray(t, np.int64)) for t in timestamps_by_track if len(t) > 1]
-    d = np.concatenate(d) if d else np.zeros(0, np.int64)
-    d = d[d > 0]
-    return float(np.median(d)) / 1e6 if d.size else None
-
-
-def training_period_s(net_cfg: dict) -> float:
-    """Sweep period (s) of the net's training windows: measured on its training store when it is there
-    (median target interval / the store's stride), else the nominal period of its sweeps mode."""
-    b = net_cfg.get("build") or (net_cfg.get("store_identity") or {}).get("build") or {}
-    try:
-        from labelgen.store import open_store
-        g = open_store(net_cfg["store"])
-        ts = read_array(g, "frames/timestamp").astype(np.int64)
-        key = read_array(g, "frames/scene").astype(np.int64) * 256 + read_array(g, "frames/channel").astype(np.int64)
-        p = median_period_s([ts[key == k] for k in np.unique(key)])
-        if p:
-            return p / int(g.attrs.asdict().get("stride") or 1)
-    except Exception:  # the training store moved or is gone: the nominal period of its mode
-        pass
-    return NOMINAL_PERIOD_S[net_cfg.get("trained_sweeps") or b.get("sweeps", "all")]
 
 
 def radar_tracks(scene) -> list:
@@ -76,16 +49,8 @@ def check_window(backend: Backend, tracks: list, where: str) -> dict:
     """The window durations (s) of the net's training and of this input: K x the median sweep period of
     the selected scenes' radar_tracks (in the input's sweeps mode). ConfigError (one line) when they
     differ by more than WINDOW_FACTOR."""
-    cfg = backend.input_cfg
-    p_in, p_tr = median_period_s(tracks), training_period_s(backend.net_cfg)
-    k = backend.frames
-    out = {"frames": k, "train_window_s": k * p_tr, "input_window_s": k * p_in if p_in else None,
-           "factor": WINDOW_FACTOR}
-    if p_in and max(p_in / p_tr, p_tr / p_in) > WINDOW_FACTOR:
-        raise ConfigError(f"K={k} sweeps ({cfg.sweeps}) of {where} span {k * p_in:.2f} s but the net was "
-                          f"trained on {k * p_tr:.2f} s windows (more than {WINDOW_FACTOR:g}x apart); use a net "
-                          f"trained in this regime or pass --allow-window-mismatch", param="window", value=k)
-    return out
+    return check_span(backend.frames, training_period_s(backend.net_cfg), median_period_s(tracks),
+                      f"({backend.input_cfg.sweeps}) of {where}")
 
 
 # ---------------------------------------------------------------- per scene
@@ -151,9 +116,11 @@ def _stage(args):
 def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None, sweeps: str | None = None,
             stride: int = 1, workers: int = 1, device: str = "auto", batch_size: int = 32, overwrite: bool = False,
             on_start: Callable | None = None, on_scene: Callable | None = None, threads: int | None = None,
-            allow_window_mismatch: bool = False, calibration=None) -> dict:
+            allow_window_mismatch: bool = False, calibration=None, store=None) -> dict:
     """Predict every target sweep of the selected scenes into the prediction store `out`; resumable.
 
+    store: the dataset store the scenes were taken from (labelgen.scenes.parse_scenes), checked to be of
+    this dataroot (labelgen.scenes.check_store_scenes).
     sweeps: None keeps the training store's mode (all | keyframes). stride: sweeps between target
     frames of one radar (1: every sweep from the K-th on). A window whose duration differs from the
     net's training windows by more than WINDOW_FACTOR is refused unless allow_window_mismatch.
@@ -167,17 +134,19 @@ def predict(dataroot, version: str, out, checkpoint=None, onnx=None, scenes=None
     check_int("batch_size", batch_size)
     with lock(out, "the prediction store"):  # one predict at a time into `out` (and its .partial)
         return _predict(dataroot, version, out, checkpoint, onnx, scenes, sweeps, stride, workers, device, batch_size,
-                        overwrite, on_start, on_scene, threads, allow_window_mismatch, calibration)
+                        overwrite, on_start, on_scene, threads, allow_window_mismatch, calibration, store)
 
 
 def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, stride, workers, device, batch_size,
-             overwrite, on_start, on_scene, threads, allow_window_mismatch=False, calibration=None) -> dict:
+             overwrite, on_start, on_scene, threads, allow_window_mismatch=False, calibration=None, store=None) -> dict:
     if out.exists() and not overwrite:
         raise StoreError(f"{out}: prediction store already exists; pass --overwrite to replace it")
     backend = with_sweeps(load_backend(checkpoint, onnx, device, threads, calibration), sweeps)
     cfg = backend.input_cfg
     index = NuScenesIndex(dataroot, version)
     names = resolve_scenes(index, scenes)
+    if store is not None:
+        check_store_scenes(store, names, index)
     counts, tracks = [], []  # every scene's frames (its rows in the store, whose chunks its worker writes)
     kept, n_kept = {}, 0  # the scenes read here, kept for the loop (not read twice) up to KEEP_SWEEPS
     for i, name in enumerate(names):  # every scene checked before anything is written

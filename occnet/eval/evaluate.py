@@ -265,11 +265,41 @@ def _load_net(checkpoint, device: str):
     return model, cfg, dev
 
 
+def check_net_on_store(cfg: dict, checkpoint, store, g, allow_window_mismatch: bool = False) -> dict:
+    """A net's test on a store is a test: DataError (one line) when the store's test split holds a scene
+    of the net's own train or val split (the same dataroot and version; names alone collide across
+    worlds); ConfigError when the store's K-sweep windows span more than WINDOW_FACTOR longer or shorter
+    than the net's training windows (occnet.learn.window_span), unless allow_window_mismatch.
+    Returns the window record (spans in s)."""
+    from occnet.learn.window_span import check_span, store_period_s, training_period_s
+    here = g.attrs.asdict()
+    net = cfg.get("store_identity") or {}
+    same_root = (bool(net.get("dataroot")) and bool(here.get("dataroot")) and
+                 Path(net["dataroot"]).resolve() == Path(here["dataroot"]).resolve() and
+                 net.get("version") == here.get("version"))
+    if same_root:
+        test = set((here.get("split") or {}).get("test") or [])
+        for split in ("train", "val"):
+            seen = sorted(test & set((net.get("split") or {}).get(split) or []))
+            if seen:
+                raise DataError(f"{checkpoint}: the net was trained on {', '.join(seen[:3])}{' …' if len(seen) > 3 else ''} "
+                                f"of {net['dataroot']} (its {split} split), which {store}'s test split holds; "
+                                f"score it on a store whose test scenes it never saw")
+    window = None
+    if not allow_window_mismatch:
+        sweeps = (here.get("build") or {}).get("sweeps", "all")
+        window = check_span(int(cfg["frames"]), training_period_s(cfg), store_period_s(g), f"({sweeps}) of {store}")
+    return window
+
+
 def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "auto",
-                        overwrite: bool = False, batch_size: int | None = None) -> dict:
+                        overwrite: bool = False, batch_size: int | None = None,
+                        allow_window_mismatch: bool = False) -> dict:
     """Evaluate an occnet.learn.train checkpoint on the test split of inputs/k{K} (K from its config).
 
-    Writes out/net_k{K}.json (with the checkpoint path and sha256) and returns its content.
+    Refused (check_net_on_store) when the store's test scenes are among the net's own or its windows span
+    other times than the net's training windows. Writes out/net_k{K}.json (with the checkpoint path and
+    sha256) and returns its content.
     """
     from occnet.learn.inputs import stack_inputs
     from occnet.learn.model import INFER_BATCH, predict
@@ -280,6 +310,7 @@ def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "a
     g, attrs, grid = open_store(store, k)
     if GridSpec.from_dict(cfg["grid"]) != grid:
         raise DataError(f"{checkpoint}: trained on grid {cfg['grid']}, but {store} has grid {attrs['grid']}")
+    window = check_net_on_store(cfg, checkpoint, store, g, allow_window_mismatch)
     test_idx = split_indices(g, "test")
     if test_idx.size == 0:
         raise DataError(f"{store}: no test frames in frames/split")
@@ -295,7 +326,8 @@ def evaluate_checkpoint(store, checkpoint, out=Path("results"), device: str = "a
     channel = read_frames(g, "frames/channel", test_idx)
     res["checkpoint"] = {"path": str(Path(checkpoint).resolve()), "sha256": sha256_file(checkpoint),
                          "device": str(dev), "config": {k_: cfg.get(k_) for k_ in
-                                                        ("frames", "inputs", "model", "loss", "epochs", "lr", "seed", "grid", "store")}}
+                                                        ("frames", "inputs", "model", "loss", "epochs", "lr", "seed", "grid", "store")},
+                         "window": window}
     res.update(score(pred, labels, channel, attrs.get("channels", RADAR_CHANNELS), grid))
     res.update(iou=res["metrics"]["iou"], miou=res["metrics"]["miou"])  # top-level copies for quick reading
     res["panels"] = panel_record(g, attrs, test_idx, pred)
@@ -323,7 +355,7 @@ def _reuse_or_run(path: Path, ident: dict, run, overwrite: bool, sha: str | None
 
 
 def frames_sweep(store, frames: list[int], checkpoints: dict[int, Path] | None = None, out=Path("results"),
-                 overwrite: bool = False, ism_k: int | None = None) -> dict:
+                 overwrite: bool = False, ism_k: int | None = None, allow_window_mismatch: bool = False) -> dict:
     """mIoU vs the number of aggregated sweeps K, as the paper's frames figure.
 
     For each k: ray trace (results/raytrace_k{k}.json) and the net where checkpoints has k
@@ -356,7 +388,8 @@ def frames_sweep(store, frames: list[int], checkpoints: dict[int, Path] | None =
         if k in checkpoints:
             sha = sha256_file(checkpoints[k])
             r = _reuse_or_run(result_path(out, "net", k), ident,
-                              lambda: evaluate_checkpoint(store, checkpoints[k], out, overwrite=True), overwrite, sha)
+                              lambda: evaluate_checkpoint(store, checkpoints[k], out, overwrite=True,
+                                                          allow_window_mismatch=allow_window_mismatch), overwrite, sha)
             if int(r["K"]) != k:
                 raise DataError(f"{checkpoints[k]}: trained with K={r['K']}, given for k={k}")
             sweep["net"][k] = r["metrics"]["miou"]
@@ -397,7 +430,7 @@ def model_names(baseline: str | None = None, models: str | None = None, checkpoi
 
 
 def run(store, models=(), frames=None, checkpoint=None, runs=Path("runs"), out=Path("results"),
-        device: str = "auto", ism_params=None, overwrite: bool = False) -> list[dict]:
+        device: str = "auto", ism_params=None, overwrite: bool = False, allow_window_mismatch: bool = False) -> list[dict]:
     """What `occ eval` does. Each of `models` (MODELS names) at each K of `frames`: the baselines,
     and the net from `checkpoint` (one K only) or else runs/k{K}/best.pt. With no model and more
     than one K, the frames sweep (frames_sweep; nets from runs/k{K}/best.pt where they exist).
@@ -428,15 +461,21 @@ def run(store, models=(), frames=None, checkpoint=None, runs=Path("runs"), out=P
     if "net" in models:
         # an explicit checkpoint was loaded and checked by checkpoint_frames above; runs/k{K}/best.pt is checked here
         nets = {k: Path(checkpoint) if checkpoint is not None else check_checkpoint(run_checkpoint(runs, k)) for k in frames}
+    if not models:
+        nets = {k: run_checkpoint(runs, k) for k in frames if run_checkpoint(runs, k).exists()}
+    from occnet.learn.checkpoint import load_checkpoint
+    for k, c in nets.items():  # a net on scenes it trained on, or on windows of another span: refused before any work
+        g, _, _ = open_store(store, k)
+        check_net_on_store(load_checkpoint(c).get("config") or {}, c, store, g, allow_window_mismatch)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)  # an unusable folder fails now, not after the evaluation
     if not models:
-        found = {k: run_checkpoint(runs, k) for k in frames if run_checkpoint(runs, k).exists()}
-        return [frames_sweep(store, frames, found, out=out, overwrite=overwrite)]
+        return [frames_sweep(store, frames, nets, out=out, overwrite=overwrite, allow_window_mismatch=allow_window_mismatch)]
     done = []
     for k in frames:
         done += [evaluate_baseline(store, n, frames=k, out=out, overwrite=overwrite,
                                    ism_params=ism_params if n != "raytrace" else None) for n in models if n != "net"]
         if "net" in models:
-            done.append(evaluate_checkpoint(store, nets[k], out=out, device=device, overwrite=overwrite))
+            done.append(evaluate_checkpoint(store, nets[k], out=out, device=device, overwrite=overwrite,
+                                            allow_window_mismatch=allow_window_mismatch))
     return done

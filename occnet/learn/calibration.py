@@ -173,10 +173,12 @@ def ece_before_after(model, g, frames: int, temperature: float, split: str, max_
             "after": ece(softmax_t(z, temperature), y)}
 
 
-def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_000_000, threads: int | None = None) -> dict:
+def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_000_000, threads: int | None = None,
+              overwrite: bool = False) -> dict:
     """Fit T on the val split of the checkpoint's training store (or `store`), write it into the
     checkpoint, config.json and calibration.json (with ECE before / after on the test split and
-    reliability.png) next to it. Returns calibration.json's content."""
+    reliability.png) next to it. A checkpoint that carries a temperature is fit again only with
+    `overwrite`. Returns calibration.json's content."""
     import torch
     from labelgen.common.atomic import write_json, write_text
     from occnet.learn.checkpoint import load_checkpoint, save_checkpoint, state_digest
@@ -188,6 +190,11 @@ def calibrate(checkpoint, store=None, max_frames: int = 128, max_cells: int = 1_
     path = Path(checkpoint)
     ck = load_checkpoint(path, "train one with occ train")
     cfg = ck.get("config") or {}
+    if ck.get("calibration") and not overwrite:
+        old = ck["calibration"]
+        raise ConfigError(f"{path}: already calibrated (T = {old.get('temperature', float('nan')):.4f}, fit on "
+                          f"{old.get('fit_split', 'val')} of {old.get('store')}); pass --overwrite to fit it again",
+                          param="overwrite", value=False)
     store = Path(store) if store else (Path(cfg["store"]) if cfg.get("store") else None)
     if store is None or not store.exists():
         raise ConfigError(f"store {store}: the training store to fit the temperature on does not exist (pass --store)",

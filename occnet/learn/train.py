@@ -242,10 +242,17 @@ class _Run:
 
 
 def _prepare_out(out: Path, resume: bool, overwrite: bool, dist_: distributed.Dist) -> None:
-    """out/: a run there needs resume or overwrite; with overwrite its files are removed."""
+    """out/: a run there needs resume or overwrite; with overwrite its files are removed. A folder without
+    a checkpoint holds no run (a run stopped before its first epoch leaves config.json alone): started over."""
+    if resume and overwrite:
+        raise ConfigError(f"{out}: pass --resume (continue the run) or --overwrite (start it over), not both",
+                          param="resume", value=True)
     existing = [f for f in RUN_FILES if (out / f).exists()]
     if resume and not (out / "last.pt").exists():
-        raise DataError(f"{out / 'last.pt'}: nothing to resume (found {existing or 'no run'} in {out})")
+        raise DataError(f"{out / 'last.pt'}: nothing to resume (found {', '.join(existing) or 'no run'} in {out}: "
+                        f"no epoch finished); run it without --resume")
+    if not any(f in existing for f in ("last.pt", "best.pt")):
+        overwrite = True  # no epoch finished: nothing there to keep
     if existing and not resume and not overwrite:
         raise DataError(f"{out}: already holds a run ({', '.join(existing)}); pass --resume or --overwrite")
     distributed.barrier(dist_)  # every rank has looked at out/ before rank 0 changes it

@@ -31,7 +31,7 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
                  cache: bool = False, device: str = "auto", threads: int | None = None, channels_last: bool = False,
                  init: Path | None = None, aug_dropout: float = 0.0, aug_clutter: float = 0.0,
                  aug_rotate: float = 0.0, aug_shift: float = 0.0, teacher: Path | None = None,
-                 distill_temperature: float = 1.0, distill_weight: float = 1.0,
+                 distill_temperature: float | None = None, distill_weight: float | None = None,
                  inputs: str = DEFAULT_INPUTS) -> TrainConfig:
     """The TrainConfig of training on store's `inputs/k{frames}` (train split; val split every epoch).
 
@@ -48,10 +48,13 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
     channels_last: the net in NHWC memory format (both change only the speed and the float rounding).
     teacher: a calibrated checkpoint of this grid and K whose probabilities are soft targets beside
     the labels (occnet.learn.distill: distill_weight x T^2 x KL at temperature T = distill_temperature);
-    `distill` records it. inputs: the net's input channels (occnet.learn.inputs: "radar", the binary
+    `distill` records it (T and the weight default to 1; either without a teacher is refused). inputs: the net's input channels (occnet.learn.inputs: "radar", the binary
     grid alone; "radar+visibility", with its ray-traced free corridor), in the config and so the checkpoint.
     ConfigError / DataError naming the first option the store or the code does not accept.
     """
+    for name, v in (("distill_temperature", distill_temperature), ("distill_weight", distill_weight)):
+        if teacher is None and v is not None:  # it would be ignored
+            raise ConfigError(f"{name} {v!r}: distillation needs a teacher; pass --teacher CKPT", param=name, value=v)
     for name, v, lo in (("threads", threads, 1), ("epochs", epochs, 1), ("batch_size", batch_size, 1),
                         ("width", width, 1), ("depth", depth, 1), ("loader_workers", loader_workers, 0)):
         if v is not None:
@@ -91,6 +94,8 @@ def train_config(store, frames: int = 20, epochs: int = 12, batch_size: int = DE
         cfg = cfg.replace(init=init_record(init, cfg)[0])
     if teacher is not None:
         from occnet.learn.distill import load_teacher
+        distill_temperature = 1.0 if distill_temperature is None else distill_temperature
+        distill_weight = 1.0 if distill_weight is None else distill_weight
         for name, v, lo in (("distill_temperature", distill_temperature, "> 0"), ("distill_weight", distill_weight, ">= 0")):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
                     not (v > 0 if lo == "> 0" else v >= 0):
