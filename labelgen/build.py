@@ -211,8 +211,8 @@ def _build(dataroot, version, out: Path, cfg: BuildConfig, scenes, workers, over
     manifest = {"config": cfg.to_dict(), "scenes": names, "dataroot": str(Path(dataroot).resolve()),
                 "version": version, "package_version": __version__}
     st = Staging(out, manifest, "build.json")
-    st.open(overwrite, lambda partial: DataError(
-        f"{partial}: an unfinished build with other parameters is here; rerun it with the same parameters, "
+    st.open(overwrite, lambda partial, what: DataError(
+        f"{partial}: an unfinished build with other parameters ({what}) is here; rerun it with the same parameters, "
         "or pass --overwrite to start over", param="overwrite"))
     todo = st.todo(len(names), ("npz", "excluded.json"))
     if on_start:

@@ -10,8 +10,8 @@ from labelgen.common.errors import DataError
 from labelgen.common.staged import Staging, stage_json, stage_npz
 
 
-def refuse(partial):
-    return DataError(f"{partial}: other parameters")
+def refuse(partial, what):
+    return DataError(f"{partial}: other parameters ({what})")
 
 
 def test_resume_keeps_staged_items_of_the_same_run(tmp_path):
@@ -33,12 +33,20 @@ def test_another_run_is_refused_or_wiped_with_overwrite(tmp_path):
     st = Staging(out, {"k": 1}, "predict.json")
     st.open(False, refuse)
     stage_npz(st.item(0), {"x": np.zeros(1)})
-    with pytest.raises(DataError, match="s.zarr.partial: other parameters"):
+    with pytest.raises(DataError, match=r"s.zarr.partial: other parameters \(k\)"):
         Staging(out, {"k": 2}, "predict.json").open(False, refuse)
     assert st.item(0).exists()
     other = Staging(out, {"k": 2}, "predict.json")
     other.open(True, refuse)
     assert other.todo(1) == [0] and json.loads(other.manifest_path.read_text()) == {"k": 2}
+
+
+def test_what_differs_is_named_by_its_dotted_key():
+    from labelgen.common.staged import differing
+    a = {"config": {"frames": [1, 20], "stride": 20, "radar": {"max_speed": 1.0}}, "scenes": ["a"]}
+    b = {"config": {"frames": [1, 5], "stride": 20, "radar": {"max_speed": 2.0}}, "scenes": ["a"], "new": 1}
+    assert differing(a, b) == ["config.frames", "config.radar.max_speed", "new"]
+    assert differing(a, a) == [] and differing(1, 2) == ["(the record)"]
 
 
 def test_assembly_replaces_out_and_removes_the_partial_folder(tmp_path):

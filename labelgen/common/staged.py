@@ -23,6 +23,16 @@ from .errors import OccError
 from .locks import output_lock
 
 
+def differing(a, b, prefix: str = "") -> list[str]:
+    """The dotted keys where two JSON records differ (dicts compared key by key, anything else whole)."""
+    if not (isinstance(a, dict) and isinstance(b, dict)):
+        return [] if a == b else [prefix or "(the record)"]
+    out = []
+    for k in sorted(set(a) | set(b), key=str):
+        out += differing(a.get(k), b.get(k), f"{prefix}.{k}" if prefix else str(k))
+    return out
+
+
 class Staging:
     """The partial folder of one writer of `out` (see the module doc)."""
 
@@ -33,13 +43,15 @@ class Staging:
         self.scenes = self.partial / "scenes"
         self.manifest_path = self.partial / manifest_name
 
-    def open(self, overwrite: bool, mismatch: Callable[[Path], OccError]) -> None:
-        """Resume the partial folder if its manifest equals this run's; else raise mismatch(partial), or
-        with `overwrite` start over. Removes what killed earlier runs left (half-written staged items and
-        manifests, a half-moved old store) and writes the manifest."""
-        if self.manifest_path.exists() and json.loads(self.manifest_path.read_text()) != self.manifest:
+    def open(self, overwrite: bool, mismatch: Callable[[Path, str], OccError]) -> None:
+        """Resume the partial folder if its manifest equals this run's; else raise mismatch(partial, what
+        differs: the manifest's keys, dotted, e.g. "config.frames"), or with `overwrite` start over. Removes
+        what killed earlier runs left (half-written staged items and manifests, a half-moved old store) and
+        writes the manifest."""
+        old = json.loads(self.manifest_path.read_text()) if self.manifest_path.exists() else None
+        if old is not None and old != self.manifest:
             if not overwrite:
-                raise mismatch(self.partial)
+                raise mismatch(self.partial, ", ".join(differing(old, json.loads(json.dumps(self.manifest)))[:4]))
             shutil.rmtree(self.partial)
         self.scenes.mkdir(parents=True, exist_ok=True)
         remove_stale_temporaries_in(self.scenes)

@@ -162,8 +162,8 @@ def _predict(dataroot, version, out: Path, checkpoint, onnx, scenes, sweeps, str
     manifest = {"net": backend.identity, "input": cfg.to_dict(), "stride": int(stride), "scenes": names,
                 "dataroot": str(Path(dataroot).resolve()), "version": version, "package_version": __version__}
     st = Staging(out, manifest, "predict.json")
-    st.open(overwrite, lambda partial: StoreError(
-        f"{partial}: an unfinished prediction with another net or other parameters is here; "
+    st.open(overwrite, lambda partial, what: StoreError(
+        f"{partial}: an unfinished prediction with another net or other parameters ({what}) is here; "
         "rerun it with the same flags, or pass --overwrite to start over"))
     todo = st.todo(len(names), ("chunks",))
     rows = np.concatenate([[0], np.cumsum(counts)]).astype(int)
