@@ -138,21 +138,23 @@ STATIC_ATTRIBUTES = ("parked", "stopped", "standing", "sitting_lying_down", "wit
 
 
 def moving_instances(scene: Scene, min_displacement: float) -> set:
-    """Instances with a `*.moving` attribute, or unattributed ones whose box moves >= min_displacement m.
+    """Instances with a `*.moving` attribute, or unattributed ones whose box gets >= min_displacement m
+    (horizontal, global frame) from where it was first annotated, at any keyframe (one that drives off and
+    comes back moved too).
 
     Annotated-static instances (parked, stopped, ...) are kept even if their boxes drift: real
     annotations of parked cars wander by up to ~1 m between keyframes.
     """
-    first, last, moving, static = {}, {}, set(), set()
+    first, farthest, moving, static = {}, {}, set(), set()
     for b in scene.boxes:
         if any(a.endswith(".moving") for a in b.attributes):
             moving.add(b.instance)
         if any(a.split(".")[-1] in STATIC_ATTRIBUTES for a in b.attributes):
             static.add(b.instance)
-        first.setdefault(b.instance, b.center)
-        last[b.instance] = b.center
-    for inst, c0 in first.items():
-        if inst not in static and np.linalg.norm(last[inst][:2] - c0[:2]) >= min_displacement:
+        c0 = first.setdefault(b.instance, b.center)
+        farthest[b.instance] = max(farthest.get(b.instance, 0.0), float(np.linalg.norm(b.center[:2] - c0[:2])))
+    for inst in first:
+        if inst not in static and farthest[inst] >= min_displacement:
             moving.add(inst)
     return moving
 

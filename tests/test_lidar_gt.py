@@ -294,8 +294,11 @@ def test_moving_attribute_or_displacement(moving_scene):
                "human.pedestrian.adult", ("pedestrian.moving",) if k == 10 else ("pedestrian.standing",))
            for k in (0, 10, 20)]
     silent = [car_box(k * DT, attributes=(), instance="silent") for k in (0, 20)]
-    scene = Scene("s", "s", "", "", {}, sorted(parked + ped + silent, key=lambda b: b.timestamp))
-    assert moving_instances(scene, 1.0) == {"ped", "silent"}
+    # unattributed, out 3 m and back: it moved, though its first and last boxes coincide
+    back = [Box("back", k * DT, np.array([30.0 + (3.0 if k == 10 else 0.0), 8.0, 0.8]), np.array([1.8, 4.5, 1.5]),
+                np.array([1.0, 0, 0, 0]), "vehicle.car", ()) for k in (0, 10, 20)]
+    scene = Scene("s", "s", "", "", {}, sorted(parked + ped + silent + back, key=lambda b: b.timestamp))
+    assert moving_instances(scene, 1.0) == {"ped", "silent", "back"}
     assert moving_instances(scene, 6.0) == {"ped"}
 
 
