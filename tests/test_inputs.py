@@ -76,6 +76,17 @@ def test_radar_visibility_run_records_its_inputs_and_is_followed(store, tmp_path
     assert r["checkpoint"]["config"]["inputs"] == "radar+visibility" and 0 <= r["miou"] <= 1
 
 
+
+def test_radar_visibility_trains_on_loader_workers(store, tmp_path):
+    # the workers ray-trace the corridor with numba's parallel kernels after the trainer started numba's
+    # OpenMP pool: forked, GNU OpenMP aborted them ("DataLoader worker exited unexpectedly"); spawned they run
+    import numba
+    numba.get_num_threads()
+    out = tmp_path / "w"
+    run_training(store, 20, out, inputs="radar+visibility", loader_workers=2, console=Console(file=io.StringIO()),
+                 **TINY)
+    assert (out / "best.pt").exists() and len((out / "metrics.jsonl").read_text().splitlines()) == 1
+
 def test_export_takes_two_channels(store, tmp_path):
     pytest.importorskip("onnxruntime")
     from occnet.deploy.backends import OnnxBackend, TorchBackend

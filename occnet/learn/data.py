@@ -139,6 +139,10 @@ def worker_init(_):
 
 
 def make_loader(ds: FrameStream, batch_size: int, workers: int = 0, pin: bool = False):
+    """The stream's DataLoader. Workers that ray-trace a second input channel (numba's parallel kernels) are
+    spawned, not forked: the trainer has started numba's OpenMP pool, and GNU OpenMP aborts a forked child
+    that uses it ("fork() called from a process already using GNU OpenMP")."""
+    spawn = workers > 0 and ds.inputs != DEFAULT_INPUTS
     return torch.utils.data.DataLoader(ds, batch_size=batch_size, num_workers=workers, pin_memory=pin,
                                        worker_init_fn=worker_init if workers else None,
-                                       persistent_workers=False)
+                                       persistent_workers=False, multiprocessing_context="spawn" if spawn else None)
