@@ -246,6 +246,15 @@ def test_ism_params_from_earlier_results(store, tmp_path):
     keys = ("l_occ", "l_free", "tau_occ", "tau_free")
     assert {k: reused["params"][k] for k in keys} == {k: tuned["params"][k] for k in keys}
     assert reused["metrics"] == tuned["metrics"] and reused["search"]["params_from"] == str(tmp_path / "a")
+    # parameters no search on this store would choose are applied as given, not searched again
+    off = json.loads((tmp_path / "a" / "delta_k20.json").read_text())
+    off["params"].update(tau_occ=50.0, tau_free=-50.0)  # log-odds no cell reaches: everything unobserved
+    (tmp_path / "off").mkdir()
+    (tmp_path / "off" / "delta_k20.json").write_text(json.dumps(off))
+    given = evaluate.evaluate_baseline(store, "delta", 20, tmp_path / "d", ism_params=tmp_path / "off")
+    assert given["params"]["tau_occ"] == 50.0 and given["params"]["tau_free"] == -50.0
+    cm = np.array(given["metrics"]["confusion"])
+    assert cm[:, 0].sum() == cm[:, 1].sum() == 0 and given["metrics"]["miou"] != tuned["metrics"]["miou"]
     with pytest.raises(DataError, match="no such result file"):
         evaluate.evaluate_baseline(store, "gaussian", 20, tmp_path / "c", ism_params=tmp_path / "a")
 

@@ -51,6 +51,21 @@ def test_formats_and_scales_reach_the_graph(method):
             assert sorted(list(inits[n.input[1]].dims) for n in deq) == ([[3], [4]] if per_channel else [[], []])
 
 
+
+def test_the_range_method_sets_the_activation_scales():
+    # the calibration method is not only accepted but used: percentile clips the activations' range that minmax
+    # takes whole, so their QuantizeLinear scales differ (entropy equals minmax on data this small)
+    from occnet.deploy.export import quantize_int8
+    blob, x = _blob(), _calibration()
+
+    def act_scales(method):
+        g = _graph(quantize_int8(blob, x, quant_format="qdq", per_channel=False, calibration_method=method))
+        inits = {i.name: i for i in g.initializer}
+        from onnx import numpy_helper
+        return [float(numpy_helper.to_array(inits[n.input[1]])) for n in g.node if n.op_type == "QuantizeLinear"]
+    mm, pc = act_scales("minmax"), act_scales("percentile")
+    assert len(mm) == len(pc) > 0 and mm != pc
+
 def test_unknown_options_are_refused_by_name():
     from occnet.deploy.export import quantize_int8
     blob, x = _blob(), _calibration()

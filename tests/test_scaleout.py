@@ -75,11 +75,19 @@ def assert_same_store(a: Path, b: Path):
 
 # ---------------------------------------------------------------- dask
 
-def test_dask_local_cluster_store_equals_single_process(dataroot, reference, tmp_path):
+def test_dask_local_cluster_store_equals_single_process(dataroot, reference, tmp_path, monkeypatch):
+    import labelgen.build as build_module
     out = tmp_path / "dask.zarr"
-    seen = []
+    seen, via = [], []
+    real = build_module.run_on_dask
+
+    def spy(scheduler, jobs, *a, **kw):  # the scenes go through dask, not the local pool
+        via.append((scheduler, len(jobs)))
+        return real(scheduler, jobs, *a, **kw)
+    monkeypatch.setattr(build_module, "run_on_dask", spy)
     s = build_dataset(dataroot, VERSION, out, CFG, workers=2, scheduler="dask",
                       on_scene=lambda name, res: seen.append((name, res)))
+    assert via == [("dask", 3)]
     assert len(seen) == 3 and all(isinstance(res, int) for _, res in seen)
     assert s["frames"] == zarr.open_group(str(reference), mode="r")["labels"].shape[0] > 0
     assert_same_store(reference, out)

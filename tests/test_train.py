@@ -100,9 +100,9 @@ def test_cosine_schedule_and_coords_run(store, tmp_path):
 
 
 def test_threads_and_channels_last_are_recorded_and_load_anywhere(store, tmp_path):
-    before = torch.get_num_threads()
+    torch.set_num_threads(2)  # not the run's 1 (conftest puts the session's count back after the test)
     r = run_training(store, 20, tmp_path / "cl", epochs=1, threads=1, channels_last=True, console=quiet(), **TINY)
-    assert r["epochs_done"] == 1 and torch.get_num_threads() == before  # the caller's thread count is kept
+    assert r["epochs_done"] == 1 and torch.get_num_threads() == 2  # the caller's thread count is kept
     cfg = json.loads((tmp_path / "cl/config.json").read_text())
     assert cfg["threads"] == 1 and cfg["channels_last"] is True
     model, _ = load_model(tmp_path / "cl/best.pt")  # an NCHW model from an NHWC run's weights

@@ -247,7 +247,10 @@ def test_hostile_staged_npz_runs_nothing(world, tmp_path, reader):
 def test_no_pickle_reader_outside_the_loader():
     """torch.load only in occnet/learn/checkpoint.py, never weights_only=False; every np.load without pickle."""
     bad = []
-    for f in [REPO / "cli.py", *REPO.glob("labelgen/**/*.py"), *REPO.glob("occnet/*.py"), *REPO.glob("bench/*.py")]:
+    files = [REPO / "cli.py", *REPO.glob("labelgen/**/*.py"), *REPO.glob("occnet/**/*.py"), *REPO.glob("bench/*.py"),
+             *REPO.glob("scripts/*.py")]
+    assert REPO / "occnet/learn/checkpoint.py" in files and REPO / "occnet/deploy/backends.py" in files  # every room
+    for f in files:
         for i, line in enumerate(f.read_text().splitlines(), 1):
             code = line.split("#")[0]
             if ("torch.load(" in code and f.name != "checkpoint.py") or "weights_only=False" in code \
