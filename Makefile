@@ -49,7 +49,7 @@ $(STORE)/zarr.json: $(SYNTH)/v1.0-synth/scene.json
 	$(TIMED) build-dataset $(TIMES) -- $(OCC) build-dataset --dataroot $(SYNTH) --out $(STORE) --frames $(KS) $(SPLIT) --workers 2 --overwrite
 
 # The nets train TRAIN_JOBS at a time, each on one torch thread in NHWC layout (TRAIN_LAYOUT): on 2 cores two
-# such runs side by side train 1.94x the samples/s of one NCHW run on both threads (bench/train_layout.py, make
+# such runs side by side train 2.15-2.88x the samples/s of one NCHW run on both threads (bench/train_layout.py, make
 # all's store, the default preset). A net's numbers are reproducible for the same threads and layout, which fix its reductions' order.
 # On more cores raise TRAIN_JOBS; TRAIN_LAYOUT= trains each net on every core.
 TRAIN_JOBS   ?= 2

@@ -27,7 +27,8 @@ import tempfile
 import time
 from pathlib import Path
 
-# every format x weight scale with MinMax ranges, then the other range methods on the deployed format
+# every format x weight scale with MinMax ranges, then the other range methods on QDQ per-channel weights
+# (`occ export --quantize int8` writes QDQ per-tensor MinMax, the second variant)
 VARIANTS = [dict(quant_format=f, per_channel=pc, calibration_method="minmax")
             for f, pc in itertools.product(("qdq", "qoperator"), (True, False))] + \
            [dict(quant_format="qdq", per_channel=True, calibration_method=m) for m in ("percentile", "entropy")]

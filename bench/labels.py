@@ -5,7 +5,8 @@
 
 Single thread throughout (NUMBA/OMP/MKL/OPENBLAS threads = 1, set before any import).
   io floor : np.fromfile of every LIDAR_TOP file of the scene, warm page cache (read once, then
-             best of --repeat); cold cache is not measured.
+             best of --repeat); with --cold (root only: it drops the whole machine's page cache) also
+             from disk.
   ours     : aggregate_scene + label_frame for every target frame of all five radars as the builder
              picks them (target_indices(n, k=20, stride=20)), best of --repeat, numba compiled and
              loaded beforehand (compile excluded). Also: label_frame on *every* radar sweep, measured
@@ -14,6 +15,11 @@ Single thread throughout (NUMBA/OMP/MKL/OPENBLAS threads = 1, set before any imp
              --naive-every-th, scaled linearly), numpy 4x4 transforms of all points, ego-box / height /
              moving-box filters, to the target frame, np.histogram2d distinct-sweep counts, the same
              threshold and cv2 morphology, a pure-Python ray trace, FoV and a per-frame coverage hull.
+             It is not the same procedure in two definitions, so its labels differ on 1-2 % of the cells
+             both label (printed per frame): it counts distinct sweeps per 0.4 m cell, where ours sums the
+             0.1 m raster's distinct-sweep counts at 4 x 4 points a cell (docs/labels.md), and it tests
+             the hull by cell centre (shapely), where ours fills it as cv2.fillPoly does. The speed-up is
+             of one procedure over the other, not of one answer computed two ways.
   memory   : peak RSS (VmHWM) of a fresh child process that labels the scene; ru_maxrss(RUSAGE_CHILDREN)
              is printed too, but on Linux it also counts the parent's RSS inherited at fork, so it is a bound.
 Numbers come from one run; nothing is asserted.
@@ -231,6 +237,7 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--naive-frames", type=int, default=2)
     ap.add_argument("--naive-every", type=int, default=1, help="naive reference reads every n-th lidar sweep, scaled")
+    ap.add_argument("--cold", action="store_true", help="also the cold page cache (root only: drops the machine's page cache)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.child:
@@ -334,16 +341,18 @@ def run(args):
     t_naive = float(np.mean(naive_times))
     print("  stages, mean per frame: " + ", ".join(f"{k} {v / len(picks):.2f} s" for k, v in stages.items()))
     print(f"  naive per frame {t_naive:.2f} s")
-    print(f"speed-up over naive, per frame: {t_naive / (t_ours / len(sweeps)):.0f}x amortised "
+    print(f"speed-up over naive, per frame (both read and aggregate the scene's lidar): "
+          f"{t_naive / (t_ours / len(sweeps)):.0f}x amortised "
           f"(ours per scene / {len(sweeps)} targets = {t_ours / len(sweeps) * 1e3:.2f} ms), "
-          f"{t_naive / per_frame:.0f}x label_frame only ({per_frame * 1e3:.2f} ms), "
           f"{t_naive / ((t_agg + t_every) / len(every)):.0f}x amortised over every radar sweep")
 
     # peak memory of one scene's labelling, fresh child
-    cmd = [sys.executable, os.path.abspath(__file__), "--child", "--dataroot", str(args.dataroot),
+    # -m from this tree's root: the child measures this tree's labelgen, not an installed copy's
+    cmd = [sys.executable, "-m", "bench.labels", "--child", "--dataroot", str(Path(args.dataroot).resolve()),
            "--version", args.version, "--scene", args.scene]
     parent_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.split()
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True,
+                         cwd=Path(__file__).resolve().parents[1]).stdout.split()
     ru_child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024  # KiB on Linux
     hwm_import, hwm_end = float(out[0]), float(out[1])
     print(f"\npeak memory of one scene's labelling (fresh child process, aggregate + {len(sweeps)} frames): "
@@ -356,8 +365,10 @@ def run(args):
           f"with aggregation; naive {t_naive * 1e3:.0f} ms; speed-up {t_naive / (t_ours / len(sweeps)):.0f}x")
     print(f"CPU-time ratio (best of {args.repeat} each, robust to other load on the machine): "
           f"ours {c_ours * 1e3:.1f} ms / io floor {c_io * 1e3:.1f} ms = {c_ours / c_io:.2f}")
-    cold = cold_cache_ratio(paths, scene, params, grid, sweeps)
-    if cold:
+    cold = cold_cache_ratio(paths, scene, params, grid, sweeps) if args.cold else None
+    if not args.cold:
+        print("cold page cache: not measured (--cold, as root, drops the machine's page cache)")
+    elif cold:
         print(f"cold page cache (caches dropped before each, best of 2): io floor {fmt_ms(cold[0])}, "
               f"ours {fmt_ms(cold[1])}: ours / io floor = {cold[1] / cold[0]:.2f}")
     else:

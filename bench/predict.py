@@ -264,6 +264,32 @@ def rate(fn, n: int, repeat: int = 1, clock=time.perf_counter) -> float:
     return n / best
 
 
+def same_windows(a: list, b: list) -> bool:
+    """Two scene_windows results hold the same frames: channel, target, every K's grid and the window's points."""
+    fields = ("xy", "sensor_xy", "rcs", "v", "age", "radar")
+    return len(a) == len(b) and all(
+        p[:2] == q[:2] and p[3].keys() == q[3].keys() and all(np.array_equal(p[3][k], q[3][k]) for k in p[3])
+        and all(np.array_equal(getattr(p[2], f), getattr(q[2], f)) for f in fields) for p, q in zip(a, b))
+
+
+def window_rates(scenes, raws, wcfg, n_frames: int, repeat: int = 3) -> tuple[float, float]:
+    """Frames/s of the per-window reference and of the streaming window, each the best of `repeat` calls taken
+    in turn (a change of load hits both alike), after checking they make the same windows (a fast wrong
+    answer does not win)."""
+    from labelgen.window import scene_windows
+    ref_fn = lambda: [reference_scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)]  # noqa: E731
+    stream_fn = lambda: [scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)]  # noqa: E731
+    if not all(same_windows(a, b) for a, b in zip(ref_fn(), stream_fn())):  # also the warm-up of both
+        raise SystemExit("bench: the streaming window differs from the per-window reference")
+    best = [float("inf"), float("inf")]
+    for _ in range(repeat):
+        for i, fn in enumerate((ref_fn, stream_fn)):
+            t = time.perf_counter()
+            fn()
+            best[i] = min(best[i], time.perf_counter() - t)
+    return n_frames / best[0], n_frames / best[1]
+
+
 def net_rate(be, x: np.ndarray, batch: int, clock=time.perf_counter) -> float:
     be.probs(x[:batch])  # warm-up: onnxruntime allocates its arena on the first run
     return rate(lambda: [be.probs(x[s:s + batch]) for s in range(0, len(x), batch)], len(x), 2, clock)
@@ -404,8 +430,7 @@ def main(argv=None):
         rows.append(("raw read: radar file bytes", rate(lambda: [Path(p).read_bytes() for p in paths], n_frames, 3)))
         rows.append(("raw read: parse + check (read_radar)", rate(lambda: [read_radar(p) for p in paths], n_frames, 3)))
         raws = [read_radar_scene(sc) for sc in scenes]
-        ref = rate(lambda: [reference_scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)], n_frames)
-        stream = rate(lambda: [scene_windows(sc, wcfg, r) for sc, r in zip(scenes, raws)], n_frames, 3)
+        ref, stream = window_rates(scenes, raws, wcfg, n_frames)
         rows += [("window: today's per-window path", ref), ("window: streaming", stream)]
         nets, nets_cpu = {}, {}
         for name, be in (("torch eager", tb), ("onnxruntime float32", ob), ("onnxruntime int8", qb)):

@@ -131,7 +131,7 @@ def main(argv=None):
                                    "int8": onnx_miou(rqb, xr, lr) if rqb else None}
     base = rows[next(iter(rows))]
     print(f"store {store}; {len(x)} test frames for speed, {ORT_BATCH} frames per onnxruntime run, best of "
-          f"{a.rounds} interleaved rounds, 1 thread; int8: static QDQ, per-channel weights, ranges from the train split")
+          f"{a.rounds} interleaved rounds, 1 thread; int8: static QDQ, per-tensor weights (occ export --quantize int8's), ranges from the train split")
     print(f"\n{'preset':<14} {'GFLOP/frame':>11} {'x first':>8} {'params':>8} {'f32 fr/s':>9} {'int8 fr/s':>10} "
           f"{'f32 GFLOP/s':>12} {'test mIoU f32':>14} {'int8':>7} {'real mIoU f32':>14} {'int8':>7}")
     f = lambda v, w, p=4: f"{v:{w}.{p}f}" if v is not None else f"{'-':>{w}}"  # noqa: E731

@@ -14,7 +14,7 @@ scene    : writer._scene_tables of the first scene, 20 s, the previous way (the 
            lidar and radar modules) and the current way, alternately; sha256 of every file written and of
            the tables must match. (The previous numpy lidar post-processing, once copied here too, is gone:
            the lidar model has since gained cabin glass, so it no longer simulated the same sensor.)
-Times are process CPU seconds (all of it single-threaded here), steadier than wall time on a shared
+Times are process CPU seconds (one thread: BLAS and numba limited to 1), steadier than wall time on a shared
 machine. Prints the ratio previous / current; nothing is asserted
 beyond the equality of outputs.
 """
@@ -29,8 +29,11 @@ import tempfile
 import time
 from pathlib import Path
 
-import numba as nb
-import numpy as np
+for _v in ("NUMBA_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ[_v] = "1"  # single-threaded as the docstring says (before numpy and numba are imported)
+
+import numba as nb  # noqa: E402
+import numpy as np  # noqa: E402
 
 from labelgen.geometry import make_transform
 from labelgen.grid import RADAR_CHANNELS

@@ -8,7 +8,7 @@ preloaded batches of the store's train split; a fake store when --store is not g
   B  one process, torch's threads, channels_last (NHWC) model and input
   C  two processes at once, one thread each, NCHW (two K's trained side by side)
   D  two processes at once, one thread each, channels_last
-Samples/s is the aggregate of all processes of a configuration; the configurations alternate for
+Samples/s is all processes' samples over the time to the last one's finish; the configurations alternate for
 --rounds rounds (the machine is shared, so each is compared with its neighbours); the best round
 of each is printed with its ratio to A. Nothing is asserted.
 """
@@ -64,7 +64,9 @@ def rate(store, frames, steps, procs, threads, channels_last) -> float:
     res = [q.get() for _ in ps]
     for p in ps:
         p.join()
-    return sum(n / dt for n, dt in res)
+    # all samples over the time to the last finish from the shared start (the barrier): a sum of each process's
+    # own rate would count the one that finished first as running on after it stopped
+    return sum(n for n, _ in res) / max(dt for _, dt in res)
 
 
 def main():
