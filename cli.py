@@ -644,10 +644,9 @@ def eval_(store: Path = typer.Option(DEFAULT_STORE, help="The dataset store whos
     if done and "ks" in done[0]:  # the frames curve
         sweep = done[0]
         t = Table("K", "ray trace mIoU", "net mIoU")
-        for k in sweep["ks"]:
-            net = sweep["net"].get(k, sweep["net"].get(str(k)))
-            rt = sweep["raytrace"].get(k, sweep["raytrace"].get(str(k)))
-            t.add_row(str(k), f"{rt:.3f}", f"{net:.3f}" if net is not None else "-")
+        for k in map(str, sweep["ks"]):  # frames_sweep's record, its K keys strings as in frames_sweep.json
+            net = sweep["net"].get(k)
+            t.add_row(k, f"{sweep['raytrace'][k]:.3f}", f"{net:.3f}" if net is not None else "-")
         out_console.print(t)
         ism = sweep["ism"]
         if ism and ism.get("miou") is not None:

@@ -266,10 +266,10 @@ def rate(fn, n: int, repeat: int = 1, clock=time.perf_counter) -> float:
 
 def same_windows(a: list, b: list) -> bool:
     """Two scene_windows results hold the same frames: channel, target, every K's grid and the window's points."""
-    fields = ("xy", "sensor_xy", "rcs", "v", "age", "radar")
     return len(a) == len(b) and all(
         p[:2] == q[:2] and p[3].keys() == q[3].keys() and all(np.array_equal(p[3][k], q[3][k]) for k in p[3])
-        and all(np.array_equal(getattr(p[2], f), getattr(q[2], f)) for f in fields) for p, q in zip(a, b))
+        and all(np.array_equal(getattr(p[2], f.name), getattr(q[2], f.name)) for f in dataclasses.fields(p[2]))
+        for p, q in zip(a, b))
 
 
 def window_rates(scenes, raws, wcfg, n_frames: int, repeat: int = 3) -> tuple[float, float]:

@@ -44,10 +44,11 @@ def check_store_scenes(store, names, index: NuScenesIndex) -> None:
     a = g.attrs.asdict()
     idx, rows = np.unique(read_array(g, "frames/scene").astype(np.int64), return_index=True)
     first = dict(zip(idx.tolist(), rows.tolist()))  # scene index -> its first row
+    position = {s: i for i, s in enumerate(a["scenes"])}
     sample_data = index.by_token["sample_data"]
     for name in names:
-        i = a["scenes"].index(name) if name in a["scenes"] else None
-        if i is None or i not in first:
+        i = position.get(name)
+        if i not in first:  # not a scene of the store, or one it holds no frames of
             continue
         token = bytes(read_array(g, "frames/token", first[i])).decode("ascii", "replace")
         if token not in sample_data:
